@@ -1,0 +1,1 @@
+//! Dataset, trajectory and mesh files.

@@ -1,0 +1,14 @@
+//! # edam
+//!
+//! Endo-Depth-and-Motion (Recasens et al., RA-L 2021) in Rust: a monocular endoscope video in,
+//! a camera trajectory and a dense 3D map of the body cavity out.
+//!
+//! The library is layered (see `ARCHITECTURE.md`): the core modules [`geometry`], [`image`],
+//! [`synth`] (and, as they land, tracking, fusion, depth post-processing and evaluation) are
+//! pure computation, with no file, network or clock access, so they can be tested,
+//! benchmarked and reused offline. [`io`] reads and writes datasets, trajectories and meshes.
+
+pub mod geometry;
+pub mod image;
+pub mod io;
+pub mod synth;

@@ -1,0 +1,1 @@
+//! Synthetic endoscopy with exact ground truth.
