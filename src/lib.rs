@@ -12,3 +12,6 @@ pub mod geometry;
 pub mod image;
 pub mod io;
 pub mod synth;
+pub mod eval;
+pub mod fusion;
+pub mod tracking;

@@ -1,1 +1,57 @@
-fn main() {}
+//! The `edam` command line: one binary for the offline tools, the ROS 2 nodes and the demo.
+
+mod cli;
+
+use clap::{Parser, Subcommand};
+
+/// edam: monocular endoscope video to camera trajectory and dense 3D map.
+#[derive(Debug, Parser)]
+#[command(name = "edam", version, about, long_about = None)]
+struct Cli {
+    /// Log filter (tracing `EnvFilter` syntax); `RUST_LOG` overrides it.
+    #[arg(long, global = true, default_value = "info")]
+    log: String,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Render a synthetic endoscopy sequence with exact ground truth (TUM RGB-D layout).
+    Synth(cli::synth::SynthArgs),
+    /// Print what a dataset folder holds (layout, frames, camera, depth, ground truth).
+    Info(cli::info::InfoArgs),
+    /// Track the camera through a dataset with the photometric keyframe tracker.
+    Track(cli::track::TrackArgs),
+    /// Fuse registered RGB-D frames into a TSDF and extract a mesh.
+    Fuse(cli::fuse::FuseArgs),
+    /// Draw a mesh and a camera path into a PNG, headless.
+    Render(cli::render::RenderArgs),
+    /// Evaluate trajectories, meshes or depth maps against ground truth.
+    #[command(subcommand)]
+    Eval(cli::eval::EvalCommand),
+    /// Run the demo: synthesise a sequence and run every stage that exists on it.
+    Demo(cli::demo::DemoArgs),
+}
+
+fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    cli::init_logging(&cli.log);
+    let result = match cli.command {
+        Command::Synth(args) => cli::synth::run(args),
+        Command::Info(args) => cli::info::run(args),
+        Command::Track(args) => cli::track::run(args),
+        Command::Fuse(args) => cli::fuse::run(args),
+        Command::Render(args) => cli::render::run(args),
+        Command::Eval(cmd) => cli::eval::run(cmd),
+        Command::Demo(args) => cli::demo::run(args),
+    };
+    // The one place where an error becomes an exit code.
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(err) => {
+            eprintln!("error: {err:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,20 @@
+//! `edam eval ...`: metrics against ground truth.
+
+use clap::Subcommand;
+
+/// What to evaluate.
+#[derive(Debug, Subcommand)]
+pub enum EvalCommand {
+    /// Trajectory: ATE and RPE against a ground-truth trajectory.
+    Traj(super::eval_traj::EvalTrajArgs),
+    /// Mesh: accuracy, completeness and Chamfer distance against a ground-truth mesh.
+    Mesh(super::eval_mesh::EvalMeshArgs),
+}
+
+/// Runs an evaluation subcommand.
+pub fn run(cmd: EvalCommand) -> anyhow::Result<()> {
+    match cmd {
+        EvalCommand::Traj(args) => super::eval_traj::run(args),
+        EvalCommand::Mesh(args) => super::eval_mesh::run(args),
+    }
+}

@@ -1,0 +1,1 @@
+//! Mesh metrics: accuracy, completeness, Chamfer distance (under construction).

@@ -1,0 +1,5 @@
+//! Evaluation against ground truth: trajectories (ATE, RPE), meshes (accuracy, completeness)
+//! and, later, depth (Eigen metrics). Pure computation on values in memory.
+
+pub mod mesh;
+pub mod trajectory;

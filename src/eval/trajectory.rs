@@ -1,0 +1,1 @@
+//! Trajectory metrics: ATE and RPE with Umeyama alignment (under construction).

@@ -1,0 +1,1 @@
+//! Voxel-hashed TSDF fusion and incremental marching cubes (under construction).

@@ -1,0 +1,1 @@
+//! Photometric keyframe tracker (EDaM section 5) (under construction).
