@@ -1,0 +1,397 @@
+//! Tracker configuration: one typed struct, a documented [`Default`] (the improved tracker) and
+//! [`TrackerConfig::original`] (the EDaM Python tracker as published), so every switch between
+//! the two can be measured on its own.
+
+use serde::{Deserialize, Serialize};
+
+use super::TrackingError;
+
+/// The robust function applied to photometric residuals (grey levels, 0-255 scale).
+///
+/// With `rho` the robust cost, the IRLS weight is `w(r) = rho'(r) / r`; the normal equations
+/// are `H = sum w J^T J`, `b = sum w r J^T`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum RobustLoss {
+    /// The original EDaM quirk: the residual is clamped to `[-gamma, gamma]` in `b` and in the
+    /// cost, but every row keeps weight 1 in `H` (the Jacobian is not zeroed for saturated
+    /// residuals), so this is not a true M-estimator.
+    OriginalClamp {
+        /// Clamp, grey levels (120 in the original).
+        gamma: f64,
+    },
+    /// Plain least squares.
+    L2,
+    /// Huber: quadratic up to `k`, linear beyond (weight `k / |r|`).
+    Huber {
+        /// Threshold, grey levels.
+        k: f64,
+    },
+    /// Tukey's biweight: weight `(1 - (r/c)^2)^2` inside `c`, zero beyond.
+    Tukey {
+        /// Threshold, grey levels.
+        c: f64,
+    },
+}
+
+impl RobustLoss {
+    /// `(rho(r), w(r), r_used_in_b)`: the cost term, the IRLS weight for `H` and the residual
+    /// value that enters `b = sum w * r_used * J`.
+    #[inline]
+    pub fn evaluate(&self, r: f64) -> (f64, f64, f64) {
+        let a = r.abs();
+        match *self {
+            RobustLoss::OriginalClamp { gamma } => {
+                let rc = r.clamp(-gamma, gamma);
+                (0.5 * rc * rc, 1.0, rc)
+            }
+            RobustLoss::L2 => (0.5 * r * r, 1.0, r),
+            RobustLoss::Huber { k } => {
+                if a <= k {
+                    (0.5 * r * r, 1.0, r)
+                } else {
+                    (k * (a - 0.5 * k), k / a, r)
+                }
+            }
+            RobustLoss::Tukey { c } => {
+                let c2 = c * c;
+                if a < c {
+                    let t = 1.0 - r * r / c2;
+                    (c2 / 6.0 * (1.0 - t * t * t), t * t, r)
+                } else {
+                    (c2 / 6.0, 0.0, r)
+                }
+            }
+        }
+    }
+
+    /// The threshold beyond which a residual counts as an outlier, grey levels.
+    pub fn threshold(&self) -> f64 {
+        match *self {
+            RobustLoss::OriginalClamp { gamma } => gamma,
+            RobustLoss::L2 => f64::INFINITY,
+            RobustLoss::Huber { k } => 3.0 * k,
+            RobustLoss::Tukey { c } => c,
+        }
+    }
+}
+
+/// How a Gauss-Newton step that raises the cost is handled.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum StepControl {
+    /// The original: undamped Gauss-Newton; the first step that raises the cost is rejected
+    /// and the stage ends.
+    StopAtFirstIncrease,
+    /// Levenberg-Marquardt: `(H + lambda diag(H)) dx = -b`; a rejected step multiplies
+    /// `lambda` by 4 and retries, an accepted one divides it by 4.
+    LevenbergMarquardt {
+        /// Initial damping.
+        initial_lambda: f64,
+        /// Consecutive rejections after which the stage ends.
+        max_rejections: u32,
+    },
+}
+
+/// When the current frame becomes the new keyframe.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum KeyframePolicy {
+    /// Every `every` frames (`frame_index % every == 0`), as the original's `-fr`. The paper's
+    /// keyframe creation ratios 0.1 / 0.2 / 0.5 are `every` = 10 / 5 / 2.
+    FixedInterval {
+        /// Interval in frames (>= 1).
+        every: u32,
+    },
+    /// A new keyframe when the view has drifted from the keyframe: the fraction of keyframe
+    /// points still inside the current image falls below `min_overlap`, the mean optical flow
+    /// of the keyframe points exceeds `max_mean_flow_px` (full-resolution pixels), the mean
+    /// cost grows past `max_cost_growth` times the cost of the first frame tracked against the
+    /// keyframe, or `max_interval` frames have passed.
+    Adaptive {
+        /// Minimum fraction of keyframe points that project inside the image.
+        min_overlap: f64,
+        /// Maximum mean flow, pixels at level 0.
+        max_mean_flow_px: f64,
+        /// Maximum ratio of the current cost to the cost just after keyframe creation.
+        max_cost_growth: f64,
+        /// Hard cap on the keyframe age, frames.
+        max_interval: u32,
+    },
+}
+
+/// Thresholds of the per-frame status.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct StatusThresholds {
+    /// Below this inlier ratio (inliers / keyframe points at the finest level) the frame is
+    /// `Degraded`.
+    pub degraded_inlier_ratio: f64,
+    /// Below this inlier ratio the frame is `Lost`.
+    pub lost_inlier_ratio: f64,
+    /// Above this RMS residual (grey levels, inliers and outliers) the frame is `Degraded`.
+    pub degraded_rms_residual: f64,
+    /// Above this RMS residual the frame is `Lost` (unrelated images give 50 or more).
+    pub lost_rms_residual: f64,
+    /// Above this condition number of the Jacobi-scaled pose Hessian the frame is `Degraded`
+    /// (ten times this: `Lost`).
+    pub degraded_condition: f64,
+    /// Fewer valid residuals than this: `Lost`.
+    pub min_valid_points: usize,
+    /// An estimated brightness gain `exp(a)` outside `[1 / x, x]` is implausible between two
+    /// frames (the fit explains the image by flattening it): `Lost`.
+    pub max_gain_ratio: f64,
+}
+
+impl Default for StatusThresholds {
+    fn default() -> Self {
+        Self {
+            degraded_inlier_ratio: 0.5,
+            lost_inlier_ratio: 0.15,
+            degraded_rms_residual: 25.0,
+            lost_rms_residual: 45.0,
+            degraded_condition: 1e6,
+            min_valid_points: 30,
+            max_gain_ratio: 2.0,
+        }
+    }
+}
+
+/// Per-level optimisation settings.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LevelSettings {
+    /// Iteration cap of each stage at this level.
+    pub max_iterations: u32,
+    /// Converged when the step is below this: `|omega|` rad + `|upsilon| / depth scale`
+    /// (see [`TrackerConfig::step_scale_m`]).
+    pub min_step: f64,
+    /// Converged when the relative cost decrease of an accepted step is below this.
+    pub min_relative_decrease: f64,
+    /// At most this many keyframe points at this level (`0` = all valid pixels); chosen by
+    /// gradient magnitude on a grid, as DSO.
+    pub max_points: usize,
+}
+
+impl Default for LevelSettings {
+    fn default() -> Self {
+        Self {
+            max_iterations: 10,
+            min_step: 1e-5,
+            min_relative_decrease: 1e-4,
+            max_points: 0,
+        }
+    }
+}
+
+/// All tracker settings. `Default` is the improved tracker; [`TrackerConfig::original`] is the
+/// published one.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrackerConfig {
+    /// Pyramid levels used (1 = full resolution only). Level `l` has `1 / 2^l` resolution.
+    pub levels: u32,
+    /// Settings per level, index 0 = full resolution; missing entries repeat the last.
+    pub level_settings: Vec<LevelSettings>,
+    /// The original warps the *full-resolution* keyframe into every current-image level; when
+    /// false the keyframe is pyramided too and level `l` uses keyframe level `l`.
+    pub keyframe_full_resolution: bool,
+    /// A 3-DoF rotation-only stage at the coarsest level before the SE(3) stages (the paper).
+    pub rotation_stage: bool,
+    /// The robust function of the photometric residual.
+    pub robust: RobustLoss,
+    /// Rejecting or damping cost-raising steps.
+    pub step_control: StepControl,
+    /// Estimate a per-frame affine brightness change `I_cur ~ exp(a) I_kf + b` jointly with the
+    /// pose (DSO, Engel et al. 2018), for the light that moves with the endoscope.
+    pub affine_brightness: bool,
+    /// Weight of the Gaussian prior `w/2 (a^2 + (b / 255)^2)` that keeps `a` and `b` near zero,
+    /// in units of the mean robust cost; it regularises frames with little texture. With the
+    /// default 100, a gain change of 20 % costs about as much as a 2-grey-level residual.
+    pub affine_prior_weight: f64,
+    /// Add the depth residual `Z_cur(pi(T X)) - (T X)_z` when the current frame has depth.
+    pub depth_residual: bool,
+    /// Scale of the depth residual: metres that count as one grey level.
+    pub depth_sigma_m: f64,
+    /// Initialise each frame with a constant-velocity prediction instead of the previous pose.
+    pub constant_velocity: bool,
+    /// Keyframe policy.
+    pub keyframe: KeyframePolicy,
+    /// Image margin (pixels at level 0, divided by `2^level` at coarser levels) that projected
+    /// points must keep from the border (12 in the original).
+    pub margin_px: f64,
+    /// Exclude keyframe pixels whose grey level is at most this (the original keeps `> 0`).
+    pub min_keyframe_intensity: f32,
+    /// Exclude keyframe pixels at or above this grey level (specular highlights); 256 = off.
+    pub max_keyframe_intensity: f32,
+    /// Mask the black border of rectified frames (`image::black_border_mask`).
+    pub mask_black_border: bool,
+    /// Minimum gradient magnitude (grey levels / pixel) of a selected point.
+    pub min_gradient: f32,
+    /// Typical scene depth used to compare translation steps with rotation steps, metres.
+    pub step_scale_m: f64,
+    /// Residuals below this magnitude (grey levels) count as inliers for the status.
+    pub inlier_residual: f64,
+    /// Status thresholds.
+    pub status: StatusThresholds,
+    /// Use rayon over point chunks; false runs single-threaded and bit-for-bit deterministic.
+    pub parallel: bool,
+}
+
+impl Default for TrackerConfig {
+    /// The improved tracker: 3 levels with a pyramided keyframe and gradient-selected points
+    /// (at most 3000 at level 0), rotation stage at the coarsest level, Huber IRLS (k = 10
+    /// grey levels), Levenberg-Marquardt, affine brightness, constant velocity, depth residual
+    /// off (it needs depth in every frame), adaptive keyframes, 8 px margin.
+    fn default() -> Self {
+        Self {
+            levels: 3,
+            level_settings: vec![
+                LevelSettings {
+                    max_iterations: 8,
+                    min_step: 2e-5,
+                    min_relative_decrease: 1e-3,
+                    max_points: 3000,
+                },
+                LevelSettings {
+                    max_iterations: 10,
+                    min_step: 2e-5,
+                    min_relative_decrease: 1e-3,
+                    max_points: 2500,
+                },
+                LevelSettings {
+                    max_iterations: 15,
+                    min_step: 2e-5,
+                    min_relative_decrease: 1e-3,
+                    max_points: 0,
+                },
+            ],
+            keyframe_full_resolution: false,
+            rotation_stage: true,
+            robust: RobustLoss::Huber { k: 10.0 },
+            step_control: StepControl::LevenbergMarquardt {
+                initial_lambda: 1e-4,
+                max_rejections: 4,
+            },
+            affine_brightness: true,
+            affine_prior_weight: 100.0,
+            depth_residual: false,
+            depth_sigma_m: 0.001,
+            constant_velocity: true,
+            keyframe: KeyframePolicy::Adaptive {
+                min_overlap: 0.7,
+                max_mean_flow_px: 20.0,
+                max_cost_growth: 2.0,
+                max_interval: 10,
+            },
+            margin_px: 8.0,
+            min_keyframe_intensity: 0.0,
+            max_keyframe_intensity: 256.0,
+            mask_black_border: true,
+            min_gradient: 2.0,
+            step_scale_m: 0.05,
+            inlier_residual: 30.0,
+            status: StatusThresholds::default(),
+            parallel: true,
+        }
+    }
+}
+
+impl TrackerConfig {
+    /// The original EDaM tracker (`apps/tracking_ours`): 2 levels, full-resolution keyframe
+    /// with every valid pixel, rotation-only stage, clamp at 120 grey levels with the Jacobian
+    /// kept, undamped Gauss-Newton stopping at the first cost increase, 150 iterations per
+    /// stage, previous pose as initialisation, keyframe every 2 frames, 12 px margin, no
+    /// black-border mask (only `I_kf > 0`).
+    ///
+    /// Known differences: the original stops on `|delta (sum (r/N)^2)| < 1e-8` (an absolute
+    /// threshold on a cost divided by N^2); here a relative decrease of 1e-6 stands for it,
+    /// and keyframe frames are tracked with the same two levels rather than at full
+    /// resolution only.
+    pub fn original() -> Self {
+        let level = LevelSettings {
+            max_iterations: 150,
+            min_step: 0.0,
+            min_relative_decrease: 1e-6,
+            max_points: 0,
+        };
+        Self {
+            levels: 2,
+            level_settings: vec![level],
+            keyframe_full_resolution: true,
+            rotation_stage: true,
+            robust: RobustLoss::OriginalClamp { gamma: 120.0 },
+            step_control: StepControl::StopAtFirstIncrease,
+            affine_brightness: false,
+            affine_prior_weight: 0.0,
+            depth_residual: false,
+            depth_sigma_m: 0.001,
+            constant_velocity: false,
+            keyframe: KeyframePolicy::FixedInterval { every: 2 },
+            margin_px: 12.0,
+            min_keyframe_intensity: 0.0,
+            max_keyframe_intensity: 256.0,
+            mask_black_border: false,
+            min_gradient: 0.0,
+            step_scale_m: 0.05,
+            inlier_residual: 30.0,
+            status: StatusThresholds::default(),
+            parallel: true,
+        }
+    }
+
+    /// The settings of level `level` (the last entry repeats).
+    pub fn level(&self, level: u32) -> LevelSettings {
+        let n = self.level_settings.len();
+        if n == 0 {
+            return LevelSettings::default();
+        }
+        self.level_settings[(level as usize).min(n - 1)]
+    }
+
+    /// Checks ranges; the tracker refuses an invalid configuration.
+    pub fn validate(&self) -> Result<(), TrackingError> {
+        let bad = |field: &'static str, expected: &'static str| {
+            Err(TrackingError::InvalidConfig { field, expected })
+        };
+        if self.levels == 0 || self.levels > 6 {
+            return bad("levels", "1 to 6");
+        }
+        if self.level_settings.is_empty() {
+            return bad("level_settings", "at least one entry");
+        }
+        if let KeyframePolicy::FixedInterval { every: 0 } = self.keyframe {
+            return bad("keyframe.every", ">= 1");
+        }
+        if let KeyframePolicy::Adaptive {
+            max_interval: 0, ..
+        } = self.keyframe
+        {
+            return bad("keyframe.max_interval", ">= 1");
+        }
+        let positive = |v: f64| v.is_finite() && v > 0.0;
+        match self.robust {
+            RobustLoss::OriginalClamp { gamma: t }
+            | RobustLoss::Huber { k: t }
+            | RobustLoss::Tukey { c: t }
+                if !positive(t) =>
+            {
+                return bad("robust", "a positive finite threshold");
+            }
+            _ => {}
+        }
+        if !(self.margin_px.is_finite() && self.margin_px >= 0.0) {
+            return bad("margin_px", ">= 0");
+        }
+        if !positive(self.step_scale_m) {
+            return bad("step_scale_m", "> 0");
+        }
+        if self.depth_residual && !positive(self.depth_sigma_m) {
+            return bad("depth_sigma_m", "> 0 when depth_residual is on");
+        }
+        if !(self.affine_prior_weight.is_finite() && self.affine_prior_weight >= 0.0) {
+            return bad("affine_prior_weight", ">= 0");
+        }
+        Ok(())
+    }
+}

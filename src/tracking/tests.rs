@@ -1,0 +1,362 @@
+//! Tracker tests on synthetic scenes with known motion.
+
+use nalgebra::{Translation3, UnitQuaternion, Vector3};
+
+use super::testkit::{TexturedPlane, camera, pose_error, render};
+use super::*;
+use crate::geometry::Pose;
+use crate::image::Image;
+
+fn motion(t_mm: [f64; 3], r_rad: [f64; 3]) -> Pose {
+    Pose::from_parts(
+        Translation3::new(t_mm[0] * 1e-3, t_mm[1] * 1e-3, t_mm[2] * 1e-3),
+        UnitQuaternion::from_scaled_axis(Vector3::new(r_rad[0], r_rad[1], r_rad[2])),
+    )
+}
+
+fn sequential(mut c: TrackerConfig) -> TrackerConfig {
+    c.parallel = false;
+    c
+}
+
+/// Tracks frame 1 (at `world_from_1`) against frame 0 (identity) and returns the result.
+fn track_pair(config: TrackerConfig, world_from_1: &Pose, gain: f64, offset: f64) -> TrackResult {
+    let cam = camera(160, 128);
+    let plane = TexturedPlane::default();
+    let (c0, d0) = render(&plane, &cam, &Pose::identity(), 1.0, 0.0);
+    let (c1, d1) = render(&plane, &cam, world_from_1, gain, offset);
+    let mut tracker = Tracker::new(cam, config).expect("valid config");
+    let first = tracker
+        .track(&FrameInput {
+            frame_index: 0,
+            timestamp_s: 0.0,
+            color: &c0,
+            depth_m: Some(&d0),
+        })
+        .expect("sizes match");
+    assert!(first.is_keyframe && first.status == TrackingStatus::Ok);
+    tracker
+        .track(&FrameInput {
+            frame_index: 1,
+            timestamp_s: 0.1,
+            color: &c1,
+            depth_m: Some(&d1),
+        })
+        .expect("sizes match")
+}
+
+#[test]
+fn default_recovers_known_motion() {
+    // 2.5 mm and 1.7 degrees between frames, larger than a typical endoscope step at 25 Hz.
+    let gt = motion([2.0, -1.0, 1.5], [0.02, -0.015, 0.01]);
+    let r = track_pair(sequential(TrackerConfig::default()), &gt, 1.0, 0.0);
+    let (rot_deg, t_m) = pose_error(&r.world_from_camera, &gt);
+    // Images are rendered exactly and rounded to 8 bits; the remaining error comes from
+    // quantisation and bilinear interpolation, well below 0.05 mm (1/50 of the step) and
+    // 0.05 degrees.
+    assert!(
+        t_m < 5e-5 && rot_deg < 0.05,
+        "error {t_m} m, {rot_deg} deg: {r:?}"
+    );
+    assert_eq!(r.status, TrackingStatus::Ok, "{r:?}");
+    // A quarter of the keyframe leaves the view with this motion; nearly all that stay are
+    // inliers.
+    assert!(
+        r.inlier_ratio > 0.6 && r.inliers as f64 > 0.95 * r.valid as f64,
+        "{r:?}"
+    );
+}
+
+#[test]
+fn original_recovers_known_motion() {
+    let gt = motion([1.0, 0.5, -1.0], [0.01, 0.005, -0.01]);
+    let r = track_pair(sequential(TrackerConfig::original()), &gt, 1.0, 0.0);
+    let (rot_deg, t_m) = pose_error(&r.world_from_camera, &gt);
+    // Same reasoning as the default; the full-resolution keyframe only adds aliasing at the
+    // half-resolution level, which the full-resolution stage removes.
+    assert!(
+        t_m < 5e-5 && rot_deg < 0.05,
+        "error {t_m} m, {rot_deg} deg: {r:?}"
+    );
+}
+
+#[test]
+fn affine_brightness_handles_a_light_change() {
+    let gt = motion([1.5, 0.5, 1.0], [0.01, -0.01, 0.005]);
+    let r = track_pair(sequential(TrackerConfig::default()), &gt, 1.25, -12.0);
+    let (rot_deg, t_m) = pose_error(&r.world_from_camera, &gt);
+    // A 25 % gain change: with the affine model the pose is as good as without the change
+    // (clipping at 255 removes a few pixels, hence 0.1 mm).
+    assert!(
+        t_m < 1e-4 && rot_deg < 0.1,
+        "error {t_m} m, {rot_deg} deg: {r:?}"
+    );
+    assert!(
+        (r.affine.log_gain - 1.25f64.ln()).abs() < 0.03,
+        "{:?}",
+        r.affine
+    );
+    let mut no_affine = sequential(TrackerConfig::default());
+    no_affine.affine_brightness = false;
+    let r2 = track_pair(no_affine, &gt, 1.25, -12.0);
+    assert!(
+        r2.rms_residual > 2.0 * r.rms_residual,
+        "{} vs {}",
+        r2.rms_residual,
+        r.rms_residual
+    );
+}
+
+#[test]
+fn depth_residual_recovers_known_motion() {
+    let gt = motion([2.0, 1.0, 2.0], [0.01, 0.01, -0.01]);
+    let mut cfg = sequential(TrackerConfig::default());
+    cfg.depth_residual = true;
+    let r = track_pair(cfg, &gt, 1.0, 0.0);
+    let (rot_deg, t_m) = pose_error(&r.world_from_camera, &gt);
+    assert!(
+        t_m < 5e-5 && rot_deg < 0.05,
+        "error {t_m} m, {rot_deg} deg: {r:?}"
+    );
+}
+
+/// A smooth field `v(x, y)` with exact gradient, packed as the tracker stores images.
+fn quadratic_field(w: u32, h: u32, c: [f64; 6]) -> Vec<[f32; 3]> {
+    let mut out = Vec::with_capacity((w * h) as usize);
+    for y in 0..h {
+        for x in 0..w {
+            let (x, y) = (x as f64, y as f64);
+            let v = c[0] + c[1] * x + c[2] * y + c[3] * x * x + c[4] * y * y + c[5] * x * y;
+            let gx = c[1] + 2.0 * c[3] * x + c[5] * y;
+            let gy = c[2] + 2.0 * c[4] * y + c[5] * x;
+            out.push([v as f32, gx as f32, gy as f32]);
+        }
+    }
+    out
+}
+
+#[test]
+fn gradient_matches_central_differences_of_the_cost() {
+    // The current image and depth are quadratic fields with exact gradients, so the bilinear
+    // interpolation of the gradient images is the exact derivative and the analytic gradient
+    // b = sum r J^T must equal the derivative of the cost up to the kinks of bilinear
+    // interpolation of the values themselves, which average out over the points.
+    let cam = camera(96, 80);
+    let plane = TexturedPlane::default();
+    let (c0, d0) = render(&plane, &cam, &Pose::identity(), 1.0, 0.0);
+    let mut cfg = sequential(TrackerConfig::default());
+    cfg.keyframe_full_resolution = true;
+    cfg.level_settings[0].max_points = 0;
+    cfg.mask_black_border = false;
+    let mut kf = Keyframe::default();
+    kf.pyramid.build(&cam, &c0, Some(&d0), 1).expect("sizes");
+    kf.select_points(&cfg, &c0).expect("depth");
+    let image = quadratic_field(96, 80, [20.0, 1.1, 0.7, 0.004, 0.006, -0.003]);
+    let depth = quadratic_field(96, 80, [0.045, 1e-4, -5e-5, 2e-7, 1e-7, 1e-7]);
+    let photometric = PhotometricTerm {
+        packed: &image,
+        camera: &cam,
+        loss: RobustLoss::L2,
+    };
+    let depth_term = DepthTerm {
+        packed_depth: &depth,
+        camera: &cam,
+        sigma_m: 0.001,
+        loss: RobustLoss::L2,
+    };
+    let terms: [&dyn ResidualTerm; 2] = [&photometric, &depth_term];
+    let inputs = StepInputs {
+        points: &kf.points[0],
+        camera: &cam,
+        margin_px: 10.0,
+        level_scale: 1.0,
+        terms: &terms,
+        inlier_residual: 30.0,
+        parallel: false,
+    };
+    let at = motion([0.3, 0.0, 0.2], [0.005, 0.0, -0.002]).inverse();
+    let affine = AffineBrightness {
+        log_gain: 0.05,
+        offset: 3.0,
+    };
+    let ne = linearise(&inputs, &at, &affine);
+    assert!(ne.valid > 3000, "{}", ne.valid);
+    // Steps move points by about 0.01-0.1 px: the margin keeps the valid set fixed.
+    let eps = [1e-4, 1e-4, 1e-4, 1e-5, 1e-5, 1e-5, 1e-3, 1e-2];
+    for (i, &h) in eps.iter().enumerate() {
+        let cost_at = |s: f64| {
+            let mut dx = step::Vector8::zeros();
+            dx[i] = s * h;
+            let d6 = crate::geometry::Vector6::new(dx[0], dx[1], dx[2], dx[3], dx[4], dx[5]);
+            let pose = crate::geometry::lie::se3_exp(&d6) * at;
+            let a = AffineBrightness {
+                log_gain: affine.log_gain + dx[6],
+                offset: affine.offset + dx[7],
+            };
+            let e = linearise(&inputs, &pose, &a);
+            assert_eq!(e.valid, ne.valid, "valid set changed");
+            e.cost
+        };
+        let numeric = (cost_at(1.0) - cost_at(-1.0)) / (2.0 * h);
+        let analytic = ne.gradient[i];
+        let tol = 0.01 * analytic.abs().max(1e-3 * ne.gradient.norm());
+        assert!(
+            (numeric - analytic).abs() < tol,
+            "parameter {i}: analytic {analytic}, numeric {numeric}"
+        );
+    }
+}
+
+#[test]
+fn sequential_mode_is_deterministic_and_parallel_agrees() {
+    let gt = motion([1.0, -0.5, 0.5], [0.005, 0.01, 0.0]);
+    let a = track_pair(sequential(TrackerConfig::default()), &gt, 1.0, 0.0);
+    let b = track_pair(sequential(TrackerConfig::default()), &gt, 1.0, 0.0);
+    assert_eq!(a.world_from_camera, b.world_from_camera);
+    let p = track_pair(TrackerConfig::default(), &gt, 1.0, 0.0);
+    let (rot_deg, t_m) = pose_error(&a.world_from_camera, &p.world_from_camera);
+    // Only the summation order differs.
+    assert!(t_m < 1e-6 && rot_deg < 1e-3, "{t_m} {rot_deg}");
+}
+
+#[test]
+fn a_sequence_tracks_without_loss_and_keyframes_follow_the_policy() {
+    let cam = camera(128, 96);
+    let plane = TexturedPlane::default();
+    let mut cfg = sequential(TrackerConfig::default());
+    cfg.keyframe = KeyframePolicy::FixedInterval { every: 3 };
+    let mut tracker = Tracker::new(cam, cfg).expect("valid");
+    let step = motion([0.6, 0.3, 0.4], [0.004, -0.003, 0.002]);
+    let mut gt = Pose::identity();
+    let mut keyframes = Vec::new();
+    for i in 0..8 {
+        let (c, d) = render(&plane, &cam, &gt, 1.0, 0.0);
+        let r = tracker
+            .track(&FrameInput {
+                frame_index: i,
+                timestamp_s: i as f64 * 0.04,
+                color: &c,
+                depth_m: Some(&d),
+            })
+            .expect("sizes");
+        assert_eq!(r.status, TrackingStatus::Ok, "frame {i}: {r:?}");
+        let (rot_deg, t_m) = pose_error(&r.world_from_camera, &gt);
+        // Drift over 7 steps of 0.8 mm stays below 0.2 mm with exact depth.
+        assert!(
+            t_m < 2e-4 && rot_deg < 0.1,
+            "frame {i}: {t_m} m {rot_deg} deg"
+        );
+        if r.is_keyframe {
+            keyframes.push(i);
+        }
+        gt = gt * step;
+    }
+    assert_eq!(keyframes, vec![0, 3, 6]);
+}
+
+#[test]
+fn loss_is_reported_and_the_tracker_reanchors() {
+    let cam = camera(96, 80);
+    let plane = TexturedPlane::default();
+    let (c0, d0) = render(&plane, &cam, &Pose::identity(), 1.0, 0.0);
+    let c1 = super::testkit::noise_image(96, 80, 7);
+    let d1 = d0.clone();
+    let mut tracker = Tracker::new(cam, sequential(TrackerConfig::default())).expect("valid");
+    let input = |c, d| FrameInput {
+        frame_index: 0,
+        timestamp_s: 0.0,
+        color: c,
+        depth_m: Some(d),
+    };
+    tracker.track(&input(&c0, &d0)).expect("sizes");
+    let r = tracker.track(&input(&c1, &d1)).expect("sizes");
+    // White noise leaves residuals of about 70 grey levels RMS whatever the pose: lost, and
+    // the frame (which has depth) becomes the new anchor.
+    assert_eq!(r.status, TrackingStatus::Lost, "{r:?}");
+    assert!(r.reanchored && r.is_keyframe, "{r:?}");
+}
+
+#[test]
+fn bad_inputs_give_a_status_or_an_error_never_a_panic() {
+    let cam = camera(64, 48);
+    let plane = TexturedPlane::default();
+    let (c0, d0) = render(&plane, &cam, &Pose::identity(), 1.0, 0.0);
+    let nan_depth = Image::new(64, 48, f32::NAN);
+    let black = Image::new(64, 48, [0u8; 3]);
+    let white = Image::new(64, 48, [255u8; 3]);
+    for config in [TrackerConfig::default(), TrackerConfig::original()] {
+        let config = sequential(config);
+        let frame = |c, d| FrameInput {
+            frame_index: 1,
+            timestamp_s: 0.0,
+            color: c,
+            depth_m: d,
+        };
+        // All-NaN depth: no keyframe, lost, then recovery once depth arrives.
+        let mut t = Tracker::new(cam, config.clone()).expect("valid");
+        let r = t.track(&frame(&c0, Some(&nan_depth))).expect("sizes");
+        assert!(r.status == TrackingStatus::Lost && !r.is_keyframe);
+        let r = t.track(&frame(&c0, None)).expect("sizes");
+        assert_eq!(r.status, TrackingStatus::Lost);
+        let r = t.track(&frame(&c0, Some(&d0))).expect("sizes");
+        assert!(r.is_keyframe && r.status == TrackingStatus::Ok);
+        // Black and saturated frames against a good keyframe: lost, pose stays finite.
+        for bad in [&black, &white] {
+            let r = t.track(&frame(bad, None)).expect("sizes");
+            assert_eq!(r.status, TrackingStatus::Lost, "{r:?}");
+            assert!(crate::geometry::lie::pose_is_finite(&r.world_from_camera));
+        }
+        // Black or saturated keyframes are refused.
+        let mut t = Tracker::new(cam, config.clone()).expect("valid");
+        for bad in [&black, &white] {
+            let r = t.track(&frame(bad, Some(&d0))).expect("sizes");
+            if bad == &black {
+                assert!(!r.is_keyframe, "{r:?}");
+            }
+            assert!(crate::geometry::lie::pose_is_finite(&r.world_from_camera));
+        }
+        // A camera that does not match the image: a clear error.
+        let mut t = Tracker::new(camera(80, 48), config.clone()).expect("valid");
+        let err = t.track(&frame(&c0, Some(&d0))).expect_err("size mismatch");
+        assert!(err.to_string().contains("expected 80x48"), "{err}");
+        let wrong_depth = Image::new(32, 24, 0.05f32);
+        let mut t = Tracker::new(cam, config.clone()).expect("valid");
+        assert!(t.track(&frame(&c0, Some(&wrong_depth))).is_err());
+        // A one-frame sequence: the keyframe, status ok.
+        let mut t = Tracker::new(cam, config).expect("valid");
+        let r = t.track(&frame(&c0, Some(&d0))).expect("sizes");
+        assert!(r.is_keyframe && r.status == TrackingStatus::Ok);
+    }
+    // Invalid cameras and configs are refused up front.
+    let mut bad_cam = cam;
+    bad_cam.fx = f64::NAN;
+    assert!(Tracker::new(bad_cam, TrackerConfig::default()).is_err());
+    let bad_cfg = TrackerConfig {
+        levels: 0,
+        ..TrackerConfig::default()
+    };
+    assert!(Tracker::new(cam, bad_cfg).is_err());
+}
+
+#[test]
+fn robust_losses_have_consistent_weights() {
+    // w(r) = rho'(r) / r, checked by central differences away from the thresholds.
+    for loss in [
+        RobustLoss::L2,
+        RobustLoss::Huber { k: 10.0 },
+        RobustLoss::Tukey { c: 30.0 },
+    ] {
+        for r in [-40.0, -12.0, -3.0, 0.5, 7.0, 25.0, 50.0] {
+            let h = 1e-5;
+            let d = (loss.evaluate(r + h).0 - loss.evaluate(r - h).0) / (2.0 * h);
+            let (_, w, ru) = loss.evaluate(r);
+            assert!(
+                (d - w * ru).abs() < 1e-4,
+                "{loss:?} at {r}: {d} vs {}",
+                w * ru
+            );
+        }
+    }
+    let (_, w, ru) = RobustLoss::OriginalClamp { gamma: 120.0 }.evaluate(200.0);
+    assert_eq!((w, ru), (1.0, 120.0));
+}

@@ -1,0 +1,508 @@
+//! Layer 3 of the tracker: the coarse-to-fine driver, the keyframe policy and the status.
+
+use nalgebra::{Translation3, UnitQuaternion, Vector3};
+
+use crate::geometry::lie::{pose_is_finite, se3_exp};
+use crate::geometry::{PinholeCamera, Pose, Vector6};
+use crate::image::{DepthImage, Rgb8Image};
+
+use super::TrackingError;
+use super::config::{KeyframePolicy, RobustLoss, StepControl, TrackerConfig};
+use super::pyramid::{FramePyramid, Keyframe};
+use super::step::{
+    AffineBrightness, DepthTerm, Dofs, NormalEquations, PhotometricTerm, ResidualTerm, StepInputs,
+    Vector8, linearise,
+};
+
+/// Robust loss of the depth residual, in units of `depth_sigma_m`.
+const DEPTH_LOSS: RobustLoss = RobustLoss::Huber { k: 3.0 };
+
+/// One frame handed to the tracker.
+#[derive(Debug, Clone, Copy)]
+pub struct FrameInput<'a> {
+    /// Index in the sequence (the fixed keyframe interval counts it).
+    pub frame_index: usize,
+    /// Timestamp, seconds.
+    pub timestamp_s: f64,
+    /// Colour image, the camera's size.
+    pub color: &'a Rgb8Image,
+    /// Depth in metres (NaN invalid), needed for keyframes and the depth residual.
+    pub depth_m: Option<&'a DepthImage>,
+}
+
+/// How well a frame was tracked.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TrackingStatus {
+    /// Converged with enough inliers and a well-conditioned Hessian.
+    Ok,
+    /// Usable but suspicious: few inliers, high residual or poor conditioning.
+    Degraded,
+    /// Not trusted: the pose is the motion-model prediction.
+    Lost,
+}
+
+/// The result of tracking one frame.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct TrackResult {
+    /// Frame index.
+    pub frame_index: usize,
+    /// Timestamp, seconds.
+    pub timestamp_s: f64,
+    /// The estimated pose.
+    #[serde(skip)]
+    pub world_from_camera: Pose,
+    /// Status.
+    pub status: TrackingStatus,
+    /// This frame became the keyframe.
+    pub is_keyframe: bool,
+    /// This frame became the keyframe because tracking was lost (re-anchoring).
+    pub reanchored: bool,
+    /// Index of the keyframe this frame was tracked against (`None` for the first).
+    pub keyframe_index: Option<usize>,
+    /// Final mean cost at the finest level.
+    pub cost: f64,
+    /// Final RMS photometric residual, grey levels.
+    pub rms_residual: f64,
+    /// Valid photometric residuals at the finest level.
+    pub valid: usize,
+    /// Inliers at the finest level.
+    pub inliers: usize,
+    /// `inliers / keyframe points` at the finest level.
+    pub inlier_ratio: f64,
+    /// Fraction of keyframe points that project inside the image.
+    pub overlap: f64,
+    /// Mean flow of the keyframe points, level-0 pixels.
+    pub mean_flow_px: f64,
+    /// Condition number of the Jacobi-scaled pose Hessian.
+    pub condition: f64,
+    /// Gauss-Newton iterations over all stages.
+    pub iterations: u32,
+    /// Estimated affine brightness relative to the keyframe.
+    pub affine: AffineBrightness,
+}
+
+/// The photometric keyframe tracker. Owns every per-frame buffer.
+#[derive(Debug)]
+pub struct Tracker {
+    config: TrackerConfig,
+    camera: PinholeCamera,
+    current: FramePyramid,
+    keyframe: Keyframe,
+    has_keyframe: bool,
+    keyframe_age: u32,
+    keyframe_first_cost: Option<f64>,
+    previous: Option<Pose>,
+    before_previous: Option<Pose>,
+    affine: AffineBrightness,
+}
+
+impl Tracker {
+    /// A tracker for images of `camera`'s size.
+    pub fn new(camera: PinholeCamera, config: TrackerConfig) -> Result<Self, TrackingError> {
+        config.validate()?;
+        let finite = [camera.fx, camera.fy, camera.cx, camera.cy]
+            .iter()
+            .all(|v| v.is_finite());
+        if !finite || camera.fx <= 0.0 || camera.fy <= 0.0 || camera.width < 8 || camera.height < 8
+        {
+            return Err(TrackingError::InvalidCamera {
+                width: camera.width,
+                height: camera.height,
+            });
+        }
+        Ok(Self {
+            config,
+            camera,
+            current: FramePyramid::new(),
+            keyframe: Keyframe::default(),
+            has_keyframe: false,
+            keyframe_age: 0,
+            keyframe_first_cost: None,
+            previous: None,
+            before_previous: None,
+            affine: AffineBrightness::default(),
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &TrackerConfig {
+        &self.config
+    }
+
+    /// The current keyframe, if any.
+    pub fn keyframe(&self) -> Option<&Keyframe> {
+        self.has_keyframe.then_some(&self.keyframe)
+    }
+
+    /// Forgets all state (the next frame with depth starts a new map at the identity).
+    pub fn reset(&mut self) {
+        self.has_keyframe = false;
+        self.previous = None;
+        self.before_previous = None;
+        self.affine = AffineBrightness::default();
+    }
+
+    fn predicted_pose(&self) -> Pose {
+        match (self.previous, self.before_previous) {
+            (Some(p), Some(pp)) if self.config.constant_velocity => {
+                // Repeat the last motion, expressed in the previous camera frame.
+                p * (pp.inverse() * p)
+            }
+            (Some(p), _) => p,
+            _ => Pose::identity(),
+        }
+    }
+
+    /// Tracks one frame. Errors only on inputs that do not match the camera; tracking
+    /// failure is a [`TrackingStatus`].
+    pub fn track(&mut self, frame: &FrameInput<'_>) -> Result<TrackResult, TrackingError> {
+        let use_depth_term = self.config.depth_residual && frame.depth_m.is_some();
+        self.current.build(
+            &self.camera,
+            frame.color,
+            if use_depth_term { frame.depth_m } else { None },
+            self.config.levels,
+        )?;
+        if let Some(d) = frame.depth_m
+            && d.size() != frame.color.size()
+        {
+            return Err(TrackingError::SizeMismatch {
+                what: "depth image",
+                expected_width: frame.color.width(),
+                expected_height: frame.color.height(),
+                got_width: d.width(),
+                got_height: d.height(),
+            });
+        }
+        let prediction = self.predicted_pose();
+        let mut result = TrackResult {
+            frame_index: frame.frame_index,
+            timestamp_s: frame.timestamp_s,
+            world_from_camera: prediction,
+            status: TrackingStatus::Lost,
+            is_keyframe: false,
+            reanchored: false,
+            keyframe_index: None,
+            cost: f64::INFINITY,
+            rms_residual: f64::INFINITY,
+            valid: 0,
+            inliers: 0,
+            inlier_ratio: 0.0,
+            overlap: 0.0,
+            mean_flow_px: 0.0,
+            condition: f64::INFINITY,
+            iterations: 0,
+            affine: AffineBrightness::default(),
+        };
+        if !self.has_keyframe {
+            // First frame (or after a reset / a failed start): anchor here.
+            let anchored = self.make_keyframe(frame, prediction)?;
+            result.is_keyframe = anchored;
+            result.status = if anchored {
+                TrackingStatus::Ok
+            } else {
+                TrackingStatus::Lost
+            };
+            if anchored {
+                result.cost = 0.0;
+                result.rms_residual = 0.0;
+                result.inlier_ratio = 1.0;
+                result.overlap = 1.0;
+                result.condition = 1.0;
+            }
+            self.push_pose(prediction);
+            return Ok(result);
+        }
+        result.keyframe_index = Some(self.keyframe.frame_index);
+        let world_from_keyframe = self.keyframe.world_from_keyframe;
+        let initial = prediction.inverse() * world_from_keyframe;
+        let (current_from_keyframe, affine, stats, condition, iterations) =
+            self.optimise(initial, use_depth_term);
+        let n_points = self.keyframe.points.first().map_or(0, Vec::len).max(1);
+        result.iterations = iterations;
+        result.valid = stats.valid;
+        result.inliers = stats.inliers;
+        result.cost = stats.mean_cost();
+        result.rms_residual = if stats.valid > 0 {
+            (stats.sum_sq_residual / stats.valid as f64).sqrt()
+        } else {
+            f64::INFINITY
+        };
+        result.inlier_ratio = stats.inliers as f64 / n_points as f64;
+        result.overlap = stats.in_view as f64 / n_points as f64;
+        result.mean_flow_px = if stats.in_view > 0 {
+            stats.flow_sum_px / stats.in_view as f64
+        } else {
+            f64::INFINITY
+        };
+        result.condition = condition;
+        result.affine = affine;
+        let world_from_camera = world_from_keyframe * current_from_keyframe.inverse();
+        result.status = self.classify(&result, &world_from_camera);
+        self.keyframe_age += 1;
+        if result.status == TrackingStatus::Lost {
+            // Do not trust the estimate: keep the prediction and re-anchor if depth allows.
+            result.world_from_camera = prediction;
+            if frame.depth_m.is_some() {
+                result.reanchored = self.make_keyframe(frame, prediction)?;
+                result.is_keyframe = result.reanchored;
+            }
+            self.push_pose(prediction);
+            return Ok(result);
+        }
+        result.world_from_camera = world_from_camera;
+        self.affine = affine;
+        if self.keyframe_first_cost.is_none() {
+            self.keyframe_first_cost = Some(result.cost);
+        }
+        if frame.depth_m.is_some() && self.wants_keyframe(frame.frame_index, &result) {
+            result.is_keyframe = self.make_keyframe(frame, world_from_camera)?;
+        }
+        self.push_pose(world_from_camera);
+        Ok(result)
+    }
+
+    fn push_pose(&mut self, pose: Pose) {
+        self.before_previous = self.previous;
+        self.previous = Some(pose);
+    }
+
+    fn classify(&self, r: &TrackResult, pose: &Pose) -> TrackingStatus {
+        let s = &self.config.status;
+        if !pose_is_finite(pose)
+            || r.valid < s.min_valid_points
+            || r.inlier_ratio < s.lost_inlier_ratio
+            || !(r.condition < 10.0 * s.degraded_condition)
+            || r.affine.log_gain.abs() > s.max_gain_ratio.ln()
+            || !(r.rms_residual < s.lost_rms_residual)
+        {
+            TrackingStatus::Lost
+        } else if r.inlier_ratio < s.degraded_inlier_ratio
+            || r.rms_residual > s.degraded_rms_residual
+            || r.condition > s.degraded_condition
+        {
+            TrackingStatus::Degraded
+        } else {
+            TrackingStatus::Ok
+        }
+    }
+
+    fn wants_keyframe(&self, frame_index: usize, r: &TrackResult) -> bool {
+        match self.config.keyframe {
+            KeyframePolicy::FixedInterval { every } => frame_index % every as usize == 0,
+            KeyframePolicy::Adaptive {
+                min_overlap,
+                max_mean_flow_px,
+                max_cost_growth,
+                max_interval,
+            } => {
+                let grown = self
+                    .keyframe_first_cost
+                    .is_some_and(|c0| r.cost > max_cost_growth * c0.max(1e-9));
+                self.keyframe_age >= max_interval
+                    || r.overlap < min_overlap
+                    || r.mean_flow_px > max_mean_flow_px
+                    || grown
+                    || r.status == TrackingStatus::Degraded
+            }
+        }
+    }
+
+    /// Makes the current frame the keyframe at `world_from_camera`; false when it has too
+    /// few usable points (no depth, black or textureless).
+    fn make_keyframe(
+        &mut self,
+        frame: &FrameInput<'_>,
+        world_from_camera: Pose,
+    ) -> Result<bool, TrackingError> {
+        let Some(depth) = frame.depth_m else {
+            return Ok(false);
+        };
+        if !self.current.has_depth() {
+            self.current.add_depth(depth)?;
+        }
+        // Swap buffers so that neither pyramid reallocates.
+        std::mem::swap(&mut self.current, &mut self.keyframe.pyramid);
+        self.keyframe.frame_index = frame.frame_index;
+        self.keyframe.timestamp_s = frame.timestamp_s;
+        self.keyframe.world_from_keyframe = world_from_camera;
+        let n = self.keyframe.select_points(&self.config, frame.color)?;
+        let ok = n >= self.config.status.min_valid_points;
+        self.has_keyframe = ok;
+        self.keyframe_age = 0;
+        self.keyframe_first_cost = None;
+        self.affine = AffineBrightness::default();
+        Ok(ok)
+    }
+
+    /// Coarse-to-fine optimisation of `current_from_keyframe`; returns the pose, the affine
+    /// brightness, the finest-level statistics, the condition and the iteration count.
+    fn optimise(
+        &self,
+        initial: Pose,
+        use_depth_term: bool,
+    ) -> (Pose, AffineBrightness, NormalEquations, f64, u32) {
+        let cfg = &self.config;
+        let mut pose = initial;
+        let mut affine = self.affine;
+        let mut iterations = 0;
+        let mut last = NormalEquations::default();
+        let mut condition = f64::INFINITY;
+        let n_levels = self.current.levels().len();
+        for level in (0..n_levels).rev() {
+            let cur = &self.current.levels()[level];
+            let kf_level = if cfg.keyframe_full_resolution {
+                0
+            } else {
+                level.min(self.keyframe.points.len().saturating_sub(1))
+            };
+            let Some(points) = self.keyframe.points.get(kf_level) else {
+                break;
+            };
+            let photometric = PhotometricTerm {
+                packed: &cur.packed,
+                camera: &cur.camera,
+                loss: cfg.robust,
+            };
+            let depth = DepthTerm {
+                packed_depth: &cur.packed_depth,
+                camera: &cur.camera,
+                sigma_m: cfg.depth_sigma_m,
+                loss: DEPTH_LOSS,
+            };
+            let both: [&dyn ResidualTerm; 2] = [&photometric, &depth];
+            let terms: &[&dyn ResidualTerm] = if use_depth_term && !cur.packed_depth.is_empty() {
+                &both
+            } else {
+                &both[..1]
+            };
+            let scale = (1u32 << level) as f64;
+            let inputs = StepInputs {
+                points,
+                camera: &cur.camera,
+                margin_px: cfg.margin_px / scale,
+                level_scale: scale,
+                terms,
+                inlier_residual: cfg.inlier_residual,
+                parallel: cfg.parallel,
+            };
+            let full = if cfg.affine_brightness {
+                Dofs::PoseAffine
+            } else {
+                Dofs::Pose
+            };
+            let stages: &[Dofs] = if level == n_levels - 1 && cfg.rotation_stage {
+                &[Dofs::Rotation, full]
+            } else {
+                std::slice::from_ref(&full)
+            };
+            for &dofs in stages {
+                let out = self.run_stage(&inputs, level as u32, dofs, pose, affine);
+                pose = out.0;
+                affine = out.1;
+                last = out.2;
+                iterations += out.3;
+                condition = last.condition(Dofs::Pose);
+            }
+        }
+        (pose, affine, last, condition, iterations)
+    }
+
+    /// Mean-normalised normal equations plus the affine prior.
+    fn normalised(&self, mut ne: NormalEquations, affine: &AffineBrightness) -> NormalEquations {
+        if ne.valid == 0 {
+            return ne;
+        }
+        let inv = 1.0 / ne.valid as f64;
+        ne.hessian *= inv;
+        ne.gradient *= inv;
+        ne.cost *= inv;
+        if self.config.affine_brightness {
+            let wa = self.config.affine_prior_weight;
+            let wb = self.config.affine_prior_weight / (255.0 * 255.0);
+            ne.hessian[(6, 6)] += wa;
+            ne.hessian[(7, 7)] += wb;
+            ne.gradient[6] += wa * affine.log_gain;
+            ne.gradient[7] += wb * affine.offset;
+            ne.cost += 0.5 * (wa * affine.log_gain.powi(2) + wb * affine.offset.powi(2));
+        }
+        // Stored as a sum again, so that `mean_cost` (cost / valid) is the normalised cost.
+        ne.cost *= ne.valid as f64;
+        ne
+    }
+
+    fn run_stage(
+        &self,
+        inputs: &StepInputs<'_>,
+        level: u32,
+        dofs: Dofs,
+        mut pose: Pose,
+        mut affine: AffineBrightness,
+    ) -> (Pose, AffineBrightness, NormalEquations, u32) {
+        let settings = self.config.level(level);
+        let mut ne = self.normalised(linearise(inputs, &pose, &affine), &affine);
+        let (mut lambda, max_rejections, damped) = match self.config.step_control {
+            StepControl::StopAtFirstIncrease => (0.0, 0, false),
+            StepControl::LevenbergMarquardt {
+                initial_lambda,
+                max_rejections,
+            } => (initial_lambda, max_rejections, true),
+        };
+        let mut rejections = 0;
+        let mut iterations = 0;
+        while iterations < settings.max_iterations && ne.valid >= 6 {
+            let Some(dx) = ne.solve(dofs, lambda) else {
+                if damped && rejections < max_rejections {
+                    lambda = (lambda * 10.0).max(1e-3);
+                    rejections += 1;
+                    continue;
+                }
+                break;
+            };
+            iterations += 1;
+            let (new_pose, new_affine) = apply(&pose, &affine, &dx);
+            let new_ne = self.normalised(linearise(inputs, &new_pose, &new_affine), &new_affine);
+            let (c0, c1) = (ne.mean_cost(), new_ne.mean_cost());
+            if new_ne.valid >= 6 && c1 < c0 {
+                let rel = (c0 - c1) / c0.max(1e-12);
+                pose = new_pose;
+                affine = new_affine;
+                ne = new_ne;
+                rejections = 0;
+                lambda *= 0.25;
+                let step = Vector3::new(dx[0], dx[1], dx[2]).norm()
+                    + Vector3::new(dx[3], dx[4], dx[5]).norm() / self.config.step_scale_m;
+                if step < settings.min_step || rel < settings.min_relative_decrease {
+                    break;
+                }
+            } else {
+                if !damped {
+                    break;
+                }
+                rejections += 1;
+                if rejections > max_rejections {
+                    break;
+                }
+                lambda = (lambda * 4.0).max(1e-4);
+            }
+        }
+        (pose, affine, ne, iterations)
+    }
+}
+
+/// `T <- exp(delta) T` for the pose, additive for the affine parameters.
+fn apply(pose: &Pose, affine: &AffineBrightness, dx: &Vector8) -> (Pose, AffineBrightness) {
+    let delta = Vector6::new(dx[0], dx[1], dx[2], dx[3], dx[4], dx[5]);
+    let mut new_pose = se3_exp(&delta) * pose;
+    // Keep the quaternion normalised against round-off over many compositions.
+    new_pose.rotation = UnitQuaternion::new_normalize(new_pose.rotation.into_inner());
+    new_pose.translation = Translation3::from(new_pose.translation.vector);
+    (
+        new_pose,
+        AffineBrightness {
+            log_gain: affine.log_gain + dx[6],
+            offset: affine.offset + dx[7],
+        },
+    )
+}
