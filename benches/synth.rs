@@ -1,1 +1,2 @@
-fn main(){}
+//! Placeholder until the synth benchmark lands.
+fn main() {}

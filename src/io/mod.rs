@@ -1,1 +1,150 @@
-//! Dataset, trajectory and mesh files.
+//! File formats: datasets (TUM RGB-D, Hamlyn rectified, the original EDaM test layout),
+//! 8- and 16-bit PNG / JPEG images, trajectories (TUM, KITTI) and PLY meshes.
+//!
+//! This is the layer that touches files; everything it returns is a core type (`Image`,
+//! `Pose`, `TriangleMesh`, `PinholeCamera`). Every error names the file (and the line, for
+//! text formats) and what was expected.
+
+pub mod dataset;
+pub mod ply;
+pub mod png;
+pub mod trajectory;
+
+use std::path::{Path, PathBuf};
+use thiserror::Error;
+
+use crate::geometry::CameraError;
+
+/// Errors from reading or writing files.
+#[derive(Debug, Error)]
+pub enum IoError {
+    /// The operating system refused a read or write.
+    #[error("{path}: {action}: {source}")]
+    Os {
+        /// The file or folder.
+        path: PathBuf,
+        /// What was being done ("cannot read", "cannot create folder", ...).
+        action: &'static str,
+        /// The underlying error.
+        source: std::io::Error,
+    },
+    /// A file that must exist does not.
+    #[error("{path}: missing; expected {expected}")]
+    Missing {
+        /// The missing path.
+        path: PathBuf,
+        /// What it should have held.
+        expected: String,
+    },
+    /// An image could not be decoded or encoded.
+    #[error("{path}: cannot decode or encode the image: {source}")]
+    Image {
+        /// The image file.
+        path: PathBuf,
+        /// The codec's error.
+        source: image::ImageError,
+    },
+    /// An image has the wrong pixel type.
+    #[error("{path}: expected {expected}, got {got}")]
+    PixelFormat {
+        /// The image file.
+        path: PathBuf,
+        /// What was expected.
+        expected: &'static str,
+        /// What the file holds.
+        got: String,
+    },
+    /// An image or depth map has the wrong size.
+    #[error(
+        "{path}: expected {expected_width}x{expected_height} pixels ({reason}), got {got_width}x{got_height}"
+    )]
+    Size {
+        /// The image file.
+        path: PathBuf,
+        /// Expected width.
+        expected_width: u32,
+        /// Expected height.
+        expected_height: u32,
+        /// Actual width.
+        got_width: u32,
+        /// Actual height.
+        got_height: u32,
+        /// Where the expectation comes from.
+        reason: &'static str,
+    },
+    /// A line of a text file is malformed.
+    #[error("{path}:{line}: {message}")]
+    Parse {
+        /// The text file.
+        path: PathBuf,
+        /// 1-based line number.
+        line: usize,
+        /// What was expected.
+        message: String,
+    },
+    /// A binary file's structure is wrong.
+    #[error("{path}: {message}")]
+    Format {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+    /// The camera intrinsics are invalid.
+    #[error("{path}: {source}")]
+    Camera {
+        /// The intrinsics file.
+        path: PathBuf,
+        /// Why the camera is invalid.
+        source: CameraError,
+    },
+    /// A folder does not look like any known dataset layout.
+    #[error("{path}: not a known dataset layout ({message})")]
+    UnknownLayout {
+        /// The folder.
+        path: PathBuf,
+        /// What was looked for and what was found.
+        message: String,
+    },
+    /// A frame index is past the end of the sequence.
+    #[error("frame {index} requested, but the sequence at {path} has {len} frames")]
+    FrameIndex {
+        /// The dataset root.
+        path: PathBuf,
+        /// Requested index.
+        index: usize,
+        /// Number of frames.
+        len: usize,
+    },
+}
+
+/// Reads a whole text file.
+pub(crate) fn read_text(path: &Path) -> Result<String, IoError> {
+    std::fs::read_to_string(path).map_err(|source| os_error(path, "cannot read", source))
+}
+
+/// Writes a whole file, creating or replacing it.
+pub(crate) fn write_file(path: &Path, bytes: &[u8]) -> Result<(), IoError> {
+    std::fs::write(path, bytes).map_err(|source| os_error(path, "cannot write", source))
+}
+
+/// Creates a folder and its parents.
+pub(crate) fn create_dir(path: &Path) -> Result<(), IoError> {
+    std::fs::create_dir_all(path).map_err(|source| os_error(path, "cannot create folder", source))
+}
+
+/// An [`IoError::Os`], or [`IoError::Missing`] when the file is not there.
+pub(crate) fn os_error(path: &Path, action: &'static str, source: std::io::Error) -> IoError {
+    if source.kind() == std::io::ErrorKind::NotFound {
+        IoError::Missing {
+            path: path.to_path_buf(),
+            expected: "an existing file".into(),
+        }
+    } else {
+        IoError::Os {
+            path: path.to_path_buf(),
+            action,
+            source,
+        }
+    }
+}
