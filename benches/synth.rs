@@ -1,1 +1,2 @@
+//! Placeholder until the synth benchmark lands.
 fn main() {}
