@@ -2,4 +2,5 @@
 //! and, later, depth (Eigen metrics). Pure computation on values in memory.
 
 pub mod mesh;
+pub mod perturb;
 pub mod trajectory;
