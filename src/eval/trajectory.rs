@@ -18,7 +18,7 @@
 //! depth (median absolute error). A wrong pose misplaces the surface and raises it; depth
 //! noise sets its floor.
 
-use nalgebra::{Point3, Vector3};
+use nalgebra::Point3;
 use thiserror::Error;
 
 use crate::geometry::{AlignmentError, PinholeCamera, Pose, Sim3, umeyama};
@@ -349,7 +349,7 @@ pub fn depth_warp_error(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use nalgebra::{Translation3, UnitQuaternion};
+    use nalgebra::{Translation3, UnitQuaternion, Vector3};
 
     fn pose(t: [f64; 3], r: [f64; 3]) -> Pose {
         Pose::from_parts(

@@ -107,7 +107,8 @@ pub enum KeyframePolicy {
     /// points still inside the current image falls below `min_overlap`, the mean optical flow
     /// of the keyframe points exceeds `max_mean_flow_px` (full-resolution pixels), the mean
     /// cost grows past `max_cost_growth` times the cost of the first frame tracked against the
-    /// keyframe, or `max_interval` frames have passed.
+    /// keyframe (costs below 10, an RMS residual of about 4 grey levels, never count as
+    /// grown), or `max_interval` frames have passed.
     Adaptive {
         /// Minimum fraction of keyframe points that project inside the image.
         min_overlap: f64,
@@ -240,7 +241,7 @@ pub struct TrackerConfig {
 
 impl Default for TrackerConfig {
     /// The improved tracker: 3 levels with a pyramided keyframe and gradient-selected points
-    /// (at most 3000 at level 0), rotation stage at the coarsest level, Huber IRLS (k = 10
+    /// (at most 3000 / 2000 / 1500 at levels 0 / 1 / 2), rotation stage at the coarsest level, Huber IRLS (k = 10
     /// grey levels), Levenberg-Marquardt, affine brightness, constant velocity, depth residual
     /// off (it needs depth in every frame), adaptive keyframes, 8 px margin.
     fn default() -> Self {
@@ -257,13 +258,13 @@ impl Default for TrackerConfig {
                     max_iterations: 10,
                     min_step: 2e-5,
                     min_relative_decrease: 1e-3,
-                    max_points: 2500,
+                    max_points: 2000,
                 },
                 LevelSettings {
                     max_iterations: 15,
                     min_step: 2e-5,
                     min_relative_decrease: 1e-3,
-                    max_points: 0,
+                    max_points: 1500,
                 },
             ],
             keyframe_full_resolution: false,

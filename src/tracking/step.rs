@@ -111,7 +111,7 @@ pub trait ResidualTerm: Sync {
 }
 
 /// Bilinear lookup of `[v, dv/dx, dv/dy]` at `(x, y)`; `None` outside the image.
-#[inline]
+#[inline(always)]
 fn sample3(data: &[[f32; 3]], w: usize, h: usize, x: f64, y: f64) -> Option<[f64; 3]> {
     if !(x >= 0.0 && y >= 0.0 && x <= (w - 1) as f64 && y <= (h - 1) as f64) || w < 2 || h < 2 {
         return None;

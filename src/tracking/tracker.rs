@@ -14,6 +14,10 @@ use super::step::{
     Vector8, linearise,
 };
 
+/// Below this mean cost the residual-growth keyframe criterion does not fire: noise and
+/// interpolation alone give costs of a few units.
+const MIN_GROWTH_COST: f64 = 10.0;
+
 /// Robust loss of the depth residual, in units of `depth_sigma_m`.
 const DEPTH_LOSS: RobustLoss = RobustLoss::Huber { k: 3.0 };
 
@@ -299,7 +303,7 @@ impl Tracker {
             } => {
                 let grown = self
                     .keyframe_first_cost
-                    .is_some_and(|c0| r.cost > max_cost_growth * c0.max(1e-9));
+                    .is_some_and(|c0| r.cost > max_cost_growth * c0.max(MIN_GROWTH_COST));
                 self.keyframe_age >= max_interval
                     || r.overlap < min_overlap
                     || r.mean_flow_px > max_mean_flow_px
