@@ -38,6 +38,17 @@ pub enum CameraError {
 ///
 /// `u = fx * x / z + cx`, `v = fy * y / z + cy`, with the pixel `(u, v)` centred at integer
 /// coordinates, so `(0, 0)` is the centre of the top-left pixel.
+///
+/// ```
+/// use edam::geometry::PinholeCamera;
+/// let camera = PinholeCamera::new(383.19, 383.19, 155.966, 124.334, 640, 480)?;
+/// let point_in_camera = camera.unproject(200.0, 100.0, 0.08);
+/// let uv = camera.project(&point_in_camera).expect("in front of the camera");
+/// assert!((uv.x - 200.0).abs() < 1e-9 && (uv.y - 100.0).abs() < 1e-9);
+/// // Pyramid level 1 halves the focal lengths and keeps pixel 2i at i.
+/// assert_eq!(camera.at_pyramid_level(1).width, 320);
+/// # Ok::<(), edam::geometry::CameraError>(())
+/// ```
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct PinholeCamera {
     /// Focal length along x, pixels.

@@ -115,6 +115,14 @@ pub fn so3_left_jacobian_inverse(omega: &Vector3<f64>) -> Matrix3<f64> {
 }
 
 /// SE(3) exponential of `xi = [omega; upsilon]`.
+///
+/// ```
+/// use edam::geometry::{Vector6, lie::{se3_exp, se3_log}};
+/// // A quarter turn about z and 1 cm along x, in the rotation-first order.
+/// let xi = Vector6::new(0.0, 0.0, std::f64::consts::FRAC_PI_2, 0.01, 0.0, 0.0);
+/// let world_from_camera = se3_exp(&xi);
+/// assert!((se3_log(&world_from_camera) - xi).norm() < 1e-12);
+/// ```
 pub fn se3_exp(xi: &Vector6) -> Pose {
     let omega = xi.fixed_rows::<3>(0).into_owned();
     let upsilon = xi.fixed_rows::<3>(3).into_owned();

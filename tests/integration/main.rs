@@ -1,0 +1,8 @@
+//! edam's integration tests, one binary (as ripgrep's `tests/tests.rs`): each module is a
+//! chapter, `kit` is the shared test kit.
+
+mod kit;
+
+mod cli;
+mod datasets;
+mod layering;

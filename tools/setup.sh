@@ -1,0 +1,47 @@
+#!/usr/bin/env bash
+# Installs everything edam needs beyond cargo, idempotently. Run by tools/run and .ci/run.
+#   - iproute2 (`ip`): the DDS tests build their own loopback-only network namespace with it.
+#   - a Python venv at .venv with tools/requirements.txt (test-time Python tools).
+# Each step checks first and does nothing when its result is already in place.
+set -euo pipefail
+root=$(cd "$(dirname "$0")/.." && pwd)
+cd "$root"
+
+say() { printf 'setup: %s\n' "$*" >&2; }
+
+apt_install() {
+  if ! command -v apt-get >/dev/null; then
+    say "apt-get not found: install $* by hand"; return 1
+  fi
+  if ! apt-get install -y -q "$@" >/dev/null 2>&1; then
+    apt-get update -q >/dev/null
+    apt-get install -y -q "$@" >/dev/null
+  fi
+}
+
+if ! command -v ip >/dev/null; then
+  say "installing iproute2"
+  apt_install iproute2
+fi
+
+if ! command -v cargo >/dev/null; then
+  say "cargo not found: install the Rust toolchain (rustup) first"; exit 1
+fi
+
+# Python tools, only when the requirements list names any.
+req="$root/tools/requirements.txt"
+if grep -qvE '^\s*(#|$)' "$req" 2>/dev/null; then
+  venv="$root/.venv"
+  if [ ! -x "$venv/bin/python" ]; then
+    say "creating $venv"
+    python3 -m venv "$venv"
+  fi
+  stamp="$venv/.requirements.sha256"
+  want=$(sha256sum "$req" | cut -d' ' -f1)
+  if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
+    say "installing Python packages from tools/requirements.txt"
+    "$venv/bin/pip" install -q --disable-pip-version-check -r "$req"
+    echo "$want" > "$stamp"
+  fi
+fi
+say "ready"
