@@ -8,6 +8,7 @@
 //! pure computation, with no file, network or clock access, so they can be tested,
 //! benchmarked and reused offline. [`io`] reads and writes datasets, trajectories and meshes.
 
+pub mod depth;
 pub mod eval;
 pub mod fusion;
 pub mod geometry;

@@ -23,6 +23,8 @@ enum Command {
     Info(cli::info::InfoArgs),
     /// Track the camera through a dataset with the photometric keyframe tracker.
     Track(cli::track::TrackArgs),
+    /// Estimate depth for every frame of a dataset with the ONNX depth network.
+    Depth(cli::depth::DepthArgs),
     /// Fuse registered RGB-D frames into a TSDF and extract a mesh.
     Fuse(cli::fuse::FuseArgs),
     /// Draw a mesh and a camera path into a PNG, headless.
@@ -41,6 +43,7 @@ fn main() -> std::process::ExitCode {
         Command::Synth(args) => cli::synth::run(args),
         Command::Info(args) => cli::info::run(args),
         Command::Track(args) => cli::track::run(args),
+        Command::Depth(args) => cli::depth::run(args),
         Command::Fuse(args) => cli::fuse::run(args),
         Command::Render(args) => cli::render::run(args),
         Command::Eval(cmd) => cli::eval::run(cmd),

@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Installs everything edam needs beyond cargo, idempotently. Run by tools/run and .ci/run.
 #   - iproute2 (`ip`): the DDS tests build their own loopback-only network namespace with it.
-#   - a Python venv at .venv with tools/requirements.txt (test-time Python tools).
+#   - a Python venv at .venv with tools/requirements.txt (test-time Python tools, PyTorch for the
+#     training package and the ONNX export, the onnxruntime wheel).
+#   - libonnxruntime.so from that wheel into .cache/onnxruntime/ (ort loads it at run time).
 # Each step checks first and does nothing when its result is already in place.
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
@@ -43,5 +45,14 @@ if grep -qvE '^\s*(#|$)' "$req" 2>/dev/null; then
     "$venv/bin/pip" install -q --disable-pip-version-check -r "$req"
     echo "$want" > "$stamp"
   fi
+fi
+# The ONNX Runtime shared library for `ort` (load-dynamic), from the pinned PyPI wheel in the
+# venv, into the project cache where edam looks for it (src/depth/onnx.rs).
+ort_dir="$root/.cache/onnxruntime"
+if [ ! -f "$ort_dir/libonnxruntime.so" ]; then
+  lib=$("$root/.venv/bin/python" -c "import onnxruntime, os, glob; d = os.path.join(os.path.dirname(onnxruntime.__file__), 'capi'); print(sorted(glob.glob(os.path.join(d, 'libonnxruntime.so*')))[0])")
+  mkdir -p "$ort_dir"
+  cp "$lib" "$ort_dir/libonnxruntime.so.tmp" && mv "$ort_dir/libonnxruntime.so.tmp" "$ort_dir/libonnxruntime.so"
+  say "ONNX Runtime library: $ort_dir/libonnxruntime.so (from $lib)"
 fi
 say "ready"

@@ -9,6 +9,8 @@ pub enum EvalCommand {
     Traj(super::eval_traj::EvalTrajArgs),
     /// Mesh: accuracy, completeness and Chamfer distance against a ground-truth mesh.
     Mesh(super::eval_mesh::EvalMeshArgs),
+    /// Depth: Eigen metrics (abs_rel, rmse, deltas) per image, averaged over images.
+    Depth(super::eval_depth::EvalDepthArgs),
 }
 
 /// Runs an evaluation subcommand.
@@ -16,5 +18,6 @@ pub fn run(cmd: EvalCommand) -> anyhow::Result<()> {
     match cmd {
         EvalCommand::Traj(args) => super::eval_traj::run(args),
         EvalCommand::Mesh(args) => super::eval_mesh::run(args),
+        EvalCommand::Depth(args) => super::eval_depth::run(args),
     }
 }

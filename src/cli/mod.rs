@@ -1,7 +1,9 @@
 //! Subcommands of the `edam` binary: argument parsing and glue around the library.
 
 pub mod demo;
+pub mod depth;
 pub mod eval;
+pub mod eval_depth;
 pub mod eval_mesh;
 pub mod eval_traj;
 pub mod fuse;

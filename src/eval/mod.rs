@@ -1,5 +1,6 @@
 //! Evaluation against ground truth: trajectories (ATE, RPE), meshes (accuracy, completeness)
 //! and, later, depth (Eigen metrics). Pure computation on values in memory.
 
+pub mod depth;
 pub mod mesh;
 pub mod trajectory;

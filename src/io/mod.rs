@@ -6,6 +6,7 @@
 //! text formats) and what was expected.
 
 pub mod dataset;
+pub mod npy;
 pub mod ply;
 pub mod png;
 pub mod trajectory;

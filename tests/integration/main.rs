@@ -5,4 +5,5 @@ mod kit;
 
 mod cli;
 mod datasets;
+mod depth;
 mod layering;
