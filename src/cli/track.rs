@@ -104,7 +104,11 @@ pub enum RobustChoice {
 struct FrameStats {
     #[serde(flatten)]
     result: TrackResult,
+    /// Wall time of `Tracker::track`.
     ms: f64,
+    /// CPU time of the whole process (all threads) during `Tracker::track`, when the OS
+    /// reports it: immune to other processes competing for the cores.
+    cpu_ms: Option<f64>,
     depth_warp_median_mm: Option<f64>,
 }
 
@@ -119,6 +123,7 @@ struct Summary {
     first_lost_frame: Option<usize>,
     mean_ms: f64,
     median_ms: f64,
+    median_cpu_ms: Option<f64>,
     mean_iterations: f64,
     /// Median over tracked non-keyframe frames of the per-frame median depth-warp error.
     depth_warp_median_mm: Option<f64>,
@@ -226,6 +231,7 @@ pub fn run(args: TrackArgs) -> anyhow::Result<()> {
         if let (Some(c), Some(d)) = (&corruption, depth.as_mut()) {
             corrupt_depth(d, i, c);
         }
+        let cpu_start = process_cpu_ns();
         let start = Instant::now();
         let result = tracker.track(&FrameInput {
             frame_index: i,
@@ -234,6 +240,10 @@ pub fn run(args: TrackArgs) -> anyhow::Result<()> {
             depth_m: depth.as_ref(),
         })?;
         let ms = start.elapsed().as_secs_f64() * 1e3;
+        let cpu_ms = match (cpu_start, process_cpu_ns()) {
+            (Some(a), Some(b)) => Some(b.saturating_sub(a) as f64 * 1e-6),
+            _ => None,
+        };
         // The GT-free figure: the keyframe's depth warped into this frame vs its own depth.
         let mut warp_mm = None;
         if !result.is_keyframe
@@ -263,6 +273,7 @@ pub fn run(args: TrackArgs) -> anyhow::Result<()> {
         stats.push(FrameStats {
             result,
             ms,
+            cpu_ms,
             depth_warp_median_mm: warp_mm,
         });
         bar.inc(1);
@@ -271,7 +282,7 @@ pub fn run(args: TrackArgs) -> anyhow::Result<()> {
     write_tum(&args.out, &poses)?;
     let summary = summarise(&stats);
     println!(
-        "{} frames: {} ok, {} degraded, {} lost ({} re-anchors), {} keyframes; {:.2} ms/frame median ({:.2} mean), {:.1} iterations/frame{}",
+        "{} frames: {} ok, {} degraded, {} lost ({} re-anchors), {} keyframes; {:.2} ms/frame median ({:.2} mean, {} CPU), {:.1} iterations/frame{}",
         summary.frames,
         summary.ok,
         summary.degraded,
@@ -280,6 +291,9 @@ pub fn run(args: TrackArgs) -> anyhow::Result<()> {
         summary.keyframes,
         summary.median_ms,
         summary.mean_ms,
+        summary
+            .median_cpu_ms
+            .map_or("n/a".to_string(), |c| format!("{c:.2}")),
         summary.mean_iterations,
         summary
             .depth_warp_median_mm
@@ -299,6 +313,17 @@ pub fn run(args: TrackArgs) -> anyhow::Result<()> {
             .with_context(|| format!("cannot write {}", path.display()))?;
     }
     Ok(())
+}
+
+/// CPU time of all threads of this process, nanoseconds (Linux `schedstat`); `None` elsewhere.
+fn process_cpu_ns() -> Option<u64> {
+    let mut total = 0u64;
+    for entry in std::fs::read_dir("/proc/self/task").ok()? {
+        let path = entry.ok()?.path().join("schedstat");
+        let text = std::fs::read_to_string(path).ok()?;
+        total += text.split_whitespace().next()?.parse::<u64>().ok()?;
+    }
+    Some(total)
 }
 
 fn load_depth_for(dir: &Path, color_path: &Path, units_per_m: f64) -> anyhow::Result<DepthImage> {
@@ -332,6 +357,11 @@ fn summarise(stats: &[FrameStats]) -> Summary {
             .map(|f| f.result.frame_index),
         mean_ms: ms.iter().sum::<f64>() / n,
         median_ms: ms.get(ms.len() / 2).copied().unwrap_or(0.0),
+        median_cpu_ms: {
+            let mut cpu: Vec<f64> = stats.iter().filter_map(|f| f.cpu_ms).collect();
+            cpu.sort_by(f64::total_cmp);
+            cpu.get(cpu.len() / 2).copied()
+        },
         mean_iterations: stats
             .iter()
             .map(|f| f.result.iterations as f64)

@@ -4,7 +4,7 @@
 //!   nearest timestamp if they differ by at most `max_time_difference_s` (evo's
 //!   `associate_trajectories`, default 0.01 s); each ground-truth pose is used once.
 //! - **Alignment**: the estimated positions are aligned to the ground-truth positions by
-//!   Umeyama's least squares ([`crate::geometry::umeyama`]), rigid (SE(3)) or with scale
+//!   Umeyama's least squares ([`crate::geometry::umeyama()`]), rigid (SE(3)) or with scale
 //!   (Sim(3), for monocular scale ambiguity), or not at all.
 //! - **ATE** (absolute trajectory error, evo `ape -r trans_part`): the RMSE of
 //!   `|t_gt,i - S t_est,i|` over matched poses, `S` the alignment.
@@ -127,7 +127,7 @@ impl TrajectoryMetrics {
     pub fn frames_until_failure(&self, threshold_m: f64) -> usize {
         self.position_errors_m
             .iter()
-            .position(|&e| !(e <= threshold_m))
+            .position(|&e| e.is_nan() || e > threshold_m)
             .unwrap_or(self.position_errors_m.len())
     }
 }

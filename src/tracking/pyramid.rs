@@ -196,7 +196,7 @@ impl FramePyramid {
             for level in &mut self.levels {
                 // Sanitise: non-positive depth is invalid too.
                 for d in level.depth_m.data_mut() {
-                    if !(*d > 0.0) {
+                    if d.is_nan() || *d <= 0.0 {
                         *d = f32::NAN;
                     }
                 }

@@ -318,7 +318,7 @@ impl NormalEquations {
             lo = lo.min(e);
             hi = hi.max(e);
         }
-        if !(lo > 0.0) || !hi.is_finite() {
+        if lo.is_nan() || lo <= 0.0 || !hi.is_finite() {
             f64::INFINITY
         } else {
             hi / lo
@@ -370,7 +370,7 @@ pub fn linearise(
                 p.point_in_keyframe[2] as f64,
             );
             let x = rot * xk + t;
-            if !(x.z > 1e-6) {
+            if x.z.is_nan() || x.z <= 1e-6 {
                 continue;
             }
             let zi = 1.0 / x.z;

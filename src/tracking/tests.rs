@@ -249,7 +249,7 @@ fn a_sequence_tracks_without_loss_and_keyframes_follow_the_policy() {
         if r.is_keyframe {
             keyframes.push(i);
         }
-        gt = gt * step;
+        gt *= step;
     }
     assert_eq!(keyframes, vec![0, 3, 6]);
 }

@@ -277,9 +277,11 @@ impl Tracker {
         if !pose_is_finite(pose)
             || r.valid < s.min_valid_points
             || r.inlier_ratio < s.lost_inlier_ratio
-            || !(r.condition < 10.0 * s.degraded_condition)
+            || r.condition.is_nan()
+            || r.condition >= 10.0 * s.degraded_condition
             || r.affine.log_gain.abs() > s.max_gain_ratio.ln()
-            || !(r.rms_residual < s.lost_rms_residual)
+            || r.rms_residual.is_nan()
+            || r.rms_residual >= s.lost_rms_residual
         {
             TrackingStatus::Lost
         } else if r.inlier_ratio < s.degraded_inlier_ratio
