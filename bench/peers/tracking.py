@@ -5,6 +5,7 @@
     bench/peers/tracking.py --make-synth OUT [--frames N]   # write a synthetic TUM sequence
 
 Methods (all frame-to-frame and chained, except edam which tracks against keyframes):
+  static                         reference: identity poses (no motion)
   edam default / edam original   the release binary (`edam track`, RAYON_NUM_THREADS=1)
   o3d color (legacy / tensor)    RGB-D odometry, photometric term (Steinbruecker et al. 2011)
   o3d hybrid (legacy / tensor)   RGB-D odometry, photometric + geometric term (Park et al. 2017)
@@ -147,7 +148,7 @@ def make_synth(out, frames=150, width=320, height=256, seed=0):
         a = np.zeros_like(x)
         for kk, dx, dy, ph, amp in waves:
             a += amp * np.sin(kk * (dx * x + dy * y) + ph)
-        vessels = np.exp(-(np.sin(300 * (x + 0.3 * np.sin(150 * y))) ** 2) / 0.01)
+        vessels = np.exp(-(np.sin(120 * (x + 0.004 * np.sin(90 * y))) ** 2) / 0.02)
         return np.clip(0.62 + 0.12 * a - 0.25 * vessels, 0.05, 1.0)
 
     us, vs = np.meshgrid(np.arange(width), np.arange(height))
@@ -413,7 +414,7 @@ def main():
     ap.add_argument("--corrupt-depth-noise", type=float, default=0.02)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--failure-mm", type=float, default=10.0)
-    ap.add_argument("--methods", default="edam_default,edam_original,color_legacy,hybrid_legacy,color_tensor,"
+    ap.add_argument("--methods", default="static,edam_default,edam_original,color_legacy,hybrid_legacy,color_tensor,"
                                          "hybrid_tensor,icp_p2p,icp_p2plane")
     ap.add_argument("--edam", default=str(ROOT / "target" / "release" / "edam"))
     ap.add_argument("--out", help="folder for trajectories and the JSON results (default: a temp dir)")
@@ -445,7 +446,11 @@ def main():
         write_tum(gt_path, ds.stamps, ds.gt)
     rows = []
     for method in args.methods.split(","):
-        if method.startswith("edam_"):
+        if method == "static":
+            # Reference row: the camera never moves. Its depth-warp error is what a method
+            # must beat to have explained any motion.
+            poses, ms, cpu, failed = [np.eye(4)] * len(ds), [], [], [False] * len(ds)
+        elif method.startswith("edam_"):
             poses, ms, cpu, failed = run_edam(ds, out_dir, method[5:], depth_dir, args.edam)
         else:
             poses, ms, cpu, failed = run_open3d(ds, method, depth_dir)

@@ -374,6 +374,45 @@ mod tests {
             .collect()
     }
 
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(32))]
+        /// ATE and RPE after SE(3) alignment are invariant under a rigid change of the
+        /// estimate's world frame, whatever it is.
+        #[test]
+        fn se3_metrics_ignore_the_world_frame(
+            t in proptest::array::uniform3(-1.0f64..1.0),
+            r in proptest::array::uniform3(-3.0f64..3.0),
+            noise in 0.0f64..0.003,
+        ) {
+            let gt = ground_truth(20);
+            let est: Vec<StampedPose> = gt
+                .iter()
+                .enumerate()
+                .map(|(i, p)| {
+                    let mut q = *p;
+                    // A deterministic wobble so the estimate has a non-zero error.
+                    let k = i as f64;
+                    q.world_from_camera.translation.vector +=
+                        Vector3::new(k.sin(), (2.0 * k).cos(), (3.0 * k).sin()) * noise;
+                    q
+                })
+                .collect();
+            let moved: Vec<StampedPose> = est
+                .iter()
+                .map(|p| StampedPose {
+                    timestamp_s: p.timestamp_s,
+                    world_from_camera: pose(t, r) * p.world_from_camera,
+                })
+                .collect();
+            let a = evaluate(&gt, &est, Alignment::Se3, 0.01).expect("ok");
+            let b = evaluate(&gt, &moved, Alignment::Se3, 0.01).expect("ok");
+            // Round-off of the SVD on metre-scale coordinates: far below a micrometre.
+            proptest::prop_assert!((a.ate_rmse_m - b.ate_rmse_m).abs() < 1e-9);
+            proptest::prop_assert!((a.rpe_translation_rmse_m - b.rpe_translation_rmse_m).abs() < 1e-9);
+            proptest::prop_assert!((a.rpe_rotation_rmse_deg - b.rpe_rotation_rmse_deg).abs() < 1e-6);
+        }
+    }
+
     #[test]
     fn a_moved_copy_has_zero_error_after_alignment() {
         let gt = ground_truth(30);
