@@ -106,8 +106,9 @@ struct FrameStats {
     result: TrackResult,
     /// Wall time of `Tracker::track`.
     ms: f64,
-    /// CPU time of the whole process (all threads) during `Tracker::track`, when the OS
-    /// reports it: immune to other processes competing for the cores.
+    /// CPU time during `Tracker::track` (of the tracking thread with `--sequential`, else of
+    /// the whole process), when the OS reports it: immune to other processes competing for
+    /// the cores.
     cpu_ms: Option<f64>,
     depth_warp_median_mm: Option<f64>,
 }
@@ -209,76 +210,90 @@ pub fn run(args: TrackArgs) -> anyhow::Result<()> {
         bail!("{}: no frames to track", args.dataset.display());
     }
     let mut tracker = Tracker::new(seq.camera, config.clone())?;
-    let bar = super::progress_bar(n as u64, "tracking");
-    let mut poses = Vec::with_capacity(n);
-    let mut stats: Vec<FrameStats> = Vec::with_capacity(n);
-    let mut keyframe_depth: Option<DepthImage> = None;
-    for i in 0..n {
-        let frame = seq
-            .load(i)
-            .with_context(|| format!("frame {i} of {}", seq.root.display()))?;
-        let mut depth = if !use_depth {
-            None
-        } else if let Some(dir) = &depth_dir {
-            Some(load_depth_for(
-                dir,
-                &seq.frames[i].color_path,
-                seq.depth_units_per_m,
-            )?)
-        } else {
-            frame.depth_m.clone()
-        };
-        if let (Some(c), Some(d)) = (&corruption, depth.as_mut()) {
-            corrupt_depth(d, i, c);
-        }
-        let cpu_start = process_cpu_ns();
-        let start = Instant::now();
-        let result = tracker.track(&FrameInput {
-            frame_index: i,
-            timestamp_s: frame.timestamp_s,
-            color: &frame.color,
-            depth_m: depth.as_ref(),
-        })?;
-        let ms = start.elapsed().as_secs_f64() * 1e3;
-        let cpu_ms = match (cpu_start, process_cpu_ns()) {
-            (Some(a), Some(b)) => Some(b.saturating_sub(a) as f64 * 1e-6),
-            _ => None,
-        };
-        // The GT-free figure: the keyframe's depth warped into this frame vs its own depth.
-        let mut warp_mm = None;
-        if !result.is_keyframe
-            && result.status != TrackingStatus::Lost
-            && let (Some(kd), Some(d), Some(kf)) = (&keyframe_depth, &depth, tracker.keyframe())
-        {
-            let current_from_keyframe = result.world_from_camera.inverse() * kf.world_from_keyframe;
-            if let Some(e) = depth_warp_error(&seq.camera, kd, d, &current_from_keyframe, 4)? {
-                warp_mm = Some(e.median_abs_error_m * 1e3);
+    // Sequential runs happen on the single worker of a one-thread pool, so the image kernels'
+    // rayon calls run inline on the same thread and its CPU time is the tracker's.
+    let mut track_all = || -> anyhow::Result<(Vec<TimedPose>, Vec<FrameStats>)> {
+        let bar = super::progress_bar(n as u64, "tracking");
+        let mut poses = Vec::with_capacity(n);
+        let mut stats: Vec<FrameStats> = Vec::with_capacity(n);
+        let mut keyframe_depth: Option<DepthImage> = None;
+        for i in 0..n {
+            let frame = seq
+                .load(i)
+                .with_context(|| format!("frame {i} of {}", seq.root.display()))?;
+            let mut depth = if !use_depth {
+                None
+            } else if let Some(dir) = &depth_dir {
+                Some(load_depth_for(
+                    dir,
+                    &seq.frames[i].color_path,
+                    seq.depth_units_per_m,
+                )?)
+            } else {
+                frame.depth_m.clone()
+            };
+            if let (Some(c), Some(d)) = (&corruption, depth.as_mut()) {
+                corrupt_depth(d, i, c);
             }
+            let cpu_start = cpu_ns(args.sequential);
+            let start = Instant::now();
+            let result = tracker.track(&FrameInput {
+                frame_index: i,
+                timestamp_s: frame.timestamp_s,
+                color: &frame.color,
+                depth_m: depth.as_ref(),
+            })?;
+            let ms = start.elapsed().as_secs_f64() * 1e3;
+            let cpu_ms = match (cpu_start, cpu_ns(args.sequential)) {
+                (Some(a), Some(b)) => Some(b.saturating_sub(a) as f64 * 1e-6),
+                _ => None,
+            };
+            // The GT-free figure: the keyframe's depth warped into this frame vs its own depth.
+            let mut warp_mm = None;
+            if !result.is_keyframe
+                && result.status != TrackingStatus::Lost
+                && let (Some(kd), Some(d), Some(kf)) = (&keyframe_depth, &depth, tracker.keyframe())
+            {
+                let current_from_keyframe =
+                    result.world_from_camera.inverse() * kf.world_from_keyframe;
+                if let Some(e) = depth_warp_error(&seq.camera, kd, d, &current_from_keyframe, 4)? {
+                    warp_mm = Some(e.median_abs_error_m * 1e3);
+                }
+            }
+            if result.is_keyframe {
+                keyframe_depth = depth.clone();
+            }
+            if result.reanchored {
+                tracing::warn!(frame = i, "tracking lost: re-anchored on this frame");
+            } else if result.status == TrackingStatus::Lost {
+                tracing::warn!(
+                    frame = i,
+                    "tracking lost: no depth to re-anchor, keeping the prediction"
+                );
+            }
+            poses.push(TimedPose {
+                timestamp_s: frame.timestamp_s,
+                world_from_camera: result.world_from_camera,
+            });
+            stats.push(FrameStats {
+                result,
+                ms,
+                cpu_ms,
+                depth_warp_median_mm: warp_mm,
+            });
+            bar.inc(1);
         }
-        if result.is_keyframe {
-            keyframe_depth = depth.clone();
-        }
-        if result.reanchored {
-            tracing::warn!(frame = i, "tracking lost: re-anchored on this frame");
-        } else if result.status == TrackingStatus::Lost {
-            tracing::warn!(
-                frame = i,
-                "tracking lost: no depth to re-anchor, keeping the prediction"
-            );
-        }
-        poses.push(TimedPose {
-            timestamp_s: frame.timestamp_s,
-            world_from_camera: result.world_from_camera,
-        });
-        stats.push(FrameStats {
-            result,
-            ms,
-            cpu_ms,
-            depth_warp_median_mm: warp_mm,
-        });
-        bar.inc(1);
-    }
-    bar.finish_and_clear();
+        bar.finish_and_clear();
+        Ok((poses, stats))
+    };
+    let (poses, stats) = if args.sequential {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()?
+            .install(track_all)?
+    } else {
+        track_all()?
+    };
     write_tum(&args.out, &poses)?;
     let summary = summarise(&stats);
     println!(
@@ -315,8 +330,13 @@ pub fn run(args: TrackArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// CPU time of all threads of this process, nanoseconds (Linux `schedstat`); `None` elsewhere.
-fn process_cpu_ns() -> Option<u64> {
+/// CPU time, nanoseconds, from Linux `schedstat` (`None` elsewhere): of the calling thread when
+/// `this_thread`, else of all threads of the process.
+fn cpu_ns(this_thread: bool) -> Option<u64> {
+    if this_thread {
+        let text = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+        return text.split_whitespace().next()?.parse::<u64>().ok();
+    }
     let mut total = 0u64;
     for entry in std::fs::read_dir("/proc/self/task").ok()? {
         let path = entry.ok()?.path().join("schedstat");
