@@ -253,6 +253,10 @@ pub struct Keyframe {
     /// The pyramid of the keyframe (grey, gradients, depth), kept for the GT-free evaluation
     /// and for reuse of its buffers.
     pub pyramid: FramePyramid,
+    /// Level-0 points that lie inside the image margin in the keyframe itself: the
+    /// denominator of the overlap and inlier ratios (points in the margin band cannot be
+    /// residuals even without motion).
+    pub reference_points: usize,
     border: Mask,
     selection: Vec<(f32, u32)>,
 }
@@ -265,6 +269,7 @@ impl Default for Keyframe {
             world_from_keyframe: crate::geometry::Pose::identity(),
             points: Vec::new(),
             pyramid: FramePyramid::new(),
+            reference_points: 0,
             border: Image::new(0, 0, false),
             selection: Vec::new(),
         }
@@ -310,6 +315,16 @@ impl Keyframe {
             );
             self.points[l] = points;
         }
+        let (w, h) = (color.width() as f32, color.height() as f32);
+        let m = config.margin_px as f32;
+        self.reference_points = self.points.first().map_or(0, |pts| {
+            pts.iter()
+                .filter(|p| {
+                    let [u, v] = p.uv_level0;
+                    u >= m && v >= m && u <= w - 1.0 - m && v <= h - 1.0 - m
+                })
+                .count()
+        });
         Ok(self.points.first().map_or(0, Vec::len))
     }
 }

@@ -360,3 +360,56 @@ fn robust_losses_have_consistent_weights() {
     let (_, w, ru) = RobustLoss::OriginalClamp { gamma: 120.0 }.evaluate(200.0);
     assert_eq!((w, ru), (1.0, 120.0));
 }
+
+#[test]
+fn adaptive_policy_adds_keyframes_as_the_view_drifts() {
+    let cam = camera(96, 80);
+    let plane = TexturedPlane::default();
+    let mut cfg = sequential(TrackerConfig::default());
+    cfg.keyframe = KeyframePolicy::Adaptive {
+        min_overlap: 0.8,
+        max_mean_flow_px: 100.0,
+        max_cost_growth: 1e9,
+        max_interval: 100,
+    };
+    let mut tracker = Tracker::new(cam, cfg).expect("valid");
+    // A steady 2 mm sideways motion: about 3.5 px of flow per frame at 50 mm (f = 86 px), so
+    // the overlap with a keyframe falls below 80 % after about 5 frames (16 px of the 80 px
+    // usable width) and a new keyframe follows.
+    let step = motion([2.0, 0.0, 0.0], [0.0, 0.0, 0.0]);
+    let mut gt = Pose::identity();
+    let mut keyframes = 0;
+    for i in 0..12 {
+        let (c, d) = render(&plane, &cam, &gt, 1.0, 0.0);
+        let r = tracker
+            .track(&FrameInput {
+                frame_index: i,
+                timestamp_s: i as f64,
+                color: &c,
+                depth_m: Some(&d),
+            })
+            .expect("sizes");
+        assert_ne!(r.status, TrackingStatus::Lost, "frame {i}: {r:?}");
+        if r.is_keyframe {
+            keyframes += 1;
+            if i > 0 {
+                assert!(r.overlap < 0.8, "frame {i}: {r:?}");
+            }
+        }
+        gt *= step;
+    }
+    assert!((2..=6).contains(&keyframes), "{keyframes} keyframes");
+}
+
+#[test]
+fn config_round_trips_through_json_and_rejects_unknown_fields() {
+    for c in [TrackerConfig::default(), TrackerConfig::original()] {
+        let text = serde_json::to_string(&c).expect("serialisable");
+        let back: TrackerConfig = serde_json::from_str(&text).expect("parses");
+        assert_eq!(back, c);
+    }
+    assert!(serde_json::from_str::<TrackerConfig>(r#"{"levles": 2}"#).is_err());
+    let partial: TrackerConfig =
+        serde_json::from_str(r#"{"levels": 2}"#).expect("defaults fill in");
+    assert_eq!(partial.levels, 2);
+}

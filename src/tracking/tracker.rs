@@ -72,9 +72,9 @@ pub struct TrackResult {
     pub valid: usize,
     /// Inliers at the finest level.
     pub inliers: usize,
-    /// `inliers / keyframe points` at the finest level.
+    /// `inliers / reference points` at the finest level (see `Keyframe::reference_points`).
     pub inlier_ratio: f64,
-    /// Fraction of keyframe points that project inside the image.
+    /// In-view points over the keyframe's reference points (at most 1).
     pub overlap: f64,
     /// Mean flow of the keyframe points, level-0 pixels.
     pub mean_flow_px: f64,
@@ -223,7 +223,7 @@ impl Tracker {
         let initial = prediction.inverse() * world_from_keyframe;
         let (current_from_keyframe, affine, stats, condition, iterations) =
             self.optimise(initial, use_depth_term);
-        let n_points = self.keyframe.points.first().map_or(0, Vec::len).max(1);
+        let n_points = self.keyframe.reference_points.max(1);
         result.iterations = iterations;
         result.valid = stats.valid;
         result.inliers = stats.inliers;
@@ -233,8 +233,8 @@ impl Tracker {
         } else {
             f64::INFINITY
         };
-        result.inlier_ratio = stats.inliers as f64 / n_points as f64;
-        result.overlap = stats.in_view as f64 / n_points as f64;
+        result.inlier_ratio = (stats.inliers as f64 / n_points as f64).min(1.0);
+        result.overlap = (stats.in_view as f64 / n_points as f64).min(1.0);
         result.mean_flow_px = if stats.in_view > 0 {
             stats.flow_sum_px / stats.in_view as f64
         } else {
