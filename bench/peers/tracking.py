@@ -374,8 +374,14 @@ def run_open3d(ds, method, depth_dir):
 
 
 def edam_eval(edam_bin, gt_path, est_path, align, failure_mm):
+    """`edam eval traj --json`; NaN metrics where it refuses (e.g. a static trajectory cannot
+    be aligned)."""
     out = subprocess.run([str(edam_bin), "eval", "traj", "--gt", str(gt_path), "--est", str(est_path), "--align", align,
-                          "--failure-threshold-mm", str(failure_mm), "--json"], check=True, capture_output=True, text=True)
+                          "--failure-threshold-mm", str(failure_mm), "--json"], capture_output=True, text=True)
+    if out.returncode != 0:
+        print(f"  edam eval traj --align {align} {est_path.name}: {out.stderr.strip()}", file=sys.stderr)
+        return {"ate_rmse_mm": float("nan"), "rpe_translation_rmse_mm": float("nan"),
+                "rpe_rotation_rmse_deg": float("nan"), "frames_until_failure": 0}
     return json.loads(out.stdout)
 
 

@@ -51,7 +51,7 @@ pub enum TrajectoryError {
         index: usize,
     },
     /// The alignment failed (degenerate trajectory).
-    #[error("alignment failed: {0}")]
+    #[error("trajectory alignment failed")]
     Alignment(#[from] AlignmentError),
     /// Depth images do not match the camera.
     #[error("{what}: expected {expected_width}x{expected_height}, got {got_width}x{got_height}")]

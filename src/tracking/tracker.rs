@@ -1,4 +1,20 @@
 //! Layer 3 of the tracker: the coarse-to-fine driver, the keyframe policy and the status.
+//!
+//! Per frame: the pose is initialised from the motion model (previous pose, or constant
+//! velocity `T_k = T_{k-1} (T_{k-2}^-1 T_{k-1})`), then optimised from the coarsest pyramid
+//! level to the finest. At the coarsest level a rotation-only stage (3 DoF, as the paper:
+//! rotation dominates the image motion of a far surface) precedes the full stage. Each stage
+//! iterates [`linearise`] and solves the damped normal equations on the mean-normalised
+//! system: Levenberg-Marquardt (Marquardt's `diag(H)` scaling; `lambda` x4 on rejection,
+//! /4 on acceptance) or, for the original, undamped Gauss-Newton that ends at the first cost
+//! increase. A stage ends at its iteration cap, when the step (rad + m / `step_scale_m`) or
+//! the relative cost decrease falls below the level's thresholds.
+//!
+//! The status of the frame comes from the finest level's statistics: too few valid
+//! residuals, a low inlier ratio, a large RMS residual, an implausible brightness gain or an
+//! ill-conditioned Hessian mean `Lost`; milder versions mean `Degraded`. A lost frame keeps
+//! the motion-model pose and, if it has depth, becomes the new keyframe (re-anchoring, marked
+//! in the result), so the tracker recovers instead of drifting silently.
 
 use nalgebra::{Translation3, UnitQuaternion, Vector3};
 
