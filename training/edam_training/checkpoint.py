@@ -30,7 +30,7 @@ def save_depth(folder: str, encoder, decoder, height: int, width: int, use_stere
     enc["height"] = height
     enc["width"] = width
     enc["use_stereo"] = use_stereo
-    tmp = os.path.join(folder, ".tmp")
+    tmp = os.path.join(folder, "tmp.partial")
     torch.save(enc, tmp)
     os.replace(tmp, os.path.join(folder, "encoder.pth"))
     torch.save(decoder.state_dict(), tmp)

@@ -1,0 +1,161 @@
+"""Tests of the training package: losses against hand-computed values, the stereo warp, SSIM,
+a short training run, checkpoint layout and export parity."""
+
+import json
+import math
+import os
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+from edam_training import losses  # noqa: E402
+from edam_training.checkpoint import load_depth, save_depth  # noqa: E402
+from edam_training.networks import DepthDecoder, DepthNet, ResnetEncoder, disp_to_depth  # noqa: E402
+
+torch.set_num_threads(2)
+
+
+def test_photometric_error_by_hand():
+    # Identical images: SSIM = 1, L1 = 0 -> error 0.
+    x = torch.rand(1, 3, 8, 8)
+    assert losses.photometric_error(x, x).abs().max() < 1e-6
+    # Constant images 0.2 vs 0.5: L1 = 0.3; SSIM of constants a, b (no variance) =
+    # (2ab + C1) / (a^2 + b^2 + C1).
+    a, b, c1 = 0.2, 0.5, 0.01**2
+    ssim = (2 * a * b + c1) / (a * a + b * b + c1)
+    expected = 0.85 * (1 - ssim) / 2 + 0.15 * 0.3
+    got = losses.photometric_error(torch.full((1, 3, 6, 6), a), torch.full((1, 3, 6, 6), b))
+    assert torch.allclose(got, torch.full_like(got, expected), atol=1e-6)
+
+
+def test_ssim_reference_value():
+    # A 3x3 window of x = [0..8]/8 against y = x^2: the centre pixel's SSIM computed by hand from
+    # the window statistics (population variance, as the 3x3 average pool gives).
+    x = torch.arange(9, dtype=torch.float64).view(1, 1, 3, 3) / 8
+    y = x**2
+    xs, ys = x.flatten(), y.flatten()
+    mx, my = xs.mean(), ys.mean()
+    vx, vy = ((xs - mx) ** 2).mean(), ((ys - my) ** 2).mean()
+    cov = ((xs - mx) * (ys - my)).mean()
+    c1, c2 = 0.01**2, 0.03**2
+    ref = ((2 * mx * my + c1) * (2 * cov + c2)) / ((mx**2 + my**2 + c1) * (vx + vy + c2))
+    got = losses.SSIM()(x, y)[0, 0, 1, 1]
+    assert abs(float(got) - float(ref)) < 1e-9
+
+
+def test_stereo_warp_maps_a_known_disparity_exactly():
+    # Right image = left shifted by d pixels (u_r = u_l - d): warping the right view with the
+    # depth that corresponds to d must give back the left image (away from the borders).
+    n, h, w, d = 1, 6, 32, 3
+    left = torch.rand(n, 3, h, w)
+    right = torch.zeros_like(left)
+    right[..., : w - d] = left[..., d:]
+    fx = 40.0
+    K = torch.tensor([[[fx, 0, w / 2], [0, fx, h / 2], [0, 0, 1]]])
+    depth = torch.full((n, 1, h, w), fx * 0.1 / d)  # Z = fx * B / d, B = 0.1 units
+    warped = losses.stereo_warp(right, depth, K, 0.1)
+    assert torch.allclose(warped[..., d:], left[..., d:], atol=1e-5)
+
+
+def test_smoothness_by_hand():
+    # Disparity ramp 1, 2, 3 along x on a flat image: |dx d*| = 1 / mean(d) = 0.5, dy = 0.
+    disp = torch.tensor([[[[1.0, 2.0, 3.0], [1.0, 2.0, 3.0]]]])
+    img = torch.zeros(1, 3, 2, 3)
+    assert abs(float(losses.smoothness(disp, img)) - 0.5) < 1e-6
+
+
+def test_automask_drops_pixels_where_no_warp_helps():
+    target = torch.rand(1, 3, 8, 8)
+    good = target.clone()
+    mask = torch.ones(1, 1, 8, 8)
+    # The unwarped source equals the target: every pixel is auto-masked, loss 0.
+    assert float(losses.reprojection_loss(target, [torch.rand_like(target)], [good], mask)) == 0.0
+    # Without auto-masking the bad warp is penalised.
+    assert float(losses.reprojection_loss(target, [torch.rand_like(target)], [good], mask, automask=False)) > 0.05
+
+
+def test_disp_to_depth_matches_edam():
+    _, depth = disp_to_depth(torch.tensor([1.0, 0.0, 0.1]))
+    assert torch.allclose(depth, torch.tensor([0.1, 100.0, 1 / 1.009]), atol=1e-5)
+
+
+def synthetic_stereo_batch(n=4, h=64, w=96, d=4.0):
+    """Random textures with a constant disparity of d pixels: an exact stereo pair."""
+    g = torch.Generator().manual_seed(0)
+    base = torch.rand(n, 3, h // 4, w // 4 + 8, generator=g)
+    big = torch.nn.functional.interpolate(base, size=(h, w + 32), mode="bilinear", align_corners=False)
+    left = big[..., 16 : 16 + w]
+    right = big[..., 16 + int(d) : 16 + int(d) + w]  # u_r = u_l - d
+    K = torch.tensor([[60.0, 0, w / 2], [0, 60.0, h / 2], [0, 0, 1]]).repeat(n, 1, 1)
+    return {"target": left, "stereo": right, "K": K, "mask": torch.ones(n, 1, h, w)}
+
+
+def test_twenty_steps_lower_the_loss():
+    from edam_training.train import Model, compute_loss
+
+    torch.manual_seed(0)
+    model = Model("stereo", encoder_width=0.25)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-4)
+    batch = synthetic_stereo_batch()
+    history = []
+    for _ in range(20):
+        loss = compute_loss(model, batch, "stereo")
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        history.append(float(loss.detach()))
+    # Measured 0.347 -> 0.286 (18 % lower) on this seed; 10 % is the bar.
+    assert history[-1] < 0.9 * history[0], history
+
+
+def test_mono_loss_runs_with_the_pose_network():
+    from edam_training.train import Model, compute_loss
+
+    model = Model("mono+stereo", encoder_width=0.25)
+    batch = synthetic_stereo_batch(n=2)
+    batch["prev"] = batch["target"].roll(1, -1)
+    batch["next"] = batch["target"].roll(-1, -1)
+    loss = compute_loss(model, batch, "mono+stereo")
+    loss.backward()
+    assert math.isfinite(float(loss))
+    assert model.pose_decoder.pose2.weight.grad is not None
+
+
+def test_checkpoint_layout_and_export_parity(tmp_path):
+    from edam_training import export
+
+    torch.manual_seed(0)
+    enc = ResnetEncoder(1, width=0.25)
+    dec = DepthDecoder(enc.num_ch_enc)
+    save_depth(str(tmp_path / "ck"), enc, dec, 64, 96, True, {"loss": "stereo", "encoder_width": 0.25})
+    state = torch.load(tmp_path / "ck" / "encoder.pth", weights_only=False)
+    assert (state["height"], state["width"], state["use_stereo"]) == (64, 96, True)
+    assert "encoder.conv1.weight" in state and "encoder.layer4.1.bn2.running_var" in state
+    dec_keys = torch.load(tmp_path / "ck" / "depth.pth", weights_only=False).keys()
+    assert "decoder.0.conv.conv.weight" in dec_keys and "decoder.13.conv.weight" in dec_keys
+    ck = load_depth(str(tmp_path / "ck"))
+    assert (ck.height, ck.width) == (64, 96)
+    out = tmp_path / "m.onnx"
+    export.main(["--checkpoint", str(tmp_path / "ck"), "--out", str(out)])
+    import onnx
+
+    meta = {p.key: p.value for p in onnx.load(str(out)).metadata_props}
+    assert meta["height"] == "64" and meta["loss"] == "stereo"
+    # export.main already enforced parity at 1e-4; check it again independently.
+    import onnxruntime as ort
+
+    net = DepthNet(ck.encoder, ck.decoder).eval()
+    x = np.random.default_rng(3).random((1, 3, 64, 96), dtype=np.float32)
+    with torch.no_grad():
+        ref = net(torch.from_numpy(x)).numpy()
+    got = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"]).run(None, {"image": x})[0]
+    assert np.abs(ref - got).max() <= 1e-4
+
+
+def test_missing_checkpoint_is_named(tmp_path):
+    with pytest.raises(FileNotFoundError, match="encoder.pth"):
+        load_depth(str(tmp_path))
