@@ -32,6 +32,9 @@ enum Command {
     /// Evaluate trajectories, meshes or depth maps against ground truth.
     #[command(subcommand)]
     Eval(cli::eval::EvalCommand),
+    /// Benchmarks (medians over repeated runs).
+    #[command(subcommand)]
+    Bench(cli::bench::BenchCommand),
     /// Run the demo: synthesise a sequence and run every stage that exists on it.
     Demo(cli::demo::DemoArgs),
 }
@@ -47,6 +50,7 @@ fn main() -> std::process::ExitCode {
         Command::Fuse(args) => cli::fuse::run(args),
         Command::Render(args) => cli::render::run(args),
         Command::Eval(cmd) => cli::eval::run(cmd),
+        Command::Bench(cmd) => cli::bench::run(cmd),
         Command::Demo(args) => cli::demo::run(args),
     };
     // The one place where an error becomes an exit code.

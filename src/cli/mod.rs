@@ -1,5 +1,6 @@
 //! Subcommands of the `edam` binary: argument parsing and glue around the library.
 
+pub mod bench;
 pub mod demo;
 pub mod depth;
 pub mod eval;

@@ -1,0 +1,147 @@
+//! `edam bench ...`: timing commands whose figures the docs and issues quote. Medians over
+//! repeated runs, warm-up excluded; run them on a quiet machine and compare against a baseline
+//! measured in the same command.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Context;
+use clap::Subcommand;
+use edam::depth::DepthEstimator;
+use edam::depth::onnx::{OnnxConfig, OnnxDepthEstimator};
+use edam::depth::post::depth_from_disparity;
+use edam::image::{BlackBorderParams, Image, Rgb8Image, black_border_mask};
+
+/// What to benchmark.
+#[derive(Debug, Subcommand)]
+pub enum BenchCommand {
+    /// Depth network: pre-processing, inference and post-processing, per model and thread count.
+    Depth(BenchDepthArgs),
+}
+
+/// Arguments of `edam bench depth`.
+#[derive(Debug, clap::Args)]
+pub struct BenchDepthArgs {
+    /// ONNX models to time (repeat the flag); default: the shipped model.
+    #[arg(long = "model")]
+    pub models: Vec<PathBuf>,
+    /// Intra-op thread counts to try, comma separated.
+    #[arg(long, default_value = "1,2", value_delimiter = ',')]
+    pub threads: Vec<usize>,
+    /// Timed runs per configuration.
+    #[arg(long, default_value_t = 20)]
+    pub iterations: usize,
+    /// A colour frame to use (default: a 640x480 synthetic texture).
+    #[arg(long)]
+    pub frame: Option<PathBuf>,
+    /// Print JSON lines instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Runs a benchmark.
+pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
+    match cmd {
+        BenchCommand::Depth(args) => depth(args),
+    }
+}
+
+fn median_ms(samples: &mut [f64]) -> f64 {
+    samples.sort_by(f64::total_cmp);
+    samples[samples.len() / 2]
+}
+
+fn test_frame() -> Rgb8Image {
+    let (w, h) = (640u32, 480u32);
+    let data = (0..w * h)
+        .map(|i| {
+            let (x, y) = ((i % w) as f32, (i / w) as f32);
+            let v = ((x * 0.05).sin() * (y * 0.07).cos() * 60.0 + 120.0) as u8;
+            [v.saturating_add(40), v, v / 2]
+        })
+        .collect();
+    let mut img = Image::from_vec(w, h, data).unwrap_or_else(|_| Image::new(w, h, [0, 0, 0]));
+    for y in 0..h {
+        for x in 0..35 {
+            img.set(x, y, [0, 0, 0]);
+        }
+    }
+    img
+}
+
+fn depth(args: BenchDepthArgs) -> anyhow::Result<()> {
+    let models = if args.models.is_empty() {
+        vec![super::depth::resolve_model(None)?]
+    } else {
+        args.models
+    };
+    let frame = match &args.frame {
+        Some(p) => edam::io::png::read_rgb(p)?,
+        None => test_frame(),
+    };
+    let iterations = args.iterations.max(3);
+    if !args.json {
+        println!(
+            "frame {}x{}, {iterations} timed runs each, medians in ms",
+            frame.width(),
+            frame.height()
+        );
+        println!("| model | input | threads | network | pre | post | pre+post | total |");
+        println!("|---|---|---|---|---|---|---|---|");
+    }
+    for model in &models {
+        for &threads in &args.threads {
+            let config = OnnxConfig {
+                intra_threads: threads,
+                ..Default::default()
+            };
+            let mut net = OnnxDepthEstimator::open(model, &config)
+                .with_context(|| format!("loading {}", model.display()))?;
+            let (w, h) = net.input_size();
+            let mut depth = Image::new(frame.width(), frame.height(), 0.0f32);
+            let mut mask = Image::new(1, 1, false);
+            // Warm-up: the first runs allocate and tune kernels.
+            for _ in 0..2 {
+                net.estimate(&frame, None, &mut depth)?;
+            }
+            let (mut pre, mut infer, mut post, mut total) = (vec![], vec![], vec![], vec![]);
+            for _ in 0..iterations {
+                let t0 = Instant::now();
+                black_border_mask(&frame, &BlackBorderParams::default(), &mut mask);
+                net.prepare(&frame)?;
+                let t1 = Instant::now();
+                let (disp, dw, dh) = net.run_network()?;
+                let t2 = Instant::now();
+                depth_from_disparity(&disp, dw, dh, net.post_params(), Some(&mask), &mut depth)?;
+                let t3 = Instant::now();
+                pre.push((t1 - t0).as_secs_f64() * 1e3);
+                infer.push((t2 - t1).as_secs_f64() * 1e3);
+                post.push((t3 - t2).as_secs_f64() * 1e3);
+                total.push((t3 - t0).as_secs_f64() * 1e3);
+            }
+            let (pre_ms, net_ms, post_ms, total_ms) = (
+                median_ms(&mut pre),
+                median_ms(&mut infer),
+                median_ms(&mut post),
+                median_ms(&mut total),
+            );
+            let name = model
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default();
+            if args.json {
+                println!(
+                    "{}",
+                    serde_json::json!({"model": name, "width": w, "height": h, "threads": threads,
+                        "network_ms": net_ms, "pre_ms": pre_ms, "post_ms": post_ms, "total_ms": total_ms})
+                );
+            } else {
+                println!(
+                    "| {name} | {w}x{h} | {threads} | {net_ms:.1} | {pre_ms:.2} | {post_ms:.2} | {:.2} | {total_ms:.1} |",
+                    pre_ms + post_ms
+                );
+            }
+        }
+    }
+    Ok(())
+}
