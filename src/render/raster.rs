@@ -209,12 +209,120 @@ struct ScreenVertex {
     inv_z: f64,
 }
 
-/// The software rasteriser. It owns its scratch buffers (projected vertices, band bins) so
-/// rendering a frame allocates nothing once the buffers have grown.
+/// A triangle prepared for scan conversion: `l_i(x, y) = edge[i][0] x + edge[i][1] y +
+/// edge[i][2]` and the pixel bounding box (inclusive, clipped to the image).
+#[derive(Debug, Clone, Copy)]
+struct TriangleSetup {
+    edge: [[f64; 3]; 3],
+    inv_z: [f64; 3],
+    x_lo: u32,
+    x_hi: u32,
+    y_lo: u32,
+    y_hi: u32,
+    id: u32,
+}
+
+/// Bounding spheres of runs of consecutive triangles, for skipping whole parts of a large
+/// mesh that are outside the view frustum. Build once per mesh (rest state); `margin_m`
+/// inflates every sphere, e.g. by the largest deformation.
+#[derive(Debug, Clone, Default)]
+pub struct TriangleClusters {
+    clusters: Vec<Cluster>,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Cluster {
+    triangles: (usize, usize),
+    vertices: (usize, usize),
+    centre: [f64; 3],
+    radius_m: f64,
+}
+
+impl TriangleClusters {
+    /// Groups `triangles` into runs of `per_cluster` consecutive triangles. Culling works
+    /// well when consecutive triangles are close in space (a mesh built strip by strip or tile
+    /// by tile). Returns an error for out-of-range indices.
+    pub fn build(
+        vertices: &[[f32; 3]],
+        triangles: &[[u32; 3]],
+        per_cluster: usize,
+        margin_m: f64,
+    ) -> Result<Self, RenderError> {
+        let n = vertices.len();
+        let per = per_cluster.max(1);
+        let mut clusters = Vec::with_capacity(triangles.len().div_ceil(per));
+        for (c, chunk) in triangles.chunks(per).enumerate() {
+            let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+            let (mut v_lo, mut v_hi) = (usize::MAX, 0usize);
+            for (k, tri) in chunk.iter().enumerate() {
+                for &i in tri {
+                    let Some(v) = vertices.get(i as usize) else {
+                        return Err(RenderError::IndexOutOfRange {
+                            triangle: c * per + k,
+                            index: i,
+                            vertices: n,
+                        });
+                    };
+                    v_lo = v_lo.min(i as usize);
+                    v_hi = v_hi.max(i as usize + 1);
+                    for d in 0..3 {
+                        lo[d] = lo[d].min(v[d] as f64);
+                        hi[d] = hi[d].max(v[d] as f64);
+                    }
+                }
+            }
+            let centre = [0, 1, 2].map(|d| 0.5 * (lo[d] + hi[d]));
+            let mut r2 = 0.0f64;
+            for tri in chunk {
+                for &i in tri {
+                    let v = vertices[i as usize];
+                    let d2: f64 = (0..3).map(|d| (v[d] as f64 - centre[d]).powi(2)).sum();
+                    r2 = r2.max(d2);
+                }
+            }
+            clusters.push(Cluster {
+                triangles: (c * per, c * per + chunk.len()),
+                vertices: (v_lo, v_hi),
+                centre,
+                radius_m: r2.sqrt() + margin_m.max(0.0),
+            });
+        }
+        Ok(Self { clusters })
+    }
+
+    /// Number of clusters.
+    pub fn len(&self) -> usize {
+        self.clusters.len()
+    }
+
+    /// Whether there are no clusters.
+    pub fn is_empty(&self) -> bool {
+        self.clusters.is_empty()
+    }
+}
+
+/// The software rasteriser. It owns its scratch buffers (projected vertices, triangle setups,
+/// band bins) so rendering a frame allocates nothing once the buffers have grown.
 #[derive(Debug, Default)]
 pub struct Rasterizer {
     screen: Vec<ScreenVertex>,
+    setups: Vec<TriangleSetup>,
     bins: Vec<Vec<u32>>,
+    ranges: Vec<(usize, usize)>,
+    triangle_ranges: Vec<(usize, usize)>,
+}
+
+/// `floor(x)` for `x` already clamped to a small range around the image (the `f64` method is
+/// a libm call on baseline x86-64).
+#[inline]
+fn floor_small(x: f64) -> i64 {
+    let i = x as i64;
+    if (i as f64) > x { i - 1 } else { i }
+}
+
+#[inline]
+fn ceil_small(x: f64) -> i64 {
+    -floor_small(-x)
 }
 
 impl Rasterizer {
@@ -236,6 +344,7 @@ impl Rasterizer {
         self.render(
             &mesh.vertices,
             &mesh.triangles,
+            None,
             camera,
             world_from_camera,
             options,
@@ -244,11 +353,14 @@ impl Rasterizer {
     }
 
     /// Renders triangles over `vertices` (world frame, metres) seen by `camera` at
-    /// `world_from_camera` into `out`, which is resized to the camera's image.
+    /// `world_from_camera` into `out`, which is resized to the camera's image. With
+    /// `clusters` (built for these triangles), clusters outside the view frustum are skipped
+    /// without looking at their triangles; the image is the same.
     pub fn render(
         &mut self,
         vertices: &[[f32; 3]],
         triangles: &[[u32; 3]],
+        clusters: Option<&TriangleClusters>,
         camera: &PinholeCamera,
         world_from_camera: &Pose,
         options: &RasterOptions,
@@ -267,19 +379,28 @@ impl Rasterizer {
         if width == 0 || height == 0 || width > 16384 || height > 16384 {
             return Err(RenderError::InvalidSize { width, height });
         }
+        if let Some(c) = clusters {
+            let covered = c.clusters.last().map_or(0, |l| l.triangles.1);
+            let max_vertex = c.clusters.iter().map(|k| k.vertices.1).max().unwrap_or(0);
+            if covered != triangles.len() || max_vertex > vertices.len() {
+                return Err(RenderError::InvalidMesh {
+                    reason: format!(
+                        "clusters cover {covered} triangles and {max_vertex} vertices, the mesh has {} and {}",
+                        triangles.len(),
+                        vertices.len()
+                    ),
+                });
+            }
+        }
         out.reset(width, height);
-        self.project(
-            vertices,
-            camera,
-            world_from_camera,
-            near_m,
-            options.parallel,
-        );
+        let camera_from_world = world_from_camera.inverse();
+        self.select(clusters, vertices.len(), triangles.len(), camera, &camera_from_world, options);
+        self.project(vertices, camera, &camera_from_world, near_m, options.parallel);
         let drawn = self.bin(triangles, width, height, far_m, options.cull)?;
 
         let (w, h) = (width as usize, height as usize);
         let band_px = BAND_ROWS * w;
-        let screen = &self.screen;
+        let setups = &self.setups;
         let clip = (near_m, far_m);
         let band = |(i, (((depth, ids), bary), bin)): (
             usize,
@@ -287,7 +408,7 @@ impl Rasterizer {
         )| {
             let y0 = i * BAND_ROWS;
             let y1 = (y0 + BAND_ROWS).min(h);
-            raster_band(screen, triangles, bin, w, y0, y1, clip, depth, ids, bary)
+            raster_band(setups, bin, w, y0, y1, clip, depth, ids, bary)
         };
         let depth = out.depth_m.data_mut();
         let ids = out.triangle_id.data_mut();
@@ -311,30 +432,92 @@ impl Rasterizer {
                 .map(band)
                 .sum()
         };
-        debug_assert!(h <= self.bins.len() * BAND_ROWS);
         Ok(RasterStats {
             triangles_drawn: drawn,
             pixels_covered: covered,
         })
     }
 
+    /// Chooses the vertex and triangle ranges to process: everything, or the clusters whose
+    /// bounding sphere intersects the view frustum (merged into sorted disjoint ranges).
+    fn select(
+        &mut self,
+        clusters: Option<&TriangleClusters>,
+        n_vertices: usize,
+        n_triangles: usize,
+        camera: &PinholeCamera,
+        camera_from_world: &Pose,
+        options: &RasterOptions,
+    ) {
+        self.ranges.clear();
+        self.triangle_ranges.clear();
+        let Some(clusters) = clusters else {
+            self.ranges.push((0, n_vertices));
+            self.triangle_ranges.push((0, n_triangles));
+            return;
+        };
+        // Side planes of the frustum through the outer pixel edges, as x / z >= a etc.
+        let a_l = (-0.5 - camera.cx) / camera.fx;
+        let a_r = (camera.width as f64 - 0.5 - camera.cx) / camera.fx;
+        let a_t = (-0.5 - camera.cy) / camera.fy;
+        let a_b = (camera.height as f64 - 0.5 - camera.cy) / camera.fy;
+        let norm = |a: f64| (1.0 + a * a).sqrt();
+        let (n_l, n_r, n_t, n_b) = (norm(a_l), norm(a_r), norm(a_t), norm(a_b));
+        for c in &clusters.clusters {
+            let p = camera_from_world * Point3::from(c.centre);
+            let r = c.radius_m;
+            let outside = p.z + r < options.near_m
+                || p.z - r > options.far_m
+                || (p.x - a_l * p.z) / n_l < -r
+                || (a_r * p.z - p.x) / n_r < -r
+                || (p.y - a_t * p.z) / n_t < -r
+                || (a_b * p.z - p.y) / n_b < -r;
+            if outside {
+                continue;
+            }
+            self.ranges.push(c.vertices);
+            match self.triangle_ranges.last_mut() {
+                Some(last) if last.1 == c.triangles.0 => last.1 = c.triangles.1,
+                _ => self.triangle_ranges.push(c.triangles),
+            }
+        }
+        self.ranges.sort_unstable();
+        let mut merged = 0usize;
+        for i in 0..self.ranges.len() {
+            let r = self.ranges[i];
+            if merged > 0 && r.0 <= self.ranges[merged - 1].1 {
+                let last = &mut self.ranges[merged - 1];
+                last.1 = last.1.max(r.1);
+            } else {
+                self.ranges[merged] = r;
+                merged += 1;
+            }
+        }
+        self.ranges.truncate(merged);
+    }
+
     fn project(
         &mut self,
         vertices: &[[f32; 3]],
         camera: &PinholeCamera,
-        world_from_camera: &Pose,
+        camera_from_world: &Pose,
         near_m: f64,
         parallel: bool,
     ) {
-        let camera_from_world = world_from_camera.inverse();
+        // A rotation matrix is cheaper to apply than the isometry's quaternion.
+        let r = camera_from_world.rotation.to_rotation_matrix().into_inner();
+        let t = camera_from_world.translation.vector;
         let cam = *camera;
         let f = |(s, v): (&mut ScreenVertex, &[f32; 3])| {
-            let p = camera_from_world * Point3::new(v[0] as f64, v[1] as f64, v[2] as f64);
-            *s = if p.z >= near_m && p.x.is_finite() && p.y.is_finite() && p.z.is_finite() {
-                let inv_z = 1.0 / p.z;
+            let (x, y, z) = (v[0] as f64, v[1] as f64, v[2] as f64);
+            let px = r[(0, 0)] * x + r[(0, 1)] * y + r[(0, 2)] * z + t.x;
+            let py = r[(1, 0)] * x + r[(1, 1)] * y + r[(1, 2)] * z + t.y;
+            let pz = r[(2, 0)] * x + r[(2, 1)] * y + r[(2, 2)] * z + t.z;
+            *s = if pz >= near_m && px.is_finite() && py.is_finite() && pz.is_finite() {
+                let inv_z = 1.0 / pz;
                 ScreenVertex {
-                    x: cam.fx * p.x * inv_z + cam.cx,
-                    y: cam.fy * p.y * inv_z + cam.cy,
+                    x: cam.fx * px * inv_z + cam.cx,
+                    y: cam.fy * py * inv_z + cam.cy,
                     inv_z,
                 }
             } else {
@@ -342,18 +525,22 @@ impl Rasterizer {
             };
         };
         self.screen.resize(vertices.len(), ScreenVertex::default());
-        if parallel {
-            self.screen
-                .par_iter_mut()
-                .zip(vertices.par_iter())
-                .with_min_len(4096)
-                .for_each(f);
-        } else {
-            self.screen.iter_mut().zip(vertices.iter()).for_each(f);
+        for &(lo, hi) in &self.ranges {
+            let (screen, verts) = (&mut self.screen[lo..hi], &vertices[lo..hi]);
+            if parallel {
+                screen
+                    .par_iter_mut()
+                    .zip(verts.par_iter())
+                    .with_min_len(4096)
+                    .for_each(f);
+            } else {
+                screen.iter_mut().zip(verts.iter()).for_each(f);
+            }
         }
     }
 
-    /// Puts every drawable triangle into the bins of the bands its bounding box touches.
+    /// Prepares every drawable triangle and puts it into the bins of the bands its bounding
+    /// box touches.
     fn bin(
         &mut self,
         triangles: &[[u32; 3]],
@@ -368,56 +555,77 @@ impl Rasterizer {
         for b in &mut self.bins {
             b.clear();
         }
+        self.setups.clear();
         let n = self.screen.len();
         let (max_x, max_y) = ((width - 1) as f64, (height - 1) as f64);
         let inv_far = 1.0 / far_m;
-        let mut drawn = 0usize;
-        for (t, tri) in triangles.iter().enumerate() {
-            if let Some(&index) = tri.iter().find(|&&i| i as usize >= n) {
-                return Err(RenderError::IndexOutOfRange {
-                    triangle: t,
-                    index,
-                    vertices: n,
+        for &(t_lo, t_hi) in &self.triangle_ranges {
+            for (k, tri) in triangles[t_lo..t_hi].iter().enumerate() {
+                let t = t_lo + k;
+                if let Some(&index) = tri.iter().find(|&&i| i as usize >= n) {
+                    return Err(RenderError::IndexOutOfRange {
+                        triangle: t,
+                        index,
+                        vertices: n,
+                    });
+                }
+                let [a, b, c] = tri.map(|i| self.screen[i as usize]);
+                if a.inv_z == 0.0 || b.inv_z == 0.0 || c.inv_z == 0.0 {
+                    continue;
+                }
+                if a.inv_z < inv_far && b.inv_z < inv_far && c.inv_z < inv_far {
+                    continue;
+                }
+                let area2 = (b.x - a.x) * (c.y - a.y) - (b.y - a.y) * (c.x - a.x);
+                let keep = match cull {
+                    CullMode::None => area2 != 0.0,
+                    CullMode::Back => area2 < 0.0,
+                    CullMode::Front => area2 > 0.0,
+                };
+                if !keep || !area2.is_finite() {
+                    continue;
+                }
+                // Clamp before rounding so that far off-screen vertices cannot overflow.
+                let x_lo = ceil_small(a.x.min(b.x).min(c.x).max(-1.0)).max(0);
+                let x_hi = floor_small(a.x.max(b.x).max(c.x).min(max_x + 1.0)).min(max_x as i64);
+                let y_lo = ceil_small(a.y.min(b.y).min(c.y).max(-1.0)).max(0);
+                let y_hi = floor_small(a.y.max(b.y).max(c.y).min(max_y + 1.0)).min(max_y as i64);
+                if x_lo > x_hi || y_lo > y_hi {
+                    continue;
+                }
+                let inv_area = 1.0 / area2;
+                // l_i = E_i / area with E_i the edge function of the edge (p, q) opposite vertex i.
+                let edge = |p: ScreenVertex, q: ScreenVertex| {
+                    [
+                        -(q.y - p.y) * inv_area,
+                        (q.x - p.x) * inv_area,
+                        ((q.y - p.y) * p.x - (q.x - p.x) * p.y) * inv_area,
+                    ]
+                };
+                let s = self.setups.len() as u32;
+                self.setups.push(TriangleSetup {
+                    edge: [edge(b, c), edge(c, a), edge(a, b)],
+                    inv_z: [a.inv_z, b.inv_z, c.inv_z],
+                    x_lo: x_lo as u32,
+                    x_hi: x_hi as u32,
+                    y_lo: y_lo as u32,
+                    y_hi: y_hi as u32,
+                    id: t as u32,
                 });
+                let (band_lo, band_hi) = (y_lo as usize / BAND_ROWS, y_hi as usize / BAND_ROWS);
+                for bin in &mut self.bins[band_lo..=band_hi] {
+                    bin.push(s);
+                }
             }
-            let [a, b, c] = tri.map(|i| self.screen[i as usize]);
-            if a.inv_z == 0.0 || b.inv_z == 0.0 || c.inv_z == 0.0 {
-                continue;
-            }
-            if a.inv_z < inv_far && b.inv_z < inv_far && c.inv_z < inv_far {
-                continue;
-            }
-            let area2 = (b.x - a.x) * (c.y - a.y) - (b.y - a.y) * (c.x - a.x);
-            let keep = match cull {
-                CullMode::None => area2 != 0.0,
-                CullMode::Back => area2 < 0.0,
-                CullMode::Front => area2 > 0.0,
-            };
-            if !keep || !area2.is_finite() {
-                continue;
-            }
-            let x_lo = a.x.min(b.x).min(c.x).ceil().max(0.0);
-            let x_hi = a.x.max(b.x).max(c.x).floor().min(max_x);
-            let y_lo = a.y.min(b.y).min(c.y).ceil().max(0.0);
-            let y_hi = a.y.max(b.y).max(c.y).floor().min(max_y);
-            if x_lo > x_hi || y_lo > y_hi {
-                continue;
-            }
-            let (band_lo, band_hi) = (y_lo as usize / BAND_ROWS, y_hi as usize / BAND_ROWS);
-            for bin in &mut self.bins[band_lo..=band_hi] {
-                bin.push(t as u32);
-            }
-            drawn += 1;
         }
-        Ok(drawn)
+        Ok(self.setups.len())
     }
 }
 
 /// Rasterises the triangles of one band (rows `y0..y1`) into the band's slices and finishes
 /// the band (infinite depth becomes NaN). Returns the number of covered pixels.
 fn raster_band(
-    screen: &[ScreenVertex],
-    triangles: &[[u32; 3]],
+    setups: &[TriangleSetup],
     bin: &[u32],
     w: usize,
     y0: usize,
@@ -427,54 +635,40 @@ fn raster_band(
     ids: &mut [u32],
     bary: &mut [[f32; 2]],
 ) -> usize {
-    let max_x = (w - 1) as f64;
-    for &t in bin {
-        let tri = triangles[t as usize];
-        let [s0, s1, s2] = tri.map(|i| screen[i as usize]);
-        let area2 = (s1.x - s0.x) * (s2.y - s0.y) - (s1.y - s0.y) * (s2.x - s0.x);
-        let inv_area = 1.0 / area2;
-        // l_i(x, y) = ax * x + ay * y + c, the edge function opposite vertex i over the area.
-        let edge = |p: ScreenVertex, q: ScreenVertex| {
-            let ax = -(q.y - p.y) * inv_area;
-            let ay = (q.x - p.x) * inv_area;
-            let c = ((q.y - p.y) * p.x - (q.x - p.x) * p.y) * inv_area;
-            (ax, ay, c)
-        };
-        let e0 = edge(s1, s2);
-        let e1 = edge(s2, s0);
-        let e2 = edge(s0, s1);
-        let x_lo = s0.x.min(s1.x).min(s2.x).ceil().max(0.0);
-        let x_hi = s0.x.max(s1.x).max(s2.x).floor().min(max_x);
-        let y_lo = (s0.y.min(s1.y).min(s2.y).ceil().max(y0 as f64)) as usize;
-        let y_hi = (s0.y.max(s1.y).max(s2.y).floor() as usize).min(y1 - 1);
-        let (xs, xe) = (x_lo as usize, x_hi as usize);
+    for &s in bin {
+        let t = &setups[s as usize];
+        let [e0, e1, e2] = t.edge;
+        let [w0, w1, w2] = t.inv_z;
+        let y_lo = (t.y_lo as usize).max(y0);
+        let y_hi = (t.y_hi as usize).min(y1 - 1);
+        let (xs, xe) = (t.x_lo as usize, t.x_hi as usize);
+        let xf = xs as f64;
         for y in y_lo..=y_hi {
             let yf = y as f64;
-            let xf = x_lo;
-            let mut l0 = e0.0 * xf + e0.1 * yf + e0.2;
-            let mut l1 = e1.0 * xf + e1.1 * yf + e1.2;
-            let mut l2 = e2.0 * xf + e2.1 * yf + e2.2;
+            let mut l0 = e0[0] * xf + e0[1] * yf + e0[2];
+            let mut l1 = e1[0] * xf + e1[1] * yf + e1[2];
+            let mut l2 = e2[0] * xf + e2[1] * yf + e2[2];
             let row = (y - y0) * w;
             let mut entered = false;
             for x in xs..=xe {
                 if l0 >= -EPS && l1 >= -EPS && l2 >= -EPS {
                     entered = true;
-                    let inv_z = l0 * s0.inv_z + l1 * s1.inv_z + l2 * s2.inv_z;
+                    let inv_z = l0 * w0 + l1 * w1 + l2 * w2;
                     let z = 1.0 / inv_z;
                     let i = row + x;
                     let zf = z as f32;
                     if z >= near_m && z <= far_m && zf < depth[i] {
                         depth[i] = zf;
-                        ids[i] = t;
-                        bary[i] = [(l1 * s1.inv_z * z) as f32, (l2 * s2.inv_z * z) as f32];
+                        ids[i] = t.id;
+                        bary[i] = [(l1 * w1 * z) as f32, (l2 * w2 * z) as f32];
                     }
                 } else if entered {
                     // A triangle is convex: once a row leaves it, it does not come back.
                     break;
                 }
-                l0 += e0.0;
-                l1 += e1.0;
-                l2 += e2.0;
+                l0 += e0[0];
+                l1 += e1[0];
+                l2 += e2[0];
             }
         }
     }
