@@ -12,6 +12,9 @@ fn small(scene: SceneKind) -> SynthConfig {
         frames: 8,
         width: 96,
         height: 80,
+        // Coarser texels than the default 0.2 mm keep the texture build fast in the dev
+        // profile; geometry (what these tests check) is unchanged.
+        texel_size_m: 0.0005,
         ..Default::default()
     }
 }
