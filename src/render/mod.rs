@@ -9,6 +9,6 @@
 pub mod raster;
 
 pub use raster::{
-    BAND_ROWS, CullMode, NO_TRIANGLE, RasterOptions, RasterOutput, RasterStats, Rasterizer, TriangleClusters,
-    RenderError,
+    BAND_ROWS, CullMode, NO_TRIANGLE, RasterOptions, RasterOutput, RasterStats, Rasterizer,
+    RenderError, TriangleClusters,
 };

@@ -394,8 +394,21 @@ impl Rasterizer {
         }
         out.reset(width, height);
         let camera_from_world = world_from_camera.inverse();
-        self.select(clusters, vertices.len(), triangles.len(), camera, &camera_from_world, options);
-        self.project(vertices, camera, &camera_from_world, near_m, options.parallel);
+        self.select(
+            clusters,
+            vertices.len(),
+            triangles.len(),
+            camera,
+            &camera_from_world,
+            options,
+        );
+        self.project(
+            vertices,
+            camera,
+            &camera_from_world,
+            near_m,
+            options.parallel,
+        );
         let drawn = self.bin(triangles, width, height, far_m, options.cull)?;
 
         let (w, h) = (width as usize, height as usize);
@@ -740,7 +753,10 @@ mod tests {
         let stats = r
             .render_mesh(&mesh, &cam, &pose, &RasterOptions::default(), &mut out)
             .expect("renders");
-        assert!(stats.pixels_covered > 7000, "the plane fills most of the view");
+        assert!(
+            stats.pixels_covered > 7000,
+            "the plane fills most of the view"
+        );
         let n = normal.normalize();
         let mut worst = 0.0f64;
         for y in 0..80 {

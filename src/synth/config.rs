@@ -201,7 +201,12 @@ impl Default for SynthConfig {
     }
 }
 
-fn check(ok: bool, field: &'static str, value: f64, expected: &'static str) -> Result<(), SynthError> {
+fn check(
+    ok: bool,
+    field: &'static str,
+    value: f64,
+    expected: &'static str,
+) -> Result<(), SynthError> {
     if ok {
         Ok(())
     } else {
@@ -218,7 +223,12 @@ impl SynthConfig {
     pub fn validate(&self) -> Result<(), SynthError> {
         let pos = |v: f64| v.is_finite() && v > 0.0;
         let non_neg = |v: f64| v.is_finite() && v >= 0.0;
-        check(self.frames > 0, "frames", self.frames as f64, "at least 1 frame")?;
+        check(
+            self.frames > 0,
+            "frames",
+            self.frames as f64,
+            "at least 1 frame",
+        )?;
         check(
             (8..=8192).contains(&self.width),
             "width",
@@ -244,7 +254,12 @@ impl SynthConfig {
             self.breathing_amplitude_m,
             "0 to 5 mm",
         )?;
-        check(pos(self.breathing_period_s), "breathing_period_s", self.breathing_period_s, "a period > 0 s")?;
+        check(
+            pos(self.breathing_period_s),
+            "breathing_period_s",
+            self.breathing_period_s,
+            "a period > 0 s",
+        )?;
         check(
             non_neg(self.noise_sigma) && self.noise_sigma <= 64.0,
             "noise_sigma",
@@ -269,8 +284,18 @@ impl SynthConfig {
             self.texel_size_m,
             "0.02 to 5 mm",
         )?;
-        check(non_neg(self.specular), "specular", self.specular, "a strength >= 0")?;
-        check(pos(self.shininess), "shininess", self.shininess, "an exponent > 0")?;
+        check(
+            non_neg(self.specular),
+            "specular",
+            self.specular,
+            "a strength >= 0",
+        )?;
+        check(
+            pos(self.shininess),
+            "shininess",
+            self.shininess,
+            "an exponent > 0",
+        )?;
         check(pos(self.exposure), "exposure", self.exposure, "a scale > 0")?;
         check(
             self.vignetting.is_finite() && (0.0..=1.0).contains(&self.vignetting),
@@ -279,9 +304,24 @@ impl SynthConfig {
             "0 to 1",
         )?;
         check(pos(self.gamma), "gamma", self.gamma, "a gamma > 0")?;
-        check(non_neg(self.tremor_rad) && self.tremor_rad < 0.1, "tremor_rad", self.tremor_rad, "0 to 0.1 rad")?;
-        check(non_neg(self.tremor_m) && self.tremor_m < 0.005, "tremor_m", self.tremor_m, "0 to 5 mm")?;
-        check(pos(self.near_m), "near_m", self.near_m, "a near plane > 0 m")?;
+        check(
+            non_neg(self.tremor_rad) && self.tremor_rad < 0.1,
+            "tremor_rad",
+            self.tremor_rad,
+            "0 to 0.1 rad",
+        )?;
+        check(
+            non_neg(self.tremor_m) && self.tremor_m < 0.005,
+            "tremor_m",
+            self.tremor_m,
+            "0 to 5 mm",
+        )?;
+        check(
+            pos(self.near_m),
+            "near_m",
+            self.near_m,
+            "a near plane > 0 m",
+        )?;
         check(
             self.far_m.is_finite() && self.far_m > self.near_m,
             "far_m",
@@ -307,22 +347,42 @@ impl SynthConfig {
             t.fold_amplitude_m,
             "0 to 0.4 radius",
         )?;
-        check(pos(t.fold_wavelength_m), "tube.fold_wavelength_m", t.fold_wavelength_m, "> 0 m")?;
-        check(pos(t.fold_width_m), "tube.fold_width_m", t.fold_width_m, "> 0 m")?;
+        check(
+            pos(t.fold_wavelength_m),
+            "tube.fold_wavelength_m",
+            t.fold_wavelength_m,
+            "> 0 m",
+        )?;
+        check(
+            pos(t.fold_width_m),
+            "tube.fold_width_m",
+            t.fold_width_m,
+            "> 0 m",
+        )?;
         check(
             non_neg(t.max_curvature_per_m) && t.max_curvature_per_m < 0.5 / t.radius_m,
             "tube.max_curvature_per_m",
             t.max_curvature_per_m,
             "0 to 0.5 / radius (the tube must not fold over itself)",
         )?;
-        check(non_neg(t.speed_m_per_s) && t.speed_m_per_s < 1.0, "tube.speed_m_per_s", t.speed_m_per_s, "0 to 1 m/s")?;
+        check(
+            non_neg(t.speed_m_per_s) && t.speed_m_per_s < 1.0,
+            "tube.speed_m_per_s",
+            t.speed_m_per_s,
+            "0 to 1 m/s",
+        )?;
         check(
             non_neg(t.camera_offset_m) && t.camera_offset_m < 0.4 * t.radius_m,
             "tube.camera_offset_m",
             t.camera_offset_m,
             "0 to 0.4 radius",
         )?;
-        check(non_neg(t.wobble_rad) && t.wobble_rad < 0.6, "tube.wobble_rad", t.wobble_rad, "0 to 0.6 rad")?;
+        check(
+            non_neg(t.wobble_rad) && t.wobble_rad < 0.6,
+            "tube.wobble_rad",
+            t.wobble_rad,
+            "0 to 0.6 rad",
+        )?;
         check(
             t.lookahead_m.is_finite() && (0.01..=2.0).contains(&t.lookahead_m),
             "tube.lookahead_m",
@@ -360,7 +420,12 @@ impl SynthConfig {
             s.curvature_radius_m,
             "a radius above twice the distance",
         )?;
-        check(non_neg(s.lateral_motion_m) && s.lateral_motion_m < 1.0, "surface.lateral_motion_m", s.lateral_motion_m, "0 to 1 m")?;
+        check(
+            non_neg(s.lateral_motion_m) && s.lateral_motion_m < 1.0,
+            "surface.lateral_motion_m",
+            s.lateral_motion_m,
+            "0 to 1 m",
+        )?;
         check(
             s.tilt_rad.is_finite() && (0.0..1.0).contains(&s.tilt_rad),
             "surface.tilt_rad",

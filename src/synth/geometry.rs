@@ -224,8 +224,14 @@ impl TubeScene {
     pub fn new(config: &SynthConfig, rng: &mut SplitMix64) -> Self {
         let p = config.tube.clone();
         let k = 0.5 * p.max_curvature_per_m;
-        let curvature1 = [Wave::random(rng, k, 0.15, 0.3), Wave::random(rng, k, 0.08, 0.15)];
-        let curvature2 = [Wave::random(rng, k, 0.15, 0.3), Wave::random(rng, k, 0.08, 0.15)];
+        let curvature1 = [
+            Wave::random(rng, k, 0.15, 0.3),
+            Wave::random(rng, k, 0.08, 0.15),
+        ];
+        let curvature2 = [
+            Wave::random(rng, k, 0.15, 0.3),
+            Wave::random(rng, k, 0.08, 0.15),
+        ];
         let radius_wave = Wave {
             amplitude: p.radius_variation,
             period: 0.09,
@@ -251,7 +257,8 @@ impl TubeScene {
         let duration = config.frames.saturating_sub(1) as f64 / config.fps;
         let s_min = -0.03 - speed_wave.amplitude;
         let s_max = p.speed_m_per_s * duration + speed_wave.amplitude * 2.0 + p.lookahead_m;
-        let centreline = Centreline::build(s_min - 0.01, s_max + 0.01, 0.5e-3, &curvature1, &curvature2);
+        let centreline =
+            Centreline::build(s_min - 0.01, s_max + 0.01, 0.5e-3, &curvature1, &curvature2);
         Self {
             params: p,
             curvature1,
@@ -276,7 +283,8 @@ impl TubeScene {
         let base = p.radius_m * (1.0 + self.radius_wave.at(s));
         let lobes = (3.0 * theta + self.fold_angle_phase).sin();
         let centre_shift = 0.12 * p.fold_wavelength_m * lobes;
-        let height = p.fold_amplitude_m * (0.75 + 0.25 * (3.0 * theta + self.fold_angle_phase + 1.3).cos());
+        let height =
+            p.fold_amplitude_m * (0.75 + 0.25 * (3.0 * theta + self.fold_angle_phase + 1.3).cos());
         let u = (s - self.fold_phase - centre_shift) / p.fold_wavelength_m;
         let d = (u - u.round()) * p.fold_wavelength_m;
         base - height * (-0.5 * d * d / (p.fold_width_m * p.fold_width_m)).exp()
@@ -302,9 +310,11 @@ impl TubeScene {
                 let r = self.radius(s, theta);
                 let dir = c.n1 * theta.cos() + c.n2 * theta.sin();
                 out.vertices.push(c.position + dir * r);
-                out.texcoords.push([(s - self.s_min) as f32, (theta * r0) as f32]);
+                out.texcoords
+                    .push([(s - self.s_min) as f32, (theta * r0) as f32]);
             }
-            out.seams.push(((k * per_ring) as u32, (k * per_ring + around) as u32));
+            out.seams
+                .push(((k * per_ring) as u32, (k * per_ring + around) as u32));
         }
         for k in 0..rings - 1 {
             for j in 0..around {
@@ -319,7 +329,8 @@ impl TubeScene {
         let s_end = self.s_min + (rings - 1) as f64 * ds;
         let centre = out.vertices.len() as u32;
         out.vertices.push(self.centreline.at(s_end).position);
-        out.texcoords.push([(s_end - self.s_min) as f32 + 0.01, 0.0]);
+        out.texcoords
+            .push([(s_end - self.s_min) as f32 + 0.01, 0.0]);
         let last = ((rings - 1) * per_ring) as u32;
         for j in 0..around as u32 {
             out.triangles.push([centre, last + j + 1, last + j]);
@@ -334,7 +345,8 @@ impl TubeScene {
         let position = c.position + c.n1 * self.offset[0].at(t) + c.n2 * self.offset[1].at(t);
         let ahead = self.centreline.at(s + 0.015).position;
         let base = look_rotation(&(ahead - position), &c.n1);
-        let wobble = UnitQuaternion::from_euler_angles(self.pitch.at(t), self.yaw.at(t), self.roll.at(t));
+        let wobble =
+            UnitQuaternion::from_euler_angles(self.pitch.at(t), self.yaw.at(t), self.roll.at(t));
         let pose = Pose::from_parts(Translation3::from(position), base * wobble);
         self.tremor.apply(&pose, t)
     }
@@ -422,8 +434,16 @@ impl SurfaceScene {
     /// is inside.
     fn footprint(&self, config: &SynthConfig) -> [f64; 4] {
         let f = config.focal_scale * config.width as f64;
-        let (hw, hh) = (0.5 * config.width as f64 / f, 0.5 * config.height as f64 / f);
-        let mut b = [f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY];
+        let (hw, hh) = (
+            0.5 * config.width as f64 / f,
+            0.5 * config.height as f64 / f,
+        );
+        let mut b = [
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+        ];
         let reach = 4.0 * self.params.distance_m;
         let bl = config.stereo_baseline_m;
         for i in 0..config.frames {
@@ -431,7 +451,11 @@ impl SurfaceScene {
             for (cx, cy) in [(-hw, -hh), (hw, -hh), (-hw, hh), (hw, hh), (0.0, 0.0)] {
                 let o = pose.translation.vector;
                 let d = pose.rotation * Vector3::new(cx, cy, 1.0);
-                let t = if d.z < -1e-6 { (-o.z / d.z).min(reach) } else { reach };
+                let t = if d.z < -1e-6 {
+                    (-o.z / d.z).min(reach)
+                } else {
+                    reach
+                };
                 for dx in [0.0, bl] {
                     let q = o + pose.rotation * Vector3::new(dx, 0.0, 0.0) + d * t;
                     b = [b[0].min(q.x), b[1].max(q.x), b[2].min(q.y), b[3].max(q.y)];
@@ -497,7 +521,10 @@ impl SurfaceScene {
 }
 
 /// Area-weighted vertex normals, unit length (zero for unused vertices).
-pub(crate) fn vertex_normals(vertices: &[Vector3<f64>], triangles: &[[u32; 3]]) -> Vec<Vector3<f64>> {
+pub(crate) fn vertex_normals(
+    vertices: &[Vector3<f64>],
+    triangles: &[[u32; 3]],
+) -> Vec<Vector3<f64>> {
     let mut n = vec![Vector3::zeros(); vertices.len()];
     for t in triangles {
         let [a, b, c] = t.map(|i| vertices[i as usize]);

@@ -25,14 +25,16 @@ use nalgebra::{Matrix3, Translation3, Vector3};
 use rayon::prelude::*;
 use std::f64::consts::TAU;
 
+use super::SynthError;
 use super::config::{LightMode, SceneKind, SynthConfig};
 use super::geometry::{SurfaceScene, TubeScene, transform, vertex_normals};
 use super::rng::{NormalTable, SplitMix64, hash};
 use super::texture::AlbedoTexture;
-use super::SynthError;
 use crate::geometry::{PinholeCamera, Pose, TriangleMesh};
 use crate::image::{DepthImage, Image, Rgb8Image};
-use crate::render::{CullMode, NO_TRIANGLE, RasterOptions, RasterOutput, Rasterizer, TriangleClusters};
+use crate::render::{
+    CullMode, NO_TRIANGLE, RasterOptions, RasterOutput, Rasterizer, TriangleClusters,
+};
 
 /// Entries of the tone-mapping table over linear radiance `[0, 1]`.
 const TONE_LUT: usize = 4096;
@@ -157,7 +159,9 @@ impl SynthScene {
         let (w, h) = (config.width, config.height);
         let f = config.focal_scale * w as f64;
         let camera = PinholeCamera::new(f, f, 0.5 * (w as f64 - 1.0), 0.5 * (h as f64 - 1.0), w, h)
-            .map_err(|e| SynthError::Camera { reason: e.to_string() })?;
+            .map_err(|e| SynthError::Camera {
+                reason: e.to_string(),
+            })?;
         let mut rng = SplitMix64::new(hash(config.seed, &[0x5ce4e]));
         let (path, surface, reference_distance_m) = match config.scene {
             SceneKind::Tube => {
@@ -259,7 +263,11 @@ impl SynthScene {
         };
         // Consecutive triangles are neighbours (rings of the tube, tiles of the surface), so
         // runs of 512 make compact clusters; breathing moves vertices by at most its amplitude.
-        let margin = if config.deform { config.breathing_amplitude_m } else { 0.0 };
+        let margin = if config.deform {
+            config.breathing_amplitude_m
+        } else {
+            0.0
+        };
         let clusters = TriangleClusters::build(&mesh.vertices, &mesh.triangles, 512, margin)?;
         Ok(Self {
             config: config.clone(),
@@ -331,11 +339,17 @@ impl SynthScene {
     }
 
     /// Renders frame `index` (left view, and right view when stereo) into `buffers`.
-    pub fn render<'b>(&self, index: usize, buffers: &'b mut SynthBuffers) -> Result<&'b SynthFrame, SynthError> {
-        let pose = self.world_from_camera(index).ok_or(SynthError::FrameOutOfRange {
-            index,
-            frames: self.len(),
-        })?;
+    pub fn render<'b>(
+        &self,
+        index: usize,
+        buffers: &'b mut SynthBuffers,
+    ) -> Result<&'b SynthFrame, SynthError> {
+        let pose = self
+            .world_from_camera(index)
+            .ok_or(SynthError::FrameOutOfRange {
+                index,
+                frames: self.len(),
+            })?;
         self.render_at(index, self.timestamp_s(index), &pose, buffers)
     }
 
@@ -357,25 +371,57 @@ impl SynthScene {
             &self.mesh.vertices
         };
         let noise_key = timestamp_s.to_bits();
-        buffers
-            .raster
-            .render(vertices, &self.mesh.triangles, Some(&self.clusters), &self.camera, world_from_camera, &opts, &mut buffers.left)?;
+        buffers.raster.render(
+            vertices,
+            &self.mesh.triangles,
+            Some(&self.clusters),
+            &self.camera,
+            world_from_camera,
+            &opts,
+            &mut buffers.left,
+        )?;
         let frame = &mut buffers.frame;
         frame.index = index;
         frame.timestamp_s = timestamp_s;
         frame.world_from_camera = *world_from_camera;
         let rot = world_from_camera.rotation.inverse().to_rotation_matrix();
-        self.shade(&buffers.left, &rot, [0.0; 3], [noise_key, 0], &mut frame.color, &mut frame.depth_m, parallel);
+        self.shade(
+            &buffers.left,
+            &rot,
+            [0.0; 3],
+            [noise_key, 0],
+            &mut frame.color,
+            &mut frame.depth_m,
+            parallel,
+        );
         if self.config.stereo_baseline_m > 0.0 {
             let right_pose = self.right_from_left_world_pose(world_from_camera);
-            buffers
-                .raster
-                .render(vertices, &self.mesh.triangles, Some(&self.clusters), &self.camera, &right_pose, &opts, &mut buffers.right)?;
-            let color = frame.right_color.get_or_insert_with(|| Image::new(1, 1, [0; 3]));
-            let depth = frame.right_depth_m.get_or_insert_with(|| Image::new(1, 1, f32::NAN));
+            buffers.raster.render(
+                vertices,
+                &self.mesh.triangles,
+                Some(&self.clusters),
+                &self.camera,
+                &right_pose,
+                &opts,
+                &mut buffers.right,
+            )?;
+            let color = frame
+                .right_color
+                .get_or_insert_with(|| Image::new(1, 1, [0; 3]));
+            let depth = frame
+                .right_depth_m
+                .get_or_insert_with(|| Image::new(1, 1, f32::NAN));
             // The light stays on the endoscope tip at the left camera: (-B, 0, 0) in the right frame.
             let light = [-self.config.stereo_baseline_m as f32, 0.0, 0.0];
-            self.shade(&buffers.right, &rot, light, [noise_key, 1], color, depth, parallel);
+            self.shade(
+                &buffers.right,
+                &rot,
+                light,
+                [noise_key, 1],
+                color,
+                depth,
+                parallel,
+            );
         } else {
             frame.right_color = None;
             frame.right_depth_m = None;
@@ -417,7 +463,10 @@ impl SynthScene {
                 .with_min_len(4096)
                 .for_each(f);
         } else {
-            out.iter_mut().zip(verts.iter()).zip(normals.iter().zip(weights.iter())).for_each(f);
+            out.iter_mut()
+                .zip(verts.iter())
+                .zip(normals.iter().zip(weights.iter()))
+                .for_each(f);
         }
     }
 
@@ -577,7 +626,10 @@ impl ShadeContext<'_> {
         let cfg = &s.config;
         let cam = &s.camera;
         let mut noise = RowNoise {
-            rng: SplitMix64::new(hash(cfg.seed, &[self.noise_key[0], self.noise_key[1], y as u64])),
+            rng: SplitMix64::new(hash(
+                cfg.seed,
+                &[self.noise_key[0], self.noise_key[1], y as u64],
+            )),
             table: &s.normal_table,
             cache: [0.0; 3],
             next: 3,
@@ -597,7 +649,11 @@ impl ShadeContext<'_> {
             let in_border = s.border.get(base + x).copied().unwrap_or(false);
             let id = ids[x];
             if in_border || id == NO_TRIANGLE {
-                color[x] = [quantise(noise.next()), quantise(noise.next()), quantise(noise.next())];
+                color[x] = [
+                    quantise(noise.next()),
+                    quantise(noise.next()),
+                    quantise(noise.next()),
+                ];
                 continue;
             }
             let z = zs[x];
@@ -628,7 +684,11 @@ impl ShadeContext<'_> {
                     let nh = n.dot(&half).max(0.0);
                     let light = gain / r2 * s.vignette[base + x];
                     // Below n.h = 0.8 the lobe is negligible for shiny tissue (0.8^40 = 1e-4); skip powf.
-                    let highlight = if spec > 0.0 && nh > 0.8 { spec * nh.powf(shininess) } else { 0.0 };
+                    let highlight = if spec > 0.0 && nh > 0.8 {
+                        spec * nh.powf(shininess)
+                    } else {
+                        0.0
+                    };
                     albedo.map(|a| light * (a * cos + highlight) + a * 0.01)
                 }
             };

@@ -60,7 +60,12 @@ fn sample_smooth(depth: &DepthImage, x: f64, y: f64) -> Option<f64> {
         return None;
     }
     let (x0, y0) = ((x as u32).min(w - 2), (y as u32).min(h - 2));
-    let n = [depth.get(x0, y0), depth.get(x0 + 1, y0), depth.get(x0, y0 + 1), depth.get(x0 + 1, y0 + 1)];
+    let n = [
+        depth.get(x0, y0),
+        depth.get(x0 + 1, y0),
+        depth.get(x0, y0 + 1),
+        depth.get(x0 + 1, y0 + 1),
+    ];
     let lo = n.iter().copied().fold(f32::INFINITY, f32::min);
     let hi = n.iter().copied().fold(f32::NEG_INFINITY, f32::max);
     if n.iter().any(|d| !d.is_finite()) || hi - lo > 0.15 * lo {
@@ -78,18 +83,37 @@ fn check_consistency(kind: SceneKind) {
     let scene = SynthScene::new(&small(kind)).expect("valid config");
     let mut buffers = SynthBuffers::default();
     let f0 = scene.render(0, &mut buffers).expect("renders").clone();
-    assert_eq!(f0.world_from_camera, Pose::identity(), "frame 0 defines the world");
+    assert_eq!(
+        f0.world_from_camera,
+        Pose::identity(),
+        "frame 0 defines the world"
+    );
     let f4 = scene.render(4, &mut buffers).expect("renders").clone();
-    let mut errors =
-        reprojection_errors(&scene, &f0.depth_m, &f0.world_from_camera, &f4.depth_m, &f4.world_from_camera);
+    let mut errors = reprojection_errors(
+        &scene,
+        &f0.depth_m,
+        &f0.world_from_camera,
+        &f4.depth_m,
+        &f4.world_from_camera,
+    );
     let valid = errors.len();
-    assert!(valid > 96 * 80 / 2, "{kind:?}: only {valid} pixels reproject into frame 4");
+    assert!(
+        valid > 96 * 80 / 2,
+        "{kind:?}: only {valid} pixels reproject into frame 4"
+    );
     // Errors above 1 mm are occlusions (a fold hides what frame 0 saw); they must be rare.
     let occluded = errors.iter().filter(|e| **e > 1e-3).count();
-    assert!(occluded * 20 < valid, "{kind:?}: {occluded} of {valid} pixels disagree by > 1 mm");
+    assert!(
+        occluded * 20 < valid,
+        "{kind:?}: {occluded} of {valid} pixels disagree by > 1 mm"
+    );
     errors.retain(|e| *e <= 1e-3);
     let m = median(&mut errors);
-    eprintln!("{kind:?}: median |error| {:.5} mm over {} pixels, {occluded} occluded", m * 1e3, errors.len());
+    eprintln!(
+        "{kind:?}: median |error| {:.5} mm over {} pixels, {occluded} occluded",
+        m * 1e3,
+        errors.len()
+    );
     // The depth is exact up to f32 rounding; what remains is bilinear interpolation of z
     // between pixel centres (z is not affine in the image), far below 0.05 mm.
     assert!(m < 5e-5, "{kind:?}: median reprojection error {m} m");
@@ -161,19 +185,34 @@ fn rendered_depth_is_the_nearest_mesh_surface() {
     for v in (1..cam.height).step_by(6) {
         for u in (1..cam.width).step_by(6) {
             let z = frame.depth_m.get(u, v) as f64;
-            let dir = Vector3::new((u as f64 - cam.cx) / cam.fx, (v as f64 - cam.cy) / cam.fy, 1.0);
+            let dir = Vector3::new(
+                (u as f64 - cam.cx) / cam.fx,
+                (v as f64 - cam.cy) / cam.fy,
+                1.0,
+            );
             // Against the whole scene mesh: the depth is the *nearest* surface (occlusion is
             // right), and against the seen GT mesh: that surface is in the GT mesh.
-            let whole = nearest_hit(scene.mesh(), &camera_from_world, &dir).expect("the tube surrounds the camera");
-            let part = nearest_hit(&gt, &camera_from_world, &dir).expect("the GT mesh covers every pixel");
+            let whole = nearest_hit(scene.mesh(), &camera_from_world, &dir)
+                .expect("the tube surrounds the camera");
+            let part =
+                nearest_hit(&gt, &camera_from_world, &dir).expect("the GT mesh covers every pixel");
             // f32 vertices and depth: 1e-5 relative is a few ulps at these depths.
-            assert!((z - whole).abs() < 1e-5 * whole, "pixel ({u}, {v}): depth {z}, mesh {whole}");
-            assert!((z - part).abs() < 1e-5 * part, "pixel ({u}, {v}): depth {z}, GT mesh {part}");
+            assert!(
+                (z - whole).abs() < 1e-5 * whole,
+                "pixel ({u}, {v}): depth {z}, mesh {whole}"
+            );
+            assert!(
+                (z - part).abs() < 1e-5 * part,
+                "pixel ({u}, {v}): depth {z}, GT mesh {part}"
+            );
             checked += 1;
         }
     }
     assert!(checked >= 40);
-    assert!(matches!(scene.mesh_subset(&seen[1..]), Err(SynthError::SeenLength { .. })));
+    assert!(matches!(
+        scene.mesh_subset(&seen[1..]),
+        Err(SynthError::SeenLength { .. })
+    ));
 }
 
 #[test]
@@ -185,10 +224,21 @@ fn deterministic_for_a_seed_and_thread_count() {
     let mut seq = SynthBuffers::new(false);
     let fa = a.render(3, &mut par).expect("renders").clone();
     let fb = b.render(3, &mut seq).expect("renders").clone();
-    assert_eq!(fa.color, fb.color, "same seed, same bytes (1 thread or many)");
     assert_eq!(
-        fa.depth_m.data().iter().map(|d| d.to_bits()).collect::<Vec<_>>(),
-        fb.depth_m.data().iter().map(|d| d.to_bits()).collect::<Vec<_>>()
+        fa.color, fb.color,
+        "same seed, same bytes (1 thread or many)"
+    );
+    assert_eq!(
+        fa.depth_m
+            .data()
+            .iter()
+            .map(|d| d.to_bits())
+            .collect::<Vec<_>>(),
+        fb.depth_m
+            .data()
+            .iter()
+            .map(|d| d.to_bits())
+            .collect::<Vec<_>>()
     );
     assert_eq!(fa.world_from_camera, fb.world_from_camera);
     let other = SynthScene::new(&SynthConfig { seed: 2, ..config }).expect("valid");
@@ -204,26 +254,73 @@ fn config_validation() {
         other => panic!("expected an invalid config, got {:?}", other.map(|_| ())),
     };
     let ok = small(SceneKind::Tube);
-    assert_eq!(bad(SynthConfig { frames: 0, ..ok.clone() }), "frames");
-    assert_eq!(bad(SynthConfig { width: 0, ..ok.clone() }), "width");
-    assert_eq!(bad(SynthConfig { height: 0, ..ok.clone() }), "height");
-    assert_eq!(bad(SynthConfig { stereo_baseline_m: -0.001, ..ok.clone() }), "stereo_baseline_m");
-    assert_eq!(bad(SynthConfig { fps: f64::NAN, ..ok.clone() }), "fps");
-    assert_eq!(bad(SynthConfig { noise_sigma: -1.0, ..ok.clone() }), "noise_sigma");
+    assert_eq!(
+        bad(SynthConfig {
+            frames: 0,
+            ..ok.clone()
+        }),
+        "frames"
+    );
+    assert_eq!(
+        bad(SynthConfig {
+            width: 0,
+            ..ok.clone()
+        }),
+        "width"
+    );
+    assert_eq!(
+        bad(SynthConfig {
+            height: 0,
+            ..ok.clone()
+        }),
+        "height"
+    );
+    assert_eq!(
+        bad(SynthConfig {
+            stereo_baseline_m: -0.001,
+            ..ok.clone()
+        }),
+        "stereo_baseline_m"
+    );
+    assert_eq!(
+        bad(SynthConfig {
+            fps: f64::NAN,
+            ..ok.clone()
+        }),
+        "fps"
+    );
+    assert_eq!(
+        bad(SynthConfig {
+            noise_sigma: -1.0,
+            ..ok.clone()
+        }),
+        "noise_sigma"
+    );
     let mut t = ok.clone();
     t.tube.fold_amplitude_m = 0.05;
     assert_eq!(bad(t), "tube.fold_amplitude_m");
-    let err = SynthScene::new(&SynthConfig { frames: 0, ..ok.clone() }).expect_err("invalid");
+    let err = SynthScene::new(&SynthConfig {
+        frames: 0,
+        ..ok.clone()
+    })
+    .expect_err("invalid");
     assert!(err.to_string().contains("frames = 0"), "{err}");
     // Serde: defaults fill missing fields, unknown fields are rejected.
-    let parsed: SynthConfig = serde_json::from_str(r#"{"frames": 5, "scene": "surface"}"#).expect("parses");
-    assert_eq!((parsed.frames, parsed.scene, parsed.width), (5, SceneKind::Surface, 320));
+    let parsed: SynthConfig =
+        serde_json::from_str(r#"{"frames": 5, "scene": "surface"}"#).expect("parses");
+    assert_eq!(
+        (parsed.frames, parsed.scene, parsed.width),
+        (5, SceneKind::Surface, 320)
+    );
     assert!(serde_json::from_str::<SynthConfig>(r#"{"frame": 5}"#).is_err());
     let scene = SynthScene::new(&ok).expect("valid");
     let mut buffers = SynthBuffers::default();
     assert!(matches!(
         scene.render(8, &mut buffers),
-        Err(SynthError::FrameOutOfRange { index: 8, frames: 8 })
+        Err(SynthError::FrameOutOfRange {
+            index: 8,
+            frames: 8
+        })
     ));
 }
 
@@ -273,7 +370,9 @@ fn co_located_light_brightens_as_the_camera_approaches() {
         let scene = SynthScene::new(config).expect("valid");
         let pose = Pose::identity() * Translation3::new(0.0, 0.0, advance_m);
         let mut buffers = SynthBuffers::default();
-        let f = scene.render_at(0, 0.0, &pose, &mut buffers).expect("renders");
+        let f = scene
+            .render_at(0, 0.0, &pose, &mut buffers)
+            .expect("renders");
         let mut sum = 0.0;
         let mut n = 0.0;
         for v in 30..50 {
@@ -294,7 +393,10 @@ fn co_located_light_brightens_as_the_camera_approaches() {
     let far = centre_mean(&config, 0.0);
     let near = centre_mean(&config, 0.03);
     // Ambient light: the mean albedo of a different patch of the same texture.
-    assert!((near - far).abs() < 0.1 * far, "ambient: near {near} vs far {far}");
+    assert!(
+        (near - far).abs() < 0.1 * far,
+        "ambient: near {near} vs far {far}"
+    );
 }
 
 #[test]
@@ -305,7 +407,11 @@ fn black_border_and_breathing() {
         ..small(SceneKind::Tube)
     };
     let scene = SynthScene::new(&config).expect("valid");
-    let rigid = SynthScene::new(&SynthConfig { deform: false, ..config.clone() }).expect("valid");
+    let rigid = SynthScene::new(&SynthConfig {
+        deform: false,
+        ..config.clone()
+    })
+    .expect("valid");
     let mut buffers = SynthBuffers::default();
     let f0 = scene.render(0, &mut buffers).expect("renders").clone();
     // The left 10 % is border: no depth, dark pixels (noise only).
@@ -319,12 +425,28 @@ fn black_border_and_breathing() {
     assert!(f0.depth_m.get(48, 40).is_finite());
     // Breathing is zero at t = 0 and moves the surface later; the GT mesh is the rest state.
     let r0 = rigid.render(0, &mut buffers).expect("renders").clone();
-    assert_eq!(f0.depth_m.data().iter().map(|d| d.to_bits()).collect::<Vec<_>>(),
-        r0.depth_m.data().iter().map(|d| d.to_bits()).collect::<Vec<_>>());
+    assert_eq!(
+        f0.depth_m
+            .data()
+            .iter()
+            .map(|d| d.to_bits())
+            .collect::<Vec<_>>(),
+        r0.depth_m
+            .data()
+            .iter()
+            .map(|d| d.to_bits())
+            .collect::<Vec<_>>()
+    );
     let t = 1.0; // a quarter of the 4 s breathing period: the largest displacement
     let pose = scene.world_from_camera(0).expect("frame 0");
-    let moved = scene.render_at(0, t, &pose, &mut buffers).expect("renders").clone();
-    let still = rigid.render_at(0, t, &pose, &mut buffers).expect("renders").clone();
+    let moved = scene
+        .render_at(0, t, &pose, &mut buffers)
+        .expect("renders")
+        .clone();
+    let still = rigid
+        .render_at(0, t, &pose, &mut buffers)
+        .expect("renders")
+        .clone();
     let mut diffs: Vec<f64> = moved
         .depth_m
         .data()

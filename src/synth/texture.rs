@@ -113,7 +113,13 @@ impl AlbedoTexture {
         let (ax, ay) = ((fx - x0 as f64) as f32, (fy - y0 as f64) as f32);
         let (w, h) = (self.width as i64, self.height as i64);
         // Integer division is slow: wrap by comparison in the common in-range case.
-        let wrap = |i: i64, n: i64| if (0..n).contains(&i) { i as usize } else { i.rem_euclid(n) as usize };
+        let wrap = |i: i64, n: i64| {
+            if (0..n).contains(&i) {
+                i as usize
+            } else {
+                i.rem_euclid(n) as usize
+            }
+        };
         let xi = wrap(x0, w);
         let yi = wrap(y0, h);
         let x1 = if xi + 1 == self.width { 0 } else { xi + 1 };
@@ -134,7 +140,13 @@ impl AlbedoTexture {
 }
 
 /// Draws branching vessel trees into an opacity map (0 = none, 1 = opaque vessel).
-fn draw_vessels(seed: u64, width: usize, height: usize, texel_s_m: f64, texel_t_m: f64) -> Vec<f32> {
+fn draw_vessels(
+    seed: u64,
+    width: usize,
+    height: usize,
+    texel_s_m: f64,
+    texel_t_m: f64,
+) -> Vec<f32> {
     let mut map = vec![0.0f32; width * height];
     let (size_s, size_t) = (width as f64 * texel_s_m, height as f64 * texel_t_m);
     let mut rng = SplitMix64::new(hash(seed, &[0x7e55e1]));
@@ -165,7 +177,17 @@ fn draw_vessels(seed: u64, width: usize, height: usize, texel_s_m: f64, texel_t_
             let steps = (b.length_m / step) as usize;
             for _ in 0..steps {
                 let (ns, nt) = (b.s + step * b.dir.cos(), b.t + step * b.dir.sin());
-                stamp_segment(&mut map, width, height, texel_s_m, texel_t_m, (b.s, b.t), (ns, nt), b.width_m, b.opacity);
+                stamp_segment(
+                    &mut map,
+                    width,
+                    height,
+                    texel_s_m,
+                    texel_t_m,
+                    (b.s, b.t),
+                    (ns, nt),
+                    b.width_m,
+                    b.opacity,
+                );
                 b.s = ns;
                 b.t = nt;
                 b.dir += 0.12 * rng.normal();
@@ -204,8 +226,14 @@ fn stamp_segment(
     let r = 0.5 * width_m + texel_s_m.max(texel_t_m);
     let (lo_s, hi_s) = (a.0.min(b.0) - r, a.0.max(b.0) + r);
     let (lo_t, hi_t) = (a.1.min(b.1) - r, a.1.max(b.1) + r);
-    let (i0, i1) = ((lo_s / texel_s_m).floor() as i64, (hi_s / texel_s_m).ceil() as i64);
-    let (j0, j1) = ((lo_t / texel_t_m).floor() as i64, (hi_t / texel_t_m).ceil() as i64);
+    let (i0, i1) = (
+        (lo_s / texel_s_m).floor() as i64,
+        (hi_s / texel_s_m).ceil() as i64,
+    );
+    let (j0, j1) = (
+        (lo_t / texel_t_m).floor() as i64,
+        (hi_t / texel_t_m).ceil() as i64,
+    );
     let (dx, dy) = (b.0 - a.0, b.1 - a.1);
     let len2 = (dx * dx + dy * dy).max(1e-18);
     for j in j0..=j1 {
@@ -220,7 +248,8 @@ fn stamp_segment(
             // A soft-edged tube profile: opaque in the middle, fading over the rim.
             let x = (d / 1.3).min(1.0);
             let v = opacity * (1.0 - x * x * (3.0 - 2.0 * x)) as f32;
-            let idx = (j.rem_euclid(height as i64) as usize) * width + i.rem_euclid(width as i64) as usize;
+            let idx = (j.rem_euclid(height as i64) as usize) * width
+                + i.rem_euclid(width as i64) as usize;
             if v > map[idx] {
                 map[idx] = v;
             }
