@@ -243,7 +243,8 @@ impl Default for TrackerConfig {
     /// The improved tracker: 3 levels with a pyramided keyframe and gradient-selected points
     /// (at most 3000 / 2000 / 1500 at levels 0 / 1 / 2), rotation stage at the coarsest level, Huber IRLS (k = 10
     /// grey levels), Levenberg-Marquardt, affine brightness, constant velocity, depth residual
-    /// off (it needs depth in every frame), adaptive keyframes, 8 px margin.
+    /// off (it needs depth in every frame), adaptive keyframes (at least every 5 frames: with the co-located light, appearance changes
+    /// that the affine model cannot explain grow with the keyframe distance), 8 px margin.
     fn default() -> Self {
         Self {
             levels: 3,
@@ -283,7 +284,7 @@ impl Default for TrackerConfig {
                 min_overlap: 0.7,
                 max_mean_flow_px: 20.0,
                 max_cost_growth: 2.0,
-                max_interval: 10,
+                max_interval: 5,
             },
             margin_px: 8.0,
             min_keyframe_intensity: 0.0,
