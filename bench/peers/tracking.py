@@ -335,10 +335,13 @@ def run_open3d(ds, method, depth_dir):
                 crit = [o3d.t.pipelines.odometry.OdometryConvergenceCriteria(n) for n in (20, 10, 5)]
                 params = o3d.t.pipelines.odometry.OdometryLossParams(depth_outlier_trunc=0.005, depth_huber_delta=0.002,
                                                                      intensity_huber_delta=0.1)
-                res = o3d.t.pipelines.odometry.rgbd_odometry_multi_scale(
-                    cur, prev, k_t, o3d.core.Tensor(np.linalg.inv(motion)), ds.units, depth_max, crit, m, params)
-                trans = res.transformation.numpy()
-                ok = res.fitness > 0.0 and np.all(np.isfinite(trans))
+                try:
+                    res = o3d.t.pipelines.odometry.rgbd_odometry_multi_scale(
+                        cur, prev, k_t, o3d.core.Tensor(np.linalg.inv(motion)), ds.units, depth_max, crit, m, params)
+                    trans = res.transformation.numpy()
+                    ok = res.fitness > 0.0 and np.all(np.isfinite(trans))
+                except RuntimeError:  # "Singular 6x6 linear system detected, tracking failed."
+                    trans, ok = np.eye(4), False
         else:  # icp
             d = o3d.geometry.Image(np.ascontiguousarray(depth))
             cur = o3d.geometry.PointCloud.create_from_depth_image(d, intrinsic, depth_scale=ds.units, depth_trunc=depth_max)
