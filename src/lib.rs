@@ -14,6 +14,7 @@ pub mod fusion;
 pub mod geometry;
 pub mod image;
 pub mod io;
+pub mod msgs;
 pub mod render;
 pub mod synth;
 pub mod tracking;

@@ -178,8 +178,11 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
             "name": s.name, "command": format!("edam {}", s.args.join(" ")), "seconds": s.seconds,
         })).collect::<Vec<_>>(),
     });
-    std::fs::write(out.join("summary.json"), serde_json::to_string_pretty(&summary)?)
-        .with_context(|| format!("cannot write {}", out.join("summary.json").display()))?;
+    std::fs::write(
+        out.join("summary.json"),
+        serde_json::to_string_pretty(&summary)?,
+    )
+    .with_context(|| format!("cannot write {}", out.join("summary.json").display()))?;
     let mut md = format!(
         "# edam demo\n\n{} synthetic frames ({}x{}, {} scene, seed {}).\n\n| step | seconds |\n|---|---|\n",
         args.frames, args.width, args.height, args.scene, args.seed
@@ -189,7 +192,9 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     }
     md.push_str(&format!(
         "\nTrajectory: {}\n\nMesh: {}\n\nPicture: {}\n",
-        traj_eval, mesh_eval, p(&view)
+        traj_eval,
+        mesh_eval,
+        p(&view)
     ));
     std::fs::write(out.join("summary.md"), &md)
         .with_context(|| format!("cannot write {}", out.join("summary.md").display()))?;

@@ -7,3 +7,4 @@ mod cli;
 mod datasets;
 mod depth;
 mod layering;
+mod msgs;

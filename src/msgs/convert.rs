@@ -1,0 +1,443 @@
+//! Validating conversions between wire types and core types. Every check names the field and
+//! what was expected, because these messages come from other processes.
+
+use nalgebra::{Quaternion as NaQuaternion, Translation3, UnitQuaternion};
+use thiserror::Error;
+
+use super::{CameraInfo, Header, Image, PoseMsg, PseudoRgbd, Quaternion, Time};
+use crate::geometry::{PinholeCamera, Pose};
+use crate::image::{DepthImage, Image as CoreImage, Rgb8Image};
+
+/// Why a message cannot be converted.
+#[derive(Debug, Error, PartialEq)]
+pub enum MsgError {
+    /// An unsupported pixel encoding.
+    #[error("{field}: encoding '{got}' is not supported; expected one of {expected}")]
+    Encoding {
+        /// Which image field.
+        field: &'static str,
+        /// The encoding found.
+        got: String,
+        /// The accepted encodings.
+        expected: &'static str,
+    },
+    /// Sizes and byte counts disagree.
+    #[error("{field}: {message}")]
+    Layout {
+        /// Which field.
+        field: &'static str,
+        /// What is wrong, with the numbers.
+        message: String,
+    },
+    /// A number that must be finite (or in range) is not.
+    #[error("{field}: {message}")]
+    Value {
+        /// Which field.
+        field: &'static str,
+        /// What was expected.
+        message: String,
+    },
+}
+
+/// Seconds as a ROS time (nanoseconds rounded).
+pub fn time_from_seconds(t_s: f64) -> Time {
+    let total_ns = (t_s * 1e9).round() as i64;
+    Time {
+        sec: total_ns.div_euclid(1_000_000_000) as i32,
+        nanosec: total_ns.rem_euclid(1_000_000_000) as u32,
+    }
+}
+
+/// A ROS time in seconds.
+pub fn seconds_from_time(t: &Time) -> f64 {
+    t.sec as f64 + t.nanosec as f64 * 1e-9
+}
+
+/// A core pose as `geometry_msgs/Pose`.
+pub fn pose_msg(pose: &Pose) -> PoseMsg {
+    let t = pose.translation.vector;
+    let q = pose.rotation.coords;
+    PoseMsg {
+        position: super::Point {
+            x: t.x,
+            y: t.y,
+            z: t.z,
+        },
+        orientation: Quaternion {
+            x: q.x,
+            y: q.y,
+            z: q.z,
+            w: q.w,
+        },
+    }
+}
+
+impl TryFrom<&PoseMsg> for Pose {
+    type Error = MsgError;
+    fn try_from(m: &PoseMsg) -> Result<Self, MsgError> {
+        let p = m.position;
+        let q = m.orientation;
+        if ![p.x, p.y, p.z].iter().all(|v| v.is_finite()) {
+            return Err(MsgError::Value {
+                field: "pose.position",
+                message: format!("expected finite metres, got ({}, {}, {})", p.x, p.y, p.z),
+            });
+        }
+        let quat = NaQuaternion::new(q.w, q.x, q.y, q.z);
+        let norm = quat.norm();
+        if !(norm.is_finite() && (norm - 1.0).abs() < 1e-3) {
+            return Err(MsgError::Value {
+                field: "pose.orientation",
+                message: format!("expected a unit quaternion, norm is {norm}"),
+            });
+        }
+        Ok(Pose::from_parts(
+            Translation3::new(p.x, p.y, p.z),
+            UnitQuaternion::from_quaternion(quat),
+        ))
+    }
+}
+
+/// The pinhole camera of a `CameraInfo` of rectified images (zero distortion).
+pub fn camera_from_info(info: &CameraInfo) -> Result<PinholeCamera, MsgError> {
+    if info.d.iter().any(|&d| d != 0.0) {
+        return Err(MsgError::Value {
+            field: "camera_info.d",
+            message: format!(
+                "expected rectified images (zero distortion), got {:?} ({})",
+                info.d, info.distortion_model
+            ),
+        });
+    }
+    PinholeCamera::from_k(&info.k, info.width, info.height).map_err(|e| MsgError::Value {
+        field: "camera_info.k",
+        message: e.to_string(),
+    })
+}
+
+/// A `CameraInfo` for rectified images of `camera`.
+pub fn camera_info(camera: &PinholeCamera, header: &Header) -> CameraInfo {
+    let k = camera.k();
+    CameraInfo {
+        header: header.clone(),
+        height: camera.height,
+        width: camera.width,
+        distortion_model: "plumb_bob".into(),
+        d: vec![0.0; 5],
+        k,
+        r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+        p: [
+            k[0], 0.0, k[2], 0.0, 0.0, k[4], k[5], 0.0, 0.0, 0.0, 1.0, 0.0,
+        ],
+        binning_x: 0,
+        binning_y: 0,
+        roi: Default::default(),
+    }
+}
+
+fn check_layout(img: &Image, field: &'static str, bytes_per_pixel: usize) -> Result<(), MsgError> {
+    if img.width == 0 || img.height == 0 {
+        return Err(MsgError::Layout {
+            field,
+            message: format!("empty image {}x{}", img.width, img.height),
+        });
+    }
+    let row = img.width as u64 * bytes_per_pixel as u64;
+    if (img.step as u64) < row {
+        return Err(MsgError::Layout {
+            field,
+            message: format!(
+                "step {} is shorter than a row of {} x {bytes_per_pixel} bytes",
+                img.step, img.width
+            ),
+        });
+    }
+    let needed = img.step as u64 * (img.height as u64 - 1) + row;
+    if (img.data.len() as u64) < needed {
+        return Err(MsgError::Layout {
+            field,
+            message: format!(
+                "data holds {} bytes, expected at least {needed} (step {} x height {})",
+                img.data.len(),
+                img.step,
+                img.height
+            ),
+        });
+    }
+    Ok(())
+}
+
+/// Colour from `rgb8`, `bgr8`, `rgba8`, `bgra8` or `mono8`.
+pub fn rgb_from_image(img: &Image, field: &'static str) -> Result<Rgb8Image, MsgError> {
+    let (bpp, order): (usize, [usize; 3]) = match img.encoding.as_str() {
+        "rgb8" => (3, [0, 1, 2]),
+        "bgr8" => (3, [2, 1, 0]),
+        "rgba8" => (4, [0, 1, 2]),
+        "bgra8" => (4, [2, 1, 0]),
+        "mono8" => (1, [0, 0, 0]),
+        other => {
+            return Err(MsgError::Encoding {
+                field,
+                got: other.into(),
+                expected: "rgb8, bgr8, rgba8, bgra8, mono8",
+            });
+        }
+    };
+    check_layout(img, field, bpp)?;
+    let (w, h, step) = (img.width as usize, img.height as usize, img.step as usize);
+    let mut data = Vec::with_capacity(w * h);
+    for y in 0..h {
+        let row = &img.data[y * step..y * step + w * bpp];
+        data.extend(
+            row.chunks_exact(bpp)
+                .map(|p| [p[order[0]], p[order[1]], p[order[2]]]),
+        );
+    }
+    CoreImage::from_vec(img.width, img.height, data).map_err(|e| MsgError::Layout {
+        field,
+        message: e.to_string(),
+    })
+}
+
+/// Depth in metres from `32FC1` (metres, NaN invalid) or `16UC1` (millimetres, 0 invalid).
+pub fn depth_from_image(img: &Image, field: &'static str) -> Result<DepthImage, MsgError> {
+    let (bpp, mm) = match img.encoding.as_str() {
+        "32FC1" => (4, false),
+        "16UC1" | "mono16" => (2, true),
+        other => {
+            return Err(MsgError::Encoding {
+                field,
+                got: other.into(),
+                expected: "32FC1 (metres) or 16UC1 (millimetres)",
+            });
+        }
+    };
+    check_layout(img, field, bpp)?;
+    let (w, h, step) = (img.width as usize, img.height as usize, img.step as usize);
+    let big = img.is_bigendian != 0;
+    let mut data = Vec::with_capacity(w * h);
+    for y in 0..h {
+        let row = &img.data[y * step..y * step + w * bpp];
+        for p in row.chunks_exact(bpp) {
+            let v = if mm {
+                let raw = if big {
+                    u16::from_be_bytes([p[0], p[1]])
+                } else {
+                    u16::from_le_bytes([p[0], p[1]])
+                };
+                if raw == 0 {
+                    f32::NAN
+                } else {
+                    raw as f32 * 1e-3
+                }
+            } else {
+                let b = [p[0], p[1], p[2], p[3]];
+                let v = if big {
+                    f32::from_be_bytes(b)
+                } else {
+                    f32::from_le_bytes(b)
+                };
+                // Non-positive and infinite depth is "no depth" (REP 118 uses +-Inf and NaN).
+                if v.is_finite() && v > 0.0 {
+                    v
+                } else {
+                    f32::NAN
+                }
+            };
+            data.push(v);
+        }
+    }
+    CoreImage::from_vec(img.width, img.height, data).map_err(|e| MsgError::Layout {
+        field,
+        message: e.to_string(),
+    })
+}
+
+/// An `rgb8` image message.
+pub fn image_from_rgb(img: &Rgb8Image, header: &Header) -> Image {
+    Image {
+        header: header.clone(),
+        height: img.height(),
+        width: img.width(),
+        encoding: "rgb8".into(),
+        is_bigendian: 0,
+        step: img.width() * 3,
+        data: img.data().iter().flatten().copied().collect(),
+    }
+}
+
+/// A `32FC1` little-endian depth message in metres.
+pub fn image_from_depth(depth_m: &DepthImage, header: &Header) -> Image {
+    Image {
+        header: header.clone(),
+        height: depth_m.height(),
+        width: depth_m.width(),
+        encoding: "32FC1".into(),
+        is_bigendian: 0,
+        step: depth_m.width() * 4,
+        data: depth_m
+            .data()
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect(),
+    }
+}
+
+/// A validated pseudo-RGBD frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RgbdFrame {
+    /// Seconds.
+    pub timestamp_s: f64,
+    /// Colour.
+    pub color: Rgb8Image,
+    /// Depth, metres, NaN invalid.
+    pub depth_m: DepthImage,
+    /// Camera of both.
+    pub camera: PinholeCamera,
+}
+
+impl TryFrom<&PseudoRgbd> for RgbdFrame {
+    type Error = MsgError;
+    fn try_from(m: &PseudoRgbd) -> Result<Self, MsgError> {
+        let camera = camera_from_info(&m.camera_info)?;
+        let color = rgb_from_image(&m.color, "color")?;
+        let depth_m = depth_from_image(&m.depth, "depth")?;
+        for (field, size) in [("color", color.size()), ("depth", depth_m.size())] {
+            if size != (camera.width, camera.height) {
+                return Err(MsgError::Layout {
+                    field,
+                    message: format!(
+                        "{}x{} does not match camera_info {}x{}",
+                        size.0, size.1, camera.width, camera.height
+                    ),
+                });
+            }
+        }
+        Ok(Self {
+            timestamp_s: seconds_from_time(&m.header.stamp),
+            color,
+            depth_m,
+            camera,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::{Vector6, lie::se3_exp};
+
+    #[test]
+    fn time_round_trip() {
+        let t = time_from_seconds(12.345678901);
+        assert_eq!((t.sec, t.nanosec), (12, 345678901));
+        assert!((seconds_from_time(&t) - 12.345678901).abs() < 1e-9);
+        let neg = time_from_seconds(-0.25);
+        assert_eq!((neg.sec, neg.nanosec), (-1, 750_000_000));
+    }
+
+    #[test]
+    fn pose_round_trip_and_rejects() {
+        let p = se3_exp(&Vector6::new(0.1, 0.2, -0.3, 0.01, 0.02, 0.03));
+        let back = Pose::try_from(&pose_msg(&p)).expect("valid");
+        assert!((back.translation.vector - p.translation.vector).norm() < 1e-12);
+        let mut bad = pose_msg(&p);
+        bad.orientation.w = 3.0;
+        assert!(
+            Pose::try_from(&bad)
+                .unwrap_err()
+                .to_string()
+                .contains("unit quaternion")
+        );
+        bad = pose_msg(&p);
+        bad.position.x = f64::NAN;
+        assert!(Pose::try_from(&bad).is_err());
+    }
+
+    #[test]
+    fn images_round_trip_and_bad_layouts_are_named() {
+        let rgb = CoreImage::from_vec(2, 2, vec![[1, 2, 3], [4, 5, 6], [7, 8, 9], [10, 11, 12]])
+            .expect("valid");
+        let header = Header::default();
+        let msg = image_from_rgb(&rgb, &header);
+        assert_eq!(rgb_from_image(&msg, "image").expect("valid"), rgb);
+        let mut bgr = msg.clone();
+        bgr.encoding = "bgr8".into();
+        assert_eq!(
+            rgb_from_image(&bgr, "image").expect("valid").get(0, 0),
+            [3, 2, 1]
+        );
+        let mut padded = msg.clone();
+        padded.step = 8;
+        padded.data = vec![1, 2, 3, 4, 5, 6, 0, 0, 7, 8, 9, 10, 11, 12];
+        assert_eq!(rgb_from_image(&padded, "image").expect("valid"), rgb);
+        let mut truncated = msg.clone();
+        truncated.data.truncate(10);
+        let err = rgb_from_image(&truncated, "image").unwrap_err().to_string();
+        assert!(err.contains("image") && err.contains("10 bytes"), "{err}");
+        let mut wrong = msg.clone();
+        wrong.encoding = "yuv422".into();
+        assert!(matches!(
+            rgb_from_image(&wrong, "image"),
+            Err(MsgError::Encoding { .. })
+        ));
+        let mut short_step = msg;
+        short_step.step = 4;
+        assert!(
+            rgb_from_image(&short_step, "image")
+                .unwrap_err()
+                .to_string()
+                .contains("step")
+        );
+
+        let depth = CoreImage::from_vec(2, 1, vec![0.08, f32::NAN]).expect("valid");
+        let dmsg = image_from_depth(&depth, &header);
+        let back = depth_from_image(&dmsg, "depth").expect("valid");
+        assert_eq!(back.get(0, 0), 0.08);
+        assert!(back.get(1, 0).is_nan());
+        let mm = Image {
+            encoding: "16UC1".into(),
+            width: 2,
+            height: 1,
+            step: 4,
+            data: vec![80, 0, 0, 0],
+            ..Default::default()
+        };
+        let back = depth_from_image(&mm, "depth").expect("valid");
+        assert!((back.get(0, 0) - 0.08).abs() < 1e-7 && back.get(1, 0).is_nan());
+    }
+
+    #[test]
+    fn camera_info_round_trip_and_distortion_refused() {
+        let cam = PinholeCamera::new(383.19, 383.19, 155.966, 124.334, 640, 480).expect("valid");
+        let info = camera_info(&cam, &Header::default());
+        assert_eq!(camera_from_info(&info).expect("valid"), cam);
+        let mut distorted = info;
+        distorted.d = vec![0.1, 0.0, 0.0, 0.0, 0.0];
+        let err = camera_from_info(&distorted).unwrap_err().to_string();
+        assert!(
+            err.contains("camera_info.d") && err.contains("rectified"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn pseudo_rgbd_sizes_must_match_the_camera() {
+        let cam = PinholeCamera::new(10.0, 10.0, 1.5, 1.0, 4, 3).expect("valid");
+        let header = Header::default();
+        let mut m = PseudoRgbd {
+            header: header.clone(),
+            color: image_from_rgb(&CoreImage::new(4, 3, [9, 9, 9]), &header),
+            depth: image_from_depth(&CoreImage::new(4, 3, 0.05f32), &header),
+            camera_info: camera_info(&cam, &header),
+            inference_duration_s: 0.01,
+        };
+        assert!(RgbdFrame::try_from(&m).is_ok());
+        m.depth = image_from_depth(&CoreImage::new(2, 3, 0.05f32), &header);
+        let err = RgbdFrame::try_from(&m).unwrap_err().to_string();
+        assert!(
+            err.contains("depth") && err.contains("camera_info 4x3"),
+            "{err}"
+        );
+    }
+}
