@@ -7,8 +7,10 @@
 //! output buffers and passes the camera and pose in.
 
 pub mod raster;
+pub mod view;
 
 pub use raster::{
     BAND_ROWS, CullMode, NO_TRIANGLE, RasterOptions, RasterOutput, RasterStats, Rasterizer,
     RenderError, TriangleClusters,
 };
+pub use view::{ViewCamera, ViewOptions, render_overview, view_camera};

@@ -201,6 +201,12 @@ pub struct RasterStats {
     pub pixels_covered: usize,
 }
 
+/// One band's slices of the output buffers (depth, ids, barycentrics) and its bin.
+type BandSlices<'a> = (
+    ((&'a mut [f32], &'a mut [u32]), &'a mut [[f32; 2]]),
+    &'a Vec<u32>,
+);
+
 /// A vertex in screen space. `inv_z == 0` marks a vertex in front of the near plane.
 #[derive(Debug, Clone, Copy, Default)]
 struct ScreenVertex {
@@ -415,10 +421,7 @@ impl Rasterizer {
         let band_px = BAND_ROWS * w;
         let setups = &self.setups;
         let clip = (near_m, far_m);
-        let band = |(i, (((depth, ids), bary), bin)): (
-            usize,
-            (((&mut [f32], &mut [u32]), &mut [[f32; 2]]), &Vec<u32>),
-        )| {
+        let band = |(i, (((depth, ids), bary), bin)): (usize, BandSlices<'_>)| {
             let y0 = i * BAND_ROWS;
             let y1 = (y0 + BAND_ROWS).min(h);
             raster_band(setups, bin, w, y0, y1, clip, depth, ids, bary)

@@ -449,7 +449,8 @@ impl SynthScene {
     fn deform_into(&self, t: f64, out: &mut Vec<[f32; 3]>, parallel: bool) {
         let phase = (TAU * t / self.config.breathing_period_s).sin() as f32;
         out.resize(self.mesh.vertices.len(), [0.0; 3]);
-        let f = |((o, v), (n, w)): ((&mut [f32; 3], &[f32; 3]), (&[f32; 3], &f32))| {
+        type Item<'a> = ((&'a mut [f32; 3], &'a [f32; 3]), (&'a [f32; 3], &'a f32));
+        let f = |((o, v), (n, w)): Item<'_>| {
             let d = w * phase;
             *o = [v[0] + n[0] * d, v[1] + n[1] * d, v[2] + n[2] * d];
         };

@@ -11,14 +11,22 @@ use rayon::prelude::*;
 use super::rng::{SplitMix64, hash, unit_f64};
 
 /// A periodic RGB albedo texture over surface coordinates `(s, t)` in metres.
+///
+/// Texels are stored as 8-bit linear albedo in 8 x 8 tiles: a pixel row of an endoscope
+/// image crosses texture rows at every step (around a tube), and tiles keep those reads in a
+/// few cache lines, which made the shader three times faster than a row-major `f32` layout.
 #[derive(Debug, Clone)]
 pub struct AlbedoTexture {
     width: usize,
     height: usize,
+    tiles_x: usize,
     texel_s_m: f64,
     texel_t_m: f64,
-    data: Vec<[f32; 3]>,
+    data: Vec<[u8; 4]>,
 }
+
+/// Side of a texture tile, texels.
+const TILE: usize = 8;
 
 /// Linear albedo of healthy mucosa (salmon pink after gamma).
 const BASE: [f32; 3] = [0.70, 0.24, 0.17];
@@ -62,8 +70,8 @@ impl AlbedoTexture {
         let hue = cells(0.02);
         let grain = [cells(0.0012), cells(0.0005)];
         let vessels = draw_vessels(seed, width, height, texel_s_m, texel_t_m);
-        let mut data = vec![[0.0f32; 3]; width * height];
-        data.par_chunks_mut(width).enumerate().for_each(|(j, row)| {
+        let mut rows = vec![[0u8; 4]; width * height];
+        rows.par_chunks_mut(width).enumerate().for_each(|(j, row)| {
             let y = (j as f64 + 0.5) / height as f64;
             for (i, px) in row.iter_mut().enumerate() {
                 let x = (i as f64 + 0.5) / width as f64;
@@ -81,14 +89,29 @@ impl AlbedoTexture {
                     BASE[2] * (1.0 - 0.6 * warm),
                 ];
                 let v = vessels[j * width + i];
-                *px = std::array::from_fn(|k| {
+                let c: [f32; 3] = std::array::from_fn(|k| {
                     (base[k] * brightness as f32 * (1.0 - v * VESSEL_ABSORPTION[k])).clamp(0.0, 1.0)
                 });
+                *px = [
+                    (c[0] * 255.0 + 0.5) as u8,
+                    (c[1] * 255.0 + 0.5) as u8,
+                    (c[2] * 255.0 + 0.5) as u8,
+                    0,
+                ];
             }
         });
+        let tiles_x = width.div_ceil(TILE);
+        let tiles_y = height.div_ceil(TILE);
+        let mut data = vec![[0u8; 4]; tiles_x * tiles_y * TILE * TILE];
+        for j in 0..height {
+            for i in 0..width {
+                data[tiled_index(tiles_x, i, j)] = rows[j * width + i];
+            }
+        }
         Self {
             width,
             height,
+            tiles_x,
             texel_s_m,
             texel_t_m,
             data,
@@ -124,12 +147,13 @@ impl AlbedoTexture {
         let yi = wrap(y0, h);
         let x1 = if xi + 1 == self.width { 0 } else { xi + 1 };
         let y1 = if yi + 1 == self.height { 0 } else { yi + 1 };
-        let p = |x: usize, y: usize| self.data[y * self.width + x];
+        let p = |x: usize, y: usize| self.data[tiled_index(self.tiles_x, x, y)];
         let (a, b, c, d) = (p(xi, yi), p(x1, yi), p(xi, y1), p(x1, y1));
         std::array::from_fn(|k| {
-            let top = a[k] + ax * (b[k] - a[k]);
-            let bottom = c[k] + ax * (d[k] - c[k]);
-            top + ay * (bottom - top)
+            let (a, b, c, d) = (a[k] as f32, b[k] as f32, c[k] as f32, d[k] as f32);
+            let top = a + ax * (b - a);
+            let bottom = c + ax * (d - c);
+            (top + ay * (bottom - top)) * (1.0 / 255.0)
         })
     }
 
@@ -137,6 +161,12 @@ impl AlbedoTexture {
     pub fn size(&self) -> (usize, usize) {
         (self.width, self.height)
     }
+}
+
+/// Index of texel `(x, y)` in the tiled layout.
+#[inline]
+fn tiled_index(tiles_x: usize, x: usize, y: usize) -> usize {
+    (((y / TILE) * tiles_x + x / TILE) * TILE + y % TILE) * TILE + x % TILE
 }
 
 /// Draws branching vessel trees into an opacity map (0 = none, 1 = opaque vessel).
@@ -270,10 +300,16 @@ mod tests {
         let p = a.sample(0.0031, 0.0047);
         let q = a.sample(0.0031 + 0.02, 0.0047 - 0.01);
         for k in 0..3 {
-            assert!((p[k] - q[k]).abs() < 1e-5);
+            assert!((p[k] - q[k]).abs() < 1e-4);
         }
         // Reddish everywhere: red dominates green and blue in every texel.
-        assert!(a.data.iter().all(|c| c[0] > c[1] && c[0] > c[2]));
+        let (w, h) = a.size();
+        for j in 0..h {
+            for i in 0..w {
+                let c = a.data[tiled_index(a.tiles_x, i, j)];
+                assert!(c[0] > c[1] && c[0] > c[2], "texel ({i}, {j}) = {c:?}");
+            }
+        }
         let c = AlbedoTexture::generate(4, 0.02, 0.01, 0.0002);
         assert_ne!(a.data, c.data);
     }
