@@ -920,4 +920,49 @@ mod tests {
             Err(RenderError::InvalidPose { .. })
         ));
     }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::test_runner::Config { cases: 48, ..Default::default() })]
+        /// Any triangle in front of the camera: every covered pixel's depth is the exact ray /
+        /// plane intersection, and interpolating the vertex positions with the stored
+        /// barycentrics gives the point seen at that pixel.
+        #[test]
+        fn random_triangles_are_exact(
+            a in (-0.6f64..0.6, -0.6f64..0.6, 0.05f64..2.0),
+            b in (-0.6f64..0.6, -0.6f64..0.6, 0.05f64..2.0),
+            c in (-0.6f64..0.6, -0.6f64..0.6, 0.05f64..2.0),
+        ) {
+            let cam = camera();
+            let p = |(x, y, z): (f64, f64, f64)| [(x * z) as f32, (y * z) as f32, z as f32];
+            let mesh = TriangleMesh {
+                vertices: vec![p(a), p(b), p(c)],
+                triangles: vec![[0, 1, 2]],
+                ..Default::default()
+            };
+            let v = |i: usize| Vector3::new(mesh.vertices[i][0] as f64, mesh.vertices[i][1] as f64, mesh.vertices[i][2] as f64);
+            let normal = (v(1) - v(0)).cross(&(v(2) - v(0)));
+            proptest::prop_assume!(normal.norm() > 1e-4);
+            let opts = RasterOptions { cull: CullMode::None, ..Default::default() };
+            let mut out = RasterOutput::new(1, 1);
+            Rasterizer::new().render_mesh(&mesh, &cam, &Pose::identity(), &opts, &mut out).expect("renders");
+            for y in 0..cam.height {
+                for x in 0..cam.width {
+                    let z = out.depth_m.get(x, y) as f64;
+                    if z.is_nan() {
+                        proptest::prop_assert_eq!(out.triangle_id.get(x, y), NO_TRIANGLE);
+                        continue;
+                    }
+                    let ray = Vector3::new((x as f64 - cam.cx) / cam.fx, (y as f64 - cam.cy) / cam.fy, 1.0);
+                    let expect = normal.dot(&v(0)) / normal.dot(&ray);
+                    // Relative 1e-5: f32 storage, plus grazing planes amplifying rounding.
+                    proptest::prop_assert!((z - expect).abs() <= 1e-5 * expect, "({x}, {y}): {z} vs {expect}");
+                    let q = out.interpolate(&mesh.triangles, &mesh.vertices, x, y).expect("covered");
+                    let seen = ray * z;
+                    for k in 0..3 {
+                        proptest::prop_assert!((q[k] as f64 - seen[k]).abs() <= 1e-4 * z.max(1.0));
+                    }
+                }
+            }
+        }
+    }
 }

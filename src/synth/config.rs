@@ -39,7 +39,7 @@ pub struct TubeParams {
     pub fold_wavelength_m: f64,
     /// Gaussian half-width of a fold's profile along the axis, metres. Default 2 mm.
     pub fold_width_m: f64,
-    /// Largest curvature of the centreline, 1/m. Default 4 (a 25 cm radius of curvature).
+    /// Largest curvature of the centreline, 1/m. Default 5 (a 20 cm radius of curvature).
     pub max_curvature_per_m: f64,
     /// Mean forward speed of the camera, m/s. Default 12 mm/s.
     pub speed_m_per_s: f64,
@@ -47,8 +47,8 @@ pub struct TubeParams {
     pub camera_offset_m: f64,
     /// Amplitude of the slow yaw / pitch wobble of the view direction, radians. Default 0.12.
     pub wobble_rad: f64,
-    /// Length of tube modelled ahead of the last camera position, metres. Default 120 mm
-    /// (beyond it the co-located light has fallen off to black; the end is capped).
+    /// Length of tube modelled ahead of the last camera position, metres. Default 150 mm
+    /// (there the co-located light has fallen off to a fortieth; the end is capped).
     pub lookahead_m: f64,
 }
 
@@ -60,11 +60,11 @@ impl Default for TubeParams {
             fold_amplitude_m: 0.0035,
             fold_wavelength_m: 0.020,
             fold_width_m: 0.002,
-            max_curvature_per_m: 4.0,
+            max_curvature_per_m: 5.0,
             speed_m_per_s: 0.012,
             camera_offset_m: 0.004,
             wobble_rad: 0.12,
-            lookahead_m: 0.12,
+            lookahead_m: 0.15,
         }
     }
 }

@@ -56,8 +56,8 @@ pub struct SynthFrame {
     pub right_color: Option<Rgb8Image>,
     /// The right view's z-depth, metres, when a baseline is configured.
     pub right_depth_m: Option<DepthImage>,
-    /// Ids of the mesh triangles visible in the left view (outside the border), ascending
-    /// first-seen order is not kept: the list is in scan order without duplicates.
+    /// Ids of the mesh triangles visible in the left view (outside the border), without
+    /// duplicates, in the scan order of the first pixel that shows each.
     pub visible_triangles: Vec<u32>,
 }
 
