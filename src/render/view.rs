@@ -123,9 +123,14 @@ pub fn view_camera(
     let eigen = cov.symmetric_eigen();
     let imax = eigen.eigenvalues.imax();
     let long_axis: Vector3<f64> = eigen.eigenvectors.column(imax).into_owned();
-    let (preferred, down, tilt) = if path.is_empty() {
+    let (preferred, down, tilt, yaw) = if path.is_empty() {
         // 3/4 view in an optical world frame (y down): from the upper left, in front.
-        (Vector3::new(0.45, 0.55, 1.0).normalize(), Vector3::y(), 0.0)
+        (
+            Vector3::new(0.45, 0.55, 1.0).normalize(),
+            Vector3::y(),
+            0.0,
+            0.0,
+        )
     } else {
         let mut f = Vector3::zeros();
         let mut d = Vector3::zeros();
@@ -159,7 +164,12 @@ pub fn view_camera(
             0.0
         };
         let preferred = (f * (1.0 - along) + d * along).normalize();
-        (preferred, d, (35.0 - 10.0 * along).to_radians())
+        (
+            preferred,
+            d,
+            (35.0 * (1.0 - along)).to_radians(),
+            (22.0 * along).to_radians(),
+        )
     };
     // Look across the long axis, then tilt about it towards the cameras' down direction.
     let mut view = preferred - long_axis * long_axis.dot(&preferred);
@@ -175,6 +185,8 @@ pub fn view_camera(
     let a = Rotation3::from_axis_angle(&axis, tilt) * view;
     let b = Rotation3::from_axis_angle(&axis, -tilt) * view;
     let forward = if a.dot(&down) >= b.dot(&down) { a } else { b };
+    // A tube seen from the side reads better a little from its end: turn about the down axis.
+    let forward = Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(down), yaw) * forward;
     // Image x along the long axis, image y as close to the cameras' down as possible.
     let mut x = long_axis - forward * forward.dot(&long_axis);
     if x.norm() < 1e-6 {
