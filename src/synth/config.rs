@@ -389,6 +389,17 @@ impl SynthConfig {
             t.lookahead_m,
             "0.01 to 2 m",
         )?;
+        if self.scene == SceneKind::Tube {
+            // The tube mesh and texture grow with the path: 3 m is 1.2 M vertices.
+            let length_m =
+                t.speed_m_per_s * self.frames.saturating_sub(1) as f64 / self.fps + t.lookahead_m;
+            check(
+                length_m <= 3.0,
+                "frames",
+                self.frames as f64,
+                "a tube path (speed x duration + lookahead) of at most 3 m",
+            )?;
+        }
         let s = &self.surface;
         check(
             s.distance_m.is_finite() && (0.005..=1.0).contains(&s.distance_m),

@@ -296,6 +296,13 @@ fn config_validation() {
         }),
         "noise_sigma"
     );
+    assert_eq!(
+        bad(SynthConfig {
+            frames: 10_000_000,
+            ..ok.clone()
+        }),
+        "frames"
+    );
     let mut t = ok.clone();
     t.tube.fold_amplitude_m = 0.05;
     assert_eq!(bad(t), "tube.fold_amplitude_m");
