@@ -293,8 +293,9 @@ impl TubeScene {
     pub fn surface(&self, edge_m: f64) -> SceneSurface {
         let r0 = self.params.radius_m;
         let around = ((TAU * r0 / edge_m).ceil() as usize).max(12);
-        // Folds are narrow: sample the axis twice as densely as the circumference.
-        let ds = 0.6 * edge_m;
+        // Folds are narrow (a 2 mm Gaussian): sample the axis more densely than the
+        // circumference, about 7 samples across a fold's +-2 sigma at the default edge length.
+        let ds = 0.75 * edge_m;
         let rings = ((self.s_max - self.s_min) / ds).ceil() as usize + 1;
         let per_ring = around + 1; // the seam vertex is duplicated for the texture coordinate
         let mut out = SceneSurface {
