@@ -56,8 +56,8 @@ pub struct SynthFrame {
     pub right_color: Option<Rgb8Image>,
     /// The right view's z-depth, metres, when a baseline is configured.
     pub right_depth_m: Option<DepthImage>,
-    /// Ids of the mesh triangles visible in the left view (outside the border), ascending
-    /// first-seen order is not kept: the list is in scan order without duplicates.
+    /// Ids of the mesh triangles visible in the left view (outside the border), without
+    /// duplicates, in the scan order of the first pixel that shows each.
     pub visible_triangles: Vec<u32>,
 }
 
@@ -449,7 +449,8 @@ impl SynthScene {
     fn deform_into(&self, t: f64, out: &mut Vec<[f32; 3]>, parallel: bool) {
         let phase = (TAU * t / self.config.breathing_period_s).sin() as f32;
         out.resize(self.mesh.vertices.len(), [0.0; 3]);
-        let f = |((o, v), (n, w)): ((&mut [f32; 3], &[f32; 3]), (&[f32; 3], &f32))| {
+        type Item<'a> = ((&'a mut [f32; 3], &'a [f32; 3]), (&'a [f32; 3], &'a f32));
+        let f = |((o, v), (n, w)): Item<'_>| {
             let d = w * phase;
             *o = [v[0] + n[0] * d, v[1] + n[1] * d, v[2] + n[2] * d];
         };
