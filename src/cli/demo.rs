@@ -83,86 +83,81 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let traj = out.join("trajectory.txt");
     let mesh = out.join("mesh.ply");
     let view = out.join("view.png");
-    let mut steps = Vec::new();
-    steps.push(run_step(
-        "synth",
-        vec![
-            "synth".into(),
-            "--out".into(),
-            p(&seq),
-            "--frames".into(),
-            args.frames.to_string(),
-            "--width".into(),
-            args.width.to_string(),
-            "--height".into(),
-            args.height.to_string(),
-            "--seed".into(),
-            args.seed.to_string(),
-            "--scene".into(),
-            args.scene.clone(),
-        ],
-    )?);
-    steps.push(run_step(
-        "track",
-        vec![
-            "track".into(),
-            "--dataset".into(),
-            p(&seq),
-            "--depth".into(),
-            "gt".into(),
-            "--out".into(),
-            p(&traj),
-            "--json".into(),
-            p(&out.join("track_stats.json")),
-        ],
-    )?);
-    steps.push(run_step(
-        "eval traj",
-        vec![
-            "eval".into(),
-            "traj".into(),
-            "--gt".into(),
-            p(&seq.join("groundtruth.txt")),
-            "--est".into(),
-            p(&traj),
-            "--json".into(),
-        ],
-    )?);
-    steps.push(run_step(
-        "fuse",
-        vec![
-            "fuse".into(),
-            "--dataset".into(),
-            p(&seq),
-            "--trajectory".into(),
-            p(&traj),
-            "--out".into(),
-            p(&mesh),
-        ],
-    )?);
-    steps.push(run_step(
-        "eval mesh",
-        vec![
-            "eval".into(),
-            "mesh".into(),
-            "--gt".into(),
-            p(&seq.join("mesh_gt.ply")),
-            "--est".into(),
-            p(&mesh),
-            "--json".into(),
-        ],
-    )?);
-    steps.push(run_step(
-        "render",
-        vec![
-            "render".into(),
-            p(&mesh),
-            "--trajectory".into(),
-            p(&traj),
-            "--out".into(),
-            p(&view),
-        ],
-    )?);
+    let (seq_s, traj_s, mesh_s, view_s) = (p(&seq), p(&traj), p(&mesh), p(&view));
+    let gt_traj = p(&seq.join("groundtruth.txt"));
+    let gt_mesh = p(&seq.join("mesh_gt.ply"));
+    let stats = p(&out.join("track_stats.json"));
+    let (frames, width, height, seed) = (
+        args.frames.to_string(),
+        args.width.to_string(),
+        args.height.to_string(),
+        args.seed.to_string(),
+    );
+    let plan: Vec<(&'static str, Vec<&str>)> = vec![
+        (
+            "synth",
+            vec![
+                "synth",
+                "--out",
+                &seq_s,
+                "--frames",
+                &frames,
+                "--width",
+                &width,
+                "--height",
+                &height,
+                "--seed",
+                &seed,
+                "--scene",
+                &args.scene,
+            ],
+        ),
+        (
+            "track",
+            vec![
+                "track",
+                "--dataset",
+                &seq_s,
+                "--depth",
+                "gt",
+                "--out",
+                &traj_s,
+                "--json",
+                &stats,
+            ],
+        ),
+        (
+            "eval traj",
+            vec!["eval", "traj", "--gt", &gt_traj, "--est", &traj_s, "--json"],
+        ),
+        (
+            "fuse",
+            vec![
+                "fuse",
+                "--dataset",
+                &seq_s,
+                "--trajectory",
+                &traj_s,
+                "--out",
+                &mesh_s,
+            ],
+        ),
+        (
+            "eval mesh",
+            vec!["eval", "mesh", "--gt", &gt_mesh, "--est", &mesh_s, "--json"],
+        ),
+        (
+            "render",
+            vec!["render", &mesh_s, "--trajectory", &traj_s, "--out", &view_s],
+        ),
+    ];
+    let mut steps = Vec::with_capacity(plan.len());
+    for (name, step_args) in plan {
+        steps.push(run_step(
+            name,
+            step_args.into_iter().map(String::from).collect(),
+        )?);
+    }
     let traj_eval = json_of(&steps[2]);
     let mesh_eval = json_of(&steps[4]);
     let summary = serde_json::json!({
