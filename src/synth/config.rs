@@ -39,7 +39,7 @@ pub struct TubeParams {
     pub fold_wavelength_m: f64,
     /// Gaussian half-width of a fold's profile along the axis, metres. Default 2 mm.
     pub fold_width_m: f64,
-    /// Largest curvature of the centreline, 1/m. Default 4 (a 25 cm radius of curvature).
+    /// Largest curvature of the centreline, 1/m. Default 5 (a 20 cm radius of curvature).
     pub max_curvature_per_m: f64,
     /// Mean forward speed of the camera, m/s. Default 12 mm/s.
     pub speed_m_per_s: f64,
@@ -47,8 +47,8 @@ pub struct TubeParams {
     pub camera_offset_m: f64,
     /// Amplitude of the slow yaw / pitch wobble of the view direction, radians. Default 0.12.
     pub wobble_rad: f64,
-    /// Length of tube modelled ahead of the last camera position, metres. Default 120 mm
-    /// (beyond it the co-located light has fallen off to black; the end is capped).
+    /// Length of tube modelled ahead of the last camera position, metres. Default 150 mm
+    /// (there the co-located light has fallen off to a fortieth; the end is capped).
     pub lookahead_m: f64,
 }
 
@@ -60,11 +60,11 @@ impl Default for TubeParams {
             fold_amplitude_m: 0.0035,
             fold_wavelength_m: 0.020,
             fold_width_m: 0.002,
-            max_curvature_per_m: 4.0,
+            max_curvature_per_m: 5.0,
             speed_m_per_s: 0.012,
             camera_offset_m: 0.004,
             wobble_rad: 0.12,
-            lookahead_m: 0.12,
+            lookahead_m: 0.15,
         }
     }
 }
@@ -389,6 +389,17 @@ impl SynthConfig {
             t.lookahead_m,
             "0.01 to 2 m",
         )?;
+        if self.scene == SceneKind::Tube {
+            // The tube mesh and texture grow with the path: 3 m is 1.2 M vertices.
+            let length_m =
+                t.speed_m_per_s * self.frames.saturating_sub(1) as f64 / self.fps + t.lookahead_m;
+            check(
+                length_m <= 3.0,
+                "frames",
+                self.frames as f64,
+                "a tube path (speed x duration + lookahead) of at most 3 m",
+            )?;
+        }
         let s = &self.surface;
         check(
             s.distance_m.is_finite() && (0.005..=1.0).contains(&s.distance_m),
