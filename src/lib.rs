@@ -8,10 +8,10 @@
 //! pure computation, with no file, network or clock access, so they can be tested,
 //! benchmarked and reused offline. [`io`] reads and writes datasets, trajectories and meshes.
 
+pub mod eval;
+pub mod fusion;
 pub mod geometry;
 pub mod image;
 pub mod io;
 pub mod synth;
-pub mod eval;
-pub mod fusion;
 pub mod tracking;

@@ -171,9 +171,7 @@ impl PinholeCamera {
 
     /// Row-major 3x3 K.
     pub fn k(&self) -> [f64; 9] {
-        [
-            self.fx, 0.0, self.cx, 0.0, self.fy, self.cy, 0.0, 0.0, 1.0,
-        ]
+        [self.fx, 0.0, self.cx, 0.0, self.fy, self.cy, 0.0, 0.0, 1.0]
     }
 
     /// K as a matrix.
@@ -254,16 +252,8 @@ impl PinholeCamera {
         let inv_z = 1.0 / point_in_camera.z;
         let inv_z2 = inv_z * inv_z;
         [
-            [
-                self.fx * inv_z,
-                0.0,
-                -self.fx * point_in_camera.x * inv_z2,
-            ],
-            [
-                0.0,
-                self.fy * inv_z,
-                -self.fy * point_in_camera.y * inv_z2,
-            ],
+            [self.fx * inv_z, 0.0, -self.fx * point_in_camera.x * inv_z2],
+            [0.0, self.fy * inv_z, -self.fy * point_in_camera.y * inv_z2],
         ]
     }
 }

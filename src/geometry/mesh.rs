@@ -54,8 +54,8 @@ impl TriangleMesh {
         let offset = self.vertices.len() as u32;
         let keep_normals = self.normals.len() == self.vertices.len()
             && other.normals.len() == other.vertices.len();
-        let keep_colors = self.colors.len() == self.vertices.len()
-            && other.colors.len() == other.vertices.len();
+        let keep_colors =
+            self.colors.len() == self.vertices.len() && other.colors.len() == other.vertices.len();
         self.vertices.extend_from_slice(&other.vertices);
         if keep_normals {
             self.normals.extend_from_slice(&other.normals);

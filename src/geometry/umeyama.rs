@@ -98,8 +98,14 @@ pub fn umeyama(
         }
     }
     let inv_n = 1.0 / n as f64;
-    let mean_src = source.iter().fold(Vector3::zeros(), |acc, p| acc + p.coords) * inv_n;
-    let mean_dst = target.iter().fold(Vector3::zeros(), |acc, p| acc + p.coords) * inv_n;
+    let mean_src = source
+        .iter()
+        .fold(Vector3::zeros(), |acc, p| acc + p.coords)
+        * inv_n;
+    let mean_dst = target
+        .iter()
+        .fold(Vector3::zeros(), |acc, p| acc + p.coords)
+        * inv_n;
     let mut cov = Matrix3::zeros();
     let mut var_src = 0.0;
     for (a, b) in source.iter().zip(target) {

@@ -169,7 +169,12 @@ impl<T: Copy> Image<T> {
     }
 
     /// Errors unless the image is `width x height`; `what` names the buffer in the message.
-    pub fn check_size(&self, what: &'static str, width: u32, height: u32) -> Result<(), ImageError> {
+    pub fn check_size(
+        &self,
+        what: &'static str,
+        width: u32,
+        height: u32,
+    ) -> Result<(), ImageError> {
         if self.width != width || self.height != height {
             return Err(ImageError::SizeMismatch {
                 what,
@@ -210,7 +215,12 @@ mod tests {
         assert!(err.to_string().contains("expected 4"), "{err}");
         let img = Image::new(3, 2, 1.0f32);
         assert!(img.check_size("grey", 3, 2).is_ok());
-        assert!(img.check_size("grey", 2, 3).unwrap_err().to_string().contains("grey"));
+        assert!(
+            img.check_size("grey", 2, 3)
+                .unwrap_err()
+                .to_string()
+                .contains("grey")
+        );
     }
 
     #[test]

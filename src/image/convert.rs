@@ -93,8 +93,12 @@ mod tests {
     #[test]
     fn grey_matches_opencv_fixed_point() {
         // Values computed by hand from OpenCV's formula.
-        let src = Image::from_vec(4, 1, vec![[255, 255, 255], [255, 0, 0], [0, 255, 0], [10, 200, 30]])
-            .expect("valid");
+        let src = Image::from_vec(
+            4,
+            1,
+            vec![[255, 255, 255], [255, 0, 0], [0, 255, 0], [10, 200, 30]],
+        )
+        .expect("valid");
         let mut dst = Image::new(4, 1, 0.0);
         grey_from_rgb(&src, &mut dst).expect("sizes match");
         // 255: (255*16384+8192)>>14 = 255; red: (1249245+8192)>>14 = 76; green: 150;

@@ -42,7 +42,8 @@ pub fn pyr_down(src: &GreyImage, dst: &mut GreyImage) -> Result<(), ImageError> 
         .enumerate()
         .for_each(|(oy, out)| {
             let cy = 2 * oy as isize;
-            let rows: [usize; 5] = std::array::from_fn(|k| reflect101(cy + k as isize - 2, sh) * sw);
+            let rows: [usize; 5] =
+                std::array::from_fn(|k| reflect101(cy + k as isize - 2, sh) * sw);
             for (ox, o) in out.iter_mut().enumerate() {
                 let cx = 2 * ox as isize;
                 let interior = cx >= 2 && (cx as usize) + 2 < sw;
@@ -132,8 +133,8 @@ mod tests {
         assert!(out.data().iter().all(|v| (v - 42.0).abs() < 1e-4));
         // A linear ramp is reproduced exactly in the interior (the kernel is symmetric):
         // output pixel i has the value of input pixel 2i.
-        let ramp = Image::from_vec(w, h, (0..w * h).map(|i| (i % w) as f32).collect())
-            .expect("valid");
+        let ramp =
+            Image::from_vec(w, h, (0..w * h).map(|i| (i % w) as f32).collect()).expect("valid");
         pyr_down(&ramp, &mut out).expect("sizes");
         assert!((out.get(2, 1) - 4.0).abs() < 1e-5);
     }

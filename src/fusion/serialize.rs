@@ -1,0 +1,335 @@
+//! Saving and loading a whole TSDF map as bytes.
+//!
+//! Layout (all little endian):
+//!
+//! | bytes | content |
+//! |---|---|
+//! | 8 | magic `EDAMTSDF` |
+//! | 4 | format version (`u32`, [`FORMAT_VERSION`]) |
+//! | 8 + 8 + 8 + 8 + 4 + 1 | `voxel_size_m`, `truncation_m`, `min_depth_m`, `max_depth_m` (`f64`), `max_weight` (`f32`), SDF mode (`u8`: 0 along z, 1 along the ray) |
+//! | 8 | generation (`u64`) |
+//! | 8 | block count `n` (`u64`) |
+//! | `n` x 6160 | per block: coordinate (3 `i32`), modified generation (`u64`), 512 TSDF `f32`, 512 weight `f32`, 512 RGB |
+//! | 8 | FNV-1a 64 checksum of everything before it |
+//!
+//! The reader checks the magic, the version, the exact length implied by the block count, the
+//! checksum and the values (finite, weights non-negative, no duplicate block) before building
+//! anything, so a bad file is refused whole.
+
+use thiserror::Error;
+
+use super::config::{SdfMode, TsdfConfig};
+use super::volume::{BLOCK_SIDE, Block, BlockCoord, VOXELS_PER_BLOCK};
+use super::{FusionError, TsdfVolume};
+
+/// First bytes of a serialised map.
+pub const MAGIC: &[u8; 8] = b"EDAMTSDF";
+/// The format version written and the only one read.
+pub const FORMAT_VERSION: u32 = 1;
+
+const HEADER_BYTES: usize = 8 + 4 + 8 * 4 + 4 + 1 + 8 + 8;
+const BLOCK_BYTES: usize = 3 * 4 + 8 + VOXELS_PER_BLOCK * (4 + 4 + 3);
+const CHECKSUM_BYTES: usize = 8;
+
+/// Why map bytes were refused.
+#[derive(Debug, Error, PartialEq, Eq)]
+pub enum MapFormatError {
+    /// The bytes do not start with [`MAGIC`].
+    #[error("not an edam TSDF map (expected the magic bytes \"EDAMTSDF\")")]
+    BadMagic,
+    /// Another format version.
+    #[error("map format version {found}, this build reads version {supported}")]
+    UnsupportedVersion {
+        /// Version in the bytes.
+        found: u32,
+        /// Version this build reads.
+        supported: u32,
+    },
+    /// Fewer or more bytes than the header announces (a truncated or padded file).
+    #[error("map is {got} bytes, its header announces {expected} (truncated or corrupt)")]
+    Length {
+        /// Bytes announced by the header.
+        expected: u64,
+        /// Bytes present.
+        got: u64,
+    },
+    /// The checksum does not match the content.
+    #[error("map checksum mismatch (stored {stored:#018x}, computed {computed:#018x}): corrupt")]
+    Checksum {
+        /// Stored checksum.
+        stored: u64,
+        /// Checksum of the bytes.
+        computed: u64,
+    },
+    /// A value is out of range.
+    #[error("map content invalid: {reason}")]
+    Content {
+        /// What is wrong.
+        reason: String,
+    },
+}
+
+/// FNV-1a, 64 bits: enough to catch corruption (not an adversary).
+fn fnv1a64(bytes: &[u8]) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for &b in bytes {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h
+}
+
+/// A little-endian reader over a byte slice whose length was checked beforehand.
+struct Reader<'a> {
+    bytes: &'a [u8],
+    at: usize,
+}
+
+impl Reader<'_> {
+    fn take<const N: usize>(&mut self) -> [u8; N] {
+        let mut out = [0u8; N];
+        out.copy_from_slice(&self.bytes[self.at..self.at + N]);
+        self.at += N;
+        out
+    }
+    fn u32(&mut self) -> u32 {
+        u32::from_le_bytes(self.take())
+    }
+    fn i32(&mut self) -> i32 {
+        i32::from_le_bytes(self.take())
+    }
+    fn u64(&mut self) -> u64 {
+        u64::from_le_bytes(self.take())
+    }
+    fn f32(&mut self) -> f32 {
+        f32::from_le_bytes(self.take())
+    }
+    fn f64(&mut self) -> f64 {
+        f64::from_le_bytes(self.take())
+    }
+}
+
+impl TsdfVolume {
+    /// The whole map (configuration, generation and every block) as bytes; see the
+    /// [`serialize`](super::serialize) module for the layout.
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let c = self.config();
+        let mut out =
+            Vec::with_capacity(HEADER_BYTES + self.block_count() * BLOCK_BYTES + CHECKSUM_BYTES);
+        out.extend_from_slice(MAGIC);
+        out.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
+        for v in [c.voxel_size_m, c.truncation_m, c.min_depth_m, c.max_depth_m] {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+        out.extend_from_slice(&c.max_weight.to_le_bytes());
+        out.push(match c.sdf_mode {
+            SdfMode::AlongZ => 0,
+            SdfMode::AlongRay => 1,
+        });
+        out.extend_from_slice(&self.generation().to_le_bytes());
+        out.extend_from_slice(&(self.block_count() as u64).to_le_bytes());
+        for block in self.blocks() {
+            for v in [block.coord.x, block.coord.y, block.coord.z] {
+                out.extend_from_slice(&v.to_le_bytes());
+            }
+            out.extend_from_slice(&block.modified_generation.to_le_bytes());
+            for t in &block.tsdf {
+                out.extend_from_slice(&t.to_le_bytes());
+            }
+            for w in &block.weight {
+                out.extend_from_slice(&w.to_le_bytes());
+            }
+            for rgb in &block.color {
+                out.extend_from_slice(rgb);
+            }
+        }
+        let checksum = fnv1a64(&out);
+        out.extend_from_slice(&checksum.to_le_bytes());
+        out
+    }
+
+    /// Rebuilds a map from [`Self::to_bytes`] output. `parallel` is not stored (it is a
+    /// property of the process, not of the map) and is taken from the argument.
+    pub fn from_bytes(bytes: &[u8], parallel: bool) -> Result<Self, FusionError> {
+        if bytes.len() < MAGIC.len() || &bytes[..MAGIC.len()] != MAGIC {
+            return Err(MapFormatError::BadMagic.into());
+        }
+        if bytes.len() < HEADER_BYTES + CHECKSUM_BYTES {
+            return Err(MapFormatError::Length {
+                expected: (HEADER_BYTES + CHECKSUM_BYTES) as u64,
+                got: bytes.len() as u64,
+            }
+            .into());
+        }
+        let mut r = Reader { bytes, at: 8 };
+        let version = r.u32();
+        if version != FORMAT_VERSION {
+            return Err(MapFormatError::UnsupportedVersion {
+                found: version,
+                supported: FORMAT_VERSION,
+            }
+            .into());
+        }
+        let voxel_size_m = r.f64();
+        let truncation_m = r.f64();
+        let min_depth_m = r.f64();
+        let max_depth_m = r.f64();
+        let max_weight = r.f32();
+        let sdf_mode = match r.take::<1>()[0] {
+            0 => SdfMode::AlongZ,
+            1 => SdfMode::AlongRay,
+            other => {
+                return Err(MapFormatError::Content {
+                    reason: format!("SDF mode {other}, expected 0 or 1"),
+                }
+                .into());
+            }
+        };
+        let generation = r.u64();
+        let count = r.u64();
+        let expected =
+            (count as u128) * BLOCK_BYTES as u128 + (HEADER_BYTES + CHECKSUM_BYTES) as u128;
+        if expected != bytes.len() as u128 {
+            return Err(MapFormatError::Length {
+                expected: expected.min(u64::MAX as u128) as u64,
+                got: bytes.len() as u64,
+            }
+            .into());
+        }
+        let body = &bytes[..bytes.len() - CHECKSUM_BYTES];
+        let stored = u64::from_le_bytes(
+            bytes[bytes.len() - CHECKSUM_BYTES..]
+                .try_into()
+                .map_err(|_| MapFormatError::BadMagic)?,
+        );
+        let computed = fnv1a64(body);
+        if stored != computed {
+            return Err(MapFormatError::Checksum { stored, computed }.into());
+        }
+        let config = TsdfConfig {
+            voxel_size_m,
+            truncation_m,
+            min_depth_m,
+            max_depth_m,
+            max_weight,
+            sdf_mode,
+            parallel,
+        };
+        config.validate()?;
+        let count = count as usize;
+        let mut blocks = Vec::with_capacity(count);
+        let mut seen = std::collections::HashSet::with_capacity(count);
+        for b in 0..count {
+            let coord = BlockCoord::new(r.i32(), r.i32(), r.i32());
+            if !seen.insert(coord) {
+                return Err(MapFormatError::Content {
+                    reason: format!("block {coord:?} appears twice"),
+                }
+                .into());
+            }
+            let mut block = Box::new(Block::new(coord));
+            block.modified_generation = r.u64();
+            for t in block.tsdf.iter_mut() {
+                *t = r.f32();
+            }
+            for w in block.weight.iter_mut() {
+                *w = r.f32();
+            }
+            for rgb in block.color.iter_mut() {
+                *rgb = r.take();
+            }
+            let bad_tsdf = block
+                .tsdf
+                .iter()
+                .any(|t| !(t.is_finite() && t.abs() <= 1.0));
+            let bad_weight = block.weight.iter().any(|w| !(w.is_finite() && *w >= 0.0));
+            if bad_tsdf || bad_weight {
+                return Err(MapFormatError::Content {
+                    reason: format!("block {b} holds a TSDF outside [-1, 1] or a bad weight"),
+                }
+                .into());
+            }
+            blocks.push(block);
+        }
+        debug_assert_eq!(r.at, body.len());
+        let _ = BLOCK_SIDE;
+        TsdfVolume::from_parts(config, generation, blocks)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::fusion::test_scene::{plane_depth, test_camera};
+    use crate::geometry::Pose;
+
+    fn small_volume() -> TsdfVolume {
+        let camera = test_camera();
+        let mut volume = TsdfVolume::new(TsdfConfig {
+            voxel_size_m: 0.002,
+            truncation_m: 0.006,
+            parallel: false,
+            ..TsdfConfig::default()
+        })
+        .expect("valid");
+        volume
+            .integrate(
+                &camera,
+                &Pose::identity(),
+                &plane_depth(&camera, 0.05),
+                None,
+            )
+            .expect("ok");
+        volume
+    }
+
+    #[test]
+    fn round_trip_is_exact() {
+        let volume = small_volume();
+        let bytes = volume.to_bytes();
+        assert_eq!(
+            bytes.len(),
+            HEADER_BYTES + volume.block_count() * BLOCK_BYTES + 8
+        );
+        let loaded = TsdfVolume::from_bytes(&bytes, false).expect("loads");
+        assert_eq!(loaded.to_bytes(), bytes);
+        assert_eq!(loaded.generation(), volume.generation());
+        assert_eq!(loaded.extract_mesh(), volume.extract_mesh());
+    }
+
+    #[test]
+    fn refuses_truncated_foreign_and_corrupt_bytes() {
+        let bytes = small_volume().to_bytes();
+        let err = TsdfVolume::from_bytes(&bytes[..bytes.len() - 100], false).unwrap_err();
+        assert!(
+            matches!(err, FusionError::Map(MapFormatError::Length { .. })),
+            "{err}"
+        );
+        assert!(err.to_string().contains("truncated"), "{err}");
+        assert!(matches!(
+            TsdfVolume::from_bytes(&bytes[..20], false),
+            Err(FusionError::Map(MapFormatError::Length { .. }))
+        ));
+        assert!(matches!(
+            TsdfVolume::from_bytes(b"PLY\nformat", false),
+            Err(FusionError::Map(MapFormatError::BadMagic))
+        ));
+        let mut other_version = bytes.clone();
+        other_version[8..12].copy_from_slice(&2u32.to_le_bytes());
+        let err = TsdfVolume::from_bytes(&other_version, false).unwrap_err();
+        assert_eq!(
+            err,
+            FusionError::Map(MapFormatError::UnsupportedVersion {
+                found: 2,
+                supported: 1
+            })
+        );
+        let mut flipped = bytes.clone();
+        let mid = bytes.len() / 2;
+        flipped[mid] ^= 0x40;
+        assert!(matches!(
+            TsdfVolume::from_bytes(&flipped, false),
+            Err(FusionError::Map(MapFormatError::Checksum { .. }))
+        ));
+    }
+}

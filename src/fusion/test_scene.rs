@@ -1,0 +1,99 @@
+//! Analytic scenes for the fusion tests: depth rendered by ray casting a plane or a sphere.
+
+use nalgebra::{Point3, Vector3};
+
+use crate::geometry::{PinholeCamera, Pose};
+use crate::image::{DepthImage, Rgb8Image};
+
+/// A small camera so that tests stay fast in the dev profile.
+pub(crate) fn test_camera() -> PinholeCamera {
+    PinholeCamera::new(80.0, 80.0, 47.5, 39.5, 96, 80).expect("valid camera")
+}
+
+/// A fronto-parallel plane at z-depth `z_m` in front of the camera.
+pub(crate) fn plane_depth(camera: &PinholeCamera, z_m: f32) -> DepthImage {
+    DepthImage::new(camera.width, camera.height, z_m)
+}
+
+/// Z-depth of a sphere seen from `world_from_camera` (nearest intersection of each pixel
+/// centre's ray), NaN where the ray misses.
+pub(crate) fn sphere_depth(
+    camera: &PinholeCamera,
+    world_from_camera: &Pose,
+    centre_in_world: &Vector3<f64>,
+    radius_m: f64,
+) -> DepthImage {
+    let camera_from_world = world_from_camera.inverse();
+    let c = camera_from_world
+        .transform_point(&Point3::from(*centre_in_world))
+        .coords;
+    let mut depth = DepthImage::new(camera.width, camera.height, f32::NAN);
+    for v in 0..camera.height {
+        for u in 0..camera.width {
+            let ray = camera.unproject(u as f64, v as f64, 1.0);
+            // |s ray - c|^2 = r^2, s = z-depth because ray.z = 1.
+            let a = ray.norm_squared();
+            let b = -2.0 * ray.dot(&c);
+            let cc = c.norm_squared() - radius_m * radius_m;
+            let disc = b * b - 4.0 * a * cc;
+            if disc >= 0.0 {
+                let s = (-b - disc.sqrt()) / (2.0 * a);
+                if s > 0.0 {
+                    depth.set(u, v, s as f32);
+                }
+            }
+        }
+    }
+    depth
+}
+
+/// A colour image with a horizontal gradient, so colour interpolation can be checked.
+pub(crate) fn gradient_color(camera: &PinholeCamera) -> Rgb8Image {
+    let mut img = Rgb8Image::new(camera.width, camera.height, [0; 3]);
+    for v in 0..camera.height {
+        for u in 0..camera.width {
+            img.set(u, v, [(u * 255 / camera.width) as u8, 128, 200]);
+        }
+    }
+    img
+}
+
+/// A camera at `distance_m` from `target`, looking at it from direction `dir` (unit, from the
+/// target to the camera), with an "up" chosen away from `dir`.
+pub(crate) fn look_at(target: &Vector3<f64>, dir: &Vector3<f64>, distance_m: f64) -> Pose {
+    let eye = target + dir.normalize() * distance_m;
+    let z = (target - eye).normalize();
+    let helper = if z.x.abs() < 0.9 {
+        Vector3::x()
+    } else {
+        Vector3::y()
+    };
+    let x = helper.cross(&z).normalize();
+    let y = z.cross(&x);
+    let rotation =
+        nalgebra::Rotation3::from_matrix_unchecked(nalgebra::Matrix3::from_columns(&[x, y, z]));
+    Pose::from_parts(
+        nalgebra::Translation3::from(eye),
+        nalgebra::UnitQuaternion::from_rotation_matrix(&rotation),
+    )
+}
+
+/// The six axis directions and the eight cube diagonals: views all around a sphere.
+pub(crate) fn views_all_around() -> Vec<Vector3<f64>> {
+    let mut dirs = Vec::new();
+    for axis in 0..3 {
+        for sign in [-1.0, 1.0] {
+            let mut d = Vector3::zeros();
+            d[axis] = sign;
+            dirs.push(d);
+        }
+    }
+    for sx in [-1.0, 1.0] {
+        for sy in [-1.0, 1.0] {
+            for sz in [-1.0, 1.0] {
+                dirs.push(Vector3::new(sx, sy, sz).normalize());
+            }
+        }
+    }
+    dirs
+}

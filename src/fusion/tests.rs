@@ -1,0 +1,223 @@
+//! Fusion of an analytic sphere seen from all around: surface accuracy, shared vertices,
+//! watertightness, orientation and incremental chunk meshing.
+
+use std::collections::HashMap;
+
+use nalgebra::Vector3;
+
+use super::test_scene::{gradient_color, look_at, sphere_depth, test_camera, views_all_around};
+use super::*;
+use crate::geometry::TriangleMesh;
+
+const RADIUS_M: f64 = 0.02;
+
+fn sphere_config() -> TsdfConfig {
+    TsdfConfig {
+        voxel_size_m: 0.001,
+        truncation_m: 0.004,
+        parallel: false,
+        ..TsdfConfig::default()
+    }
+}
+
+fn fuse_views(volume: &mut TsdfVolume, views: &[Vector3<f64>]) {
+    let camera = test_camera();
+    let centre = Vector3::zeros();
+    let color = gradient_color(&camera);
+    for dir in views {
+        let pose = look_at(&centre, dir, 0.06);
+        let depth = sphere_depth(&camera, &pose, &centre, RADIUS_M);
+        volume
+            .integrate(&camera, &pose, &depth, Some(&color))
+            .expect("integrates");
+    }
+}
+
+fn fused_sphere() -> TsdfVolume {
+    let mut volume = TsdfVolume::new(sphere_config()).expect("valid");
+    fuse_views(&mut volume, &views_all_around());
+    volume
+}
+
+fn v3(p: [f32; 3]) -> Vector3<f64> {
+    Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64)
+}
+
+fn edge_counts(mesh: &TriangleMesh) -> HashMap<(u32, u32), (u32, u32)> {
+    // Undirected edge -> (uses as a->b with a < b, uses as b->a).
+    let mut edges: HashMap<(u32, u32), (u32, u32)> = HashMap::new();
+    for t in &mesh.triangles {
+        for k in 0..3 {
+            let (a, b) = (t[k], t[(k + 1) % 3]);
+            let e = edges.entry((a.min(b), a.max(b))).or_default();
+            if a < b {
+                e.0 += 1;
+            } else {
+                e.1 += 1;
+            }
+        }
+    }
+    edges
+}
+
+#[test]
+fn sphere_vertices_lie_on_the_surface() {
+    let mesh = fused_sphere().extract_mesh();
+    mesh.validate().expect("consistent mesh");
+    assert!(
+        mesh.triangles.len() > 1000,
+        "{} triangles",
+        mesh.triangles.len()
+    );
+    let signed: Vec<f64> = mesh
+        .vertices
+        .iter()
+        .map(|&v| v3(v).norm() - RADIUS_M)
+        .collect();
+    let n = signed.len() as f64;
+    let bias = signed.iter().sum::<f64>() / n;
+    let mean = signed.iter().map(|e| e.abs()).sum::<f64>() / n;
+    let max = signed.iter().map(|e| e.abs()).fold(0.0, f64::max);
+    // A pixel covers 0.5 mm at 40 mm (f = 80 px). With round-to-nearest each voxel sees the
+    // depth of the nearest pixel centre: a zero-mean error of up to half a pixel times the
+    // surface slope, large at grazing views, averaged over 14 views. Measured: bias 0.021 mm,
+    // mean 0.069 mm, max 0.35 mm. The bounds (a twentieth, a tenth and half a voxel) leave
+    // room for float reordering but catch a half-pixel shift (0.25 mm) or a sign error.
+    assert!(bias.abs() < 5e-5, "bias {bias} m");
+    assert!(mean < 1e-4, "mean error {mean} m");
+    assert!(max < 5e-4, "max error {max} m");
+}
+
+#[test]
+fn sphere_mesh_is_watertight_with_shared_vertices() {
+    let volume = fused_sphere();
+    let mesh = volume.extract_mesh();
+    // No two vertices at the same place: border vertices are shared, not duplicated.
+    let mut positions: Vec<[u32; 3]> = mesh.vertices.iter().map(|v| v.map(f32::to_bits)).collect();
+    positions.sort_unstable();
+    positions.dedup();
+    assert_eq!(positions.len(), mesh.vertices.len(), "duplicate vertices");
+    // Closed and consistently oriented: every edge is used once in each direction.
+    let edges = edge_counts(&mesh);
+    let bad: Vec<_> = edges.iter().filter(|(_, c)| **c != (1, 1)).collect();
+    assert!(
+        bad.is_empty(),
+        "{} of {} edges not manifold",
+        bad.len(),
+        edges.len()
+    );
+    // A sphere: Euler characteristic V - E + F = 2.
+    let euler = mesh.vertices.len() as i64 - edges.len() as i64 + mesh.triangles.len() as i64;
+    assert_eq!(euler, 2);
+    // The mesh spans many blocks, so block borders were crossed.
+    assert!(volume.block_count() > 50);
+}
+
+#[test]
+fn sphere_normals_and_triangles_point_outwards() {
+    let mesh = fused_sphere().extract_mesh();
+    for (v, n) in mesh.vertices.iter().zip(&mesh.normals) {
+        let radial = v3(*v).normalize();
+        // Central differences on a 1 mm lattice of a 20 mm sphere, with the staircase noise of
+        // the pixel rounding: measured at least 0.949 (18 degrees); 0.9 = 26 degrees.
+        assert!(radial.dot(&v3(*n)) > 0.9, "normal {n:?} at {v:?}");
+    }
+    for t in &mesh.triangles {
+        let [a, b, c] = t.map(|i| v3(mesh.vertices[i as usize]));
+        let normal = (b - a).cross(&(c - a));
+        assert!(normal.dot(&a) > 0.0, "triangle {t:?} faces inwards");
+    }
+    // Colours come from the image (green channel constant 128).
+    assert!(mesh.colors.iter().all(|c| c[1] == 128));
+}
+
+#[test]
+fn parallel_extraction_matches_serial() {
+    let mut volume = fused_sphere();
+    let serial = volume.extract_mesh();
+    volume.set_parallel(true);
+    assert_eq!(volume.extract_mesh(), serial);
+}
+
+/// Triangles as sorted triples of bit patterns of their vertex positions.
+fn triangle_set(mesh: &TriangleMesh) -> Vec<[[u32; 3]; 3]> {
+    let mut tris: Vec<[[u32; 3]; 3]> = mesh
+        .triangles
+        .iter()
+        .map(|t| {
+            let mut c = t.map(|i| mesh.vertices[i as usize].map(f32::to_bits));
+            // Rotate so the smallest corner comes first (keeps orientation).
+            let first = (0..3).min_by_key(|&k| c[k]).unwrap_or(0);
+            c.rotate_left(first);
+            c
+        })
+        .collect();
+    tris.sort_unstable();
+    tris
+}
+
+#[test]
+fn incremental_chunks_equal_full_extraction() {
+    let views = views_all_around();
+    let mut volume = TsdfVolume::new(sphere_config()).expect("valid");
+    let mut mesher = ChunkMesher::new(2).expect("valid");
+    let mut published: HashMap<ChunkId, MeshChunk> = HashMap::new();
+    fuse_views(&mut volume, &views[..7]);
+    let first = mesher.update(&volume);
+    assert!(!first.is_empty());
+    for chunk in first {
+        assert_eq!(chunk.version, 1);
+        published.insert(chunk.id, chunk);
+    }
+    assert!(
+        mesher.update(&volume).is_empty(),
+        "nothing changed, nothing re-meshed"
+    );
+    fuse_views(&mut volume, &views[7..8]);
+    let second = mesher.update(&volume);
+    assert!(!second.is_empty());
+    assert!(
+        second.len() < published.len() + 8,
+        "one view re-meshes only part of the map"
+    );
+    let total_chunks = {
+        let mut ids: Vec<ChunkId> = published.keys().copied().collect();
+        ids.extend(second.iter().map(|c| c.id));
+        ids.sort_unstable();
+        ids.dedup();
+        ids.len()
+    };
+    assert!(
+        second.len() < total_chunks,
+        "{} of {total_chunks}",
+        second.len()
+    );
+    for chunk in second {
+        if let Some(old) = published.get(&chunk.id) {
+            assert_eq!(chunk.version, old.version + 1);
+        }
+        published.insert(chunk.id, chunk);
+    }
+    let merged = merge_chunks(published.values());
+    assert_eq!(triangle_set(&merged), triangle_set(&volume.extract_mesh()));
+}
+
+#[test]
+fn memory_grows_with_surface_not_volume() {
+    let volume = fused_sphere();
+    let mesh = volume.extract_mesh();
+    let area_cm2 = mesh.area_m2() * 1e4;
+    let bytes_per_cm2 = volume.memory_bytes() as f64 / area_cm2;
+    // A block of 8 mm covers 0.64 cm^2 of surface, and the truncation band (+-4 mm along
+    // rays from 14 directions) is 2 to 3 blocks thick: about 4 blocks of 6 KiB per cm^2.
+    // Marching cubes' facets zig-zag around the sphere: a few percent more area (measured 2.7).
+    let sphere_cm2 = 4.0 * std::f64::consts::PI * 4.0;
+    assert!(
+        (area_cm2 / sphere_cm2 - 1.0).abs() < 0.05,
+        "area {area_cm2}"
+    );
+    assert!(
+        bytes_per_cm2 < 100.0 * 1024.0,
+        "{bytes_per_cm2} bytes per cm^2"
+    );
+}

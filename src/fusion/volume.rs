@@ -1,0 +1,744 @@
+//! The voxel-block hash map and depth integration.
+
+use std::collections::HashMap;
+use std::hash::{BuildHasherDefault, Hasher};
+
+use nalgebra::{Matrix3, Vector3};
+use rayon::prelude::*;
+
+use super::{FusionError, TsdfConfig, config::SdfMode};
+use crate::geometry::{PinholeCamera, Pose};
+use crate::image::{DepthImage, Rgb8Image};
+
+/// Voxels along one edge of a block.
+pub const BLOCK_SIDE: usize = 8;
+/// Voxels in one block (`8^3`).
+pub const VOXELS_PER_BLOCK: usize = BLOCK_SIDE * BLOCK_SIDE * BLOCK_SIDE;
+
+/// Integer coordinate of a block: the block holds the voxels `8 * coord + [0, 8)^3`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct BlockCoord {
+    /// Block index along x.
+    pub x: i32,
+    /// Block index along y.
+    pub y: i32,
+    /// Block index along z.
+    pub z: i32,
+}
+
+impl BlockCoord {
+    /// A block coordinate.
+    pub const fn new(x: i32, y: i32, z: i32) -> Self {
+        Self { x, y, z }
+    }
+
+    /// This coordinate moved by `(dx, dy, dz)` blocks.
+    #[inline]
+    pub const fn offset(self, dx: i32, dy: i32, dz: i32) -> Self {
+        Self::new(self.x + dx, self.y + dy, self.z + dz)
+    }
+}
+
+/// A multiplicative hash for integer keys (the std SipHash is DoS-resistant, which a map of
+/// our own block coordinates does not need, and several times slower).
+#[derive(Default, Clone, Copy)]
+pub(crate) struct CoordHasher(u64);
+
+impl Hasher for CoordHasher {
+    #[inline]
+    fn finish(&self) -> u64 {
+        self.0
+    }
+    #[inline]
+    fn write(&mut self, bytes: &[u8]) {
+        for &b in bytes {
+            self.write_u64(b as u64);
+        }
+    }
+    #[inline]
+    fn write_i32(&mut self, i: i32) {
+        self.write_u64(i as u32 as u64);
+    }
+    #[inline]
+    fn write_u64(&mut self, i: u64) {
+        self.0 = (self.0.rotate_left(21) ^ i).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    }
+}
+
+/// A `HashMap` with [`CoordHasher`].
+pub(crate) type CoordMap<K, V> = HashMap<K, V, BuildHasherDefault<CoordHasher>>;
+
+/// One block of 8^3 voxels, x fastest: voxel `(i, j, k)` is at `i + 8 (j + 8 k)`.
+#[derive(Clone)]
+pub(crate) struct Block {
+    pub(crate) coord: BlockCoord,
+    /// Truncated signed distance in truncation units, `[-1, 1]`, positive in free space.
+    pub(crate) tsdf: [f32; VOXELS_PER_BLOCK],
+    /// Observation weight; 0 = never observed.
+    pub(crate) weight: [f32; VOXELS_PER_BLOCK],
+    /// RGB colour.
+    pub(crate) color: [[u8; 3]; VOXELS_PER_BLOCK],
+    /// Generation of the last integration that changed a voxel of this block.
+    pub(crate) modified_generation: u64,
+    /// Generation of the last integration whose allocation touched this block (dedup).
+    touched_generation: u64,
+}
+
+impl Block {
+    pub(crate) fn new(coord: BlockCoord) -> Self {
+        Self {
+            coord,
+            tsdf: [1.0; VOXELS_PER_BLOCK],
+            weight: [0.0; VOXELS_PER_BLOCK],
+            color: [[0; 3]; VOXELS_PER_BLOCK],
+            modified_generation: 0,
+            touched_generation: 0,
+        }
+    }
+}
+
+/// What one integration did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct IntegrationStats {
+    /// Blocks newly allocated by this frame.
+    pub blocks_allocated: usize,
+    /// Blocks in the frustum near the surface that were visited.
+    pub blocks_visited: usize,
+    /// Voxels whose value changed.
+    pub voxels_updated: usize,
+}
+
+/// The per-frame constants of the voxel update, in `f32` for speed (world coordinates of a
+/// few metres at most keep `f32` errors below a micrometre).
+struct FrameContext<'a> {
+    camera_from_world_rotation: Matrix3<f32>,
+    camera_from_world_translation: Vector3<f32>,
+    fx: f32,
+    fy: f32,
+    cx: f32,
+    cy: f32,
+    width: usize,
+    height: usize,
+    depth_m: &'a [f32],
+    color: Option<&'a [[u8; 3]]>,
+    voxel_size_m: f32,
+    truncation_m: f32,
+    min_depth_m: f32,
+    max_depth_m: f32,
+    max_weight: f32,
+    sdf_mode: SdfMode,
+    generation: u64,
+}
+
+/// A voxel-hashed TSDF volume. See the [module docs](super) for the maths.
+#[derive(Clone)]
+pub struct TsdfVolume {
+    config: TsdfConfig,
+    blocks: Vec<Box<Block>>,
+    index: CoordMap<BlockCoord, u32>,
+    generation: u64,
+    /// Per image row, the block coordinates its rays touch (reused between frames).
+    row_coords: Vec<Vec<BlockCoord>>,
+    /// Indices of the blocks touched by the current frame (reused between frames).
+    touched: Vec<u32>,
+}
+
+impl std::fmt::Debug for TsdfVolume {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("TsdfVolume")
+            .field("config", &self.config)
+            .field("blocks", &self.blocks.len())
+            .field("generation", &self.generation)
+            .finish()
+    }
+}
+
+impl TsdfVolume {
+    /// An empty volume; the configuration is validated.
+    pub fn new(config: TsdfConfig) -> Result<Self, FusionError> {
+        config.validate()?;
+        Ok(Self {
+            config,
+            blocks: Vec::new(),
+            index: CoordMap::default(),
+            generation: 0,
+            row_coords: Vec::new(),
+            touched: Vec::new(),
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &TsdfConfig {
+        &self.config
+    }
+
+    /// Switches rayon parallelism on or off (results do not depend on it).
+    pub fn set_parallel(&mut self, parallel: bool) {
+        self.config.parallel = parallel;
+    }
+
+    /// Number of allocated blocks.
+    pub fn block_count(&self) -> usize {
+        self.blocks.len()
+    }
+
+    /// Number of integrations so far; each one that changed a voxel stamps its blocks with it.
+    pub fn generation(&self) -> u64 {
+        self.generation
+    }
+
+    /// Coordinates of all allocated blocks, in allocation order.
+    pub fn block_coords(&self) -> impl Iterator<Item = BlockCoord> + '_ {
+        self.blocks.iter().map(|b| b.coord)
+    }
+
+    /// Coordinates of the blocks changed by an integration after generation `since`.
+    pub fn blocks_modified_since(&self, since: u64) -> impl Iterator<Item = BlockCoord> + '_ {
+        self.blocks
+            .iter()
+            .filter(move |b| b.modified_generation > since)
+            .map(|b| b.coord)
+    }
+
+    /// Bytes held by the voxel data and the hash map (the per-frame scratch buffers excluded).
+    pub fn memory_bytes(&self) -> usize {
+        let per_block = std::mem::size_of::<Block>() + std::mem::size_of::<Box<Block>>();
+        let per_entry = std::mem::size_of::<(BlockCoord, u32)>() + 1;
+        self.blocks.len() * per_block + self.index.capacity() * per_entry
+    }
+
+    /// The block index of a block coordinate, if allocated.
+    #[inline]
+    pub(crate) fn block_index(&self, coord: BlockCoord) -> Option<usize> {
+        self.index.get(&coord).map(|&i| i as usize)
+    }
+
+    /// The block at an index from [`Self::block_index`].
+    #[inline]
+    pub(crate) fn block(&self, index: usize) -> &Block {
+        &self.blocks[index]
+    }
+
+    /// All blocks.
+    pub(crate) fn blocks(&self) -> &[Box<Block>] {
+        &self.blocks
+    }
+
+    /// Rebuilds a volume from parts (deserialisation); the caller has validated them.
+    pub(crate) fn from_parts(
+        config: TsdfConfig,
+        generation: u64,
+        blocks: Vec<Box<Block>>,
+    ) -> Result<Self, FusionError> {
+        let mut volume = Self::new(config)?;
+        volume.generation = generation;
+        volume.index.reserve(blocks.len());
+        for (i, block) in blocks.iter().enumerate() {
+            volume.index.insert(block.coord, i as u32);
+        }
+        volume.blocks = blocks;
+        Ok(volume)
+    }
+
+    /// The TSDF (truncation units) and weight of voxel `g` (global voxel index), or `None`
+    /// when its block is not allocated.
+    pub fn voxel(&self, g: [i32; 3]) -> Option<(f32, f32)> {
+        let side = BLOCK_SIDE as i32;
+        let coord = BlockCoord::new(
+            g[0].div_euclid(side),
+            g[1].div_euclid(side),
+            g[2].div_euclid(side),
+        );
+        let block = &self.blocks[self.block_index(coord)?];
+        let i = local_index(
+            g[0].rem_euclid(side) as usize,
+            g[1].rem_euclid(side) as usize,
+            g[2].rem_euclid(side) as usize,
+        );
+        Some((block.tsdf[i], block.weight[i]))
+    }
+
+    /// Fuses one depth image (z-depth, metres, NaN invalid) with optional colour, seen by
+    /// `camera` at `world_from_camera`.
+    ///
+    /// Errors: a non-finite pose, or a depth or colour image whose size is not the camera's.
+    /// Nothing is changed when an error is returned.
+    pub fn integrate(
+        &mut self,
+        camera: &PinholeCamera,
+        world_from_camera: &Pose,
+        depth_m: &DepthImage,
+        color: Option<&Rgb8Image>,
+    ) -> Result<IntegrationStats, FusionError> {
+        check_pose(world_from_camera)?;
+        check_size("depth", camera, depth_m.width(), depth_m.height())?;
+        if let Some(c) = color {
+            check_size("colour", camera, c.width(), c.height())?;
+        }
+        self.generation += 1;
+        let generation = self.generation;
+        let blocks_allocated = self.allocate(camera, world_from_camera, depth_m);
+
+        let camera_from_world = world_from_camera.inverse();
+        let r = camera_from_world.rotation.to_rotation_matrix().into_inner();
+        let t = camera_from_world.translation.vector;
+        let ctx = FrameContext {
+            camera_from_world_rotation: r.cast::<f32>(),
+            camera_from_world_translation: t.cast::<f32>(),
+            fx: camera.fx as f32,
+            fy: camera.fy as f32,
+            cx: camera.cx as f32,
+            cy: camera.cy as f32,
+            width: camera.width as usize,
+            height: camera.height as usize,
+            depth_m: depth_m.data(),
+            color: color.map(|c| c.data()),
+            voxel_size_m: self.config.voxel_size_m as f32,
+            truncation_m: self.config.truncation_m as f32,
+            min_depth_m: self.config.min_depth_m as f32,
+            max_depth_m: self.config.max_depth_m as f32,
+            max_weight: self.config.max_weight,
+            sdf_mode: self.config.sdf_mode,
+            generation,
+        };
+
+        // Disjoint mutable borrows of the touched blocks: walk the block list once, in order.
+        self.touched.sort_unstable();
+        let mut wanted = self.touched.iter().peekable();
+        let mut selected: Vec<&mut Block> = Vec::with_capacity(self.touched.len());
+        for (i, block) in self.blocks.iter_mut().enumerate() {
+            if wanted.peek().is_some_and(|&&w| w as usize == i) {
+                wanted.next();
+                selected.push(block);
+            }
+        }
+        let blocks_visited = selected.len();
+        let voxels_updated = if self.config.parallel {
+            selected.par_iter_mut().map(|b| update_block(b, &ctx)).sum()
+        } else {
+            selected.iter_mut().map(|b| update_block(b, &ctx)).sum()
+        };
+        Ok(IntegrationStats {
+            blocks_allocated,
+            blocks_visited,
+            voxels_updated,
+        })
+    }
+
+    /// Allocates the blocks crossed by the truncation band of every valid pixel's ray and
+    /// fills `self.touched` with their indices; returns how many blocks are new.
+    fn allocate(
+        &mut self,
+        camera: &PinholeCamera,
+        world_from_camera: &Pose,
+        depth_m: &DepthImage,
+    ) -> usize {
+        let height = depth_m.height() as usize;
+        let width = depth_m.width() as usize;
+        self.row_coords.resize_with(height, Vec::new);
+        let rotation = world_from_camera.rotation.to_rotation_matrix().into_inner();
+        let translation = world_from_camera.translation.vector;
+        let config = self.config;
+        let data = depth_m.data();
+        // Grid coordinates `q = p / voxel + 0.5` put voxel centre g at g + 0.5, so the cells
+        // of size 8 in q are exactly the blocks (voxel g belongs to floor(g / 8)).
+        let inv_block = 1.0 / (config.voxel_size_m * BLOCK_SIDE as f64);
+        let shift = 0.5 / BLOCK_SIDE as f64;
+        let fill_row = |(v, coords): (usize, &mut Vec<BlockCoord>)| {
+            coords.clear();
+            let row = &data[v * width..(v + 1) * width];
+            for (u, &d) in row.iter().enumerate() {
+                let d = d as f64;
+                if !(d >= config.min_depth_m && d < config.max_depth_m) {
+                    continue;
+                }
+                let ray = Vector3::new(
+                    (u as f64 - camera.cx) / camera.fx,
+                    (v as f64 - camera.cy) / camera.fy,
+                    1.0,
+                );
+                let z0 = (d - config.truncation_m).max(1e-6);
+                let z1 = d + config.truncation_m;
+                let a = (rotation * (ray * z0) + translation) * inv_block;
+                let b = (rotation * (ray * z1) + translation) * inv_block;
+                let a = a.add_scalar(shift);
+                let b = b.add_scalar(shift);
+                walk_cells(&a, &b, |c| {
+                    // Neighbouring rays cross the same few blocks: a short look-back removes
+                    // most duplicates before the hash map sees them.
+                    let n = coords.len();
+                    if !coords[n.saturating_sub(8)..].contains(&c) {
+                        coords.push(c);
+                    }
+                });
+            }
+        };
+        if config.parallel {
+            self.row_coords
+                .par_iter_mut()
+                .enumerate()
+                .for_each(fill_row);
+        } else {
+            self.row_coords.iter_mut().enumerate().for_each(fill_row);
+        }
+
+        let generation = self.generation;
+        self.touched.clear();
+        let mut allocated = 0;
+        for coords in &self.row_coords {
+            for &c in coords {
+                let index = match self.index.get(&c) {
+                    Some(&i) => i as usize,
+                    None => {
+                        let i = self.blocks.len();
+                        self.blocks.push(Box::new(Block::new(c)));
+                        self.index.insert(c, i as u32);
+                        allocated += 1;
+                        i
+                    }
+                };
+                let block = &mut self.blocks[index];
+                if block.touched_generation != generation {
+                    block.touched_generation = generation;
+                    self.touched.push(index as u32);
+                }
+            }
+        }
+        allocated
+    }
+}
+
+/// Index of voxel `(i, j, k)` inside a block.
+#[inline]
+pub(crate) const fn local_index(i: usize, j: usize, k: usize) -> usize {
+    i + BLOCK_SIDE * (j + BLOCK_SIDE * k)
+}
+
+fn check_pose(pose: &Pose) -> Result<(), FusionError> {
+    let t = pose.translation.vector;
+    let q = pose.rotation.coords;
+    if t.iter().chain(q.iter()).all(|v| v.is_finite()) {
+        Ok(())
+    } else {
+        Err(FusionError::NonFinitePose {
+            translation: [t.x, t.y, t.z],
+            quaternion: [q.x, q.y, q.z, q.w],
+        })
+    }
+}
+
+fn check_size(
+    what: &'static str,
+    camera: &PinholeCamera,
+    width: u32,
+    height: u32,
+) -> Result<(), FusionError> {
+    if (width, height) == (camera.width, camera.height) {
+        Ok(())
+    } else {
+        Err(FusionError::ImageSize {
+            what,
+            expected_width: camera.width,
+            expected_height: camera.height,
+            got_width: width,
+            got_height: height,
+        })
+    }
+}
+
+/// Visits the unit grid cells crossed by the segment `a -> b` (3-D DDA, Amanatides and Woo
+/// 1987), `a`'s cell first.
+fn walk_cells(a: &Vector3<f64>, b: &Vector3<f64>, mut visit: impl FnMut(BlockCoord)) {
+    let mut cell = [a.x.floor(), a.y.floor(), a.z.floor()];
+    let end = [b.x.floor(), b.y.floor(), b.z.floor()];
+    let dir = b - a;
+    let mut step = [0.0f64; 3];
+    let mut t_max = [f64::INFINITY; 3];
+    let mut t_delta = [f64::INFINITY; 3];
+    for axis in 0..3 {
+        let d = dir[axis];
+        if d > 0.0 {
+            step[axis] = 1.0;
+            t_max[axis] = (cell[axis] + 1.0 - a[axis]) / d;
+            t_delta[axis] = 1.0 / d;
+        } else if d < 0.0 {
+            step[axis] = -1.0;
+            t_max[axis] = (a[axis] - cell[axis]) / -d;
+            t_delta[axis] = -1.0 / d;
+        }
+    }
+    let as_coord = |c: &[f64; 3]| BlockCoord::new(c[0] as i32, c[1] as i32, c[2] as i32);
+    visit(as_coord(&cell));
+    // A band segment spans a few blocks; the bound only guards against degenerate input.
+    for _ in 0..64 {
+        if cell == end {
+            break;
+        }
+        let axis = if t_max[0] <= t_max[1] && t_max[0] <= t_max[2] {
+            0
+        } else if t_max[1] <= t_max[2] {
+            1
+        } else {
+            2
+        };
+        if t_max[axis] > 1.0 {
+            break;
+        }
+        cell[axis] += step[axis];
+        t_max[axis] += t_delta[axis];
+        visit(as_coord(&cell));
+    }
+}
+
+/// Updates the voxels of one block from the frame; returns how many changed.
+fn update_block(block: &mut Block, ctx: &FrameContext<'_>) -> usize {
+    let side = BLOCK_SIDE as i32;
+    let origin = Vector3::new(
+        (block.coord.x * side) as f32,
+        (block.coord.y * side) as f32,
+        (block.coord.z * side) as f32,
+    ) * ctx.voxel_size_m;
+    let r = &ctx.camera_from_world_rotation;
+    let base = r * origin + ctx.camera_from_world_translation;
+    let step_x: Vector3<f32> = r.column(0) * ctx.voxel_size_m;
+    let step_y: Vector3<f32> = r.column(1) * ctx.voxel_size_m;
+    let step_z: Vector3<f32> = r.column(2) * ctx.voxel_size_m;
+    let inv_trunc = 1.0 / ctx.truncation_m;
+    let width_f = ctx.width as f32;
+    let height_f = ctx.height as f32;
+    let mut updated = 0;
+    for k in 0..BLOCK_SIDE {
+        for j in 0..BLOCK_SIDE {
+            let row_start = base + step_y * j as f32 + step_z * k as f32;
+            for i in 0..BLOCK_SIDE {
+                let p = row_start + step_x * i as f32;
+                if p.z <= 0.0 {
+                    continue;
+                }
+                let inv_z = 1.0 / p.z;
+                let u = ctx.fx * p.x * inv_z + ctx.cx;
+                let v = ctx.fy * p.y * inv_z + ctx.cy;
+                // Round to nearest: pixel n covers [n - 0.5, n + 0.5). NaN fails the tests.
+                if !(u >= -0.5 && u < width_f - 0.5 && v >= -0.5 && v < height_f - 0.5) {
+                    continue;
+                }
+                let pixel = (v + 0.5) as usize * ctx.width + (u + 0.5) as usize;
+                let d = ctx.depth_m[pixel];
+                if !(d >= ctx.min_depth_m && d < ctx.max_depth_m) {
+                    continue;
+                }
+                let mut sdf = d - p.z;
+                if ctx.sdf_mode == SdfMode::AlongRay {
+                    sdf *= p.norm() * inv_z;
+                }
+                if sdf < -ctx.truncation_m {
+                    continue;
+                }
+                let tsdf = (sdf * inv_trunc).min(1.0);
+                // Behind the surface the projective distance is least trustworthy (at grazing
+                // angles a voxel just inside is "far" behind along the ray): its weight drops
+                // linearly from 1 at one voxel behind to 0 at one truncation (voxblox).
+                let w_obs = if sdf < -ctx.voxel_size_m {
+                    (ctx.truncation_m + sdf) / (ctx.truncation_m - ctx.voxel_size_m)
+                } else {
+                    1.0
+                };
+                if w_obs <= 0.0 {
+                    continue;
+                }
+                let idx = local_index(i, j, k);
+                let w = block.weight[idx];
+                let new_w = w + w_obs;
+                block.tsdf[idx] = (block.tsdf[idx] * w + tsdf * w_obs) / new_w;
+                if let Some(colors) = ctx.color {
+                    let c_new = colors[pixel];
+                    let c = &mut block.color[idx];
+                    for ch in 0..3 {
+                        let avg = (c[ch] as f32 * w + c_new[ch] as f32 * w_obs) / new_w;
+                        c[ch] = (avg + 0.5) as u8;
+                    }
+                }
+                block.weight[idx] = new_w.min(ctx.max_weight);
+                updated += 1;
+            }
+        }
+    }
+    if updated > 0 {
+        block.modified_generation = ctx.generation;
+    }
+    updated
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::fusion::test_scene::{plane_depth, test_camera};
+
+    #[test]
+    fn dda_visits_contiguous_cells() {
+        let a = Vector3::new(0.2, 0.3, 0.1);
+        let b = Vector3::new(2.7, -1.4, 0.9);
+        let mut cells = Vec::new();
+        walk_cells(&a, &b, |c| cells.push(c));
+        assert_eq!(cells.first(), Some(&BlockCoord::new(0, 0, 0)));
+        assert_eq!(cells.last(), Some(&BlockCoord::new(2, -2, 0)));
+        for w in cells.windows(2) {
+            let d = (w[1].x - w[0].x).abs() + (w[1].y - w[0].y).abs() + (w[1].z - w[0].z).abs();
+            assert_eq!(d, 1, "face-connected steps: {cells:?}");
+        }
+    }
+
+    #[test]
+    fn rejects_bad_input_without_change() {
+        let camera = test_camera();
+        let mut volume = TsdfVolume::new(TsdfConfig::default()).expect("valid");
+        let depth = plane_depth(&camera, 0.05);
+        let mut nan_pose = Pose::identity();
+        nan_pose.translation.vector.x = f64::NAN;
+        assert!(matches!(
+            volume.integrate(&camera, &nan_pose, &depth, None),
+            Err(FusionError::NonFinitePose { .. })
+        ));
+        let small = DepthImage::new(10, 10, 0.05);
+        let err = volume
+            .integrate(&camera, &Pose::identity(), &small, None)
+            .unwrap_err();
+        assert!(matches!(err, FusionError::ImageSize { what: "depth", .. }));
+        assert!(err.to_string().contains("10x10"), "{err}");
+        let color = Rgb8Image::new(3, 3, [0; 3]);
+        assert!(matches!(
+            volume.integrate(&camera, &Pose::identity(), &depth, Some(&color)),
+            Err(FusionError::ImageSize { what: "colour", .. })
+        ));
+        assert_eq!(volume.block_count(), 0);
+        assert_eq!(volume.generation(), 0);
+    }
+
+    #[test]
+    fn rejects_bad_config() {
+        for config in [
+            TsdfConfig {
+                voxel_size_m: 0.0,
+                ..TsdfConfig::default()
+            },
+            TsdfConfig {
+                voxel_size_m: f64::NAN,
+                ..TsdfConfig::default()
+            },
+            TsdfConfig {
+                truncation_m: 0.0001,
+                ..TsdfConfig::default()
+            },
+            TsdfConfig {
+                max_weight: 0.0,
+                ..TsdfConfig::default()
+            },
+        ] {
+            assert!(matches!(
+                TsdfVolume::new(config),
+                Err(FusionError::InvalidConfig { .. })
+            ));
+        }
+        let err = TsdfVolume::new(TsdfConfig {
+            voxel_size_m: 0.0,
+            ..TsdfConfig::default()
+        })
+        .unwrap_err();
+        assert!(err.to_string().contains("voxel_size_m"), "{err}");
+    }
+
+    #[test]
+    fn plane_gives_exact_signed_distance_and_capped_weight() {
+        // A fronto-parallel plane at z = 50 mm seen from the origin: along z the signed
+        // distance of a voxel at z is exactly 0.05 - z, independent of the pixel rounding.
+        let camera = test_camera();
+        let config = TsdfConfig {
+            voxel_size_m: 0.002,
+            truncation_m: 0.006,
+            max_weight: 3.0,
+            parallel: false,
+            ..TsdfConfig::default()
+        };
+        let mut volume = TsdfVolume::new(config).expect("valid");
+        let depth = plane_depth(&camera, 0.05);
+        for _ in 0..5 {
+            volume
+                .integrate(&camera, &Pose::identity(), &depth, None)
+                .expect("integrates");
+        }
+        // Voxel (0, 0, 24) has its centre at z = 48 mm: 2 mm in front = 1/3 truncation.
+        let (tsdf, weight) = volume.voxel([0, 0, 24]).expect("allocated");
+        assert!((tsdf - 1.0 / 3.0).abs() < 1e-5, "tsdf {tsdf}");
+        assert_eq!(weight, 3.0, "weight capped at max_weight");
+        let (tsdf_behind, _) = volume.voxel([0, 0, 27]).expect("allocated");
+        assert!((tsdf_behind + 2.0 / 3.0).abs() < 1e-5, "tsdf {tsdf_behind}");
+        // Beyond one truncation behind the surface nothing is observed.
+        assert!(volume.voxel([0, 0, 29]).is_none_or(|(_, w)| w == 0.0));
+    }
+
+    #[test]
+    fn weight_cap_lets_the_map_adapt() {
+        // With a cap of 4 the running average is an exponential filter with factor 4/5 per
+        // frame: after the plane moves, the old value fades geometrically.
+        let camera = test_camera();
+        let config = TsdfConfig {
+            voxel_size_m: 0.002,
+            truncation_m: 0.006,
+            max_weight: 4.0,
+            parallel: false,
+            ..TsdfConfig::default()
+        };
+        let mut volume = TsdfVolume::new(config).expect("valid");
+        for _ in 0..20 {
+            volume
+                .integrate(
+                    &camera,
+                    &Pose::identity(),
+                    &plane_depth(&camera, 0.05),
+                    None,
+                )
+                .expect("integrates");
+        }
+        for _ in 0..20 {
+            volume
+                .integrate(
+                    &camera,
+                    &Pose::identity(),
+                    &plane_depth(&camera, 0.052),
+                    None,
+                )
+                .expect("integrates");
+        }
+        // Voxel z = 50 mm: 2 mm in front of the new plane = 1/3; old value was 0.
+        let (tsdf, _) = volume.voxel([0, 0, 25]).expect("allocated");
+        let expected = 1.0 / 3.0 * (1.0 - (0.8f32).powi(20));
+        assert!((tsdf - expected).abs() < 1e-4, "{tsdf} vs {expected}");
+    }
+
+    #[test]
+    fn parallel_and_serial_agree() {
+        let camera = test_camera();
+        let depth = plane_depth(&camera, 0.04);
+        let pose = Pose::new(
+            Vector3::new(0.001, -0.002, 0.0),
+            Vector3::new(0.1, 0.05, 0.0),
+        );
+        let mut results = Vec::new();
+        for parallel in [false, true] {
+            let mut volume = TsdfVolume::new(TsdfConfig {
+                parallel,
+                ..TsdfConfig::default()
+            })
+            .expect("valid");
+            volume.integrate(&camera, &pose, &depth, None).expect("ok");
+            let mut voxels: Vec<(BlockCoord, Vec<u32>)> = volume
+                .blocks()
+                .iter()
+                .map(|b| (b.coord, b.tsdf.iter().map(|t| t.to_bits()).collect()))
+                .collect();
+            voxels.sort_by_key(|(c, _)| *c);
+            results.push(voxels);
+        }
+        assert_eq!(results[0], results[1]);
+    }
+}
