@@ -1,10 +1,61 @@
-//! `edam eval mesh` (under construction).
+//! `edam eval mesh`: accuracy, completeness and Chamfer distance of a mesh against a
+//! ground-truth mesh.
+
+use std::path::PathBuf;
+
+use edam::eval::mesh::{MeshEvalConfig, evaluate_mesh};
+use edam::io::ply::read_ply;
 
 /// Arguments of `edam eval mesh`.
 #[derive(Debug, clap::Args)]
-pub struct EvalMeshArgs {}
+pub struct EvalMeshArgs {
+    /// Ground-truth mesh (PLY).
+    #[arg(long)]
+    pub gt: PathBuf,
+    /// Estimated mesh (PLY), in the same frame.
+    #[arg(long)]
+    pub est: PathBuf,
+    /// Completeness tolerance, millimetres.
+    #[arg(long, default_value_t = 1.0)]
+    pub tolerance_mm: f64,
+    /// Ground-truth surface sample spacing, millimetres.
+    #[arg(long, default_value_t = 0.2)]
+    pub sample_spacing_mm: f64,
+    /// Count in completeness only the ground truth within this distance of an estimated
+    /// vertex (leaves out what no camera saw). Default: all of the ground truth.
+    #[arg(long)]
+    pub seen_radius_mm: Option<f64>,
+    /// Print JSON instead of text.
+    #[arg(long)]
+    pub json: bool,
+}
 
-/// Runs the subcommand.
-pub fn run(_args: EvalMeshArgs) -> anyhow::Result<()> {
-    anyhow::bail!("edam eval mesh is not implemented yet")
+/// Runs `edam eval mesh`.
+pub fn run(args: EvalMeshArgs) -> anyhow::Result<()> {
+    let gt = read_ply(&args.gt)?;
+    let est = read_ply(&args.est)?;
+    let config = MeshEvalConfig {
+        tolerance_m: args.tolerance_mm * 1e-3,
+        sample_spacing_m: args.sample_spacing_mm * 1e-3,
+        seen_radius_m: args.seen_radius_mm.map(|r| r * 1e-3),
+    };
+    let m = evaluate_mesh(&gt, &est, &config)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&m)?);
+    } else {
+        println!(
+            "accuracy (estimate -> GT surface): mean {:.4} mm, median {:.4} mm, p95 {:.4} mm \
+             over {} vertices",
+            m.accuracy_mean_mm, m.accuracy_median_mm, m.accuracy_p95_mm, m.estimate_vertices
+        );
+        println!(
+            "completeness: {:.2} % of {:.2} cm^2 of GT within {} mm (GT -> estimate mean {:.4} mm)",
+            100.0 * m.completeness,
+            m.ground_truth_area_cm2,
+            m.completeness_tolerance_mm,
+            m.completeness_mean_mm
+        );
+        println!("chamfer: {:.4} mm", m.chamfer_mm);
+    }
+    Ok(())
 }

@@ -57,6 +57,7 @@
 pub mod chunks;
 pub mod config;
 pub mod marching_cubes;
+pub mod poses;
 pub mod serialize;
 pub mod volume;
 
@@ -67,6 +68,7 @@ mod tests;
 
 pub use chunks::{ChunkId, ChunkMesher, MeshChunk, merge_chunks};
 pub use config::{SdfMode, TsdfConfig};
+pub use poses::{match_poses_to_frames, require_pose_for_every_frame};
 pub use volume::{BLOCK_SIDE, BlockCoord, IntegrationStats, TsdfVolume, VOXELS_PER_BLOCK};
 
 use thiserror::Error;
@@ -115,6 +117,24 @@ pub enum FusionError {
     InvalidChunkSize {
         /// The offending size.
         got: u32,
+    },
+    /// A frame has no pose in the trajectory.
+    #[error(
+        "frame {frame} (t = {timestamp_s:.6} s) has no pose within {tolerance_s} s: the trajectory has {poses} poses from {first_pose_s:.6} to {last_pose_s:.6} s (shorter than the sequence?)"
+    )]
+    MissingPose {
+        /// Frame index in the sequence.
+        frame: usize,
+        /// The frame's time stamp, seconds.
+        timestamp_s: f64,
+        /// Largest accepted time difference, seconds.
+        tolerance_s: f64,
+        /// Number of poses in the trajectory.
+        poses: usize,
+        /// First pose time, seconds.
+        first_pose_s: f64,
+        /// Last pose time, seconds.
+        last_pose_s: f64,
     },
     /// A serialised map could not be read.
     #[error("map bytes rejected: {0}")]

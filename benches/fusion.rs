@@ -1,0 +1,178 @@
+//! TSDF fusion benchmarks on an analytic endoscopy-like scene: a capped tube (radius 12 mm,
+//! end wall 80 mm ahead) seen from inside by a 320x256 camera with the Hamlyn intrinsics,
+//! moving 0.1 mm per frame with a small wobble, at EDaM's 1 mm voxels and 5 mm truncation.
+//!
+//! - `integrate/320x256_1mm/{parallel,one_thread}`: one frame into a warm map;
+//! - `remesh/keyframe`: re-meshing the chunks one new keyframe touched (`ChunkMesher::update`);
+//! - `run/1200_frames`: 1200 integrations plus the final full mesh (the paper's ~7 s figure).
+
+use std::hint::black_box;
+
+use criterion::{BatchSize, Criterion, criterion_group, criterion_main};
+use edam::fusion::{ChunkMesher, TsdfConfig, TsdfVolume};
+use edam::geometry::{PinholeCamera, Pose};
+use edam::image::{DepthImage, Rgb8Image};
+use nalgebra::{Point3, Translation3, UnitQuaternion, Vector3};
+
+const RADIUS_M: f64 = 0.012;
+const END_WALL_M: f64 = 0.08;
+const DISTINCT_FRAMES: usize = 100;
+
+fn camera() -> PinholeCamera {
+    PinholeCamera::new(383.1901395, 383.1901395, 155.966, 124.334, 320, 256).expect("valid")
+}
+
+/// Frame `i` of a back-and-forth path of `DISTINCT_FRAMES` poses.
+fn pose(i: usize) -> Pose {
+    let k = i % (2 * DISTINCT_FRAMES);
+    let k = if k < DISTINCT_FRAMES {
+        k
+    } else {
+        2 * DISTINCT_FRAMES - 1 - k
+    } as f64;
+    let t = Vector3::new(
+        0.002 * (k * 0.05).sin(),
+        0.0015 * (k * 0.07).cos(),
+        1e-4 * k,
+    );
+    let r = UnitQuaternion::from_euler_angles(
+        0.05 * (k * 0.03).sin(),
+        0.05 * (k * 0.04).cos(),
+        0.01 * k,
+    );
+    Pose::from_parts(Translation3::from(t), r)
+}
+
+/// Z-depth of the capped tube `x^2 + y^2 = R^2, z < END_WALL_M` seen from `world_from_camera`.
+fn render(camera: &PinholeCamera, world_from_camera: &Pose) -> DepthImage {
+    let mut depth = DepthImage::new(camera.width, camera.height, f32::NAN);
+    let o = world_from_camera.translation.vector;
+    for v in 0..camera.height {
+        for u in 0..camera.width {
+            let ray_c = camera.unproject(u as f64, v as f64, 1.0);
+            let d = world_from_camera.rotation * ray_c;
+            // Ray o + s d; wall: (ox + s dx)^2 + (oy + s dy)^2 = R^2, far root (inside).
+            let a = d.x * d.x + d.y * d.y;
+            let b = 2.0 * (o.x * d.x + o.y * d.y);
+            let c = o.x * o.x + o.y * o.y - RADIUS_M * RADIUS_M;
+            let mut s = f64::INFINITY;
+            if a > 0.0 {
+                let disc = b * b - 4.0 * a * c;
+                if disc >= 0.0 {
+                    s = (-b + disc.sqrt()) / (2.0 * a);
+                }
+            }
+            if d.z > 0.0 {
+                s = s.min((END_WALL_M - o.z) / d.z);
+            }
+            // s is the z-depth because ray_c.z = 1.
+            if s.is_finite() && s > 0.0 {
+                depth.set(u, v, s as f32);
+            }
+        }
+    }
+    depth
+}
+
+struct Scene {
+    camera: PinholeCamera,
+    depths: Vec<DepthImage>,
+    color: Rgb8Image,
+}
+
+fn scene() -> Scene {
+    let camera = camera();
+    let depths = (0..DISTINCT_FRAMES)
+        .map(|i| render(&camera, &pose(i)))
+        .collect();
+    Scene {
+        camera,
+        depths,
+        color: Rgb8Image::new(camera.width, camera.height, [180, 90, 80]),
+    }
+}
+
+fn frame(scene: &Scene, i: usize) -> (&DepthImage, Pose) {
+    let k = i % (2 * DISTINCT_FRAMES);
+    let k = if k < DISTINCT_FRAMES {
+        k
+    } else {
+        2 * DISTINCT_FRAMES - 1 - k
+    };
+    (&scene.depths[k], pose(i))
+}
+
+fn warm_volume(scene: &Scene, parallel: bool, frames: usize) -> TsdfVolume {
+    let mut volume = TsdfVolume::new(TsdfConfig {
+        parallel,
+        ..TsdfConfig::default()
+    })
+    .expect("valid config");
+    for i in 0..frames {
+        let (depth, pose) = frame(scene, i);
+        volume
+            .integrate(&scene.camera, &pose, depth, Some(&scene.color))
+            .expect("integrates");
+    }
+    volume
+}
+
+fn benches(c: &mut Criterion) {
+    let scene = scene();
+    let _ = Point3::<f64>::origin();
+
+    let mut group = c.benchmark_group("integrate/320x256_1mm");
+    for (name, parallel) in [("parallel", true), ("one_thread", false)] {
+        let mut volume = warm_volume(&scene, parallel, 20);
+        let mut i = 20;
+        group.bench_function(name, |b| {
+            b.iter(|| {
+                let (depth, pose) = frame(&scene, i);
+                i += 1;
+                black_box(
+                    volume
+                        .integrate(&scene.camera, &pose, depth, Some(&scene.color))
+                        .expect("integrates"),
+                )
+            })
+        });
+    }
+    group.finish();
+
+    let mut group = c.benchmark_group("remesh");
+    let base = warm_volume(&scene, true, 30);
+    let mut mesher = ChunkMesher::new(4).expect("valid");
+    mesher.update(&base);
+    // The keyframe: 10 frames (1 mm) after the last fused one.
+    let (kf_depth, kf_pose) = frame(&scene, 40);
+    group.bench_function("keyframe", |b| {
+        b.iter_batched(
+            || {
+                let mut volume = base.clone();
+                volume
+                    .integrate(&scene.camera, &kf_pose, kf_depth, Some(&scene.color))
+                    .expect("integrates");
+                (volume, mesher.clone())
+            },
+            |(volume, mut mesher)| black_box(mesher.update(&volume).len()),
+            BatchSize::LargeInput,
+        )
+    });
+    group.bench_function("full_mesh", |b| {
+        b.iter(|| black_box(base.extract_mesh().triangles.len()))
+    });
+    group.finish();
+
+    let mut group = c.benchmark_group("run");
+    group.sample_size(10);
+    group.bench_function("1200_frames", |b| {
+        b.iter(|| {
+            let volume = warm_volume(&scene, true, 1200);
+            black_box(volume.extract_mesh().triangles.len())
+        })
+    });
+    group.finish();
+}
+
+criterion_group!(fusion, benches);
+criterion_main!(fusion);
