@@ -12,7 +12,7 @@ use criterion::{BatchSize, Criterion, criterion_group, criterion_main};
 use edam::fusion::{ChunkMesher, TsdfConfig, TsdfVolume};
 use edam::geometry::{PinholeCamera, Pose};
 use edam::image::{DepthImage, Rgb8Image};
-use nalgebra::{Point3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Translation3, UnitQuaternion, Vector3};
 
 const RADIUS_M: f64 = 0.012;
 const END_WALL_M: f64 = 0.08;
@@ -119,7 +119,22 @@ fn warm_volume(scene: &Scene, parallel: bool, frames: usize) -> TsdfVolume {
 
 fn benches(c: &mut Criterion) {
     let scene = scene();
-    let _ = Point3::<f64>::origin();
+    {
+        // Context for the figures: how much work one frame is.
+        let mut volume = warm_volume(&scene, true, 20);
+        let (depth, pose) = frame(&scene, 20);
+        let stats = volume
+            .integrate(&scene.camera, &pose, depth, Some(&scene.color))
+            .expect("integrates");
+        let valid = depth.data().iter().filter(|d| d.is_finite()).count();
+        eprintln!(
+            "scene: {valid} valid pixels; one frame visits {} blocks ({} voxels updated); map {} \
+             blocks",
+            stats.blocks_visited,
+            stats.voxels_updated,
+            volume.block_count()
+        );
+    }
 
     let mut group = c.benchmark_group("integrate/320x256_1mm");
     for (name, parallel) in [("parallel", true), ("one_thread", false)] {

@@ -36,6 +36,11 @@ pub struct TsdfConfig {
     /// forgets old observations exponentially, so the map keeps adapting to tissue motion and
     /// pose corrections.
     pub max_weight: f32,
+    /// Allocation casts the rays of every `allocation_stride_px`-th pixel in both directions
+    /// (default 1: every pixel). A block of 8 voxels spans 10 or more pixels at endoscopic
+    /// depths, so 2 misses at most slivers of the band thinner than two pixel footprints
+    /// (about 0.5 mm at 80 mm), and is 3 to 4 times cheaper.
+    pub allocation_stride_px: u32,
     /// Signed distance convention (default along z).
     pub sdf_mode: SdfMode,
     /// Use rayon over blocks (default true). False runs everything on the calling thread, for
@@ -51,6 +56,7 @@ impl Default for TsdfConfig {
             min_depth_m: 0.0,
             max_depth_m: 0.3,
             max_weight: 64.0,
+            allocation_stride_px: 1,
             sdf_mode: SdfMode::AlongZ,
             parallel: true,
         }
@@ -97,6 +103,9 @@ impl TsdfConfig {
                 self.max_weight as f64,
                 "a finite weight cap >= 1 observation",
             );
+        }
+        if self.allocation_stride_px == 0 {
+            return bad("allocation_stride_px", 0.0, "a pixel stride of at least 1");
         }
         Ok(())
     }

@@ -149,7 +149,8 @@ impl TsdfVolume {
     }
 
     /// Rebuilds a map from [`Self::to_bytes`] output. `parallel` is not stored (it is a
-    /// property of the process, not of the map) and is taken from the argument.
+    /// property of the process, not of the map) and is taken from the argument; the
+    /// allocation stride takes its default.
     pub fn from_bytes(bytes: &[u8], parallel: bool) -> Result<Self, FusionError> {
         if bytes.len() < MAGIC.len() || &bytes[..MAGIC.len()] != MAGIC {
             return Err(MapFormatError::BadMagic.into());
@@ -214,6 +215,7 @@ impl TsdfVolume {
             max_weight,
             sdf_mode,
             parallel,
+            ..TsdfConfig::default()
         };
         config.validate()?;
         let count = count as usize;

@@ -337,37 +337,63 @@ impl TsdfVolume {
         let width = depth_m.width() as usize;
         self.row_coords.resize_with(height, Vec::new);
         let rotation = world_from_camera.rotation.to_rotation_matrix().into_inner();
-        let translation = world_from_camera.translation.vector;
         let config = self.config;
+        let stride = config.allocation_stride_px.max(1) as usize;
         let data = depth_m.data();
         // Grid coordinates `q = p / voxel + 0.5` put voxel centre g at g + 0.5, so the cells
-        // of size 8 in q are exactly the blocks (voxel g belongs to floor(g / 8)).
+        // of size 8 in q are exactly the blocks (voxel g belongs to floor(g / 8)). `f32` is
+        // ample in block units (a 1 km map is 1.25e5 blocks at 1 mm voxels; errors ~1e-2
+        // voxel there, ~1e-6 voxel at endoscopic scale).
         let inv_block = 1.0 / (config.voxel_size_m * BLOCK_SIDE as f64);
         let shift = 0.5 / BLOCK_SIDE as f64;
+        let origin = (world_from_camera.translation.vector * inv_block)
+            .add_scalar(shift)
+            .cast::<f32>();
+        // World direction of the ray through pixel (u, v) with unit z, in block units:
+        // R (x_u, y_v, 1) = R.col0 x_u + R.col1 y_v + R.col2.
+        let col0 = (rotation.column(0) * inv_block).cast::<f32>();
+        let col1 = (rotation.column(1) * inv_block).cast::<f32>();
+        let col2 = (rotation.column(2) * inv_block).cast::<f32>();
+        let (fx, fy, cx, cy) = (
+            camera.fx as f32,
+            camera.fy as f32,
+            camera.cx as f32,
+            camera.cy as f32,
+        );
+        let (min_d, max_d, trunc) = (
+            config.min_depth_m as f32,
+            config.max_depth_m as f32,
+            config.truncation_m as f32,
+        );
         let fill_row = |(v, coords): (usize, &mut Vec<BlockCoord>)| {
             coords.clear();
+            if v % stride != 0 {
+                return;
+            }
             let row = &data[v * width..(v + 1) * width];
-            for (u, &d) in row.iter().enumerate() {
-                let d = d as f64;
-                if !(d >= config.min_depth_m && d < config.max_depth_m) {
+            let row_dir = col1 * ((v as f32 - cy) / fy) + col2;
+            for u in (0..width).step_by(stride) {
+                let d = row[u];
+                if !(d >= min_d && d < max_d) {
                     continue;
                 }
-                let ray = Vector3::new(
-                    (u as f64 - camera.cx) / camera.fx,
-                    (v as f64 - camera.cy) / camera.fy,
-                    1.0,
-                );
-                let z0 = (d - config.truncation_m).max(1e-6);
-                let z1 = d + config.truncation_m;
-                let a = (rotation * (ray * z0) + translation) * inv_block;
-                let b = (rotation * (ray * z1) + translation) * inv_block;
-                let a = a.add_scalar(shift);
-                let b = b.add_scalar(shift);
+                let dir = col0 * ((u as f32 - cx) / fx) + row_dir;
+                let z0 = (d - trunc).max(1e-6);
+                let z1 = d + trunc;
+                let a = origin + dir * z0;
+                let b = origin + dir * z1;
+                // Most rays' bands lie inside one block, the same as their neighbour's.
+                let ca = BlockCoord::new(floor_i32(a.x), floor_i32(a.y), floor_i32(a.z));
+                if coords.last() == Some(&ca)
+                    && ca == BlockCoord::new(floor_i32(b.x), floor_i32(b.y), floor_i32(b.z))
+                {
+                    continue;
+                }
                 walk_cells(&a, &b, |c| {
                     // Neighbouring rays cross the same few blocks: a short look-back removes
                     // most duplicates before the hash map sees them.
                     let n = coords.len();
-                    if !coords[n.saturating_sub(8)..].contains(&c) {
+                    if !coords[n.saturating_sub(6)..].contains(&c) {
                         coords.push(c);
                     }
                 });
@@ -446,34 +472,41 @@ fn check_size(
     }
 }
 
+/// `floor` as an integer, without the libm call (`f32::floor` is not inlined without SSE4.1).
+#[inline]
+fn floor_i32(x: f32) -> i32 {
+    let t = x as i32;
+    t - ((t as f32) > x) as i32
+}
+
 /// Visits the unit grid cells crossed by the segment `a -> b` (3-D DDA, Amanatides and Woo
 /// 1987), `a`'s cell first.
-fn walk_cells(a: &Vector3<f64>, b: &Vector3<f64>, mut visit: impl FnMut(BlockCoord)) {
-    let mut cell = [a.x.floor(), a.y.floor(), a.z.floor()];
-    let end = [b.x.floor(), b.y.floor(), b.z.floor()];
+#[inline]
+fn walk_cells(a: &Vector3<f32>, b: &Vector3<f32>, mut visit: impl FnMut(BlockCoord)) {
+    let mut cell = [floor_i32(a.x), floor_i32(a.y), floor_i32(a.z)];
+    let end = [floor_i32(b.x), floor_i32(b.y), floor_i32(b.z)];
+    visit(BlockCoord::new(cell[0], cell[1], cell[2]));
+    if cell == end {
+        return;
+    }
     let dir = b - a;
-    let mut step = [0.0f64; 3];
-    let mut t_max = [f64::INFINITY; 3];
-    let mut t_delta = [f64::INFINITY; 3];
+    let mut step = [0i32; 3];
+    let mut t_max = [f32::INFINITY; 3];
+    let mut t_delta = [f32::INFINITY; 3];
     for axis in 0..3 {
         let d = dir[axis];
         if d > 0.0 {
-            step[axis] = 1.0;
-            t_max[axis] = (cell[axis] + 1.0 - a[axis]) / d;
+            step[axis] = 1;
+            t_max[axis] = (cell[axis] as f32 + 1.0 - a[axis]) / d;
             t_delta[axis] = 1.0 / d;
         } else if d < 0.0 {
-            step[axis] = -1.0;
-            t_max[axis] = (a[axis] - cell[axis]) / -d;
+            step[axis] = -1;
+            t_max[axis] = (a[axis] - cell[axis] as f32) / -d;
             t_delta[axis] = -1.0 / d;
         }
     }
-    let as_coord = |c: &[f64; 3]| BlockCoord::new(c[0] as i32, c[1] as i32, c[2] as i32);
-    visit(as_coord(&cell));
     // A band segment spans a few blocks; the bound only guards against degenerate input.
     for _ in 0..64 {
-        if cell == end {
-            break;
-        }
         let axis = if t_max[0] <= t_max[1] && t_max[0] <= t_max[2] {
             0
         } else if t_max[1] <= t_max[2] {
@@ -486,7 +519,10 @@ fn walk_cells(a: &Vector3<f64>, b: &Vector3<f64>, mut visit: impl FnMut(BlockCoo
         }
         cell[axis] += step[axis];
         t_max[axis] += t_delta[axis];
-        visit(as_coord(&cell));
+        visit(BlockCoord::new(cell[0], cell[1], cell[2]));
+        if cell == end {
+            break;
+        }
     }
 }
 
@@ -575,9 +611,16 @@ mod tests {
     use crate::fusion::test_scene::{plane_depth, test_camera};
 
     #[test]
+    fn fast_floor_matches_floor() {
+        for x in [-2.5f32, -2.0, -0.1, 0.0, 0.3, 1.0, 7.99, -7.99] {
+            assert_eq!(floor_i32(x), x.floor() as i32, "{x}");
+        }
+    }
+
+    #[test]
     fn dda_visits_contiguous_cells() {
-        let a = Vector3::new(0.2, 0.3, 0.1);
-        let b = Vector3::new(2.7, -1.4, 0.9);
+        let a = Vector3::new(0.2f32, 0.3, 0.1);
+        let b = Vector3::new(2.7f32, -1.4, 0.9);
         let mut cells = Vec::new();
         walk_cells(&a, &b, |c| cells.push(c));
         assert_eq!(cells.first(), Some(&BlockCoord::new(0, 0, 0)));
