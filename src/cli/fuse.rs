@@ -38,6 +38,9 @@ pub struct FuseArgs {
     /// Weight cap per voxel, in observations.
     #[arg(long, default_value_t = 64.0)]
     pub max_weight: f32,
+    /// Allocate blocks from every N-th pixel's ray (both directions); 1 = every pixel.
+    #[arg(long, default_value_t = 2)]
+    pub allocation_stride_px: u32,
     /// Depth PNG units per metre (default: the layout's).
     #[arg(long)]
     pub depth_scale: Option<f64>,
@@ -156,6 +159,7 @@ fn fuse(args: &FuseArgs) -> anyhow::Result<()> {
             truncation_m: args.truncation_m,
             max_depth_m: args.max_depth_m,
             max_weight: args.max_weight,
+            allocation_stride_px: args.allocation_stride_px,
             parallel,
             ..TsdfConfig::default()
         })?,

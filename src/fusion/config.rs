@@ -17,8 +17,8 @@ pub enum SdfMode {
 /// Parameters of a [`TsdfVolume`](super::TsdfVolume).
 ///
 /// The `Default` is EDaM's setting for endoscopy (1 mm voxels, 5 mm truncation), a maximum
-/// depth of 0.3 m (the 300 mm saturation of EDaM's depth), a weight cap of 64 observations and
-/// rayon parallelism on.
+/// depth of 0.3 m (the 300 mm saturation of EDaM's depth), a weight cap of 64 observations,
+/// allocation from every second pixel and rayon parallelism on.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct TsdfConfig {
@@ -37,9 +37,11 @@ pub struct TsdfConfig {
     /// pose corrections.
     pub max_weight: f32,
     /// Allocation casts the rays of every `allocation_stride_px`-th pixel in both directions
-    /// (default 1: every pixel). A block of 8 voxels spans 10 or more pixels at endoscopic
-    /// depths, so 2 misses at most slivers of the band thinner than two pixel footprints
-    /// (about 0.5 mm at 80 mm), and is 3 to 4 times cheaper.
+    /// (default 2; 1 = every pixel; Open3D's `ScalableTSDFVolume` uses 4). A block of 8 voxels
+    /// spans 10 or more pixels at endoscopic depths (8 mm at 0.3 m is 10 pixels at f = 383),
+    /// so a stride of 2 misses at most slivers of the band narrower than two pixel footprints
+    /// (0.4 mm at 80 mm), and allocation costs a quarter. The voxel update itself always uses
+    /// every pixel.
     pub allocation_stride_px: u32,
     /// Signed distance convention (default along z).
     pub sdf_mode: SdfMode,
@@ -56,7 +58,7 @@ impl Default for TsdfConfig {
             min_depth_m: 0.0,
             max_depth_m: 0.3,
             max_weight: 64.0,
-            allocation_stride_px: 1,
+            allocation_stride_px: 2,
             sdf_mode: SdfMode::AlongZ,
             parallel: true,
         }
