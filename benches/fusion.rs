@@ -5,10 +5,16 @@
 //! - `integrate/320x256_1mm/{parallel,one_thread}`: one frame into a warm map;
 //! - `remesh/keyframe`: re-meshing the chunks one new keyframe touched (`ChunkMesher::update`);
 //! - `run/1200_frames`: 1200 integrations plus the final full mesh (the paper's ~7 s figure).
+//!
+//! The groups ending in `_cpu` run on one thread and measure that thread's CPU time (from
+//! `/proc/thread-self/schedstat`, Linux) instead of wall time: on a machine shared with other
+//! jobs, wall time counts the time spent waiting for a core; CPU time does not. That clock
+//! advances at scheduler ticks, so only batches of calls are timed with it.
 
 use std::hint::black_box;
 
-use criterion::{BatchSize, Criterion, criterion_group, criterion_main};
+use criterion::measurement::{Measurement, ValueFormatter};
+use criterion::{BatchSize, Criterion, Throughput, criterion_group, criterion_main};
 use edam::fusion::{ChunkMesher, TsdfConfig, TsdfVolume};
 use edam::geometry::{PinholeCamera, Pose};
 use edam::image::{DepthImage, Rgb8Image};
@@ -117,6 +123,119 @@ fn warm_volume(scene: &Scene, parallel: bool, frames: usize) -> TsdfVolume {
     volume
 }
 
+/// CPU time of the calling thread, nanoseconds (Linux `schedstat`; 0 elsewhere).
+fn thread_cpu_ns() -> u64 {
+    std::fs::read_to_string("/proc/thread-self/schedstat")
+        .ok()
+        .and_then(|s| s.split_whitespace().next()?.parse().ok())
+        .unwrap_or(0)
+}
+
+/// A criterion measurement of the benchmark thread's CPU time.
+struct ThreadCpuTime;
+
+struct NanosFormatter;
+
+impl ValueFormatter for NanosFormatter {
+    fn scale_values(&self, typical_ns: f64, values: &mut [f64]) -> &'static str {
+        let (factor, unit) = if typical_ns < 1e3 {
+            (1.0, "ns")
+        } else if typical_ns < 1e6 {
+            (1e-3, "us")
+        } else if typical_ns < 1e9 {
+            (1e-6, "ms")
+        } else {
+            (1e-9, "s")
+        };
+        values.iter_mut().for_each(|v| *v *= factor);
+        unit
+    }
+    fn scale_throughputs(&self, _: f64, _: &Throughput, values: &mut [f64]) -> &'static str {
+        values.iter_mut().for_each(|v| *v = 1e9 / *v);
+        "iter/s"
+    }
+    fn scale_for_machines(&self, _: &mut [f64]) -> &'static str {
+        "ns"
+    }
+}
+
+impl Measurement for ThreadCpuTime {
+    type Intermediate = u64;
+    type Value = u64;
+    fn start(&self) -> u64 {
+        thread_cpu_ns()
+    }
+    fn end(&self, start: u64) -> u64 {
+        thread_cpu_ns().saturating_sub(start)
+    }
+    fn add(&self, a: &u64, b: &u64) -> u64 {
+        a + b
+    }
+    fn zero(&self) -> u64 {
+        0
+    }
+    fn to_f64(&self, value: &u64) -> f64 {
+        *value as f64
+    }
+    fn formatter(&self) -> &dyn ValueFormatter {
+        &NanosFormatter
+    }
+}
+
+fn cpu_benches(c: &mut Criterion<ThreadCpuTime>) {
+    let scene = scene();
+    let mut group = c.benchmark_group("integrate_cpu");
+    let mut volume = warm_volume(&scene, false, 20);
+    let mut i = 20;
+    group.bench_function("320x256_1mm_one_thread", |b| {
+        b.iter(|| {
+            let (depth, pose) = frame(&scene, i);
+            i += 1;
+            black_box(
+                volume
+                    .integrate(&scene.camera, &pose, depth, Some(&scene.color))
+                    .expect("integrates"),
+            )
+        })
+    });
+    group.finish();
+
+    let mut group = c.benchmark_group("remesh_cpu");
+    let mut base = warm_volume(&scene, false, 30);
+    let mut mesher = ChunkMesher::new(4).expect("valid");
+    mesher.update(&base);
+    let (kf_depth, kf_pose) = frame(&scene, 40);
+    group.bench_function("keyframe_one_thread", |b| {
+        b.iter_batched(
+            || {
+                let mut volume = base.clone();
+                volume
+                    .integrate(&scene.camera, &kf_pose, kf_depth, Some(&scene.color))
+                    .expect("integrates");
+                (volume, mesher.clone())
+            },
+            |(volume, mut mesher)| black_box(mesher.update(&volume).len()),
+            // The thread clock advances in scheduler ticks: time batches, not single calls.
+            BatchSize::NumIterations(32),
+        )
+    });
+    base.set_parallel(false);
+    group.bench_function("full_mesh_one_thread", |b| {
+        b.iter(|| black_box(base.extract_mesh().triangles.len()))
+    });
+    group.finish();
+
+    let mut group = c.benchmark_group("run_cpu");
+    group.sample_size(10);
+    group.bench_function("1200_frames_one_thread", |b| {
+        b.iter(|| {
+            let volume = warm_volume(&scene, false, 1200);
+            black_box(volume.extract_mesh().triangles.len())
+        })
+    });
+    group.finish();
+}
+
 fn benches(c: &mut Criterion) {
     let scene = scene();
     {
@@ -190,4 +309,9 @@ fn benches(c: &mut Criterion) {
 }
 
 criterion_group!(fusion, benches);
-criterion_main!(fusion);
+criterion_group! {
+    name = fusion_cpu;
+    config = Criterion::default().with_measurement(ThreadCpuTime);
+    targets = cpu_benches
+}
+criterion_main!(fusion, fusion_cpu);

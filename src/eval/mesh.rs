@@ -213,7 +213,7 @@ pub fn sample_surface(mesh: &TriangleMesh, spacing_m: f64) -> Vec<(Vector3<f64>,
     for t in &mesh.triangles {
         let [a, b, c] = t.map(|i| to_v(mesh.vertices[i as usize]));
         let area = 0.5 * (b - a).cross(&(c - a)).norm();
-        if !(area > 0.0) {
+        if area.is_nan() || area <= 0.0 {
             continue;
         }
         // n^2 sub-triangles of area area / n^2 ~ spacing^2 / 2.
