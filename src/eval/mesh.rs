@@ -134,6 +134,16 @@ pub fn evaluate_mesh(
         if mesh.triangles.is_empty() {
             return Err(MeshEvalError::EmptyMesh { which });
         }
+        if let Some(i) = mesh
+            .vertices
+            .iter()
+            .position(|v| v.iter().any(|c| !c.is_finite()))
+        {
+            return Err(MeshEvalError::Malformed {
+                which,
+                reason: format!("vertex {i} is not finite: {:?}", mesh.vertices[i]),
+            });
+        }
     }
     let gt_grid = TriangleGrid::new(ground_truth);
     let est_grid = TriangleGrid::new(estimate);
@@ -315,7 +325,11 @@ impl Grid {
                 .map(|i| (extent[i] / c).floor() + 1.0)
                 .product::<f64>()
         };
-        while cells_for(cell) > max_cells {
+        // Bounded: non-finite extents (refused by the callers) must not loop forever.
+        for _ in 0..4096 {
+            if cells_for(cell) <= max_cells {
+                break;
+            }
             cell *= 1.5;
         }
         let dims = [0, 1, 2].map(|i| ((extent[i] / cell).floor() as usize + 1).max(1));
@@ -628,6 +642,15 @@ mod tests {
             evaluate_mesh(&broken, &gt, &MeshEvalConfig::default()),
             Err(MeshEvalError::Malformed {
                 which: "ground truth",
+                ..
+            })
+        ));
+        let mut nan = gt.clone();
+        nan.vertices[0][1] = f32::NAN;
+        assert!(matches!(
+            evaluate_mesh(&gt, &nan, &MeshEvalConfig::default()),
+            Err(MeshEvalError::Malformed {
+                which: "estimate",
                 ..
             })
         ));
