@@ -165,7 +165,9 @@ def run_vbg(args, items, camera, units_per_m, out_dir):
                       args.max_depth_m, multiplier)
         total += time.perf_counter() - start
     start = time.perf_counter()
-    mesh = vbg.extract_triangle_mesh().to_legacy()
+    # Default threshold 3 drops voxels seen fewer than 3 times (strictly more is kept); 0.5
+    # keeps every observed voxel, the rule of edam and of ScalableTSDFVolume.
+    mesh = vbg.extract_triangle_mesh(weight_threshold=0.5).to_legacy()
     mesh_s = time.perf_counter() - start
     path = out_dir / "o3d_vbg.ply"
     o3d.io.write_triangle_mesh(str(path), mesh)

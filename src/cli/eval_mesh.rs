@@ -19,8 +19,11 @@ pub struct EvalMeshArgs {
     #[arg(long, default_value_t = 1.0)]
     pub tolerance_mm: f64,
     /// Ground-truth surface sample spacing, millimetres.
-    #[arg(long, default_value_t = 0.2)]
+    #[arg(long, default_value_t = 0.5)]
     pub sample_spacing_mm: f64,
+    /// Distances are capped here, millimetres (bounds the search and far outliers' weight).
+    #[arg(long, default_value_t = 3.0)]
+    pub max_distance_mm: f64,
     /// Count in completeness only the ground truth within this distance of an estimated
     /// vertex (leaves out what no camera saw). Default: all of the ground truth.
     #[arg(long)]
@@ -37,6 +40,7 @@ pub fn run(args: EvalMeshArgs) -> anyhow::Result<()> {
     let config = MeshEvalConfig {
         tolerance_m: args.tolerance_mm * 1e-3,
         sample_spacing_m: args.sample_spacing_mm * 1e-3,
+        max_distance_m: args.max_distance_mm * 1e-3,
         seen_radius_m: args.seen_radius_mm.map(|r| r * 1e-3),
     };
     let m = evaluate_mesh(&gt, &est, &config)?;

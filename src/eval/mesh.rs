@@ -12,6 +12,10 @@
 //! - **Chamfer distance**: the mean of the two mean distances (estimate to ground truth and
 //!   ground truth to estimate).
 //!
+//! Distances are capped at `max_distance_m` (default 3 mm, three times the usual tolerance): a
+//! sample farther than that from the other mesh counts as that far. This bounds the search
+//! (and the influence of a far outlier on the means) without changing completeness.
+//!
 //! Point-to-triangle distances use the closest-point construction of Ericson, *Real-Time
 //! Collision Detection* (2005), section 5.1.5, and a uniform grid of triangle references so each
 //! query visits only nearby triangles (rings of cells, stopped once no farther cell can hold a
@@ -58,8 +62,10 @@ pub struct MeshEvalConfig {
     /// Distance within which a ground-truth sample counts as reconstructed, metres (default
     /// 0.001).
     pub tolerance_m: f64,
-    /// Spacing of the ground-truth surface samples, metres (default 0.0002).
+    /// Spacing of the ground-truth surface samples, metres (default 0.0005).
     pub sample_spacing_m: f64,
+    /// Distances are capped here, metres (default 0.003); must be at least `tolerance_m`.
+    pub max_distance_m: f64,
     /// If set, ground-truth samples farther than this from every estimated vertex are treated
     /// as unseen and left out of completeness (default `None`: the whole ground truth).
     pub seen_radius_m: Option<f64>,
@@ -69,7 +75,8 @@ impl Default for MeshEvalConfig {
     fn default() -> Self {
         Self {
             tolerance_m: 0.001,
-            sample_spacing_m: 0.0002,
+            sample_spacing_m: 0.0005,
+            max_distance_m: 0.003,
             seen_radius_m: None,
         }
     }
@@ -119,6 +126,13 @@ pub fn evaluate_mesh(
             });
         }
     }
+    if !(config.max_distance_m.is_finite() && config.max_distance_m >= config.tolerance_m) {
+        return Err(MeshEvalError::InvalidConfig {
+            name: "max_distance_m",
+            value: config.max_distance_m,
+            expected: "a finite distance >= tolerance_m",
+        });
+    }
     if let Some(r) = config.seen_radius_m
         && !(r.is_finite() && r > 0.0)
     {
@@ -151,7 +165,7 @@ pub fn evaluate_mesh(
     let mut accuracy: Vec<f64> = estimate
         .vertices
         .par_iter()
-        .map(|v| gt_grid.distance(&to_v(*v)))
+        .map(|v| gt_grid.distance(&to_v(*v), config.max_distance_m))
         .collect();
     let accuracy_mean = accuracy.iter().sum::<f64>() / accuracy.len().max(1) as f64;
     accuracy.sort_unstable_by(f64::total_cmp);
@@ -168,7 +182,7 @@ pub fn evaluate_mesh(
             {
                 return None;
             }
-            Some((est_grid.distance(p), *area))
+            Some((est_grid.distance(p, config.max_distance_m), *area))
         })
         .collect();
     let (mut area_in, mut area_total, mut dist_sum, mut count) = (0.0, 0.0, 0.0, 0usize);
@@ -380,8 +394,9 @@ impl Grid {
 
     /// Visits the items of the cells in rings of growing Chebyshev radius around `p`;
     /// `visit` returns the best distance so far, and the search stops when no cell of the next
-    /// ring can hold anything closer.
-    fn search(&self, p: &Vector3<f64>, mut visit: impl FnMut(u32) -> f64) -> f64 {
+    /// ring can hold anything closer, or nothing closer than `max_m` (then `max_m` is returned
+    /// if nothing nearer was found).
+    fn search(&self, p: &Vector3<f64>, max_m: f64, mut visit: impl FnMut(u32) -> f64) -> f64 {
         let mut best = f64::INFINITY;
         let rel = (p - self.origin) / self.cell_m;
         let mut centre = [0i64; 3];
@@ -432,11 +447,12 @@ impl Grid {
             }
             // Every cell of ring r + 1 is at least r cells (minus the offset of p from the
             // clamped cell) away from p.
-            if best <= (r as f64 - outside) * self.cell_m {
+            let next_ring_m = (r as f64 - outside) * self.cell_m;
+            if best <= next_ring_m || next_ring_m >= max_m {
                 break;
             }
         }
-        best
+        best.min(max_m)
     }
 }
 
@@ -466,11 +482,11 @@ impl<'a> TriangleGrid<'a> {
         }
     }
 
-    /// Distance from `p` to the nearest triangle, metres (infinite for a mesh without
-    /// triangles).
-    pub fn distance(&self, p: &Vector3<f64>) -> f64 {
+    /// Distance from `p` to the nearest triangle, metres, capped at `max_m` (`max_m` for a
+    /// mesh without triangles).
+    pub fn distance(&self, p: &Vector3<f64>, max_m: f64) -> f64 {
         let mut best = f64::INFINITY;
-        self.grid.search(p, |item| {
+        self.grid.search(p, max_m, |item| {
             let t = self.mesh.triangles[item as usize];
             let [a, b, c] = t.map(|i| to_v(self.mesh.vertices[i as usize]));
             best = best.min((closest_point_on_triangle(p, &a, &b, &c) - p).norm());
@@ -507,11 +523,12 @@ impl<'a> PointGrid<'a> {
 
     fn any_within(&self, p: &Vector3<f64>, r: f64) -> bool {
         let mut best = f64::INFINITY;
-        self.grid.search(p, |i| {
+        self.grid.search(p, r, |i| {
             best = best.min((to_v(self.points[i as usize]) - p).norm());
             // Stop as soon as one point is close enough.
             if best <= r { 0.0 } else { best }
-        }) <= r
+        });
+        best <= r
     }
 }
 
@@ -598,7 +615,11 @@ mod tests {
         // area share plus the 1 mm tolerance strip beyond the edge: (10 + 1) / 20.
         let gt = grid_mesh(0.02, 20, 0.0);
         let half = rect_mesh(0.01, 0.02, 10, 20, 0.0);
-        let m = evaluate_mesh(&gt, &half, &MeshEvalConfig::default()).expect("evaluates");
+        let fine = MeshEvalConfig {
+            sample_spacing_m: 0.0002,
+            ..MeshEvalConfig::default()
+        };
+        let m = evaluate_mesh(&gt, &half, &fine).expect("evaluates");
         // Sample spacing 0.2 mm: the strip edge is resolved to about one sample row.
         assert!((m.completeness - 0.55).abs() < 0.01, "{}", m.completeness);
         assert!(m.accuracy_mean_mm < 1e-6);
@@ -680,8 +701,9 @@ mod tests {
             }
             let grid = TriangleGrid::new(&mesh);
             let p = Vector3::new(x, y, z);
-            let fast = grid.distance(&p);
+            let fast = grid.distance(&p, 1.0);
             let slow = brute_force(&mesh, &p);
+            prop_assert!((grid.distance(&p, 0.003) - slow.min(0.003)).abs() < 1e-12);
             prop_assert!((fast - slow).abs() < 1e-12, "{} vs {}", fast, slow);
         }
     }
