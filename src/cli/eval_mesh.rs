@@ -24,6 +24,10 @@ pub struct EvalMeshArgs {
     /// Distances are capped here, millimetres (bounds the search and far outliers' weight).
     #[arg(long, default_value_t = 3.0)]
     pub max_distance_mm: f64,
+    /// Keep in accuracy the estimated vertices whose nearest GT point is on the GT's open
+    /// border (by default they are beyond a cropped GT, unmeasurable, and left out).
+    #[arg(long)]
+    pub keep_beyond_gt_boundary: bool,
     /// Count in completeness only the ground truth within this distance of an estimated
     /// vertex (leaves out what no camera saw). Default: all of the ground truth.
     #[arg(long)]
@@ -41,6 +45,7 @@ pub fn run(args: EvalMeshArgs) -> anyhow::Result<()> {
         tolerance_m: args.tolerance_mm * 1e-3,
         sample_spacing_m: args.sample_spacing_mm * 1e-3,
         max_distance_m: args.max_distance_mm * 1e-3,
+        keep_beyond_boundary: args.keep_beyond_gt_boundary,
         seen_radius_m: args.seen_radius_mm.map(|r| r * 1e-3),
     };
     let m = evaluate_mesh(&gt, &est, &config)?;
@@ -49,8 +54,12 @@ pub fn run(args: EvalMeshArgs) -> anyhow::Result<()> {
     } else {
         println!(
             "accuracy (estimate -> GT surface): mean {:.4} mm, median {:.4} mm, p95 {:.4} mm \
-             over {} vertices",
-            m.accuracy_mean_mm, m.accuracy_median_mm, m.accuracy_p95_mm, m.estimate_vertices
+             over {} vertices ({} beyond the GT border left out)",
+            m.accuracy_mean_mm,
+            m.accuracy_median_mm,
+            m.accuracy_p95_mm,
+            m.estimate_vertices,
+            m.estimate_vertices_beyond_boundary
         );
         println!(
             "completeness: {:.2} % of {:.2} cm^2 of GT within {} mm (GT -> estimate mean {:.4} mm)",

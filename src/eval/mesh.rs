@@ -3,7 +3,11 @@
 //! Definitions (as in the multi-view stereo benchmarks of Seitz et al., CVPR 2006, and Knapitsch
 //! et al., "Tanks and Temples", SIGGRAPH 2017), with distances to *surfaces*, not to vertices:
 //! - **accuracy**: for every estimated vertex, its distance to the nearest point of the
-//!   ground-truth triangles; reported as mean, median and 95th percentile;
+//!   ground-truth triangles; reported as mean, median and 95th percentile. A ground truth
+//!   cropped to what the cameras saw has open borders; an estimated vertex whose nearest
+//!   ground-truth point lies *on* such a border (an edge used by one triangle only) is beyond
+//!   the ground truth, where its error cannot be measured, and is left out (and counted) unless
+//!   `keep_beyond_boundary` is set;
 //! - **completeness**: the ground-truth surface is sampled uniformly by area (each triangle is
 //!   cut into `n^2` similar sub-triangles whose centroids are the samples, `n` chosen from the
 //!   sample spacing); completeness is the area share of samples within `tolerance_m` of the
@@ -66,6 +70,9 @@ pub struct MeshEvalConfig {
     pub sample_spacing_m: f64,
     /// Distances are capped here, metres (default 0.003); must be at least `tolerance_m`.
     pub max_distance_m: f64,
+    /// Keep in accuracy the estimated vertices whose nearest ground-truth point is on the
+    /// ground truth's open border (default false: they are beyond it and left out).
+    pub keep_beyond_boundary: bool,
     /// If set, ground-truth samples farther than this from every estimated vertex are treated
     /// as unseen and left out of completeness (default `None`: the whole ground truth).
     pub seen_radius_m: Option<f64>,
@@ -77,6 +84,7 @@ impl Default for MeshEvalConfig {
             tolerance_m: 0.001,
             sample_spacing_m: 0.0005,
             max_distance_m: 0.003,
+            keep_beyond_boundary: false,
             seen_radius_m: None,
         }
     }
@@ -101,6 +109,8 @@ pub struct MeshMetrics {
     pub chamfer_mm: f64,
     /// Estimated vertices evaluated.
     pub estimate_vertices: usize,
+    /// Estimated vertices left out of accuracy: nearest ground truth on its open border.
+    pub estimate_vertices_beyond_boundary: usize,
     /// Ground-truth samples counted in completeness.
     pub ground_truth_samples: usize,
     /// Ground-truth area counted in completeness, square centimetres.
@@ -162,11 +172,24 @@ pub fn evaluate_mesh(
     let gt_grid = TriangleGrid::new(ground_truth);
     let est_grid = TriangleGrid::new(estimate);
 
-    let mut accuracy: Vec<f64> = estimate
+    let boundary = boundary_edge_masks(ground_truth);
+    let per_vertex: Vec<Option<f64>> = estimate
         .vertices
         .par_iter()
-        .map(|v| gt_grid.distance(&to_v(*v), config.max_distance_m))
+        .map(|v| {
+            let p = to_v(*v);
+            match gt_grid.closest(&p, config.max_distance_m) {
+                Some((d, tri, q)) => {
+                    let beyond = !config.keep_beyond_boundary
+                        && beyond_boundary(ground_truth, &boundary, tri, &q, &p);
+                    (!beyond).then_some(d)
+                }
+                None => Some(config.max_distance_m),
+            }
+        })
         .collect();
+    let beyond = per_vertex.iter().filter(|d| d.is_none()).count();
+    let mut accuracy: Vec<f64> = per_vertex.into_iter().flatten().collect();
     let accuracy_mean = accuracy.iter().sum::<f64>() / accuracy.len().max(1) as f64;
     accuracy.sort_unstable_by(f64::total_cmp);
 
@@ -212,9 +235,74 @@ pub fn evaluate_mesh(
         completeness_tolerance_mm: config.tolerance_m * 1e3,
         completeness_mean_mm: completeness_mean * 1e3,
         chamfer_mm: 0.5 * (accuracy_mean + completeness_mean) * 1e3,
-        estimate_vertices: estimate.vertices.len(),
+        estimate_vertices: accuracy.len(),
+        estimate_vertices_beyond_boundary: beyond,
         ground_truth_samples: count,
         ground_truth_area_cm2: area_total * 1e4,
+    })
+}
+
+/// Per triangle, bit `k` set when its edge `k -> k + 1` is used by no other triangle.
+fn boundary_edge_masks(mesh: &TriangleMesh) -> Vec<u8> {
+    let mut uses: std::collections::HashMap<(u32, u32), u32> =
+        std::collections::HashMap::with_capacity(mesh.triangles.len() * 2);
+    let key = |a: u32, b: u32| (a.min(b), a.max(b));
+    for t in &mesh.triangles {
+        for k in 0..3 {
+            *uses.entry(key(t[k], t[(k + 1) % 3])).or_default() += 1;
+        }
+    }
+    mesh.triangles
+        .iter()
+        .map(|t| {
+            (0..3).fold(0u8, |m, k| {
+                if uses.get(&key(t[k], t[(k + 1) % 3])) == Some(&1) {
+                    m | (1 << k)
+                } else {
+                    m
+                }
+            })
+        })
+        .collect()
+}
+
+/// Whether `p`, whose closest point on triangle `tri` is `q`, lies beyond the mesh: `q` is on
+/// one of the triangle's open-border edges and `p - q` leaves the triangle's plane sideways
+/// (more than 1 um; a point straight above or below the border is not beyond it).
+fn beyond_boundary(
+    mesh: &TriangleMesh,
+    masks: &[u8],
+    tri: usize,
+    q: &Vector3<f64>,
+    p: &Vector3<f64>,
+) -> bool {
+    let mask = masks[tri];
+    if mask == 0 {
+        return false;
+    }
+    let t = mesh.triangles[tri];
+    let [a, b, c] = t.map(|i| to_v(mesh.vertices[i as usize]));
+    let n = (b - a).cross(&(c - a));
+    let offset = p - q;
+    let tangential = if n.norm() > 0.0 {
+        let n = n.normalize();
+        offset - n * offset.dot(&n)
+    } else {
+        offset
+    };
+    if tangential.norm() <= 1e-6 {
+        return false;
+    }
+    (0..3).any(|k| {
+        if mask & (1 << k) == 0 {
+            return false;
+        }
+        let a = to_v(mesh.vertices[t[k] as usize]);
+        let b = to_v(mesh.vertices[t[(k + 1) % 3] as usize]);
+        let ab = b - a;
+        let s = ((q - a).dot(&ab) / ab.norm_squared().max(f64::MIN_POSITIVE)).clamp(0.0, 1.0);
+        // The closest point is computed on the edge itself: exact to rounding.
+        (a + ab * s - q).norm() < 1e-9
     })
 }
 
@@ -482,6 +570,23 @@ impl<'a> TriangleGrid<'a> {
         }
     }
 
+    /// The nearest triangle within `max_m` of `p`: distance (metres), triangle index and the
+    /// closest point on it; `None` if nothing is that close.
+    pub fn closest(&self, p: &Vector3<f64>, max_m: f64) -> Option<(f64, usize, Vector3<f64>)> {
+        let mut best: Option<(f64, usize, Vector3<f64>)> = None;
+        self.grid.search(p, max_m, |item| {
+            let t = self.mesh.triangles[item as usize];
+            let [a, b, c] = t.map(|i| to_v(self.mesh.vertices[i as usize]));
+            let q = closest_point_on_triangle(p, &a, &b, &c);
+            let d = (q - p).norm();
+            if best.is_none_or(|(bd, _, _)| d < bd) {
+                best = Some((d, item as usize, q));
+            }
+            best.map_or(f64::INFINITY, |(bd, _, _)| bd)
+        });
+        best.filter(|(d, _, _)| *d <= max_m)
+    }
+
     /// Distance from `p` to the nearest triangle, metres, capped at `max_m` (`max_m` for a
     /// mesh without triangles).
     pub fn distance(&self, p: &Vector3<f64>, max_m: f64) -> f64 {
@@ -606,6 +711,7 @@ mod tests {
         };
         let m = evaluate_mesh(&gt, &est, &strict).expect("evaluates");
         assert_eq!(m.completeness, 0.0);
+        assert_eq!(m.estimate_vertices_beyond_boundary, 0);
         assert!((m.ground_truth_area_cm2 - 4.0).abs() < 1e-6);
     }
 
@@ -636,6 +742,27 @@ mod tests {
             "{}",
             m.ground_truth_area_cm2
         );
+    }
+
+    #[test]
+    fn vertices_beyond_the_gt_border_are_left_out() {
+        // The estimate is 30 mm wide, the GT 20 mm: the third beyond x = 20 mm is unmeasurable.
+        let gt = grid_mesh(0.02, 10, 0.0);
+        let est = rect_mesh(0.03, 0.02, 15, 10, 0.0001);
+        let far = MeshEvalConfig {
+            max_distance_m: 0.02,
+            ..MeshEvalConfig::default()
+        };
+        let m = evaluate_mesh(&gt, &est, &far).expect("evaluates");
+        assert_eq!(m.estimate_vertices_beyond_boundary, 5 * 11);
+        assert!((m.accuracy_mean_mm - 0.1).abs() < 1e-4, "{m:?}");
+        let keep = MeshEvalConfig {
+            keep_beyond_boundary: true,
+            ..far
+        };
+        let m = evaluate_mesh(&gt, &est, &keep).expect("evaluates");
+        assert_eq!(m.estimate_vertices_beyond_boundary, 0);
+        assert!(m.accuracy_mean_mm > 1.0, "{m:?}");
     }
 
     #[test]
