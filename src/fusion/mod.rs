@@ -137,6 +137,6 @@ pub enum FusionError {
         last_pose_s: f64,
     },
     /// A serialised map could not be read.
-    #[error("map bytes rejected: {0}")]
+    #[error(transparent)]
     Map(#[from] serialize::MapFormatError),
 }
