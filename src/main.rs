@@ -23,6 +23,8 @@ enum Command {
     Info(cli::info::InfoArgs),
     /// Track the camera through a dataset with the photometric keyframe tracker.
     Track(cli::track::TrackArgs),
+    /// Estimate depth for every frame of a dataset with the ONNX depth network.
+    Depth(cli::depth::DepthArgs),
     /// Fuse registered RGB-D frames into a TSDF and extract a mesh.
     Fuse(cli::fuse::FuseArgs),
     /// Draw a mesh and a camera path into a PNG, headless.
@@ -30,6 +32,9 @@ enum Command {
     /// Evaluate trajectories, meshes or depth maps against ground truth.
     #[command(subcommand)]
     Eval(cli::eval::EvalCommand),
+    /// Benchmarks (medians over repeated runs).
+    #[command(subcommand)]
+    Bench(cli::bench::BenchCommand),
     /// Run the demo: synthesise a sequence and run every stage that exists on it.
     Demo(cli::demo::DemoArgs),
 }
@@ -41,9 +46,11 @@ fn main() -> std::process::ExitCode {
         Command::Synth(args) => cli::synth::run(args),
         Command::Info(args) => cli::info::run(args),
         Command::Track(args) => cli::track::run(args),
+        Command::Depth(args) => cli::depth::run(args),
         Command::Fuse(args) => cli::fuse::run(args),
         Command::Render(args) => cli::render::run(args),
         Command::Eval(cmd) => cli::eval::run(cmd),
+        Command::Bench(cmd) => cli::bench::run(cmd),
         Command::Demo(args) => cli::demo::run(args),
     };
     // The one place where an error becomes an exit code.

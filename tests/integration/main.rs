@@ -5,4 +5,6 @@ mod kit;
 
 mod cli;
 mod datasets;
+mod depth;
 mod layering;
+mod msgs;
