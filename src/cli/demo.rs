@@ -185,11 +185,32 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     for s in &steps {
         md.push_str(&format!("| {} | {:.2} |\n", s.name, s.seconds));
     }
+    let num =
+        |v: &serde_json::Value, key: &str| v.get(key).and_then(|x| x.as_f64()).unwrap_or(f64::NAN);
     md.push_str(&format!(
-        "\nTrajectory: {}\n\nMesh: {}\n\nPicture: {}\n",
-        traj_eval,
-        mesh_eval,
-        p(&view)
+        "\n| result | value |\n|---|---|\n\
+         | trajectory ATE RMSE (SE(3)-aligned) | {:.3} mm |\n\
+         | RPE translation / rotation | {:.3} mm/frame, {:.3} deg/frame |\n\
+         | frames tracked until failure | {} of {} |\n\
+         | mesh accuracy mean / median / p95 | {:.3} / {:.3} / {:.3} mm |\n\
+         | mesh completeness within 1 mm | {:.1} % |\n\
+         | total time | {:.1} s |\n\nFiles: `{}`, `{}`, `{}`, `summary.json`.\n",
+        num(&traj_eval, "ate_rmse_mm"),
+        num(&traj_eval, "rpe_translation_rmse_mm"),
+        num(&traj_eval, "rpe_rotation_rmse_deg"),
+        traj_eval
+            .get("frames_until_failure")
+            .cloned()
+            .unwrap_or_default(),
+        args.frames,
+        num(&mesh_eval, "accuracy_mean_mm"),
+        num(&mesh_eval, "accuracy_median_mm"),
+        num(&mesh_eval, "accuracy_p95_mm"),
+        num(&mesh_eval, "completeness") * 100.0,
+        steps.iter().map(|s| s.seconds).sum::<f64>(),
+        p(&traj),
+        p(&mesh),
+        p(&view),
     ));
     std::fs::write(out.join("summary.md"), &md)
         .with_context(|| format!("cannot write {}", out.join("summary.md").display()))?;

@@ -9,6 +9,8 @@ pub enum EvalCommand {
     Traj(super::eval_traj::EvalTrajArgs),
     /// Mesh: accuracy, completeness and Chamfer distance against a ground-truth mesh.
     Mesh(super::eval_mesh::EvalMeshArgs),
+    /// Mesh against held-out depth: render a fused mesh into frames that were not fused.
+    MeshDepth(super::eval_mesh_depth::EvalMeshDepthArgs),
     /// Depth: Eigen metrics (abs_rel, rmse, deltas) per image, averaged over images.
     Depth(super::eval_depth::EvalDepthArgs),
 }
@@ -19,5 +21,6 @@ pub fn run(cmd: EvalCommand) -> anyhow::Result<()> {
         EvalCommand::Traj(args) => super::eval_traj::run(args),
         EvalCommand::Mesh(args) => super::eval_mesh::run(args),
         EvalCommand::Depth(args) => super::eval_depth::run(args),
+        EvalCommand::MeshDepth(args) => super::eval_mesh_depth::run(args),
     }
 }
