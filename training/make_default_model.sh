@@ -26,7 +26,7 @@ out="$run/export"
 mkdir -p "$out"
 "$py" -m edam_training.export --checkpoint "$best" --out "$out/endo_depth_fp32.onnx" \
   --fp16 "$out/endo_depth_fp16.onnx" --int8 "$out/endo_depth_int8.onnx" \
-  --calibration-dir "$data/image01" --calibration-count 64 --metres-per-unit "$mpu" --loss stereo
+  --calibration-dir "$data/image01" --calibration-count 64 --calibration-range 0:500 --metres-per-unit "$mpu" --loss stereo
 cd "$root"
 cargo build --release --quiet
 for v in fp32 fp16 int8; do

@@ -48,13 +48,16 @@ def add_metadata(path: str, meta: dict[str, str]) -> None:
     onnx.save(model, path)
 
 
-def load_frames(folder: str, count: int, height: int, width: int) -> np.ndarray:
+def load_frames(folder: str, count: int, height: int, width: int, first: int = 0, last: int | None = None) -> np.ndarray:
     """Calibration frames, resized as edam resizes (bilinear, align_corners=False), in [0, 1]."""
     from PIL import Image
 
     files = sorted(glob.glob(os.path.join(folder, "*.jpg")) + glob.glob(os.path.join(folder, "*.png")))
     if not files:
         sys.exit(f"{folder}: no .jpg or .png frames for calibration")
+    files = files[first : last]
+    if not files:
+        sys.exit(f"{folder}: no calibration frames in the range {first}:{last}")
     step = max(1, len(files) // count)
     out = []
     for f in files[::step][:count]:
@@ -113,6 +116,7 @@ def main(argv=None) -> None:
     ap.add_argument("--int8", help="also write a static int8 (QDQ) model here")
     ap.add_argument("--calibration-dir", help="frames for int8 calibration (e.g. Hamlyn image01/)")
     ap.add_argument("--calibration-count", type=int, default=64)
+    ap.add_argument("--calibration-range", default="0:", help="FIRST:LAST frame indices (keep validation frames out)")
     ap.add_argument("--metres-per-unit", type=float, default=0.052864,
                     help="metric scale; stereo models: baseline_m / 0.1 (Hamlyn: 0.052864)")
     ap.add_argument("--min-depth", type=float, default=0.1)
@@ -147,7 +151,8 @@ def main(argv=None) -> None:
         add_metadata(args.fp16, meta | {"precision": "fp16"})
         print(f"{args.fp16}: fp16 (float32 input and output)")
     if args.int8:
-        frames = (load_frames(args.calibration_dir, args.calibration_count, height, width)
+        lo, _, hi = args.calibration_range.partition(":")
+        frames = (load_frames(args.calibration_dir, args.calibration_count, height, width, int(lo or 0), int(hi) if hi else None)
                   if args.calibration_dir else np.random.default_rng(2).random((8, 3, height, width), dtype=np.float32))
         quantize_int8(args.out, args.int8, frames)
         add_metadata(args.int8, meta | {"precision": "int8-qdq",
