@@ -2,7 +2,7 @@
 //! each as its own `edam` subcommand (the same commands a user runs), then write a summary.
 //!
 //! Steps: `synth` -> `track` (ground-truth depth as pseudo-depth) -> `eval traj` -> `fuse` ->
-//! `eval mesh` -> `render`. Each step's command line, duration and outcome go into
+//! `eval mesh` -> `render` -> `depth` (the shipped network) -> `eval depth`. Each step's command line, duration and outcome go into
 //! `summary.json`; the numbers that matter into `summary.md`.
 
 use std::path::{Path, PathBuf};
@@ -87,6 +87,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let gt_traj = p(&seq.join("groundtruth.txt"));
     let gt_mesh = p(&seq.join("mesh_gt.ply"));
     let stats = p(&out.join("track_stats.json"));
+    let pred = p(&out.join("depth_pred"));
     let (frames, width, height, seed) = (
         args.frames.to_string(),
         args.width.to_string(),
@@ -150,6 +151,34 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
             "render",
             vec!["render", &mesh_s, "--trajectory", &traj_s, "--out", &view_s],
         ),
+        // The shipped depth network on the same frames (it was trained on Hamlyn: the tube is
+        // out of its domain, so this shows the stage running, not its accuracy).
+        (
+            "depth",
+            vec![
+                "depth",
+                "--dataset",
+                &seq_s,
+                "--out",
+                &pred,
+                "--format",
+                "png-mm",
+            ],
+        ),
+        (
+            "eval depth",
+            vec![
+                "eval",
+                "depth",
+                "--pred",
+                &pred,
+                "--gt",
+                &seq_s,
+                "--scaling",
+                "median",
+                "--json",
+            ],
+        ),
     ];
     let mut steps = Vec::with_capacity(plan.len());
     for (name, step_args) in plan {
@@ -160,6 +189,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     }
     let traj_eval = json_of(&steps[2]);
     let mesh_eval = json_of(&steps[4]);
+    let depth_eval = json_of(&steps[7]);
     let summary = serde_json::json!({
         "frames": args.frames,
         "size": [args.width, args.height],
@@ -169,6 +199,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         "picture": p(&view),
         "trajectory_metrics": traj_eval,
         "mesh_metrics": mesh_eval,
+        "depth_metrics": depth_eval,
         "steps": steps.iter().map(|s| serde_json::json!({
             "name": s.name, "command": format!("edam {}", s.args.join(" ")), "seconds": s.seconds,
         })).collect::<Vec<_>>(),
@@ -194,6 +225,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
          | frames tracked until failure | {} of {} |\n\
          | mesh accuracy mean / median / p95 | {:.3} / {:.3} / {:.3} mm |\n\
          | mesh completeness within 1 mm | {:.1} % |\n\
+         | depth network (shipped model, median scaling) abs_rel / RMSE | {:.3} / {:.2} mm |\n\
          | total time | {:.1} s |\n\nFiles: `{}`, `{}`, `{}`, `summary.json`.\n",
         num(&traj_eval, "ate_rmse_mm"),
         num(&traj_eval, "rpe_translation_rmse_mm"),
@@ -207,6 +239,12 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         num(&mesh_eval, "accuracy_median_mm"),
         num(&mesh_eval, "accuracy_p95_mm"),
         num(&mesh_eval, "completeness") * 100.0,
+        depth_eval
+            .get("mean")
+            .map_or(f64::NAN, |m| num(m, "abs_rel")),
+        depth_eval
+            .get("mean")
+            .map_or(f64::NAN, |m| num(m, "rmse_mm")),
         steps.iter().map(|s| s.seconds).sum::<f64>(),
         p(&traj),
         p(&mesh),
