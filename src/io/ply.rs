@@ -170,6 +170,19 @@ impl<'a> Reader<'a> {
     }
 }
 
+/// Adds a header property to the element declared last.
+fn add_property(
+    elements: &mut [Element],
+    line_no: usize,
+    property: Property,
+) -> Result<(), String> {
+    let element = elements
+        .last_mut()
+        .ok_or_else(|| format!("header line {line_no}: property before any element"))?;
+    element.properties.push(property);
+    Ok(())
+}
+
 /// Parses PLY bytes; `path` names the source in errors.
 pub fn parse_ply(bytes: &[u8], path: &Path) -> Result<TriangleMesh, IoError> {
     let fmt_err = |message: String| IoError::Format {
@@ -222,36 +235,17 @@ pub fn parse_ply(bytes: &[u8], path: &Path) -> Result<TriangleMesh, IoError> {
                         "header line {line_no}: unknown list types"
                     )));
                 };
-                elements
-                    .last_mut()
-                    .ok_or_else(|| {
-                        fmt_err(format!(
-                            "header line {line_no}: property before any element"
-                        ))
-                    })?
-                    .properties
-                    .push(Property::List {
-                        name: name.to_string(),
-                        count,
-                        item,
-                    });
+                let name = name.to_string();
+                add_property(&mut elements, line_no, Property::List { name, count, item })
+                    .map_err(fmt_err)?;
             }
             ["property", ty, name] => {
                 let ty = Scalar::parse(ty).ok_or_else(|| {
                     fmt_err(format!("header line {line_no}: unknown type '{ty}'"))
                 })?;
-                elements
-                    .last_mut()
-                    .ok_or_else(|| {
-                        fmt_err(format!(
-                            "header line {line_no}: property before any element"
-                        ))
-                    })?
-                    .properties
-                    .push(Property::Scalar {
-                        name: name.to_string(),
-                        ty,
-                    });
+                let name = name.to_string();
+                add_property(&mut elements, line_no, Property::Scalar { name, ty })
+                    .map_err(fmt_err)?;
             }
             _ => {
                 return Err(fmt_err(format!(
