@@ -16,5 +16,6 @@ pub mod image;
 pub mod io;
 pub mod msgs;
 pub mod render;
+pub mod ros;
 pub mod synth;
 pub mod tracking;

@@ -35,6 +35,12 @@ enum Command {
     /// Benchmarks (medians over repeated runs).
     #[command(subcommand)]
     Bench(cli::bench::BenchCommand),
+    /// Run one ROS 2 node (depth, tracker or fusion).
+    Node(cli::ros::NodeArgs),
+    /// Start the three nodes as processes with one params file; restart any that dies.
+    Launch(cli::ros::LaunchArgs),
+    /// Play a dataset folder (as a camera) or a rosbag2 recording over DDS, with /clock.
+    Replay(cli::ros::ReplayArgs),
     /// Run the demo: synthesise a sequence and run every stage that exists on it.
     Demo(cli::demo::DemoArgs),
 }
@@ -52,6 +58,9 @@ fn main() -> std::process::ExitCode {
         Command::Eval(cmd) => cli::eval::run(cmd),
         Command::Bench(cmd) => cli::bench::run(cmd),
         Command::Demo(args) => cli::demo::run(args),
+        Command::Node(args) => cli::ros::run_node(args),
+        Command::Launch(args) => cli::ros::run_launch(args),
+        Command::Replay(args) => cli::ros::run_replay(args),
     };
     // The one place where an error becomes an exit code.
     match result {

@@ -11,6 +11,7 @@ pub mod eval_traj;
 pub mod fuse;
 pub mod info;
 pub mod render;
+pub mod ros;
 pub mod synth;
 pub mod track;
 

@@ -248,3 +248,51 @@ mod tests {
         assert!(err.to_string().contains("rotation"), "{err}");
     }
 }
+
+/// Writes a TUM trajectory one pose at a time (a node's output: memory stays flat however
+/// long it runs, and a crash loses at most the unflushed tail).
+#[derive(Debug)]
+pub struct TumAppender {
+    path: std::path::PathBuf,
+    out: std::io::BufWriter<std::fs::File>,
+}
+
+impl TumAppender {
+    /// Creates (truncates) `path` and writes the header line.
+    pub fn create(path: &Path) -> Result<Self, IoError> {
+        use std::io::Write as _;
+        if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+            super::create_dir(parent)?;
+        }
+        let file =
+            std::fs::File::create(path).map_err(|e| super::os_error(path, "cannot create", e))?;
+        let mut out = std::io::BufWriter::new(file);
+        out.write_all(b"# timestamp tx ty tz qx qy qz qw (world_from_camera, metres)\n")
+            .map_err(|e| super::os_error(path, "cannot write", e))?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            out,
+        })
+    }
+
+    /// Appends one pose.
+    pub fn append(&mut self, pose: &TimedPose) -> Result<(), IoError> {
+        use std::io::Write as _;
+        let t = pose.world_from_camera.translation.vector;
+        let q = pose.world_from_camera.rotation.coords;
+        writeln!(
+            self.out,
+            "{:.6} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9}",
+            pose.timestamp_s, t.x, t.y, t.z, q.x, q.y, q.z, q.w
+        )
+        .map_err(|e| super::os_error(&self.path, "cannot write", e))
+    }
+
+    /// Flushes what was appended to the file.
+    pub fn flush(&mut self) -> Result<(), IoError> {
+        use std::io::Write as _;
+        self.out
+            .flush()
+            .map_err(|e| super::os_error(&self.path, "cannot write", e))
+    }
+}

@@ -413,3 +413,90 @@ fn config_round_trips_through_json_and_rejects_unknown_fields() {
         serde_json::from_str(r#"{"levels": 2}"#).expect("defaults fill in");
     assert_eq!(partial.levels, 2);
 }
+
+#[test]
+fn late_depth_is_promoted_at_the_tracked_pose() {
+    // The live pipeline: images are tracked without depth; depth for an earlier frame arrives
+    // later and becomes the keyframe at the pose that frame was tracked at.
+    let cam = camera(160, 128);
+    let plane = TexturedPlane::default();
+    let mut config = sequential(TrackerConfig::default());
+    config.keyframe = KeyframePolicy::FixedInterval { every: 2 };
+    let mut tracker = Tracker::new(cam, config).unwrap();
+    let poses: Vec<Pose> = (0..5)
+        .map(|i| {
+            motion(
+                [0.6 * i as f64, -0.2 * i as f64, 0.3 * i as f64],
+                [0.004 * i as f64, 0.0, 0.0],
+            )
+        })
+        .collect();
+    let frames: Vec<_> = poses
+        .iter()
+        .map(|p| render(&plane, &cam, p, 1.0, 0.0))
+        .collect();
+    // Without depth nothing can anchor.
+    let r = tracker
+        .track(&FrameInput {
+            frame_index: 0,
+            timestamp_s: 0.0,
+            color: &frames[0].0,
+            depth_m: None,
+        })
+        .unwrap();
+    assert_eq!(r.status, TrackingStatus::Lost);
+    assert!(tracker.wants_keyframe_now());
+    // Depth of frame 0 arrives: it anchors the map at the identity.
+    let ok = tracker
+        .promote_keyframe(
+            &FrameInput {
+                frame_index: 0,
+                timestamp_s: 0.0,
+                color: &frames[0].0,
+                depth_m: Some(&frames[0].1),
+            },
+            Pose::identity(),
+        )
+        .unwrap();
+    assert!(ok && !tracker.wants_keyframe_now());
+    let mut tracked = Vec::new();
+    for i in 1..5 {
+        let r = tracker
+            .track(&FrameInput {
+                frame_index: i,
+                timestamp_s: i as f64,
+                color: &frames[i].0,
+                depth_m: None,
+            })
+            .unwrap();
+        assert_ne!(r.status, TrackingStatus::Lost, "frame {i}: {r:?}");
+        assert!(!r.is_keyframe);
+        tracked.push(r.world_from_camera);
+        if i == 2 {
+            // The fixed interval fired on a frame without depth.
+            assert!(tracker.wants_keyframe_now());
+            // Depth for frame 2 arrives after frame 2 was tracked.
+            let ok = tracker
+                .promote_keyframe(
+                    &FrameInput {
+                        frame_index: 2,
+                        timestamp_s: 2.0,
+                        color: &frames[2].0,
+                        depth_m: Some(&frames[2].1),
+                    },
+                    r.world_from_camera,
+                )
+                .unwrap();
+            assert!(ok);
+            assert_eq!(tracker.keyframe().map(|k| k.frame_index), Some(2));
+        }
+    }
+    for (i, p) in tracked.iter().enumerate() {
+        let (rot_deg, t_m) = pose_error(p, &poses[i + 1]);
+        assert!(
+            t_m < 2e-4 && rot_deg < 0.1,
+            "frame {}: {t_m} m {rot_deg} deg",
+            i + 1
+        );
+    }
+}

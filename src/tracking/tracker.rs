@@ -115,6 +115,7 @@ pub struct Tracker {
     previous: Option<Pose>,
     before_previous: Option<Pose>,
     affine: AffineBrightness,
+    keyframe_wanted: bool,
 }
 
 impl Tracker {
@@ -142,6 +143,7 @@ impl Tracker {
             previous: None,
             before_previous: None,
             affine: AffineBrightness::default(),
+            keyframe_wanted: false,
         })
     }
 
@@ -155,8 +157,58 @@ impl Tracker {
         self.has_keyframe.then_some(&self.keyframe)
     }
 
+    /// Whether the tracker would make a new keyframe if it had depth: the keyframe policy
+    /// fired on a frame without depth, tracking was lost, or there is no keyframe yet. A live
+    /// pipeline, where depth arrives later than the image, answers it with
+    /// [`Tracker::promote_keyframe`].
+    pub fn wants_keyframe_now(&self) -> bool {
+        self.keyframe_wanted || !self.has_keyframe
+    }
+
+    /// Makes an already tracked frame the keyframe, at the pose it was tracked at: for depth
+    /// that arrives after its image was tracked. The motion model is not touched. Returns
+    /// false (and keeps the old keyframe) when the frame has no depth or too few usable
+    /// points.
+    pub fn promote_keyframe(
+        &mut self,
+        frame: &FrameInput<'_>,
+        world_from_camera: Pose,
+    ) -> Result<bool, TrackingError> {
+        let Some(depth) = frame.depth_m else {
+            return Ok(false);
+        };
+        if depth.size() != frame.color.size() {
+            return Err(TrackingError::SizeMismatch {
+                what: "depth image",
+                expected_width: frame.color.width(),
+                expected_height: frame.color.height(),
+                got_width: depth.width(),
+                got_height: depth.height(),
+            });
+        }
+        if !pose_is_finite(&world_from_camera) {
+            return Ok(false);
+        }
+        let had_keyframe = self.has_keyframe;
+        self.current
+            .build(&self.camera, frame.color, Some(depth), self.config.levels)?;
+        let ok = self.make_keyframe(frame, world_from_camera)?;
+        // On failure make_keyframe has already dropped the old keyframe (its pyramid was
+        // swapped out), so the tracker waits for the next frame with depth.
+        if ok {
+            self.keyframe_wanted = false;
+            if !had_keyframe {
+                // A first anchor: the motion model starts here.
+                self.previous = Some(world_from_camera);
+                self.before_previous = None;
+            }
+        }
+        Ok(ok)
+    }
+
     /// Forgets all state (the next frame with depth starts a new map at the identity).
     pub fn reset(&mut self) {
+        self.keyframe_wanted = false;
         self.has_keyframe = false;
         self.previous = None;
         self.before_previous = None;
@@ -218,6 +270,7 @@ impl Tracker {
         if !self.has_keyframe {
             // First frame (or after a reset / a failed start): anchor here.
             let anchored = self.make_keyframe(frame, prediction)?;
+            self.keyframe_wanted = !anchored;
             result.is_keyframe = anchored;
             result.status = if anchored {
                 TrackingStatus::Ok
@@ -268,6 +321,7 @@ impl Tracker {
                 result.reanchored = self.make_keyframe(frame, prediction)?;
                 result.is_keyframe = result.reanchored;
             }
+            self.keyframe_wanted = !result.is_keyframe;
             self.push_pose(prediction);
             return Ok(result);
         }
@@ -276,9 +330,11 @@ impl Tracker {
         if self.keyframe_first_cost.is_none() {
             self.keyframe_first_cost = Some(result.cost);
         }
-        if frame.depth_m.is_some() && self.wants_keyframe(frame.frame_index, &result) {
+        let wants = self.wants_keyframe(frame.frame_index, &result);
+        if frame.depth_m.is_some() && wants {
             result.is_keyframe = self.make_keyframe(frame, world_from_camera)?;
         }
+        self.keyframe_wanted = wants && !result.is_keyframe;
         self.push_pose(world_from_camera);
         Ok(result)
     }

@@ -1,0 +1,58 @@
+# edam node parameters, in the ROS 2 params format. Every key below is also a ROS parameter
+# of its node (`ros2 param list /edam/tracker`); nested keys become dotted names
+# (`tsdf.voxel_size_m`). Parameters are read at start: change them here and restart the node.
+# Missing keys take the documented defaults (`edam node NODE --print-params` shows them all).
+
+/**:
+  ros__parameters:
+    use_sim_time: false
+
+depth:
+  ros__parameters:
+    # network: the ONNX depth network (monocular scope); topic: pair each image with
+    # /endoscope/depth (32FC1 metres) of the same stamp (a stereo scope, or ground truth).
+    source: network
+    model: models/endo_depth.onnx
+    onnx:
+      intra_threads: 1
+      optimization_level: all
+    mask_black_border: true
+    max_rate_hz: 0.0          # 0: as fast as the node can, always on the newest image
+    status_period_s: 1.0
+
+tracker:
+  ros__parameters:
+    map_frame: map
+    camera_frame: endoscope_optical
+    publish_tf: true
+    path_max_poses: 2000
+    path_period_s: 0.5
+    status_period_s: 1.0
+    history_frames: 90
+    trajectory_out: ""        # TUM file appended frame by frame; empty: none
+    tracker:
+      levels: 3
+      keyframe:               # or: kind: fixed_interval, every: 2 (the original's -fr)
+        kind: adaptive
+        min_overlap: 0.7
+        max_mean_flow_px: 20.0
+        max_cost_growth: 2.0
+        max_interval: 5
+
+fusion:
+  ros__parameters:
+    map_frame: map
+    tsdf:
+      voxel_size_m: 0.001
+      truncation_m: 0.005
+      max_depth_m: 0.3
+      max_weight: 64.0
+    chunk_size_blocks: 4
+    marker_period_s: 1.0
+    marker_max_triangles: 300000
+    status_period_s: 1.0
+    snapshot_path: ""         # e.g. out/map.edamsnap: written every snapshot_period_s, resumed at start
+    snapshot_period_s: 5.0
+    resume: true
+    mesh_out: ""              # binary PLY written at exit
+    output_dir: out

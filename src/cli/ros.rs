@@ -1,0 +1,266 @@
+//! `edam node`, `edam launch`, `edam replay`: the ROS 2 side of the binary.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use edam::ros::context::NetworkSettings;
+use edam::ros::depth_node::DepthNodeConfig;
+use edam::ros::fusion_node::FusionNodeConfig;
+use edam::ros::params::ParamsFile;
+use edam::ros::tracker_node::TrackerNodeConfig;
+
+/// The default params file, relative to the working directory.
+pub const DEFAULT_PARAMS: &str = "config/edam.yaml";
+
+/// Which node.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum NodeKind {
+    /// Depth network to pseudo-RGBD.
+    Depth,
+    /// Photometric tracker.
+    Tracker,
+    /// TSDF fusion and map chunks.
+    Fusion,
+}
+
+/// Networking flags shared by every DDS command.
+#[derive(Debug, Clone, clap::Args)]
+pub struct NetArgs {
+    /// Keep DDS on 127.0.0.1 whatever the environment says.
+    #[arg(long)]
+    pub localhost: bool,
+    /// DDS domain (overrides `ROS_DOMAIN_ID`).
+    #[arg(long)]
+    pub domain_id: Option<u16>,
+}
+
+impl NetArgs {
+    /// The settings: the ROS 2 environment, then these flags.
+    pub fn settings(&self) -> anyhow::Result<NetworkSettings> {
+        let mut s = NetworkSettings::from_env()?;
+        if self.localhost {
+            s.localhost_only = true;
+        }
+        if let Some(d) = self.domain_id {
+            anyhow::ensure!(d <= 232, "--domain-id {d}: expected 0 to 232");
+            s.domain_id = d;
+        }
+        Ok(s)
+    }
+}
+
+/// `edam node`.
+#[derive(Debug, clap::Args)]
+pub struct NodeArgs {
+    /// The node to run.
+    #[arg(value_enum)]
+    pub kind: NodeKind,
+    /// ROS 2 params file (`depth:` / `tracker:` / `fusion:` -> `ros__parameters:`).
+    #[arg(long, default_value = DEFAULT_PARAMS)]
+    pub params: PathBuf,
+    /// Take time from `/clock` (replays).
+    #[arg(long)]
+    pub use_sim_time: bool,
+    /// Print the node's effective parameters as JSON and exit.
+    #[arg(long)]
+    pub print_params: bool,
+    #[command(flatten)]
+    pub net: NetArgs,
+}
+
+fn use_sim_time(file: &ParamsFile, node: &str) -> bool {
+    file.use_sim_time(node)
+}
+
+/// Runs one node.
+pub fn run_node(args: NodeArgs) -> anyhow::Result<()> {
+    let file = if args.params.exists() || args.params != PathBuf::from(DEFAULT_PARAMS) {
+        ParamsFile::read(&args.params)?
+    } else {
+        tracing::warn!(
+            "{} not found: using the built-in defaults",
+            args.params.display()
+        );
+        ParamsFile::default()
+    };
+    let net = args.net.settings()?;
+    let sim = args.use_sim_time || use_sim_time(&file, node_name(args.kind));
+    match args.kind {
+        NodeKind::Depth => {
+            let c: DepthNodeConfig = file.config_for("depth")?;
+            c.validate()?;
+            if args.print_params {
+                println!("{}", serde_json::to_string_pretty(&c)?);
+                return Ok(());
+            }
+            edam::ros::depth_node::run(c, net, sim).context("depth node")?;
+        }
+        NodeKind::Tracker => {
+            let c: TrackerNodeConfig = file.config_for("tracker")?;
+            c.validate()?;
+            if args.print_params {
+                println!("{}", serde_json::to_string_pretty(&c)?);
+                return Ok(());
+            }
+            edam::ros::tracker_node::run(c, net, sim).context("tracker node")?;
+        }
+        NodeKind::Fusion => {
+            let c: FusionNodeConfig = file.config_for("fusion")?;
+            c.validate()?;
+            if args.print_params {
+                println!("{}", serde_json::to_string_pretty(&c)?);
+                return Ok(());
+            }
+            edam::ros::fusion_node::run(c, net, sim).context("fusion node")?;
+        }
+    }
+    Ok(())
+}
+
+fn node_name(k: NodeKind) -> &'static str {
+    match k {
+        NodeKind::Depth => "depth",
+        NodeKind::Tracker => "tracker",
+        NodeKind::Fusion => "fusion",
+    }
+}
+
+/// `edam launch`.
+#[derive(Debug, clap::Args)]
+pub struct LaunchArgs {
+    /// ROS 2 params file for all nodes.
+    #[arg(long, default_value = DEFAULT_PARAMS)]
+    pub params: PathBuf,
+    /// Nodes to start.
+    #[arg(long, value_delimiter = ',', default_value = "depth,tracker,fusion")]
+    pub nodes: Vec<String>,
+    /// Restarts allowed per node (a node that ran for a minute earns them back).
+    #[arg(long, default_value_t = 5)]
+    pub max_restarts: u32,
+    /// Take time from `/clock`.
+    #[arg(long)]
+    pub use_sim_time: bool,
+    #[command(flatten)]
+    pub net: NetArgs,
+}
+
+/// Launches the nodes.
+pub fn run_launch(args: LaunchArgs) -> anyhow::Result<()> {
+    // Parse once here so that a bad file fails before any process starts.
+    let file = ParamsFile::read(&args.params)?;
+    file.config_for::<DepthNodeConfig>("depth")?.validate()?;
+    file.config_for::<TrackerNodeConfig>("tracker")?
+        .validate()?;
+    file.config_for::<FusionNodeConfig>("fusion")?.validate()?;
+    let opts = edam::ros::launch::LaunchOptions {
+        exe: std::env::current_exe().context("cannot find the edam executable")?,
+        params: args.params,
+        nodes: args.nodes,
+        max_restarts: args.max_restarts,
+        grace_s: 10.0,
+        net: args.net.settings()?,
+        use_sim_time: args.use_sim_time,
+    };
+    edam::ros::launch::launch(&opts)?;
+    Ok(())
+}
+
+/// `edam replay`.
+#[derive(Debug, clap::Args)]
+pub struct ReplayArgs {
+    /// A dataset folder (any layout `edam info` reads) or a rosbag2 recording.
+    pub source: PathBuf,
+    /// Speed factor.
+    #[arg(long, default_value_t = 1.0, conflicts_with = "fast")]
+    pub rate: f64,
+    /// As fast as possible.
+    #[arg(long)]
+    pub fast: bool,
+    /// Start again at the end.
+    #[arg(long = "loop")]
+    pub looping: bool,
+    /// Forwards, then backwards, and so on.
+    #[arg(long, conflicts_with = "looping")]
+    pub bounce: bool,
+    /// Stop after this many seconds.
+    #[arg(long)]
+    pub duration_s: Option<f64>,
+    /// Also publish the dataset's depth on /endoscope/depth.
+    #[arg(long)]
+    pub with_depth: bool,
+    /// Frame rate for the stamps (0: the dataset's time stamps).
+    #[arg(long, default_value_t = 0.0)]
+    pub fps: f64,
+    /// Share of image messages not sent (0..1).
+    #[arg(long, default_value_t = 0.0)]
+    pub drop_fraction: f64,
+    /// Seed of the drop pattern.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Every N frames, also publish malformed messages on every input topic.
+    #[arg(long, default_value_t = 0)]
+    pub inject_faults_every: usize,
+    /// At most this many frames.
+    #[arg(long)]
+    pub max_frames: Option<usize>,
+    /// Wait for this many subscribers on the image topic before playing.
+    #[arg(long, default_value_t = 0)]
+    pub wait_for_subscribers: usize,
+    /// Print the report as JSON.
+    #[arg(long)]
+    pub json: bool,
+    #[command(flatten)]
+    pub net: NetArgs,
+}
+
+/// Plays a dataset or a bag.
+pub fn run_replay(args: ReplayArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        (0.0..1.0).contains(&args.drop_fraction),
+        "--drop-fraction {}: expected a share from 0 to below 1",
+        args.drop_fraction
+    );
+    anyhow::ensure!(
+        args.rate > 0.0 && args.rate.is_finite(),
+        "--rate {}: expected a positive factor",
+        args.rate
+    );
+    let net = args.net.settings()?;
+    if edam::ros::replay::is_bag(&args.source) {
+        anyhow::bail!(
+            "{}: rosbag2 replay is not available in this build yet",
+            args.source.display()
+        );
+    }
+    let options = edam::ros::replay::ReplayOptions {
+        rate: args.rate,
+        fast: args.fast,
+        looping: args.looping,
+        bounce: args.bounce,
+        duration_s: args.duration_s,
+        with_depth: args.with_depth,
+        fps: args.fps,
+        drop_fraction: args.drop_fraction,
+        seed: args.seed,
+        inject_faults_every: args.inject_faults_every,
+        max_frames: args.max_frames,
+        wait_for_subscribers: args.wait_for_subscribers,
+        ..Default::default()
+    };
+    let report = edam::ros::replay::replay_dataset(&args.source, &options, &net)?;
+    if args.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        println!(
+            "{} frames in {:.1} s: {} images, {} dropped on purpose, {} depth, {} malformed, {} late",
+            report.frames,
+            report.elapsed_s,
+            report.images,
+            report.dropped,
+            report.depths,
+            report.faults,
+            report.late_frames
+        );
+    }
+    Ok(())
+}

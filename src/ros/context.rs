@@ -1,0 +1,176 @@
+//! DDS participant creation honouring the ROS 2 networking variables.
+//!
+//! `ros2_client::Context::new()` always joins domain 0 and every network interface; it ignores
+//! `ROS_DOMAIN_ID`, `ROS_LOCALHOST_ONLY` and `ROS_AUTOMATIC_DISCOVERY_RANGE`. We read them
+//! here and build the RustDDS participant ourselves.
+
+use std::net::Ipv4Addr;
+
+use ros2_client::Context;
+use rustdds::DomainParticipantBuilder;
+
+use super::RosError;
+
+/// Where DDS may talk.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct NetworkSettings {
+    /// DDS domain (`ROS_DOMAIN_ID`, 0..=232).
+    pub domain_id: u16,
+    /// Restrict discovery and traffic to 127.0.0.1.
+    pub localhost_only: bool,
+}
+
+impl NetworkSettings {
+    /// Loopback only on `domain_id`: what the demo and the tests use, so that they never
+    /// announce themselves on a hospital network.
+    pub fn loopback(domain_id: u16) -> Self {
+        Self {
+            domain_id,
+            localhost_only: true,
+        }
+    }
+
+    /// From the ROS 2 environment: `ROS_DOMAIN_ID` (default 0), `ROS_LOCALHOST_ONLY=1`
+    /// (Humble) or `ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST` (Jazzy; `OFF` is treated as
+    /// localhost too, since we have no static peers to fall back on).
+    pub fn from_env() -> Result<Self, RosError> {
+        Self::from_vars(|name| std::env::var(name).ok())
+    }
+
+    /// As [`NetworkSettings::from_env`] with a custom variable lookup (for tests).
+    pub fn from_vars(get: impl Fn(&str) -> Option<String>) -> Result<Self, RosError> {
+        let domain_id = match get("ROS_DOMAIN_ID").filter(|v| !v.trim().is_empty()) {
+            None => 0,
+            Some(v) => match v.trim().parse::<u16>() {
+                Ok(d) if d <= 232 => d,
+                _ => {
+                    return Err(RosError::Env {
+                        name: "ROS_DOMAIN_ID",
+                        value: v,
+                        expected: "an integer from 0 to 232",
+                    });
+                }
+            },
+        };
+        let mut localhost_only = false;
+        if let Some(v) = get("ROS_LOCALHOST_ONLY").filter(|v| !v.trim().is_empty()) {
+            match v.trim() {
+                "1" => localhost_only = true,
+                "0" => {}
+                _ => {
+                    return Err(RosError::Env {
+                        name: "ROS_LOCALHOST_ONLY",
+                        value: v,
+                        expected: "0 or 1",
+                    });
+                }
+            }
+        }
+        if let Some(v) = get("ROS_AUTOMATIC_DISCOVERY_RANGE").filter(|v| !v.trim().is_empty()) {
+            match v.trim().to_ascii_uppercase().as_str() {
+                "LOCALHOST" | "OFF" => localhost_only = true,
+                "SUBNET" | "SYSTEM_DEFAULT" => {}
+                _ => {
+                    return Err(RosError::Env {
+                        name: "ROS_AUTOMATIC_DISCOVERY_RANGE",
+                        value: v,
+                        expected: "LOCALHOST, SUBNET, OFF or SYSTEM_DEFAULT",
+                    });
+                }
+            }
+        }
+        Ok(Self {
+            domain_id,
+            localhost_only,
+        })
+    }
+
+    /// The environment variables that make a child process use these settings.
+    pub fn to_env(&self) -> Vec<(&'static str, String)> {
+        let mut out = vec![("ROS_DOMAIN_ID", self.domain_id.to_string())];
+        if self.localhost_only {
+            out.push(("ROS_LOCALHOST_ONLY", "1".into()));
+            out.push(("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST".into()));
+        }
+        out
+    }
+}
+
+/// A ROS 2 context on a participant built with `settings`.
+pub fn create_context(settings: &NetworkSettings) -> Result<Context, RosError> {
+    let mut builder = DomainParticipantBuilder::new(settings.domain_id);
+    if settings.localhost_only {
+        builder = builder.with_only_networks([Ipv4Addr::LOCALHOST]);
+    }
+    let participant = builder
+        .build()
+        .map_err(|e| RosError::create("DDS participant", e))?;
+    Context::from_domain_participant(participant).map_err(|e| RosError::create("ROS 2 context", e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn vars(pairs: &[(&str, &str)]) -> impl Fn(&str) -> Option<String> {
+        let owned: Vec<(String, String)> = pairs
+            .iter()
+            .map(|(a, b)| (a.to_string(), b.to_string()))
+            .collect();
+        move |name| {
+            owned
+                .iter()
+                .find(|(k, _)| k == name)
+                .map(|(_, v)| v.clone())
+        }
+    }
+
+    #[test]
+    fn environment_is_honoured() {
+        let s = NetworkSettings::from_vars(vars(&[])).unwrap();
+        assert_eq!(
+            s,
+            NetworkSettings {
+                domain_id: 0,
+                localhost_only: false
+            }
+        );
+        let s = NetworkSettings::from_vars(vars(&[
+            ("ROS_DOMAIN_ID", "42"),
+            ("ROS_LOCALHOST_ONLY", "1"),
+        ]))
+        .unwrap();
+        assert_eq!(
+            s,
+            NetworkSettings {
+                domain_id: 42,
+                localhost_only: true
+            }
+        );
+        let s = NetworkSettings::from_vars(vars(&[("ROS_AUTOMATIC_DISCOVERY_RANGE", "localhost")]))
+            .unwrap();
+        assert!(s.localhost_only);
+        let back = NetworkSettings::from_vars(vars(&[
+            ("ROS_DOMAIN_ID", "7"),
+            ("ROS_LOCALHOST_ONLY", "1"),
+        ]))
+        .unwrap();
+        let env = back.to_env();
+        assert!(env.contains(&("ROS_DOMAIN_ID", "7".to_string())));
+    }
+
+    #[test]
+    fn bad_values_are_refused_with_the_variable_name() {
+        for (k, v) in [
+            ("ROS_DOMAIN_ID", "300"),
+            ("ROS_DOMAIN_ID", "x"),
+            ("ROS_LOCALHOST_ONLY", "yes"),
+            ("ROS_AUTOMATIC_DISCOVERY_RANGE", "WAN"),
+        ] {
+            let err = NetworkSettings::from_vars(vars(&[(k, v)]))
+                .unwrap_err()
+                .to_string();
+            assert!(err.contains(k), "{err}");
+        }
+    }
+}

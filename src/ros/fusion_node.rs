@@ -1,0 +1,758 @@
+//! The fusion node: keyframes in, TSDF fused, changed map regions out as mesh chunks.
+//!
+//! It keeps a snapshot of the whole volume on disk (written atomically every
+//! `snapshot_period_s` and at exit) and resumes from it when restarted, so a killed fusion
+//! node loses at most the keyframes of one period. Keyframes carry the tracker's map epoch;
+//! a new epoch (the tracker was reset or restarted) starts a new map, and the old one is
+//! saved first.
+
+use std::path::{Path, PathBuf};
+
+use futures::StreamExt;
+use ros2_client::{Name, ServiceMapping, ServiceTypeName};
+use serde::{Deserialize, Serialize};
+
+use super::RosError;
+use super::context::NetworkSettings;
+use super::diag::{LEVEL_OK, LEVEL_WARN, NodeStats};
+use super::runtime::{NodeRuntime, interval, shutdown_signal, tokio_runtime, wall_ms_since};
+use super::topics::{self, publish};
+use crate::fusion::{ChunkMesher, MeshChunk, TsdfConfig, TsdfVolume, merge_chunks};
+use crate::geometry::{Pose, TriangleMesh};
+use crate::msgs::convert::RgbdFrame;
+use crate::msgs::{self, Header};
+
+/// Parameters of the fusion node (`fusion:` in the params file).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FusionNodeConfig {
+    /// The world frame's name.
+    pub map_frame: String,
+    /// The volume.
+    pub tsdf: TsdfConfig,
+    /// Chunk edge in blocks of 8 voxels (4: 32 voxels, 32 mm at 1 mm voxels).
+    pub chunk_size_blocks: u32,
+    /// Seconds between `/edam/mesh_marker` updates (the whole mesh; 0 = never).
+    pub marker_period_s: f64,
+    /// At most this many triangles in the marker (uniformly thinned beyond).
+    pub marker_max_triangles: usize,
+    /// Seconds between `/edam/status` messages.
+    pub status_period_s: f64,
+    /// Snapshot file of the volume; empty: no snapshots.
+    pub snapshot_path: String,
+    /// Seconds between snapshots (when the map changed).
+    pub snapshot_period_s: f64,
+    /// Load `snapshot_path` at start when it exists.
+    pub resume: bool,
+    /// Mesh (binary PLY) written at exit; empty: none.
+    pub mesh_out: String,
+    /// Folder for `SaveMap` requests with an empty path.
+    pub output_dir: String,
+}
+
+impl Default for FusionNodeConfig {
+    fn default() -> Self {
+        Self {
+            map_frame: "map".into(),
+            tsdf: TsdfConfig::default(),
+            chunk_size_blocks: 4,
+            marker_period_s: 1.0,
+            marker_max_triangles: 300_000,
+            status_period_s: 1.0,
+            snapshot_path: String::new(),
+            snapshot_period_s: 5.0,
+            resume: true,
+            mesh_out: String::new(),
+            output_dir: ".".into(),
+        }
+    }
+}
+
+impl FusionNodeConfig {
+    /// Checks every field; the error names it.
+    pub fn validate(&self) -> Result<(), RosError> {
+        let bad = |name: &str, message: String| RosError::Param {
+            node: "fusion".into(),
+            name: name.into(),
+            message,
+        };
+        self.tsdf
+            .validate()
+            .map_err(|e| bad("tsdf", e.to_string()))?;
+        ChunkMesher::new(self.chunk_size_blocks)
+            .map_err(|e| bad("chunk_size_blocks", e.to_string()))?;
+        for (name, v) in [
+            ("marker_period_s", self.marker_period_s),
+            ("snapshot_period_s", self.snapshot_period_s),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(bad(
+                    name,
+                    format!("must be a number of seconds >= 0, got {v}"),
+                ));
+            }
+        }
+        if !(self.status_period_s.is_finite() && self.status_period_s > 0.0) {
+            return Err(bad(
+                "status_period_s",
+                "must be a positive number of seconds".into(),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Snapshot file: magic, version, map epoch, keyframes fused, then the volume's own format
+/// (which has its own magic, version and checksum).
+const SNAPSHOT_MAGIC: &[u8; 8] = b"EDAMSNAP";
+const SNAPSHOT_VERSION: u32 = 1;
+
+/// The map state a snapshot restores.
+pub struct Snapshot {
+    /// The tracker's map epoch the volume belongs to.
+    pub map_epoch: Option<u32>,
+    /// Keyframes fused into it.
+    pub keyframes: u64,
+    /// The last keyframe id fused.
+    pub last_keyframe_id: Option<u32>,
+    /// The volume.
+    pub volume: TsdfVolume,
+}
+
+/// Parses a snapshot; `path` names the file in errors. Refused whole when anything is wrong.
+pub fn parse_snapshot(bytes: &[u8], path: &Path, parallel: bool) -> Result<Snapshot, RosError> {
+    let bad = |message: String| RosError::Param {
+        node: "fusion".into(),
+        name: "snapshot_path".into(),
+        message: format!("{}: {message}", path.display()),
+    };
+    const HEAD: usize = 8 + 4 + 1 + 4 + 8 + 1 + 4;
+    if bytes.len() < HEAD || &bytes[..8] != SNAPSHOT_MAGIC {
+        return Err(bad(
+            "not an edam map snapshot (expected the magic bytes \"EDAMSNAP\")".into(),
+        ));
+    }
+    let u32_at =
+        |i: usize| u32::from_le_bytes([bytes[i], bytes[i + 1], bytes[i + 2], bytes[i + 3]]);
+    let version = u32_at(8);
+    if version != SNAPSHOT_VERSION {
+        return Err(bad(format!(
+            "snapshot format version {version}, this build reads version {SNAPSHOT_VERSION}"
+        )));
+    }
+    let map_epoch = (bytes[12] == 1).then(|| u32_at(13));
+    let mut k = [0u8; 8];
+    k.copy_from_slice(&bytes[17..25]);
+    let keyframes = u64::from_le_bytes(k);
+    let last_keyframe_id = (bytes[25] == 1).then(|| u32_at(26));
+    let volume =
+        TsdfVolume::from_bytes(&bytes[HEAD..], parallel).map_err(|e| bad(e.to_string()))?;
+    Ok(Snapshot {
+        map_epoch,
+        keyframes,
+        last_keyframe_id,
+        volume,
+    })
+}
+
+/// Writes `bytes` to `path` through a temporary file and a rename, so that a process killed
+/// mid-write leaves the previous file intact.
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), RosError> {
+    let io = |action: &'static str, e: std::io::Error| {
+        RosError::Io(crate::io::IoError::Os {
+            path: path.to_path_buf(),
+            action,
+            source: e,
+        })
+    };
+    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent).map_err(|e| io("cannot create folder", e))?;
+    }
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, bytes).map_err(|e| io("cannot write", e))?;
+    std::fs::rename(&tmp, path).map_err(|e| io("cannot rename into place", e))
+}
+
+/// The chunk as a wire message.
+pub fn chunk_message(chunk: &MeshChunk, header: Header, chunk_size_m: f32) -> msgs::MeshChunk {
+    let m = &chunk.mesh;
+    msgs::MeshChunk {
+        header,
+        chunk_x: chunk.id.x,
+        chunk_y: chunk.id.y,
+        chunk_z: chunk.id.z,
+        chunk_size_m,
+        version: chunk.version.min(u32::MAX as u64) as u32,
+        vertices_m: m.vertices.iter().flatten().copied().collect(),
+        normals: m.normals.iter().flatten().copied().collect(),
+        colors: m.colors.iter().flatten().copied().collect(),
+        triangles: m.triangles.iter().flatten().copied().collect(),
+    }
+}
+
+/// The whole mesh as an rviz2 `TRIANGLE_LIST` marker, thinned to at most `max_triangles`.
+pub fn marker_message(mesh: &TriangleMesh, header: Header, max_triangles: usize) -> msgs::Marker {
+    let n = mesh.triangles.len();
+    let stride = n.div_ceil(max_triangles.max(1)).max(1);
+    let mut points = Vec::new();
+    let mut colors = Vec::new();
+    for tri in mesh.triangles.iter().step_by(stride) {
+        for &i in tri {
+            let v = mesh.vertices[i as usize];
+            points.push(msgs::Point {
+                x: v[0] as f64,
+                y: v[1] as f64,
+                z: v[2] as f64,
+            });
+            let c = mesh
+                .colors
+                .get(i as usize)
+                .copied()
+                .unwrap_or([200, 120, 110]);
+            colors.push(msgs::ColorRgba {
+                r: c[0] as f32 / 255.0,
+                g: c[1] as f32 / 255.0,
+                b: c[2] as f32 / 255.0,
+                a: 1.0,
+            });
+        }
+    }
+    msgs::Marker {
+        header,
+        ns: "edam_map".into(),
+        id: 0,
+        kind: msgs::MARKER_TRIANGLE_LIST,
+        action: 0,
+        pose: msgs::PoseMsg::default(),
+        scale: msgs::Vector3 {
+            x: 1.0,
+            y: 1.0,
+            z: 1.0,
+        },
+        color: msgs::ColorRgba {
+            r: 1.0,
+            g: 1.0,
+            b: 1.0,
+            a: 1.0,
+        },
+        points,
+        colors,
+        ..msgs::Marker::default()
+    }
+}
+
+/// The map and its bookkeeping, without DDS.
+pub struct FusionCore {
+    config: FusionNodeConfig,
+    volume: TsdfVolume,
+    mesher: ChunkMesher,
+    /// Epoch of the fused keyframes (`None` until the first).
+    pub map_epoch: Option<u32>,
+    /// Keyframes fused.
+    pub keyframes: u64,
+    /// Keyframes that never arrived (gaps in the ids).
+    pub keyframes_missed: u64,
+    last_keyframe_id: Option<u32>,
+    chunks: std::collections::BTreeMap<crate::fusion::ChunkId, MeshChunk>,
+    dirty_since_snapshot: bool,
+    changed_since_marker: bool,
+}
+
+/// What a keyframe did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum KeyframeOutcome {
+    /// Fused into the current map.
+    Fused,
+    /// Started a new map (a new epoch); the old map was handed back first.
+    NewMap {
+        /// The previous epoch.
+        previous: Option<u32>,
+    },
+    /// Older than the last fused keyframe of the epoch (a duplicate): ignored.
+    Duplicate,
+}
+
+impl FusionCore {
+    /// An empty map.
+    pub fn new(config: FusionNodeConfig) -> Result<Self, RosError> {
+        let volume = TsdfVolume::new(config.tsdf)?;
+        let mesher = ChunkMesher::new(config.chunk_size_blocks)?;
+        Ok(Self {
+            config,
+            volume,
+            mesher,
+            map_epoch: None,
+            keyframes: 0,
+            keyframes_missed: 0,
+            last_keyframe_id: None,
+            chunks: Default::default(),
+            dirty_since_snapshot: false,
+            changed_since_marker: false,
+        })
+    }
+
+    /// Continues from a snapshot.
+    pub fn restore(&mut self, s: Snapshot) {
+        self.volume = s.volume;
+        self.mesher.reset();
+        self.chunks.clear();
+        self.map_epoch = s.map_epoch;
+        self.keyframes = s.keyframes;
+        self.last_keyframe_id = s.last_keyframe_id;
+        self.changed_since_marker = true;
+    }
+
+    /// The snapshot bytes of the current map.
+    pub fn snapshot(&self) -> Vec<u8> {
+        let mut out = Vec::new();
+        out.extend_from_slice(SNAPSHOT_MAGIC);
+        out.extend_from_slice(&SNAPSHOT_VERSION.to_le_bytes());
+        out.push(u8::from(self.map_epoch.is_some()));
+        out.extend_from_slice(&self.map_epoch.unwrap_or(0).to_le_bytes());
+        out.extend_from_slice(&self.keyframes.to_le_bytes());
+        out.push(u8::from(self.last_keyframe_id.is_some()));
+        out.extend_from_slice(&self.last_keyframe_id.unwrap_or(0).to_le_bytes());
+        out.extend_from_slice(&self.volume.to_bytes());
+        out
+    }
+
+    /// Fuses one keyframe.
+    pub fn keyframe(
+        &mut self,
+        map_epoch: u32,
+        keyframe_id: u32,
+        world_from_camera: &Pose,
+        frame: &RgbdFrame,
+    ) -> Result<KeyframeOutcome, RosError> {
+        let mut outcome = KeyframeOutcome::Fused;
+        if self.map_epoch != Some(map_epoch) {
+            if self.map_epoch.is_some() && self.volume.block_count() > 0 {
+                outcome = KeyframeOutcome::NewMap {
+                    previous: self.map_epoch,
+                };
+            }
+            self.start_map(map_epoch)?;
+        } else if let Some(last) = self.last_keyframe_id {
+            if keyframe_id <= last {
+                return Ok(KeyframeOutcome::Duplicate);
+            }
+            self.keyframes_missed += u64::from(keyframe_id - last - 1);
+        }
+        self.volume.integrate(
+            &frame.camera,
+            world_from_camera,
+            &frame.depth_m,
+            Some(&frame.color),
+        )?;
+        self.last_keyframe_id = Some(keyframe_id);
+        self.keyframes += 1;
+        self.dirty_since_snapshot = true;
+        self.changed_since_marker = true;
+        Ok(outcome)
+    }
+
+    fn start_map(&mut self, map_epoch: u32) -> Result<(), RosError> {
+        self.volume = TsdfVolume::new(self.config.tsdf)?;
+        // Chunks published for the old map are re-sent empty by the next remesh (the mesher
+        // remembers them), so viewers drop them.
+        self.map_epoch = Some(map_epoch);
+        self.last_keyframe_id = None;
+        self.keyframes = 0;
+        Ok(())
+    }
+
+    /// Re-meshes the changed chunks and returns them.
+    pub fn remesh(&mut self) -> Vec<MeshChunk> {
+        let out = self.mesher.update(&self.volume);
+        for c in &out {
+            if c.mesh.triangles.is_empty() {
+                self.chunks.remove(&c.id);
+            } else {
+                self.chunks.insert(c.id, c.clone());
+            }
+        }
+        out
+    }
+
+    /// The whole mesh from the current chunks.
+    pub fn mesh(&self) -> TriangleMesh {
+        merge_chunks(self.chunks.values())
+    }
+
+    /// The volume.
+    pub fn volume(&self) -> &TsdfVolume {
+        &self.volume
+    }
+
+    #[cfg(test)]
+    fn clone_chunk_count(&mut self) -> usize {
+        self.mesher.reset();
+        self.remesh().len()
+    }
+
+    /// Edge of a chunk, metres.
+    pub fn chunk_size_m(&self) -> f32 {
+        (self.config.tsdf.voxel_size_m * 8.0 * self.config.chunk_size_blocks as f64) as f32
+    }
+}
+
+fn log_limited(count: u64, what: &str, err: &dyn std::fmt::Display) {
+    if count <= 5 || count % 100 == 0 {
+        tracing::warn!("{what} (#{count}): {err}");
+    }
+}
+
+fn save_mesh(mesh: &TriangleMesh, path: &Path) -> Result<(), RosError> {
+    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent).map_err(|e| {
+            RosError::Io(crate::io::IoError::Os {
+                path: parent.to_path_buf(),
+                action: "cannot create folder",
+                source: e,
+            })
+        })?;
+    }
+    crate::io::ply::write_ply(path, mesh)?;
+    Ok(())
+}
+
+/// Runs the fusion node until SIGINT/SIGTERM.
+pub fn run(
+    config: FusionNodeConfig,
+    net: NetworkSettings,
+    use_sim_time: bool,
+) -> Result<(), RosError> {
+    config.validate()?;
+    tokio_runtime()?.block_on(run_async(config, net, use_sim_time))
+}
+
+async fn run_async(
+    config: FusionNodeConfig,
+    net: NetworkSettings,
+    use_sim_time: bool,
+) -> Result<(), RosError> {
+    let mut core = FusionCore::new(config.clone())?;
+    let snapshot_path =
+        (!config.snapshot_path.is_empty()).then(|| PathBuf::from(&config.snapshot_path));
+    if let Some(p) = snapshot_path
+        .as_ref()
+        .filter(|p| config.resume && p.exists())
+    {
+        let bytes = std::fs::read(p).map_err(|e| {
+            RosError::Io(crate::io::IoError::Os {
+                path: p.clone(),
+                action: "cannot read",
+                source: e,
+            })
+        })?;
+        let s = parse_snapshot(&bytes, p, config.tsdf.parallel)?;
+        tracing::info!(
+            "resuming from snapshot {}: {} blocks, {} keyframes, map epoch {:?}",
+            p.display(),
+            s.volume.block_count(),
+            s.keyframes,
+            s.map_epoch
+        );
+        core.restore(s);
+    }
+    let options = super::params::node_options(&config, use_sim_time);
+    let mut rt = NodeRuntime::start("fusion", options, &net)?;
+    let node = &mut rt.node;
+    let keyframe_sub = topics::subscription::<msgs::Keyframe>(node, &topics::KEYFRAME)?;
+    let chunk_pub = topics::publisher::<msgs::MeshChunk>(node, &topics::MAP_CHUNK)?;
+    let marker_pub = topics::publisher::<msgs::Marker>(node, &topics::MESH_MARKER)?;
+    let status_pub = topics::publisher::<msgs::DiagnosticArray>(node, &topics::STATUS)?;
+    let service_name = Name::new("/edam", "save_map")
+        .map_err(|e| RosError::create("service name /edam/save_map", e))?;
+    let qos = ros2_client::QosProfile::publisher_default();
+    let save_server = node
+        .create_server::<msgs::SaveMapRequest, msgs::SaveMapResponse>(
+            ServiceMapping::Enhanced,
+            &service_name,
+            &ServiceTypeName::new("edam_msgs", "SaveMap"),
+            qos.clone(),
+            qos,
+        )
+        .map_err(|e| RosError::create("service /edam/save_map", e))?;
+
+    let mut stats = NodeStats::new("fusion");
+    stats.status(LEVEL_OK, "waiting for keyframes");
+    let mut keyframes = std::pin::pin!(keyframe_sub.async_stream());
+    let mut status_tick = interval(config.status_period_s);
+    let mut marker_tick = interval(if config.marker_period_s > 0.0 {
+        config.marker_period_s
+    } else {
+        3600.0
+    });
+    let mut snapshot_tick = interval(if config.snapshot_period_s > 0.0 {
+        config.snapshot_period_s
+    } else {
+        3600.0
+    });
+    let mut service_tick = interval(0.05);
+    let mut shutdown = std::pin::pin!(shutdown_signal());
+    stats.update_rates(rt.uptime_s());
+    // A restored map is published at once, for viewers that start with the node.
+    let mut remesh_pending = core.volume().block_count() > 0;
+    let mut pending_latency_from: Option<ros2_client::ROSTime> = None;
+
+    loop {
+        tokio::select! {
+            sig = &mut shutdown => {
+                tracing::info!("{}: stopping the fusion", sig?);
+                break;
+            }
+            Some(r) = keyframes.next() => match r {
+                Ok((kf, info)) => {
+                    stats.add("keyframes_received", 1);
+                    let decoded = RgbdFrame::try_from(&kf.frame)
+                        .map_err(RosError::from)
+                        .and_then(|f| Pose::try_from(&kf.pose).map(|p| (f, p)).map_err(RosError::from));
+                    match decoded {
+                        Ok((frame, pose)) => {
+                            let start = std::time::Instant::now();
+                            match core.keyframe(kf.map_epoch, kf.keyframe_id, &pose, &frame) {
+                                Ok(outcome) => {
+                                    stats.latency("integrate", start.elapsed().as_secs_f64() * 1e3);
+                                    match outcome {
+                                        KeyframeOutcome::Duplicate => stats.add("keyframes_duplicate", 1),
+                                        KeyframeOutcome::NewMap { previous } => {
+                                            stats.add("new_maps", 1);
+                                            tracing::warn!("keyframe of map epoch {} (was {:?}): the tracker was reset or restarted; starting a new map", kf.map_epoch, previous);
+                                        }
+                                        KeyframeOutcome::Fused => {}
+                                    }
+                                    if outcome != KeyframeOutcome::Duplicate {
+                                        stats.add("keyframes_fused", 1);
+                                        remesh_pending = true;
+                                        if pending_latency_from.is_none() {
+                                            pending_latency_from = info.source_timestamp();
+                                        }
+                                    }
+                                }
+                                Err(e) => { stats.add("keyframes_refused", 1); log_limited(stats.count("keyframes_refused"), "keyframe refused", &e); }
+                            }
+                        }
+                        Err(e) => { stats.add("malformed_keyframes", 1); log_limited(stats.count("malformed_keyframes"), "malformed /edam/keyframe dropped", &e); }
+                    }
+                }
+                Err(e) => { stats.add("malformed_keyframes", 1); log_limited(stats.count("malformed_keyframes"), "undecodable /edam/keyframe dropped", &format!("{e:?}")); }
+            },
+            _ = service_tick.tick() => {
+                while let Ok(Some((id, req))) = save_server.receive_request() {
+                    let resp = save_map(&mut core, &config, &req);
+                    tracing::info!("save_map: {}", resp.message);
+                    if let Err(e) = save_server.send_response(id, resp) {
+                        tracing::warn!("cannot answer /edam/save_map: {e:?}");
+                    }
+                }
+            }
+            _ = marker_tick.tick(), if config.marker_period_s > 0.0 => {
+                if core.changed_since_marker {
+                    core.changed_since_marker = false;
+                    let m = marker_message(&core.mesh(), rt.header(&config.map_frame), config.marker_max_triangles);
+                    if let Err(e) = publish(&marker_pub, &topics::MESH_MARKER, m) { tracing::warn!("{e}"); }
+                }
+            }
+            _ = snapshot_tick.tick(), if config.snapshot_period_s > 0.0 => {
+                if let Some(p) = &snapshot_path && core.dirty_since_snapshot {
+                    let start = std::time::Instant::now();
+                    match write_atomic(p, &core.snapshot()) {
+                        Ok(()) => { core.dirty_since_snapshot = false; stats.add("snapshots", 1); stats.latency("snapshot", start.elapsed().as_secs_f64() * 1e3); }
+                        Err(e) => tracing::warn!("snapshot failed: {e}"),
+                    }
+                }
+            }
+            _ = status_tick.tick() => {
+                stats.update_rates(rt.uptime_s());
+                stats.set("blocks", core.volume().block_count());
+                stats.set("memory_bytes", core.volume().memory_bytes());
+                stats.set("map_epoch", core.map_epoch.map_or("none".to_string(), |e| e.to_string()));
+                stats.add("keyframes_missed", core.keyframes_missed.saturating_sub(stats.count("keyframes_missed")));
+                let level = if stats.count("malformed_keyframes") + stats.count("keyframes_refused") > 0 { LEVEL_WARN } else { LEVEL_OK };
+                stats.status(level, format!("{} keyframes fused, {} blocks", core.keyframes, core.volume().block_count()));
+                if let Err(e) = publish(&status_pub, &topics::STATUS, stats.to_message(rt.header(&config.map_frame))) { tracing::warn!("{e}"); }
+            }
+        }
+        if remesh_pending {
+            remesh_pending = false;
+            let start = std::time::Instant::now();
+            let chunks = core.remesh();
+            stats.latency("remesh", start.elapsed().as_secs_f64() * 1e3);
+            let header = rt.header(&config.map_frame);
+            let size = core.chunk_size_m();
+            for c in &chunks {
+                if let Err(e) = publish(
+                    &chunk_pub,
+                    &topics::MAP_CHUNK,
+                    chunk_message(c, header.clone(), size),
+                ) {
+                    tracing::warn!("{e}");
+                }
+            }
+            stats.add("chunks_published", chunks.len() as u64);
+            if let Some(t) = pending_latency_from.take() {
+                stats.latency("keyframe_to_chunk", wall_ms_since(t));
+            }
+        }
+    }
+    if core.keyframes > 0 || core.volume().block_count() > 0 {
+        if let Some(p) = &snapshot_path {
+            write_atomic(p, &core.snapshot())?;
+            tracing::info!("snapshot written to {}", p.display());
+        }
+        if !config.mesh_out.is_empty() {
+            core.remesh();
+            let mesh = core.mesh();
+            save_mesh(&mesh, Path::new(&config.mesh_out))?;
+            tracing::info!(
+                "mesh ({} triangles) written to {}",
+                mesh.triangles.len(),
+                config.mesh_out
+            );
+        }
+    }
+    stats.status(LEVEL_WARN, "stopped");
+    let _ = publish(
+        &status_pub,
+        &topics::STATUS,
+        stats.to_message(rt.header(&config.map_frame)),
+    );
+    tracing::info!("{}", stats.summary());
+    Ok(())
+}
+
+fn save_map(
+    core: &mut FusionCore,
+    config: &FusionNodeConfig,
+    req: &msgs::SaveMapRequest,
+) -> msgs::SaveMapResponse {
+    let dir = if req.path.is_empty() {
+        PathBuf::from(&config.output_dir)
+    } else {
+        PathBuf::from(&req.path)
+    };
+    core.remesh();
+    let mesh = core.mesh();
+    let mesh_path = dir.join("mesh.ply");
+    let mut files = Vec::new();
+    let mut result = save_mesh(&mesh, &mesh_path);
+    if result.is_ok() {
+        files.push(mesh_path.display().to_string());
+        if req.include_volume {
+            let p = dir.join("map.edamsnap");
+            result = write_atomic(&p, &core.snapshot());
+            if result.is_ok() {
+                files.push(p.display().to_string());
+            }
+        }
+    }
+    match result {
+        Ok(()) => msgs::SaveMapResponse {
+            success: true,
+            message: format!(
+                "{} triangles saved to {}",
+                mesh.triangles.len(),
+                dir.display()
+            ),
+            files,
+        },
+        Err(e) => msgs::SaveMapResponse {
+            success: false,
+            message: e.to_string(),
+            files,
+        },
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::fusion::test_scene::{plane_depth, test_camera};
+    use crate::image::Rgb8Image;
+
+    fn frame() -> RgbdFrame {
+        let camera = test_camera();
+        RgbdFrame {
+            timestamp_s: 0.0,
+            color: Rgb8Image::new(camera.width, camera.height),
+            depth_m: plane_depth(&camera, 0.05),
+            camera,
+        }
+    }
+
+    fn config() -> FusionNodeConfig {
+        FusionNodeConfig {
+            tsdf: TsdfConfig {
+                parallel: false,
+                ..TsdfConfig::default()
+            },
+            ..FusionNodeConfig::default()
+        }
+    }
+
+    #[test]
+    fn keyframes_epochs_gaps_and_duplicates() {
+        let mut core = FusionCore::new(config()).unwrap();
+        let f = frame();
+        let id = Pose::identity();
+        assert_eq!(
+            core.keyframe(7, 0, &id, &f).unwrap(),
+            KeyframeOutcome::Fused
+        );
+        assert_eq!(
+            core.keyframe(7, 3, &id, &f).unwrap(),
+            KeyframeOutcome::Fused
+        );
+        assert_eq!(core.keyframes_missed, 2);
+        assert_eq!(
+            core.keyframe(7, 3, &id, &f).unwrap(),
+            KeyframeOutcome::Duplicate
+        );
+        let chunks = core.remesh();
+        assert!(!chunks.is_empty() && core.mesh().triangles.len() > 10);
+        // A new epoch starts a new map; the old chunks come back empty so viewers drop them.
+        assert_eq!(
+            core.keyframe(8, 0, &Pose::translation(0.0, 0.0, 1.0), &f)
+                .unwrap(),
+            KeyframeOutcome::NewMap { previous: Some(7) }
+        );
+        let again = core.remesh();
+        assert!(again.iter().any(|c| c.mesh.triangles.is_empty()));
+        assert_eq!(core.keyframes, 1);
+    }
+
+    #[test]
+    fn snapshot_round_trip_and_refusals() {
+        let mut core = FusionCore::new(config()).unwrap();
+        core.keyframe(3, 5, &Pose::identity(), &frame()).unwrap();
+        let bytes = core.snapshot();
+        let p = Path::new("snap.edamsnap");
+        let s = parse_snapshot(&bytes, p, false).unwrap();
+        assert_eq!(
+            (s.map_epoch, s.keyframes, s.last_keyframe_id),
+            (Some(3), 1, Some(5))
+        );
+        assert_eq!(s.volume.block_count(), core.volume().block_count());
+        let mut resumed = FusionCore::new(config()).unwrap();
+        resumed.restore(s);
+        // The restored map is meshed whole and continues the id sequence.
+        assert_eq!(resumed.remesh().len(), core.clone_chunk_count());
+        assert_eq!(
+            resumed.keyframe(3, 5, &Pose::identity(), &frame()).unwrap(),
+            KeyframeOutcome::Duplicate
+        );
+        let e = parse_snapshot(&bytes[..bytes.len() - 3], p, false)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("snap.edamsnap") && e.contains("truncated"),
+            "{e}"
+        );
+        let mut other = bytes.clone();
+        other[8] = 9;
+        let e = parse_snapshot(&other, p, false).unwrap_err().to_string();
+        assert!(e.contains("version 9"), "{e}");
+        assert!(parse_snapshot(b"hello", p, false).is_err());
+    }
+}

@@ -1,0 +1,427 @@
+//! The headless publisher: plays an image folder (any dataset layout) as if it were a camera,
+//! or a rosbag2 recording, with `/clock`.
+
+use std::path::Path;
+use std::sync::mpsc::{Receiver, sync_channel};
+use std::time::{Duration, Instant};
+
+use ros2_client::Publisher;
+
+use super::RosError;
+use super::context::NetworkSettings;
+use super::runtime::NodeRuntime;
+use super::topics::{self, TopicSpec, publish};
+use crate::io::dataset::{DatasetOptions, Frame, Sequence, open_dataset};
+use crate::msgs::convert::{camera_info, image_from_depth, image_from_rgb, time_from_seconds};
+use crate::msgs::{self, Header};
+
+/// How to play.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReplayOptions {
+    /// Speed factor (1 = real time). Ignored with `fast`.
+    pub rate: f64,
+    /// No waiting between messages.
+    pub fast: bool,
+    /// Play again from the start when done (stamps keep increasing).
+    pub looping: bool,
+    /// Play forwards, then backwards, and so on (continuous camera motion for long runs).
+    pub bounce: bool,
+    /// Stop after this many seconds of playing (with `looping` or `bounce`).
+    pub duration_s: Option<f64>,
+    /// Also publish the dataset's depth on `/endoscope/depth` (`32FC1`, metres).
+    pub with_depth: bool,
+    /// Frames per second for datasets without usable time stamps (0: use the stamps).
+    pub fps: f64,
+    /// Share of image messages not published (a lossy link), 0..1, deterministic by `seed`.
+    pub drop_fraction: f64,
+    /// Seed of the drop pattern.
+    pub seed: u64,
+    /// Every this many frames, also publish malformed messages on every input topic (0: never).
+    pub inject_faults_every: usize,
+    /// Publish at most this many frames.
+    pub max_frames: Option<usize>,
+    /// Wait (at most this long, seconds) until this many subscribers match the image topic.
+    pub wait_for_subscribers: usize,
+    /// How long to wait for them.
+    pub wait_timeout_s: f64,
+    /// The frame of the images' headers.
+    pub camera_frame: String,
+}
+
+impl Default for ReplayOptions {
+    fn default() -> Self {
+        Self {
+            rate: 1.0,
+            fast: false,
+            looping: false,
+            bounce: false,
+            duration_s: None,
+            with_depth: false,
+            fps: 0.0,
+            drop_fraction: 0.0,
+            seed: 0,
+            inject_faults_every: 0,
+            max_frames: None,
+            wait_for_subscribers: 0,
+            wait_timeout_s: 30.0,
+            camera_frame: "endoscope_optical".into(),
+        }
+    }
+}
+
+/// What was played.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
+pub struct ReplayReport {
+    /// Frames played (published or deliberately dropped).
+    pub frames: usize,
+    /// Image messages published.
+    pub images: usize,
+    /// Image messages deliberately not published.
+    pub dropped: usize,
+    /// Depth messages published.
+    pub depths: usize,
+    /// Malformed messages published.
+    pub faults: usize,
+    /// Frames published later than their schedule by more than one frame period.
+    pub late_frames: usize,
+    /// Seconds of playing.
+    pub elapsed_s: f64,
+    /// Publish time (wall clock, ns since the epoch) and stamp of every published image, for
+    /// latency measurement by the caller (bounded by the frame count).
+    #[serde(skip)]
+    pub published: Vec<(i64, msgs::Time)>,
+}
+
+/// splitmix64: a deterministic drop pattern without a dependency.
+fn unit_random(seed: u64, i: u64) -> f64 {
+    let mut z = seed.wrapping_add(i.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^= z >> 31;
+    (z >> 11) as f64 / (1u64 << 53) as f64
+}
+
+/// Frame order for `n` frames: forwards, or forwards-backwards for `bounce`.
+fn frame_index(k: usize, n: usize, bounce: bool) -> (usize, usize) {
+    if !bounce || n < 2 {
+        return (k % n, k / n);
+    }
+    let period = 2 * (n - 1);
+    let p = k % period;
+    let i = if p < n { p } else { period - p };
+    (i, k / period)
+}
+
+struct Publishers {
+    image: Publisher<msgs::Image>,
+    info: Publisher<msgs::CameraInfo>,
+    depth: Publisher<msgs::Image>,
+    clock: Publisher<msgs::Clock>,
+    fault_image: Option<Publisher<msgs::Image>>,
+    fault_info: Option<Publisher<msgs::CameraInfo>>,
+    fault_rgbd: Option<Publisher<msgs::PseudoRgbd>>,
+    fault_keyframe: Option<Publisher<msgs::Keyframe>>,
+}
+
+/// Plays a dataset folder. Frames are decoded on a prefetch thread (at most 8 ahead), so
+/// decoding never delays the schedule.
+pub fn replay_dataset(
+    root: &Path,
+    options: &ReplayOptions,
+    net: &NetworkSettings,
+) -> Result<ReplayReport, RosError> {
+    let seq = open_dataset(root, &DatasetOptions::default())?;
+    if seq.is_empty() {
+        return Err(RosError::Io(crate::io::IoError::Missing {
+            path: root.to_path_buf(),
+            expected: "at least one frame".into(),
+        }));
+    }
+    let mut rt = NodeRuntime::start("replay", ros2_client::NodeOptions::new(), net)?;
+    let pubs = make_publishers(&mut rt, options.inject_faults_every > 0)?;
+    wait_for_subscribers(&rt, &pubs.image, options)?;
+    let header0 = Header {
+        stamp: msgs::Time::default(),
+        frame_id: options.camera_frame.clone(),
+    };
+    let info = camera_info(&seq.camera, &header0);
+    publish(&pubs.info, &topics::CAMERA_INFO, info.clone())?;
+
+    let n = seq.len();
+    let total = match (options.looping || options.bounce, options.max_frames) {
+        (_, Some(m)) => m,
+        (true, None) => usize::MAX,
+        (false, None) => n,
+    };
+    let period_s = if options.fps > 0.0 {
+        1.0 / options.fps
+    } else {
+        nominal_period(&seq)
+    };
+    let span_s = seq.frames[n - 1].timestamp_s - seq.frames[0].timestamp_s + period_s;
+    let rx = prefetch(seq.clone(), total, options.bounce, options.with_depth);
+    let start = Instant::now();
+    let mut report = ReplayReport::default();
+    for (k, item) in rx.iter().enumerate() {
+        let (frame, lap) = item?;
+        // Stamps keep increasing over laps; a bounced lap plays the frames in reverse, so its
+        // stamps come from the play position, not the file.
+        let t_s = if options.bounce || options.fps > 0.0 {
+            k as f64 * period_s
+        } else {
+            frame.timestamp_s - seq.frames[0].timestamp_s + lap as f64 * span_s
+        };
+        let due_s = if options.fast {
+            0.0
+        } else {
+            t_s / options.rate.max(1e-6)
+        };
+        let now_s = start.elapsed().as_secs_f64();
+        if due_s > now_s {
+            std::thread::sleep(Duration::from_secs_f64(due_s - now_s));
+        } else if now_s - due_s > period_s && !options.fast {
+            report.late_frames += 1;
+        }
+        if let Some(limit) = options.duration_s
+            && start.elapsed().as_secs_f64() > limit
+        {
+            break;
+        }
+        let stamp = time_from_seconds(t_s);
+        let header = Header {
+            stamp,
+            frame_id: options.camera_frame.clone(),
+        };
+        publish(&pubs.clock, &topics::CLOCK, msgs::Clock { clock: stamp })?;
+        if k % 30 == 0 {
+            // Re-announce the camera now and then for nodes that (re)started since.
+            publish(&pubs.info, &topics::CAMERA_INFO, info.clone())?;
+        }
+        if options.with_depth
+            && let Some(d) = &frame.depth_m
+        {
+            publish(
+                &pubs.depth,
+                &topics::SENSOR_DEPTH,
+                image_from_depth(d, &header),
+            )?;
+            report.depths += 1;
+        }
+        if options.drop_fraction > 0.0
+            && unit_random(options.seed, k as u64) < options.drop_fraction
+        {
+            report.dropped += 1;
+        } else {
+            publish(
+                &pubs.image,
+                &topics::IMAGE,
+                image_from_rgb(&frame.color, &header),
+            )?;
+            report.images += 1;
+            report
+                .published
+                .push((super::runtime::wall_now_ns(), stamp));
+        }
+        if options.inject_faults_every > 0
+            && k % options.inject_faults_every == options.inject_faults_every / 2
+        {
+            report.faults += publish_faults(&pubs, &frame, &header, &seq)?;
+        }
+        report.frames += 1;
+    }
+    report.elapsed_s = start.elapsed().as_secs_f64();
+    // Give best-effort readers a moment before the participant goes away.
+    std::thread::sleep(Duration::from_millis(200));
+    Ok(report)
+}
+
+fn nominal_period(seq: &Sequence) -> f64 {
+    let n = seq.len();
+    if n >= 2 {
+        let dt = (seq.frames[n - 1].timestamp_s - seq.frames[0].timestamp_s) / (n - 1) as f64;
+        if dt.is_finite() && dt > 0.0 {
+            return dt;
+        }
+    }
+    1.0 / crate::io::dataset::NOMINAL_FPS
+}
+
+type Prefetched = Result<(Frame, usize), RosError>;
+
+fn prefetch(seq: Sequence, total: usize, bounce: bool, with_depth: bool) -> Receiver<Prefetched> {
+    let (tx, rx) = sync_channel::<Prefetched>(8);
+    std::thread::spawn(move || {
+        let n = seq.len();
+        for k in 0..total {
+            let (i, lap) = frame_index(k, n, bounce);
+            let item = seq.load(i).map_err(RosError::from).map(|mut f| {
+                if !with_depth {
+                    f.depth_m = None;
+                }
+                f.right = None;
+                (f, lap)
+            });
+            let failed = item.is_err();
+            if tx.send(item).is_err() || failed {
+                break;
+            }
+        }
+    });
+    rx
+}
+
+fn make_publishers(rt: &mut NodeRuntime, faults: bool) -> Result<Publishers, RosError> {
+    let node = &mut rt.node;
+    Ok(Publishers {
+        image: topics::publisher(node, &topics::IMAGE)?,
+        info: topics::publisher(node, &topics::CAMERA_INFO)?,
+        depth: topics::publisher(node, &topics::SENSOR_DEPTH)?,
+        clock: topics::publisher(node, &topics::CLOCK)?,
+        fault_image: faults
+            .then(|| topics::publisher(node, &topics::IMAGE))
+            .transpose()?,
+        // Volatile on purpose: a bad camera must not become the latched one.
+        fault_info: faults
+            .then(|| {
+                topics::publisher(
+                    node,
+                    &TopicSpec {
+                        qos: topics::QosKind::Status,
+                        ..topics::CAMERA_INFO
+                    },
+                )
+            })
+            .transpose()?,
+        fault_rgbd: faults
+            .then(|| topics::publisher(node, &topics::DEPTH))
+            .transpose()?,
+        fault_keyframe: faults
+            .then(|| topics::publisher(node, &topics::KEYFRAME))
+            .transpose()?,
+    })
+}
+
+fn wait_for_subscribers(
+    rt: &NodeRuntime,
+    image: &Publisher<msgs::Image>,
+    options: &ReplayOptions,
+) -> Result<(), RosError> {
+    if options.wait_for_subscribers == 0 {
+        return Ok(());
+    }
+    let start = Instant::now();
+    loop {
+        let n = image.get_subscription_count(&rt.node);
+        if n >= options.wait_for_subscribers {
+            tracing::info!("{n} subscribers on {}: starting", topics::IMAGE.name);
+            // Matching is per writer; give the other topics' endpoints a moment too.
+            std::thread::sleep(Duration::from_millis(500));
+            return Ok(());
+        }
+        if start.elapsed().as_secs_f64() > options.wait_timeout_s {
+            return Err(RosError::Runtime(format!(
+                "only {n} of {} subscribers matched {} after {:.0} s",
+                options.wait_for_subscribers,
+                topics::IMAGE.name,
+                options.wait_timeout_s
+            )));
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// Publishes one malformed message of each kind on every input topic; returns how many.
+fn publish_faults(
+    p: &Publishers,
+    frame: &Frame,
+    header: &Header,
+    seq: &Sequence,
+) -> Result<usize, RosError> {
+    let mut n = 0;
+    let good = image_from_rgb(&frame.color, header);
+    if let Some(pub_) = &p.fault_image {
+        let mut wrong_encoding = good.clone();
+        wrong_encoding.encoding = "yuv422_unknown".into();
+        let mut truncated = good.clone();
+        truncated.data.truncate(truncated.data.len() / 2);
+        let mut wrong_size =
+            image_from_rgb(&crate::image::Rgb8Image::new(16, 12, [0, 0, 0]), header);
+        wrong_size.header.stamp.nanosec = wrong_size.header.stamp.nanosec.saturating_add(1);
+        for m in [wrong_encoding, truncated, wrong_size] {
+            publish(pub_, &topics::IMAGE, m)?;
+            n += 1;
+        }
+    }
+    if let Some(pub_) = &p.fault_info {
+        let mut bad = camera_info(&seq.camera, header);
+        bad.k[0] = f64::NAN;
+        publish(pub_, &topics::CAMERA_INFO, bad)?;
+        n += 1;
+    }
+    if let Some(pub_) = &p.fault_rgbd {
+        let mut depth = image_from_depth(
+            &crate::image::DepthImage::new(seq.camera.width, seq.camera.height, 0.05),
+            header,
+        );
+        depth.data.truncate(10);
+        let m = msgs::PseudoRgbd {
+            header: header.clone(),
+            color: good.clone(),
+            depth,
+            camera_info: camera_info(&seq.camera, header),
+            inference_duration_s: 0.0,
+        };
+        publish(pub_, &topics::DEPTH, m.clone())?;
+        let mut wrong_encoding = m;
+        wrong_encoding.depth = image_from_depth(
+            &crate::image::DepthImage::new(seq.camera.width, seq.camera.height, 0.05),
+            header,
+        );
+        wrong_encoding.depth.encoding = "16UC1".into();
+        publish(pub_, &topics::DEPTH, wrong_encoding)?;
+        n += 2;
+    }
+    if let Some(pub_) = &p.fault_keyframe {
+        let mut kf = msgs::Keyframe {
+            header: header.clone(),
+            keyframe_id: u32::MAX,
+            map_epoch: 0,
+            pose: msgs::PoseMsg::default(),
+            frame: msgs::PseudoRgbd {
+                header: header.clone(),
+                color: good,
+                depth: image_from_depth(&crate::image::DepthImage::new(4, 4, 0.05), header),
+                camera_info: camera_info(&seq.camera, header),
+                inference_duration_s: 0.0,
+            },
+            status: 0,
+        };
+        publish(pub_, &topics::KEYFRAME, kf.clone())?;
+        kf.pose.orientation.w = f64::NAN;
+        publish(pub_, &topics::KEYFRAME, kf)?;
+        n += 2;
+    }
+    Ok(n)
+}
+
+/// Whether `path` looks like a rosbag2 recording rather than an image folder.
+pub fn is_bag(path: &Path) -> bool {
+    let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("");
+    ext == "mcap" || ext == "db3" || path.join("metadata.yaml").is_file()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bounce_order_and_drop_pattern() {
+        let order: Vec<usize> = (0..9).map(|k| frame_index(k, 4, true).0).collect();
+        assert_eq!(order, vec![0, 1, 2, 3, 2, 1, 0, 1, 2]);
+        let order: Vec<(usize, usize)> = (0..5).map(|k| frame_index(k, 2, false)).collect();
+        assert_eq!(order, vec![(0, 0), (1, 0), (0, 1), (1, 1), (0, 2)]);
+        let dropped = (0..10_000).filter(|&i| unit_random(7, i) < 0.2).count();
+        assert!((1800..2200).contains(&dropped), "{dropped}");
+        assert_eq!(unit_random(7, 3), unit_random(7, 3));
+    }
+}

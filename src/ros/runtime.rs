@@ -1,0 +1,120 @@
+//! What every node process shares: the context, the spinner thread, signals and clocks.
+
+use std::time::{Duration, Instant};
+
+use ros2_client::{Context, Node, NodeName, NodeOptions, ROSTime};
+
+use super::RosError;
+use super::context::{NetworkSettings, create_context};
+use crate::msgs::{Header, Time};
+
+/// A running ROS 2 node with its spinner on a background thread (parameter services,
+/// `/clock` for `use_sim_time`, graph events).
+pub struct NodeRuntime {
+    /// The node.
+    pub node: Node,
+    _context: Context,
+    started: Instant,
+}
+
+impl NodeRuntime {
+    /// Creates node `/edam/<name>` on a participant built from `settings`.
+    pub fn start(
+        name: &str,
+        options: NodeOptions,
+        settings: &NetworkSettings,
+    ) -> Result<Self, RosError> {
+        let context = create_context(settings)?;
+        let node_name = NodeName::new("/edam", name)
+            .map_err(|e| RosError::create(format!("node name {name}"), e))?;
+        let mut node = context
+            .new_node(node_name, options)
+            .map_err(|e| RosError::create(format!("node {name}"), e))?;
+        let spinner = node
+            .spinner()
+            .map_err(|e| RosError::create(format!("spinner of node {name}"), e))?;
+        let thread_name = format!("{name}-spinner");
+        std::thread::Builder::new()
+            .name(thread_name)
+            .spawn(move || {
+                if let Err(e) = futures::executor::block_on(spinner.spin()) {
+                    tracing::error!("spinner stopped: {e:?}");
+                }
+            })
+            .map_err(|e| RosError::Runtime(format!("cannot start the spinner thread: {e}")))?;
+        Ok(Self {
+            node,
+            _context: context,
+            started: Instant::now(),
+        })
+    }
+
+    /// Seconds since the node started (monotonic; for rates and periods, not for stamps).
+    pub fn uptime_s(&self) -> f64 {
+        self.started.elapsed().as_secs_f64()
+    }
+
+    /// The node's clock: `/clock` when `use_sim_time` is set, else the system clock.
+    pub fn now(&self) -> Time {
+        ros_time_to_msg(self.node.time_now())
+    }
+
+    /// A header at the node's current time.
+    pub fn header(&self, frame_id: &str) -> Header {
+        Header {
+            stamp: self.now(),
+            frame_id: frame_id.to_string(),
+        }
+    }
+}
+
+/// A `ROSTime` as a message time.
+pub fn ros_time_to_msg(t: ROSTime) -> Time {
+    let ns = t.to_nanos();
+    Time {
+        sec: ns.div_euclid(1_000_000_000) as i32,
+        nanosec: ns.rem_euclid(1_000_000_000) as u32,
+    }
+}
+
+/// Wall-clock nanoseconds since the Unix epoch (what DDS source timestamps count).
+pub fn wall_now_ns() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as i64)
+}
+
+/// Wall-clock milliseconds since `t` (a DDS source timestamp), for latencies across
+/// processes on one machine.
+pub fn wall_ms_since(t: ROSTime) -> f64 {
+    (wall_now_ns() - t.to_nanos()) as f64 * 1e-6
+}
+
+/// Resolves when SIGINT or SIGTERM arrives.
+pub async fn shutdown_signal() -> Result<&'static str, RosError> {
+    use tokio::signal::unix::{SignalKind, signal};
+    let mut term = signal(SignalKind::terminate())
+        .map_err(|e| RosError::Runtime(format!("cannot install the SIGTERM handler: {e}")))?;
+    let mut int = signal(SignalKind::interrupt())
+        .map_err(|e| RosError::Runtime(format!("cannot install the SIGINT handler: {e}")))?;
+    tokio::select! {
+        _ = term.recv() => Ok("SIGTERM"),
+        _ = int.recv() => Ok("SIGINT"),
+    }
+}
+
+/// A single-threaded tokio runtime with timers and signals.
+pub fn tokio_runtime() -> Result<tokio::runtime::Runtime, RosError> {
+    tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| RosError::Runtime(format!("cannot start tokio: {e}")))
+}
+
+/// A periodic tick (first tick after one period; missed ticks are skipped, not bunched).
+pub fn interval(period_s: f64) -> tokio::time::Interval {
+    let period = Duration::from_secs_f64(period_s.max(0.001));
+    let mut i = tokio::time::interval_at(tokio::time::Instant::now() + period, period);
+    i.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    i
+}

@@ -1,0 +1,269 @@
+//! The node graph: topic names, their ROS types, their QoS (DESIGN.md's table), and the
+//! `Message` impls of the wire types.
+
+use ros2_client::qos::{Durability, History, Reliability, WhenFull};
+use ros2_client::{MessageTypeName, Name, Node, Publisher, QosProfile, Subscription};
+use serde::Serialize;
+use serde::de::DeserializeOwned;
+
+use super::RosError;
+use crate::msgs;
+
+macro_rules! messages {
+    ($($t:ty),* $(,)?) => { $(impl ros2_client::Message for $t {})* };
+}
+messages!(
+    msgs::Header,
+    msgs::Image,
+    msgs::CompressedImage,
+    msgs::CameraInfo,
+    msgs::PoseStamped,
+    msgs::TransformStamped,
+    msgs::Path,
+    msgs::TfMessage,
+    msgs::Marker,
+    msgs::DiagnosticArray,
+    msgs::Clock,
+    msgs::PseudoRgbd,
+    msgs::Keyframe,
+    msgs::MeshChunk,
+    msgs::SaveMapRequest,
+    msgs::SaveMapResponse,
+    msgs::ResetTrackerRequest,
+    msgs::ResetTrackerResponse,
+);
+
+/// One topic of the graph.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TopicSpec {
+    /// Absolute ROS name.
+    pub name: &'static str,
+    /// ROS package of the type.
+    pub package: &'static str,
+    /// Type name within the package.
+    pub type_name: &'static str,
+    /// Which QoS it uses.
+    pub qos: QosKind,
+}
+
+impl TopicSpec {
+    /// `pkg/msg/Type`, as rosbag2 writes it.
+    pub fn full_type(&self) -> String {
+        format!("{}/msg/{}", self.package, self.type_name)
+    }
+}
+
+/// The QoS classes of the graph.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum QosKind {
+    /// Camera streams: best effort, keep last 5 (a late frame is worthless).
+    Sensor,
+    /// Latched state (camera info, path, marker): reliable, transient local, keep last 1.
+    Latched,
+    /// Pseudo-RGBD: reliable, keep last 2 (the tracker wants the newest).
+    Depth,
+    /// Poses: best effort, keep last 10.
+    Pose,
+    /// `/tf`: reliable, keep last 100 (tf2's default).
+    Tf,
+    /// Keyframes: reliable, keep last 64 (bounded; the fusion node counts gaps by id).
+    Keyframe,
+    /// Map chunks: reliable, transient local, keep last 256 (late viewers get recent chunks).
+    MapChunk,
+    /// Diagnostics: reliable, keep last 10.
+    Status,
+    /// `/clock`: best effort, keep last 1.
+    Clock,
+}
+
+impl QosKind {
+    /// The profile.
+    pub fn profile(self) -> QosProfile {
+        let reliable = Reliability::Reliable {
+            when_full: WhenFull::DEFAULT,
+        };
+        let base = QosProfile::subscription_default();
+        let (reliability, durability, depth) = match self {
+            Self::Sensor => (Reliability::BestEffort, Durability::Volatile, 5),
+            Self::Latched => (reliable, Durability::TransientLocal, 1),
+            Self::Depth => (reliable, Durability::Volatile, 2),
+            Self::Pose => (Reliability::BestEffort, Durability::Volatile, 10),
+            Self::Tf => (reliable, Durability::Volatile, 100),
+            Self::Keyframe => (reliable, Durability::Volatile, 64),
+            Self::MapChunk => (reliable, Durability::TransientLocal, 256),
+            Self::Status => (reliable, Durability::Volatile, 10),
+            Self::Clock => (Reliability::BestEffort, Durability::Volatile, 1),
+        };
+        base.reliability(reliability)
+            .durability(durability)
+            .history(History::KeepLast { depth })
+    }
+}
+
+macro_rules! topic {
+    ($id:ident, $name:expr, $pkg:expr, $ty:expr, $qos:ident, $doc:expr) => {
+        #[doc = $doc]
+        pub const $id: TopicSpec = TopicSpec {
+            name: $name,
+            package: $pkg,
+            type_name: $ty,
+            qos: QosKind::$qos,
+        };
+    };
+}
+topic!(
+    IMAGE,
+    "/endoscope/image_raw",
+    "sensor_msgs",
+    "Image",
+    Sensor,
+    "Camera frames (`rgb8`, `bgr8`, `mono8`)."
+);
+topic!(
+    CAMERA_INFO,
+    "/endoscope/camera_info",
+    "sensor_msgs",
+    "CameraInfo",
+    Latched,
+    "The camera."
+);
+topic!(
+    SENSOR_DEPTH,
+    "/endoscope/depth",
+    "sensor_msgs",
+    "Image",
+    Sensor,
+    "Depth from a sensor (stereo scope) or ground truth, `32FC1` metres; the depth node's `topic` source."
+);
+topic!(
+    DEPTH,
+    "/edam/depth",
+    "edam_msgs",
+    "PseudoRgbd",
+    Depth,
+    "Colour + depth + camera of one frame."
+);
+topic!(
+    POSE,
+    "/edam/pose",
+    "geometry_msgs",
+    "PoseStamped",
+    Pose,
+    "`map_from_camera` per tracked frame."
+);
+topic!(
+    PATH,
+    "/edam/path",
+    "nav_msgs",
+    "Path",
+    Latched,
+    "The trajectory so far (bounded)."
+);
+topic!(
+    TF,
+    "/tf",
+    "tf2_msgs",
+    "TFMessage",
+    Tf,
+    "`map -> endoscope_optical`."
+);
+topic!(
+    KEYFRAME,
+    "/edam/keyframe",
+    "edam_msgs",
+    "Keyframe",
+    Keyframe,
+    "Keyframes for the fusion."
+);
+topic!(
+    MAP_CHUNK,
+    "/edam/map_chunk",
+    "edam_msgs",
+    "MeshChunk",
+    MapChunk,
+    "Re-meshed map regions."
+);
+topic!(
+    MESH_MARKER,
+    "/edam/mesh_marker",
+    "visualization_msgs",
+    "Marker",
+    Latched,
+    "The whole mesh as a `TRIANGLE_LIST` for rviz2."
+);
+topic!(
+    STATUS,
+    "/edam/status",
+    "diagnostic_msgs",
+    "DiagnosticArray",
+    Status,
+    "Rates, latencies, drops, status."
+);
+topic!(
+    CLOCK,
+    "/clock",
+    "rosgraph_msgs",
+    "Clock",
+    Clock,
+    "Simulated time during replay."
+);
+
+/// Every topic above.
+pub const ALL: [TopicSpec; 12] = [
+    IMAGE,
+    CAMERA_INFO,
+    SENSOR_DEPTH,
+    DEPTH,
+    POSE,
+    PATH,
+    TF,
+    KEYFRAME,
+    MAP_CHUNK,
+    MESH_MARKER,
+    STATUS,
+    CLOCK,
+];
+
+fn topic_of(node: &mut Node, spec: &TopicSpec) -> Result<rustdds::Topic, RosError> {
+    let (ns, base) = match spec.name.rsplit_once('/') {
+        Some(("", base)) => ("/", base),
+        Some((ns, base)) => (ns, base),
+        None => ("/", spec.name),
+    };
+    let name = Name::new(ns, base)
+        .map_err(|e| RosError::create(format!("topic name {}", spec.name), e))?;
+    node.create_topic(
+        &name,
+        MessageTypeName::new(spec.package, spec.type_name),
+        &spec.qos.profile(),
+    )
+    .map_err(|e| RosError::create(format!("topic {}", spec.name), e))
+}
+
+/// A publisher on `spec` with its QoS.
+pub fn publisher<M: Serialize>(
+    node: &mut Node,
+    spec: &TopicSpec,
+) -> Result<Publisher<M>, RosError> {
+    let topic = topic_of(node, spec)?;
+    node.create_publisher(&topic, Some(spec.qos.profile()))
+        .map_err(|e| RosError::create(format!("publisher on {}", spec.name), e))
+}
+
+/// A subscription on `spec` with its QoS.
+pub fn subscription<M: DeserializeOwned + 'static>(
+    node: &mut Node,
+    spec: &TopicSpec,
+) -> Result<Subscription<M>, RosError> {
+    let topic = topic_of(node, spec)?;
+    node.create_subscription(&topic, Some(spec.qos.profile()))
+        .map_err(|e| RosError::create(format!("subscription on {}", spec.name), e))
+}
+
+/// Publishes, mapping the error to one that names the topic.
+pub fn publish<M: Serialize>(p: &Publisher<M>, spec: &TopicSpec, msg: M) -> Result<(), RosError> {
+    p.publish(msg).map_err(|e| RosError::Publish {
+        topic: spec.name.to_string(),
+        message: e.to_string(),
+    })
+}

@@ -1,0 +1,761 @@
+//! The tracker node: a pose for every image, keyframes from the frames that have depth.
+//!
+//! Images arrive at the camera's rate; pseudo-RGBD frames arrive later and more rarely (the
+//! depth node takes the newest image whenever it is free). [`TrackerCore`] keeps the two in
+//! order: a frame newer than the last tracked one is tracked (with its depth, if it has
+//! some); depth for a frame that was already tracked becomes the keyframe at the pose that
+//! frame was tracked at, when the tracker wants one. Nothing waits for depth, so the pose
+//! latency is the tracker's alone.
+
+use std::collections::VecDeque;
+
+use futures::StreamExt;
+use ros2_client::{Name, ServiceMapping, ServiceTypeName};
+use serde::{Deserialize, Serialize};
+
+use super::RosError;
+use super::context::NetworkSettings;
+use super::diag::{LEVEL_ERROR, LEVEL_OK, LEVEL_WARN, NodeStats};
+use super::runtime::{NodeRuntime, interval, shutdown_signal, tokio_runtime, wall_ms_since};
+use super::topics::{self, publish};
+use crate::geometry::{PinholeCamera, Pose};
+use crate::image::{DepthImage, Rgb8Image};
+use crate::io::trajectory::{TimedPose, TumAppender};
+use crate::msgs::convert::{camera_from_info, depth_from_image, pose_msg, rgb_from_image};
+use crate::msgs::{self, Header, Time};
+use crate::tracking::{
+    FrameInput, TrackResult, Tracker, TrackerConfig, TrackingError, TrackingStatus,
+};
+
+/// Parameters of the tracker node (`tracker:` in the params file).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrackerNodeConfig {
+    /// The world frame's name (REP 105 `map`).
+    pub map_frame: String,
+    /// The camera's optical frame, used when an image header has no `frame_id`.
+    pub camera_frame: String,
+    /// Publish `map -> camera` on `/tf`.
+    pub publish_tf: bool,
+    /// Poses kept in `/edam/path` (older ones are dropped; the trajectory file has all).
+    pub path_max_poses: usize,
+    /// Seconds between `/edam/path` messages.
+    pub path_period_s: f64,
+    /// Seconds between `/edam/status` messages.
+    pub status_period_s: f64,
+    /// Tracked frames remembered for depth that arrives after its image (at 30 Hz, 90 frames
+    /// are 3 s: much longer than any depth latency).
+    pub history_frames: usize,
+    /// TUM file the trajectory is appended to, frame by frame; empty: none.
+    pub trajectory_out: String,
+    /// The tracker itself.
+    pub tracker: TrackerConfig,
+}
+
+impl Default for TrackerNodeConfig {
+    fn default() -> Self {
+        Self {
+            map_frame: "map".into(),
+            camera_frame: "endoscope_optical".into(),
+            publish_tf: true,
+            path_max_poses: 2000,
+            path_period_s: 0.5,
+            status_period_s: 1.0,
+            history_frames: 90,
+            trajectory_out: String::new(),
+            tracker: TrackerConfig::default(),
+        }
+    }
+}
+
+impl TrackerNodeConfig {
+    /// Checks every field; the error names it.
+    pub fn validate(&self) -> Result<(), RosError> {
+        let bad = |name: &str, message: &str| RosError::Param {
+            node: "tracker".into(),
+            name: name.into(),
+            message: message.into(),
+        };
+        if self.map_frame.is_empty() {
+            return Err(bad("map_frame", "must not be empty"));
+        }
+        if !(self.path_period_s.is_finite() && self.path_period_s > 0.0) {
+            return Err(bad("path_period_s", "must be a positive number of seconds"));
+        }
+        if !(self.status_period_s.is_finite() && self.status_period_s > 0.0) {
+            return Err(bad(
+                "status_period_s",
+                "must be a positive number of seconds",
+            ));
+        }
+        if self.history_frames == 0 {
+            return Err(bad("history_frames", "must be at least 1"));
+        }
+        self.tracker
+            .validate()
+            .map_err(|e| bad("tracker", &e.to_string()))?;
+        Ok(())
+    }
+}
+
+/// What happened to one input.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Outcome {
+    /// The frame was tracked.
+    Tracked(Tracked),
+    /// Depth for an already tracked frame made it the keyframe.
+    Promoted {
+        /// The frame's stamp.
+        stamp_ns: i64,
+        /// Its pose.
+        world_from_camera: Pose,
+        /// The new keyframe's id.
+        keyframe_id: u32,
+    },
+    /// Not used, and why.
+    Dropped(DropReason),
+}
+
+/// Why an input was not used.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DropReason {
+    /// No camera info yet.
+    NoCamera,
+    /// Older than (or as old as) the last tracked frame, and not a useful keyframe.
+    Stale,
+    /// The image's size is not the camera's.
+    WrongSize,
+}
+
+impl DropReason {
+    /// The counter it is reported under.
+    pub fn counter(self) -> &'static str {
+        match self {
+            Self::NoCamera => "dropped_no_camera_info",
+            Self::Stale => "dropped_stale",
+            Self::WrongSize => "dropped_wrong_size",
+        }
+    }
+}
+
+/// One tracked frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Tracked {
+    /// Stamp, nanoseconds.
+    pub stamp_ns: i64,
+    /// The tracker's result.
+    pub result: TrackResult,
+    /// The map has been anchored (a pose can be published).
+    pub anchored: bool,
+    /// Set when this frame became keyframe `id`.
+    pub keyframe_id: Option<u32>,
+}
+
+/// The node's logic without DDS: ordering, late depth, epochs, keyframe ids.
+#[derive(Debug)]
+pub struct TrackerCore {
+    config: TrackerConfig,
+    tracker: Option<Tracker>,
+    camera: Option<PinholeCamera>,
+    history: VecDeque<(i64, Pose, TrackingStatus)>,
+    history_frames: usize,
+    last_stamp_ns: Option<i64>,
+    frames: usize,
+    anchored: bool,
+    map_epoch: u32,
+    next_keyframe_id: u32,
+}
+
+impl TrackerCore {
+    /// A core for `config`, starting in map epoch `map_epoch`.
+    pub fn new(config: TrackerConfig, history_frames: usize, map_epoch: u32) -> Self {
+        Self {
+            config,
+            tracker: None,
+            camera: None,
+            history: VecDeque::new(),
+            history_frames: history_frames.max(1),
+            last_stamp_ns: None,
+            frames: 0,
+            anchored: false,
+            map_epoch,
+            next_keyframe_id: 0,
+        }
+    }
+
+    /// The current map epoch (keyframes of different epochs are in different map frames).
+    pub fn map_epoch(&self) -> u32 {
+        self.map_epoch
+    }
+
+    /// Whether a map has been anchored in this epoch.
+    pub fn anchored(&self) -> bool {
+        self.anchored
+    }
+
+    /// Sets the camera; a different camera resets the tracker (new epoch). Returns whether it
+    /// changed.
+    pub fn set_camera(&mut self, camera: PinholeCamera) -> Result<bool, TrackingError> {
+        if self.camera == Some(camera) {
+            return Ok(false);
+        }
+        let had = self.camera.is_some();
+        self.tracker = Some(Tracker::new(camera, self.config.clone())?);
+        self.camera = Some(camera);
+        if had {
+            self.start_epoch();
+        }
+        Ok(true)
+    }
+
+    /// Drops the map: the next frame with depth anchors a new one in a new epoch.
+    pub fn reset(&mut self) {
+        if let Some(t) = self.tracker.as_mut() {
+            t.reset();
+        }
+        self.start_epoch();
+    }
+
+    fn start_epoch(&mut self) {
+        self.map_epoch = self.map_epoch.wrapping_add(1);
+        self.next_keyframe_id = 0;
+        self.anchored = false;
+        self.history.clear();
+        self.frames = 0;
+    }
+
+    /// A frame without depth.
+    pub fn image(&mut self, stamp_ns: i64, color: &Rgb8Image) -> Result<Outcome, TrackingError> {
+        self.frame(stamp_ns, color, None)
+    }
+
+    /// A frame with depth (a pseudo-RGBD message).
+    pub fn rgbd(
+        &mut self,
+        stamp_ns: i64,
+        color: &Rgb8Image,
+        depth_m: &DepthImage,
+    ) -> Result<Outcome, TrackingError> {
+        self.frame(stamp_ns, color, Some(depth_m))
+    }
+
+    fn frame(
+        &mut self,
+        stamp_ns: i64,
+        color: &Rgb8Image,
+        depth_m: Option<&DepthImage>,
+    ) -> Result<Outcome, TrackingError> {
+        let (Some(tracker), Some(camera)) = (self.tracker.as_mut(), self.camera) else {
+            return Ok(Outcome::Dropped(DropReason::NoCamera));
+        };
+        if color.size() != (camera.width, camera.height)
+            || depth_m.is_some_and(|d| d.size() != color.size())
+        {
+            return Ok(Outcome::Dropped(DropReason::WrongSize));
+        }
+        let input = FrameInput {
+            frame_index: self.frames,
+            timestamp_s: stamp_ns as f64 * 1e-9,
+            color,
+            depth_m,
+        };
+        if self.last_stamp_ns.is_some_and(|last| stamp_ns <= last) {
+            // Late depth: promote the frame if the tracker wants a keyframe.
+            let Some(depth) = depth_m else {
+                return Ok(Outcome::Dropped(DropReason::Stale));
+            };
+            let Some(&(_, pose, status)) = self.history.iter().find(|(s, _, _)| *s == stamp_ns)
+            else {
+                return Ok(Outcome::Dropped(DropReason::Stale));
+            };
+            let anchoring = !self.anchored;
+            if !tracker.wants_keyframe_now() || (status == TrackingStatus::Lost && !anchoring) {
+                return Ok(Outcome::Dropped(DropReason::Stale));
+            }
+            let pose = if anchoring { Pose::identity() } else { pose };
+            let input = FrameInput {
+                depth_m: Some(depth),
+                ..input
+            };
+            if tracker.promote_keyframe(&input, pose)? {
+                self.anchored = true;
+                let id = self.next_keyframe_id;
+                self.next_keyframe_id += 1;
+                return Ok(Outcome::Promoted {
+                    stamp_ns,
+                    world_from_camera: pose,
+                    keyframe_id: id,
+                });
+            }
+            return Ok(Outcome::Dropped(DropReason::Stale));
+        }
+        let result = tracker.track(&input)?;
+        self.frames += 1;
+        self.last_stamp_ns = Some(stamp_ns);
+        let keyframe_id = if result.is_keyframe {
+            self.anchored = true;
+            let id = self.next_keyframe_id;
+            self.next_keyframe_id += 1;
+            Some(id)
+        } else {
+            None
+        };
+        if self.history.len() == self.history_frames {
+            self.history.pop_front();
+        }
+        self.history
+            .push_back((stamp_ns, result.world_from_camera, result.status));
+        Ok(Outcome::Tracked(Tracked {
+            stamp_ns,
+            result,
+            anchored: self.anchored,
+            keyframe_id,
+        }))
+    }
+}
+
+fn stamp_ns(t: &Time) -> i64 {
+    t.sec as i64 * 1_000_000_000 + t.nanosec as i64
+}
+
+fn time_from_ns(ns: i64) -> Time {
+    Time {
+        sec: ns.div_euclid(1_000_000_000) as i32,
+        nanosec: ns.rem_euclid(1_000_000_000) as u32,
+    }
+}
+
+/// Logs the first few occurrences of a problem, then every 100th, so a flood of bad input
+/// cannot flood the log.
+fn log_limited(count: u64, what: &str, err: &dyn std::fmt::Display) {
+    if count <= 5 || count % 100 == 0 {
+        tracing::warn!("{what} (#{count}): {err}");
+    }
+}
+
+/// Runs the tracker node until SIGINT/SIGTERM.
+pub fn run(
+    config: TrackerNodeConfig,
+    net: NetworkSettings,
+    use_sim_time: bool,
+) -> Result<(), RosError> {
+    config.validate()?;
+    tokio_runtime()?.block_on(run_async(config, net, use_sim_time))
+}
+
+async fn run_async(
+    config: TrackerNodeConfig,
+    net: NetworkSettings,
+    use_sim_time: bool,
+) -> Result<(), RosError> {
+    let options = super::params::node_options(&config, use_sim_time);
+    let mut rt = NodeRuntime::start("tracker", options, &net)?;
+    let node = &mut rt.node;
+    let image_sub = topics::subscription::<msgs::Image>(node, &topics::IMAGE)?;
+    let info_sub = topics::subscription::<msgs::CameraInfo>(node, &topics::CAMERA_INFO)?;
+    let depth_sub = topics::subscription::<msgs::PseudoRgbd>(node, &topics::DEPTH)?;
+    let pose_pub = topics::publisher::<msgs::PoseStamped>(node, &topics::POSE)?;
+    let path_pub = topics::publisher::<msgs::Path>(node, &topics::PATH)?;
+    let tf_pub = topics::publisher::<msgs::TfMessage>(node, &topics::TF)?;
+    let keyframe_pub = topics::publisher::<msgs::Keyframe>(node, &topics::KEYFRAME)?;
+    let status_pub = topics::publisher::<msgs::DiagnosticArray>(node, &topics::STATUS)?;
+    let service_name = Name::new("/edam", "reset_tracker")
+        .map_err(|e| RosError::create("service name /edam/reset_tracker", e))?;
+    let service_qos = ros2_client::QosProfile::publisher_default();
+    let reset_server = node
+        .create_server::<msgs::ResetTrackerRequest, msgs::ResetTrackerResponse>(
+            ServiceMapping::Enhanced,
+            &service_name,
+            &ServiceTypeName::new("edam_msgs", "ResetTracker"),
+            service_qos.clone(),
+            service_qos,
+        )
+        .map_err(|e| RosError::create("service /edam/reset_tracker", e))?;
+
+    // A new process is a new map: the epoch comes from the wall clock so that a restarted
+    // tracker never reuses its predecessor's epoch (the fusion node starts a new map on it).
+    let epoch0 = (super::runtime::wall_now_ns() / 1_000_000_000) as u32;
+    let mut core = TrackerCore::new(config.tracker.clone(), config.history_frames, epoch0);
+    let mut stats = NodeStats::new("tracker");
+    stats.set("map_epoch", core.map_epoch());
+    tracing::info!(
+        "tracker started, map epoch {}: waiting for camera_info and depth",
+        core.map_epoch()
+    );
+    let mut trajectory = if config.trajectory_out.is_empty() {
+        None
+    } else {
+        Some(TumAppender::create(std::path::Path::new(
+            &config.trajectory_out,
+        ))?)
+    };
+    let mut path = msgs::Path {
+        header: Header {
+            stamp: Time::default(),
+            frame_id: config.map_frame.clone(),
+        },
+        poses: Vec::new(),
+    };
+    let mut path_changed = false;
+    let mut image_gaps = super::diag::GapCounter::default();
+
+    let mut images = std::pin::pin!(image_sub.async_stream());
+    let mut infos = std::pin::pin!(info_sub.async_stream());
+    let mut depths = std::pin::pin!(depth_sub.async_stream());
+    let mut status_tick = interval(config.status_period_s);
+    let mut path_tick = interval(config.path_period_s);
+    let mut service_tick = interval(0.05);
+    let shutdown = shutdown_signal();
+    let mut shutdown = std::pin::pin!(shutdown);
+    stats.update_rates(rt.uptime_s());
+
+    loop {
+        // Each arm finishes its message before the next select: a signal is handled between
+        // frames, never in the middle of one.
+        let mut tracked: Option<(Outcome, Header, f64, Option<msgs::PseudoRgbd>)> = None;
+        tokio::select! {
+            sig = &mut shutdown => {
+                let sig = sig?;
+                tracing::info!("{sig}: stopping the tracker");
+                break;
+            }
+            Some(r) = infos.next() => match r {
+                Ok((info, _)) => match camera_from_info(&info) {
+                    Ok(camera) => match core.set_camera(camera) {
+                        Ok(true) => {
+                            stats.set("map_epoch", core.map_epoch());
+                            tracing::info!("camera {}x{} fx {:.1}: tracking (map epoch {})", camera.width, camera.height, camera.fx, core.map_epoch());
+                        }
+                        Ok(false) => {}
+                        Err(e) => { stats.add("malformed_camera_info", 1); log_limited(stats.count("malformed_camera_info"), "camera_info refused", &e); }
+                    },
+                    Err(e) => { stats.add("malformed_camera_info", 1); log_limited(stats.count("malformed_camera_info"), "malformed /endoscope/camera_info", &e); }
+                },
+                Err(e) => { stats.add("malformed_camera_info", 1); log_limited(stats.count("malformed_camera_info"), "undecodable /endoscope/camera_info", &format!("{e:?}")); }
+            },
+            Some(r) = images.next() => match r {
+                Ok((img, info)) => {
+                    stats.add("images", 1);
+                    image_gaps.observe(info.publisher_gid().to_bytes16(), info.sequence_number());
+                    match rgb_from_image(&img, "/endoscope/image_raw") {
+                        Ok(color) => {
+                            let start = std::time::Instant::now();
+                            match core.image(stamp_ns(&img.header.stamp), &color) {
+                                Ok(o) => {
+                                    stats.latency("track", start.elapsed().as_secs_f64() * 1e3);
+                                    let lat = info.source_timestamp().map_or(f64::NAN, wall_ms_since);
+                                    tracked = Some((o, img.header.clone(), lat, None));
+                                }
+                                Err(e) => { stats.add("errors", 1); log_limited(stats.count("errors"), "tracking error", &e); }
+                            }
+                        }
+                        Err(e) => { stats.add("malformed_images", 1); log_limited(stats.count("malformed_images"), "malformed image dropped", &e); }
+                    }
+                }
+                Err(e) => { stats.add("malformed_images", 1); log_limited(stats.count("malformed_images"), "undecodable image dropped", &format!("{e:?}")); }
+            },
+            Some(r) = depths.next() => match r {
+                Ok((m, info)) => {
+                    stats.add("depth_frames", 1);
+                    let decoded = rgb_from_image(&m.color, "/edam/depth color")
+                        .and_then(|c| depth_from_image(&m.depth, "/edam/depth depth").map(|d| (c, d)));
+                    match decoded {
+                        Ok((color, depth)) => {
+                            if core.anchored() || camera_from_info(&m.camera_info).is_err() {
+                                // keep the camera from /endoscope/camera_info
+                            } else if let Ok(camera) = camera_from_info(&m.camera_info)
+                                && core.set_camera(camera).unwrap_or(false) {
+                                tracing::info!("camera {}x{} taken from /edam/depth", camera.width, camera.height);
+                            }
+                            let start = std::time::Instant::now();
+                            match core.rgbd(stamp_ns(&m.header.stamp), &color, &depth) {
+                                Ok(o) => {
+                                    stats.latency("track", start.elapsed().as_secs_f64() * 1e3);
+                                    let lat = info.source_timestamp().map_or(f64::NAN, wall_ms_since);
+                                    let header = m.header.clone();
+                                    tracked = Some((o, header, lat, Some(m)));
+                                }
+                                Err(e) => { stats.add("errors", 1); log_limited(stats.count("errors"), "tracking error", &e); }
+                            }
+                        }
+                        Err(e) => { stats.add("malformed_depth", 1); log_limited(stats.count("malformed_depth"), "malformed /edam/depth dropped", &e); }
+                    }
+                }
+                Err(e) => { stats.add("malformed_depth", 1); log_limited(stats.count("malformed_depth"), "undecodable /edam/depth dropped", &format!("{e:?}")); }
+            },
+            _ = service_tick.tick() => {
+                while let Ok(Some((id, _req))) = reset_server.receive_request() {
+                    core.reset();
+                    stats.add("resets", 1);
+                    stats.set("map_epoch", core.map_epoch());
+                    path.poses.clear();
+                    path_changed = true;
+                    tracing::warn!("reset requested: new map epoch {}", core.map_epoch());
+                    let resp = msgs::ResetTrackerResponse { success: true, message: format!("tracker reset; map epoch {}", core.map_epoch()), map_epoch: core.map_epoch() };
+                    if let Err(e) = reset_server.send_response(id, resp) {
+                        tracing::warn!("cannot answer /edam/reset_tracker: {e:?}");
+                    }
+                }
+            }
+            _ = path_tick.tick() => {
+                if path_changed {
+                    path.header.stamp = path.poses.last().map(|p| p.header.stamp).unwrap_or_default();
+                    if let Err(e) = publish(&path_pub, &topics::PATH, path.clone()) { tracing::warn!("{e}"); }
+                    path_changed = false;
+                }
+            }
+            _ = status_tick.tick() => {
+                stats.update_rates(rt.uptime_s());
+                stats.add("images_missed", image_gaps.missing.saturating_sub(stats.count("images_missed")));
+                if let Some(t) = trajectory.as_mut() && let Err(e) = t.flush() { tracing::warn!("{e}"); }
+                let header = rt.header(&config.map_frame);
+                if let Err(e) = publish(&status_pub, &topics::STATUS, stats.to_message(header)) { tracing::warn!("{e}"); }
+                tracing::debug!("{}", stats.summary());
+            }
+        }
+        let Some((outcome, header, latency_ms, depth_msg)) = tracked else {
+            continue;
+        };
+        match outcome {
+            Outcome::Dropped(reason) => stats.add(reason.counter(), 1),
+            Outcome::Promoted {
+                stamp_ns: s,
+                world_from_camera,
+                keyframe_id,
+            } => {
+                stats.add("keyframes", 1);
+                stats.add("keyframes_from_late_depth", 1);
+                if let Some(m) = depth_msg {
+                    let kf = keyframe_msg(&config, &core, s, &world_from_camera, keyframe_id, m, 0);
+                    if let Err(e) = publish(&keyframe_pub, &topics::KEYFRAME, kf) {
+                        tracing::warn!("{e}");
+                    }
+                }
+            }
+            Outcome::Tracked(t) => {
+                let r = &t.result;
+                let status_counter = match (t.anchored, r.status) {
+                    (false, _) => "initialising",
+                    (true, TrackingStatus::Ok) => "ok",
+                    (true, TrackingStatus::Degraded) => "degraded",
+                    (true, TrackingStatus::Lost) => "lost",
+                };
+                stats.add(status_counter, 1);
+                if r.reanchored {
+                    tracing::warn!(
+                        "tracking lost at {:.3} s: re-anchored the keyframe there",
+                        r.timestamp_s
+                    );
+                }
+                let (level, message) = match status_counter {
+                    "initialising" => (
+                        LEVEL_WARN,
+                        format!(
+                            "initialising: waiting for depth (map epoch {})",
+                            core.map_epoch()
+                        ),
+                    ),
+                    "lost" => (LEVEL_ERROR, "tracking lost".to_string()),
+                    "degraded" => (LEVEL_WARN, "tracking degraded".to_string()),
+                    _ => (LEVEL_OK, "tracking".to_string()),
+                };
+                stats.status(level, message);
+                if t.anchored && r.status != TrackingStatus::Lost {
+                    let frame_id = if header.frame_id.is_empty() {
+                        config.camera_frame.clone()
+                    } else {
+                        header.frame_id.clone()
+                    };
+                    let pose_stamped = msgs::PoseStamped {
+                        header: Header {
+                            stamp: time_from_ns(t.stamp_ns),
+                            frame_id: config.map_frame.clone(),
+                        },
+                        pose: pose_msg(&r.world_from_camera),
+                    };
+                    if let Err(e) = publish(&pose_pub, &topics::POSE, pose_stamped.clone()) {
+                        tracing::warn!("{e}");
+                    }
+                    stats.latency("image_to_pose", latency_ms);
+                    if config.publish_tf {
+                        let tf = tf_message(&pose_stamped, &frame_id);
+                        if let Err(e) = publish(&tf_pub, &topics::TF, tf) {
+                            tracing::warn!("{e}");
+                        }
+                    }
+                    if path.poses.len() == config.path_max_poses.max(1) {
+                        path.poses.remove(0);
+                    }
+                    path.poses.push(pose_stamped);
+                    path_changed = true;
+                    if let Some(traj) = trajectory.as_mut()
+                        && let Err(e) = traj.append(&TimedPose {
+                            timestamp_s: r.timestamp_s,
+                            world_from_camera: r.world_from_camera,
+                        })
+                    {
+                        tracing::warn!("{e}");
+                    }
+                }
+                if let (Some(id), Some(m)) = (t.keyframe_id, depth_msg) {
+                    stats.add("keyframes", 1);
+                    let status = if r.reanchored {
+                        2
+                    } else if r.status == TrackingStatus::Degraded {
+                        1
+                    } else {
+                        0
+                    };
+                    let kf = keyframe_msg(
+                        &config,
+                        &core,
+                        t.stamp_ns,
+                        &r.world_from_camera,
+                        id,
+                        m,
+                        status,
+                    );
+                    if let Err(e) = publish(&keyframe_pub, &topics::KEYFRAME, kf) {
+                        tracing::warn!("{e}");
+                    }
+                }
+            }
+        }
+    }
+    if let Some(mut t) = trajectory {
+        t.flush()?;
+        tracing::info!("trajectory written to {}", config.trajectory_out);
+    }
+    stats.status(LEVEL_WARN, "stopped");
+    let _ = publish(
+        &status_pub,
+        &topics::STATUS,
+        stats.to_message(rt.header(&config.map_frame)),
+    );
+    tracing::info!("{}", stats.summary());
+    Ok(())
+}
+
+fn tf_message(pose: &msgs::PoseStamped, child: &str) -> msgs::TfMessage {
+    msgs::TfMessage {
+        transforms: vec![msgs::TransformStamped {
+            header: pose.header.clone(),
+            child_frame_id: child.to_string(),
+            transform: msgs::Transform {
+                translation: msgs::Vector3 {
+                    x: pose.pose.position.x,
+                    y: pose.pose.position.y,
+                    z: pose.pose.position.z,
+                },
+                rotation: pose.pose.orientation,
+            },
+        }],
+    }
+}
+
+fn keyframe_msg(
+    config: &TrackerNodeConfig,
+    core: &TrackerCore,
+    stamp_ns: i64,
+    pose: &Pose,
+    keyframe_id: u32,
+    frame: msgs::PseudoRgbd,
+    status: u8,
+) -> msgs::Keyframe {
+    msgs::Keyframe {
+        header: Header {
+            stamp: time_from_ns(stamp_ns),
+            frame_id: config.map_frame.clone(),
+        },
+        keyframe_id,
+        map_epoch: core.map_epoch(),
+        pose: pose_msg(pose),
+        frame,
+        status,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::tracking::KeyframePolicy;
+    use crate::tracking::testkit::{TexturedPlane, camera, render};
+    use nalgebra::{Translation3, UnitQuaternion};
+
+    #[test]
+    fn late_depth_anchors_and_promotes_in_order() {
+        let cam = camera(160, 128);
+        let plane = TexturedPlane::default();
+        let mut cfg = TrackerConfig {
+            parallel: false,
+            ..TrackerConfig::default()
+        };
+        cfg.keyframe = KeyframePolicy::FixedInterval { every: 3 };
+        let mut core = TrackerCore::new(cfg, 10, 5);
+        let frame = |i: usize| {
+            let p = Pose::from_parts(
+                Translation3::new(0.0004 * i as f64, 0.0, 0.0),
+                UnitQuaternion::identity(),
+            );
+            render(&plane, &cam, &p, 1.0, 0.0)
+        };
+        let (c0, d0) = frame(0);
+        assert_eq!(
+            core.image(0, &c0).unwrap(),
+            Outcome::Dropped(DropReason::NoCamera)
+        );
+        assert!(core.set_camera(cam).unwrap());
+        assert!(!core.set_camera(cam).unwrap());
+        // Image 0 cannot anchor; its depth, arriving later, does.
+        let Outcome::Tracked(t) = core.image(0, &c0).unwrap() else {
+            panic!()
+        };
+        assert!(!t.anchored);
+        let o = core.rgbd(0, &c0, &d0).unwrap();
+        assert!(
+            matches!(o, Outcome::Promoted { keyframe_id: 0, .. }),
+            "{o:?}"
+        );
+        // Frames 1..=3 are tracked; depth of 3 arrives after image 4.
+        for i in 1..=4 {
+            let (c, _) = frame(i);
+            let Outcome::Tracked(t) = core.image(i as i64, &c).unwrap() else {
+                panic!()
+            };
+            assert!(
+                t.anchored && t.result.status != TrackingStatus::Lost,
+                "{t:?}"
+            );
+        }
+        let (c3, d3) = frame(3);
+        let o = core.rgbd(3, &c3, &d3).unwrap();
+        assert!(
+            matches!(o, Outcome::Promoted { keyframe_id: 1, .. }),
+            "{o:?}"
+        );
+        // Depth again for the same frame: nothing wanted any more.
+        assert_eq!(
+            core.rgbd(3, &c3, &d3).unwrap(),
+            Outcome::Dropped(DropReason::Stale)
+        );
+        // A duplicate image is stale; a newer frame with depth is tracked directly.
+        assert_eq!(
+            core.image(4, &c3).unwrap(),
+            Outcome::Dropped(DropReason::Stale)
+        );
+        let (c5, d5) = frame(5);
+        assert!(matches!(
+            core.rgbd(5, &c5, &d5).unwrap(),
+            Outcome::Tracked(_)
+        ));
+        // Wrong sizes are refused, a reset starts a new epoch.
+        let small = Rgb8Image::new(8, 8);
+        assert_eq!(
+            core.image(9, &small).unwrap(),
+            Outcome::Dropped(DropReason::WrongSize)
+        );
+        core.reset();
+        assert_eq!(core.map_epoch(), 6);
+        assert!(!core.anchored());
+    }
+}
