@@ -45,3 +45,165 @@ pub fn hamlyn_dir() -> Option<PathBuf> {
         None
     }
 }
+
+/// Network isolation for tests that open DDS sockets.
+///
+/// Every such test starts with `if !kit::netns::enter(module_path!(), "test_name") { return; }`.
+/// Outside a namespace, `enter` re-runs this one test inside a fresh user + network namespace
+/// that has only loopback (`unshare -rn`, loopback up with multicast and a 224.0.0.0/4 route),
+/// waits for it, asserts that it passed and returns false. Inside, it checks that loopback is
+/// the only interface and returns true. So `cargo test` never sends DDS traffic outside
+/// 127.0.0.0/8, wherever it runs. Set `EDAM_SKIP_DDS_TESTS=1` to skip them on a machine
+/// without user namespaces (they fail loudly otherwise, rather than pass unseen).
+pub mod netns {
+    use std::process::Command;
+
+    const INSIDE: &str = "EDAM_TEST_IN_NETNS";
+
+    /// Interfaces of the current network namespace (from `/proc/self/net/dev`, which, unlike
+    /// `/sys/class/net`, follows the namespace).
+    pub fn interfaces() -> Vec<String> {
+        let text = std::fs::read_to_string("/proc/self/net/dev").unwrap_or_default();
+        text.lines()
+            .skip(2)
+            .filter_map(|l| l.split(':').next())
+            .map(|s| s.trim().to_string())
+            .collect()
+    }
+
+    /// True inside the isolated namespace; false after running the test there.
+    pub fn enter(module_path: &str, test: &str) -> bool {
+        if std::env::var_os(INSIDE).is_some() {
+            let ifs = interfaces();
+            assert_eq!(
+                ifs,
+                vec!["lo".to_string()],
+                "refusing to run DDS: this namespace has interfaces {ifs:?}"
+            );
+            return true;
+        }
+        if std::env::var_os("EDAM_SKIP_DDS_TESTS").is_some() {
+            eprintln!("SKIPPED: {test}: EDAM_SKIP_DDS_TESTS is set");
+            return false;
+        }
+        // libtest names tests by module path without the crate name.
+        let name = match module_path.split_once("::") {
+            Some((_, rest)) => format!("{rest}::{test}"),
+            None => test.to_string(),
+        };
+        let exe = std::env::current_exe().expect("the test binary's path");
+        let script = "ip link set lo up && ip link set lo multicast on && \
+                      ip route add 224.0.0.0/4 dev lo && exec \"$0\" \"$@\"";
+        let status = Command::new("unshare")
+            .args(["-rn", "sh", "-c", script])
+            .arg(&exe)
+            .args([name.as_str(), "--exact", "--nocapture", "--test-threads=1"])
+            .env(INSIDE, "1")
+            .env("ROS_LOCALHOST_ONLY", "1")
+            .env("RUST_LOG", std::env::var("RUST_LOG").unwrap_or_else(|_| "info,rustdds=error,ros2_client=warn".into()))
+            .status()
+            .expect("unshare (util-linux) and ip (iproute2) are installed: tools/setup.sh installs them");
+        assert!(
+            status.success(),
+            "{name} failed inside its network namespace ({status}); if `unshare -rn` itself \
+             failed, this machine lacks user namespaces: set EDAM_SKIP_DDS_TESTS=1 to skip"
+        );
+        false
+    }
+}
+
+/// A child process that is stopped (SIGTERM, then SIGKILL) when dropped, with its output in a
+/// log file for assertion messages.
+pub struct Proc {
+    /// The child.
+    pub child: std::process::Child,
+    /// Its combined stdout/stderr.
+    pub log: PathBuf,
+    /// What it is (for messages).
+    pub name: String,
+}
+
+impl Proc {
+    /// Starts `cmd` with output to `log`.
+    pub fn spawn(name: &str, mut cmd: Command, log: &Path) -> Proc {
+        let out = std::fs::File::create(log).expect("log file");
+        let err = out.try_clone().expect("log file");
+        let child = cmd
+            .stdout(out)
+            .stderr(err)
+            .spawn()
+            .unwrap_or_else(|e| panic!("cannot start {name}: {e}"));
+        Proc {
+            child,
+            log: log.to_path_buf(),
+            name: name.to_string(),
+        }
+    }
+
+    /// The log so far.
+    pub fn log_text(&self) -> String {
+        std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+
+    /// SIGTERM and wait up to `timeout_s`; returns the exit code (None if killed).
+    pub fn stop(&mut self, timeout_s: f64) -> Option<i32> {
+        let _ = Command::new("kill")
+            .args(["-TERM", &self.child.id().to_string()])
+            .status();
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs_f64(timeout_s);
+        loop {
+            if let Ok(Some(s)) = self.child.try_wait() {
+                return s.code();
+            }
+            if std::time::Instant::now() > deadline {
+                let _ = self.child.kill();
+                let _ = self.child.wait();
+                return None;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(50));
+        }
+    }
+
+    /// SIGKILL now (a crash).
+    pub fn kill(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+
+    /// Waits until the log contains `needle` (true) or `timeout_s` passes (false).
+    pub fn wait_for_log(&self, needle: &str, timeout_s: f64) -> bool {
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs_f64(timeout_s);
+        while std::time::Instant::now() < deadline {
+            if self.log_text().contains(needle) {
+                return true;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(50));
+        }
+        false
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            self.stop(5.0);
+        }
+    }
+}
+
+/// Synthesises a small tube sequence (320x256) into `dir` and returns its path.
+pub fn synth_sequence(dir: &Path, frames: usize) -> PathBuf {
+    let seq = dir.join("sequence");
+    let out = run(edam()
+        .args([
+            "synth",
+            "--scene",
+            "tube",
+            "--frames",
+            &frames.to_string(),
+            "--out",
+        ])
+        .arg(&seq));
+    assert!(out.status.success(), "{}", text(&out));
+    seq
+}
