@@ -17,6 +17,9 @@ use edam::image::{BlackBorderParams, Image, Rgb8Image, black_border_mask};
 pub enum BenchCommand {
     /// Depth network: pre-processing, inference and post-processing, per model and thread count.
     Depth(BenchDepthArgs),
+    /// The three nodes over DDS fed by the headless publisher: rates, latencies, memory,
+    /// accuracy (in a loopback-only network namespace).
+    Pipeline(super::pipeline::PipelineArgs),
 }
 
 /// Arguments of `edam bench depth`.
@@ -43,6 +46,7 @@ pub struct BenchDepthArgs {
 pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
         BenchCommand::Depth(args) => depth(args),
+        BenchCommand::Pipeline(args) => super::pipeline::run(args),
     }
 }
 

@@ -10,6 +10,7 @@ pub mod eval_mesh_depth;
 pub mod eval_traj;
 pub mod fuse;
 pub mod info;
+pub mod pipeline;
 pub mod render;
 pub mod ros;
 pub mod synth;

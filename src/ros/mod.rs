@@ -11,6 +11,7 @@ pub mod diag;
 pub mod fusion_node;
 pub mod launch;
 pub mod params;
+pub mod probe;
 pub mod replay;
 pub mod runtime;
 pub mod topics;

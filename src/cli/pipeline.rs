@@ -1,0 +1,496 @@
+//! `edam bench pipeline`: the three nodes over DDS, fed by the headless publisher, measured
+//! from outside. The demo runs the same thing on a short sequence.
+//!
+//! It starts `edam launch` (three node processes), plays the dataset in-process as a camera,
+//! listens to `/edam/pose`, `/edam/map_chunk` and `/edam/status` with a probe, samples the
+//! nodes' resident memory every second, stops the nodes with SIGTERM (they write the
+//! trajectory and the mesh), and scores both against the ground truth when there is one.
+//! Unless `--no-isolate`, it first re-runs itself inside a new network namespace that has
+//! only loopback, so nothing is ever sent beyond 127.0.0.0/8.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+use edam::ros::context::NetworkSettings;
+use edam::ros::probe::Probe;
+use edam::ros::replay::{ReplayOptions, replay_dataset};
+
+/// Arguments of `edam bench pipeline`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct PipelineArgs {
+    /// Dataset to play; none: synthesise a tube sequence into OUT/sequence.
+    #[arg(long)]
+    pub dataset: Option<PathBuf>,
+    /// Frames to synthesise.
+    #[arg(long, default_value_t = 300)]
+    pub frames: usize,
+    /// Width of the synthesised frames.
+    #[arg(long, default_value_t = 640)]
+    pub width: u32,
+    /// Height of the synthesised frames.
+    #[arg(long, default_value_t = 480)]
+    pub height: u32,
+    /// Params file for the nodes; none: built-in defaults with the depth source below and
+    /// outputs in OUT.
+    #[arg(long)]
+    pub params: Option<PathBuf>,
+    /// Depth source when no params file is given: topic (the dataset's depth, as a stereo
+    /// scope would give) or network (the ONNX model).
+    #[arg(long, default_value = "topic")]
+    pub depth: String,
+    /// Frames per second of the camera.
+    #[arg(long, default_value_t = 30.0)]
+    pub fps: f64,
+    /// Play forwards and backwards (continuous motion) until --duration-s.
+    #[arg(long)]
+    pub bounce: bool,
+    /// Seconds to play (with --bounce).
+    #[arg(long)]
+    pub duration_s: Option<f64>,
+    /// Share of image messages not sent.
+    #[arg(long, default_value_t = 0.0)]
+    pub drop_fraction: f64,
+    /// Output folder.
+    #[arg(long, default_value = "out/pipeline")]
+    pub out: PathBuf,
+    /// Print the report as JSON.
+    #[arg(long)]
+    pub json: bool,
+    /// Do not re-run inside an isolated network namespace (the caller isolated it, or
+    /// ROS_LOCALHOST_ONLY=1 is enough for you).
+    #[arg(long)]
+    pub no_isolate: bool,
+}
+
+/// True when the only network interface is loopback (read from /proc/self/net/dev, which
+/// follows the namespace).
+pub fn isolated() -> bool {
+    let text = std::fs::read_to_string("/proc/self/net/dev").unwrap_or_default();
+    let ifs: Vec<&str> = text
+        .lines()
+        .skip(2)
+        .filter_map(|l| l.split(':').next())
+        .map(str::trim)
+        .collect();
+    ifs == ["lo"]
+}
+
+/// Re-runs this command inside a new user + network namespace with only loopback (multicast
+/// on, a 224.0.0.0/4 route), returning its exit status.
+pub fn rerun_isolated() -> anyhow::Result<std::process::ExitStatus> {
+    let exe = std::env::current_exe().context("cannot find the edam executable")?;
+    let script = "ip link set lo up && ip link set lo multicast on && \
+                  ip route add 224.0.0.0/4 dev lo && exec \"$0\" \"$@\"";
+    Command::new("unshare")
+        .args(["-rn", "sh", "-c", script])
+        .arg(exe)
+        .args(std::env::args_os().skip(1))
+        .env("ROS_LOCALHOST_ONLY", "1")
+        .status()
+        .context(
+            "cannot create a loopback-only network namespace (`unshare -rn`, util-linux, and \
+             `ip`, iproute2, are needed; tools/setup.sh installs them); pass --no-isolate to \
+             run in the current namespace with DDS restricted to 127.0.0.1",
+        )
+}
+
+/// What one pipeline run measured.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct PipelineReport {
+    /// Frames played.
+    pub frames: usize,
+    /// Images published.
+    pub images: usize,
+    /// Seconds of playing.
+    pub play_s: f64,
+    /// Camera rate asked for.
+    pub fps: f64,
+    /// Image size.
+    pub size: [u32; 2],
+    /// Poses received by the probe.
+    pub poses: usize,
+    /// Poses received per image published.
+    pub pose_ratio: f64,
+    /// Poses per second over the play time.
+    pub pose_rate_hz: f64,
+    /// Image-to-pose latency (publish to arrival at the probe), ms.
+    pub image_to_pose_ms_p50: f64,
+    /// Same, 99th percentile.
+    pub image_to_pose_ms_p99: f64,
+    /// Keyframe-to-chunk latency from the fusion node's status, ms.
+    pub keyframe_to_chunk_ms_p50: Option<f64>,
+    /// Same, 99th percentile.
+    pub keyframe_to_chunk_ms_p99: Option<f64>,
+    /// Chunk messages received; chunks with triangles at the end; triangles.
+    pub chunk_messages: usize,
+    /// Chunks (newest versions) with triangles.
+    pub chunks: usize,
+    /// Triangles over the newest chunk versions.
+    pub triangles: usize,
+    /// Chunks that failed validation at the probe.
+    pub invalid_chunks: usize,
+    /// The nodes' final status values.
+    pub status: BTreeMap<String, BTreeMap<String, String>>,
+    /// Resident memory per node, MB: after the first 10 % of the run, at the end, the most.
+    pub memory_mb: BTreeMap<String, [f64; 3]>,
+    /// The trajectory file written by the tracker.
+    pub trajectory: PathBuf,
+    /// The mesh written by the fusion node.
+    pub mesh: PathBuf,
+    /// `edam eval traj --json` output, when there is ground truth.
+    pub trajectory_metrics: Option<serde_json::Value>,
+    /// `edam eval mesh --json` output, when there is a GT mesh.
+    pub mesh_metrics: Option<serde_json::Value>,
+}
+
+fn quantile(v: &mut [f64], q: f64) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    let rank = ((q * v.len() as f64).ceil() as usize).clamp(1, v.len());
+    v[rank - 1]
+}
+
+fn rss_mb(pid: u32) -> Option<f64> {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmRSS:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}
+
+fn node_children(launch_pid: u32) -> Vec<(String, u32)> {
+    let text = std::fs::read_to_string(format!("/proc/{launch_pid}/task/{launch_pid}/children"))
+        .unwrap_or_default();
+    text.split_whitespace()
+        .filter_map(|p| p.parse::<u32>().ok())
+        .filter_map(|pid| {
+            let cmd = std::fs::read(format!("/proc/{pid}/cmdline")).ok()?;
+            let args: Vec<String> = cmd
+                .split(|b| *b == 0)
+                .map(|a| String::from_utf8_lossy(a).into_owned())
+                .collect();
+            let i = args.iter().position(|a| a == "node")?;
+            Some((args.get(i + 1)?.clone(), pid))
+        })
+        .collect()
+}
+
+fn eval_json(args: &[&str]) -> Option<serde_json::Value> {
+    let exe = std::env::current_exe().ok()?;
+    let out = Command::new(exe).args(args).output().ok()?;
+    if !out.status.success() {
+        tracing::warn!(
+            "edam {} failed: {}",
+            args.join(" "),
+            String::from_utf8_lossy(&out.stderr)
+        );
+        return None;
+    }
+    serde_json::from_slice(&out.stdout).ok()
+}
+
+fn write_params(path: &Path, out: &Path, depth: &str) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        depth == "topic" || depth == "network",
+        "--depth {depth}: expected topic or network"
+    );
+    let p = |name: &str| out.join(name).display().to_string();
+    let text = format!(
+        "# written by edam bench pipeline\ndepth:\n  ros__parameters:\n    source: {depth}\ntracker:\n  ros__parameters:\n    trajectory_out: {:?}\nfusion:\n  ros__parameters:\n    mesh_out: {:?}\n    snapshot_path: {:?}\n    output_dir: {:?}\n",
+        p("trajectory.txt"),
+        p("mesh.ply"),
+        p("map.edamsnap"),
+        p("saved")
+    );
+    std::fs::write(path, text).with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// Runs the pipeline once and returns the report (the caller prints it).
+pub fn run_pipeline(args: &PipelineArgs) -> anyhow::Result<PipelineReport> {
+    let out = &args.out;
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let exe = std::env::current_exe().context("cannot find the edam executable")?;
+    let dataset = match &args.dataset {
+        Some(d) => d.clone(),
+        None => {
+            let seq = out.join("sequence");
+            eprintln!(
+                "pipeline: synthesising {} frames ({}x{}) into {}",
+                args.frames,
+                args.width,
+                args.height,
+                seq.display()
+            );
+            let st = Command::new(&exe)
+                .args([
+                    "synth",
+                    "--scene",
+                    "tube",
+                    "--frames",
+                    &args.frames.to_string(),
+                    "--width",
+                    &args.width.to_string(),
+                    "--height",
+                    &args.height.to_string(),
+                    "--out",
+                ])
+                .arg(&seq)
+                .status()?;
+            anyhow::ensure!(st.success(), "edam synth failed");
+            seq
+        }
+    };
+    for f in ["trajectory.txt", "mesh.ply", "map.edamsnap"] {
+        let _ = std::fs::remove_file(out.join(f));
+    }
+    let params = match &args.params {
+        Some(p) => p.clone(),
+        None => {
+            let p = out.join("params.yaml");
+            write_params(&p, out, &args.depth)?;
+            p
+        }
+    };
+    let net = NetworkSettings {
+        localhost_only: true,
+        ..NetworkSettings::from_env()?
+    };
+    let mut launch: Child = Command::new(&exe)
+        .args(["launch", "--localhost", "--params"])
+        .arg(&params)
+        .envs(net.to_env())
+        .spawn()
+        .context("cannot start edam launch")?;
+    let result = (|| -> anyhow::Result<PipelineReport> {
+        let probe = Probe::start(net)?;
+        // Memory sampler.
+        let launch_pid = launch.id();
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let flag = stop.clone();
+        let sampler = std::thread::spawn(move || {
+            let mut samples: BTreeMap<String, Vec<f64>> = BTreeMap::new();
+            while !flag.load(std::sync::atomic::Ordering::SeqCst) {
+                for (name, pid) in node_children(launch_pid) {
+                    if let Some(mb) = rss_mb(pid) {
+                        samples.entry(name).or_default().push(mb);
+                    }
+                }
+                std::thread::sleep(Duration::from_secs(1));
+            }
+            samples
+        });
+        let options = ReplayOptions {
+            fps: args.fps,
+            bounce: args.bounce,
+            duration_s: args.duration_s,
+            with_depth: true,
+            drop_fraction: args.drop_fraction,
+            wait_for_subscribers: 2,
+            wait_timeout_s: 60.0,
+            ..ReplayOptions::default()
+        };
+        let started = Instant::now();
+        let replay = replay_dataset(&dataset, &options, &net)?;
+        // Let the last frames through the pipeline.
+        std::thread::sleep(Duration::from_millis(1500));
+        edam::ros::launch::terminate(&launch);
+        let deadline = Instant::now() + Duration::from_secs(30);
+        loop {
+            if launch.try_wait()?.is_some() {
+                break;
+            }
+            if Instant::now() > deadline {
+                let _ = launch.kill();
+                bail!("the nodes did not stop within 30 s of SIGTERM");
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        stop.store(true, std::sync::atomic::Ordering::SeqCst);
+        let samples = sampler.join().unwrap_or_default();
+        let report = probe.finish()?;
+        tracing::debug!("pipeline ran {:.1} s", started.elapsed().as_secs_f64());
+
+        let sent: BTreeMap<(i32, u32), i64> = replay
+            .published
+            .iter()
+            .map(|(w, t)| ((t.sec, t.nanosec), *w))
+            .collect();
+        let mut lat: Vec<f64> = report
+            .poses
+            .iter()
+            .filter_map(|(t, recv, _)| {
+                sent.get(&(t.sec, t.nanosec))
+                    .map(|w| (recv - w) as f64 * 1e-6)
+            })
+            .collect();
+        let memory_mb = samples
+            .into_iter()
+            .filter(|(_, v)| !v.is_empty())
+            .map(|(k, v)| {
+                let skip = v.len() / 10;
+                let max = v.iter().copied().fold(f64::MIN, f64::max);
+                (k, [v[skip], v[v.len() - 1], max])
+            })
+            .collect();
+        let traj = out.join("trajectory.txt");
+        let mesh = out.join("mesh.ply");
+        let gt = dataset.join("groundtruth.txt");
+        let gt_mesh = dataset.join("mesh_gt.ply");
+        let trajectory_metrics = (gt.is_file() && traj.is_file() && !args.bounce)
+            .then(|| {
+                eval_json(&[
+                    "eval",
+                    "traj",
+                    "--gt",
+                    &gt.display().to_string(),
+                    "--est",
+                    &traj.display().to_string(),
+                    "--json",
+                ])
+            })
+            .flatten();
+        let mesh_metrics = (gt_mesh.is_file() && mesh.is_file())
+            .then(|| {
+                eval_json(&[
+                    "eval",
+                    "mesh",
+                    "--gt",
+                    &gt_mesh.display().to_string(),
+                    "--est",
+                    &mesh.display().to_string(),
+                    "--json",
+                ])
+            })
+            .flatten();
+        let chunks = report
+            .chunks
+            .values()
+            .filter(|c| !c.triangles.is_empty())
+            .count();
+        Ok(PipelineReport {
+            frames: replay.frames,
+            images: replay.images,
+            play_s: replay.elapsed_s,
+            fps: args.fps,
+            size: [0, 0],
+            poses: report.poses.len(),
+            pose_ratio: report.poses.len() as f64 / replay.images.max(1) as f64,
+            pose_rate_hz: report.poses.len() as f64 / replay.elapsed_s.max(1e-9),
+            image_to_pose_ms_p50: quantile(&mut lat, 0.5),
+            image_to_pose_ms_p99: quantile(&mut lat, 0.99),
+            keyframe_to_chunk_ms_p50: report.status_value("fusion", "keyframe_to_chunk_ms_p50"),
+            keyframe_to_chunk_ms_p99: report.status_value("fusion", "keyframe_to_chunk_ms_p99"),
+            chunk_messages: report.chunk_messages,
+            chunks,
+            triangles: report.triangles(),
+            invalid_chunks: report.invalid_chunks,
+            status: report.status,
+            memory_mb,
+            trajectory: traj,
+            mesh,
+            trajectory_metrics,
+            mesh_metrics,
+        })
+    })();
+    if let Ok(None) = launch.try_wait() {
+        edam::ros::launch::terminate(&launch);
+        let _ = launch.wait();
+    }
+    let mut report = result?;
+    if let Ok(seq) = edam::io::dataset::open_dataset(&dataset, &Default::default()) {
+        report.size = [seq.camera.width, seq.camera.height];
+    }
+    std::fs::write(
+        out.join("pipeline.json"),
+        serde_json::to_string_pretty(&report)?,
+    )
+    .with_context(|| format!("cannot write {}", out.join("pipeline.json").display()))?;
+    Ok(report)
+}
+
+/// One table of the report.
+pub fn table(r: &PipelineReport) -> String {
+    let f = |v: Option<f64>| v.map_or("n/a".to_string(), |x| format!("{x:.1}"));
+    let num = |v: &Option<serde_json::Value>, k: &str| {
+        v.as_ref().and_then(|j| j.get(k)).and_then(|x| x.as_f64())
+    };
+    let mut s = format!(
+        "| measure | value |\n|---|---|\n\
+         | frames played / images sent | {} / {} ({}x{}, {:.0} Hz asked, {:.1} s) |\n\
+         | poses received | {} ({:.1} % of images, {:.1} Hz) |\n\
+         | image-to-pose latency p50 / p99 | {:.1} / {:.1} ms |\n\
+         | keyframe-to-chunk latency p50 / p99 | {} / {} ms |\n\
+         | map chunks: messages / chunks / triangles | {} / {} / {} |\n",
+        r.frames,
+        r.images,
+        r.size[0],
+        r.size[1],
+        r.fps,
+        r.play_s,
+        r.poses,
+        r.pose_ratio * 100.0,
+        r.pose_rate_hz,
+        r.image_to_pose_ms_p50,
+        r.image_to_pose_ms_p99,
+        f(r.keyframe_to_chunk_ms_p50),
+        f(r.keyframe_to_chunk_ms_p99),
+        r.chunk_messages,
+        r.chunks,
+        r.triangles,
+    );
+    if let Some(d) = r.status.get("edam/depth") {
+        s.push_str(&format!(
+            "| depth node: published / skipped while busy | {} / {} |\n",
+            d.get("published").map_or("0", String::as_str),
+            d.get("skipped_busy").map_or("0", String::as_str)
+        ));
+    }
+    if let Some(t) = r.status.get("edam/tracker") {
+        s.push_str(&format!(
+            "| tracker: keyframes / ok / degraded / lost | {} / {} / {} / {} |\n",
+            t.get("keyframes").map_or("0", String::as_str),
+            t.get("ok").map_or("0", String::as_str),
+            t.get("degraded").map_or("0", String::as_str),
+            t.get("lost").map_or("0", String::as_str)
+        ));
+    }
+    for (node, [start, end, max]) in &r.memory_mb {
+        s.push_str(&format!(
+            "| memory {node}: after warm-up / end / max | {start:.0} / {end:.0} / {max:.0} MB |\n"
+        ));
+    }
+    if let Some(ate) = num(&r.trajectory_metrics, "ate_rmse_mm") {
+        s.push_str(&format!(
+            "| trajectory ATE RMSE (SE(3)-aligned) | {ate:.3} mm |\n"
+        ));
+    }
+    if let Some(acc) = num(&r.mesh_metrics, "accuracy_mean_mm") {
+        s.push_str(&format!(
+            "| mesh accuracy mean / completeness within 1 mm | {acc:.3} mm / {:.1} % |\n",
+            num(&r.mesh_metrics, "completeness").unwrap_or(f64::NAN) * 100.0
+        ));
+    }
+    s
+}
+
+/// `edam bench pipeline`.
+pub fn run(args: PipelineArgs) -> anyhow::Result<()> {
+    if !args.no_isolate && !isolated() {
+        let status = rerun_isolated()?;
+        if !status.success() {
+            bail!("edam bench pipeline failed inside its network namespace ({status})");
+        }
+        return Ok(());
+    }
+    let report = run_pipeline(&args)?;
+    if args.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        println!("{}", table(&report));
+    }
+    Ok(())
+}
