@@ -139,6 +139,28 @@ impl ChunkMesher {
     pub fn reset(&mut self) {
         self.last_generation = 0;
     }
+
+    /// For a volume that is being replaced by a new one: an empty chunk (version bumped) for
+    /// every chunk id published so far, so viewers drop the old map, and a full re-mesh at
+    /// the next [`Self::update`]. Versions keep increasing, so the new map's chunks always
+    /// supersede the deletions.
+    pub fn clear_published(&mut self) -> Vec<MeshChunk> {
+        let mut out: Vec<MeshChunk> = self
+            .versions
+            .iter_mut()
+            .map(|(id, v)| {
+                *v += 1;
+                MeshChunk {
+                    id: *id,
+                    version: *v,
+                    mesh: TriangleMesh::default(),
+                }
+            })
+            .collect();
+        out.sort_by_key(|c| c.id);
+        self.last_generation = 0;
+        out
+    }
 }
 
 /// Concatenates chunk meshes into one (vertices on chunk borders stay duplicated).

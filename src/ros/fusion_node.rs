@@ -108,6 +108,7 @@ const SNAPSHOT_MAGIC: &[u8; 8] = b"EDAMSNAP";
 const SNAPSHOT_VERSION: u32 = 1;
 
 /// The map state a snapshot restores.
+#[derive(Debug)]
 pub struct Snapshot {
     /// The tracker's map epoch the volume belongs to.
     pub map_epoch: Option<u32>,
@@ -256,6 +257,7 @@ pub struct FusionCore {
     chunks: std::collections::BTreeMap<crate::fusion::ChunkId, MeshChunk>,
     dirty_since_snapshot: bool,
     changed_since_marker: bool,
+    pending_deletions: Vec<MeshChunk>,
 }
 
 /// What a keyframe did.
@@ -288,6 +290,7 @@ impl FusionCore {
             chunks: Default::default(),
             dirty_since_snapshot: false,
             changed_since_marker: false,
+            pending_deletions: Vec::new(),
         })
     }
 
@@ -353,8 +356,9 @@ impl FusionCore {
 
     fn start_map(&mut self, map_epoch: u32) -> Result<(), RosError> {
         self.volume = TsdfVolume::new(self.config.tsdf)?;
-        // Chunks published for the old map are re-sent empty by the next remesh (the mesher
-        // remembers them), so viewers drop them.
+        // The old map's chunks go out empty with the next remesh, so viewers drop them.
+        self.pending_deletions = self.mesher.clear_published();
+        self.chunks.clear();
         self.map_epoch = Some(map_epoch);
         self.last_keyframe_id = None;
         self.keyframes = 0;
@@ -363,7 +367,8 @@ impl FusionCore {
 
     /// Re-meshes the changed chunks and returns them.
     pub fn remesh(&mut self) -> Vec<MeshChunk> {
-        let out = self.mesher.update(&self.volume);
+        let mut out = std::mem::take(&mut self.pending_deletions);
+        out.extend(self.mesher.update(&self.volume));
         for c in &out {
             if c.mesh.triangles.is_empty() {
                 self.chunks.remove(&c.id);
@@ -675,7 +680,7 @@ mod tests {
         let camera = test_camera();
         RgbdFrame {
             timestamp_s: 0.0,
-            color: Rgb8Image::new(camera.width, camera.height),
+            color: Rgb8Image::new(camera.width, camera.height, [90, 60, 50]),
             depth_m: plane_depth(&camera, 0.05),
             camera,
         }

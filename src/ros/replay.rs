@@ -10,7 +10,7 @@ use ros2_client::Publisher;
 use super::RosError;
 use super::context::NetworkSettings;
 use super::runtime::NodeRuntime;
-use super::topics::{self, TopicSpec, publish};
+use super::topics::{self, publish};
 use crate::io::dataset::{DatasetOptions, Frame, Sequence, open_dataset};
 use crate::msgs::convert::{camera_info, image_from_depth, image_from_rgb, time_from_seconds};
 use crate::msgs::{self, Header};
@@ -280,17 +280,10 @@ fn make_publishers(rt: &mut NodeRuntime, faults: bool) -> Result<Publishers, Ros
         fault_image: faults
             .then(|| topics::publisher(node, &topics::IMAGE))
             .transpose()?,
-        // Volatile on purpose: a bad camera must not become the latched one.
+        // A second writer: the good camera stays latched on the first one. (Its QoS must be
+        // transient local like the readers', or it would not match them at all.)
         fault_info: faults
-            .then(|| {
-                topics::publisher(
-                    node,
-                    &TopicSpec {
-                        qos: topics::QosKind::Status,
-                        ..topics::CAMERA_INFO
-                    },
-                )
-            })
+            .then(|| topics::publisher(node, &topics::CAMERA_INFO))
             .transpose()?,
         fault_rgbd: faults
             .then(|| topics::publisher(node, &topics::DEPTH))
@@ -377,7 +370,7 @@ fn publish_faults(
             &crate::image::DepthImage::new(seq.camera.width, seq.camera.height, 0.05),
             header,
         );
-        wrong_encoding.depth.encoding = "16UC1".into();
+        wrong_encoding.depth.encoding = "rgb8".into();
         publish(pub_, &topics::DEPTH, wrong_encoding)?;
         n += 2;
     }

@@ -269,9 +269,12 @@ impl TrackerCore {
                 return Ok(Outcome::Dropped(DropReason::Stale));
             };
             let anchoring = !self.anchored;
-            if !tracker.wants_keyframe_now() || (status == TrackingStatus::Lost && !anchoring) {
+            if !tracker.wants_keyframe_now() {
                 return Ok(Outcome::Dropped(DropReason::Stale));
             }
+            // A lost frame's pose is the motion-model prediction: re-anchoring there is what
+            // the offline tracker does with a lost frame that has depth.
+            let _ = status;
             let pose = if anchoring { Pose::identity() } else { pose };
             let input = FrameInput {
                 depth_m: Some(depth),
@@ -465,7 +468,8 @@ async fn run_async(
                                 // keep the camera from /endoscope/camera_info
                             } else if let Ok(camera) = camera_from_info(&m.camera_info)
                                 && core.set_camera(camera).unwrap_or(false) {
-                                tracing::info!("camera {}x{} taken from /edam/depth", camera.width, camera.height);
+                                stats.set("map_epoch", core.map_epoch());
+                                tracing::info!("camera {}x{} fx {:.1} (from /edam/depth): tracking (map epoch {})", camera.width, camera.height, camera.fx, core.map_epoch());
                             }
                             let start = std::time::Instant::now();
                             match core.rgbd(stamp_ns(&m.header.stamp), &color, &depth) {
@@ -749,7 +753,7 @@ mod tests {
             Outcome::Tracked(_)
         ));
         // Wrong sizes are refused, a reset starts a new epoch.
-        let small = Rgb8Image::new(8, 8);
+        let small = Rgb8Image::new(8, 8, [0, 0, 0]);
         assert_eq!(
             core.image(9, &small).unwrap(),
             Outcome::Dropped(DropReason::WrongSize)

@@ -114,6 +114,8 @@ pub struct Tracker {
     keyframe_first_cost: Option<f64>,
     previous: Option<Pose>,
     before_previous: Option<Pose>,
+    previous_t_s: f64,
+    before_previous_t_s: f64,
     affine: AffineBrightness,
     keyframe_wanted: bool,
 }
@@ -142,6 +144,8 @@ impl Tracker {
             keyframe_first_cost: None,
             previous: None,
             before_previous: None,
+            previous_t_s: f64::NAN,
+            before_previous_t_s: f64::NAN,
             affine: AffineBrightness::default(),
             keyframe_wanted: false,
         })
@@ -200,6 +204,7 @@ impl Tracker {
             if !had_keyframe {
                 // A first anchor: the motion model starts here.
                 self.previous = Some(world_from_camera);
+                self.previous_t_s = frame.timestamp_s;
                 self.before_previous = None;
             }
         }
@@ -215,11 +220,24 @@ impl Tracker {
         self.affine = AffineBrightness::default();
     }
 
-    fn predicted_pose(&self) -> Pose {
+    fn predicted_pose(&self, timestamp_s: f64) -> Pose {
         match (self.previous, self.before_previous) {
             (Some(p), Some(pp)) if self.config.constant_velocity => {
-                // Repeat the last motion, expressed in the previous camera frame.
-                p * (pp.inverse() * p)
+                // Repeat the last motion, expressed in the previous camera frame, scaled by
+                // the time since the previous frame: frames lost on the way (a lossy link,
+                // a busy node) then do not halve the prediction.
+                let step = pp.inverse() * p;
+                let (t_p, t_pp) = (self.previous_t_s, self.before_previous_t_s);
+                let dt_prev = t_p - t_pp;
+                let ratio = (timestamp_s - t_p) / dt_prev;
+                if dt_prev > 0.0 && ratio.is_finite() && (ratio - 1.0).abs() > 1e-3 {
+                    let ratio = ratio.clamp(0.0, 4.0);
+                    p * crate::geometry::lie::se3_exp(
+                        &(crate::geometry::lie::se3_log(&step) * ratio),
+                    )
+                } else {
+                    p * step
+                }
             }
             (Some(p), _) => p,
             _ => Pose::identity(),
@@ -247,7 +265,7 @@ impl Tracker {
                 got_height: d.height(),
             });
         }
-        let prediction = self.predicted_pose();
+        let prediction = self.predicted_pose(frame.timestamp_s);
         let mut result = TrackResult {
             frame_index: frame.frame_index,
             timestamp_s: frame.timestamp_s,
@@ -284,7 +302,7 @@ impl Tracker {
                 result.overlap = 1.0;
                 result.condition = 1.0;
             }
-            self.push_pose(prediction);
+            self.push_pose(prediction, frame.timestamp_s);
             return Ok(result);
         }
         result.keyframe_index = Some(self.keyframe.frame_index);
@@ -322,7 +340,7 @@ impl Tracker {
                 result.is_keyframe = result.reanchored;
             }
             self.keyframe_wanted = !result.is_keyframe;
-            self.push_pose(prediction);
+            self.push_pose(prediction, frame.timestamp_s);
             return Ok(result);
         }
         result.world_from_camera = world_from_camera;
@@ -330,18 +348,21 @@ impl Tracker {
         if self.keyframe_first_cost.is_none() {
             self.keyframe_first_cost = Some(result.cost);
         }
-        let wants = self.wants_keyframe(frame.frame_index, &result);
+        // Sticky: a wish made on a frame without depth holds until a keyframe is made.
+        let wants = self.keyframe_wanted || self.wants_keyframe(frame.frame_index, &result);
         if frame.depth_m.is_some() && wants {
             result.is_keyframe = self.make_keyframe(frame, world_from_camera)?;
         }
         self.keyframe_wanted = wants && !result.is_keyframe;
-        self.push_pose(world_from_camera);
+        self.push_pose(world_from_camera, frame.timestamp_s);
         Ok(result)
     }
 
-    fn push_pose(&mut self, pose: Pose) {
+    fn push_pose(&mut self, pose: Pose, timestamp_s: f64) {
         self.before_previous = self.previous;
+        self.before_previous_t_s = self.previous_t_s;
         self.previous = Some(pose);
+        self.previous_t_s = timestamp_s;
     }
 
     fn classify(&self, r: &TrackResult, pose: &Pose) -> TrackingStatus {

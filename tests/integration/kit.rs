@@ -91,6 +91,12 @@ pub mod netns {
             Some((_, rest)) => format!("{rest}::{test}"),
             None => test.to_string(),
         };
+        // One DDS test at a time: each starts several processes, and timing bounds mean
+        // little when five such tests share two cores. The lock is released on drop.
+        let lock_path =
+            std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("edam-dds-tests.lock");
+        let lock = std::fs::File::create(&lock_path).expect("lock file");
+        lock.lock().expect("lock the DDS test lock file");
         let exe = std::env::current_exe().expect("the test binary's path");
         let script = "ip link set lo up && ip link set lo multicast on && \
                       ip route add 224.0.0.0/4 dev lo && exec \"$0\" \"$@\"";

@@ -8,3 +8,4 @@ mod datasets;
 mod depth;
 mod layering;
 mod msgs;
+mod ros;

@@ -1,0 +1,392 @@
+//! The ROS 2 node set over real DDS between real processes, each test in its own
+//! loopback-only network namespace (see `kit::netns`).
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use crate::kit::{self, Proc, edam, netns, run, text};
+
+fn write_params(dir: &Path, extra_fusion: &str) -> PathBuf {
+    let p = dir.join("params.yaml");
+    let d = dir.display();
+    let text = format!(
+        "depth:\n  ros__parameters:\n    source: topic\n\
+         tracker:\n  ros__parameters:\n    trajectory_out: {d}/traj.txt\n\
+         fusion:\n  ros__parameters:\n    mesh_out: {d}/mesh.ply\n    snapshot_path: {d}/map.edamsnap\n{extra_fusion}"
+    );
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+fn node(kind: &str, params: &Path, dir: &Path, tag: &str) -> Proc {
+    let mut cmd = edam();
+    cmd.args(["node", kind, "--localhost", "--params"])
+        .arg(params);
+    Proc::spawn(
+        &format!("{kind} node"),
+        cmd,
+        &dir.join(format!("{kind}{tag}.log")),
+    )
+}
+
+fn replay(seq: &Path, dir: &Path, extra: &[&str]) -> Proc {
+    let mut cmd = edam();
+    cmd.arg("replay")
+        .arg(seq)
+        .args([
+            "--with-depth",
+            "--localhost",
+            "--wait-for-subscribers",
+            "2",
+            "--json",
+        ])
+        .args(extra);
+    Proc::spawn("replay", cmd, &dir.join("replay.log"))
+}
+
+fn wait_exit(p: &mut Proc, timeout_s: f64) -> i32 {
+    let deadline = std::time::Instant::now() + Duration::from_secs_f64(timeout_s);
+    loop {
+        if let Ok(Some(s)) = p.child.try_wait() {
+            return s.code().unwrap_or(-1);
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "{} did not finish:\n{}",
+            p.name,
+            p.log_text()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// `key=value` from a node's final summary line (`tracker: stopped (a=1, b=2, ...)`).
+fn counter(log: &str, key: &str) -> u64 {
+    log.lines()
+        .rev()
+        .find(|l| l.contains(": stopped ("))
+        .and_then(|l| {
+            l.split(|c| c == '(' || c == ',' || c == ')')
+                .map(str::trim)
+                .find_map(|kv| {
+                    kv.strip_prefix(&format!("{key}="))
+                        .and_then(|v| v.parse().ok())
+                })
+        })
+        .unwrap_or(0)
+}
+
+fn eval_json(args: &[&str]) -> serde_json::Value {
+    let out = run(edam().args(args));
+    assert!(out.status.success(), "{}", text(&out));
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+fn ate_mm(seq: &Path, traj: &Path) -> f64 {
+    let gt = seq.join("groundtruth.txt");
+    let v = eval_json(&[
+        "eval",
+        "traj",
+        "--gt",
+        gt.to_str().unwrap(),
+        "--est",
+        traj.to_str().unwrap(),
+        "--json",
+    ]);
+    v["ate_rmse_mm"].as_f64().unwrap()
+}
+
+fn mesh_metrics(seq: &Path, mesh: &Path) -> (f64, f64) {
+    let gt = seq.join("mesh_gt.ply");
+    let v = eval_json(&[
+        "eval",
+        "mesh",
+        "--gt",
+        gt.to_str().unwrap(),
+        "--est",
+        mesh.to_str().unwrap(),
+        "--json",
+    ]);
+    (
+        v["accuracy_mean_mm"].as_f64().unwrap(),
+        v["completeness"].as_f64().unwrap(),
+    )
+}
+
+#[test]
+fn pipeline_tracks_and_maps_a_synthetic_sequence_over_dds() {
+    if !netns::enter(
+        module_path!(),
+        "pipeline_tracks_and_maps_a_synthetic_sequence_over_dds",
+    ) {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let out = run(edam()
+        .args([
+            "bench",
+            "pipeline",
+            "--no-isolate",
+            "--frames",
+            "90",
+            "--width",
+            "320",
+            "--height",
+            "256",
+            "--json",
+            "--out",
+        ])
+        .arg(dir.path()));
+    assert!(out.status.success(), "{}", text(&out));
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    eprintln!("{r:#}");
+    let images = r["images"].as_f64().unwrap();
+    assert_eq!(images, 90.0);
+    // Every image but the first (which has no keyframe yet) gets a pose over DDS.
+    assert!(r["poses"].as_f64().unwrap() >= images - 3.0, "{r}");
+    let ate = r["trajectory_metrics"]["ate_rmse_mm"].as_f64().unwrap();
+    assert!(ate < 0.5, "ATE {ate} mm");
+    let acc = r["mesh_metrics"]["accuracy_mean_mm"].as_f64().unwrap();
+    let comp = r["mesh_metrics"]["completeness"].as_f64().unwrap();
+    assert!(
+        acc < 0.2 && comp > 0.85,
+        "mesh accuracy {acc} mm, completeness {comp}"
+    );
+    assert!(
+        r["chunks"].as_u64().unwrap() > 5 && r["triangles"].as_u64().unwrap() > 1000,
+        "{r}"
+    );
+    assert_eq!(r["invalid_chunks"].as_u64(), Some(0));
+    // Loose bounds: a debug build on two shared cores; the benchmark reports the real figure.
+    let p99 = r["image_to_pose_ms_p99"].as_f64().unwrap();
+    assert!(p99 > 0.0 && p99 < 500.0, "image-to-pose p99 {p99} ms");
+    assert!(
+        r["status"]["edam/tracker"]["keyframes"]
+            .as_str()
+            .unwrap()
+            .parse::<u32>()
+            .unwrap()
+            >= 5
+    );
+}
+
+#[test]
+fn fusion_killed_mid_stream_resumes_from_its_snapshot() {
+    if !netns::enter(
+        module_path!(),
+        "fusion_killed_mid_stream_resumes_from_its_snapshot",
+    ) {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let seq = kit::synth_sequence(d, 150);
+    let params = write_params(d, "    snapshot_period_s: 0.3\n");
+    let _depth = node("depth", &params, d, "");
+    let mut tracker = node("tracker", &params, d, "");
+    let mut fusion = node("fusion", &params, d, "");
+    let mut rep = replay(&seq, d, &[]);
+    // Let it fuse for a while, then crash it (no chance to save anything at exit).
+    assert!(
+        tracker.wait_for_log("tracking (map epoch", 60.0),
+        "{}",
+        tracker.log_text()
+    );
+    std::thread::sleep(Duration::from_millis(2000));
+    fusion.kill();
+    assert!(
+        d.join("map.edamsnap").is_file(),
+        "no snapshot before the crash"
+    );
+    let mut fusion2 = node("fusion", &params, d, "2");
+    assert!(
+        fusion2.wait_for_log("resuming from snapshot", 20.0),
+        "{}",
+        fusion2.log_text()
+    );
+    assert_eq!(wait_exit(&mut rep, 60.0), 0, "{}", rep.log_text());
+    std::thread::sleep(Duration::from_millis(1500));
+    assert_eq!(fusion2.stop(20.0), Some(0), "{}", fusion2.log_text());
+    assert_eq!(tracker.stop(20.0), Some(0));
+    let log = fusion2.log_text();
+    assert!(counter(&log, "keyframes_fused") > 3, "{log}");
+    // The final mesh covers the whole sequence: before and after the crash.
+    let (acc, comp) = mesh_metrics(&seq, &d.join("mesh.ply"));
+    eprintln!("after a fusion crash: accuracy {acc:.4} mm, completeness {comp:.3}");
+    assert!(
+        acc < 0.2 && comp > 0.85,
+        "accuracy {acc} mm, completeness {comp}"
+    );
+}
+
+#[test]
+fn tracker_killed_mid_stream_reinitialises_and_says_so() {
+    if !netns::enter(
+        module_path!(),
+        "tracker_killed_mid_stream_reinitialises_and_says_so",
+    ) {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let seq = kit::synth_sequence(d, 150);
+    let params = write_params(d, "");
+    let _depth = node("depth", &params, d, "");
+    let mut tracker = node("tracker", &params, d, "");
+    let mut fusion = node("fusion", &params, d, "");
+    let mut rep = replay(&seq, d, &[]);
+    assert!(
+        tracker.wait_for_log("tracking (map epoch", 60.0),
+        "{}",
+        tracker.log_text()
+    );
+    std::thread::sleep(Duration::from_millis(1500));
+    tracker.kill();
+    // Epochs come from the wall clock in seconds: make sure the new one differs.
+    std::thread::sleep(Duration::from_millis(1100));
+    let mut tracker2 = node("tracker", &params, d, "2");
+    assert!(
+        tracker2.wait_for_log("waiting for camera_info and depth", 20.0),
+        "{}",
+        tracker2.log_text()
+    );
+    assert!(
+        tracker2.wait_for_log("tracking (map epoch", 20.0),
+        "{}",
+        tracker2.log_text()
+    );
+    assert_eq!(wait_exit(&mut rep, 60.0), 0, "{}", rep.log_text());
+    std::thread::sleep(Duration::from_millis(1500));
+    assert_eq!(tracker2.stop(20.0), Some(0));
+    assert_eq!(fusion.stop(20.0), Some(0));
+    let tlog = tracker2.log_text();
+    assert!(
+        counter(&tlog, "ok") > 10 && counter(&tlog, "keyframes") > 2,
+        "{tlog}"
+    );
+    let flog = fusion.log_text();
+    assert!(flog.contains("starting a new map"), "{flog}");
+    assert!(counter(&flog, "new_maps") == 1, "{flog}");
+    // The new map is consistent in its own frame: the re-initialised trajectory still
+    // matches the ground truth up to the SE(3) alignment.
+    let ate = ate_mm(&seq, &d.join("traj.txt"));
+    assert!(ate < 0.5, "ATE after re-initialisation {ate} mm");
+}
+
+#[test]
+fn lossy_link_and_malformed_messages_are_counted_and_survived() {
+    if !netns::enter(
+        module_path!(),
+        "lossy_link_and_malformed_messages_are_counted_and_survived",
+    ) {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let seq = kit::synth_sequence(d, 120);
+    let params = write_params(d, "");
+    let mut depth = node("depth", &params, d, "");
+    let mut tracker = node("tracker", &params, d, "");
+    let mut fusion = node("fusion", &params, d, "");
+    let mut rep = replay(
+        &seq,
+        d,
+        &[
+            "--drop-fraction",
+            "0.2",
+            "--seed",
+            "3",
+            "--inject-faults-every",
+            "10",
+        ],
+    );
+    assert_eq!(wait_exit(&mut rep, 90.0), 0, "{}", rep.log_text());
+    let report: serde_json::Value =
+        serde_json::from_str(rep.log_text().lines().last().unwrap()).unwrap();
+    std::thread::sleep(Duration::from_millis(1500));
+    for p in [&mut depth, &mut tracker, &mut fusion] {
+        assert_eq!(
+            p.stop(20.0),
+            Some(0),
+            "{} did not exit cleanly:\n{}",
+            p.name,
+            p.log_text()
+        );
+    }
+    let (t, f, dl) = (tracker.log_text(), fusion.log_text(), depth.log_text());
+    let dropped = report["dropped"].as_u64().unwrap();
+    assert!((12..=36).contains(&dropped), "{report}");
+    // The tracker saw the surviving images and every kind of bad input, counted and dropped.
+    assert!(counter(&t, "malformed_images") >= 20, "{t}");
+    assert!(counter(&t, "dropped_wrong_size") >= 5, "{t}");
+    assert!(counter(&t, "malformed_camera_info") >= 5, "{t}");
+    assert!(counter(&t, "malformed_depth") >= 10, "{t}");
+    assert!(counter(&f, "malformed_keyframes") >= 10, "{f}");
+    // The depth node pairs the newest image with its depth: most bad images are superseded
+    // before it gets to them (skipped), the rest are refused; the bad camera infos counted.
+    assert!(
+        counter(&dl, "refused") >= 3 && counter(&dl, "malformed_camera_info") >= 10,
+        "{dl}"
+    );
+    assert!(
+        t.contains("malformed image dropped"),
+        "the tracker says what it dropped"
+    );
+    // And it kept tracking: a pose for most images that arrived.
+    assert!(counter(&t, "ok") + counter(&t, "degraded") > 70, "{t}");
+    let ate = ate_mm(&seq, &d.join("traj.txt"));
+    assert!(ate < 0.5, "ATE with 20 % loss and faults: {ate} mm");
+    let (acc, comp) = mesh_metrics(&seq, &d.join("mesh.ply"));
+    assert!(acc < 0.2 && comp > 0.8, "mesh {acc} mm {comp}");
+}
+
+#[test]
+fn environment_and_bad_parameters_are_refused_before_joining_the_network() {
+    // No DDS socket is opened: every case fails at validation.
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("bad.yaml");
+    std::fs::write(
+        &bad,
+        "fusion:\n  ros__parameters:\n    tsdf:\n      voxel_size_m: 0.0\n",
+    )
+    .unwrap();
+    let out = run(edam().args(["node", "fusion", "--params"]).arg(&bad));
+    assert!(!out.status.success());
+    assert!(text(&out).contains("voxel_size_m"), "{}", text(&out));
+    std::fs::write(&bad, "tracker:\n  ros__parameters:\n    levelz: 3\n").unwrap();
+    let out = run(edam().args(["node", "tracker", "--params"]).arg(&bad));
+    assert!(
+        !out.status.success() && text(&out).contains("levelz"),
+        "{}",
+        text(&out)
+    );
+    let out = run(edam()
+        .args(["node", "tracker", "--params"])
+        .arg(dir.path().join("missing.yaml")));
+    assert!(
+        !out.status.success() && text(&out).contains("missing.yaml"),
+        "{}",
+        text(&out)
+    );
+    let out = run(edam()
+        .args(["node", "tracker", "--params", "config/edam.yaml"])
+        .current_dir(kit::repo_root())
+        .env("ROS_DOMAIN_ID", "999"));
+    assert!(
+        !out.status.success() && text(&out).contains("ROS_DOMAIN_ID"),
+        "{}",
+        text(&out)
+    );
+    let out = run(edam()
+        .args([
+            "node",
+            "depth",
+            "--print-params",
+            "--params",
+            "config/edam.yaml",
+        ])
+        .current_dir(kit::repo_root()));
+    assert!(out.status.success(), "{}", text(&out));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["source"], "network");
+}
