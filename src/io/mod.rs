@@ -1,10 +1,12 @@
 //! File formats: datasets (TUM RGB-D, Hamlyn rectified, the original EDaM test layout),
-//! 8- and 16-bit PNG / JPEG images, trajectories (TUM, KITTI) and PLY meshes.
+//! 8- and 16-bit PNG / JPEG images, trajectories (TUM, KITTI), PLY meshes and rosbag2
+//! recordings (MCAP and sqlite3).
 //!
 //! This is the layer that touches files; everything it returns is a core type (`Image`,
 //! `Pose`, `TriangleMesh`, `PinholeCamera`). Every error names the file (and the line, for
 //! text formats) and what was expected.
 
+pub mod bag;
 pub mod dataset;
 pub mod npy;
 pub mod ply;
@@ -105,6 +107,54 @@ pub enum IoError {
         /// The folder.
         path: PathBuf,
         /// What was looked for and what was found.
+        message: String,
+    },
+    /// A file or folder is not a rosbag2 recording edam can read.
+    #[error("{path}: not a rosbag2 bag: {message}")]
+    NotABag {
+        /// The file or folder.
+        path: PathBuf,
+        /// What was expected and what was found.
+        message: String,
+    },
+    /// A bag uses a storage, compression or encoding edam does not read.
+    #[error("{path}: {what} '{got}' is not supported; expected {expected}")]
+    BagUnsupported {
+        /// The bag file or metadata.yaml.
+        path: PathBuf,
+        /// Which property ("storage_identifier", "message encoding", ...).
+        what: &'static str,
+        /// The value found.
+        got: String,
+        /// What edam reads.
+        expected: &'static str,
+    },
+    /// A bag file ends before its end: an interrupted recording or a partial copy.
+    #[error("{path}: truncated: {message}")]
+    BagTruncated {
+        /// The bag file.
+        path: PathBuf,
+        /// What is missing, and how to repair it.
+        message: String,
+    },
+    /// A field of a rosbag2 metadata.yaml is missing or has the wrong type.
+    #[error("{path}: field '{field}': {message}")]
+    BagMetadata {
+        /// The metadata.yaml.
+        path: PathBuf,
+        /// The field, as a path (`rosbag2_bagfile_information.files[0].path`).
+        field: String,
+        /// What was expected.
+        message: String,
+    },
+    /// A topic asked for or written is not declared in the bag, or is declared twice.
+    #[error("{path}: topic '{topic}': {message}")]
+    BagTopic {
+        /// The bag.
+        path: PathBuf,
+        /// The topic name.
+        topic: String,
+        /// What is wrong.
         message: String,
     },
     /// A frame index is past the end of the sequence.

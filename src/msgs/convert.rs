@@ -37,6 +37,14 @@ pub enum MsgError {
         /// What was expected.
         message: String,
     },
+    /// Serialized CDR bytes do not hold the expected message, or a message cannot be encoded.
+    #[error("{what}: {message}")]
+    Cdr {
+        /// What was being decoded or encoded (a topic, a file, a type name).
+        what: String,
+        /// What is wrong, with the byte counts.
+        message: String,
+    },
 }
 
 /// Seconds as a ROS time (nanoseconds rounded).
