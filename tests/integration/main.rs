@@ -3,6 +3,7 @@
 
 mod kit;
 
+mod bag;
 mod cli;
 mod datasets;
 mod depth;

@@ -134,9 +134,9 @@ impl McapFile {
         for message in linear_reader(path)? {
             let message = message.map_err(|e| format_error(path, "cannot read MCAP", e))?;
             let channel = &message.channel;
-            if !channels.contains_key(&channel.id) {
+            if let std::collections::hash_map::Entry::Vacant(slot) = channels.entry(channel.id) {
                 check_encoding(path, channel)?;
-                channels.insert(channel.id, channel.topic.clone());
+                slot.insert(channel.topic.clone());
                 add_topic(&mut topics, channel, 0);
             }
             if let Some(t) = topics.iter_mut().find(|t| t.name == channel.topic) {

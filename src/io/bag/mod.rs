@@ -45,7 +45,8 @@ pub struct BagMessage {
 }
 
 enum StorageFile {
-    Mcap(McapFile),
+    // Boxed: the MCAP summary is large next to the sqlite state.
+    Mcap(Box<McapFile>),
     Sqlite(SqliteFile),
 }
 
@@ -64,7 +65,7 @@ impl StorageFile {
         // The content decides, not the extension: a renamed or mislabelled file gets an error
         // that says what it is not.
         if head.starts_with(self::mcap::MAGIC) {
-            return McapFile::open(path).map(Self::Mcap);
+            return McapFile::open(path).map(|f| Self::Mcap(Box::new(f)));
         }
         if head == *self::sqlite::MAGIC {
             return SqliteFile::open(path).map(Self::Sqlite);
@@ -424,7 +425,13 @@ impl BagWriter {
                 ),
             ));
         };
-        if data.len() < cdr::HEADER_LEN || data[0] != 0 || data[1] > 1 {
+        // Plain CDR in either byte order, options holding at most a padding count.
+        let is_cdr = data.len() >= cdr::HEADER_LEN
+            && data[0] == 0
+            && data[1] <= 1
+            && data[2] == 0
+            && data[3] <= 3;
+        if !is_cdr {
             return Err(self.topic_error(
                 topic,
                 format!(
