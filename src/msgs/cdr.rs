@@ -375,6 +375,24 @@ mod tests {
     }
 
     #[test]
+    fn absurd_lengths_are_errors_not_allocations() {
+        // A CameraInfo whose distortion list claims 2^32 - 1 doubles.
+        let mut bytes = encode(&crate::msgs::CameraInfo::default()).unwrap();
+        // header (8 + 4 + 1, pad to 16), height, width, distortion_model "" (4 + 1, pad): d's
+        // length sits at body offset 32.
+        assert_eq!(&bytes[4 + 32..4 + 36], &0u32.to_le_bytes());
+        bytes[4 + 32..4 + 36].copy_from_slice(&u32::MAX.to_le_bytes());
+        let e = decode::<crate::msgs::CameraInfo>(&bytes, "/info")
+            .unwrap_err()
+            .to_string();
+        assert!(e.starts_with("/info:"), "{e}");
+        let mut bytes = encode(&Image::default()).unwrap();
+        let n = bytes.len();
+        bytes[n - 4..].copy_from_slice(&u32::MAX.to_le_bytes());
+        assert!(decode::<Image>(&bytes, "/img").is_err());
+    }
+
+    #[test]
     fn definitions_resolve_every_dependency() {
         for name in known_types() {
             let def = message_definition(name)

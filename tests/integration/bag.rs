@@ -415,6 +415,47 @@ fn bag_written_by_edam_reads_back_and_rosbags_reads_it() {
     let size = std::fs::metadata(&mcap_file).unwrap().len();
     println!("MCAP file: {size} bytes for {} messages", stream.len());
 
+    // The MCAP layout rosbag2_storage_mcap writes: profile ros2, ros2msg schemas holding the
+    // complete definitions, cdr channels with their QoS, zstd chunks (several: 2.5 MB of
+    // images in 1 MB chunks), statistics.
+    let bytes = std::fs::read(&mcap_file).expect("mcap file");
+    let header = mcap::read::LinearReader::new(&bytes)
+        .expect("MCAP")
+        .next()
+        .expect("a first record")
+        .expect("a valid first record");
+    match header {
+        mcap::records::Record::Header(h) => assert_eq!(h.profile, "ros2"),
+        other => panic!("first record is {other:?}"),
+    }
+    let summary = mcap::Summary::read(&bytes)
+        .expect("summary")
+        .expect("a summary section");
+    assert!(
+        summary.chunk_indexes.len() >= 2,
+        "{} chunks",
+        summary.chunk_indexes.len()
+    );
+    assert!(
+        summary
+            .chunk_indexes
+            .iter()
+            .all(|c| c.compression == "zstd")
+    );
+    assert_eq!(
+        summary.stats.as_ref().expect("statistics").message_count,
+        21
+    );
+    for channel in summary.channels.values() {
+        let schema = channel.schema.as_ref().expect("a schema");
+        assert_eq!(channel.message_encoding, "cdr");
+        assert_eq!(schema.encoding, "ros2msg");
+        let want = cdr::message_definition(&schema.name).expect("known type");
+        assert_eq!(&schema.data[..], want.as_bytes(), "{}", schema.name);
+        assert!(channel.metadata.contains_key("offered_qos_profiles"));
+    }
+    assert!(summary.metadata_indexes.iter().any(|m| m.name == "rosbag2"));
+
     let expect = by_time(stream.clone());
     for path in [&dir, &mcap_file] {
         let mut reader = BagReader::open(path).unwrap();
@@ -576,6 +617,109 @@ fn bag_from_several_files_is_read_in_log_time_order() {
         assert_eq!((&m.topic, m.log_time_ns), (topic, *t));
         sent.assert_cdr(&m.data, topic);
     }
+}
+
+/// A `.db3` in rosbag2's sqlite schema (Jazzy's, or the pre-Foxy one without QoS), rows
+/// inserted out of time order.
+fn write_db3(path: &Path, stream: &[(String, u64, Sent)], with_qos: bool) {
+    let db = rusqlite::Connection::open(path).expect("db");
+    let qos_column = if with_qos {
+        ", offered_qos_profiles TEXT NOT NULL, type_description_hash TEXT NOT NULL"
+    } else {
+        ""
+    };
+    db.execute_batch(&format!(
+        "CREATE TABLE schema(schema_version INTEGER PRIMARY KEY, ros_distro TEXT NOT NULL);
+         CREATE TABLE topics(id INTEGER PRIMARY KEY, name TEXT NOT NULL, type TEXT NOT NULL,
+             serialization_format TEXT NOT NULL{qos_column});
+         CREATE TABLE messages(id INTEGER PRIMARY KEY, topic_id INTEGER NOT NULL,
+             timestamp INTEGER NOT NULL, data BLOB NOT NULL);
+         CREATE INDEX timestamp_idx ON messages (timestamp ASC);"
+    ))
+    .expect("schema");
+    let topics = [
+        (
+            "/endoscope/camera_info",
+            "sensor_msgs/msg/CameraInfo",
+            LATCHED_QOS,
+        ),
+        ("/endoscope/image_raw", "sensor_msgs/msg/Image", ""),
+        ("/edam/pose", "geometry_msgs/msg/PoseStamped", ""),
+    ];
+    for (i, (name, ty, qos)) in topics.iter().enumerate() {
+        if with_qos {
+            db.execute(
+                "INSERT INTO topics VALUES (?1, ?2, ?3, 'cdr', ?4, '')",
+                rusqlite::params![i as i64 + 1, name, ty, qos],
+            )
+        } else {
+            db.execute(
+                "INSERT INTO topics VALUES (?1, ?2, ?3, 'cdr')",
+                rusqlite::params![i as i64 + 1, name, ty],
+            )
+        }
+        .expect("topic");
+    }
+    // Newest first, so only ORDER BY timestamp gives the log-time order.
+    for (topic, t, msg) in stream.iter().rev() {
+        let id = topics.iter().position(|x| x.0 == topic).expect("topic") as i64 + 1;
+        db.execute(
+            "INSERT INTO messages (topic_id, timestamp, data) VALUES (?1, ?2, ?3)",
+            rusqlite::params![id, *t as i64, msg.encode()],
+        )
+        .expect("message");
+    }
+}
+
+#[test]
+fn bag_sqlite3_files_are_read_in_log_time_order() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let stream = sample_stream(4, 8, 4, 0);
+    for with_qos in [true, false] {
+        let path = tmp.path().join(format!("bag_{with_qos}.db3"));
+        write_db3(&path, &stream, with_qos);
+        let mut reader = BagReader::open(&path).expect("open");
+        let info = reader
+            .topics()
+            .iter()
+            .find(|t| t.name == "/endoscope/camera_info")
+            .expect("camera_info")
+            .clone();
+        assert_eq!(info.message_count, 1);
+        assert_eq!(
+            info.offered_qos_profiles,
+            if with_qos { LATCHED_QOS } else { "" }
+        );
+        assert_eq!(reader.start_time_ns(), Some(T0_NS));
+        assert_eq!(
+            reader.end_time_ns(),
+            Some(T0_NS + 3 * 33_333_333 + 2_000_000)
+        );
+        let got = read_all(&mut reader, None);
+        assert_eq!(got.len(), stream.len());
+        assert_time_ordered(&got, "db3");
+        for (m, (topic, t, sent)) in sorted_messages(got).iter().zip(&by_time(stream.clone())) {
+            assert_eq!((&m.topic, m.log_time_ns), (topic, *t));
+            sent.assert_cdr(&m.data, topic);
+        }
+        let poses = read_all(&mut reader, Some(&["/edam/pose".to_string()]));
+        assert_eq!(poses.len(), 4);
+    }
+    // A damaged database (half of it) is an error naming the file, when opened or when read.
+    let whole = std::fs::read(tmp.path().join("bag_true.db3")).expect("db3");
+    let cut = tmp.path().join("cut.db3");
+    std::fs::write(&cut, &whole[..whole.len() / 2]).expect("write");
+    let e = match BagReader::open(&cut) {
+        Err(e) => e.to_string(),
+        Ok(mut r) => match r.messages(None) {
+            Err(e) => e.to_string(),
+            Ok(mut it) => it
+                .find_map(|m| m.err())
+                .map(|e| e.to_string())
+                .expect("a cut database must fail somewhere"),
+        },
+    };
+    assert!(e.contains("cut.db3"), "{e}");
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -786,6 +930,28 @@ fn bag_bad_input_gets_clear_errors() {
         .unwrap()
         .to_string();
     assert!(e.contains("out") && e.contains("not empty"), "{e}");
+
+    // A damaged chunk (bytes overwritten in the middle, summary intact): the error comes
+    // while reading and names the file.
+    let mut damaged = bytes.clone();
+    let chunk = mcap::Summary::read(&bytes)
+        .expect("summary")
+        .expect("a summary")
+        .chunk_indexes[0]
+        .clone();
+    let start = chunk.compressed_data_offset().expect("offset") as usize;
+    for b in &mut damaged[start + 8..start + 40] {
+        *b ^= 0x5a;
+    }
+    let bad = tmp.path().join("damaged.mcap");
+    std::fs::write(&bad, &damaged).expect("write");
+    let mut reader = BagReader::open(&bad).expect("the summary is intact");
+    let e = reader
+        .messages(None)
+        .expect("index")
+        .find_map(|m| m.err())
+        .expect("a damaged chunk must fail");
+    assert!(e.to_string().contains("damaged.mcap"), "{e}");
 
     // A message of the wrong type in a bag: decoding says so and names the topic.
     let mut reader = BagReader::open(&dir).unwrap();
