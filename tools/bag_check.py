@@ -26,7 +26,14 @@ from pathlib import Path
 
 import numpy as np
 from rosbags.highlevel import AnyReader
-from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+from rosbags.interfaces import (
+    Qos,
+    QosDurability,
+    QosHistory,
+    QosLiveliness,
+    QosReliability,
+    QosTime,
+)
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
@@ -46,21 +53,19 @@ def typestore():
     return store
 
 
-def to_json(value):
-    """A rosbags message as plain JSON values, field names as in the .msg files."""
+def to_json(value, fielddefs):
+    """A rosbags message as plain JSON values: its wire fields (not its constants), named as in
+    the .msg files."""
     if dataclasses.is_dataclass(value):
-        return {
-            f.name: to_json(getattr(value, f.name))
-            for f in dataclasses.fields(value)
-            if not f.name.startswith('__')  # rosbags' __msgtype__ tag, not a field
-        }
+        _, fields = fielddefs[value.__msgtype__]
+        return {name: to_json(getattr(value, name), fielddefs) for name, _ in fields}
     if isinstance(value, np.ndarray):
         if value.dtype == np.uint8 and value.size > BYTES_IN_FULL:
             # Large byte arrays (image data) as length and CRC-32, to keep the JSON small.
             return {'len': int(value.size), 'crc32': zlib.crc32(value.tobytes())}
         return value.tolist()
     if isinstance(value, (list, tuple)):
-        return [to_json(v) for v in value]
+        return [to_json(v, fielddefs) for v in value]
     if isinstance(value, np.generic):
         return value.item()
     return value
@@ -75,7 +80,11 @@ def read(bag: Path) -> dict:
         for conn, timestamp, raw in reader.messages():
             msg = reader.deserialize(raw, conn.msgtype)
             messages.append(
-                {'topic': conn.topic, 'log_time_ns': timestamp, 'msg': to_json(msg)}
+                {
+                    'topic': conn.topic,
+                    'log_time_ns': timestamp,
+                    'msg': to_json(msg, reader.typestore.fielddefs),
+                }
             )
             topics[conn.topic]['count'] += 1
         start, end = reader.start_time, reader.end_time
@@ -88,10 +97,21 @@ def read(bag: Path) -> dict:
             qos = {c.topic: len(c.ext.offered_qos_profiles) for c in reader.connections}
             for conn, timestamp, raw in reader.messages():
                 msg = store.deserialize_cdr(raw, conn.msgtype)
-                plain.append({'topic': conn.topic, 'log_time_ns': timestamp, 'msg': to_json(msg)})
+                plain.append(
+                    {
+                        'topic': conn.topic,
+                        'log_time_ns': timestamp,
+                        'msg': to_json(msg, store.fielddefs),
+                    }
+                )
         key = lambda m: (m['log_time_ns'], m['topic'])  # noqa: E731
-        if sorted(plain, key=key) != sorted(messages, key=key):
-            sys.exit('AnyReader (bag definitions) and Reader (Jazzy store) decode differently')
+        for a, b in zip(sorted(plain, key=key), sorted(messages, key=key), strict=True):
+            if a != b:
+                sys.exit(
+                    f'{a["topic"]} at {a["log_time_ns"]}: AnyReader (the definitions in the bag) '
+                    f'decodes {json.dumps(b["msg"])[:2000]}, Reader (rosbags\' Jazzy store) '
+                    f'{json.dumps(a["msg"])[:2000]}'
+                )
         for name, n in qos.items():
             topics[name]['qos_profiles'] = n
     return {
@@ -162,7 +182,13 @@ def samples() -> list[tuple[str, str, int, dict]]:
                 'p': [2.0, 0.0, 1.5, 0.0, 0.0, 2.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0],
                 'binning_x': 0,
                 'binning_y': 0,
-                'roi': {'x_offset': 0, 'y_offset': 0, 'height': 0, 'width': 0, 'do_rectify': False},
+                'roi': {
+                    'x_offset': 0,
+                    'y_offset': 0,
+                    'height': 0,
+                    'width': 0,
+                    'do_rectify': False,
+                },
             },
         )
     )
@@ -179,7 +205,8 @@ def build(store, typename: str, value):
         elif kind.name in ('ARRAY', 'SEQUENCE'):
             (sub_kind, sub_rest), _ = rest
             if sub_kind.name == 'BASE':
-                dtype = {'uint8': np.uint8, 'float64': np.float64, 'float32': np.float32}[sub_rest[0]]
+                dtypes = {'uint8': np.uint8, 'float64': np.float64, 'float32': np.float32}
+                dtype = dtypes[sub_rest[0]]
                 kwargs[name] = np.array(v, dtype=dtype)
             else:
                 kwargs[name] = [build(store, sub_rest, x) for x in v]
@@ -202,7 +229,8 @@ def write(out: Path) -> dict:
         False,
     )
     written = {}
-    for name, plugin, version in (('sqlite', StoragePlugin.SQLITE3, 9), ('mcap', StoragePlugin.MCAP, 8)):
+    bags = (('sqlite', StoragePlugin.SQLITE3, 9), ('mcap', StoragePlugin.MCAP, 8))
+    for name, plugin, version in bags:
         path = out / name
         with Writer(path, version=version, storage_plugin=plugin) as writer:
             conns = {}

@@ -96,7 +96,8 @@ def convert(store, desc, value, where: str):
         (sub_kind, sub_rest), _count = rest
         if sub_kind == Nodetype.BASE and sub_rest[0] in NUMPY_DTYPES:
             return np.array(value, dtype=NUMPY_DTYPES[sub_rest[0]])
-        return [convert(store, (sub_kind, sub_rest), v, f'{where}[{i}]') for i, v in enumerate(value)]
+        sub = (sub_kind, sub_rest)
+        return [convert(store, sub, v, f'{where}[{i}]') for i, v in enumerate(value)]
     sys.exit(f'{where}: unsupported field kind {kind}')
 
 

@@ -134,6 +134,38 @@ fn cdr_golden_bytes_match_rosbags_for_every_type() {
     }
 }
 
+#[test]
+fn cdr_definitions_are_the_reference_copies() {
+    // src/msgs/definitions/ (compiled in) and tests/data/ros_msgs/ (what the field-order test
+    // reads) must not drift apart.
+    let reference = repo_root().join("tests/data/ros_msgs");
+    let mut n = 0;
+    for pkg in std::fs::read_dir(&reference).expect("ros_msgs") {
+        let pkg = pkg.expect("entry").path();
+        if !pkg.is_dir() {
+            continue;
+        }
+        for file in std::fs::read_dir(&pkg).expect("pkg") {
+            let file = file.expect("entry").path();
+            let ty = format!(
+                "{}/msg/{}",
+                pkg.file_name().expect("name").to_string_lossy(),
+                file.file_stem().expect("stem").to_string_lossy()
+            );
+            let text = std::fs::read_to_string(&file).expect("msg");
+            let def =
+                cdr::message_definition(&ty).unwrap_or_else(|| panic!("no definition of {ty}"));
+            assert!(
+                def.starts_with(&text),
+                "{ty}: the compiled-in definition differs from {}",
+                file.display()
+            );
+            n += 1;
+        }
+    }
+    assert!(n >= 20, "only {n} reference definitions");
+}
+
 // ---------------------------------------------------------------------------------------------
 // Helpers
 
@@ -543,6 +575,48 @@ fn bag_written_by_edam_reads_back_and_rosbags_reads_it() {
     // The single .mcap file on its own too (no metadata.yaml involved).
     let single = bag_check(&py, "read", &mcap_file);
     assert_eq!(single["message_count"], stream.len());
+}
+
+#[test]
+fn bag_with_every_message_type_decodes_in_rosbags() {
+    // One sample of every message type in one bag: rosbags' AnyReader decodes each with the
+    // definitions edam wrote into the MCAP schemas, its plain Reader with rosbags' own Jazzy and
+    // edam_msgs types, and both must give the sample back.
+    let text = std::fs::read_to_string(repo_root().join("tests/data/cdr/samples.json"))
+        .expect("samples.json");
+    let samples: serde_json::Map<String, Value> = serde_json::from_str(&text).expect("json");
+    let tmp = tempfile::tempdir().expect("tmp");
+    let dir = tmp.path().join("every");
+    let mut w = BagWriter::create(&dir).expect("create");
+    let mut written = Vec::new();
+    for (i, (ty, sample)) in samples.iter().enumerate() {
+        if ty.starts_with('_') || ty.contains("/srv/") {
+            continue;
+        }
+        let topic = format!("/sample/{}", ty.replace("/msg/", "/"));
+        w.add_topic(&topic, ty, "").expect("topic");
+        let golden = std::fs::read(golden_file(ty)).expect("golden");
+        w.write(&topic, T0_NS + i as u64, &golden).expect("write");
+        written.push((topic, sample.clone()));
+    }
+    assert_eq!(written.len(), 14);
+    w.finish().expect("finish");
+    let Some(py) = python() else { return };
+    let summary = bag_check(&py, "read", &dir);
+    assert_eq!(summary["message_count"], written.len());
+    for (topic, sample) in &written {
+        let got = summary["messages"]
+            .as_array()
+            .expect("messages")
+            .iter()
+            .find(|m| m["topic"] == topic.as_str())
+            .unwrap_or_else(|| panic!("{topic} missing"));
+        let mut want = sample.clone();
+        if let Some(obj) = want.as_object_mut() {
+            obj.remove("_comment");
+        }
+        assert_eq!(got["msg"], want, "{topic}");
+    }
 }
 
 #[test]
