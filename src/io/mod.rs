@@ -157,6 +157,14 @@ pub enum IoError {
         /// What is wrong.
         message: String,
     },
+    /// An output folder already holds files, which edam will not overwrite.
+    #[error("{path}: {message}")]
+    OutputExists {
+        /// The folder.
+        path: PathBuf,
+        /// What was to be written there.
+        message: String,
+    },
     /// A frame index is past the end of the sequence.
     #[error("frame {index} requested, but the sequence at {path} has {len} frames")]
     FrameIndex {

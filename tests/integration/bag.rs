@@ -999,11 +999,29 @@ fn bag_bad_input_gets_clear_errors() {
     assert!(e.contains("pkg/msg/Type"), "{e}");
     w.write("/a", 1, &header).unwrap();
     w.finish().unwrap();
-    let e = BagWriter::create(&tmp.path().join("out"))
-        .err()
-        .unwrap()
-        .to_string();
+    let e = BagWriter::create(&tmp.path().join("out")).err().unwrap();
+    assert!(matches!(e, IoError::OutputExists { .. }), "{e:?}");
+    let e = e.to_string();
     assert!(e.contains("out") && e.contains("not empty"), "{e}");
+    // The finished bag is intact and holds the one message.
+    let mut reader = BagReader::open(&tmp.path().join("out")).unwrap();
+    assert_eq!(read_all(&mut reader, None).len(), 1);
+    // An empty existing folder is fine (a recorder may be given a fresh mkdir).
+    std::fs::create_dir(tmp.path().join("empty")).unwrap();
+    BagWriter::create(&tmp.path().join("empty"))
+        .unwrap()
+        .finish()
+        .unwrap();
+    let empty = BagReader::open(&tmp.path().join("empty")).unwrap();
+    assert_eq!((empty.start_time_ns(), empty.end_time_ns()), (None, None));
+    // A writer dropped without finish still leaves a readable bag.
+    {
+        let mut w = BagWriter::create(&tmp.path().join("dropped")).unwrap();
+        w.add_topic("/a", "std_msgs/msg/Header", "").unwrap();
+        w.write("/a", 5, &header).unwrap();
+    }
+    let mut reader = BagReader::open(&tmp.path().join("dropped")).unwrap();
+    assert_eq!(read_all(&mut reader, None)[0].log_time_ns, 5);
 
     // A damaged chunk (bytes overwritten in the middle, summary intact): the error comes
     // while reading and names the file.

@@ -326,7 +326,7 @@ impl BagWriter {
                     .next()
                     .is_none();
             if !empty {
-                return Err(IoError::NotABag {
+                return Err(IoError::OutputExists {
                     path: dir.to_path_buf(),
                     message: "the output bag folder exists and is not empty; choose a new \
                               folder (edam never overwrites a recording)"
