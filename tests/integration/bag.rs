@@ -619,6 +619,86 @@ fn bag_with_every_message_type_decodes_in_rosbags() {
     }
 }
 
+/// An MCAP written by another tool: unchunked, or chunked without any summary section.
+fn write_plain_mcap(path: &Path, options: mcap::WriteOptions, stream: &[(String, u64, Sent)]) {
+    let file = std::io::BufWriter::new(std::fs::File::create(path).expect("create"));
+    let mut w = options.profile("ros2").create(file).expect("writer");
+    let mut channels = std::collections::HashMap::new();
+    for (topic, ty) in [
+        ("/endoscope/camera_info", "sensor_msgs/msg/CameraInfo"),
+        ("/endoscope/image_raw", "sensor_msgs/msg/Image"),
+        ("/edam/pose", "geometry_msgs/msg/PoseStamped"),
+    ] {
+        let def = cdr::message_definition(ty).expect("definition");
+        let schema = w.add_schema(ty, "ros2msg", def.as_bytes()).expect("schema");
+        let meta =
+            std::collections::BTreeMap::from([("offered_qos_profiles".to_string(), String::new())]);
+        let id = w.add_channel(schema, topic, "cdr", &meta).expect("channel");
+        channels.insert(topic, id);
+    }
+    for (i, (topic, t, msg)) in stream.iter().enumerate() {
+        let header = mcap::records::MessageHeader {
+            channel_id: channels[topic.as_str()],
+            sequence: i as u32,
+            log_time: *t,
+            publish_time: *t,
+        };
+        w.write_to_known_channel(&header, &msg.encode())
+            .expect("write");
+    }
+    w.finish().expect("finish");
+}
+
+#[test]
+fn bag_mcap_without_index_is_read_linearly() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let stream = sample_stream(3, 8, 4, 0);
+    let variants = [
+        (
+            "unchunked.mcap",
+            mcap::WriteOptions::new().use_chunks(false),
+        ),
+        (
+            "no_summary.mcap",
+            mcap::WriteOptions::new()
+                .emit_summary_records(false)
+                .emit_summary_offsets(false)
+                .emit_statistics(false)
+                .emit_chunk_indexes(false)
+                .emit_message_indexes(false)
+                .emit_metadata_indexes(false)
+                .emit_attachment_indexes(false)
+                .repeat_channels(false)
+                .repeat_schemas(false),
+        ),
+    ];
+    for (name, options) in variants {
+        let path = tmp.path().join(name);
+        write_plain_mcap(&path, options, &stream);
+        // Neither file has a chunk index, so the indexed reader would find no messages.
+        let summary = mcap::Summary::read(&std::fs::read(&path).expect("read")).expect("mcap");
+        assert!(summary.is_none_or(|s| s.chunk_indexes.is_empty()), "{name}");
+        let mut reader = BagReader::open(&path).unwrap_or_else(|e| panic!("{name}: {e}"));
+        let image = reader
+            .topics()
+            .iter()
+            .find(|t| t.name == "/endoscope/image_raw")
+            .expect("image topic")
+            .clone();
+        assert_eq!(image.message_count, 3, "{name}");
+        assert_eq!(image.type_name, "sensor_msgs/msg/Image", "{name}");
+        assert_eq!(reader.start_time_ns(), Some(T0_NS), "{name}");
+        let got = read_all(&mut reader, None);
+        assert_eq!(got.len(), stream.len(), "{name}");
+        for (m, (topic, t, sent)) in got.iter().zip(&stream) {
+            assert_eq!((&m.topic, m.log_time_ns), (topic, *t), "{name}");
+            sent.assert_cdr(&m.data, topic);
+        }
+        let poses = read_all(&mut reader, Some(&["/edam/pose".to_string()]));
+        assert_eq!(poses.len(), 3, "{name}");
+    }
+}
+
 #[test]
 fn bag_from_several_files_is_read_in_log_time_order() {
     let tmp = tempfile::tempdir().unwrap();
