@@ -6,5 +6,6 @@ mod kit;
 mod cli;
 mod datasets;
 mod depth;
+mod interop;
 mod layering;
 mod msgs;
