@@ -55,7 +55,7 @@ fn write_params(dir: &Path) -> PathBuf {
         dir.join("traj.txt").display(),
         dir.join("mesh.ply").display()
     );
-    std::fs::write(&params, text).unwrap();
+    std::fs::write(&params, text).expect("params file");
     params
 }
 
@@ -63,7 +63,7 @@ fn write_params(dir: &Path) -> PathBuf {
 fn wait_exit(p: &mut kit::Proc, timeout_s: f64) -> i32 {
     let deadline = Instant::now() + Duration::from_secs_f64(timeout_s);
     loop {
-        if let Some(s) = p.child.try_wait().unwrap() {
+        if let Some(s) = p.child.try_wait().expect("child status") {
             return s.code().unwrap_or(-1);
         }
         if Instant::now() > deadline {
@@ -76,6 +76,17 @@ fn wait_exit(p: &mut kit::Proc, timeout_s: f64) -> i32 {
         }
         std::thread::sleep(Duration::from_millis(100));
     }
+}
+
+/// The last `name=N` in a node's log (the nodes' exit summaries).
+fn counter_in_log(log: &str, name: &str) -> Option<u64> {
+    let key = format!("{name}=");
+    let at = log.rfind(&key)? + key.len();
+    log[at..]
+        .split(|c: char| !c.is_ascii_digit())
+        .next()?
+        .parse()
+        .ok()
 }
 
 fn f64_of(v: &serde_json::Value, key: &str) -> f64 {
@@ -102,6 +113,13 @@ fn cyclone_dds_peer_drives_the_nodes() {
         .args(["launch", "--localhost", "--params"])
         .arg(&params);
     let mut launch = kit::Proc::spawn("edam launch", launch_cmd, &dir.path().join("launch.log"));
+
+    // Fail fast (with the log) when the nodes do not come up at all.
+    assert!(
+        launch.wait_for_log("tracker started", 60.0),
+        "the tracker did not start\n{}",
+        launch.log_text()
+    );
 
     // The peer waits for every edam endpoint it needs (the depth node's and the tracker's
     // image readers, the pose and chunk writers), so it is the only synchronisation.
@@ -192,6 +210,14 @@ fn cyclone_dds_peer_drives_the_nodes() {
     assert_eq!(r["vertices_finite"], true, "{r}");
     assert_eq!(r["vertices_in_box"], true, "{r}");
     assert_eq!(r["chunk_frame_ids"], serde_json::json!(["map"]));
+    // The chunk topic is reliable: the peer gets every chunk the fusion node published (its
+    // summary on exit says how many).
+    let published = counter_in_log(&launch_log, "chunks_published")
+        .unwrap_or_else(|| panic!("no chunks_published in the fusion's summary\n{context}"));
+    assert_eq!(
+        chunks, published,
+        "the fusion node published {published} chunks, the peer got {chunks}"
+    );
 
     // The tracker's trajectory file (written on SIGTERM) against the ground truth.
     let traj = dir.path().join("traj.txt");

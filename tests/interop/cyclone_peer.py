@@ -79,6 +79,9 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--box-margin-m", type=float, default=0.005)
     p.add_argument("--box-half-m", type=float, default=0.5,
                    help="without a GT mesh: the map must lie within this cube around the origin")
+    p.add_argument("--xcdr2", action="store_true",
+                   help="offer XCDR2 instead of XCDR1 (diagnosis only: edam's RustDDS readers accept "
+                        "only XCDR1, so the endpoints do not match)")
     p.add_argument("--max-message-bytes", type=int, default=65000,
                    help="Cyclone MaxMessageSize (loopback: large datagrams, few fragments)")
     p.add_argument("--fragment-bytes", type=int, default=16000, help="Cyclone FragmentSize")
@@ -388,12 +391,15 @@ def run(args, frames, messages, k, width, height, gt, box, box_from) -> int:
     from cyclonedds.topic import Topic
     from cyclonedds.util import duration
 
+    # RustDDS only reads XCDR1 (plain CDR); Cyclone's Python writers default to XCDR2.
     xcdr1 = Policy.DataRepresentation(use_cdrv0_representation=True)
+    writer_repr = Policy.DataRepresentation(use_xcdrv2_representation=True) if args.xcdr2 else xcdr1
     reliable = Policy.Reliability.Reliable(max_blocking_time=duration(seconds=1))
     # Ours (src/ros/topics.rs, QosKind::profile).
     qos_sensor = Qos(Policy.Reliability.BestEffort, Policy.Durability.Volatile,
-                     Policy.History.KeepLast(5), xcdr1)
-    qos_latched = Qos(reliable, Policy.Durability.TransientLocal, Policy.History.KeepLast(1), xcdr1)
+                     Policy.History.KeepLast(5), writer_repr)
+    qos_latched = Qos(reliable, Policy.Durability.TransientLocal, Policy.History.KeepLast(1),
+                      writer_repr)
     # Readers may keep more than the writer's depth without changing matching; polling is
     # coarse, so keep enough not to lose samples between takes.
     qos_pose = Qos(Policy.Reliability.BestEffort, Policy.Durability.Volatile,
