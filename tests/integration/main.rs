@@ -7,6 +7,7 @@ mod bag;
 mod cli;
 mod datasets;
 mod depth;
+mod interop;
 mod layering;
 mod msgs;
 mod ros;
