@@ -41,6 +41,8 @@ enum Command {
     Launch(cli::ros::LaunchArgs),
     /// Play a dataset folder (as a camera) or a rosbag2 recording over DDS, with /clock.
     Replay(cli::ros::ReplayArgs),
+    /// Record topics into a rosbag2 MCAP bag (ROS 2 tools and rosbags read it).
+    Record(cli::ros::RecordArgs),
     /// Run the demo: synthesise a sequence and run every stage that exists on it.
     Demo(cli::demo::DemoArgs),
 }
@@ -61,6 +63,7 @@ fn main() -> std::process::ExitCode {
         Command::Node(args) => cli::ros::run_node(args),
         Command::Launch(args) => cli::ros::run_launch(args),
         Command::Replay(args) => cli::ros::run_replay(args),
+        Command::Record(args) => cli::ros::run_record(args),
     };
     // The one place where an error becomes an exit code.
     match result {

@@ -227,10 +227,22 @@ pub fn run_replay(args: ReplayArgs) -> anyhow::Result<()> {
     );
     let net = args.net.settings()?;
     if edam::ros::replay::is_bag(&args.source) {
-        anyhow::bail!(
-            "{}: rosbag2 replay is not available in this build yet",
-            args.source.display()
-        );
+        let counts = edam::ros::bag::replay_bag(
+            &args.source,
+            args.rate,
+            args.fast,
+            args.looping,
+            args.wait_for_subscribers,
+            &net,
+        )?;
+        if args.json {
+            println!("{}", serde_json::to_string(&counts)?);
+        } else {
+            for (topic, n) in &counts {
+                println!("{topic}: {n} messages");
+            }
+        }
+        return Ok(());
     }
     let options = edam::ros::replay::ReplayOptions {
         rate: args.rate,
@@ -262,5 +274,44 @@ pub fn run_replay(args: ReplayArgs) -> anyhow::Result<()> {
             report.late_frames
         );
     }
+    Ok(())
+}
+
+/// `edam record`.
+#[derive(Debug, clap::Args)]
+pub struct RecordArgs {
+    /// Output bag folder (rosbag2 layout: metadata.yaml + MCAP); must not exist or be empty.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Topics: a graph topic (`/edam/pose`) or `TOPIC:pkg/msg/Type`.
+    #[arg(required = true)]
+    pub topics: Vec<String>,
+    /// Stop after this many seconds (else at SIGINT/SIGTERM).
+    #[arg(long)]
+    pub duration_s: Option<f64>,
+    #[command(flatten)]
+    pub net: NetArgs,
+}
+
+/// Records topics into a bag.
+pub fn run_record(args: RecordArgs) -> anyhow::Result<()> {
+    let mut topics = Vec::new();
+    for t in &args.topics {
+        let (name, ty) = match t.split_once(':') {
+            Some((n, ty)) => (n.to_string(), ty.to_string()),
+            None => {
+                let ty = edam::ros::bag::graph_type(t).ok_or_else(|| {
+                    anyhow::anyhow!(
+                        "{t}: not a topic of the edam graph; give its type as {t}:pkg/msg/Type"
+                    )
+                })?;
+                (t.clone(), ty)
+            }
+        };
+        topics.push((name, ty));
+    }
+    let report =
+        edam::ros::bag::record(&args.out, &topics, args.duration_s, &args.net.settings()?)?;
+    println!("{}", serde_json::to_string(&report)?);
     Ok(())
 }

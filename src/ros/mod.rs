@@ -5,6 +5,7 @@
 //! wire messages with the validating conversions of [`crate::msgs::convert`], calls the stage,
 //! and encodes the result.
 
+pub mod bag;
 pub mod context;
 pub mod depth_node;
 pub mod diag;

@@ -390,3 +390,87 @@ fn environment_and_bad_parameters_are_refused_before_joining_the_network() {
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["source"], "network");
 }
+
+#[test]
+fn record_then_replay_a_bag_through_the_tracker() {
+    if !netns::enter(
+        module_path!(),
+        "record_then_replay_a_bag_through_the_tracker",
+    ) {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let seq = kit::synth_sequence(d, 40);
+    // Record the camera topics while the dataset plays.
+    let mut rec_cmd = edam();
+    rec_cmd
+        .args(["record", "--localhost", "--out"])
+        .arg(d.join("camera_bag"))
+        .args([
+            "/endoscope/image_raw",
+            "/endoscope/camera_info",
+            "/endoscope/depth",
+        ]);
+    let mut rec = Proc::spawn("record", rec_cmd, &d.join("record.log"));
+    std::thread::sleep(Duration::from_millis(2000));
+    let mut rep = replay(&seq, d, &[]);
+    // The replay waits for two subscribers: give it the recorder plus a depth node.
+    let params = write_params(d, "");
+    let mut depth = node("depth", &params, d, "");
+    assert_eq!(wait_exit(&mut rep, 60.0), 0, "{}", rep.log_text());
+    std::thread::sleep(Duration::from_millis(500));
+    assert_eq!(rec.stop(10.0), Some(0), "{}", rec.log_text());
+    let counts: serde_json::Value =
+        serde_json::from_str(rec.log_text().lines().last().unwrap()).unwrap();
+    let images = counts["counts"]["/endoscope/image_raw"].as_u64().unwrap();
+    assert!(images >= 35, "{counts}");
+    // Play the bag into the tracker; record its poses.
+    let mut tracker = node("tracker", &params, d, "");
+    let mut out_cmd = edam();
+    out_cmd
+        .args(["record", "--localhost", "--out"])
+        .arg(d.join("pose_bag"))
+        .arg("/edam/pose");
+    let mut rec2 = Proc::spawn("record", out_cmd, &d.join("record2.log"));
+    std::thread::sleep(Duration::from_millis(1500));
+    let mut play_cmd = edam();
+    play_cmd.arg("replay").arg(d.join("camera_bag")).args([
+        "--localhost",
+        "--wait-for-subscribers",
+        "2",
+        "--json",
+    ]);
+    let mut play = Proc::spawn("bag replay", play_cmd, &d.join("play.log"));
+    assert_eq!(wait_exit(&mut play, 60.0), 0, "{}", play.log_text());
+    let played: serde_json::Value =
+        serde_json::from_str(play.log_text().lines().last().unwrap()).unwrap();
+    assert_eq!(
+        played["/endoscope/image_raw"].as_u64(),
+        Some(images),
+        "{played}"
+    );
+    std::thread::sleep(Duration::from_millis(1500));
+    assert_eq!(rec2.stop(10.0), Some(0));
+    assert_eq!(tracker.stop(10.0), Some(0));
+    depth.stop(10.0);
+    let poses: serde_json::Value =
+        serde_json::from_str(rec2.log_text().lines().last().unwrap()).unwrap();
+    let n = poses["counts"]["/edam/pose"].as_u64().unwrap_or(0);
+    assert!(n + 3 >= images, "{n} poses for {images} images");
+    // The recorded trajectory is the right one.
+    assert!(ate_mm(&seq, &d.join("traj.txt")) < 0.5);
+    // And an independent reader (rosbags) reads the bag we wrote.
+    let py = kit::repo_root().join(".venv/bin/python");
+    if !py.exists() {
+        eprintln!("SKIPPED part: no .venv for the rosbags check");
+        return;
+    }
+    let out = run(std::process::Command::new(py)
+        .arg(kit::repo_root().join("tools/bag_check.py"))
+        .arg("read")
+        .arg(d.join("pose_bag")));
+    assert!(out.status.success(), "{}", text(&out));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["topics"]["/edam/pose"]["count"].as_u64(), Some(n), "{v}");
+}
