@@ -1,9 +1,15 @@
-//! `edam demo`: synthesise an endoscopy sequence with ground truth and run every stage on it,
-//! each as its own `edam` subcommand (the same commands a user runs), then write a summary.
+//! `edam demo`: synthesise an endoscopy sequence with ground truth, run it through the three
+//! ROS 2 nodes over DDS, and score what comes out; each step is its own `edam` subcommand (the
+//! same commands a user runs), then a summary is written.
 //!
-//! Steps: `synth` -> `track` (ground-truth depth as pseudo-depth) -> `eval traj` -> `fuse` ->
-//! `eval mesh` -> `render` -> `depth` (the shipped network) -> `eval depth`. Each step's command line, duration and outcome go into
-//! `summary.json`; the numbers that matter into `summary.md`.
+//! Steps: `synth` -> `bench pipeline` (`edam launch` starts the depth, tracker and fusion node
+//! processes; the headless publisher plays the sequence as a camera, with its depth standing in
+//! for a stereo scope's; the nodes write the trajectory and the mesh at SIGTERM) -> `eval traj`
+//! -> `eval mesh` -> `render` -> `depth` (the shipped network, offline) -> `eval depth`. The
+//! demo first re-runs itself inside a new network namespace with only loopback, so its DDS
+//! traffic can never leave the machine (a demo must not announce itself on a hospital
+//! network). Each step's command line, duration and outcome go into `summary.json`; the numbers
+//! that matter into `summary.md`.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -32,6 +38,9 @@ pub struct DemoArgs {
     /// Scene: tube (colon-like) or surface (abdominal wall).
     #[arg(long, default_value = "tube")]
     pub scene: String,
+    /// Do not re-run inside a loopback-only network namespace (the caller isolated it).
+    #[arg(long)]
+    pub no_isolate: bool,
 }
 
 struct Step {
@@ -77,6 +86,13 @@ fn json_of(step: &Step) -> serde_json::Value {
 
 /// Runs the demo.
 pub fn run(args: DemoArgs) -> anyhow::Result<()> {
+    if !args.no_isolate && !super::pipeline::isolated() {
+        let status = super::pipeline::rerun_isolated()?;
+        if !status.success() {
+            bail!("the demo failed inside its network namespace ({status})");
+        }
+        return Ok(());
+    }
     let out = &args.out;
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let seq = out.join("sequence");
@@ -86,7 +102,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let (seq_s, traj_s, mesh_s, view_s) = (p(&seq), p(&traj), p(&mesh), p(&view));
     let gt_traj = p(&seq.join("groundtruth.txt"));
     let gt_mesh = p(&seq.join("mesh_gt.ply"));
-    let stats = p(&out.join("track_stats.json"));
+    let out_s = p(out);
     let pred = p(&out.join("depth_pred"));
     let (frames, width, height, seed) = (
         args.frames.to_string(),
@@ -114,34 +130,21 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
             ],
         ),
         (
-            "track",
+            "pipeline",
             vec![
-                "track",
+                "bench",
+                "pipeline",
+                "--no-isolate",
                 "--dataset",
                 &seq_s,
-                "--depth",
-                "gt",
                 "--out",
-                &traj_s,
+                &out_s,
                 "--json",
-                &stats,
             ],
         ),
         (
             "eval traj",
             vec!["eval", "traj", "--gt", &gt_traj, "--est", &traj_s, "--json"],
-        ),
-        (
-            "fuse",
-            vec![
-                "fuse",
-                "--dataset",
-                &seq_s,
-                "--trajectory",
-                &traj_s,
-                "--out",
-                &mesh_s,
-            ],
         ),
         (
             "eval mesh",
@@ -187,9 +190,10 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
             step_args.into_iter().map(String::from).collect(),
         )?);
     }
+    let pipeline = json_of(&steps[1]);
     let traj_eval = json_of(&steps[2]);
-    let mesh_eval = json_of(&steps[4]);
-    let depth_eval = json_of(&steps[7]);
+    let mesh_eval = json_of(&steps[3]);
+    let depth_eval = json_of(&steps[6]);
     let summary = serde_json::json!({
         "frames": args.frames,
         "size": [args.width, args.height],
@@ -200,6 +204,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         "trajectory_metrics": traj_eval,
         "mesh_metrics": mesh_eval,
         "depth_metrics": depth_eval,
+        "pipeline": pipeline,
         "steps": steps.iter().map(|s| serde_json::json!({
             "name": s.name, "command": format!("edam {}", s.args.join(" ")), "seconds": s.seconds,
         })).collect::<Vec<_>>(),
@@ -218,6 +223,25 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     }
     let num =
         |v: &serde_json::Value, key: &str| v.get(key).and_then(|x| x.as_f64()).unwrap_or(f64::NAN);
+    md.push_str(&format!(
+        "\nThe sequence went through the three ROS 2 nodes (depth, tracker, fusion: separate \
+         processes) over DDS on loopback, played as a {:.0} Hz camera; the depth node forwarded \
+         the sequence's depth, as it would a stereo scope's.\n\n\
+         | pipeline | value |\n|---|---|\n\
+         | images sent / poses received | {} / {} |\n\
+         | image-to-pose latency p50 / p99 | {:.1} / {:.1} ms |\n\
+         | keyframe-to-mesh-chunk latency p50 / p99 | {:.1} / {:.1} ms |\n\
+         | map chunks received (newest versions) / triangles | {} / {} |\n",
+        num(&pipeline, "fps"),
+        num(&pipeline, "images"),
+        num(&pipeline, "poses"),
+        num(&pipeline, "image_to_pose_ms_p50"),
+        num(&pipeline, "image_to_pose_ms_p99"),
+        num(&pipeline, "keyframe_to_chunk_ms_p50"),
+        num(&pipeline, "keyframe_to_chunk_ms_p99"),
+        num(&pipeline, "chunks"),
+        num(&pipeline, "triangles"),
+    ));
     md.push_str(&format!(
         "\n| result | value |\n|---|---|\n\
          | trajectory ATE RMSE (SE(3)-aligned) | {:.3} mm |\n\
