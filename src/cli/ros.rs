@@ -64,6 +64,10 @@ pub struct NodeArgs {
     /// Print the node's effective parameters as JSON and exit.
     #[arg(long)]
     pub print_params: bool,
+    /// Scheduling niceness (0-19) set before any thread starts: `edam launch` runs depth and
+    /// fusion niced so that the tracker, the latency-critical stage, wins the CPU.
+    #[arg(long, default_value_t = 0)]
+    pub nice: i32,
     #[command(flatten)]
     pub net: NetArgs,
 }
@@ -74,6 +78,12 @@ fn use_sim_time(file: &ParamsFile, node: &str) -> bool {
 
 /// Runs one node.
 pub fn run_node(args: NodeArgs) -> anyhow::Result<()> {
+    anyhow::ensure!((0..=19).contains(&args.nice), "--nice {}: expected 0 to 19", args.nice);
+    if args.nice > 0 {
+        // Before any thread exists, so that every thread of the node inherits it.
+        rustix::process::setpriority_process(None, args.nice)
+            .with_context(|| format!("cannot set niceness {}", args.nice))?;
+    }
     let file = if args.params.exists() || args.params != PathBuf::from(DEFAULT_PARAMS) {
         ParamsFile::read(&args.params)?
     } else {
@@ -140,6 +150,10 @@ pub struct LaunchArgs {
     /// Take time from `/clock`.
     #[arg(long)]
     pub use_sim_time: bool,
+    /// Niceness per node, `node=N`: the tracker is the latency-critical stage, depth and
+    /// fusion are throughput stages that may wait.
+    #[arg(long, value_delimiter = ',', default_value = "depth=5,tracker=0,fusion=10")]
+    pub nice: Vec<String>,
     #[command(flatten)]
     pub net: NetArgs,
 }
@@ -160,6 +174,17 @@ pub fn run_launch(args: LaunchArgs) -> anyhow::Result<()> {
         grace_s: 10.0,
         net: args.net.settings()?,
         use_sim_time: args.use_sim_time,
+        nice: args
+            .nice
+            .iter()
+            .map(|kv| {
+                let (k, v) = kv
+                    .split_once('=')
+                    .ok_or_else(|| anyhow::anyhow!("--nice {kv}: expected node=N"))?;
+                let n: i32 = v.parse().with_context(|| format!("--nice {kv}: N must be 0 to 19"))?;
+                Ok((k.to_string(), n))
+            })
+            .collect::<anyhow::Result<_>>()?,
     };
     edam::ros::launch::launch(&opts)?;
     Ok(())

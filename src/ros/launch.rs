@@ -30,6 +30,8 @@ pub struct LaunchOptions {
     pub net: NetworkSettings,
     /// `use_sim_time` for the children.
     pub use_sim_time: bool,
+    /// Niceness per node name (missing: 0).
+    pub nice: std::collections::BTreeMap<String, i32>,
 }
 
 struct Managed {
@@ -44,6 +46,9 @@ fn spawn(opts: &LaunchOptions, name: &str) -> Result<Child, RosError> {
     cmd.arg("node").arg(name).arg("--params").arg(&opts.params);
     if opts.use_sim_time {
         cmd.arg("--use-sim-time");
+    }
+    if let Some(n) = opts.nice.get(name).filter(|n| **n > 0) {
+        cmd.arg("--nice").arg(n.to_string());
     }
     for (k, v) in opts.net.to_env() {
         cmd.env(k, v);

@@ -223,20 +223,24 @@ impl Tracker {
     fn predicted_pose(&self, timestamp_s: f64) -> Pose {
         match (self.previous, self.before_previous) {
             (Some(p), Some(pp)) if self.config.constant_velocity => {
-                // Repeat the last motion, expressed in the previous camera frame, scaled by
-                // the time since the previous frame: frames lost on the way (a lossy link,
-                // a busy node) then do not halve the prediction.
+                // Constant velocity from the last two *trusted* poses, as a rate, applied over
+                // the time since the last one: frames lost on the way (a lossy link, a busy
+                // node, a lost frame) then neither halve the prediction nor compound it. The
+                // extrapolation is capped at three of the last intervals: beyond that the
+                // motion is unknown and the last pose is the best guess.
                 let step = pp.inverse() * p;
-                let (t_p, t_pp) = (self.previous_t_s, self.before_previous_t_s);
-                let dt_prev = t_p - t_pp;
-                let ratio = (timestamp_s - t_p) / dt_prev;
-                if dt_prev > 0.0 && ratio.is_finite() && (ratio - 1.0).abs() > 1e-3 {
-                    let ratio = ratio.clamp(0.0, 4.0);
-                    p * crate::geometry::lie::se3_exp(
-                        &(crate::geometry::lie::se3_log(&step) * ratio),
-                    )
-                } else {
+                let dt_prev = self.previous_t_s - self.before_previous_t_s;
+                let dt = timestamp_s - self.previous_t_s;
+                if !(dt_prev > 0.0 && dt.is_finite()) {
+                    return p * step;
+                }
+                let ratio = dt / dt_prev;
+                if (ratio - 1.0).abs() < 1e-3 {
                     p * step
+                } else if (0.0..=3.0).contains(&ratio) {
+                    p * crate::geometry::lie::se3_exp(&(crate::geometry::lie::se3_log(&step) * ratio))
+                } else {
+                    p
                 }
             }
             (Some(p), _) => p,
@@ -340,7 +344,8 @@ impl Tracker {
                 result.is_keyframe = result.reanchored;
             }
             self.keyframe_wanted = !result.is_keyframe;
-            self.push_pose(prediction, frame.timestamp_s);
+            // A lost frame's pose is the prediction itself: feeding it back would extrapolate
+            // an extrapolation. The motion model keeps the last trusted poses.
             return Ok(result);
         }
         result.world_from_camera = world_from_camera;
@@ -359,6 +364,12 @@ impl Tracker {
     }
 
     fn push_pose(&mut self, pose: Pose, timestamp_s: f64) {
+        // Renormalise: products of unit quaternions drift off the unit sphere over thousands
+        // of frames, and the wire format is validated against that.
+        let pose = Pose::from_parts(
+            pose.translation,
+            nalgebra::UnitQuaternion::new_normalize(pose.rotation.into_inner()),
+        );
         self.before_previous = self.previous;
         self.before_previous_t_s = self.previous_t_s;
         self.previous = Some(pose);
