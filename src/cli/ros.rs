@@ -78,21 +78,26 @@ fn use_sim_time(file: &ParamsFile, node: &str) -> bool {
 
 /// Runs one node.
 pub fn run_node(args: NodeArgs) -> anyhow::Result<()> {
-    anyhow::ensure!((0..=19).contains(&args.nice), "--nice {}: expected 0 to 19", args.nice);
+    anyhow::ensure!(
+        (0..=19).contains(&args.nice),
+        "--nice {}: expected 0 to 19",
+        args.nice
+    );
     if args.nice > 0 {
         // Before any thread exists, so that every thread of the node inherits it.
         rustix::process::setpriority_process(None, args.nice)
             .with_context(|| format!("cannot set niceness {}", args.nice))?;
     }
-    let file = if args.params.exists() || args.params != PathBuf::from(DEFAULT_PARAMS) {
-        ParamsFile::read(&args.params)?
-    } else {
-        tracing::warn!(
-            "{} not found: using the built-in defaults",
-            args.params.display()
-        );
-        ParamsFile::default()
-    };
+    let file =
+        if args.params.exists() || args.params.as_path() != std::path::Path::new(DEFAULT_PARAMS) {
+            ParamsFile::read(&args.params)?
+        } else {
+            tracing::warn!(
+                "{} not found: using the built-in defaults",
+                args.params.display()
+            );
+            ParamsFile::default()
+        };
     let net = args.net.settings()?;
     let sim = args.use_sim_time || use_sim_time(&file, node_name(args.kind));
     match args.kind {
@@ -152,7 +157,11 @@ pub struct LaunchArgs {
     pub use_sim_time: bool,
     /// Niceness per node, `node=N`: the tracker is the latency-critical stage, depth and
     /// fusion are throughput stages that may wait.
-    #[arg(long, value_delimiter = ',', default_value = "depth=5,tracker=0,fusion=10")]
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "depth=5,tracker=0,fusion=10"
+    )]
     pub nice: Vec<String>,
     #[command(flatten)]
     pub net: NetArgs,
@@ -181,7 +190,9 @@ pub fn run_launch(args: LaunchArgs) -> anyhow::Result<()> {
                 let (k, v) = kv
                     .split_once('=')
                     .ok_or_else(|| anyhow::anyhow!("--nice {kv}: expected node=N"))?;
-                let n: i32 = v.parse().with_context(|| format!("--nice {kv}: N must be 0 to 19"))?;
+                let n: i32 = v
+                    .parse()
+                    .with_context(|| format!("--nice {kv}: N must be 0 to 19"))?;
                 Ok((k.to_string(), n))
             })
             .collect::<anyhow::Result<_>>()?,

@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 
 use super::RosError;
 use super::context::NetworkSettings;
-use super::diag::{LEVEL_OK, LEVEL_WARN, NodeStats};
+use super::diag::{LEVEL_OK, LEVEL_WARN, NodeStats, log_limited};
 use super::runtime::{NodeRuntime, interval, shutdown_signal, tokio_runtime, wall_ms_since};
 use super::topics::{self, publish};
 use crate::depth::DepthEstimator;
@@ -109,12 +109,6 @@ impl DepthNodeConfig {
 
 fn stamp_key(h: &Header) -> (i32, u32) {
     (h.stamp.sec, h.stamp.nanosec)
-}
-
-fn log_limited(count: u64, what: &str, err: &dyn std::fmt::Display) {
-    if count <= 5 || count % 100 == 0 {
-        tracing::warn!("{what} (#{count}): {err}");
-    }
 }
 
 /// Runs the depth node until SIGINT/SIGTERM.

@@ -11,6 +11,14 @@ pub const LEVEL_WARN: u8 = 1;
 /// Diagnostic level ERROR.
 pub const LEVEL_ERROR: u8 = 2;
 
+/// Logs the `count`-th occurrence of a problem if it is one of the first five or a multiple
+/// of 100, so a flood of bad input cannot flood the log (every one is still counted).
+pub fn log_limited(count: u64, what: &str, err: &dyn std::fmt::Display) {
+    if count <= 5 || count.is_multiple_of(100) {
+        tracing::warn!("{what} (#{count}): {err}");
+    }
+}
+
 /// The last `capacity` samples of a latency, milliseconds.
 #[derive(Debug, Clone)]
 pub struct Latency {

@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 
 use super::RosError;
 use super::context::NetworkSettings;
-use super::diag::{LEVEL_OK, LEVEL_WARN, NodeStats};
+use super::diag::{LEVEL_OK, LEVEL_WARN, NodeStats, log_limited};
 use super::runtime::{NodeRuntime, interval, shutdown_signal, tokio_runtime, wall_ms_since};
 use super::topics::{self, publish};
 use crate::fusion::{ChunkMesher, MeshChunk, TsdfConfig, TsdfVolume, merge_chunks};
@@ -398,12 +398,6 @@ impl FusionCore {
     /// Edge of a chunk, metres.
     pub fn chunk_size_m(&self) -> f32 {
         (self.config.tsdf.voxel_size_m * 8.0 * self.config.chunk_size_blocks as f64) as f32
-    }
-}
-
-fn log_limited(count: u64, what: &str, err: &dyn std::fmt::Display) {
-    if count <= 5 || count % 100 == 0 {
-        tracing::warn!("{what} (#{count}): {err}");
     }
 }
 

@@ -48,8 +48,8 @@ impl ProbeReport {
 
 fn chunk_is_valid(c: &msgs::MeshChunk) -> bool {
     let n = c.vertices_m.len();
-    n % 3 == 0
-        && c.triangles.len() % 3 == 0
+    n.is_multiple_of(3)
+        && c.triangles.len().is_multiple_of(3)
         && c.vertices_m.iter().all(|v| v.is_finite())
         && c.triangles.iter().all(|&i| (i as usize) < n / 3)
         && (c.colors.is_empty() || c.colors.len() == n)

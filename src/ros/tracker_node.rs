@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 
 use super::RosError;
 use super::context::NetworkSettings;
-use super::diag::{LEVEL_ERROR, LEVEL_OK, LEVEL_WARN, NodeStats};
+use super::diag::{LEVEL_ERROR, LEVEL_OK, LEVEL_WARN, NodeStats, log_limited};
 use super::runtime::{NodeRuntime, interval, shutdown_signal, tokio_runtime, wall_ms_since};
 use super::topics::{self, publish};
 use crate::geometry::{PinholeCamera, Pose};
@@ -325,14 +325,6 @@ fn time_from_ns(ns: i64) -> Time {
     Time {
         sec: ns.div_euclid(1_000_000_000) as i32,
         nanosec: ns.rem_euclid(1_000_000_000) as u32,
-    }
-}
-
-/// Logs the first few occurrences of a problem, then every 100th, so a flood of bad input
-/// cannot flood the log.
-fn log_limited(count: u64, what: &str, err: &dyn std::fmt::Display) {
-    if count <= 5 || count % 100 == 0 {
-        tracing::warn!("{what} (#{count}): {err}");
     }
 }
 

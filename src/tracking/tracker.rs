@@ -238,7 +238,9 @@ impl Tracker {
                 if (ratio - 1.0).abs() < 1e-3 {
                     p * step
                 } else if (0.0..=3.0).contains(&ratio) {
-                    p * crate::geometry::lie::se3_exp(&(crate::geometry::lie::se3_log(&step) * ratio))
+                    p * crate::geometry::lie::se3_exp(
+                        &(crate::geometry::lie::se3_log(&step) * ratio),
+                    )
                 } else {
                     p
                 }
@@ -400,7 +402,7 @@ impl Tracker {
 
     fn wants_keyframe(&self, frame_index: usize, r: &TrackResult) -> bool {
         match self.config.keyframe {
-            KeyframePolicy::FixedInterval { every } => frame_index % every as usize == 0,
+            KeyframePolicy::FixedInterval { every } => frame_index.is_multiple_of(every as usize),
             KeyframePolicy::Adaptive {
                 min_overlap,
                 max_mean_flow_px,

@@ -1,6 +1,9 @@
 //! The ROS 2 node set over real DDS between real processes, each test in its own
 //! loopback-only network namespace (see `kit::netns`).
 
+// Helpers outside #[test] functions unwrap too: a failure is a test failure.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
@@ -66,12 +69,10 @@ fn counter(log: &str, key: &str) -> u64 {
         .rev()
         .find(|l| l.contains(": stopped ("))
         .and_then(|l| {
-            l.split(|c| c == '(' || c == ',' || c == ')')
-                .map(str::trim)
-                .find_map(|kv| {
-                    kv.strip_prefix(&format!("{key}="))
-                        .and_then(|v| v.parse().ok())
-                })
+            l.split(['(', ',', ')']).map(str::trim).find_map(|kv| {
+                kv.strip_prefix(&format!("{key}="))
+                    .and_then(|v| v.parse().ok())
+            })
         })
         .unwrap_or(0)
 }
