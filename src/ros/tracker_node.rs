@@ -111,6 +111,9 @@ pub enum Outcome {
         world_from_camera: Pose,
         /// The new keyframe's id.
         keyframe_id: u32,
+        /// The frame had been lost: its pose is the motion model's guess (a re-anchor for
+        /// tracking, not to be fused).
+        reanchored: bool,
     },
     /// Not used, and why.
     Dropped(DropReason),
@@ -273,8 +276,9 @@ impl TrackerCore {
                 return Ok(Outcome::Dropped(DropReason::Stale));
             }
             // A lost frame's pose is the motion-model prediction: re-anchoring there is what
-            // the offline tracker does with a lost frame that has depth.
-            let _ = status;
+            // the offline tracker does with a lost frame that has depth (flagged, so the
+            // fusion does not fuse a guess).
+            let reanchored = status == TrackingStatus::Lost && !anchoring;
             let pose = if anchoring { Pose::identity() } else { pose };
             let input = FrameInput {
                 depth_m: Some(depth),
@@ -288,6 +292,7 @@ impl TrackerCore {
                     stamp_ns,
                     world_from_camera: pose,
                     keyframe_id: id,
+                    reanchored,
                 });
             }
             return Ok(Outcome::Dropped(DropReason::Stale));
@@ -518,11 +523,28 @@ async fn run_async(
                 stamp_ns: s,
                 world_from_camera,
                 keyframe_id,
+                reanchored,
             } => {
                 stats.add("keyframes", 1);
                 stats.add("keyframes_from_late_depth", 1);
+                if reanchored {
+                    stats.add("reanchors", 1);
+                    tracing::warn!(
+                        "tracking lost: re-anchored on the depth of {:.3} s",
+                        s as f64 * 1e-9
+                    );
+                }
                 if let Some(m) = depth_msg {
-                    let kf = keyframe_msg(&config, &core, s, &world_from_camera, keyframe_id, m, 0);
+                    let status = if reanchored { 2 } else { 0 };
+                    let kf = keyframe_msg(
+                        &config,
+                        &core,
+                        s,
+                        &world_from_camera,
+                        keyframe_id,
+                        m,
+                        status,
+                    );
                     if let Err(e) = publish(&keyframe_pub, &topics::KEYFRAME, kf) {
                         tracing::warn!("{e}");
                     }
