@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::Context;
-use edam::fusion::{TsdfConfig, TsdfVolume, require_pose_for_every_frame};
+use edam::fusion::{SdfMode, TsdfConfig, TsdfVolume, require_pose_for_every_frame};
 use edam::io::dataset::{ASSOCIATION_TOLERANCE_S, DatasetOptions, open_dataset};
 use edam::io::ply::write_ply;
 use edam::io::trajectory::read_tum;
@@ -38,6 +38,14 @@ pub struct FuseArgs {
     /// Weight cap per voxel, in observations.
     #[arg(long, default_value_t = 64.0)]
     pub max_weight: f32,
+    /// Signed distance: point-to-plane (the pixel's tangent plane), along-z (KinectFusion,
+    /// Open3D) or along-ray (voxblox).
+    #[arg(long, value_enum, default_value_t = SdfModeArg::PointToPlane)]
+    pub sdf_mode: SdfModeArg,
+    /// Voxels more than this many voxel edges behind the observed depth are not updated
+    /// (truncation / voxel size or more: the classic symmetric band).
+    #[arg(long, default_value_t = TsdfConfig::default().behind_band_voxels)]
+    pub behind_band_voxels: f64,
     /// Allocate blocks from every N-th pixel's ray (both directions); 1 = every pixel.
     #[arg(long, default_value_t = 2)]
     pub allocation_stride_px: u32,
@@ -62,6 +70,17 @@ pub struct FuseArgs {
     /// Print the statistics as JSON on stdout.
     #[arg(long)]
     pub json: bool,
+}
+
+/// `--sdf-mode` values.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum SdfModeArg {
+    /// Distance to the pixel's tangent plane.
+    PointToPlane,
+    /// Difference of z-depths.
+    AlongZ,
+    /// Distance along the viewing ray.
+    AlongRay,
 }
 
 /// What a run measured, for people (text) and machines (`--json`).
@@ -160,6 +179,12 @@ fn fuse(args: &FuseArgs) -> anyhow::Result<()> {
             max_depth_m: args.max_depth_m,
             max_weight: args.max_weight,
             allocation_stride_px: args.allocation_stride_px,
+            sdf_mode: match args.sdf_mode {
+                SdfModeArg::PointToPlane => SdfMode::PointToPlane,
+                SdfModeArg::AlongZ => SdfMode::AlongZ,
+                SdfModeArg::AlongRay => SdfMode::AlongRay,
+            },
+            behind_band_voxels: args.behind_band_voxels,
             parallel,
             ..TsdfConfig::default()
         })?,

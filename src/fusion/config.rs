@@ -3,22 +3,35 @@
 use super::FusionError;
 
 /// Which distance the projective signed distance measures.
+///
+/// All three have the same zero level along each pixel's ray; they differ in the magnitude
+/// off the surface, which matters wherever the TSDF averages views seen at different angles.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum SdfMode {
     /// `sdf = depth_m - z`: the difference of z-depths along the optical axis (Open3D,
-    /// KinectFusion). Cheapest; the zero level is the same as along the ray.
+    /// KinectFusion). Cheapest; at a view angle `theta` to the surface normal it is about
+    /// `1 / cos(theta)` times the true distance, and it uses the depth of the nearest pixel
+    /// centre, not of the voxel's exact projection.
     AlongZ,
     /// `sdf = (depth_m - z) * |point_in_camera| / z`: the distance along the viewing ray
     /// (voxblox). Same zero level, larger magnitude off-axis, so the band is slightly thinner.
     AlongRay,
+    /// The signed distance of the voxel centre to the plane tangent to the observed surface
+    /// at the pixel (normal from the depth image's neighbouring pixels): close to the true
+    /// (Euclidean) distance at any view angle, and exact to sub-pixel position on a planar
+    /// patch (Bylow et al., RSS 2013, "point-to-plane"). Falls back to [`SdfMode::AlongZ`]
+    /// where the pixel has no reliable plane (a depth discontinuity on both sides, an image
+    /// border or a view within about 6 degrees of grazing). The default.
+    PointToPlane,
 }
 
 /// Parameters of a [`TsdfVolume`](super::TsdfVolume).
 ///
 /// The `Default` is EDaM's setting for endoscopy (1 mm voxels, 5 mm truncation), a maximum
 /// depth of 0.3 m (the 300 mm saturation of EDaM's depth), a weight cap of 64 observations,
-/// allocation from every second pixel and rayon parallelism on.
+/// allocation from every second pixel, point-to-plane signed distances, a behind-surface band
+/// of two voxels and rayon parallelism on.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct TsdfConfig {
@@ -43,8 +56,16 @@ pub struct TsdfConfig {
     /// (0.4 mm at 80 mm), and allocation costs a quarter. The voxel update itself always uses
     /// every pixel.
     pub allocation_stride_px: u32,
-    /// Signed distance convention (default along z).
+    /// Signed distance convention (default [`SdfMode::PointToPlane`]).
     pub sdf_mode: SdfMode,
+    /// Voxels more than this many voxel edges behind the observed depth (along z, `z -
+    /// depth_m`) are not updated (default 2). Behind the observed surface a depth image says
+    /// nothing: a voxel there may be tissue or the free space hidden behind a fold. Updating
+    /// it as "inside" up to a whole truncation (5 mm, 10 voxels at 0.5 mm) writes phantom
+    /// surfaces behind every occluding edge; the zero crossing only needs the first voxel or
+    /// two behind the surface. Values of `truncation_m / voxel_size_m` or more give the
+    /// classic symmetric band. At least 1.
+    pub behind_band_voxels: f64,
     /// Use rayon over blocks (default true). False runs everything on the calling thread, for
     /// deterministic tests and single-thread benchmarks (results are identical either way).
     pub parallel: bool,
@@ -59,13 +80,20 @@ impl Default for TsdfConfig {
             max_depth_m: 0.3,
             max_weight: 64.0,
             allocation_stride_px: 2,
-            sdf_mode: SdfMode::AlongZ,
+            sdf_mode: SdfMode::PointToPlane,
+            behind_band_voxels: 2.0,
             parallel: true,
         }
     }
 }
 
 impl TsdfConfig {
+    /// The behind-surface band in metres: `behind_band_voxels` voxel edges, at most one
+    /// truncation.
+    pub fn behind_band_m(&self) -> f64 {
+        (self.behind_band_voxels * self.voxel_size_m).min(self.truncation_m)
+    }
+
     /// Checks every field; the error names the field and what was expected.
     pub fn validate(&self) -> Result<(), FusionError> {
         let bad = |name: &'static str, value: f64, expected: &'static str| {
@@ -104,6 +132,13 @@ impl TsdfConfig {
                 "max_weight",
                 self.max_weight as f64,
                 "a finite weight cap >= 1 observation",
+            );
+        }
+        if !(self.behind_band_voxels.is_finite() && self.behind_band_voxels >= 1.0) {
+            return bad(
+                "behind_band_voxels",
+                self.behind_band_voxels,
+                "a finite band of at least 1 voxel",
             );
         }
         if self.allocation_stride_px == 0 {

@@ -6,7 +6,7 @@
 //! |---|---|
 //! | 8 | magic `EDAMTSDF` |
 //! | 4 | format version (`u32`, [`FORMAT_VERSION`]) |
-//! | 8 + 8 + 8 + 8 + 4 + 1 | `voxel_size_m`, `truncation_m`, `min_depth_m`, `max_depth_m` (`f64`), `max_weight` (`f32`), SDF mode (`u8`: 0 along z, 1 along the ray) |
+//! | 8 + 8 + 8 + 8 + 4 + 1 + 8 | `voxel_size_m`, `truncation_m`, `min_depth_m`, `max_depth_m` (`f64`), `max_weight` (`f32`), SDF mode (`u8`: 0 along z, 1 along the ray, 2 point to plane), `behind_band_voxels` (`f64`) |
 //! | 8 | generation (`u64`) |
 //! | 8 | block count `n` (`u64`) |
 //! | `n` x 6160 | per block: coordinate (3 `i32`), modified generation (`u64`), 512 TSDF `f32`, 512 weight `f32`, 512 RGB |
@@ -25,9 +25,9 @@ use super::{FusionError, TsdfVolume};
 /// First bytes of a serialised map.
 pub const MAGIC: &[u8; 8] = b"EDAMTSDF";
 /// The format version written and the only one read.
-pub const FORMAT_VERSION: u32 = 1;
+pub const FORMAT_VERSION: u32 = 2;
 
-const HEADER_BYTES: usize = 8 + 4 + 8 * 4 + 4 + 1 + 8 + 8;
+const HEADER_BYTES: usize = 8 + 4 + 8 * 4 + 4 + 1 + 8 + 8 + 8;
 const BLOCK_BYTES: usize = 3 * 4 + 8 + VOXELS_PER_BLOCK * (4 + 4 + 3);
 const CHECKSUM_BYTES: usize = 8;
 
@@ -125,7 +125,9 @@ impl TsdfVolume {
         out.push(match c.sdf_mode {
             SdfMode::AlongZ => 0,
             SdfMode::AlongRay => 1,
+            SdfMode::PointToPlane => 2,
         });
+        out.extend_from_slice(&c.behind_band_voxels.to_le_bytes());
         out.extend_from_slice(&self.generation().to_le_bytes());
         out.extend_from_slice(&(self.block_count() as u64).to_le_bytes());
         for block in self.blocks() {
@@ -179,13 +181,15 @@ impl TsdfVolume {
         let sdf_mode = match r.take::<1>()[0] {
             0 => SdfMode::AlongZ,
             1 => SdfMode::AlongRay,
+            2 => SdfMode::PointToPlane,
             other => {
                 return Err(MapFormatError::Content {
-                    reason: format!("SDF mode {other}, expected 0 or 1"),
+                    reason: format!("SDF mode {other}, expected 0, 1 or 2"),
                 }
                 .into());
             }
         };
+        let behind_band_voxels = r.f64();
         let generation = r.u64();
         let count = r.u64();
         let expected =
@@ -214,6 +218,7 @@ impl TsdfVolume {
             max_depth_m,
             max_weight,
             sdf_mode,
+            behind_band_voxels,
             parallel,
             ..TsdfConfig::default()
         };
@@ -316,14 +321,15 @@ mod tests {
             TsdfVolume::from_bytes(b"PLY\nformat", false),
             Err(FusionError::Map(MapFormatError::BadMagic))
         ));
+        // Version 1 (before the point-to-plane mode and the behind-surface band) is refused.
         let mut other_version = bytes.clone();
-        other_version[8..12].copy_from_slice(&2u32.to_le_bytes());
+        other_version[8..12].copy_from_slice(&1u32.to_le_bytes());
         let err = TsdfVolume::from_bytes(&other_version, false).unwrap_err();
         assert_eq!(
             err,
             FusionError::Map(MapFormatError::UnsupportedVersion {
-                found: 2,
-                supported: 1
+                found: 1,
+                supported: 2
             })
         );
         let mut flipped = bytes.clone();

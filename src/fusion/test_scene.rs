@@ -1,4 +1,5 @@
-//! Analytic scenes for the fusion tests: depth rendered by ray casting a plane or a sphere.
+//! Analytic scenes for the fusion tests: depth rendered by ray casting a plane, a sphere, a
+//! capped cylinder seen from inside or a thin plate in front of a wall.
 
 use nalgebra::{Point3, Vector3};
 
@@ -41,6 +42,71 @@ pub(crate) fn sphere_depth(
                 if s > 0.0 {
                     depth.set(u, v, s as f32);
                 }
+            }
+        }
+    }
+    depth
+}
+
+/// Z-depth of the cylinder `x^2 + y^2 = radius_m^2`, capped by the plane `z = cap_z_m`, seen
+/// from a camera inside it (the far intersection of each pixel centre's ray), NaN where the
+/// ray leaves through the open end.
+pub(crate) fn tube_depth(
+    camera: &PinholeCamera,
+    world_from_camera: &Pose,
+    radius_m: f64,
+    cap_z_m: f64,
+) -> DepthImage {
+    let mut depth = DepthImage::new(camera.width, camera.height, f32::NAN);
+    let o = world_from_camera.translation.vector;
+    for v in 0..camera.height {
+        for u in 0..camera.width {
+            // World direction with unit camera z, so the ray parameter is the z-depth.
+            let d = world_from_camera.rotation * camera.unproject(u as f64, v as f64, 1.0);
+            let a = d.x * d.x + d.y * d.y;
+            let b = 2.0 * (o.x * d.x + o.y * d.y);
+            let c = o.x * o.x + o.y * o.y - radius_m * radius_m;
+            let mut s = f64::INFINITY;
+            if a > 0.0 {
+                s = (-b + (b * b - 4.0 * a * c).max(0.0).sqrt()) / (2.0 * a);
+            }
+            if d.z > 0.0 {
+                s = s.min((cap_z_m - o.z) / d.z);
+            }
+            if s.is_finite() && s > 0.0 {
+                depth.set(u, v, s as f32);
+            }
+        }
+    }
+    depth
+}
+
+/// Z-depth of an infinitely thin square plate `|x|, |y| <= half_size_m` at `z = plate_z_m`
+/// in front of the wall `z = wall_z_m`, seen from `world_from_camera` (looking towards +z).
+pub(crate) fn plate_depth(
+    camera: &PinholeCamera,
+    world_from_camera: &Pose,
+    half_size_m: f64,
+    plate_z_m: f64,
+    wall_z_m: f64,
+) -> DepthImage {
+    let mut depth = DepthImage::new(camera.width, camera.height, f32::NAN);
+    let o = world_from_camera.translation.vector;
+    for v in 0..camera.height {
+        for u in 0..camera.width {
+            let d = world_from_camera.rotation * camera.unproject(u as f64, v as f64, 1.0);
+            if d.z <= 0.0 {
+                continue;
+            }
+            let s_plate = (plate_z_m - o.z) / d.z;
+            let hit = o + d * s_plate;
+            let s = if s_plate > 0.0 && hit.x.abs() <= half_size_m && hit.y.abs() <= half_size_m {
+                s_plate
+            } else {
+                (wall_z_m - o.z) / d.z
+            };
+            if s > 0.0 {
+                depth.set(u, v, s as f32);
             }
         }
     }

@@ -5,7 +5,9 @@ use std::collections::HashMap;
 
 use nalgebra::Vector3;
 
-use super::test_scene::{gradient_color, look_at, sphere_depth, test_camera, views_all_around};
+use super::test_scene::{
+    gradient_color, look_at, plate_depth, sphere_depth, test_camera, tube_depth, views_all_around,
+};
 use super::*;
 use crate::geometry::TriangleMesh;
 
@@ -16,6 +18,10 @@ fn sphere_config() -> TsdfConfig {
         voxel_size_m: 0.001,
         truncation_m: 0.004,
         parallel: false,
+        // 14 views, each seeing much of the sphere obliquely: with the default two-voxel band
+        // some cubes straddling the surface never get all 8 corners observed (measured: 144
+        // of 22572 edges on a hole border); three voxels close them all.
+        behind_band_voxels: 3.0,
         ..TsdfConfig::default()
     }
 }
@@ -78,14 +84,17 @@ fn sphere_vertices_lie_on_the_surface() {
     let bias = signed.iter().sum::<f64>() / n;
     let mean = signed.iter().map(|e| e.abs()).sum::<f64>() / n;
     let max = signed.iter().map(|e| e.abs()).fold(0.0, f64::max);
-    // A pixel covers 0.5 mm at 40 mm (f = 80 px). With round-to-nearest each voxel sees the
-    // depth of the nearest pixel centre: a zero-mean error of up to half a pixel times the
-    // surface slope, large at grazing views, averaged over 14 views. Measured: bias 0.021 mm,
-    // mean 0.069 mm, max 0.35 mm. The bounds (a twentieth, a tenth and half a voxel) leave
-    // room for float reordering but catch a half-pixel shift (0.25 mm) or a sign error.
-    assert!(bias.abs() < 5e-5, "bias {bias} m");
-    assert!(mean < 1e-4, "mean error {mean} m");
-    assert!(max < 5e-4, "max error {max} m");
+    // A pixel covers 0.5 mm at 40 mm (f = 80 px). The z-depth difference of the nearest pixel
+    // errs by up to half a pixel times the surface slope, large at grazing views (measured
+    // with SdfMode::AlongZ and the whole truncation behind: bias 0.021 mm, mean 0.069 mm,
+    // max 0.35 mm). The pixel's tangent plane removes that; what is left is the sphere's
+    // curvature: the plane lies outside a convex surface, so voxels beside the pixel's point
+    // read slightly too far inside and the zero level moves out (measured: bias 0.019 mm,
+    // mean 0.020 mm, max 0.13 mm). The bounds leave room for float reordering but catch a
+    // half-pixel shift (0.25 mm) or a sign error.
+    assert!(bias.abs() < 3e-5, "bias {bias} m");
+    assert!(mean < 3e-5, "mean error {mean} m");
+    assert!(max < 2.5e-4, "max error {max} m");
 }
 
 #[test]
@@ -220,4 +229,136 @@ fn memory_grows_with_surface_not_volume() {
         bytes_per_cm2 < 100.0 * 1024.0,
         "{bytes_per_cm2} bytes per cm^2"
     );
+}
+
+/// The classic projective TSDF of the original code: z-depth differences of the nearest
+/// pixel, updated up to a whole truncation behind the surface.
+fn classic(config: TsdfConfig) -> TsdfConfig {
+    TsdfConfig {
+        sdf_mode: SdfMode::AlongZ,
+        behind_band_voxels: config.truncation_m / config.voxel_size_m,
+        ..config
+    }
+}
+
+/// Signed errors (positive towards the axis, i.e. in free space) of the mesh vertices of a
+/// cylinder of radius 10 mm seen from inside, 20 frames moving 1 mm each along the axis with
+/// a wobble, at 0.5 mm voxels and EDaM's 5 mm truncation; vertices between 25 mm (the wall
+/// seen at 17 to 40 degrees from grazing) and 6 mm before the end cap.
+fn tube_errors(config: TsdfConfig) -> Vec<f64> {
+    let camera = test_camera();
+    let (radius, cap) = (0.01, 0.05);
+    let mut volume = TsdfVolume::new(config).expect("valid");
+    for k in 0..20 {
+        let t = k as f64 / 20.0;
+        let pose = crate::geometry::Pose::new(
+            Vector3::new(
+                0.002 * (3.0 * t).sin(),
+                -0.001 + 0.002 * t,
+                0.001 * k as f64,
+            ),
+            Vector3::new(0.05 * (5.0 * t).sin(), 0.04 * (4.0 * t).cos(), 0.3 * t),
+        );
+        let depth = tube_depth(&camera, &pose, radius, cap);
+        volume.integrate(&camera, &pose, &depth, None).expect("ok");
+    }
+    volume
+        .extract_mesh()
+        .vertices
+        .iter()
+        .map(|&v| v3(v))
+        .filter(|p| p.z > 0.025 && p.z < cap - 0.006)
+        .map(|p| radius - (p.x * p.x + p.y * p.y).sqrt())
+        .collect()
+}
+
+fn bias_and_mean(errors: &[f64]) -> (f64, f64) {
+    let n = errors.len() as f64;
+    (
+        errors.iter().sum::<f64>() / n,
+        errors.iter().map(|e| e.abs()).sum::<f64>() / n,
+    )
+}
+
+#[test]
+fn tube_seen_from_inside_is_exact_with_point_to_plane() {
+    let config = TsdfConfig {
+        voxel_size_m: 0.0005,
+        truncation_m: 0.005,
+        ..TsdfConfig::default()
+    };
+    let errors = tube_errors(config);
+    assert!(errors.len() > 3000, "{} vertices", errors.len());
+    let (bias, mean) = bias_and_mean(&errors);
+    let max = errors.iter().map(|e| e.abs()).fold(0.0, f64::max);
+    // The wall is seen at grazing angles, where a pixel spans several voxels along the ray.
+    // The tangent plane of each pixel gives the voxel's distance to the surface at its exact
+    // sub-pixel position and at its true scale. Measured: bias 0.0001 mm, mean 0.0006 mm,
+    // max 0.0022 mm.
+    assert!(bias.abs() < 1e-6, "bias {bias} m");
+    assert!(mean < 2e-6, "mean error {mean} m");
+    assert!(max < 1e-5, "max error {max} m");
+
+    // Control: the classic z-depth TSDF of the nearest pixel on the same frames errs by
+    // half a pixel times the depth slope (measured: bias -0.0047 mm, mean 0.018 mm), so this
+    // scene does tell the two apart.
+    let (classic_bias, classic_mean) = bias_and_mean(&tube_errors(classic(config)));
+    assert!(classic_mean > 5.0 * mean, "{classic_mean} vs {mean}");
+    assert!(classic_mean > 1e-5, "classic mean {classic_mean} m");
+    assert!(classic_bias < -2e-6, "classic bias {classic_bias} m");
+}
+
+/// The mesh of a thin 12 mm square plate at z = 30 mm in front of a wall at z = 50 mm, seen
+/// from nine cameras 30 mm in front of the plate, at 0.5 mm voxels and 5 mm truncation.
+fn plate_mesh(config: TsdfConfig) -> TriangleMesh {
+    let camera = test_camera();
+    let mut volume = TsdfVolume::new(config).expect("valid");
+    for x in [-0.008, 0.0, 0.008] {
+        for y in [-0.008, 0.0, 0.008] {
+            let pose = crate::geometry::Pose::new(Vector3::new(x, y, 0.0), Vector3::zeros());
+            let depth = plate_depth(&camera, &pose, 0.006, 0.03, 0.05);
+            volume.integrate(&camera, &pose, &depth, None).expect("ok");
+        }
+    }
+    volume.extract_mesh()
+}
+
+/// Vertices farther than `tolerance_m` from both the plate and the wall.
+fn phantom_vertices(mesh: &TriangleMesh, tolerance_m: f64) -> usize {
+    mesh.vertices
+        .iter()
+        .map(|&v| v3(v))
+        .filter(|p| {
+            let to_wall = (p.z - 0.05).abs();
+            let outside = Vector3::new(
+                (p.x.abs() - 0.006).max(0.0),
+                (p.y.abs() - 0.006).max(0.0),
+                0.0,
+            );
+            let to_plate = (outside + Vector3::new(0.0, 0.0, p.z - 0.03)).norm();
+            to_wall.min(to_plate) > tolerance_m
+        })
+        .count()
+}
+
+#[test]
+fn no_phantom_surface_behind_an_occluding_edge() {
+    let config = TsdfConfig {
+        voxel_size_m: 0.0005,
+        truncation_m: 0.005,
+        ..TsdfConfig::default()
+    };
+    // Behind the plate, the depth images say nothing: the space between plate and wall is
+    // hidden from every camera. Voxels there that the band marks "inside" meet voxels seen
+    // as free space by the rays passing the plate's rim, and marching cubes puts a surface
+    // between them: a skirt hanging behind the rim.
+    let mesh = plate_mesh(config);
+    assert!(mesh.triangles.len() > 1000, "{}", mesh.triangles.len());
+    let phantoms = phantom_vertices(&mesh, 0.001);
+    // Control: with the whole truncation behind the surface the skirt reaches ~5 mm back.
+    let classic_phantoms = phantom_vertices(&plate_mesh(classic(config)), 0.001);
+    // Measured: 0 with the two-voxel band (also with 3 or 4 voxels), 380 with the classic
+    // ten-voxel band (288 with 6 voxels).
+    assert_eq!(phantoms, 0, "{phantoms} vertices off the surfaces");
+    assert!(classic_phantoms > 100, "classic: {classic_phantoms}");
 }

@@ -120,9 +120,13 @@ struct FrameContext<'a> {
     width: usize,
     height: usize,
     depth_m: &'a [f32],
+    /// Per pixel, the observed surface's tangent plane (point-to-plane mode only).
+    planes: &'a [PixelPlane],
     color: Option<&'a [[u8; 3]]>,
     voxel_size_m: f32,
     truncation_m: f32,
+    /// Voxels farther behind the observed depth than this (along z) are left alone.
+    behind_band_m: f32,
     min_depth_m: f32,
     max_depth_m: f32,
     max_weight: f32,
@@ -141,6 +145,8 @@ pub struct TsdfVolume {
     row_coords: Vec<Vec<BlockCoord>>,
     /// Indices of the blocks touched by the current frame (reused between frames).
     touched: Vec<u32>,
+    /// The current frame's pixel planes (point-to-plane mode; reused between frames).
+    planes: Vec<PixelPlane>,
 }
 
 impl std::fmt::Debug for TsdfVolume {
@@ -164,6 +170,7 @@ impl TsdfVolume {
             generation: 0,
             row_coords: Vec::new(),
             touched: Vec::new(),
+            planes: Vec::new(),
         })
     }
 
@@ -278,6 +285,11 @@ impl TsdfVolume {
         self.generation += 1;
         let generation = self.generation;
         let blocks_allocated = self.allocate(camera, world_from_camera, depth_m);
+        if self.config.sdf_mode == SdfMode::PointToPlane {
+            fill_pixel_planes(&mut self.planes, camera, depth_m, &self.config);
+        } else {
+            self.planes.clear();
+        }
 
         let camera_from_world = world_from_camera.inverse();
         let r = camera_from_world.rotation.to_rotation_matrix().into_inner();
@@ -292,9 +304,11 @@ impl TsdfVolume {
             width: camera.width as usize,
             height: camera.height as usize,
             depth_m: depth_m.data(),
+            planes: &self.planes,
             color: color.map(|c| c.data()),
             voxel_size_m: self.config.voxel_size_m as f32,
             truncation_m: self.config.truncation_m as f32,
+            behind_band_m: self.config.behind_band_m() as f32,
             min_depth_m: self.config.min_depth_m as f32,
             max_depth_m: self.config.max_depth_m as f32,
             max_weight: self.config.max_weight,
@@ -325,8 +339,9 @@ impl TsdfVolume {
         })
     }
 
-    /// Allocates the blocks crossed by the truncation band of every valid pixel's ray and
-    /// fills `self.touched` with their indices; returns how many blocks are new.
+    /// Allocates the blocks crossed by the band of every valid pixel's ray (from one truncation
+    /// in front of the depth to the behind-surface band behind it) and fills `self.touched`
+    /// with their indices; returns how many blocks are new.
     fn allocate(
         &mut self,
         camera: &PinholeCamera,
@@ -360,10 +375,11 @@ impl TsdfVolume {
             camera.cx as f32,
             camera.cy as f32,
         );
-        let (min_d, max_d, trunc) = (
+        let (min_d, max_d, trunc, behind) = (
             config.min_depth_m as f32,
             config.max_depth_m as f32,
             config.truncation_m as f32,
+            config.behind_band_m() as f32,
         );
         let fill_row = |(v, coords): (usize, &mut Vec<BlockCoord>)| {
             coords.clear();
@@ -379,7 +395,7 @@ impl TsdfVolume {
                 }
                 let dir = col0 * ((u as f32 - cx) / fx) + row_dir;
                 let z0 = (d - trunc).max(1e-6);
-                let z1 = d + trunc;
+                let z1 = d + behind;
                 let a = origin + dir * z0;
                 let b = origin + dir * z1;
                 // Most rays' bands lie inside one block, the same as their neighbour's.
@@ -431,6 +447,155 @@ impl TsdfVolume {
             }
         }
         allocated
+    }
+}
+
+/// The plane tangent to the observed surface at one pixel, in the camera frame: `[nx, ny, nz,
+/// c]` with `n` a unit normal facing the camera, so that `n . p + c` is the signed distance of
+/// a point `p` to the plane, positive on the camera's side. `c` is NaN where the pixel has no
+/// reliable plane.
+pub(crate) type PixelPlane = [f32; 4];
+
+const NO_PLANE: PixelPlane = [0.0, 0.0, 0.0, f32::NAN];
+
+/// Below this cosine of the angle between a pixel's ray and its plane normal (84 degrees) the
+/// plane is not trusted: a pixel then spans ten or more pixel footprints along the ray, and
+/// one pixel of depth error tilts the normal by tens of degrees. Such pixels fall back to the
+/// z-depth difference (measured on the `edam synth` tube: a threshold of 0.02 or 0.3 both
+/// raise the mean error, 0.0209 and 0.0196 against 0.0175 mm).
+const MIN_PLANE_COS: f32 = 0.1;
+
+/// A neighbour whose depth differs from the pixel's by more than this fraction of it is
+/// across a depth discontinuity (an occluding edge), not on the same surface. A plane seen at
+/// 85 degrees steps by `tan(85) / f`, 6 % per pixel at f = 192 px, so only silhouettes exceed
+/// it.
+const MAX_DEPTH_STEP_FRACTION: f32 = 0.1;
+
+/// Two one-sided depth steps within this fraction of each other (plus
+/// [`STEP_AGREEMENT_M`]) are the same surface: the central difference is used.
+const STEP_AGREEMENT_FRACTION: f32 = 0.25;
+
+/// Absolute slack of the step agreement, metres (half a step of the 0.02 mm depth PNGs).
+const STEP_AGREEMENT_M: f32 = 1e-5;
+
+/// Fills `planes` (resized to the image) with the tangent plane of every valid pixel of
+/// `depth_m`: the normal is the cross product of the surface tangents along the image rows
+/// and columns, from the back-projected neighbours (pixel centres at integer coordinates).
+fn fill_pixel_planes(
+    planes: &mut Vec<PixelPlane>,
+    camera: &PinholeCamera,
+    depth_m: &DepthImage,
+    config: &TsdfConfig,
+) {
+    let width = depth_m.width() as usize;
+    let height = depth_m.height() as usize;
+    planes.clear();
+    planes.resize(width * height, NO_PLANE);
+    if width == 0 || height == 0 {
+        return;
+    }
+    let intrinsics = [
+        camera.fx as f32,
+        camera.fy as f32,
+        camera.cx as f32,
+        camera.cy as f32,
+    ];
+    let range = (config.min_depth_m as f32, config.max_depth_m as f32);
+    let data = depth_m.data();
+    let fill = |(v, row): (usize, &mut [PixelPlane])| {
+        plane_row(row, data, v, width, height, intrinsics, range);
+    };
+    if config.parallel {
+        planes.par_chunks_mut(width).enumerate().for_each(fill);
+    } else {
+        planes.chunks_mut(width).enumerate().for_each(fill);
+    }
+}
+
+/// The pixel planes of image row `v`.
+fn plane_row(
+    row: &mut [PixelPlane],
+    data: &[f32],
+    v: usize,
+    width: usize,
+    height: usize,
+    [fx, fy, cx, cy]: [f32; 4],
+    (min_d, max_d): (f32, f32),
+) {
+    let sample = |u: usize, v: usize| -> Option<(f32, Vector3<f32>)> {
+        let d = data[v * width + u];
+        (d >= min_d && d < max_d).then(|| {
+            (
+                d,
+                Vector3::new((u as f32 - cx) / fx * d, (v as f32 - cy) / fy * d, d),
+            )
+        })
+    };
+    for (u, out) in row.iter_mut().enumerate() {
+        let Some((d, p)) = sample(u, v) else {
+            continue;
+        };
+        let along_row = tangent(
+            d,
+            &p,
+            u.checked_sub(1).and_then(|l| sample(l, v)),
+            (u + 1 < width).then(|| sample(u + 1, v)).flatten(),
+        );
+        let along_column = tangent(
+            d,
+            &p,
+            v.checked_sub(1).and_then(|t| sample(u, t)),
+            (v + 1 < height).then(|| sample(u, v + 1)).flatten(),
+        );
+        let (Some(tu), Some(tv)) = (along_row, along_column) else {
+            continue;
+        };
+        let n = tu.cross(&tv);
+        let (n_len, p_len) = (n.norm(), p.norm());
+        if !(n_len > 0.0 && p_len > 0.0) {
+            continue;
+        }
+        // Face the camera: n . p < 0.
+        let n = if n.dot(&p) > 0.0 {
+            -n / n_len
+        } else {
+            n / n_len
+        };
+        if -n.dot(&p) < MIN_PLANE_COS * p_len {
+            continue;
+        }
+        *out = [n.x, n.y, n.z, -n.dot(&p)];
+    }
+}
+
+/// The surface tangent along one image axis at a pixel of depth `d` and point `p`, from its
+/// neighbours before and after (depth and point; `None` where invalid or outside the image):
+/// the central difference where both steps agree (second order on smooth surfaces), else the
+/// one-sided difference with the smaller step, and none across a discontinuity on both sides.
+#[inline]
+fn tangent(
+    d: f32,
+    p: &Vector3<f32>,
+    before: Option<(f32, Vector3<f32>)>,
+    after: Option<(f32, Vector3<f32>)>,
+) -> Option<Vector3<f32>> {
+    let max_step = MAX_DEPTH_STEP_FRACTION * d;
+    match (before, after) {
+        (Some((da, pa)), Some((db, pb))) => {
+            let (sa, sb) = ((da - d).abs(), (db - d).abs());
+            if sa.max(sb) < max_step
+                && (sa - sb).abs() <= STEP_AGREEMENT_FRACTION * sa.max(sb) + STEP_AGREEMENT_M
+            {
+                Some((pb - pa) * 0.5)
+            } else if sa <= sb {
+                (sa < max_step).then(|| p - pa)
+            } else {
+                (sb < max_step).then(|| pb - p)
+            }
+        }
+        (Some((da, pa)), None) => ((da - d).abs() < max_step).then(|| p - pa),
+        (None, Some((db, pb))) => ((db - d).abs() < max_step).then(|| pb - p),
+        (None, None) => None,
     }
 }
 
@@ -563,10 +728,22 @@ fn update_block(block: &mut Block, ctx: &FrameContext<'_>) -> usize {
                 if !(d >= ctx.min_depth_m && d < ctx.max_depth_m) {
                     continue;
                 }
-                let mut sdf = d - p.z;
-                if ctx.sdf_mode == SdfMode::AlongRay {
-                    sdf *= p.norm() * inv_z;
+                let along_z = d - p.z;
+                if along_z < -ctx.behind_band_m {
+                    continue;
                 }
+                let sdf = match ctx.sdf_mode {
+                    SdfMode::AlongZ => along_z,
+                    SdfMode::AlongRay => along_z * p.norm() * inv_z,
+                    SdfMode::PointToPlane => {
+                        let [nx, ny, nz, c] = ctx.planes[pixel];
+                        if c.is_nan() {
+                            along_z
+                        } else {
+                            nx * p.x + ny * p.y + nz * p.z + c
+                        }
+                    }
+                };
                 if sdf < -ctx.truncation_m {
                     continue;
                 }
@@ -693,28 +870,64 @@ mod tests {
     #[test]
     fn plane_gives_exact_signed_distance_and_capped_weight() {
         // A fronto-parallel plane at z = 50 mm seen from the origin: along z the signed
-        // distance of a voxel at z is exactly 0.05 - z, independent of the pixel rounding.
+        // distance of a voxel at z is exactly 0.05 - z, independent of the pixel rounding, and
+        // so is its distance to the plane (every pixel's tangent plane is the plane itself).
         let camera = test_camera();
-        let config = TsdfConfig {
+        for sdf_mode in [SdfMode::PointToPlane, SdfMode::AlongZ] {
+            let config = TsdfConfig {
+                voxel_size_m: 0.002,
+                truncation_m: 0.006,
+                max_weight: 3.0,
+                behind_band_voxels: 1.5,
+                sdf_mode,
+                parallel: false,
+                ..TsdfConfig::default()
+            };
+            let mut volume = TsdfVolume::new(config).expect("valid");
+            let depth = plane_depth(&camera, 0.05);
+            for _ in 0..5 {
+                volume
+                    .integrate(&camera, &Pose::identity(), &depth, None)
+                    .expect("integrates");
+            }
+            // Voxel (0, 0, 24) has its centre at z = 48 mm: 2 mm in front = 1/3 truncation.
+            let (tsdf, weight) = volume.voxel([0, 0, 24]).expect("allocated");
+            assert!((tsdf - 1.0 / 3.0).abs() < 1e-5, "{sdf_mode:?}: tsdf {tsdf}");
+            assert_eq!(weight, 3.0, "weight capped at max_weight");
+            // Far in front the value saturates at 1.
+            let (tsdf_far, _) = volume.voxel([0, 0, 21]).expect("allocated");
+            assert_eq!(tsdf_far, 1.0);
+            // One voxel behind: -1/3, full weight.
+            let (tsdf_behind, weight_behind) = volume.voxel([0, 0, 26]).expect("allocated");
+            assert!((tsdf_behind + 1.0 / 3.0).abs() < 1e-5, "tsdf {tsdf_behind}");
+            assert_eq!(weight_behind, 3.0);
+            // Two voxels behind is beyond the 1.5-voxel band: not observed.
+            assert!(volume.voxel([0, 0, 27]).is_none_or(|(_, w)| w == 0.0));
+        }
+        // With the band as wide as the truncation (the classic TSDF) it is observed, with the
+        // weight drop-off behind the surface: (6 - 4) / (6 - 2) = 1/2 per frame.
+        let mut volume = TsdfVolume::new(TsdfConfig {
             voxel_size_m: 0.002,
             truncation_m: 0.006,
-            max_weight: 3.0,
+            behind_band_voxels: 3.0,
+            sdf_mode: SdfMode::AlongZ,
             parallel: false,
             ..TsdfConfig::default()
-        };
-        let mut volume = TsdfVolume::new(config).expect("valid");
-        let depth = plane_depth(&camera, 0.05);
-        for _ in 0..5 {
+        })
+        .expect("valid");
+        for _ in 0..2 {
             volume
-                .integrate(&camera, &Pose::identity(), &depth, None)
+                .integrate(
+                    &camera,
+                    &Pose::identity(),
+                    &plane_depth(&camera, 0.05),
+                    None,
+                )
                 .expect("integrates");
         }
-        // Voxel (0, 0, 24) has its centre at z = 48 mm: 2 mm in front = 1/3 truncation.
-        let (tsdf, weight) = volume.voxel([0, 0, 24]).expect("allocated");
-        assert!((tsdf - 1.0 / 3.0).abs() < 1e-5, "tsdf {tsdf}");
-        assert_eq!(weight, 3.0, "weight capped at max_weight");
-        let (tsdf_behind, _) = volume.voxel([0, 0, 27]).expect("allocated");
+        let (tsdf_behind, weight_behind) = volume.voxel([0, 0, 27]).expect("allocated");
         assert!((tsdf_behind + 2.0 / 3.0).abs() < 1e-5, "tsdf {tsdf_behind}");
+        assert!((weight_behind - 1.0).abs() < 1e-6, "weight {weight_behind}");
         // Beyond one truncation behind the surface nothing is observed.
         assert!(volume.voxel([0, 0, 29]).is_none_or(|(_, w)| w == 0.0));
     }
