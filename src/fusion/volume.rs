@@ -147,6 +147,8 @@ pub struct TsdfVolume {
     touched: Vec<u32>,
     /// The current frame's pixel planes (point-to-plane mode; reused between frames).
     planes: Vec<PixelPlane>,
+    /// Scratch of the pixel planes.
+    plane_scratch: PlaneScratch,
 }
 
 impl std::fmt::Debug for TsdfVolume {
@@ -171,6 +173,7 @@ impl TsdfVolume {
             row_coords: Vec::new(),
             touched: Vec::new(),
             planes: Vec::new(),
+            plane_scratch: PlaneScratch::default(),
         })
     }
 
@@ -286,7 +289,13 @@ impl TsdfVolume {
         let generation = self.generation;
         let blocks_allocated = self.allocate(camera, world_from_camera, depth_m);
         if self.config.sdf_mode == SdfMode::PointToPlane {
-            fill_pixel_planes(&mut self.planes, camera, depth_m, &self.config);
+            fill_pixel_planes(
+                &mut self.planes,
+                &mut self.plane_scratch,
+                camera,
+                depth_m,
+                &self.config,
+            );
         } else {
             self.planes.clear();
         }
@@ -478,11 +487,21 @@ const STEP_AGREEMENT_FRACTION: f32 = 0.25;
 /// Absolute slack of the step agreement, metres (half a step of the 0.02 mm depth PNGs).
 const STEP_AGREEMENT_M: f32 = 1e-5;
 
+/// Scratch buffers of [`fill_pixel_planes`], reused between frames.
+#[derive(Clone, Default)]
+pub(crate) struct PlaneScratch {
+    /// The depth image with a one-pixel NaN border and NaN outside the depth range.
+    padded: Vec<f32>,
+    /// `(u - cx) / fx` per image column.
+    ray_x: Vec<f32>,
+}
+
 /// Fills `planes` (resized to the image) with the tangent plane of every valid pixel of
-/// `depth_m`: the normal is the cross product of the surface tangents along the image rows
-/// and columns, from the back-projected neighbours (pixel centres at integer coordinates).
+/// `depth_m`: the normal is the cross product of the surface tangents along the image row and
+/// column, chords between back-projected neighbours (pixel centres at integer coordinates).
 fn fill_pixel_planes(
     planes: &mut Vec<PixelPlane>,
+    scratch: &mut PlaneScratch,
     camera: &PinholeCamera,
     depth_m: &DepthImage,
     config: &TsdfConfig,
@@ -494,17 +513,42 @@ fn fill_pixel_planes(
     if width == 0 || height == 0 {
         return;
     }
-    let intrinsics = [
+    let (min_d, max_d) = (config.min_depth_m as f32, config.max_depth_m as f32);
+    let padded_width = width + 2;
+    scratch.padded.clear();
+    scratch.padded.resize(padded_width * (height + 2), f32::NAN);
+    for (src, dst) in depth_m
+        .data()
+        .chunks_exact(width)
+        .zip(scratch.padded.chunks_exact_mut(padded_width).skip(1))
+    {
+        for (d, out) in src.iter().zip(&mut dst[1..=width]) {
+            *out = if *d >= min_d && *d < max_d {
+                *d
+            } else {
+                f32::NAN
+            };
+        }
+    }
+    let (fx, fy, cx, cy) = (
         camera.fx as f32,
         camera.fy as f32,
         camera.cx as f32,
         camera.cy as f32,
-    ];
-    let range = (config.min_depth_m as f32, config.max_depth_m as f32);
-    let data = depth_m.data();
-    let fill = |(v, row): (usize, &mut [PixelPlane])| {
-        plane_row(row, data, v, width, height, intrinsics, range);
+    );
+    scratch.ray_x.clear();
+    scratch
+        .ray_x
+        .extend((0..width).map(|u| (u as f32 - cx) / fx));
+    let frame = PlaneFrame {
+        padded: &scratch.padded,
+        padded_width,
+        fx,
+        fy,
+        cy,
+        ray_x: &scratch.ray_x,
     };
+    let fill = |(v, row): (usize, &mut [PixelPlane])| frame.row(v, row);
     if config.parallel {
         planes.par_chunks_mut(width).enumerate().for_each(fill);
     } else {
@@ -512,90 +556,86 @@ fn fill_pixel_planes(
     }
 }
 
-/// The pixel planes of image row `v`.
-fn plane_row(
-    row: &mut [PixelPlane],
-    data: &[f32],
-    v: usize,
-    width: usize,
-    height: usize,
-    [fx, fy, cx, cy]: [f32; 4],
-    (min_d, max_d): (f32, f32),
-) {
-    let sample = |u: usize, v: usize| -> Option<(f32, Vector3<f32>)> {
-        let d = data[v * width + u];
-        (d >= min_d && d < max_d).then(|| {
-            (
-                d,
-                Vector3::new((u as f32 - cx) / fx * d, (v as f32 - cy) / fy * d, d),
-            )
-        })
-    };
-    for (u, out) in row.iter_mut().enumerate() {
-        let Some((d, p)) = sample(u, v) else {
-            continue;
-        };
-        let along_row = tangent(
-            d,
-            &p,
-            u.checked_sub(1).and_then(|l| sample(l, v)),
-            (u + 1 < width).then(|| sample(u + 1, v)).flatten(),
-        );
-        let along_column = tangent(
-            d,
-            &p,
-            v.checked_sub(1).and_then(|t| sample(u, t)),
-            (v + 1 < height).then(|| sample(u, v + 1)).flatten(),
-        );
-        let (Some(tu), Some(tv)) = (along_row, along_column) else {
-            continue;
-        };
-        let n = tu.cross(&tv);
-        let (n_len, p_len) = (n.norm(), p.norm());
-        if !(n_len > 0.0 && p_len > 0.0) {
-            continue;
+/// What the pixel planes of one frame are computed from.
+struct PlaneFrame<'a> {
+    padded: &'a [f32],
+    padded_width: usize,
+    fx: f32,
+    fy: f32,
+    cy: f32,
+    ray_x: &'a [f32],
+}
+
+impl PlaneFrame<'_> {
+    /// The planes of image row `v`, without branches so that the compiler can vectorise it
+    /// (NaN marks "no plane" and propagates).
+    ///
+    /// With the ray `r = (x, y, 1)` of a pixel of depth `d`, the chord to a neighbour one
+    /// column over is `step r + span a`, `a = (1 / fx, 0, 0)` (see [`chord`]); along the
+    /// column likewise with `b = (0, 1 / fy, 0)`. Their cross product, times `fx fy`, is
+    /// `-(A, B, -(C + x A + y B))` with `A = fx step_u span_v`, `B = fy step_v span_u`,
+    /// `C = span_u span_v > 0`, so the normal facing the camera is
+    /// `(A, B, -(C + x A + y B)) / len`, its offset `-n . (d r) = d C / len` and its cosine to
+    /// the ray `C / (len |r|)`.
+    fn row(&self, v: usize, row: &mut [PixelPlane]) {
+        let pw = self.padded_width;
+        let y = (v as f32 - self.cy) / self.fy;
+        let centre = (v + 1) * pw + 1;
+        let cur = &self.padded[centre - 1..centre + row.len() + 1];
+        let up = &self.padded[centre - pw..centre - pw + row.len()];
+        let down = &self.padded[centre + pw..centre + pw + row.len()];
+        let min_cos_sq = MIN_PLANE_COS * MIN_PLANE_COS;
+        for (u, out) in row.iter_mut().enumerate() {
+            let d = cur[u + 1];
+            let (step_u, span_u) = chord(d, cur[u], cur[u + 2]);
+            let (step_v, span_v) = chord(d, up[u], down[u]);
+            let x = self.ray_x[u];
+            let a = self.fx * step_u * span_v;
+            let b = self.fy * step_v * span_u;
+            let c = span_u * span_v;
+            let nz = c + x * a + y * b;
+            let len_sq = a * a + b * b + nz * nz;
+            let ray_sq = x * x + y * y + 1.0;
+            // Too grazing (cos < MIN_PLANE_COS, compared squared): no plane.
+            let inv_len = if c * c >= min_cos_sq * len_sq * ray_sq {
+                1.0 / len_sq.sqrt()
+            } else {
+                f32::NAN
+            };
+            *out = [a * inv_len, b * inv_len, -nz * inv_len, d * c * inv_len];
         }
-        // Face the camera: n . p < 0.
-        let n = if n.dot(&p) > 0.0 {
-            -n / n_len
-        } else {
-            n / n_len
-        };
-        if -n.dot(&p) < MIN_PLANE_COS * p_len {
-            continue;
-        }
-        *out = [n.x, n.y, n.z, -n.dot(&p)];
     }
 }
 
-/// The surface tangent along one image axis at a pixel of depth `d` and point `p`, from its
-/// neighbours before and after (depth and point; `None` where invalid or outside the image):
-/// the central difference where both steps agree (second order on smooth surfaces), else the
-/// one-sided difference with the smaller step, and none across a discontinuity on both sides.
+/// The chord of the surface along one image axis at a pixel of depth `d`, from its neighbours
+/// `before` and `after` (NaN where invalid), as `(step, span)`: the chord is
+/// `step * r + span * e` with `r` the pixel's ray and `e` one pixel along the axis at unit
+/// depth. It is half the central chord where both depth steps agree (second order on smooth
+/// surfaces), else the one-sided chord with the smaller step; NaN across a discontinuity on
+/// both sides (or where `d` is NaN).
 #[inline]
-fn tangent(
-    d: f32,
-    p: &Vector3<f32>,
-    before: Option<(f32, Vector3<f32>)>,
-    after: Option<(f32, Vector3<f32>)>,
-) -> Option<Vector3<f32>> {
+fn chord(d: f32, before: f32, after: f32) -> (f32, f32) {
     let max_step = MAX_DEPTH_STEP_FRACTION * d;
-    match (before, after) {
-        (Some((da, pa)), Some((db, pb))) => {
-            let (sa, sb) = ((da - d).abs(), (db - d).abs());
-            if sa.max(sb) < max_step
-                && (sa - sb).abs() <= STEP_AGREEMENT_FRACTION * sa.max(sb) + STEP_AGREEMENT_M
-            {
-                Some((pb - pa) * 0.5)
-            } else if sa <= sb {
-                (sa < max_step).then(|| p - pa)
-            } else {
-                (sb < max_step).then(|| pb - p)
-            }
-        }
-        (Some((da, pa)), None) => ((da - d).abs() < max_step).then(|| p - pa),
-        (None, Some((db, pb))) => ((db - d).abs() < max_step).then(|| pb - p),
-        (None, None) => None,
+    let (sb, sa) = ((d - before).abs(), (after - d).abs());
+    // NaN steps compare false, so an invalid neighbour is never chosen.
+    let ok_b = sb < max_step;
+    let ok_a = sa < max_step;
+    let agree = (sa - sb).abs() <= STEP_AGREEMENT_FRACTION * sa.max(sb) + STEP_AGREEMENT_M;
+    let central = ok_a && ok_b && agree;
+    let use_before = ok_b && !(ok_a && sa < sb);
+    // p_after - p_before = (after - before) r + (after + before) e; p - p_before =
+    // (d - before) r + before e; p_after - p = (after - d) r + after e.
+    let (step, span) = if central {
+        (0.5 * (after - before), 0.5 * (after + before))
+    } else if use_before {
+        (d - before, before)
+    } else {
+        (after - d, after)
+    };
+    if ok_a || ok_b {
+        (step, span)
+    } else {
+        (f32::NAN, f32::NAN)
     }
 }
 
