@@ -508,15 +508,21 @@ fn fill_pixel_planes(
 ) {
     let width = depth_m.width() as usize;
     let height = depth_m.height() as usize;
-    planes.clear();
-    planes.resize(width * height, NO_PLANE);
+    // Every entry is overwritten below: only a new size needs a reset.
+    if planes.len() != width * height {
+        planes.clear();
+        planes.resize(width * height, NO_PLANE);
+    }
     if width == 0 || height == 0 {
         return;
     }
     let (min_d, max_d) = (config.min_depth_m as f32, config.max_depth_m as f32);
     let padded_width = width + 2;
-    scratch.padded.clear();
-    scratch.padded.resize(padded_width * (height + 2), f32::NAN);
+    // The border stays NaN; the interior is overwritten below.
+    if scratch.padded.len() != padded_width * (height + 2) {
+        scratch.padded.clear();
+        scratch.padded.resize(padded_width * (height + 2), f32::NAN);
+    }
     for (src, dst) in depth_m
         .data()
         .chunks_exact(width)
@@ -548,13 +554,22 @@ fn fill_pixel_planes(
         cy,
         ray_x: &scratch.ray_x,
     };
-    let fill = |(v, row): (usize, &mut [PixelPlane])| frame.row(v, row);
+    // A row is ~1 us of work: bands of rows keep rayon's per-task cost small.
+    let band = PLANE_ROWS_PER_TASK * width;
+    let fill = |(k, rows): (usize, &mut [PixelPlane])| {
+        for (j, row) in rows.chunks_mut(width).enumerate() {
+            frame.row(k * PLANE_ROWS_PER_TASK + j, row);
+        }
+    };
     if config.parallel {
-        planes.par_chunks_mut(width).enumerate().for_each(fill);
+        planes.par_chunks_mut(band).enumerate().for_each(fill);
     } else {
-        planes.chunks_mut(width).enumerate().for_each(fill);
+        planes.chunks_mut(band).enumerate().for_each(fill);
     }
 }
+
+/// Image rows per rayon task of [`fill_pixel_planes`].
+const PLANE_ROWS_PER_TASK: usize = 16;
 
 /// What the pixel planes of one frame are computed from.
 struct PlaneFrame<'a> {
