@@ -120,9 +120,13 @@ struct FrameContext<'a> {
     width: usize,
     height: usize,
     depth_m: &'a [f32],
+    /// Per pixel, the observed surface's tangent plane (point-to-plane mode only).
+    planes: &'a [PixelPlane],
     color: Option<&'a [[u8; 3]]>,
     voxel_size_m: f32,
     truncation_m: f32,
+    /// Voxels farther behind the observed depth than this (along z) are left alone.
+    behind_band_m: f32,
     min_depth_m: f32,
     max_depth_m: f32,
     max_weight: f32,
@@ -141,6 +145,10 @@ pub struct TsdfVolume {
     row_coords: Vec<Vec<BlockCoord>>,
     /// Indices of the blocks touched by the current frame (reused between frames).
     touched: Vec<u32>,
+    /// The current frame's pixel planes (point-to-plane mode; reused between frames).
+    planes: Vec<PixelPlane>,
+    /// Scratch of the pixel planes.
+    plane_scratch: PlaneScratch,
 }
 
 impl std::fmt::Debug for TsdfVolume {
@@ -164,6 +172,8 @@ impl TsdfVolume {
             generation: 0,
             row_coords: Vec::new(),
             touched: Vec::new(),
+            planes: Vec::new(),
+            plane_scratch: PlaneScratch::default(),
         })
     }
 
@@ -278,6 +288,17 @@ impl TsdfVolume {
         self.generation += 1;
         let generation = self.generation;
         let blocks_allocated = self.allocate(camera, world_from_camera, depth_m);
+        if self.config.sdf_mode == SdfMode::PointToPlane {
+            fill_pixel_planes(
+                &mut self.planes,
+                &mut self.plane_scratch,
+                camera,
+                depth_m,
+                &self.config,
+            );
+        } else {
+            self.planes.clear();
+        }
 
         let camera_from_world = world_from_camera.inverse();
         let r = camera_from_world.rotation.to_rotation_matrix().into_inner();
@@ -292,9 +313,11 @@ impl TsdfVolume {
             width: camera.width as usize,
             height: camera.height as usize,
             depth_m: depth_m.data(),
+            planes: &self.planes,
             color: color.map(|c| c.data()),
             voxel_size_m: self.config.voxel_size_m as f32,
             truncation_m: self.config.truncation_m as f32,
+            behind_band_m: self.config.behind_band_m() as f32,
             min_depth_m: self.config.min_depth_m as f32,
             max_depth_m: self.config.max_depth_m as f32,
             max_weight: self.config.max_weight,
@@ -325,8 +348,9 @@ impl TsdfVolume {
         })
     }
 
-    /// Allocates the blocks crossed by the truncation band of every valid pixel's ray and
-    /// fills `self.touched` with their indices; returns how many blocks are new.
+    /// Allocates the blocks crossed by the band of every valid pixel's ray (from one truncation
+    /// in front of the depth to the behind-surface band behind it) and fills `self.touched`
+    /// with their indices; returns how many blocks are new.
     fn allocate(
         &mut self,
         camera: &PinholeCamera,
@@ -360,10 +384,11 @@ impl TsdfVolume {
             camera.cx as f32,
             camera.cy as f32,
         );
-        let (min_d, max_d, trunc) = (
+        let (min_d, max_d, trunc, behind) = (
             config.min_depth_m as f32,
             config.max_depth_m as f32,
             config.truncation_m as f32,
+            config.behind_band_m() as f32,
         );
         let fill_row = |(v, coords): (usize, &mut Vec<BlockCoord>)| {
             coords.clear();
@@ -379,7 +404,7 @@ impl TsdfVolume {
                 }
                 let dir = col0 * ((u as f32 - cx) / fx) + row_dir;
                 let z0 = (d - trunc).max(1e-6);
-                let z1 = d + trunc;
+                let z1 = d + behind;
                 let a = origin + dir * z0;
                 let b = origin + dir * z1;
                 // Most rays' bands lie inside one block, the same as their neighbour's.
@@ -431,6 +456,201 @@ impl TsdfVolume {
             }
         }
         allocated
+    }
+}
+
+/// The plane tangent to the observed surface at one pixel, in the camera frame: `[nx, ny, nz,
+/// c]` with `n` a unit normal facing the camera, so that `n . p + c` is the signed distance of
+/// a point `p` to the plane, positive on the camera's side. `c` is NaN where the pixel has no
+/// reliable plane.
+pub(crate) type PixelPlane = [f32; 4];
+
+const NO_PLANE: PixelPlane = [0.0, 0.0, 0.0, f32::NAN];
+
+/// Below this cosine of the angle between a pixel's ray and its plane normal (84 degrees) the
+/// plane is not trusted: a pixel then spans ten or more pixel footprints along the ray, and
+/// one pixel of depth error tilts the normal by tens of degrees. Such pixels fall back to the
+/// z-depth difference (measured on the `edam synth` tube: a threshold of 0.02 or 0.3 both
+/// raise the mean error, 0.0209 and 0.0196 against 0.0175 mm).
+const MIN_PLANE_COS: f32 = 0.1;
+
+/// A neighbour whose depth differs from the pixel's by more than this fraction of it is
+/// across a depth discontinuity (an occluding edge), not on the same surface. A plane seen at
+/// 85 degrees steps by `tan(85) / f`, 6 % per pixel at f = 192 px, so only silhouettes exceed
+/// it.
+const MAX_DEPTH_STEP_FRACTION: f32 = 0.1;
+
+/// Two one-sided depth steps within this fraction of each other (plus
+/// [`STEP_AGREEMENT_M`]) are the same surface: the central difference is used.
+const STEP_AGREEMENT_FRACTION: f32 = 0.25;
+
+/// Absolute slack of the step agreement, metres (half a step of the 0.02 mm depth PNGs).
+const STEP_AGREEMENT_M: f32 = 1e-5;
+
+/// Scratch buffers of [`fill_pixel_planes`], reused between frames.
+#[derive(Clone, Default)]
+pub(crate) struct PlaneScratch {
+    /// The depth image with a one-pixel NaN border and NaN outside the depth range.
+    padded: Vec<f32>,
+    /// `(u - cx) / fx` per image column.
+    ray_x: Vec<f32>,
+}
+
+/// Fills `planes` (resized to the image) with the tangent plane of every valid pixel of
+/// `depth_m`: the normal is the cross product of the surface tangents along the image row and
+/// column, chords between back-projected neighbours (pixel centres at integer coordinates).
+fn fill_pixel_planes(
+    planes: &mut Vec<PixelPlane>,
+    scratch: &mut PlaneScratch,
+    camera: &PinholeCamera,
+    depth_m: &DepthImage,
+    config: &TsdfConfig,
+) {
+    let width = depth_m.width() as usize;
+    let height = depth_m.height() as usize;
+    // Every entry is overwritten below: only a new size needs a reset.
+    if planes.len() != width * height {
+        planes.clear();
+        planes.resize(width * height, NO_PLANE);
+    }
+    if width == 0 || height == 0 {
+        return;
+    }
+    let (min_d, max_d) = (config.min_depth_m as f32, config.max_depth_m as f32);
+    let padded_width = width + 2;
+    // The border stays NaN; the interior is overwritten below.
+    if scratch.padded.len() != padded_width * (height + 2) {
+        scratch.padded.clear();
+        scratch.padded.resize(padded_width * (height + 2), f32::NAN);
+    }
+    for (src, dst) in depth_m
+        .data()
+        .chunks_exact(width)
+        .zip(scratch.padded.chunks_exact_mut(padded_width).skip(1))
+    {
+        for (d, out) in src.iter().zip(&mut dst[1..=width]) {
+            *out = if *d >= min_d && *d < max_d {
+                *d
+            } else {
+                f32::NAN
+            };
+        }
+    }
+    let (fx, fy, cx, cy) = (
+        camera.fx as f32,
+        camera.fy as f32,
+        camera.cx as f32,
+        camera.cy as f32,
+    );
+    scratch.ray_x.clear();
+    scratch
+        .ray_x
+        .extend((0..width).map(|u| (u as f32 - cx) / fx));
+    let frame = PlaneFrame {
+        padded: &scratch.padded,
+        padded_width,
+        fx,
+        fy,
+        cy,
+        ray_x: &scratch.ray_x,
+    };
+    // A row is ~1 us of work: bands of rows keep rayon's per-task cost small.
+    let band = PLANE_ROWS_PER_TASK * width;
+    let fill = |(k, rows): (usize, &mut [PixelPlane])| {
+        for (j, row) in rows.chunks_mut(width).enumerate() {
+            frame.row(k * PLANE_ROWS_PER_TASK + j, row);
+        }
+    };
+    if config.parallel {
+        planes.par_chunks_mut(band).enumerate().for_each(fill);
+    } else {
+        planes.chunks_mut(band).enumerate().for_each(fill);
+    }
+}
+
+/// Image rows per rayon task of [`fill_pixel_planes`].
+const PLANE_ROWS_PER_TASK: usize = 16;
+
+/// What the pixel planes of one frame are computed from.
+struct PlaneFrame<'a> {
+    padded: &'a [f32],
+    padded_width: usize,
+    fx: f32,
+    fy: f32,
+    cy: f32,
+    ray_x: &'a [f32],
+}
+
+impl PlaneFrame<'_> {
+    /// The planes of image row `v`, without branches so that the compiler can vectorise it
+    /// (NaN marks "no plane" and propagates).
+    ///
+    /// With the ray `r = (x, y, 1)` of a pixel of depth `d`, the chord to a neighbour one
+    /// column over is `step r + span a`, `a = (1 / fx, 0, 0)` (see [`chord`]); along the
+    /// column likewise with `b = (0, 1 / fy, 0)`. Their cross product, times `fx fy`, is
+    /// `-(A, B, -(C + x A + y B))` with `A = fx step_u span_v`, `B = fy step_v span_u`,
+    /// `C = span_u span_v > 0`, so the normal facing the camera is
+    /// `(A, B, -(C + x A + y B)) / len`, its offset `-n . (d r) = d C / len` and its cosine to
+    /// the ray `C / (len |r|)`.
+    fn row(&self, v: usize, row: &mut [PixelPlane]) {
+        let pw = self.padded_width;
+        let y = (v as f32 - self.cy) / self.fy;
+        let centre = (v + 1) * pw + 1;
+        let cur = &self.padded[centre - 1..centre + row.len() + 1];
+        let up = &self.padded[centre - pw..centre - pw + row.len()];
+        let down = &self.padded[centre + pw..centre + pw + row.len()];
+        let min_cos_sq = MIN_PLANE_COS * MIN_PLANE_COS;
+        for (u, out) in row.iter_mut().enumerate() {
+            let d = cur[u + 1];
+            let (step_u, span_u) = chord(d, cur[u], cur[u + 2]);
+            let (step_v, span_v) = chord(d, up[u], down[u]);
+            let x = self.ray_x[u];
+            let a = self.fx * step_u * span_v;
+            let b = self.fy * step_v * span_u;
+            let c = span_u * span_v;
+            let nz = c + x * a + y * b;
+            let len_sq = a * a + b * b + nz * nz;
+            let ray_sq = x * x + y * y + 1.0;
+            // Too grazing (cos < MIN_PLANE_COS, compared squared): no plane.
+            let inv_len = if c * c >= min_cos_sq * len_sq * ray_sq {
+                1.0 / len_sq.sqrt()
+            } else {
+                f32::NAN
+            };
+            *out = [a * inv_len, b * inv_len, -nz * inv_len, d * c * inv_len];
+        }
+    }
+}
+
+/// The chord of the surface along one image axis at a pixel of depth `d`, from its neighbours
+/// `before` and `after` (NaN where invalid), as `(step, span)`: the chord is
+/// `step * r + span * e` with `r` the pixel's ray and `e` one pixel along the axis at unit
+/// depth. It is half the central chord where both depth steps agree (second order on smooth
+/// surfaces), else the one-sided chord with the smaller step; NaN across a discontinuity on
+/// both sides (or where `d` is NaN).
+#[inline]
+fn chord(d: f32, before: f32, after: f32) -> (f32, f32) {
+    let max_step = MAX_DEPTH_STEP_FRACTION * d;
+    let (sb, sa) = ((d - before).abs(), (after - d).abs());
+    // NaN steps compare false, so an invalid neighbour is never chosen.
+    let ok_b = sb < max_step;
+    let ok_a = sa < max_step;
+    let agree = (sa - sb).abs() <= STEP_AGREEMENT_FRACTION * sa.max(sb) + STEP_AGREEMENT_M;
+    let central = ok_a && ok_b && agree;
+    let use_before = ok_b && !(ok_a && sa < sb);
+    // p_after - p_before = (after - before) r + (after + before) e; p - p_before =
+    // (d - before) r + before e; p_after - p = (after - d) r + after e.
+    let (step, span) = if central {
+        (0.5 * (after - before), 0.5 * (after + before))
+    } else if use_before {
+        (d - before, before)
+    } else {
+        (after - d, after)
+    };
+    if ok_a || ok_b {
+        (step, span)
+    } else {
+        (f32::NAN, f32::NAN)
     }
 }
 
@@ -563,10 +783,22 @@ fn update_block(block: &mut Block, ctx: &FrameContext<'_>) -> usize {
                 if !(d >= ctx.min_depth_m && d < ctx.max_depth_m) {
                     continue;
                 }
-                let mut sdf = d - p.z;
-                if ctx.sdf_mode == SdfMode::AlongRay {
-                    sdf *= p.norm() * inv_z;
+                let along_z = d - p.z;
+                if along_z < -ctx.behind_band_m {
+                    continue;
                 }
+                let sdf = match ctx.sdf_mode {
+                    SdfMode::AlongZ => along_z,
+                    SdfMode::AlongRay => along_z * p.norm() * inv_z,
+                    SdfMode::PointToPlane => {
+                        let [nx, ny, nz, c] = ctx.planes[pixel];
+                        if c.is_nan() {
+                            along_z
+                        } else {
+                            nx * p.x + ny * p.y + nz * p.z + c
+                        }
+                    }
+                };
                 if sdf < -ctx.truncation_m {
                     continue;
                 }
@@ -693,28 +925,64 @@ mod tests {
     #[test]
     fn plane_gives_exact_signed_distance_and_capped_weight() {
         // A fronto-parallel plane at z = 50 mm seen from the origin: along z the signed
-        // distance of a voxel at z is exactly 0.05 - z, independent of the pixel rounding.
+        // distance of a voxel at z is exactly 0.05 - z, independent of the pixel rounding, and
+        // so is its distance to the plane (every pixel's tangent plane is the plane itself).
         let camera = test_camera();
-        let config = TsdfConfig {
+        for sdf_mode in [SdfMode::PointToPlane, SdfMode::AlongZ] {
+            let config = TsdfConfig {
+                voxel_size_m: 0.002,
+                truncation_m: 0.006,
+                max_weight: 3.0,
+                behind_band_voxels: 1.5,
+                sdf_mode,
+                parallel: false,
+                ..TsdfConfig::default()
+            };
+            let mut volume = TsdfVolume::new(config).expect("valid");
+            let depth = plane_depth(&camera, 0.05);
+            for _ in 0..5 {
+                volume
+                    .integrate(&camera, &Pose::identity(), &depth, None)
+                    .expect("integrates");
+            }
+            // Voxel (0, 0, 24) has its centre at z = 48 mm: 2 mm in front = 1/3 truncation.
+            let (tsdf, weight) = volume.voxel([0, 0, 24]).expect("allocated");
+            assert!((tsdf - 1.0 / 3.0).abs() < 1e-5, "{sdf_mode:?}: tsdf {tsdf}");
+            assert_eq!(weight, 3.0, "weight capped at max_weight");
+            // Far in front the value saturates at 1.
+            let (tsdf_far, _) = volume.voxel([0, 0, 21]).expect("allocated");
+            assert_eq!(tsdf_far, 1.0);
+            // One voxel behind: -1/3, full weight.
+            let (tsdf_behind, weight_behind) = volume.voxel([0, 0, 26]).expect("allocated");
+            assert!((tsdf_behind + 1.0 / 3.0).abs() < 1e-5, "tsdf {tsdf_behind}");
+            assert_eq!(weight_behind, 3.0);
+            // Two voxels behind is beyond the 1.5-voxel band: not observed.
+            assert!(volume.voxel([0, 0, 27]).is_none_or(|(_, w)| w == 0.0));
+        }
+        // With the band as wide as the truncation (the classic TSDF) it is observed, with the
+        // weight drop-off behind the surface: (6 - 4) / (6 - 2) = 1/2 per frame.
+        let mut volume = TsdfVolume::new(TsdfConfig {
             voxel_size_m: 0.002,
             truncation_m: 0.006,
-            max_weight: 3.0,
+            behind_band_voxels: 3.0,
+            sdf_mode: SdfMode::AlongZ,
             parallel: false,
             ..TsdfConfig::default()
-        };
-        let mut volume = TsdfVolume::new(config).expect("valid");
-        let depth = plane_depth(&camera, 0.05);
-        for _ in 0..5 {
+        })
+        .expect("valid");
+        for _ in 0..2 {
             volume
-                .integrate(&camera, &Pose::identity(), &depth, None)
+                .integrate(
+                    &camera,
+                    &Pose::identity(),
+                    &plane_depth(&camera, 0.05),
+                    None,
+                )
                 .expect("integrates");
         }
-        // Voxel (0, 0, 24) has its centre at z = 48 mm: 2 mm in front = 1/3 truncation.
-        let (tsdf, weight) = volume.voxel([0, 0, 24]).expect("allocated");
-        assert!((tsdf - 1.0 / 3.0).abs() < 1e-5, "tsdf {tsdf}");
-        assert_eq!(weight, 3.0, "weight capped at max_weight");
-        let (tsdf_behind, _) = volume.voxel([0, 0, 27]).expect("allocated");
+        let (tsdf_behind, weight_behind) = volume.voxel([0, 0, 27]).expect("allocated");
         assert!((tsdf_behind + 2.0 / 3.0).abs() < 1e-5, "tsdf {tsdf_behind}");
+        assert!((weight_behind - 1.0).abs() < 1e-6, "weight {weight_behind}");
         // Beyond one truncation behind the surface nothing is observed.
         assert!(volume.voxel([0, 0, 29]).is_none_or(|(_, w)| w == 0.0));
     }
