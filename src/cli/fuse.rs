@@ -38,14 +38,21 @@ pub struct FuseArgs {
     /// Weight cap per voxel, in observations.
     #[arg(long, default_value_t = 64.0)]
     pub max_weight: f32,
-    /// Signed distance: point-to-plane (the pixel's tangent plane), along-z (KinectFusion,
-    /// Open3D) or along-ray (voxblox).
-    #[arg(long, value_enum, default_value_t = SdfModeArg::PointToPlane)]
+    /// Exact depth (synthetic or ground truth): point-to-plane distances, a two-voxel
+    /// behind-surface band and no depth error; overrides the three options below.
+    #[arg(long)]
+    pub exact_depth: bool,
+    /// Signed distance: along-z (KinectFusion, Open3D), along-ray (voxblox) or
+    /// point-to-plane (the pixel's tangent plane; for exact depth).
+    #[arg(long, value_enum, default_value_t = SdfModeArg::AlongZ)]
     pub sdf_mode: SdfModeArg,
-    /// Voxels more than this many voxel edges behind the observed depth are not updated
-    /// (truncation / voxel size or more: the classic symmetric band).
+    /// Voxels more than this many voxel edges (or three depth errors, if wider) behind the
+    /// observed depth are not updated; truncation / voxel size: the classic symmetric band.
     #[arg(long, default_value_t = TsdfConfig::default().behind_band_voxels)]
     pub behind_band_voxels: f64,
+    /// Relative standard deviation of the depth (0 for exact depth).
+    #[arg(long, default_value_t = TsdfConfig::default().depth_noise_rel)]
+    pub depth_noise_rel: f64,
     /// Allocate blocks from every N-th pixel's ray (both directions); 1 = every pixel.
     #[arg(long, default_value_t = 2)]
     pub allocation_stride_px: u32,
@@ -173,20 +180,28 @@ fn fuse(args: &FuseArgs) -> anyhow::Result<()> {
             TsdfVolume::from_bytes(&bytes, parallel)
                 .with_context(|| format!("{}: not loaded", path.display()))?
         }
-        None => TsdfVolume::new(TsdfConfig {
-            voxel_size_m: args.voxel_size_m,
-            truncation_m: args.truncation_m,
-            max_depth_m: args.max_depth_m,
-            max_weight: args.max_weight,
-            allocation_stride_px: args.allocation_stride_px,
-            sdf_mode: match args.sdf_mode {
-                SdfModeArg::PointToPlane => SdfMode::PointToPlane,
-                SdfModeArg::AlongZ => SdfMode::AlongZ,
-                SdfModeArg::AlongRay => SdfMode::AlongRay,
-            },
-            behind_band_voxels: args.behind_band_voxels,
-            parallel,
-            ..TsdfConfig::default()
+        None => TsdfVolume::new({
+            let config = TsdfConfig {
+                voxel_size_m: args.voxel_size_m,
+                truncation_m: args.truncation_m,
+                max_depth_m: args.max_depth_m,
+                max_weight: args.max_weight,
+                allocation_stride_px: args.allocation_stride_px,
+                sdf_mode: match args.sdf_mode {
+                    SdfModeArg::PointToPlane => SdfMode::PointToPlane,
+                    SdfModeArg::AlongZ => SdfMode::AlongZ,
+                    SdfModeArg::AlongRay => SdfMode::AlongRay,
+                },
+                behind_band_voxels: args.behind_band_voxels,
+                depth_noise_rel: args.depth_noise_rel,
+                parallel,
+                ..TsdfConfig::default()
+            };
+            if args.exact_depth {
+                config.exact_depth()
+            } else {
+                config
+            }
         })?,
     };
 

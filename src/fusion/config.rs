@@ -22,16 +22,23 @@ pub enum SdfMode {
     /// (Euclidean) distance at any view angle, and exact to sub-pixel position on a planar
     /// patch (Bylow et al., RSS 2013, "point-to-plane"). Falls back to [`SdfMode::AlongZ`]
     /// where the pixel has no reliable plane (a depth discontinuity on both sides, an image
-    /// border or a view within about 6 degrees of grazing). The default.
+    /// border or a view within about 6 degrees of grazing). For exact depth (synthetic or
+    /// ground truth) with `depth_noise_rel = 0`: with noisy depth its normals are noisy, and
+    /// with a wide behind-surface band the small plane distances behind grazing surfaces
+    /// make phantom surfaces (see the [module docs](super)).
     PointToPlane,
 }
+
+/// Standard deviations of the depth error that the behind-surface band covers.
+pub const BAND_SIGMAS: f64 = 3.0;
 
 /// Parameters of a [`TsdfVolume`](super::TsdfVolume).
 ///
 /// The `Default` is EDaM's setting for endoscopy (1 mm voxels, 5 mm truncation), a maximum
 /// depth of 0.3 m (the 300 mm saturation of EDaM's depth), a weight cap of 64 observations,
-/// allocation from every second pixel, point-to-plane signed distances, a behind-surface band
-/// of two voxels and rayon parallelism on.
+/// allocation from every second pixel, z-depth signed distances, a behind-surface band of
+/// two voxels or three standard deviations of a 2 % depth error, and rayon parallelism on.
+/// [`TsdfConfig::exact_depth`] is the setting for exact (synthetic, ground-truth) depth.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct TsdfConfig {
@@ -56,16 +63,24 @@ pub struct TsdfConfig {
     /// (0.4 mm at 80 mm), and allocation costs a quarter. The voxel update itself always uses
     /// every pixel.
     pub allocation_stride_px: u32,
-    /// Signed distance convention (default [`SdfMode::PointToPlane`]).
+    /// Signed distance convention (default [`SdfMode::AlongZ`]).
     pub sdf_mode: SdfMode,
-    /// Voxels more than this many voxel edges behind the observed depth (along z, `z -
-    /// depth_m`) are not updated (default 2). Behind the observed surface a depth image says
-    /// nothing: a voxel there may be tissue or the free space hidden behind a fold. Updating
-    /// it as "inside" up to a whole truncation (5 mm, 10 voxels at 0.5 mm) writes phantom
-    /// surfaces behind every occluding edge; the zero crossing only needs the first voxel or
-    /// two behind the surface. Values of `truncation_m / voxel_size_m` or more give the
-    /// classic symmetric band. At least 1.
+    /// The behind-surface band is at least this many voxel edges (default 2, at least 1).
+    /// Voxels farther behind the observed depth (along z, `z - depth_m`) than the band are
+    /// not updated: behind the observed surface a depth image says nothing, and a voxel there
+    /// may be tissue or the free space hidden behind a fold. Updating it as "inside" up to a
+    /// whole truncation (5 mm, 10 voxels at 0.5 mm) writes phantom surfaces behind every
+    /// occluding edge; with exact depth the zero crossing needs only the first voxel or two
+    /// behind the surface. See [`TsdfConfig::behind_band_m`].
     pub behind_band_voxels: f64,
+    /// Relative standard deviation of the depth, `sigma(depth) / depth` (default 0.02; 0 for
+    /// exact depth). The behind-surface band widens to three of these standard deviations:
+    /// a frame whose depth errs by more than the band is otherwise left out of the voxels
+    /// behind the true surface while still carving them as free space, which pushes the
+    /// surface back and tears holes (measured on the `edam synth` tube with 1 % depth noise
+    /// and 1 % per-frame scale errors, 0.5 mm voxels: mean error 0.19 mm with the whole
+    /// truncation behind, 0.87 mm with a fixed two-voxel band, 0.18 mm with this rule).
+    pub depth_noise_rel: f64,
     /// Use rayon over blocks (default true). False runs everything on the calling thread, for
     /// deterministic tests and single-thread benchmarks (results are identical either way).
     pub parallel: bool,
@@ -80,18 +95,32 @@ impl Default for TsdfConfig {
             max_depth_m: 0.3,
             max_weight: 64.0,
             allocation_stride_px: 2,
-            sdf_mode: SdfMode::PointToPlane,
+            sdf_mode: SdfMode::AlongZ,
             behind_band_voxels: 2.0,
+            depth_noise_rel: 0.02,
             parallel: true,
         }
     }
 }
 
 impl TsdfConfig {
-    /// The behind-surface band in metres: `behind_band_voxels` voxel edges, at most one
-    /// truncation.
-    pub fn behind_band_m(&self) -> f64 {
-        (self.behind_band_voxels * self.voxel_size_m).min(self.truncation_m)
+    /// The setting for exact depth (synthetic or ground truth): point-to-plane distances and
+    /// a two-voxel behind-surface band at every depth; the other fields are kept.
+    pub fn exact_depth(self) -> Self {
+        Self {
+            sdf_mode: SdfMode::PointToPlane,
+            behind_band_voxels: 2.0,
+            depth_noise_rel: 0.0,
+            ..self
+        }
+    }
+
+    /// The behind-surface band for an observed depth, metres: `behind_band_voxels` voxel
+    /// edges or `3 depth_noise_rel depth_m`, whichever is wider, at most one truncation.
+    pub fn behind_band_m(&self, depth_m: f64) -> f64 {
+        (self.behind_band_voxels * self.voxel_size_m)
+            .max(BAND_SIGMAS * self.depth_noise_rel * depth_m)
+            .min(self.truncation_m)
     }
 
     /// Checks every field; the error names the field and what was expected.
@@ -139,6 +168,13 @@ impl TsdfConfig {
                 "behind_band_voxels",
                 self.behind_band_voxels,
                 "a finite band of at least 1 voxel",
+            );
+        }
+        if !(self.depth_noise_rel.is_finite() && self.depth_noise_rel >= 0.0) {
+            return bad(
+                "depth_noise_rel",
+                self.depth_noise_rel,
+                "a finite relative depth error >= 0",
             );
         }
         if self.allocation_stride_px == 0 {

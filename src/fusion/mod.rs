@@ -14,46 +14,62 @@
 //! # Integration (Curless and Levoy, SIGGRAPH 1996; KinectFusion, ISMAR 2011)
 //! For a depth image with pose `world_from_camera`:
 //! 1. *Allocation*: every valid depth pixel (finite, `min_depth_m <= d < max_depth_m`) casts
-//!    the segment of its ray between z-depths `d - truncation_m` and `d + behind_band`
-//!    (`behind_band_voxels` voxel edges, at most one truncation); every block that segment
-//!    crosses is allocated (3-D DDA, Amanatides and Woo 1987). These are the blocks in the
-//!    frustum near the observed surface; only they are updated.
-//! 2. *Pixel planes* ([`SdfMode::PointToPlane`], the default): every valid pixel gets the
-//!    plane tangent to the observed surface, its normal the cross product of the surface
-//!    tangents along the image row and column (back-projected neighbours; central differences
-//!    where both sides agree, else the side with the smaller depth step, none across a
-//!    discontinuity on both sides or within 6 degrees of grazing).
+//!    the segment of its ray between z-depths `d - truncation_m` and `d + band(d)`, the
+//!    behind-surface band ([`TsdfConfig::behind_band_m`]); every block that segment crosses is
+//!    allocated (3-D DDA, Amanatides and Woo 1987). These are the blocks in the frustum near
+//!    the observed surface; only they are updated.
+//! 2. *Pixel planes* (only for [`SdfMode::PointToPlane`]): every valid pixel gets the plane
+//!    tangent to the observed surface, its normal the cross product of the surface chords
+//!    along the image row and column (back-projected neighbours; central where both sides
+//!    agree, else the side with the smaller depth step, none across a discontinuity on both
+//!    sides or within 6 degrees of grazing).
 //! 3. *Update* (rayon over blocks): each voxel centre `p` is moved to the camera frame and
 //!    projected with [`PinholeCamera::project`](crate::geometry::PinholeCamera::project). The
 //!    pixel is chosen by **rounding to nearest**, with pixel centres at integer coordinates:
 //!    pixel `(u, v)` covers `[u - 0.5, u + 0.5)`. (Truncating with `floor`, as some
 //!    implementations do, shifts the map by half a pixel.) With the pixel's depth `d` and the
-//!    voxel's z-depth `z`, a voxel more than the behind-surface band behind the surface
-//!    (`z - d > behind_band`) is left alone: it is occluded, not observed, and may as well be
-//!    free space hidden behind a fold as tissue. The signed distance is the distance of `p` to
-//!    the pixel's tangent plane ([`SdfMode::PointToPlane`], Bylow et al., RSS 2013), `d - z`
-//!    ([`SdfMode::AlongZ`], also where a pixel has no plane) or `(d - z) |p| / z` along the
-//!    ray ([`SdfMode::AlongRay`]). Voxels more than one truncation behind are left alone
-//!    too. Otherwise `tsdf = min(sdf / truncation_m, 1)` enters a weighted running average.
-//!    The observation weight is 1 in front of the surface and drops linearly from 1 at one
-//!    voxel behind it to 0 at one truncation behind it (the "drop-off" of voxblox). The
-//!    accumulated weight is capped at `max_weight`, so old observations fade out
-//!    exponentially and the map keeps adapting.
+//!    voxel's z-depth `z`, a voxel more than the band behind the surface (`z - d > band(d)`)
+//!    is left alone: it is occluded, not observed. The signed distance is `d - z`
+//!    ([`SdfMode::AlongZ`], the default), `(d - z) |p| / z` along the ray
+//!    ([`SdfMode::AlongRay`]) or the distance of `p` to the pixel's tangent plane
+//!    ([`SdfMode::PointToPlane`], Bylow et al., RSS 2013; `d - z` where a pixel has no
+//!    plane). Voxels more than one truncation behind are left alone too. Otherwise
+//!    `tsdf = min(sdf / truncation_m, 1)` enters a weighted running average. The
+//!    observation weight is 1 in front of the surface and drops linearly from 1 at one voxel
+//!    behind it to 0 at one truncation behind it (the "drop-off" of voxblox). The accumulated
+//!    weight is capped at `max_weight`, so old observations fade out exponentially and the
+//!    map keeps adapting.
 //!
-//! Why the plane and the band. The z-depth (or along-ray) difference is `1 / cos(theta)` times
-//! the true distance at a view angle `theta`, and it reads the depth of the nearest pixel
-//! centre, which at grazing angles is off by up to half a pixel times the depth slope. Views
-//! at different angles then disagree on the *scale* of the distance; wherever the sets of
-//! views that reach the voxels on the two sides of the surface differ (the behind side is
-//! cut by the band or the drop-off), the zero crossing moves. The tangent plane gives the
-//! true scale and the sub-pixel position (a cylinder seen from inside, 0.5 mm voxels: mean
-//! error 0.018 mm with the classic z-depth TSDF, 0.0006 mm point-to-plane). Behind the
-//! surface a whole truncation band (5 mm, ten voxels at 0.5 mm) marks as "inside" the free
-//! space behind every occluding edge (a haustral fold, seen from the front only), and
-//! marching cubes puts phantom surfaces where those voxels meet the free space seen past the
-//! edge; two voxels are what the zero crossing needs. On the `edam synth` tube (300 frames,
-//! GT depth and poses) the two together take the mean accuracy at 0.5 mm voxels from 0.058
-//! to 0.019 mm, at 1 mm from 0.053 to 0.029 mm.
+//! # The behind-surface band and the tangent plane
+//! Behind the observed surface a depth image says nothing: a voxel there may be tissue or
+//! the free space hidden behind an occluding edge (a haustral fold, seen from the front
+//! only). The classic band of a whole truncation (5 mm, ten voxels at 0.5 mm) marks that
+//! free space as "inside", and marching cubes puts phantom surfaces where it meets the free
+//! space seen past the edge. With exact depth the zero crossing needs only the first voxel or
+//! two behind the surface. With noisy depth the band must also cover the depth error: a frame
+//! that sees the surface a little in front of where it is would otherwise not count for the
+//! voxels behind the true surface, while frames that see it behind still carve them as free
+//! space, and the surface is pushed back and torn. Hence `band(d) = clamp(max(
+//! behind_band_voxels voxel, 3 depth_noise_rel d), truncation)`: two voxels where the depth
+//! error allows, wider where the expected error (default 2 % of the depth) is larger.
+//!
+//! The z-depth difference is `1 / cos(theta)` times the true distance at a view angle
+//! `theta`, and it reads the depth of the nearest pixel centre, which at grazing angles is
+//! off by up to half a pixel times the depth slope. Views at different angles then disagree
+//! on the *scale* of the distance, and wherever the views that reach the voxels on the two
+//! sides of the surface differ (the behind side is cut by the band), the zero crossing
+//! moves. The tangent plane gives the true scale at the voxel's sub-pixel position (a
+//! cylinder seen from inside, 0.5 mm voxels: mean error 0.018 mm with the classic z-depth
+//! TSDF, 0.0006 mm point-to-plane). It needs exact depth and a narrow band: depth noise tilts
+//! the normals, and behind a grazing surface the plane distance stays small far along the
+//! ray, so a wide band fills the shadow of every fold with "just inside" voxels.
+//! [`TsdfConfig::exact_depth`] is that setting.
+//!
+//! Measured on `edam synth --frames 300` (tube, GT depth and poses, 5 mm truncation), mean
+//! accuracy (estimate to GT, `edam eval mesh --seen-radius-mm 2`) at 0.5 / 1 mm voxels: the
+//! classic TSDF 0.058 / 0.053 mm, the default 0.041 / 0.039 mm, `exact_depth` 0.019 / 0.029
+//! mm. With 1 % depth noise and 1 % per-frame scale errors added: classic 0.187 / 0.138 mm,
+//! default 0.176 / 0.128 mm (and `exact_depth`, wrongly used there, 0.88 / 0.31 mm).
 //!
 //! # Meshing
 //! Marching cubes (Lorensen and Cline, SIGGRAPH 1987) runs on the lattice of voxel centres. The

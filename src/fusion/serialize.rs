@@ -6,7 +6,7 @@
 //! |---|---|
 //! | 8 | magic `EDAMTSDF` |
 //! | 4 | format version (`u32`, [`FORMAT_VERSION`]) |
-//! | 8 + 8 + 8 + 8 + 4 + 1 + 8 | `voxel_size_m`, `truncation_m`, `min_depth_m`, `max_depth_m` (`f64`), `max_weight` (`f32`), SDF mode (`u8`: 0 along z, 1 along the ray, 2 point to plane), `behind_band_voxels` (`f64`) |
+//! | 8 + 8 + 8 + 8 + 4 + 1 + 8 | `voxel_size_m`, `truncation_m`, `min_depth_m`, `max_depth_m` (`f64`), `max_weight` (`f32`), SDF mode (`u8`: 0 along z, 1 along the ray, 2 point to plane), `behind_band_voxels`, `depth_noise_rel` (`f64`) |
 //! | 8 | generation (`u64`) |
 //! | 8 | block count `n` (`u64`) |
 //! | `n` x 6160 | per block: coordinate (3 `i32`), modified generation (`u64`), 512 TSDF `f32`, 512 weight `f32`, 512 RGB |
@@ -27,7 +27,7 @@ pub const MAGIC: &[u8; 8] = b"EDAMTSDF";
 /// The format version written and the only one read.
 pub const FORMAT_VERSION: u32 = 2;
 
-const HEADER_BYTES: usize = 8 + 4 + 8 * 4 + 4 + 1 + 8 + 8 + 8;
+const HEADER_BYTES: usize = 8 + 4 + 8 * 4 + 4 + 1 + 8 + 8 + 8 + 8;
 const BLOCK_BYTES: usize = 3 * 4 + 8 + VOXELS_PER_BLOCK * (4 + 4 + 3);
 const CHECKSUM_BYTES: usize = 8;
 
@@ -128,6 +128,7 @@ impl TsdfVolume {
             SdfMode::PointToPlane => 2,
         });
         out.extend_from_slice(&c.behind_band_voxels.to_le_bytes());
+        out.extend_from_slice(&c.depth_noise_rel.to_le_bytes());
         out.extend_from_slice(&self.generation().to_le_bytes());
         out.extend_from_slice(&(self.block_count() as u64).to_le_bytes());
         for block in self.blocks() {
@@ -190,6 +191,7 @@ impl TsdfVolume {
             }
         };
         let behind_band_voxels = r.f64();
+        let depth_noise_rel = r.f64();
         let generation = r.u64();
         let count = r.u64();
         let expected =
@@ -219,6 +221,7 @@ impl TsdfVolume {
             max_weight,
             sdf_mode,
             behind_band_voxels,
+            depth_noise_rel,
             parallel,
             ..TsdfConfig::default()
         };

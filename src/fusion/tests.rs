@@ -13,16 +13,16 @@ use crate::geometry::TriangleMesh;
 
 const RADIUS_M: f64 = 0.02;
 
+/// Exact depth; 14 views, each seeing much of the sphere obliquely: with the two-voxel band
+/// of [`TsdfConfig::exact_depth`] some cubes straddling the surface never get all 8 corners
+/// observed (measured: 144 of 22572 edges on a hole border); three voxels close them all.
 fn sphere_config() -> TsdfConfig {
     TsdfConfig {
         voxel_size_m: 0.001,
         truncation_m: 0.004,
         parallel: false,
-        // 14 views, each seeing much of the sphere obliquely: with the default two-voxel band
-        // some cubes straddling the surface never get all 8 corners observed (measured: 144
-        // of 22572 edges on a hole border); three voxels close them all.
         behind_band_voxels: 3.0,
-        ..TsdfConfig::default()
+        ..TsdfConfig::default().exact_depth()
     }
 }
 
@@ -285,7 +285,7 @@ fn tube_seen_from_inside_is_exact_with_point_to_plane() {
     let config = TsdfConfig {
         voxel_size_m: 0.0005,
         truncation_m: 0.005,
-        ..TsdfConfig::default()
+        ..TsdfConfig::default().exact_depth()
     };
     let errors = tube_errors(config);
     assert!(errors.len() > 3000, "{} vertices", errors.len());
@@ -346,7 +346,7 @@ fn no_phantom_surface_behind_an_occluding_edge() {
     let config = TsdfConfig {
         voxel_size_m: 0.0005,
         truncation_m: 0.005,
-        ..TsdfConfig::default()
+        ..TsdfConfig::default().exact_depth()
     };
     // Behind the plate, the depth images say nothing: the space between plate and wall is
     // hidden from every camera. Voxels there that the band marks "inside" meet voxels seen

@@ -6,7 +6,8 @@ use std::hash::{BuildHasherDefault, Hasher};
 use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
 
-use super::{FusionError, TsdfConfig, config::SdfMode};
+use super::config::{BAND_SIGMAS, SdfMode};
+use super::{FusionError, TsdfConfig};
 use crate::geometry::{PinholeCamera, Pose};
 use crate::image::{DepthImage, Rgb8Image};
 
@@ -125,8 +126,10 @@ struct FrameContext<'a> {
     color: Option<&'a [[u8; 3]]>,
     voxel_size_m: f32,
     truncation_m: f32,
-    /// Voxels farther behind the observed depth than this (along z) are left alone.
-    behind_band_m: f32,
+    /// The behind-surface band is `clamp(behind_band_per_depth * d, behind_band_min_m,
+    /// truncation_m)` for depth `d`: voxels farther behind (along z) are left alone.
+    behind_band_min_m: f32,
+    behind_band_per_depth: f32,
     min_depth_m: f32,
     max_depth_m: f32,
     max_weight: f32,
@@ -317,7 +320,8 @@ impl TsdfVolume {
             color: color.map(|c| c.data()),
             voxel_size_m: self.config.voxel_size_m as f32,
             truncation_m: self.config.truncation_m as f32,
-            behind_band_m: self.config.behind_band_m() as f32,
+            behind_band_min_m: self.config.behind_band_m(0.0) as f32,
+            behind_band_per_depth: (BAND_SIGMAS * self.config.depth_noise_rel) as f32,
             min_depth_m: self.config.min_depth_m as f32,
             max_depth_m: self.config.max_depth_m as f32,
             max_weight: self.config.max_weight,
@@ -384,11 +388,14 @@ impl TsdfVolume {
             camera.cx as f32,
             camera.cy as f32,
         );
-        let (min_d, max_d, trunc, behind) = (
+        let (min_d, max_d, trunc) = (
             config.min_depth_m as f32,
             config.max_depth_m as f32,
             config.truncation_m as f32,
-            config.behind_band_m() as f32,
+        );
+        let (band_min, band_per_depth) = (
+            config.behind_band_m(0.0) as f32,
+            (BAND_SIGMAS * config.depth_noise_rel) as f32,
         );
         let fill_row = |(v, coords): (usize, &mut Vec<BlockCoord>)| {
             coords.clear();
@@ -404,7 +411,7 @@ impl TsdfVolume {
                 }
                 let dir = col0 * ((u as f32 - cx) / fx) + row_dir;
                 let z0 = (d - trunc).max(1e-6);
-                let z1 = d + behind;
+                let z1 = d + (band_per_depth * d).max(band_min).min(trunc);
                 let a = origin + dir * z0;
                 let b = origin + dir * z1;
                 // Most rays' bands lie inside one block, the same as their neighbour's.
@@ -784,7 +791,10 @@ fn update_block(block: &mut Block, ctx: &FrameContext<'_>) -> usize {
                     continue;
                 }
                 let along_z = d - p.z;
-                if along_z < -ctx.behind_band_m {
+                let band = (ctx.behind_band_per_depth * d)
+                    .max(ctx.behind_band_min_m)
+                    .min(ctx.truncation_m);
+                if along_z < -band {
                     continue;
                 }
                 let sdf = match ctx.sdf_mode {
@@ -908,6 +918,14 @@ mod tests {
                 max_weight: 0.0,
                 ..TsdfConfig::default()
             },
+            TsdfConfig {
+                behind_band_voxels: 0.5,
+                ..TsdfConfig::default()
+            },
+            TsdfConfig {
+                depth_noise_rel: -0.01,
+                ..TsdfConfig::default()
+            },
         ] {
             assert!(matches!(
                 TsdfVolume::new(config),
@@ -934,6 +952,7 @@ mod tests {
                 truncation_m: 0.006,
                 max_weight: 3.0,
                 behind_band_voxels: 1.5,
+                depth_noise_rel: 0.0,
                 sdf_mode,
                 parallel: false,
                 ..TsdfConfig::default()
@@ -985,6 +1004,38 @@ mod tests {
         assert!((weight_behind - 1.0).abs() < 1e-6, "weight {weight_behind}");
         // Beyond one truncation behind the surface nothing is observed.
         assert!(volume.voxel([0, 0, 29]).is_none_or(|(_, w)| w == 0.0));
+    }
+
+    #[test]
+    fn behind_band_widens_with_the_depth_error() {
+        let config = TsdfConfig {
+            voxel_size_m: 0.002,
+            truncation_m: 0.006,
+            behind_band_voxels: 1.5,
+            depth_noise_rel: 0.02,
+            parallel: false,
+            ..TsdfConfig::default()
+        };
+        // 1.5 voxels = 3 mm up to 50 mm (3 x 2 % x 50 mm), then wider, at most a truncation.
+        assert!((config.behind_band_m(0.02) - 0.003).abs() < 1e-12);
+        assert!((config.behind_band_m(0.08) - 0.0048).abs() < 1e-12);
+        assert!((config.behind_band_m(0.2) - 0.006).abs() < 1e-12);
+        // A plane at 80 mm: the voxel 4 mm behind it is inside the 4.8 mm band.
+        let camera = test_camera();
+        let mut volume = TsdfVolume::new(config).expect("valid");
+        volume
+            .integrate(
+                &camera,
+                &Pose::identity(),
+                &plane_depth(&camera, 0.08),
+                None,
+            )
+            .expect("integrates");
+        let (tsdf, weight) = volume.voxel([0, 0, 42]).expect("allocated");
+        assert!((tsdf + 2.0 / 3.0).abs() < 1e-5, "tsdf {tsdf}");
+        assert!(weight > 0.0);
+        // 6 mm behind is beyond it.
+        assert!(volume.voxel([0, 0, 43]).is_none_or(|(_, w)| w == 0.0));
     }
 
     #[test]
