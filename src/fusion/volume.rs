@@ -1079,28 +1079,33 @@ mod tests {
 
     #[test]
     fn parallel_and_serial_agree() {
+        // A sphere, so that the pixel planes of the exact-depth mode vary across the image.
         let camera = test_camera();
-        let depth = plane_depth(&camera, 0.04);
         let pose = Pose::new(
             Vector3::new(0.001, -0.002, 0.0),
             Vector3::new(0.1, 0.05, 0.0),
         );
-        let mut results = Vec::new();
-        for parallel in [false, true] {
-            let mut volume = TsdfVolume::new(TsdfConfig {
-                parallel,
-                ..TsdfConfig::default()
-            })
-            .expect("valid");
-            volume.integrate(&camera, &pose, &depth, None).expect("ok");
-            let mut voxels: Vec<(BlockCoord, Vec<u32>)> = volume
-                .blocks()
-                .iter()
-                .map(|b| (b.coord, b.tsdf.iter().map(|t| t.to_bits()).collect()))
-                .collect();
-            voxels.sort_by_key(|(c, _)| *c);
-            results.push(voxels);
+        let depth = crate::fusion::test_scene::sphere_depth(
+            &camera,
+            &pose,
+            &Vector3::new(0.002, -0.001, 0.05),
+            0.02,
+        );
+        for base in [TsdfConfig::default(), TsdfConfig::default().exact_depth()] {
+            let mut results = Vec::new();
+            for parallel in [false, true] {
+                let mut volume = TsdfVolume::new(TsdfConfig { parallel, ..base }).expect("valid");
+                volume.integrate(&camera, &pose, &depth, None).expect("ok");
+                let mut voxels: Vec<(BlockCoord, Vec<u32>)> = volume
+                    .blocks()
+                    .iter()
+                    .map(|b| (b.coord, b.tsdf.iter().map(|t| t.to_bits()).collect()))
+                    .collect();
+                voxels.sort_by_key(|(c, _)| *c);
+                results.push(voxels);
+            }
+            assert!(!results[0].is_empty());
+            assert_eq!(results[0], results[1], "{:?}", base.sdf_mode);
         }
-        assert_eq!(results[0], results[1]);
     }
 }
