@@ -300,11 +300,7 @@ pub fn replay_bag(
             }
             if let Some(sink) = sinks.get_mut(&m.topic) {
                 if !has_clock {
-                    let ns = m.log_time_ns as i64;
-                    let stamp = msgs::Time {
-                        sec: ns.div_euclid(1_000_000_000) as i32,
-                        nanosec: ns.rem_euclid(1_000_000_000) as u32,
-                    };
+                    let stamp = super::runtime::time_from_ns(m.log_time_ns as i64);
                     topics::publish(&clock, &topics::CLOCK, msgs::Clock { clock: stamp })?;
                 }
                 match sink(&m.data) {

@@ -9,7 +9,6 @@
 use std::path::{Path, PathBuf};
 
 use futures::StreamExt;
-use ros2_client::{Name, ServiceMapping, ServiceTypeName};
 use serde::{Deserialize, Serialize};
 
 use super::RosError;
@@ -464,18 +463,8 @@ async fn run_async(
     let chunk_pub = topics::publisher::<msgs::MeshChunk>(node, &topics::MAP_CHUNK)?;
     let marker_pub = topics::publisher::<msgs::Marker>(node, &topics::MESH_MARKER)?;
     let status_pub = topics::publisher::<msgs::DiagnosticArray>(node, &topics::STATUS)?;
-    let service_name = Name::new("/edam", "save_map")
-        .map_err(|e| RosError::create("service name /edam/save_map", e))?;
-    let qos = ros2_client::QosProfile::publisher_default();
-    let save_server = node
-        .create_server::<msgs::SaveMapRequest, msgs::SaveMapResponse>(
-            ServiceMapping::Enhanced,
-            &service_name,
-            &ServiceTypeName::new("edam_msgs", "SaveMap"),
-            qos.clone(),
-            qos,
-        )
-        .map_err(|e| RosError::create("service /edam/save_map", e))?;
+    let save_server =
+        topics::server::<msgs::SaveMapRequest, msgs::SaveMapResponse>(node, "save_map", "SaveMap")?;
 
     let mut stats = NodeStats::new("fusion");
     stats.status(LEVEL_OK, "waiting for keyframes");

@@ -68,13 +68,17 @@ impl NodeRuntime {
     }
 }
 
-/// A `ROSTime` as a message time.
-pub fn ros_time_to_msg(t: ROSTime) -> Time {
-    let ns = t.to_nanos();
+/// Nanoseconds since the epoch as a message time.
+pub fn time_from_ns(ns: i64) -> Time {
     Time {
         sec: ns.div_euclid(1_000_000_000) as i32,
         nanosec: ns.rem_euclid(1_000_000_000) as u32,
     }
+}
+
+/// A `ROSTime` as a message time.
+pub fn ros_time_to_msg(t: ROSTime) -> Time {
+    time_from_ns(t.to_nanos())
 }
 
 /// Wall-clock nanoseconds since the Unix epoch (what DDS source timestamps count).

@@ -260,6 +260,30 @@ pub fn subscription<M: DeserializeOwned + 'static>(
         .map_err(|e| RosError::create(format!("subscription on {}", spec.name), e))
 }
 
+/// A service server `/edam/<name>` of `edam_msgs/srv/<type_name>` (enhanced mapping, the
+/// default publisher QoS both ways).
+pub fn server<Req, Resp>(
+    node: &mut Node,
+    name: &str,
+    type_name: &str,
+) -> Result<ros2_client::Server<Req, Resp>, RosError>
+where
+    Req: ros2_client::Message + Clone + 'static,
+    Resp: ros2_client::Message + 'static,
+{
+    let what = format!("service /edam/{name}");
+    let service_name = Name::new("/edam", name).map_err(|e| RosError::create(&what, e))?;
+    let qos = QosProfile::publisher_default();
+    node.create_server::<Req, Resp>(
+        ros2_client::ServiceMapping::Enhanced,
+        &service_name,
+        &ros2_client::ServiceTypeName::new("edam_msgs", type_name),
+        qos.clone(),
+        qos,
+    )
+    .map_err(|e| RosError::create(what, e))
+}
+
 /// Publishes, mapping the error to one that names the topic.
 pub fn publish<M: Serialize>(p: &Publisher<M>, spec: &TopicSpec, msg: M) -> Result<(), RosError> {
     p.publish(msg).map_err(|e| RosError::Publish {

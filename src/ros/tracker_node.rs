@@ -10,13 +10,14 @@
 use std::collections::VecDeque;
 
 use futures::StreamExt;
-use ros2_client::{Name, ServiceMapping, ServiceTypeName};
 use serde::{Deserialize, Serialize};
 
 use super::RosError;
 use super::context::NetworkSettings;
 use super::diag::{LEVEL_ERROR, LEVEL_OK, LEVEL_WARN, NodeStats, log_limited};
-use super::runtime::{NodeRuntime, interval, shutdown_signal, tokio_runtime, wall_ms_since};
+use super::runtime::{
+    NodeRuntime, interval, shutdown_signal, time_from_ns, tokio_runtime, wall_ms_since,
+};
 use super::topics::{self, publish};
 use crate::geometry::{PinholeCamera, Pose};
 use crate::image::{DepthImage, Rgb8Image};
@@ -326,13 +327,6 @@ fn stamp_ns(t: &Time) -> i64 {
     t.sec as i64 * 1_000_000_000 + t.nanosec as i64
 }
 
-fn time_from_ns(ns: i64) -> Time {
-    Time {
-        sec: ns.div_euclid(1_000_000_000) as i32,
-        nanosec: ns.rem_euclid(1_000_000_000) as u32,
-    }
-}
-
 /// Runs the tracker node until SIGINT/SIGTERM.
 pub fn run(
     config: TrackerNodeConfig,
@@ -359,18 +353,11 @@ async fn run_async(
     let tf_pub = topics::publisher::<msgs::TfMessage>(node, &topics::TF)?;
     let keyframe_pub = topics::publisher::<msgs::Keyframe>(node, &topics::KEYFRAME)?;
     let status_pub = topics::publisher::<msgs::DiagnosticArray>(node, &topics::STATUS)?;
-    let service_name = Name::new("/edam", "reset_tracker")
-        .map_err(|e| RosError::create("service name /edam/reset_tracker", e))?;
-    let service_qos = ros2_client::QosProfile::publisher_default();
-    let reset_server = node
-        .create_server::<msgs::ResetTrackerRequest, msgs::ResetTrackerResponse>(
-            ServiceMapping::Enhanced,
-            &service_name,
-            &ServiceTypeName::new("edam_msgs", "ResetTracker"),
-            service_qos.clone(),
-            service_qos,
-        )
-        .map_err(|e| RosError::create("service /edam/reset_tracker", e))?;
+    let reset_server = topics::server::<msgs::ResetTrackerRequest, msgs::ResetTrackerResponse>(
+        node,
+        "reset_tracker",
+        "ResetTracker",
+    )?;
 
     // A new process is a new map: the epoch comes from the wall clock so that a restarted
     // tracker never reuses its predecessor's epoch (the fusion node starts a new map on it).
