@@ -41,8 +41,17 @@ if grep -qvE '^\s*(#|$)' "$req" 2>/dev/null; then
   stamp="$venv/.requirements.sha256"
   want=$(sha256sum "$req" | cut -d' ' -f1)
   if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
+    # PyPI's Linux torch wheel brings the CUDA libraries: the venv takes about 7 GiB. Say so
+    # up front instead of failing halfway with ENOSPC.
+    need_kib=$((9 * 1024 * 1024))
+    have_kib=$(df --output=avail -k "$venv" | tail -1 | tr -d ' ')
+    if [ "$have_kib" -lt "$need_kib" ]; then
+      say "not enough disk for the Python packages: $((have_kib / 1024)) MiB free under $venv, about 9216 MiB needed (torch with its CUDA libraries)"
+      exit 1
+    fi
     say "installing Python packages from tools/requirements.txt"
-    "$venv/bin/pip" install -q --disable-pip-version-check -r "$req"
+    # No pip cache: the wheels would take another ~3 GiB and are never reused here.
+    "$venv/bin/pip" install -q --no-cache-dir --disable-pip-version-check -r "$req"
     echo "$want" > "$stamp"
   fi
 fi
