@@ -106,14 +106,16 @@ def match(frames, poses):
     return out
 
 
-def run_edam(args, out_dir):
-    mesh = out_dir / "edam.ply"
+def run_edam(args, out_dir, exact_depth=False):
+    mesh = out_dir / ("edam_exact.ply" if exact_depth else "edam.ply")
     cmd = [args.edam, "fuse", "--dataset", str(args.dataset), "--trajectory", str(args.traj),
            "--out", str(mesh), "--voxel-size-m", str(args.voxel_size_m),
            "--truncation-m", str(args.truncation_m), "--max-depth-m", str(args.max_depth_m),
            "--every", str(args.every), "--threads", "1", "--json"]
     if args.max_frames:
         cmd += ["--max-frames", str(args.max_frames)]
+    if exact_depth:
+        cmd += ["--exact-depth"]
     stats = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout)
     return mesh, stats["integration_ms_per_frame"], stats["mesh_extraction_s"], stats["frames_fused"]
 
@@ -217,6 +219,11 @@ def main():
         mesh, ms, mesh_s, fused = run_edam(args, out)
         assert fused == len(items), f"edam fused {fused} frames, the peers {len(items)}"
         rows.append(("edam fuse", ms, mesh_s, evaluate(args, mesh)))
+        # The synthetic depth is exact: edam's exact-depth mode (point-to-plane distance, no
+        # noise band) is the setting a user would pick for it; the default assumes stereo or
+        # network depth with ~2 % noise.
+        mesh, ms, mesh_s, _ = run_edam(args, out, exact_depth=True)
+        rows.append(("edam fuse --exact-depth", ms, mesh_s, evaluate(args, mesh)))
         mesh, ms, mesh_s = run_scalable(args, items, camera, units_per_m, out)
         rows.append(("Open3D ScalableTSDFVolume", ms, mesh_s, evaluate(args, mesh)))
         mesh, ms, mesh_s = run_vbg(args, items, camera, units_per_m, out)

@@ -31,6 +31,12 @@ pub struct FusionNodeConfig {
     pub tsdf: TsdfConfig,
     /// Chunk edge in blocks of 8 voxels (4: 32 voxels, 32 mm at 1 mm voxels).
     pub chunk_size_blocks: u32,
+    /// At least this many seconds between re-meshes (default 0.5; 0 = after every keyframe).
+    /// Consecutive keyframes touch mostly the same blocks, so one re-mesh after several
+    /// keyframes costs about what one after each costs: at 640x480 and 1 mm voxels re-meshing
+    /// took 150 ms against 33 ms of integration, and re-meshing every keyframe (6 per second)
+    /// saturated the node. Chunks then lag the keyframe by at most this period plus one re-mesh.
+    pub remesh_period_s: f64,
     /// Seconds between `/edam/mesh_marker` updates (the whole mesh; 0 = never).
     pub marker_period_s: f64,
     /// At most this many triangles in the marker (uniformly thinned beyond).
@@ -55,6 +61,7 @@ impl Default for FusionNodeConfig {
             map_frame: "map".into(),
             tsdf: TsdfConfig::default(),
             chunk_size_blocks: 4,
+            remesh_period_s: 0.5,
             marker_period_s: 1.0,
             marker_max_triangles: 300_000,
             status_period_s: 1.0,
@@ -82,6 +89,7 @@ impl FusionNodeConfig {
             .map_err(|e| bad("chunk_size_blocks", e.to_string()))?;
         for (name, v) in [
             ("marker_period_s", self.marker_period_s),
+            ("remesh_period_s", self.remesh_period_s),
             ("snapshot_period_s", self.snapshot_period_s),
         ] {
             if !(v.is_finite() && v >= 0.0) {
@@ -481,6 +489,10 @@ async fn run_async(
         3600.0
     });
     let mut service_tick = interval(0.05);
+    // Wakes the loop for a deferred re-mesh when no keyframe arrives to do it.
+    let remesh_period = std::time::Duration::from_secs_f64(config.remesh_period_s);
+    let mut remesh_tick = interval(config.remesh_period_s.max(0.01));
+    let mut last_remesh: Option<std::time::Instant> = None;
     let mut shutdown = std::pin::pin!(shutdown_signal());
     stats.update_rates(rt.uptime_s());
     // A restored map is published at once, for viewers that start with the node.
@@ -534,6 +546,7 @@ async fn run_async(
                 }
                 Err(e) => { stats.add("malformed_keyframes", 1); log_limited(stats.count("malformed_keyframes"), "undecodable /edam/keyframe dropped", &format!("{e:?}")); }
             },
+            _ = remesh_tick.tick(), if remesh_pending => {}
             _ = service_tick.tick() => {
                 while let Ok(Some((id, req))) = save_server.receive_request() {
                     let resp = save_map(&mut core, &config, &req);
@@ -570,27 +583,29 @@ async fn run_async(
                 if let Err(e) = publish(&status_pub, &topics::STATUS, stats.to_message(rt.header(&config.map_frame))) { tracing::warn!("{e}"); }
             }
         }
-        if remesh_pending {
+        if remesh_pending && last_remesh.is_none_or(|t| t.elapsed() >= remesh_period) {
             remesh_pending = false;
-            let start = std::time::Instant::now();
-            let chunks = core.remesh();
-            stats.latency("remesh", start.elapsed().as_secs_f64() * 1e3);
-            let header = rt.header(&config.map_frame);
-            let size = core.chunk_size_m();
-            for c in &chunks {
-                if let Err(e) = publish(
-                    &chunk_pub,
-                    &topics::MAP_CHUNK,
-                    chunk_message(c, header.clone(), size),
-                ) {
-                    tracing::warn!("{e}");
-                }
-            }
-            stats.add("chunks_published", chunks.len() as u64);
-            if let Some(t) = pending_latency_from.take() {
-                stats.latency("keyframe_to_chunk", wall_ms_since(t));
-            }
+            last_remesh = Some(std::time::Instant::now());
+            remesh_and_publish(
+                &mut core,
+                &rt,
+                &config,
+                &chunk_pub,
+                &mut stats,
+                pending_latency_from.take(),
+            );
         }
+    }
+    // Keyframes fused since the last re-mesh still reach the viewers before the node exits.
+    if remesh_pending {
+        remesh_and_publish(
+            &mut core,
+            &rt,
+            &config,
+            &chunk_pub,
+            &mut stats,
+            pending_latency_from.take(),
+        );
     }
     if core.keyframes > 0 || core.volume().block_count() > 0 {
         if let Some(p) = &snapshot_path {
@@ -616,6 +631,36 @@ async fn run_async(
     );
     tracing::info!("{}", stats.summary());
     Ok(())
+}
+
+/// Re-meshes the changed blocks and publishes their chunks; `latency_from` is the source
+/// stamp of the oldest keyframe they include.
+fn remesh_and_publish(
+    core: &mut FusionCore,
+    rt: &NodeRuntime,
+    config: &FusionNodeConfig,
+    chunk_pub: &ros2_client::Publisher<msgs::MeshChunk>,
+    stats: &mut NodeStats,
+    latency_from: Option<ros2_client::ROSTime>,
+) {
+    let start = std::time::Instant::now();
+    let chunks = core.remesh();
+    stats.latency("remesh", start.elapsed().as_secs_f64() * 1e3);
+    let header = rt.header(&config.map_frame);
+    let size = core.chunk_size_m();
+    for c in &chunks {
+        if let Err(e) = publish(
+            chunk_pub,
+            &topics::MAP_CHUNK,
+            chunk_message(c, header.clone(), size),
+        ) {
+            tracing::warn!("{e}");
+        }
+    }
+    stats.add("chunks_published", chunks.len() as u64);
+    if let Some(t) = latency_from {
+        stats.latency("keyframe_to_chunk", wall_ms_since(t));
+    }
 }
 
 fn save_map(

@@ -167,6 +167,84 @@ fn a_library_that_cannot_load_is_named() {
     }
 }
 
+/// Builds a shared library from C source with the system compiler, or `None` with a printed
+/// reason when there is no compiler (CI images have one: it is an error there).
+fn build_c_library(dir: &std::path::Path, name: &str, source: &str) -> Option<PathBuf> {
+    let src = dir.join(format!("{name}.c"));
+    let lib = dir.join(format!("{name}.so"));
+    std::fs::write(&src, source).expect("write C source");
+    match std::process::Command::new("cc")
+        .args(["-shared", "-fPIC", "-o"])
+        .arg(&lib)
+        .arg(&src)
+        .status()
+    {
+        Ok(s) if s.success() => Some(lib),
+        other => {
+            assert!(
+                std::env::var_os("CI").is_none(),
+                "CI must have a C compiler: {other:?}"
+            );
+            eprintln!("SKIPPED: cannot build a test library with cc: {other:?}");
+            None
+        }
+    }
+}
+
+#[test]
+fn a_library_of_the_wrong_api_is_refused_by_name() {
+    // Two impostors of libonnxruntime.so: one from an ONNX Runtime too old for the API edam
+    // is built against (its OrtGetApiBase reports 1.10.0, and GetApi returns NULL for newer
+    // versions, as a real old library does), and one that is a shared library but not ONNX
+    // Runtime at all. Each must give an error naming the file and what was expected, never a
+    // panic deep in the bindings.
+    let dir = tempfile::tempdir().expect("tempdir");
+    let old = build_c_library(
+        dir.path(),
+        "libonnxruntime_old",
+        r#"#include <stddef.h>
+typedef struct {
+    const void *(*GetApi)(unsigned version);
+    const char *(*GetVersionString)(void);
+} OrtApiBase;
+static const void *get_api(unsigned version) { (void)version; return NULL; }
+static const char *version_string(void) { return "1.10.0"; }
+static const OrtApiBase base = { get_api, version_string };
+const OrtApiBase *OrtGetApiBase(void) { return &base; }
+"#,
+    );
+    let foreign = build_c_library(
+        dir.path(),
+        "libnot_onnxruntime",
+        "int some_other_function(void) { return 42; }\n",
+    );
+    let (Some(old), Some(foreign)) = (old, foreign) else {
+        return;
+    };
+    let data = dir.path().join("data");
+    for (lib, expect) in [
+        (old, "expected version >= '1."),
+        (foreign, "does not export `OrtGetApiBase`"),
+    ] {
+        let out = run(edam()
+            .env("ORT_DYLIB_PATH", &lib)
+            .args(["depth", "--model"])
+            .arg(model("tiny_disp.onnx"))
+            .arg("--dataset")
+            .arg(repo_root().join("tests/data/tiny_dataset"))
+            .arg("--out")
+            .arg(&data));
+        assert_eq!(out.status.code(), Some(1), "{}", text(&out));
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            err.contains(&*lib.to_string_lossy())
+                && err.contains(expect)
+                && !err.contains("panicked"),
+            "{lib:?}: {err}"
+        );
+    }
+}
+
 #[test]
 fn depth_then_eval_on_a_dataset() {
     if !runtime_available() {
