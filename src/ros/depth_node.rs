@@ -46,7 +46,11 @@ pub struct DepthNodeConfig {
     pub onnx: OnnxConfig,
     /// Mark the black border of rectified frames invalid (NaN).
     pub mask_black_border: bool,
-    /// At most this many frames per second (0: as fast as the node can).
+    /// At most this many frames per second (default 8; 0: as fast as the node can). The
+    /// tracker uses depth only for keyframes, which it wants at most every 5th frame (6 Hz at
+    /// 30 Hz): running the network faster takes the CPU the tracker needs. Measured with
+    /// Hamlyn 640x480 at 30 Hz on 2 cores (`edam bench pipeline --depth network`, 120 s):
+    /// image-to-pose p99 66.7 ms uncapped (21.9 depth frames/s), 46.9 ms at 8 Hz.
     pub max_rate_hz: f64,
     /// Seconds between `/edam/status` messages.
     pub status_period_s: f64,
@@ -64,7 +68,7 @@ impl Default for DepthNodeConfig {
                 ..OnnxConfig::default()
             },
             mask_black_border: true,
-            max_rate_hz: 0.0,
+            max_rate_hz: 8.0,
             status_period_s: 1.0,
             pairing_window: 8,
         }
@@ -225,6 +229,13 @@ async fn run_async(
             }
             _ = std::future::ready(()), if pending.is_some() && rate_ready => {
                 if let Some(p) = pending.take() {
+                    if !topics::has_subscribers(&depth_pub, &rt.node) {
+                        // No tracker listens: the network would run for nobody, and the
+                        // unacknowledged 2 MB samples would pile up (topics::has_subscribers).
+                        stats.add("skipped_no_subscriber", 1);
+                        stats.status(LEVEL_WARN, "no subscriber on /edam/depth");
+                        continue;
+                    }
                     last_run = Some(Instant::now());
                     match process(&p, camera.as_ref(), estimator.as_mut(), &config, &mut mask, &mut depth_buf) {
                         Ok(msg) => {

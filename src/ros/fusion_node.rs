@@ -389,6 +389,11 @@ impl FusionCore {
         out
     }
 
+    /// The current chunks (the whole map), by id.
+    pub fn chunks(&self) -> impl Iterator<Item = &MeshChunk> {
+        self.chunks.values()
+    }
+
     /// The whole mesh from the current chunks.
     pub fn mesh(&self) -> TriangleMesh {
         merge_chunks(self.chunks.values())
@@ -493,6 +498,8 @@ async fn run_async(
     let remesh_period = std::time::Duration::from_secs_f64(config.remesh_period_s);
     let mut remesh_tick = interval(config.remesh_period_s.max(0.01));
     let mut last_remesh: Option<std::time::Instant> = None;
+    let mut chunk_subscribers = 0;
+    let mut snapshot_writer: Option<std::thread::JoinHandle<Result<f64, RosError>>> = None;
     let mut shutdown = std::pin::pin!(shutdown_signal());
     stats.update_rates(rt.uptime_s());
     // A restored map is published at once, for viewers that start with the node.
@@ -548,6 +555,23 @@ async fn run_async(
             },
             _ = remesh_tick.tick(), if remesh_pending => {}
             _ = service_tick.tick() => {
+                // A viewer that joins gets the whole current map, not only the chunk messages
+                // still in the writer's history (keep last 256).
+                let subscribers = chunk_pub.get_subscription_count(&rt.node);
+                if subscribers > chunk_subscribers {
+                    let header = rt.header(&config.map_frame);
+                    let size = core.chunk_size_m();
+                    let mut n = 0;
+                    for c in core.chunks() {
+                        match publish(&chunk_pub, &topics::MAP_CHUNK, chunk_message(c, header.clone(), size)) {
+                            Ok(()) => n += 1,
+                            Err(e) => tracing::warn!("{e}"),
+                        }
+                    }
+                    stats.add("chunks_published", n);
+                    stats.add("chunks_republished_for_new_subscribers", n);
+                }
+                chunk_subscribers = subscribers;
                 while let Ok(Some((id, req))) = save_server.receive_request() {
                     let resp = save_map(&mut core, &config, &req);
                     tracing::info!("save_map: {}", resp.message);
@@ -557,19 +581,35 @@ async fn run_async(
                 }
             }
             _ = marker_tick.tick(), if config.marker_period_s > 0.0 => {
-                if core.changed_since_marker {
+                // Built only for a listener (see topics::has_subscribers); the flag stays set,
+                // so a viewer that starts later gets the mesh at the next tick.
+                if core.changed_since_marker && topics::has_subscribers(&marker_pub, &rt.node) {
                     core.changed_since_marker = false;
                     let m = marker_message(&core.mesh(), rt.header(&config.map_frame), config.marker_max_triangles);
                     if let Err(e) = publish(&marker_pub, &topics::MESH_MARKER, m) { tracing::warn!("{e}"); }
                 }
             }
             _ = snapshot_tick.tick(), if config.snapshot_period_s > 0.0 => {
-                if let Some(p) = &snapshot_path && core.dirty_since_snapshot {
+                // The bytes are taken here (a copy of the volume); the file is written on a
+                // thread, which at 640x480 and 1 mm voxels (140 MB) took over a second of the
+                // loop. One write at a time: a tick that finds the last one running waits
+                // for the next.
+                if snapshot_writer.as_ref().is_some_and(|h| h.is_finished())
+                    && let Some(h) = snapshot_writer.take()
+                    && !snapshot_finished(h, &mut stats)
+                {
+                    core.dirty_since_snapshot = true; // retried now
+                }
+                if let Some(p) = &snapshot_path && core.dirty_since_snapshot && snapshot_writer.is_none() {
                     let start = std::time::Instant::now();
-                    match write_atomic(p, &core.snapshot()) {
-                        Ok(()) => { core.dirty_since_snapshot = false; stats.add("snapshots", 1); stats.latency("snapshot", start.elapsed().as_secs_f64() * 1e3); }
-                        Err(e) => tracing::warn!("snapshot failed: {e}"),
-                    }
+                    let bytes = core.snapshot();
+                    core.dirty_since_snapshot = false;
+                    stats.latency("snapshot_copy", start.elapsed().as_secs_f64() * 1e3);
+                    let path = p.clone();
+                    snapshot_writer = Some(std::thread::spawn(move || {
+                        let start = std::time::Instant::now();
+                        write_atomic(&path, &bytes).map(|()| start.elapsed().as_secs_f64() * 1e3)
+                    }));
                 }
             }
             _ = status_tick.tick() => {
@@ -606,6 +646,9 @@ async fn run_async(
             &mut stats,
             pending_latency_from.take(),
         );
+    }
+    if let Some(h) = snapshot_writer.take() {
+        snapshot_finished(h, &mut stats);
     }
     if core.keyframes > 0 || core.volume().block_count() > 0 {
         if let Some(p) = &snapshot_path {
@@ -646,20 +689,51 @@ fn remesh_and_publish(
     let start = std::time::Instant::now();
     let chunks = core.remesh();
     stats.latency("remesh", start.elapsed().as_secs_f64() * 1e3);
+    if !topics::has_subscribers(chunk_pub, &rt.node) {
+        // Nobody listens: a viewer that joins later gets the whole map then.
+        stats.add("chunks_unsent_no_subscriber", chunks.len() as u64);
+        return;
+    }
     let header = rt.header(&config.map_frame);
     let size = core.chunk_size_m();
+    let mut n = 0;
     for c in &chunks {
-        if let Err(e) = publish(
+        match publish(
             chunk_pub,
             &topics::MAP_CHUNK,
             chunk_message(c, header.clone(), size),
         ) {
-            tracing::warn!("{e}");
+            Ok(()) => n += 1,
+            Err(e) => tracing::warn!("{e}"),
         }
     }
-    stats.add("chunks_published", chunks.len() as u64);
+    stats.add("chunks_published", n);
     if let Some(t) = latency_from {
         stats.latency("keyframe_to_chunk", wall_ms_since(t));
+    }
+}
+
+/// Collects a snapshot thread's result into the stats; false when it failed.
+fn snapshot_finished(
+    h: std::thread::JoinHandle<Result<f64, RosError>>,
+    stats: &mut NodeStats,
+) -> bool {
+    match h.join() {
+        Ok(Ok(ms)) => {
+            stats.add("snapshots", 1);
+            stats.latency("snapshot_write", ms);
+            true
+        }
+        Ok(Err(e)) => {
+            stats.add("snapshot_failures", 1);
+            tracing::warn!("snapshot failed: {e}");
+            false
+        }
+        Err(_) => {
+            stats.add("snapshot_failures", 1);
+            tracing::warn!("snapshot thread panicked");
+            false
+        }
     }
 }
 

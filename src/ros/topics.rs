@@ -284,6 +284,18 @@ where
     .map_err(|e| RosError::create(what, e))
 }
 
+/// Whether a subscription is matched to `p` now (from the node's discovery graph).
+///
+/// Large messages are only built and published when this holds: RustDDS 0.15.1 frees a
+/// reliable writer's samples only once every matched reader has acknowledged them, and with
+/// no matched reader at all it counts them as unacknowledged, keeping up to 8192 samples.
+/// Measured here: the fusion node's 36 MB mesh marker, published every second with no rviz2
+/// listening, grew the process to 4.8 GB in two minutes (630 MB with the marker off). For a
+/// volatile topic, not publishing to nobody changes nothing a subscriber can see.
+pub fn has_subscribers<M: Serialize>(p: &Publisher<M>, node: &Node) -> bool {
+    p.get_subscription_count(node) > 0
+}
+
 /// Publishes, mapping the error to one that names the topic.
 pub fn publish<M: Serialize>(p: &Publisher<M>, spec: &TopicSpec, msg: M) -> Result<(), RosError> {
     p.publish(msg).map_err(|e| RosError::Publish {

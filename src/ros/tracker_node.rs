@@ -532,7 +532,11 @@ async fn run_async(
                         m,
                         status,
                     );
-                    if let Err(e) = publish(&keyframe_pub, &topics::KEYFRAME, kf) {
+                    if !topics::has_subscribers(&keyframe_pub, &rt.node) {
+                        // The fusion is not there (volatile topic: nothing is lost by not
+                        // sending; see topics::has_subscribers).
+                        stats.add("keyframes_unsent_no_subscriber", 1);
+                    } else if let Err(e) = publish(&keyframe_pub, &topics::KEYFRAME, kf) {
                         tracing::warn!("{e}");
                     }
                 }
@@ -620,7 +624,11 @@ async fn run_async(
                         m,
                         status,
                     );
-                    if let Err(e) = publish(&keyframe_pub, &topics::KEYFRAME, kf) {
+                    if !topics::has_subscribers(&keyframe_pub, &rt.node) {
+                        // The fusion is not there (volatile topic: nothing is lost by not
+                        // sending; see topics::has_subscribers).
+                        stats.add("keyframes_unsent_no_subscriber", 1);
+                    } else if let Err(e) = publish(&keyframe_pub, &topics::KEYFRAME, kf) {
                         tracing::warn!("{e}");
                     }
                 }
