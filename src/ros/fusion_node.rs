@@ -586,7 +586,10 @@ async fn run_async(
                 if core.changed_since_marker && topics::has_subscribers(&marker_pub, &rt.node) {
                     core.changed_since_marker = false;
                     let m = marker_message(&core.mesh(), rt.header(&config.map_frame), config.marker_max_triangles);
-                    if let Err(e) = publish(&marker_pub, &topics::MESH_MARKER, m) { tracing::warn!("{e}"); }
+                    match publish(&marker_pub, &topics::MESH_MARKER, m) {
+                        Ok(()) => stats.add("markers_published", 1),
+                        Err(e) => tracing::warn!("{e}"),
+                    }
                 }
             }
             _ = snapshot_tick.tick(), if config.snapshot_period_s > 0.0 => {

@@ -486,7 +486,10 @@ async fn run_async(
                 }
             }
             _ = path_tick.tick() => {
-                if path_changed {
+                // Only for a listener (topics::has_subscribers): a 2000-pose path twice a
+                // second to nobody grew the tracker by 300 MB in 10 minutes. The flag stays
+                // set, so a viewer that joins gets the path at the next tick.
+                if path_changed && topics::has_subscribers(&path_pub, &rt.node) {
                     path.header.stamp = path.poses.last().map(|p| p.header.stamp).unwrap_or_default();
                     if let Err(e) = publish(&path_pub, &topics::PATH, path.clone()) { tracing::warn!("{e}"); }
                     path_changed = false;
@@ -586,7 +589,7 @@ async fn run_async(
                         tracing::warn!("{e}");
                     }
                     stats.latency("image_to_pose", latency_ms);
-                    if config.publish_tf {
+                    if config.publish_tf && topics::has_subscribers(&tf_pub, &rt.node) {
                         let tf = tf_message(&pose_stamped, &frame_id);
                         if let Err(e) = publish(&tf_pub, &topics::TF, tf) {
                             tracing::warn!("{e}");

@@ -171,6 +171,61 @@ fn pipeline_tracks_and_maps_a_synthetic_sequence_over_dds() {
     );
 }
 
+/// Triangles of a binary PLY written by edam (`element face N` in its header).
+fn ply_faces(path: &Path) -> usize {
+    let bytes = std::fs::read(path).unwrap();
+    let head = String::from_utf8_lossy(&bytes[..bytes.len().min(2048)]).into_owned();
+    head.lines()
+        .find_map(|l| l.strip_prefix("element face "))
+        .and_then(|n| n.trim().parse().ok())
+        .unwrap_or_else(|| panic!("{}: no face count in the header", path.display()))
+}
+
+#[test]
+fn a_late_viewer_gets_the_whole_map_and_nothing_is_built_for_nobody() {
+    if !netns::enter(
+        module_path!(),
+        "a_late_viewer_gets_the_whole_map_and_nothing_is_built_for_nobody",
+    ) {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let seq = kit::synth_sequence(d, 60);
+    let params = write_params(d, "    marker_period_s: 0.2\n");
+    let _depth = node("depth", &params, d, "");
+    let mut tracker = node("tracker", &params, d, "");
+    let mut fusion = node("fusion", &params, d, "");
+    // The whole sequence is mapped while no one subscribes to the chunks or the marker.
+    let mut rep = replay(&seq, d, &[]);
+    assert_eq!(wait_exit(&mut rep, 90.0), 0, "{}", rep.log_text());
+    std::thread::sleep(Duration::from_millis(1500));
+    // Then a viewer joins.
+    let probe = edam::ros::probe::Probe::start(edam::ros::context::NetworkSettings::loopback(0))
+        .expect("probe");
+    std::thread::sleep(Duration::from_millis(4000));
+    let report = probe.finish().expect("probe report");
+    assert_eq!(fusion.stop(20.0), Some(0), "{}", fusion.log_text());
+    assert_eq!(tracker.stop(20.0), Some(0));
+    let log = fusion.log_text();
+    assert!(counter(&log, "keyframes_fused") > 3, "{log}");
+    assert!(counter(&log, "chunks_unsent_no_subscriber") > 0, "{log}");
+    assert_eq!(counter(&log, "markers_published"), 0, "{log}");
+    let republished = counter(&log, "chunks_republished_for_new_subscribers");
+    assert!(republished > 5, "{log}");
+    // What the late viewer holds is the map: every current chunk, and the same triangles as
+    // the mesh the node wrote at exit.
+    eprintln!(
+        "late viewer: {} chunks, {} triangles; the node re-sent {republished} chunks, left {} unsent",
+        report.chunks.len(),
+        report.triangles(),
+        counter(&log, "chunks_unsent_no_subscriber")
+    );
+    assert_eq!(report.invalid_chunks, 0);
+    assert_eq!(report.chunks.len() as u64, republished, "{log}");
+    assert_eq!(report.triangles(), ply_faces(&d.join("mesh.ply")), "{log}");
+}
+
 #[test]
 fn fusion_killed_mid_stream_resumes_from_its_snapshot() {
     if !netns::enter(
@@ -286,6 +341,14 @@ fn lossy_link_and_malformed_messages_are_counted_and_survived() {
     let d = dir.path();
     let seq = kit::synth_sequence(d, 120);
     let params = write_params(d, "");
+    // Uncapped depth, so that the depth node gets to (and refuses) some of the bad images
+    // rather than sleeping past them.
+    let text = std::fs::read_to_string(&params).unwrap();
+    std::fs::write(
+        &params,
+        text.replace("source: topic\n", "source: topic\n    max_rate_hz: 0.0\n"),
+    )
+    .unwrap();
     let mut depth = node("depth", &params, d, "");
     let mut tracker = node("tracker", &params, d, "");
     let mut fusion = node("fusion", &params, d, "");
