@@ -182,10 +182,10 @@ fn ply_faces(path: &Path) -> usize {
 }
 
 #[test]
-fn a_late_viewer_gets_the_whole_map_and_nothing_is_built_for_nobody() {
+fn a_late_viewer_gets_the_whole_map_on_sim_time_and_nothing_is_built_for_nobody() {
     if !netns::enter(
         module_path!(),
-        "a_late_viewer_gets_the_whole_map_and_nothing_is_built_for_nobody",
+        "a_late_viewer_gets_the_whole_map_on_sim_time_and_nothing_is_built_for_nobody",
     ) {
         return;
     }
@@ -193,6 +193,14 @@ fn a_late_viewer_gets_the_whole_map_and_nothing_is_built_for_nobody() {
     let d = dir.path();
     let seq = kit::synth_sequence(d, 60);
     let params = write_params(d, "    marker_period_s: 0.2\n");
+    // On simulated time from the replay's /clock (which starts at 0 s), so the stamps of
+    // what the nodes make themselves (chunks) must be in the sequence's time, not the wall's.
+    let text = std::fs::read_to_string(&params).unwrap();
+    std::fs::write(
+        &params,
+        format!("/**:\n  ros__parameters:\n    use_sim_time: true\n{text}"),
+    )
+    .unwrap();
     let _depth = node("depth", &params, d, "");
     let mut tracker = node("tracker", &params, d, "");
     let mut fusion = node("fusion", &params, d, "");
@@ -223,6 +231,14 @@ fn a_late_viewer_gets_the_whole_map_and_nothing_is_built_for_nobody() {
     );
     assert_eq!(report.invalid_chunks, 0);
     assert_eq!(report.chunks.len() as u64, republished, "{log}");
+    // 60 frames at 30 Hz: the replay's clock ends near 2 s; the wall clock is ~1.8e9 s.
+    for c in report.chunks.values() {
+        let t = c.header.stamp.sec as f64 + c.header.stamp.nanosec as f64 * 1e-9;
+        assert!(
+            (0.5..10.0).contains(&t),
+            "chunk stamped {t} s: not on /clock time"
+        );
+    }
     assert_eq!(report.triangles(), ply_faces(&d.join("mesh.ply")), "{log}");
 }
 
