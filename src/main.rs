@@ -43,6 +43,9 @@ enum Command {
     Replay(cli::ros::ReplayArgs),
     /// Record topics into a rosbag2 MCAP bag (ROS 2 tools and rosbags read it).
     Record(cli::ros::RecordArgs),
+    /// List, get or set a running node's parameters over DDS (as `ros2 param`).
+    #[command(subcommand)]
+    Param(cli::ros::ParamCommand),
     /// Run the demo: synthesise a sequence and run every stage that exists on it.
     Demo(cli::demo::DemoArgs),
 }
@@ -64,6 +67,7 @@ fn main() -> std::process::ExitCode {
         Command::Launch(args) => cli::ros::run_launch(args),
         Command::Replay(args) => cli::ros::run_replay(args),
         Command::Record(args) => cli::ros::run_record(args),
+        Command::Param(cmd) => cli::ros::run_param(cmd),
     };
     // The one place where an error becomes an exit code.
     match result {

@@ -351,3 +351,102 @@ pub fn run_record(args: RecordArgs) -> anyhow::Result<()> {
     println!("{}", serde_json::to_string(&report)?);
     Ok(())
 }
+
+/// `edam param`: the parameter services of a running node, as `ros2 param` calls them.
+#[derive(Debug, clap::Subcommand)]
+pub enum ParamCommand {
+    /// Every parameter name of NODE.
+    List {
+        /// `tracker` or `/edam/tracker`.
+        node: String,
+        #[command(flatten)]
+        opts: ParamOpts,
+    },
+    /// The values of parameters of NODE.
+    Get {
+        /// `tracker` or `/edam/tracker`.
+        node: String,
+        /// Parameter names (dotted: `tracker.levels`).
+        #[arg(required = true)]
+        names: Vec<String>,
+        #[command(flatten)]
+        opts: ParamOpts,
+    },
+    /// Set a parameter (edam's nodes refuse: they read parameters at start; exit 1).
+    Set {
+        /// `tracker` or `/edam/tracker`.
+        node: String,
+        /// Parameter name.
+        name: String,
+        /// Value, parsed as YAML (`true`, `3`, `0.5`, else a string).
+        value: String,
+        #[command(flatten)]
+        opts: ParamOpts,
+    },
+}
+
+/// Flags of `edam param`.
+#[derive(Debug, clap::Args)]
+pub struct ParamOpts {
+    /// Seconds to wait for the node's services.
+    #[arg(long, default_value_t = 10.0)]
+    pub timeout_s: f64,
+    #[command(flatten)]
+    pub net: NetArgs,
+}
+
+fn qualified(node: &str) -> String {
+    if node.starts_with('/') {
+        node.to_string()
+    } else {
+        format!("/edam/{node}")
+    }
+}
+
+/// Runs `edam param`.
+pub fn run_param(cmd: ParamCommand) -> anyhow::Result<()> {
+    use edam::ros::param_client::{self, ParamReply, ParamRequest};
+    let (node, request, opts) = match cmd {
+        ParamCommand::List { node, opts } => (node, ParamRequest::List, opts),
+        ParamCommand::Get { node, names, opts } => (node, ParamRequest::Get(names), opts),
+        ParamCommand::Set {
+            node,
+            name,
+            value,
+            opts,
+        } => (
+            node,
+            ParamRequest::Set(name, param_client::parse_value(&value)),
+            opts,
+        ),
+    };
+    let node = qualified(&node);
+    match param_client::call(&node, &request, &opts.net.settings()?, opts.timeout_s)? {
+        ParamReply::Names(names) => {
+            for n in names {
+                println!("  {n}");
+            }
+        }
+        ParamReply::Values(values) => {
+            for (name, v) in values {
+                if values_len_one(&request) {
+                    println!("{}", param_client::format_value(&v));
+                } else {
+                    println!("{name}: {}", param_client::format_value(&v));
+                }
+            }
+        }
+        ParamReply::Set { successful, reason } => {
+            if successful {
+                println!("Set parameter successful");
+            } else {
+                anyhow::bail!("setting the parameter failed: {reason}");
+            }
+        }
+    }
+    Ok(())
+}
+
+fn values_len_one(r: &edam::ros::param_client::ParamRequest) -> bool {
+    matches!(r, edam::ros::param_client::ParamRequest::Get(n) if n.len() == 1)
+}

@@ -201,7 +201,7 @@ pub fn record(
     net: &NetworkSettings,
 ) -> Result<RecordReport, RosError> {
     let mut writer = BagWriter::create(out)?;
-    let mut rt = NodeRuntime::start("record", ros2_client::NodeOptions::new(), net)?;
+    let mut rt = NodeRuntime::start("record", ros2_client::NodeOptions::new(), net, false)?;
     let mut sources = Vec::new();
     for (topic, type_name) in topics_and_types {
         match make_source(&mut rt.node, topic, type_name)? {
@@ -257,7 +257,7 @@ pub fn replay_bag(
     net: &NetworkSettings,
 ) -> Result<BTreeMap<String, u64>, RosError> {
     let mut reader = BagReader::open(path)?;
-    let mut rt = NodeRuntime::start("replay", ros2_client::NodeOptions::new(), net)?;
+    let mut rt = NodeRuntime::start("replay", ros2_client::NodeOptions::new(), net, false)?;
     let mut sinks: BTreeMap<String, Sink> = BTreeMap::new();
     for t in reader.topics().to_vec() {
         match make_sink(&mut rt.node, &t.name, &t.type_name)? {

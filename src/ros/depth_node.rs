@@ -153,7 +153,7 @@ async fn run_async(
     mut estimator: Option<OnnxDepthEstimator>,
 ) -> Result<(), RosError> {
     let options = super::params::node_options(&config, use_sim_time);
-    let mut rt = NodeRuntime::start("depth", options, &net)?;
+    let mut rt = NodeRuntime::start("depth", options, &net, use_sim_time)?;
     let node = &mut rt.node;
     let image_sub = topics::subscription::<msgs::Image>(node, &topics::IMAGE)?;
     let info_sub = topics::subscription::<msgs::CameraInfo>(node, &topics::CAMERA_INFO)?;

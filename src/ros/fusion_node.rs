@@ -45,7 +45,8 @@ pub struct FusionNodeConfig {
     pub status_period_s: f64,
     /// Snapshot file of the volume; empty: no snapshots.
     pub snapshot_path: String,
-    /// Seconds between snapshots (when the map changed).
+    /// Seconds between snapshots (when the map changed); at least 20 times what the last
+    /// snapshot cost, so a large map is not copied more than ~5 % of the time.
     pub snapshot_period_s: f64,
     /// Load `snapshot_path` at start when it exists.
     pub resume: bool,
@@ -470,7 +471,7 @@ async fn run_async(
         core.restore(s);
     }
     let options = super::params::node_options(&config, use_sim_time);
-    let mut rt = NodeRuntime::start("fusion", options, &net)?;
+    let mut rt = NodeRuntime::start("fusion", options, &net, use_sim_time)?;
     let node = &mut rt.node;
     let keyframe_sub = topics::subscription::<msgs::Keyframe>(node, &topics::KEYFRAME)?;
     let chunk_pub = topics::publisher::<msgs::MeshChunk>(node, &topics::MAP_CHUNK)?;
@@ -500,6 +501,9 @@ async fn run_async(
     let mut last_remesh: Option<std::time::Instant> = None;
     let mut chunk_subscribers = 0;
     let mut snapshot_writer: Option<std::thread::JoinHandle<Result<f64, RosError>>> = None;
+    // A big map costs a second or more per snapshot (copy plus write): snapshots then come at
+    // most every 20 costs, so they never take more than ~5 % of the node's time.
+    let mut snapshot_due: Option<(std::time::Instant, f64)> = None;
     let mut shutdown = std::pin::pin!(shutdown_signal());
     stats.update_rates(rt.uptime_s());
     // A restored map is published at once, for viewers that start with the node.
@@ -603,11 +607,16 @@ async fn run_async(
                 {
                     core.dirty_since_snapshot = true; // retried now
                 }
-                if let Some(p) = &snapshot_path && core.dirty_since_snapshot && snapshot_writer.is_none() {
+                let due = snapshot_due.is_none_or(|(t, cost_s)| t.elapsed().as_secs_f64() >= (20.0 * cost_s).max(config.snapshot_period_s) - 0.01);
+                if let Some(p) = &snapshot_path && core.dirty_since_snapshot && snapshot_writer.is_none() && due {
                     let start = std::time::Instant::now();
                     let bytes = core.snapshot();
                     core.dirty_since_snapshot = false;
-                    stats.latency("snapshot_copy", start.elapsed().as_secs_f64() * 1e3);
+                    let copy_ms = start.elapsed().as_secs_f64() * 1e3;
+                    stats.latency("snapshot_copy", copy_ms);
+                    // The write's cost is counted as the last one's (it runs on its thread).
+                    let write_ms = stats.latency_quantile("snapshot_write", 0.5).unwrap_or(0.0);
+                    snapshot_due = Some((start, (copy_ms + write_ms) * 1e-3));
                     let path = p.clone();
                     snapshot_writer = Some(std::thread::spawn(move || {
                         let start = std::time::Instant::now();

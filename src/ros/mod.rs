@@ -11,6 +11,7 @@ pub mod depth_node;
 pub mod diag;
 pub mod fusion_node;
 pub mod launch;
+pub mod param_client;
 pub mod params;
 pub mod probe;
 pub mod replay;

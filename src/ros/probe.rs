@@ -91,7 +91,7 @@ async fn run(
     stop: Arc<AtomicBool>,
     ready: std::sync::mpsc::Sender<()>,
 ) -> Result<ProbeReport, RosError> {
-    let mut rt = NodeRuntime::start("probe", ros2_client::NodeOptions::new(), &net)?;
+    let mut rt = NodeRuntime::start("probe", ros2_client::NodeOptions::new(), &net, false)?;
     let node = &mut rt.node;
     let pose_sub = topics::subscription::<msgs::PoseStamped>(node, &topics::POSE)?;
     let chunk_sub = topics::subscription::<msgs::MeshChunk>(node, &topics::MAP_CHUNK)?;

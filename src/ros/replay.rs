@@ -137,7 +137,7 @@ pub fn replay_dataset(
             expected: "at least one frame".into(),
         }));
     }
-    let mut rt = NodeRuntime::start("replay", ros2_client::NodeOptions::new(), net)?;
+    let mut rt = NodeRuntime::start("replay", ros2_client::NodeOptions::new(), net, false)?;
     let pubs = make_publishers(&mut rt, options.inject_faults_every > 0)?;
     wait_for_subscribers(&rt, &pubs.image, options)?;
     let header0 = Header {

@@ -1,5 +1,6 @@
 //! What every node process shares: the context, the spinner thread, signals and clocks.
 
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use ros2_client::{Context, Node, NodeName, NodeOptions, ROSTime};
@@ -8,21 +9,31 @@ use super::RosError;
 use super::context::{NetworkSettings, create_context};
 use crate::msgs::{Header, Time};
 
-/// A running ROS 2 node with its spinner on a background thread (parameter services,
-/// `/clock` for `use_sim_time`, graph events).
+/// A running ROS 2 node with its spinner on a background thread (parameter services, graph
+/// events) and, with `use_sim_time`, its own `/clock` reader.
 pub struct NodeRuntime {
     /// The node.
     pub node: Node,
     _context: Context,
     started: Instant,
+    /// The newest `/clock` (`None` until the first) when on simulated time.
+    sim_clock: Option<Arc<Mutex<Option<Time>>>>,
 }
 
 impl NodeRuntime {
     /// Creates node `/edam/<name>` on a participant built from `settings`.
+    ///
+    /// With `use_sim_time`, the node's clock ([`NodeRuntime::now`]) is the newest
+    /// `rosgraph_msgs/Clock` on `/clock`, read by our own subscription: ros2-client 0.12.1's
+    /// built-in one declares `/clock` as `builtin_interfaces/Time`. A DDS that matches on type
+    /// names, as Fast DDS (Jazzy's default) does, would not pair that reader with the
+    /// `rosgraph_msgs/Clock` writer of `ros2 bag play --clock`. (Cyclone DDS 11 paired either
+    /// in `tests/interop`; Fast DDS is not available here to check.)
     pub fn start(
         name: &str,
         options: NodeOptions,
         settings: &NetworkSettings,
+        use_sim_time: bool,
     ) -> Result<Self, RosError> {
         let context = create_context(settings)?;
         let node_name = NodeName::new("/edam", name)
@@ -42,10 +53,41 @@ impl NodeRuntime {
                 }
             })
             .map_err(|e| RosError::Runtime(format!("cannot start the spinner thread: {e}")))?;
+        let sim_clock = if use_sim_time {
+            let clock = Arc::new(Mutex::new(None));
+            let sub = super::topics::subscription::<crate::msgs::Clock>(
+                &mut node,
+                &super::topics::CLOCK,
+            )?;
+            let latest = clock.clone();
+            std::thread::Builder::new()
+                .name(format!("{name}-clock"))
+                .spawn(move || {
+                    futures::executor::block_on(async {
+                        use futures::StreamExt as _;
+                        let mut stream = std::pin::pin!(sub.async_stream());
+                        while let Some(r) = stream.next().await {
+                            match r {
+                                Ok((c, _)) => {
+                                    if let Ok(mut t) = latest.lock() {
+                                        *t = Some(c.clock);
+                                    }
+                                }
+                                Err(e) => tracing::warn!("undecodable /clock dropped: {e:?}"),
+                            }
+                        }
+                    })
+                })
+                .map_err(|e| RosError::Runtime(format!("cannot start the clock thread: {e}")))?;
+            Some(clock)
+        } else {
+            None
+        };
         Ok(Self {
             node,
             _context: context,
             started: Instant::now(),
+            sim_clock,
         })
     }
 
@@ -54,9 +96,13 @@ impl NodeRuntime {
         self.started.elapsed().as_secs_f64()
     }
 
-    /// The node's clock: `/clock` when `use_sim_time` is set, else the system clock.
+    /// The node's clock: the newest `/clock` when on simulated time (time zero before the
+    /// first, as in rclcpp), else the system clock.
     pub fn now(&self) -> Time {
-        ros_time_to_msg(self.node.time_now())
+        match &self.sim_clock {
+            Some(clock) => clock.lock().ok().and_then(|t| *t).unwrap_or_default(),
+            None => time_from_ns(wall_now_ns()),
+        }
     }
 
     /// A header at the node's current time.

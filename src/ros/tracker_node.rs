@@ -343,7 +343,7 @@ async fn run_async(
     use_sim_time: bool,
 ) -> Result<(), RosError> {
     let options = super::params::node_options(&config, use_sim_time);
-    let mut rt = NodeRuntime::start("tracker", options, &net)?;
+    let mut rt = NodeRuntime::start("tracker", options, &net, use_sim_time)?;
     let node = &mut rt.node;
     let image_sub = topics::subscription::<msgs::Image>(node, &topics::IMAGE)?;
     let info_sub = topics::subscription::<msgs::CameraInfo>(node, &topics::CAMERA_INFO)?;

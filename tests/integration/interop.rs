@@ -48,8 +48,12 @@ fn cyclone_python() -> Option<PathBuf> {
 
 fn write_params(dir: &Path) -> PathBuf {
     let params = dir.join("params.yaml");
+    // All nodes on simulated time from the peer's /clock (rosgraph_msgs/Clock, as `ros2 bag
+    // play --clock` publishes it): the chunks the fusion node stamps itself must carry the
+    // peer's time, not the wall clock's.
     let text = format!(
-        "depth:\n  ros__parameters:\n    source: topic\n\
+        "/**:\n  ros__parameters:\n    use_sim_time: true\n\
+         depth:\n  ros__parameters:\n    source: topic\n\
          tracker:\n  ros__parameters:\n    trajectory_out: {}\n\
          fusion:\n  ros__parameters:\n    mesh_out: {}\n",
         dir.join("traj.txt").display(),
@@ -136,6 +140,7 @@ fn cyclone_dds_peer_drives_the_nodes() {
             "60",
             "--timeout-s",
             "60",
+            "--clock",
         ]);
     let mut peer = kit::Proc::spawn("cyclone peer", peer_cmd, &dir.path().join("peer.log"));
     let peer_rc = wait_exit(&mut peer, 240.0);
@@ -210,6 +215,19 @@ fn cyclone_dds_peer_drives_the_nodes() {
     assert_eq!(r["vertices_finite"], true, "{r}");
     assert_eq!(r["vertices_in_box"], true, "{r}");
     assert_eq!(r["chunk_frame_ids"], serde_json::json!(["map"]));
+    // On the peer's clock: between its first frame's stamp and a second after its last.
+    let (lo, hi) = (
+        f64_of(&r, "chunk_stamp_ns_min"),
+        f64_of(&r, "chunk_stamp_ns_max"),
+    );
+    let (first, last) = (
+        f64_of(&r, "first_sent_stamp_ns"),
+        f64_of(&r, "last_sent_stamp_ns"),
+    );
+    assert!(
+        first <= lo && hi <= last + 1e9,
+        "chunk stamps {lo}..{hi} ns are not on the peer's /clock ({first}..{last} ns)"
+    );
     // The chunk topic is reliable: the peer gets every chunk the fusion node published (its
     // summary on exit says how many).
     let published = counter_in_log(&launch_log, "chunks_published")

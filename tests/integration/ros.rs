@@ -557,3 +557,82 @@ fn record_then_replay_a_bag_through_the_tracker() {
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["topics"]["/edam/pose"]["count"].as_u64(), Some(n), "{v}");
 }
+
+#[test]
+fn parameters_are_served_as_ros2_param_sees_them() {
+    if !netns::enter(
+        module_path!(),
+        "parameters_are_served_as_ros2_param_sees_them",
+    ) {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let params = write_params(d, "");
+    let mut tracker = node("tracker", &params, d, "");
+    let param = |args: &[&str]| {
+        run(edam()
+            .arg("param")
+            .args(args)
+            .args(["--localhost", "--timeout-s", "30"]))
+    };
+    // list: every field of the tracker's config, dotted, plus use_sim_time.
+    let out = param(&["list", "tracker"]);
+    assert!(out.status.success(), "{}", text(&out));
+    let names: Vec<String> = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(|l| l.trim().to_string())
+        .collect();
+    for want in [
+        "use_sim_time",
+        "map_frame",
+        "trajectory_out",
+        "tracker.levels",
+        "tracker.keyframe.max_interval",
+    ] {
+        assert!(names.iter().any(|n| n == want), "{want} not in {names:?}");
+    }
+    // get: the values the params file (and the defaults under it) gave.
+    let out = param(&["get", "/edam/tracker", "tracker.levels"]);
+    assert!(out.status.success(), "{}", text(&out));
+    assert_eq!(
+        String::from_utf8_lossy(&out.stdout).trim(),
+        "Integer value is: 3"
+    );
+    let out = param(&["get", "tracker", "trajectory_out", "map_frame"]);
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        stdout.contains(&format!(
+            "trajectory_out: String value is: {}/traj.txt",
+            d.display()
+        )) && stdout.contains("map_frame: String value is: map"),
+        "{stdout}"
+    );
+    // set: a change is refused with the reason (parameters are read at start); the value
+    // it already has is accepted.
+    let out = param(&["set", "tracker", "tracker.levels", "4"]);
+    assert_eq!(out.status.code(), Some(1), "{}", text(&out));
+    assert!(
+        text(&out).contains("read when the node starts"),
+        "{}",
+        text(&out)
+    );
+    let out = param(&["set", "tracker", "tracker.levels", "3"]);
+    assert!(out.status.success(), "{}", text(&out));
+    // A node that is not there: a clear error, not a hang.
+    let out = run(edam().args([
+        "param",
+        "list",
+        "nosuchnode",
+        "--localhost",
+        "--timeout-s",
+        "2",
+    ]));
+    assert_eq!(out.status.code(), Some(1));
+    assert!(
+        text(&out).contains("/edam/nosuchnode: no parameter service"),
+        "{}",
+        text(&out)
+    );
+    assert_eq!(tracker.stop(20.0), Some(0), "{}", tracker.log_text());
+}

@@ -79,6 +79,9 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--box-margin-m", type=float, default=0.005)
     p.add_argument("--box-half-m", type=float, default=0.5,
                    help="without a GT mesh: the map must lie within this cube around the origin")
+    p.add_argument("--clock", action="store_true",
+                   help="also publish /clock (rosgraph_msgs/Clock, as `ros2 bag play --clock`) "
+                        "at each frame's stamp, for nodes on use_sim_time")
     p.add_argument("--xcdr2", action="store_true",
                    help="offer XCDR2 instead of XCDR1 (diagnosis only: edam's RustDDS readers accept "
                         "only XCDR1, so the endpoints do not match)")
@@ -311,6 +314,11 @@ class MeshChunk(IdlStruct, typename="edam_msgs::msg::dds_::MeshChunk_"):
     triangles: sequence[uint32] = field(default_factory=list)
 
 
+@dataclass
+class Clock(IdlStruct, typename="rosgraph_msgs::msg::dds_::Clock_"):
+    clock: Time = field(default_factory=Time)
+
+
 # ---------------------------------------------------------------- the run
 
 def time_msg(stamp_ns: int) -> Time:
@@ -415,6 +423,11 @@ def run(args, frames, messages, k, width, height, gt, box, box_from) -> int:
     w_info = DataWriter(dp, t_info, qos=qos_latched)
     w_image = DataWriter(dp, t_image, qos=qos_sensor)
     w_depth = DataWriter(dp, t_depth, qos=qos_sensor)
+    w_clock = None
+    if args.clock:
+        qos_clock = Qos(Policy.Reliability.BestEffort, Policy.Durability.Volatile,
+                        Policy.History.KeepLast(1), writer_repr)
+        w_clock = DataWriter(dp, Topic(dp, "rt/clock", Clock), qos=qos_clock)
     r_pose = DataReader(dp, t_pose, qos=qos_pose)
     r_chunk = DataReader(dp, t_chunk, qos=qos_chunk)
 
@@ -491,6 +504,8 @@ def run(args, frames, messages, k, width, height, gt, box, box_from) -> int:
             late += 1
         if i % 30 == 0 and i > 0:
             w_info.write(info)
+        if w_clock is not None:
+            w_clock.write(Clock(clock=time_msg(fr.stamp_ns)))
         # Depth first, as a stereo scope's driver would have it ready with the image.
         if depth_msg is not None:
             w_depth.write(depth_msg)
@@ -613,6 +628,9 @@ def run(args, frames, messages, k, width, height, gt, box, box_from) -> int:
         "vertices_min_m": lo_seen if chunks else None,
         "vertices_max_m": hi_seen if chunks else None,
         "chunk_frame_ids": sorted({c.header.frame_id for c in chunks}),
+        "chunk_stamp_ns_min": min((stamp_ns_of(c.header) for c in chunks), default=None),
+        "chunk_stamp_ns_max": max((stamp_ns_of(c.header) for c in chunks), default=None),
+        "last_sent_stamp_ns": frames[len(messages) - 1].stamp_ns if messages else None,
     })
     print(json.dumps(report), flush=True)
     if not poses and not chunks:
