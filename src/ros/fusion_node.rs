@@ -563,15 +563,7 @@ async fn run_async(
                 // still in the writer's history (keep last 256).
                 let subscribers = chunk_pub.get_subscription_count(&rt.node);
                 if subscribers > chunk_subscribers {
-                    let header = rt.header(&config.map_frame);
-                    let size = core.chunk_size_m();
-                    let mut n = 0;
-                    for c in core.chunks() {
-                        match publish(&chunk_pub, &topics::MAP_CHUNK, chunk_message(c, header.clone(), size)) {
-                            Ok(()) => n += 1,
-                            Err(e) => tracing::warn!("{e}"),
-                        }
-                    }
+                    let n = publish_chunks(&chunk_pub, rt.header(&config.map_frame), core.chunk_size_m(), core.chunks());
                     stats.add("chunks_published", n);
                     stats.add("chunks_republished_for_new_subscribers", n);
                 }
@@ -706,23 +698,37 @@ fn remesh_and_publish(
         stats.add("chunks_unsent_no_subscriber", chunks.len() as u64);
         return;
     }
-    let header = rt.header(&config.map_frame);
-    let size = core.chunk_size_m();
+    let n = publish_chunks(
+        chunk_pub,
+        rt.header(&config.map_frame),
+        core.chunk_size_m(),
+        &chunks,
+    );
+    stats.add("chunks_published", n);
+    if let Some(t) = latency_from {
+        stats.latency("keyframe_to_chunk", wall_ms_since(t));
+    }
+}
+
+/// Publishes `chunks` with one header; returns how many went out (failures are logged).
+fn publish_chunks<'a>(
+    chunk_pub: &ros2_client::Publisher<msgs::MeshChunk>,
+    header: Header,
+    chunk_size_m: f32,
+    chunks: impl IntoIterator<Item = &'a MeshChunk>,
+) -> u64 {
     let mut n = 0;
-    for c in &chunks {
+    for c in chunks {
         match publish(
             chunk_pub,
             &topics::MAP_CHUNK,
-            chunk_message(c, header.clone(), size),
+            chunk_message(c, header.clone(), chunk_size_m),
         ) {
             Ok(()) => n += 1,
             Err(e) => tracing::warn!("{e}"),
         }
     }
-    stats.add("chunks_published", n);
-    if let Some(t) = latency_from {
-        stats.latency("keyframe_to_chunk", wall_ms_since(t));
-    }
+    n
 }
 
 /// Collects a snapshot thread's result into the stats; false when it failed.
