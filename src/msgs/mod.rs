@@ -359,8 +359,18 @@ pub struct Keyframe {
     pub pose: PoseMsg,
     /// The pseudo-RGBD frame.
     pub frame: PseudoRgbd,
-    /// 0 ok, 1 degraded, 2 re-anchored.
+    /// [`Keyframe::STATUS_OK`], [`Keyframe::STATUS_DEGRADED`] or [`Keyframe::STATUS_REANCHORED`].
     pub status: u8,
+}
+
+impl Keyframe {
+    /// Tracked normally.
+    pub const STATUS_OK: u8 = 0;
+    /// Tracked, but the tracker flagged the frame as degraded.
+    pub const STATUS_DEGRADED: u8 = 1;
+    /// Made on a lost frame: the pose is the motion model's guess, which anchors tracking but
+    /// is not a measurement to fuse.
+    pub const STATUS_REANCHORED: u8 = 2;
 }
 
 /// `edam_msgs/MeshChunk`.

@@ -110,9 +110,6 @@ impl FusionNodeConfig {
     }
 }
 
-/// `edam_msgs/Keyframe` status of a keyframe made on a lost frame.
-const STATUS_REANCHORED: u8 = 2;
-
 /// Snapshot file: magic, version, map epoch, keyframes fused, then the volume's own format
 /// (which has its own magic, version and checksum).
 const SNAPSHOT_MAGIC: &[u8; 8] = b"EDAMSNAP";
@@ -523,7 +520,7 @@ async fn run_async(
                         .map_err(RosError::from)
                         .and_then(|f| Pose::try_from(&kf.pose).map(|p| (f, p)).map_err(RosError::from));
                     match decoded {
-                        Ok(_) if kf.status == STATUS_REANCHORED => {
+                        Ok(_) if kf.status == msgs::Keyframe::STATUS_REANCHORED => {
                             // The tracker lost this frame: its pose is a guess that anchors
                             // tracking, not a measurement to fuse.
                             stats.add("keyframes_reanchor_not_fused", 1);

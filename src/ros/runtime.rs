@@ -122,11 +122,6 @@ pub fn time_from_ns(ns: i64) -> Time {
     }
 }
 
-/// A `ROSTime` as a message time.
-pub fn ros_time_to_msg(t: ROSTime) -> Time {
-    time_from_ns(t.to_nanos())
-}
-
 /// Wall-clock nanoseconds since the Unix epoch (what DDS source timestamps count).
 pub fn wall_now_ns() -> i64 {
     std::time::SystemTime::now()

@@ -525,7 +525,11 @@ async fn run_async(
                     );
                 }
                 if let Some(m) = depth_msg {
-                    let status = if reanchored { 2 } else { 0 };
+                    let status = if reanchored {
+                        msgs::Keyframe::STATUS_REANCHORED
+                    } else {
+                        msgs::Keyframe::STATUS_OK
+                    };
                     let kf = keyframe_msg(
                         &config,
                         &core,
@@ -535,13 +539,7 @@ async fn run_async(
                         m,
                         status,
                     );
-                    if !topics::has_subscribers(&keyframe_pub, &rt.node) {
-                        // The fusion is not there (volatile topic: nothing is lost by not
-                        // sending; see topics::has_subscribers).
-                        stats.add("keyframes_unsent_no_subscriber", 1);
-                    } else if let Err(e) = publish(&keyframe_pub, &topics::KEYFRAME, kf) {
-                        tracing::warn!("{e}");
-                    }
+                    send_keyframe(&keyframe_pub, &rt, &mut stats, kf);
                 }
             }
             Outcome::Tracked(t) => {
@@ -612,11 +610,11 @@ async fn run_async(
                 if let (Some(id), Some(m)) = (t.keyframe_id, depth_msg) {
                     stats.add("keyframes", 1);
                     let status = if r.reanchored {
-                        2
+                        msgs::Keyframe::STATUS_REANCHORED
                     } else if r.status == TrackingStatus::Degraded {
-                        1
+                        msgs::Keyframe::STATUS_DEGRADED
                     } else {
-                        0
+                        msgs::Keyframe::STATUS_OK
                     };
                     let kf = keyframe_msg(
                         &config,
@@ -627,13 +625,7 @@ async fn run_async(
                         m,
                         status,
                     );
-                    if !topics::has_subscribers(&keyframe_pub, &rt.node) {
-                        // The fusion is not there (volatile topic: nothing is lost by not
-                        // sending; see topics::has_subscribers).
-                        stats.add("keyframes_unsent_no_subscriber", 1);
-                    } else if let Err(e) = publish(&keyframe_pub, &topics::KEYFRAME, kf) {
-                        tracing::warn!("{e}");
-                    }
+                    send_keyframe(&keyframe_pub, &rt, &mut stats, kf);
                 }
             }
         }
@@ -666,6 +658,21 @@ fn tf_message(pose: &msgs::PoseStamped, child: &str) -> msgs::TfMessage {
                 rotation: pose.pose.orientation,
             },
         }],
+    }
+}
+
+/// Publishes a keyframe when the fusion node listens; counts it unsent otherwise (volatile
+/// topic: nothing a subscriber could see is lost; see topics::has_subscribers).
+fn send_keyframe(
+    keyframe_pub: &ros2_client::Publisher<msgs::Keyframe>,
+    rt: &NodeRuntime,
+    stats: &mut NodeStats,
+    kf: msgs::Keyframe,
+) {
+    if !topics::has_subscribers(keyframe_pub, &rt.node) {
+        stats.add("keyframes_unsent_no_subscriber", 1);
+    } else if let Err(e) = publish(keyframe_pub, &topics::KEYFRAME, kf) {
+        tracing::warn!("{e}");
     }
 }
 
