@@ -1,7 +1,7 @@
 //! Analytic scenes for the fusion tests: depth rendered by ray casting a plane, a sphere, a
 //! capped cylinder seen from inside or a thin plate in front of a wall.
 
-use nalgebra::{Point3, Vector3};
+use nalgebra::Vector3;
 
 use crate::geometry::{PinholeCamera, Pose};
 use crate::image::{DepthImage, Rgb8Image};
@@ -16,6 +16,27 @@ pub(crate) fn plane_depth(camera: &PinholeCamera, z_m: f32) -> DepthImage {
     DepthImage::new(camera.width, camera.height, z_m)
 }
 
+/// Z-depth by ray casting: for every pixel centre, `hit(origin, direction)` returns the ray
+/// parameter of the surface (both in the world frame; the direction has unit camera z, so the
+/// parameter is the z-depth), or `None`. Non-positive and non-finite hits stay NaN.
+fn ray_cast(
+    camera: &PinholeCamera,
+    world_from_camera: &Pose,
+    hit: impl Fn(&Vector3<f64>, &Vector3<f64>) -> Option<f64>,
+) -> DepthImage {
+    let mut depth = DepthImage::new(camera.width, camera.height, f32::NAN);
+    let o = world_from_camera.translation.vector;
+    for v in 0..camera.height {
+        for u in 0..camera.width {
+            let d = world_from_camera.rotation * camera.unproject(u as f64, v as f64, 1.0);
+            if let Some(s) = hit(&o, &d).filter(|s| s.is_finite() && *s > 0.0) {
+                depth.set(u, v, s as f32);
+            }
+        }
+    }
+    depth
+}
+
 /// Z-depth of a sphere seen from `world_from_camera` (nearest intersection of each pixel
 /// centre's ray), NaN where the ray misses.
 pub(crate) fn sphere_depth(
@@ -24,28 +45,15 @@ pub(crate) fn sphere_depth(
     centre_in_world: &Vector3<f64>,
     radius_m: f64,
 ) -> DepthImage {
-    let camera_from_world = world_from_camera.inverse();
-    let c = camera_from_world
-        .transform_point(&Point3::from(*centre_in_world))
-        .coords;
-    let mut depth = DepthImage::new(camera.width, camera.height, f32::NAN);
-    for v in 0..camera.height {
-        for u in 0..camera.width {
-            let ray = camera.unproject(u as f64, v as f64, 1.0);
-            // |s ray - c|^2 = r^2, s = z-depth because ray.z = 1.
-            let a = ray.norm_squared();
-            let b = -2.0 * ray.dot(&c);
-            let cc = c.norm_squared() - radius_m * radius_m;
-            let disc = b * b - 4.0 * a * cc;
-            if disc >= 0.0 {
-                let s = (-b - disc.sqrt()) / (2.0 * a);
-                if s > 0.0 {
-                    depth.set(u, v, s as f32);
-                }
-            }
-        }
-    }
-    depth
+    ray_cast(camera, world_from_camera, |o, d| {
+        // |o + s d - centre|^2 = r^2.
+        let oc = o - centre_in_world;
+        let a = d.norm_squared();
+        let b = 2.0 * d.dot(&oc);
+        let c = oc.norm_squared() - radius_m * radius_m;
+        let disc = b * b - 4.0 * a * c;
+        (disc >= 0.0).then(|| (-b - disc.sqrt()) / (2.0 * a))
+    })
 }
 
 /// Z-depth of the cylinder `x^2 + y^2 = radius_m^2`, capped by the plane `z = cap_z_m`, seen
@@ -57,28 +65,19 @@ pub(crate) fn tube_depth(
     radius_m: f64,
     cap_z_m: f64,
 ) -> DepthImage {
-    let mut depth = DepthImage::new(camera.width, camera.height, f32::NAN);
-    let o = world_from_camera.translation.vector;
-    for v in 0..camera.height {
-        for u in 0..camera.width {
-            // World direction with unit camera z, so the ray parameter is the z-depth.
-            let d = world_from_camera.rotation * camera.unproject(u as f64, v as f64, 1.0);
-            let a = d.x * d.x + d.y * d.y;
-            let b = 2.0 * (o.x * d.x + o.y * d.y);
-            let c = o.x * o.x + o.y * o.y - radius_m * radius_m;
-            let mut s = f64::INFINITY;
-            if a > 0.0 {
-                s = (-b + (b * b - 4.0 * a * c).max(0.0).sqrt()) / (2.0 * a);
-            }
-            if d.z > 0.0 {
-                s = s.min((cap_z_m - o.z) / d.z);
-            }
-            if s.is_finite() && s > 0.0 {
-                depth.set(u, v, s as f32);
-            }
+    ray_cast(camera, world_from_camera, |o, d| {
+        let a = d.x * d.x + d.y * d.y;
+        let b = 2.0 * (o.x * d.x + o.y * d.y);
+        let c = o.x * o.x + o.y * o.y - radius_m * radius_m;
+        let mut s = f64::INFINITY;
+        if a > 0.0 {
+            s = (-b + (b * b - 4.0 * a * c).max(0.0).sqrt()) / (2.0 * a);
         }
-    }
-    depth
+        if d.z > 0.0 {
+            s = s.min((cap_z_m - o.z) / d.z);
+        }
+        Some(s)
+    })
 }
 
 /// Z-depth of an infinitely thin square plate `|x|, |y| <= half_size_m` at `z = plate_z_m`
@@ -90,27 +89,20 @@ pub(crate) fn plate_depth(
     plate_z_m: f64,
     wall_z_m: f64,
 ) -> DepthImage {
-    let mut depth = DepthImage::new(camera.width, camera.height, f32::NAN);
-    let o = world_from_camera.translation.vector;
-    for v in 0..camera.height {
-        for u in 0..camera.width {
-            let d = world_from_camera.rotation * camera.unproject(u as f64, v as f64, 1.0);
-            if d.z <= 0.0 {
-                continue;
-            }
-            let s_plate = (plate_z_m - o.z) / d.z;
-            let hit = o + d * s_plate;
-            let s = if s_plate > 0.0 && hit.x.abs() <= half_size_m && hit.y.abs() <= half_size_m {
+    ray_cast(camera, world_from_camera, |o, d| {
+        if d.z <= 0.0 {
+            return None;
+        }
+        let s_plate = (plate_z_m - o.z) / d.z;
+        let hit = o + d * s_plate;
+        Some(
+            if s_plate > 0.0 && hit.x.abs() <= half_size_m && hit.y.abs() <= half_size_m {
                 s_plate
             } else {
                 (wall_z_m - o.z) / d.z
-            };
-            if s > 0.0 {
-                depth.set(u, v, s as f32);
-            }
-        }
-    }
-    depth
+            },
+        )
+    })
 }
 
 /// A colour image with a horizontal gradient, so colour interpolation can be checked.

@@ -12,17 +12,22 @@ fn model(name: &str) -> PathBuf {
     repo_root().join("tests/data").join(name)
 }
 
-/// The runtime library, or `None` with a printed reason (a failure under CI, where
-/// tools/setup.sh must have installed it).
+/// Skips with a printed reason, except under CI, where what is missing must be there
+/// (tools/setup.sh installs it): there the test fails with `what` and the reason.
+fn skip_unless_ci(what: &str, reason: &dyn std::fmt::Display) {
+    assert!(
+        std::env::var_os("CI").is_none(),
+        "CI must have {what}: {reason}"
+    );
+    eprintln!("SKIPPED: {reason}");
+}
+
+/// Whether the runtime library is there (see [`skip_unless_ci`]).
 fn runtime_available() -> bool {
     match find_library() {
         Ok(_) => true,
         Err(e) => {
-            assert!(
-                std::env::var_os("CI").is_none(),
-                "CI must have ONNX Runtime: {e}"
-            );
-            eprintln!("SKIPPED: {e}");
+            skip_unless_ci("ONNX Runtime", &e);
             false
         }
     }
@@ -167,8 +172,8 @@ fn a_library_that_cannot_load_is_named() {
     }
 }
 
-/// Builds a shared library from C source with the system compiler, or `None` with a printed
-/// reason when there is no compiler (CI images have one: it is an error there).
+/// Builds a shared library from C source with the system compiler, or `None` when there is
+/// none (see [`skip_unless_ci`]).
 fn build_c_library(dir: &std::path::Path, name: &str, source: &str) -> Option<PathBuf> {
     let src = dir.join(format!("{name}.c"));
     let lib = dir.join(format!("{name}.so"));
@@ -181,11 +186,10 @@ fn build_c_library(dir: &std::path::Path, name: &str, source: &str) -> Option<Pa
     {
         Ok(s) if s.success() => Some(lib),
         other => {
-            assert!(
-                std::env::var_os("CI").is_none(),
-                "CI must have a C compiler: {other:?}"
+            skip_unless_ci(
+                "a C compiler",
+                &format!("cannot build a test library with cc: {other:?}"),
             );
-            eprintln!("SKIPPED: cannot build a test library with cc: {other:?}");
             None
         }
     }
