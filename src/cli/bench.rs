@@ -73,6 +73,21 @@ fn test_frame() -> Rgb8Image {
     img
 }
 
+/// One model at one thread count, with its timings so far.
+struct DepthConfig {
+    name: String,
+    threads: usize,
+    net: OnnxDepthEstimator,
+    depth: Image<f32>,
+    pre: Vec<f64>,
+    infer: Vec<f64>,
+    post: Vec<f64>,
+    total: Vec<f64>,
+}
+
+/// Timed runs per configuration in one round of the interleaved schedule.
+const RUNS_PER_ROUND: usize = 5;
+
 fn depth(args: BenchDepthArgs) -> anyhow::Result<()> {
     let models = if args.models.is_empty() {
         vec![super::depth::resolve_model(None)?]
@@ -84,67 +99,98 @@ fn depth(args: BenchDepthArgs) -> anyhow::Result<()> {
         None => test_frame(),
     };
     let iterations = args.iterations.max(3);
-    if !args.json {
-        println!(
-            "frame {}x{}, {iterations} timed runs each, medians in ms",
-            frame.width(),
-            frame.height()
-        );
-        println!("| model | input | threads | network | pre | post | pre+post | total |");
-        println!("|---|---|---|---|---|---|---|---|");
-    }
+    let mut configs = Vec::new();
     for model in &models {
         for &threads in &args.threads {
             let config = OnnxConfig {
                 intra_threads: threads,
                 ..Default::default()
             };
-            let mut net = OnnxDepthEstimator::open(model, &config)
+            let net = OnnxDepthEstimator::open(model, &config)
                 .with_context(|| format!("loading {}", model.display()))?;
-            let (w, h) = net.input_size();
-            let mut depth = Image::new(frame.width(), frame.height(), 0.0f32);
-            let mut mask = Image::new(1, 1, false);
-            // Warm-up: the first runs allocate and tune kernels.
-            for _ in 0..2 {
-                net.estimate(&frame, None, &mut depth)?;
-            }
-            let (mut pre, mut infer, mut post, mut total) = (vec![], vec![], vec![], vec![]);
-            for _ in 0..iterations {
+            configs.push(DepthConfig {
+                name: model
+                    .file_name()
+                    .map(|n| n.to_string_lossy().into_owned())
+                    .unwrap_or_default(),
+                threads,
+                net,
+                depth: Image::new(frame.width(), frame.height(), 0.0f32),
+                pre: vec![],
+                infer: vec![],
+                post: vec![],
+                total: vec![],
+            });
+        }
+    }
+    // Interleaved rounds: the shared machine's load changes over seconds, so every
+    // configuration gets a few runs in turn instead of all its runs in one block; the
+    // medians and the ratios to the first configuration then see the same conditions.
+    let mut mask = Image::new(1, 1, false);
+    let mut done = 0;
+    while done < iterations {
+        let runs = RUNS_PER_ROUND.min(iterations - done);
+        for c in &mut configs {
+            // One untimed run per round: the previous configuration's ONNX Runtime
+            // threads may still be spinning, and the first run after a switch pays for it.
+            c.net.estimate(&frame, None, &mut c.depth)?;
+            for _ in 0..runs {
                 let t0 = Instant::now();
                 black_border_mask(&frame, &BlackBorderParams::default(), &mut mask);
-                net.prepare(&frame)?;
+                c.net.prepare(&frame)?;
                 let t1 = Instant::now();
-                let (disp, dw, dh) = net.run_network()?;
+                let (disp, dw, dh) = c.net.run_network()?;
                 let t2 = Instant::now();
-                depth_from_disparity(&disp, dw, dh, net.post_params(), Some(&mask), &mut depth)?;
+                depth_from_disparity(
+                    &disp,
+                    dw,
+                    dh,
+                    c.net.post_params(),
+                    Some(&mask),
+                    &mut c.depth,
+                )?;
                 let t3 = Instant::now();
-                pre.push((t1 - t0).as_secs_f64() * 1e3);
-                infer.push((t2 - t1).as_secs_f64() * 1e3);
-                post.push((t3 - t2).as_secs_f64() * 1e3);
-                total.push((t3 - t0).as_secs_f64() * 1e3);
+                c.pre.push((t1 - t0).as_secs_f64() * 1e3);
+                c.infer.push((t2 - t1).as_secs_f64() * 1e3);
+                c.post.push((t3 - t2).as_secs_f64() * 1e3);
+                c.total.push((t3 - t0).as_secs_f64() * 1e3);
             }
-            let (pre_ms, net_ms, post_ms, total_ms) = (
-                median_ms(&mut pre),
-                median_ms(&mut infer),
-                median_ms(&mut post),
-                median_ms(&mut total),
+        }
+        done += runs;
+    }
+    if !args.json {
+        println!(
+            "frame {}x{}, {iterations} timed runs each in interleaved rounds of {RUNS_PER_ROUND}, medians in ms; \
+             ratio = network time / the first row's",
+            frame.width(),
+            frame.height()
+        );
+        println!("| model | input | threads | network | ratio | pre | post | pre+post | total |");
+        println!("|---|---|---|---|---|---|---|---|---|");
+    }
+    let mut first_ms = None;
+    for c in &mut configs {
+        let (w, h) = c.net.input_size();
+        let (pre_ms, net_ms, post_ms, total_ms) = (
+            median_ms(&mut c.pre),
+            median_ms(&mut c.infer),
+            median_ms(&mut c.post),
+            median_ms(&mut c.total),
+        );
+        let ratio = net_ms / *first_ms.get_or_insert(net_ms);
+        let (name, threads) = (&c.name, c.threads);
+        if args.json {
+            println!(
+                "{}",
+                serde_json::json!({"model": name, "width": w, "height": h, "threads": threads,
+                    "network_ms": net_ms, "ratio_to_first": ratio, "pre_ms": pre_ms,
+                    "post_ms": post_ms, "total_ms": total_ms})
             );
-            let name = model
-                .file_name()
-                .map(|n| n.to_string_lossy().into_owned())
-                .unwrap_or_default();
-            if args.json {
-                println!(
-                    "{}",
-                    serde_json::json!({"model": name, "width": w, "height": h, "threads": threads,
-                        "network_ms": net_ms, "pre_ms": pre_ms, "post_ms": post_ms, "total_ms": total_ms})
-                );
-            } else {
-                println!(
-                    "| {name} | {w}x{h} | {threads} | {net_ms:.1} | {pre_ms:.2} | {post_ms:.2} | {:.2} | {total_ms:.1} |",
-                    pre_ms + post_ms
-                );
-            }
+        } else {
+            println!(
+                "| {name} | {w}x{h} | {threads} | {net_ms:.1} | {ratio:.2} | {pre_ms:.2} | {post_ms:.2} | {:.2} | {total_ms:.1} |",
+                pre_ms + post_ms
+            );
         }
     }
     Ok(())

@@ -52,34 +52,47 @@ pub fn resize_bilinear_rgb(
     let (r_plane, rest) = planar_out.split_at_mut(n);
     let (g_plane, b_plane) = rest.split_at_mut(n);
     let w = dst_width as usize;
+    // Column taps are the same for every row: computed once per call, not per pixel.
+    let taps: Vec<(usize, usize, f32)> = (0..w)
+        .map(|x| {
+            let fx = ((x as f32 + 0.5) * sx - 0.5).max(0.0);
+            let x0 = (fx as usize).min(sw - 1);
+            (x0, (x0 + 1).min(sw - 1), fx - x0 as f32)
+        })
+        .collect();
+    // Rows in blocks: one row of 320 pixels is too little work per rayon task.
+    const ROWS: usize = 16;
     r_plane
-        .par_chunks_mut(w)
-        .zip(g_plane.par_chunks_mut(w))
-        .zip(b_plane.par_chunks_mut(w))
+        .par_chunks_mut(w * ROWS)
+        .zip(g_plane.par_chunks_mut(w * ROWS))
+        .zip(b_plane.par_chunks_mut(w * ROWS))
         .enumerate()
-        .for_each(|(y, ((r, g), b))| {
-            let fy = ((y as f32 + 0.5) * sy - 0.5).max(0.0);
-            let y0 = (fy as usize).min(sh - 1);
-            let y1 = (y0 + 1).min(sh - 1);
-            let wy = fy - y0 as f32;
-            for x in 0..w {
-                let fx = ((x as f32 + 0.5) * sx - 0.5).max(0.0);
-                let x0 = (fx as usize).min(sw - 1);
-                let x1 = (x0 + 1).min(sw - 1);
-                let wx = fx - x0 as f32;
-                let p00 = data[y0 * sw + x0];
-                let p01 = data[y0 * sw + x1];
-                let p10 = data[y1 * sw + x0];
-                let p11 = data[y1 * sw + x1];
-                let mut out = [0.0f32; 3];
-                for (c, o) in out.iter_mut().enumerate() {
-                    let top = p00[c] as f32 * (1.0 - wx) + p01[c] as f32 * wx;
-                    let bottom = p10[c] as f32 * (1.0 - wx) + p11[c] as f32 * wx;
-                    *o = (top * (1.0 - wy) + bottom * wy) * (1.0 / 255.0);
+        .for_each(|(block, ((r_rows, g_rows), b_rows))| {
+            for (i, ((r, g), b)) in r_rows
+                .chunks_mut(w)
+                .zip(g_rows.chunks_mut(w))
+                .zip(b_rows.chunks_mut(w))
+                .enumerate()
+            {
+                let y = block * ROWS + i;
+                let fy = ((y as f32 + 0.5) * sy - 0.5).max(0.0);
+                let y0 = (fy as usize).min(sh - 1);
+                let y1 = (y0 + 1).min(sh - 1);
+                let wy = fy - y0 as f32;
+                let row0 = &data[y0 * sw..(y0 + 1) * sw];
+                let row1 = &data[y1 * sw..(y1 + 1) * sw];
+                for (x, &(x0, x1, wx)) in taps.iter().enumerate() {
+                    let (p00, p01, p10, p11) = (row0[x0], row0[x1], row1[x0], row1[x1]);
+                    let mut out = [0.0f32; 3];
+                    for (c, o) in out.iter_mut().enumerate() {
+                        let top = p00[c] as f32 * (1.0 - wx) + p01[c] as f32 * wx;
+                        let bottom = p10[c] as f32 * (1.0 - wx) + p11[c] as f32 * wx;
+                        *o = (top * (1.0 - wy) + bottom * wy) * (1.0 / 255.0);
+                    }
+                    r[x] = out[0];
+                    g[x] = out[1];
+                    b[x] = out[2];
                 }
-                r[x] = out[0];
-                g[x] = out[1];
-                b[x] = out[2];
             }
         });
     Ok(())

@@ -1,13 +1,14 @@
 """Export an Endo-Depth / Monodepth2 depth network to ONNX for edam.
 
     python -m edam_training.export --checkpoint DIR --out model.onnx [--fp16 F.onnx] \\
-        [--int8 Q.onnx --calibration-dir FRAMES] [--metres-per-unit 0.052864] [--loss stereo]
+        [--int8 Q.onnx --calibration-dir FRAMES [--no-fold]] [--metres-per-unit 0.052864] [--loss stereo]
 
 ``DIR`` is a Monodepth2 checkpoint folder (``encoder.pth`` with ``height``/``width``/
 ``use_stereo``, ``depth.pth``): the published Endo-Depth weights convert with this one command.
 ``--random --height H --width W`` exports an untrained network (for benchmarks). The export is
 checked: ONNX Runtime and PyTorch must agree to 1e-4 on the same input. The model carries its
-input size, metric scale, disparity range and loss as metadata, which edam reads.
+input size, metric scale, disparity range and loss as metadata, which edam reads. The int8 model
+is folded (``edam_training.qdq_fold``: padding and upsampling stay 8-bit, outputs bit-identical).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import numpy as np
 import onnx
 import torch
 
+from . import qdq_fold
 from .checkpoint import load_depth
 from .networks import DepthDecoder, DepthNet, ResnetEncoder
 
@@ -114,6 +116,8 @@ def main(argv=None) -> None:
     ap.add_argument("--out", required=True, help="fp32 ONNX output")
     ap.add_argument("--fp16", help="also write an fp16 model here")
     ap.add_argument("--int8", help="also write a static int8 (QDQ) model here")
+    ap.add_argument("--no-fold", action="store_true",
+                    help="keep the int8 graph as quantize_static writes it (see edam_training.qdq_fold)")
     ap.add_argument("--calibration-dir", help="frames for int8 calibration (e.g. Hamlyn image01/)")
     ap.add_argument("--calibration-count", type=int, default=64)
     ap.add_argument("--calibration-range", default="0:", help="FIRST:LAST frame indices (keep validation frames out)")
@@ -155,9 +159,10 @@ def main(argv=None) -> None:
         frames = (load_frames(args.calibration_dir, args.calibration_count, height, width, int(lo or 0), int(hi) if hi else None)
                   if args.calibration_dir else np.random.default_rng(2).random((8, 3, height, width), dtype=np.float32))
         quantize_int8(args.out, args.int8, frames)
-        add_metadata(args.int8, meta | {"precision": "int8-qdq",
+        folded = "no" if args.no_fold else ",".join(f"{k}={v}" for k, v in qdq_fold.fold_file(args.int8, args.int8).items())
+        add_metadata(args.int8, meta | {"precision": "int8-qdq", "qdq_fold": folded,
                                         "calibration": args.calibration_dir or "random"})
-        print(f"{args.int8}: static int8 QDQ, calibrated on {len(frames)} frames")
+        print(f"{args.int8}: static int8 QDQ, calibrated on {len(frames)} frames; folded: {folded}")
 
 
 if __name__ == "__main__":

@@ -159,3 +159,45 @@ def test_checkpoint_layout_and_export_parity(tmp_path):
 def test_missing_checkpoint_is_named(tmp_path):
     with pytest.raises(FileNotFoundError, match="encoder.pth"):
         load_depth(str(tmp_path))
+
+
+def test_int8_fold_keeps_outputs_and_moves_padding_and_upsampling_to_8_bit(tmp_path):
+    """The int8 export folds Q/DQ around the decoder's reflection pads and nearest upsampling;
+    the folded graph must give bit-identical outputs on real-looking input, and no float Pad or
+    Resize may remain."""
+    import onnx
+
+    from edam_training import export, qdq_fold
+
+    plain, folded = tmp_path / "plain.onnx", tmp_path / "folded.onnx"
+    common = ["--random", "--height", "64", "--width", "96", "--encoder-width", "0.25", "--out", str(tmp_path / "f.onnx")]
+    export.main(common + ["--int8", str(plain), "--no-fold"])
+    export.main(common + ["--int8", str(folded)])
+
+    def ops(path):
+        g = onnx.load(str(path)).graph
+        return [n.op_type for n in g.node]
+
+    p, f = ops(plain), ops(folded)
+    assert "Resize" in p and "Pad" in p
+    assert "Resize" not in f and f.count("Expand") == p.count("Resize") == 5
+    assert f.count("Pad") == p.count("Pad")
+    # Every Pad now reads an 8-bit tensor: no DequantizeLinear feeds a Pad.
+    g = onnx.load(str(folded)).graph
+    producer = {o: n.op_type for n in g.node for o in n.output}
+    assert all(producer.get(n.input[0]) != "DequantizeLinear" for n in g.node if n.op_type == "Pad")
+    assert f.count("DequantizeLinear") < p.count("DequantizeLinear") - 10
+    meta = {m.key: m.value for m in onnx.load(str(folded)).metadata_props}
+    assert meta["qdq_fold"] == "pads=11,resizes_quantized=5,resizes_as_expand=5"
+    for seed in range(3):
+        assert qdq_fold.max_output_difference(str(plain), str(folded), seed) == 0.0
+
+
+def test_fold_leaves_a_float_model_unchanged_in_output(tmp_path):
+    from edam_training import export, qdq_fold
+
+    out = tmp_path / "f.onnx"
+    export.main(["--random", "--height", "64", "--width", "96", "--encoder-width", "0.25", "--out", str(out)])
+    # fold_file raises unless the outputs are identical; with no Q/DQ nothing is folded.
+    counts = qdq_fold.fold_file(str(out), str(tmp_path / "g.onnx"))
+    assert counts["pads"] == 0 and counts["resizes_quantized"] == 0

@@ -1,0 +1,57 @@
+//! Pre- and post-processing of the depth network on a 640x480 frame (issue 5 target: both
+//! together at most 5 ms): black-border mask, resize to the 320x256 input tensor, and the
+//! disparity-to-metric-depth upsampling. `cargo bench --bench depth_pre`.
+
+use criterion::{Criterion, criterion_group, criterion_main};
+use edam::depth::post::{DepthPostParams, depth_from_disparity};
+use edam::image::{BlackBorderParams, Image, Rgb8Image, black_border_mask, resize_bilinear_rgb};
+
+/// A textured 640x480 frame with a 35-pixel black border on the left and rounded dark
+/// corners, like the da Vinci frames of Hamlyn.
+fn frame() -> Rgb8Image {
+    let (w, h) = (640u32, 480u32);
+    let mut img = Image::new(w, h, [0u8; 3]);
+    for y in 0..h {
+        for x in 0..w {
+            let (fx, fy) = (x as f32, y as f32);
+            let (dx, dy) = (fx - 320.0, fy - 240.0);
+            let v = ((fx * 0.05).sin() * (fy * 0.07).cos() * 60.0 + 120.0) as u8;
+            if x >= 35 && dx * dx / (360.0 * 360.0) + dy * dy / (300.0 * 300.0) < 1.0 {
+                img.set(x, y, [v.saturating_add(40), v, v / 2]);
+            }
+        }
+    }
+    img
+}
+
+fn bench(c: &mut Criterion) {
+    let f = frame();
+    let mut mask = Image::new(1, 1, false);
+    let params = BlackBorderParams::default();
+    c.bench_function("black_border_mask 640x480", |b| {
+        b.iter(|| black_border_mask(&f, &params, &mut mask))
+    });
+    let no_dilate = BlackBorderParams {
+        dilate_px: 0,
+        ..params
+    };
+    c.bench_function("black_border_mask 640x480, no dilation", |b| {
+        b.iter(|| black_border_mask(&f, &no_dilate, &mut mask))
+    });
+    let mut input = vec![0.0f32; 3 * 320 * 256];
+    c.bench_function("resize to 320x256 planar", |b| {
+        b.iter(|| resize_bilinear_rgb(&f, 320, 256, &mut input))
+    });
+    let disp: Vec<f32> = (0..320 * 256)
+        .map(|i| 0.2 + (i % 320) as f32 * 1e-3)
+        .collect();
+    let post = DepthPostParams::default();
+    let mut depth = Image::new(640, 480, 0.0f32);
+    black_border_mask(&f, &params, &mut mask);
+    c.bench_function("depth_from_disparity 320x256 -> 640x480", |b| {
+        b.iter(|| depth_from_disparity(&disp, 320, 256, &post, Some(&mask), &mut depth))
+    });
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);
