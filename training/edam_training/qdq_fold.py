@@ -85,6 +85,8 @@ def _fold_pads(graph: onnx.GraphProto) -> tuple[int, set[int]]:
             continue
         n.input[0] = dq.input[0]
         n.output[0] = q.output[0]
+        if len(n.input) > 2:
+            n.input[2] = ""  # a float constant_value would not type-check on 8-bit data; unused here
         removed.update((i_dq, after[0]))
     return len(removed) // 2, removed
 
