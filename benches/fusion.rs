@@ -4,7 +4,8 @@
 //!
 //! - `integrate/320x256_1mm/{parallel,one_thread}`: one frame into a warm map;
 //! - `remesh/keyframe`: re-meshing the chunks one new keyframe touched (`ChunkMesher::update`);
-//! - `run/1200_frames`: 1200 integrations plus the final full mesh (the paper's ~7 s figure).
+//! - `run/1200_frames`: 1200 integrations plus the final full mesh (the paper's ~7 s figure);
+//! - `serialize/{to_bytes,unsealed}`: a map's bytes with and without the checksum.
 //!
 //! The groups ending in `_cpu` run on one thread and measure that thread's CPU time (from
 //! `/proc/thread-self/schedstat`, Linux) instead of wall time: on a machine shared with other
@@ -294,6 +295,18 @@ fn benches(c: &mut Criterion) {
     });
     group.bench_function("full_mesh", |b| {
         b.iter(|| black_box(base.extract_mesh().triangles.len()))
+    });
+    group.finish();
+
+    // Map snapshots (the fusion node writes one every few seconds): the bytes of a map of the
+    // 1200-frame run, and the checksum that seals them (computed off the fusion loop).
+    let mut group = c.benchmark_group("serialize");
+    group.sample_size(10);
+    let map = warm_volume(&scene, true, 1200);
+    group.throughput(Throughput::Bytes(map.to_bytes().len() as u64));
+    group.bench_function("to_bytes", |b| b.iter(|| black_box(map.to_bytes().len())));
+    group.bench_function("unsealed", |b| {
+        b.iter(|| black_box(map.to_unsealed_bytes(Vec::new())))
     });
     group.finish();
 

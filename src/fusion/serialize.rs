@@ -16,6 +16,7 @@
 //! checksum and the values (finite, weights non-negative, no duplicate block) before building
 //! anything, so a bad file is refused whole.
 
+use rayon::prelude::*;
 use thiserror::Error;
 
 use super::config::{SdfMode, TsdfConfig};
@@ -109,13 +110,75 @@ impl Reader<'_> {
     }
 }
 
+/// A map's bytes before the closing checksum, which [`Self::seal`] appends.
+///
+/// Copying a large map is a few memory-speed passes, but FNV-1a is a byte-serial chain (about
+/// a third of a second for a 265 MB map here): the fusion node copies the map on its loop and
+/// seals it on the thread that writes the file.
+#[derive(Debug)]
+pub struct UnsealedMap {
+    bytes: Vec<u8>,
+    /// Where the map starts in `bytes` (after the caller's prefix); the checksum covers the map.
+    start: usize,
+}
+
+impl UnsealedMap {
+    /// Appends the checksum: the result is the caller's prefix followed by exactly
+    /// [`TsdfVolume::to_bytes`].
+    pub fn seal(mut self) -> Vec<u8> {
+        let checksum = fnv1a64(&self.bytes[self.start..]);
+        self.bytes.extend_from_slice(&checksum.to_le_bytes());
+        self.bytes
+    }
+
+    /// Bytes so far (prefix and map, no checksum).
+    pub fn len(&self) -> usize {
+        self.bytes.len()
+    }
+
+    /// Whether there are no bytes at all (never, once a map was written).
+    pub fn is_empty(&self) -> bool {
+        self.bytes.is_empty()
+    }
+}
+
+/// One block's bytes at fixed offsets into `dst` (exactly [`BLOCK_BYTES`] long).
+fn write_block(dst: &mut [u8], block: &Block) {
+    let (head, rest) = dst.split_at_mut(3 * 4 + 8);
+    for (d, v) in head[..12]
+        .chunks_exact_mut(4)
+        .zip([block.coord.x, block.coord.y, block.coord.z])
+    {
+        d.copy_from_slice(&v.to_le_bytes());
+    }
+    head[12..].copy_from_slice(&block.modified_generation.to_le_bytes());
+    let (tsdf, rest) = rest.split_at_mut(4 * VOXELS_PER_BLOCK);
+    for (d, t) in tsdf.chunks_exact_mut(4).zip(&block.tsdf) {
+        d.copy_from_slice(&t.to_le_bytes());
+    }
+    let (weight, color) = rest.split_at_mut(4 * VOXELS_PER_BLOCK);
+    for (d, w) in weight.chunks_exact_mut(4).zip(&block.weight) {
+        d.copy_from_slice(&w.to_le_bytes());
+    }
+    for (d, rgb) in color.chunks_exact_mut(3).zip(&block.color) {
+        d.copy_from_slice(rgb);
+    }
+}
+
 impl TsdfVolume {
     /// The whole map (configuration, generation and every block) as bytes; see the
     /// [`serialize`](super::serialize) module for the layout.
     pub fn to_bytes(&self) -> Vec<u8> {
+        self.to_unsealed_bytes(Vec::new()).seal()
+    }
+
+    /// The map's bytes appended to `prefix`, without the checksum ([`UnsealedMap::seal`]).
+    /// Blocks are written in parallel when the volume's configuration says `parallel`.
+    pub fn to_unsealed_bytes(&self, prefix: Vec<u8>) -> UnsealedMap {
         let c = self.config();
-        let mut out =
-            Vec::with_capacity(HEADER_BYTES + self.block_count() * BLOCK_BYTES + CHECKSUM_BYTES);
+        let start = prefix.len();
+        let mut out = prefix;
+        out.reserve(HEADER_BYTES + self.block_count() * BLOCK_BYTES + CHECKSUM_BYTES);
         out.extend_from_slice(MAGIC);
         out.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
         for v in [c.voxel_size_m, c.truncation_m, c.min_depth_m, c.max_depth_m] {
@@ -131,24 +194,21 @@ impl TsdfVolume {
         out.extend_from_slice(&c.depth_noise_rel.to_le_bytes());
         out.extend_from_slice(&self.generation().to_le_bytes());
         out.extend_from_slice(&(self.block_count() as u64).to_le_bytes());
-        for block in self.blocks() {
-            for v in [block.coord.x, block.coord.y, block.coord.z] {
-                out.extend_from_slice(&v.to_le_bytes());
-            }
-            out.extend_from_slice(&block.modified_generation.to_le_bytes());
-            for t in &block.tsdf {
-                out.extend_from_slice(&t.to_le_bytes());
-            }
-            for w in &block.weight {
-                out.extend_from_slice(&w.to_le_bytes());
-            }
-            for rgb in &block.color {
-                out.extend_from_slice(rgb);
-            }
+        let body = out.len();
+        out.resize(body + self.block_count() * BLOCK_BYTES, 0);
+        let blocks = out[body..].chunks_exact_mut(BLOCK_BYTES);
+        if c.parallel {
+            blocks
+                .collect::<Vec<_>>()
+                .into_par_iter()
+                .zip(self.blocks().par_iter())
+                .for_each(|(dst, block)| write_block(dst, block));
+        } else {
+            blocks
+                .zip(self.blocks())
+                .for_each(|(dst, block)| write_block(dst, block));
         }
-        let checksum = fnv1a64(&out);
-        out.extend_from_slice(&checksum.to_le_bytes());
-        out
+        UnsealedMap { bytes: out, start }
     }
 
     /// Rebuilds a map from [`Self::to_bytes`] output. `parallel` is not stored (it is a
@@ -305,6 +365,55 @@ mod tests {
         assert_eq!(loaded.to_bytes(), bytes);
         assert_eq!(loaded.generation(), volume.generation());
         assert_eq!(loaded.extract_mesh(), volume.extract_mesh());
+    }
+
+    /// The layout of the module docs written value by value, the plainest possible writer.
+    fn reference_bytes(volume: &TsdfVolume) -> Vec<u8> {
+        let c = volume.config();
+        let mut out = Vec::new();
+        out.extend_from_slice(MAGIC);
+        out.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
+        for v in [c.voxel_size_m, c.truncation_m, c.min_depth_m, c.max_depth_m] {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+        out.extend_from_slice(&c.max_weight.to_le_bytes());
+        out.push(c.sdf_mode as u8);
+        out.extend_from_slice(&c.behind_band_voxels.to_le_bytes());
+        out.extend_from_slice(&c.depth_noise_rel.to_le_bytes());
+        out.extend_from_slice(&volume.generation().to_le_bytes());
+        out.extend_from_slice(&(volume.block_count() as u64).to_le_bytes());
+        for b in volume.blocks() {
+            for v in [b.coord.x, b.coord.y, b.coord.z] {
+                out.extend_from_slice(&v.to_le_bytes());
+            }
+            out.extend_from_slice(&b.modified_generation.to_le_bytes());
+            b.tsdf
+                .iter()
+                .for_each(|t| out.extend_from_slice(&t.to_le_bytes()));
+            b.weight
+                .iter()
+                .for_each(|w| out.extend_from_slice(&w.to_le_bytes()));
+            b.color.iter().for_each(|rgb| out.extend_from_slice(rgb));
+        }
+        let checksum = fnv1a64(&out);
+        out.extend_from_slice(&checksum.to_le_bytes());
+        out
+    }
+
+    #[test]
+    fn parallel_sequential_and_prefixed_writers_give_the_documented_bytes() {
+        let serial = small_volume();
+        let want = reference_bytes(&serial);
+        assert_eq!(serial.to_bytes(), want);
+        let parallel = TsdfVolume::from_bytes(&want, true).expect("loads");
+        assert!(parallel.config().parallel && parallel.block_count() > 10);
+        assert_eq!(parallel.to_bytes(), want);
+        // A prefix is kept as is and left out of the checksum.
+        let unsealed = parallel.to_unsealed_bytes(b"HEADER".to_vec());
+        assert_eq!(unsealed.len(), 6 + want.len() - CHECKSUM_BYTES);
+        let sealed = unsealed.seal();
+        assert_eq!(&sealed[..6], b"HEADER");
+        assert_eq!(&sealed[6..], &want[..]);
     }
 
     #[test]

@@ -16,6 +16,7 @@ use super::context::NetworkSettings;
 use super::diag::{LEVEL_OK, LEVEL_WARN, NodeStats, log_limited};
 use super::runtime::{NodeRuntime, interval, shutdown_signal, tokio_runtime, wall_ms_since};
 use super::topics::{self, publish};
+use crate::fusion::serialize::UnsealedMap;
 use crate::fusion::{ChunkMesher, MeshChunk, TsdfConfig, TsdfVolume, merge_chunks};
 use crate::geometry::{Pose, TriangleMesh};
 use crate::msgs::convert::RgbdFrame;
@@ -313,8 +314,9 @@ impl FusionCore {
         self.changed_since_marker = true;
     }
 
-    /// The snapshot bytes of the current map.
-    pub fn snapshot(&self) -> Vec<u8> {
+    /// The snapshot bytes of the current map, before the map's checksum: the caller seals
+    /// them ([`UnsealedMap::seal`]), off the fusion loop.
+    pub fn snapshot(&self) -> UnsealedMap {
         let mut out = Vec::new();
         out.extend_from_slice(SNAPSHOT_MAGIC);
         out.extend_from_slice(&SNAPSHOT_VERSION.to_le_bytes());
@@ -323,8 +325,7 @@ impl FusionCore {
         out.extend_from_slice(&self.keyframes.to_le_bytes());
         out.push(u8::from(self.last_keyframe_id.is_some()));
         out.extend_from_slice(&self.last_keyframe_id.unwrap_or(0).to_le_bytes());
-        out.extend_from_slice(&self.volume.to_bytes());
-        out
+        self.volume.to_unsealed_bytes(out)
     }
 
     /// Fuses one keyframe.
@@ -609,7 +610,7 @@ async fn run_async(
                     let path = p.clone();
                     snapshot_writer = Some(std::thread::spawn(move || {
                         let start = std::time::Instant::now();
-                        write_atomic(&path, &bytes).map(|()| start.elapsed().as_secs_f64() * 1e3)
+                        write_atomic(&path, &bytes.seal()).map(|()| start.elapsed().as_secs_f64() * 1e3)
                     }));
                 }
             }
@@ -653,7 +654,7 @@ async fn run_async(
     }
     if core.keyframes > 0 || core.volume().block_count() > 0 {
         if let Some(p) = &snapshot_path {
-            write_atomic(p, &core.snapshot())?;
+            write_atomic(p, &core.snapshot().seal())?;
             tracing::info!("snapshot written to {}", p.display());
         }
         if !config.mesh_out.is_empty() {
@@ -771,7 +772,7 @@ fn save_map(
         files.push(mesh_path.display().to_string());
         if req.include_volume {
             let p = dir.join("map.edamsnap");
-            result = write_atomic(&p, &core.snapshot());
+            result = write_atomic(&p, &core.snapshot().seal());
             if result.is_ok() {
                 files.push(p.display().to_string());
             }
@@ -856,7 +857,7 @@ mod tests {
     fn snapshot_round_trip_and_refusals() {
         let mut core = FusionCore::new(config()).unwrap();
         core.keyframe(3, 5, &Pose::identity(), &frame()).unwrap();
-        let bytes = core.snapshot();
+        let bytes = core.snapshot().seal();
         let p = Path::new("snap.edamsnap");
         let s = parse_snapshot(&bytes, p, false).unwrap();
         assert_eq!(
