@@ -17,6 +17,7 @@ depth:
       intra_threads: 1
       optimization_level: all
     mask_black_border: true
+    on_demand: true           # once the tracker asks on /edam/depth_wanted, run only when asked
     max_rate_hz: 8.0          # keyframes need depth at most ~6 Hz; 0: as fast as the node can, always on the newest image
     status_period_s: 1.0
 

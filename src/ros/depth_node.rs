@@ -46,6 +46,10 @@ pub struct DepthNodeConfig {
     pub onnx: OnnxConfig,
     /// Mark the black border of rectified frames invalid (NaN).
     pub mask_black_border: bool,
+    /// Once a tracker asks for depth on `/edam/depth_wanted`, run only when asked (the tracker
+    /// needs depth only for keyframes). Until the first request, and with `false`, the node
+    /// runs on every image it can, up to `max_rate_hz`.
+    pub on_demand: bool,
     /// At most this many frames per second (default 8; 0: as fast as the node can). The
     /// tracker uses depth only for keyframes, which it wants at most every 5th frame (6 Hz at
     /// 30 Hz): running the network faster takes the CPU the tracker needs. Measured with
@@ -68,6 +72,7 @@ impl Default for DepthNodeConfig {
                 ..OnnxConfig::default()
             },
             mask_black_border: true,
+            on_demand: true,
             max_rate_hz: 8.0,
             status_period_s: 1.0,
             pairing_window: 8,
@@ -158,6 +163,7 @@ async fn run_async(
     let image_sub = topics::subscription::<msgs::Image>(node, &topics::IMAGE)?;
     let info_sub = topics::subscription::<msgs::CameraInfo>(node, &topics::CAMERA_INFO)?;
     let sensor_sub = topics::subscription::<msgs::Image>(node, &topics::SENSOR_DEPTH)?;
+    let want_sub = topics::subscription::<msgs::Header>(node, &topics::DEPTH_WANTED)?;
     let depth_pub = topics::publisher::<msgs::PseudoRgbd>(node, &topics::DEPTH)?;
     let status_pub = topics::publisher::<msgs::DiagnosticArray>(node, &topics::STATUS)?;
 
@@ -179,6 +185,10 @@ async fn run_async(
     let mut images = std::pin::pin!(image_sub.async_stream());
     let mut infos = std::pin::pin!(info_sub.async_stream());
     let mut sensor = std::pin::pin!(sensor_sub.async_stream());
+    let mut wants = std::pin::pin!(want_sub.async_stream());
+    // Demand: set by the first request (`on_demand`); then a frame runs only while wanted.
+    let mut demand_driven = false;
+    let mut wanted = false;
     let mut status_tick = interval(config.status_period_s);
     let mut shutdown = std::pin::pin!(shutdown_signal());
     stats.update_rates(rt.uptime_s());
@@ -186,6 +196,7 @@ async fn run_async(
 
     loop {
         let rate_ready = last_run.is_none_or(|t| t.elapsed().as_secs_f64() >= min_period_s);
+        let asked = !demand_driven || wanted;
         tokio::select! {
             // Messages first: everything already received is taken in before the next frame
             // is processed, so the frame processed is the newest.
@@ -216,6 +227,15 @@ async fn run_async(
                 }
                 Err(e) => { stats.add("malformed_images", 1); log_limited(stats.count("malformed_images"), "undecodable image dropped", &format!("{e:?}")); }
             },
+            Some(r) = wants.next(), if config.on_demand => match r {
+                Ok(_) => {
+                    stats.add("requests", 1);
+                    if !demand_driven { tracing::info!("depth on demand: a tracker asks on /edam/depth_wanted"); }
+                    demand_driven = true;
+                    wanted = true;
+                }
+                Err(e) => { stats.add("malformed_requests", 1); log_limited(stats.count("malformed_requests"), "undecodable /edam/depth_wanted dropped", &format!("{e:?}")); }
+            },
             Some(r) = sensor.next(), if topic_mode => match r {
                 Ok((d, _)) => {
                     if depths.len() == config.pairing_window { depths.pop_front(); stats.add("dropped_unpaired", 1); }
@@ -227,7 +247,7 @@ async fn run_async(
                 stats.update_rates(rt.uptime_s());
                 if let Err(e) = publish(&status_pub, &topics::STATUS, stats.to_message(rt.header(""))) { tracing::warn!("{e}"); }
             }
-            _ = std::future::ready(()), if pending.is_some() && rate_ready => {
+            _ = std::future::ready(()), if pending.is_some() && rate_ready && asked => {
                 if let Some(p) = pending.take() {
                     if !topics::has_subscribers(&depth_pub, &rt.node) {
                         // No tracker listens: the network would run for nobody, and the
@@ -237,6 +257,9 @@ async fn run_async(
                         continue;
                     }
                     last_run = Some(Instant::now());
+                    // One run per request, whatever its outcome: a tracker that still
+                    // wants depth asks again.
+                    wanted = false;
                     match process(&p, camera.as_ref(), estimator.as_mut(), &config, &mut mask, &mut depth_buf) {
                         Ok(msg) => {
                             stats.latency("process", last_run.map_or(f64::NAN, |t| t.elapsed().as_secs_f64() * 1e3));
@@ -249,7 +272,7 @@ async fn run_async(
                     }
                 }
             }
-            _ = tokio::time::sleep(std::time::Duration::from_millis(2)), if pending.is_some() && !rate_ready => {}
+            _ = tokio::time::sleep(std::time::Duration::from_millis(2)), if pending.is_some() && !rate_ready && asked => {}
         }
         if topic_mode {
             // Pair the newest colour that has a depth image with the same stamp.

@@ -74,6 +74,8 @@ pub enum QosKind {
     Status,
     /// `/clock`: best effort, keep last 1.
     Clock,
+    /// Requests (`/edam/depth_wanted`): reliable, keep last 1 (only the newest matters).
+    Request,
 }
 
 impl QosKind {
@@ -93,6 +95,7 @@ impl QosKind {
             Self::MapChunk => (reliable, Durability::TransientLocal, 256),
             Self::Status => (reliable, Durability::Volatile, 10),
             Self::Clock => (Reliability::BestEffort, Durability::Volatile, 1),
+            Self::Request => (reliable, Durability::Volatile, 1),
         };
         base.reliability(reliability)
             .durability(durability)
@@ -142,6 +145,14 @@ topic!(
     "PseudoRgbd",
     Depth,
     "Colour + depth + camera of one frame."
+);
+topic!(
+    DEPTH_WANTED,
+    "/edam/depth_wanted",
+    "std_msgs",
+    "Header",
+    Request,
+    "The tracker asks for one depth frame (it wants a keyframe); stamp: its newest frame."
 );
 topic!(
     POSE,
@@ -209,11 +220,12 @@ topic!(
 );
 
 /// Every topic above.
-pub const ALL: [TopicSpec; 12] = [
+pub const ALL: [TopicSpec; 13] = [
     IMAGE,
     CAMERA_INFO,
     SENSOR_DEPTH,
     DEPTH,
+    DEPTH_WANTED,
     POSE,
     PATH,
     TF,

@@ -197,6 +197,12 @@ impl TrackerCore {
         self.anchored
     }
 
+    /// Whether depth would be used now: no tracker yet (the first keyframe; depth also brings
+    /// the camera), or the tracker wants a keyframe.
+    pub fn wants_depth(&self) -> bool {
+        self.tracker.as_ref().is_none_or(|t| t.wants_keyframe_now())
+    }
+
     /// Sets the camera; a different camera resets the tracker (new epoch). Returns whether it
     /// changed.
     pub fn set_camera(&mut self, camera: PinholeCamera) -> Result<bool, TrackingError> {
@@ -327,6 +333,9 @@ fn stamp_ns(t: &Time) -> i64 {
     t.sec as i64 * 1_000_000_000 + t.nanosec as i64
 }
 
+/// How long a depth request waits for depth before it is sent again.
+const DEPTH_REQUEST_TIMEOUT: std::time::Duration = std::time::Duration::from_millis(500);
+
 /// Runs the tracker node until SIGINT/SIGTERM.
 pub fn run(
     config: TrackerNodeConfig,
@@ -353,6 +362,7 @@ async fn run_async(
     let tf_pub = topics::publisher::<msgs::TfMessage>(node, &topics::TF)?;
     let keyframe_pub = topics::publisher::<msgs::Keyframe>(node, &topics::KEYFRAME)?;
     let status_pub = topics::publisher::<msgs::DiagnosticArray>(node, &topics::STATUS)?;
+    let request_pub = topics::publisher::<msgs::Header>(node, &topics::DEPTH_WANTED)?;
     let reset_server = topics::server::<msgs::ResetTrackerRequest, msgs::ResetTrackerResponse>(
         node,
         "reset_tracker",
@@ -385,6 +395,11 @@ async fn run_async(
     };
     let mut path_changed = false;
     let mut image_gaps = super::diag::GapCounter::default();
+    // Depth on demand (the depth node's `on_demand`): one request per keyframe wanted, sent
+    // again when depth arrives and a keyframe is still wanted, or after DEPTH_REQUEST_TIMEOUT
+    // without depth (a lost request, a depth node that started later).
+    let mut request_sent: Option<std::time::Instant> = None;
+    let mut newest_stamp = Time::default();
 
     let mut images = std::pin::pin!(image_sub.async_stream());
     let mut infos = std::pin::pin!(info_sub.async_stream());
@@ -423,6 +438,7 @@ async fn run_async(
             Some(r) = images.next() => match r {
                 Ok((img, info)) => {
                     stats.add("images", 1);
+                    newest_stamp = img.header.stamp;
                     image_gaps.observe(info.publisher_gid().to_bytes16(), info.sequence_number());
                     match rgb_from_image(&img, "/endoscope/image_raw") {
                         Ok(color) => {
@@ -444,6 +460,7 @@ async fn run_async(
             Some(r) = depths.next() => match r {
                 Ok((m, info)) => {
                     stats.add("depth_frames", 1);
+                    request_sent = None;
                     let decoded = rgb_from_image(&m.color, "/edam/depth color")
                         .and_then(|c| depth_from_image(&m.depth, "/edam/depth depth").map(|d| (c, d)));
                     match decoded {
@@ -503,6 +520,19 @@ async fn run_async(
                 if let Err(e) = publish(&status_pub, &topics::STATUS, stats.to_message(header)) { tracing::warn!("{e}"); }
                 tracing::debug!("{}", stats.summary());
             }
+        }
+        if !core.wants_depth() {
+            request_sent = None;
+        } else if request_sent.is_none_or(|t| t.elapsed() >= DEPTH_REQUEST_TIMEOUT) {
+            let request = Header {
+                stamp: newest_stamp,
+                frame_id: config.camera_frame.clone(),
+            };
+            match publish(&request_pub, &topics::DEPTH_WANTED, request) {
+                Ok(()) => stats.add("depth_requests", 1),
+                Err(e) => tracing::warn!("{e}"),
+            }
+            request_sent = Some(std::time::Instant::now());
         }
         let Some((outcome, header, latency_ms, depth_msg)) = tracked else {
             continue;

@@ -161,14 +161,24 @@ fn pipeline_tracks_and_maps_a_synthetic_sequence_over_dds() {
     // Loose bounds: a debug build on two shared cores; the benchmark reports the real figure.
     let p99 = r["image_to_pose_ms_p99"].as_f64().unwrap();
     assert!(p99 > 0.0 && p99 < 500.0, "image-to-pose p99 {p99} ms");
-    assert!(
-        r["status"]["edam/tracker"]["keyframes"]
+    let count = |node: &str, key: &str| -> u64 {
+        r["status"][node][key]
             .as_str()
-            .unwrap()
-            .parse::<u32>()
-            .unwrap()
-            >= 5
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(0)
+    };
+    let keyframes = count("edam/tracker", "keyframes");
+    assert!(keyframes >= 5, "{r}");
+    // Depth on demand: the tracker asked, and the depth node ran about once per keyframe
+    // (no depth frame is computed only to be dropped as stale).
+    let published = count("edam/depth", "published");
+    assert!(count("edam/tracker", "depth_requests") >= keyframes, "{r}");
+    assert!(count("edam/depth", "requests") > 0, "{r}");
+    assert!(
+        published >= keyframes && published <= keyframes + 2,
+        "depth published {published} for {keyframes} keyframes\n{r}"
     );
+    assert!(count("edam/tracker", "dropped_stale") <= 2, "{r}");
 }
 
 /// Triangles of a binary PLY written by edam (`element face N` in its header).
@@ -357,12 +367,15 @@ fn lossy_link_and_malformed_messages_are_counted_and_survived() {
     let d = dir.path();
     let seq = kit::synth_sequence(d, 120);
     let params = write_params(d, "");
-    // Uncapped depth, so that the depth node gets to (and refuses) some of the bad images
-    // rather than sleeping past them.
+    // Uncapped depth on every image (not only on the tracker's requests), so that the depth
+    // node gets to (and refuses) some of the bad images rather than sleeping past them.
     let text = std::fs::read_to_string(&params).unwrap();
     std::fs::write(
         &params,
-        text.replace("source: topic\n", "source: topic\n    max_rate_hz: 0.0\n"),
+        text.replace(
+            "source: topic\n",
+            "source: topic\n    max_rate_hz: 0.0\n    on_demand: false\n",
+        ),
     )
     .unwrap();
     let mut depth = node("depth", &params, d, "");
