@@ -444,9 +444,10 @@ pub fn table(r: &PipelineReport) -> String {
     );
     if let Some(d) = r.status.get("edam/depth") {
         s.push_str(&format!(
-            "| depth node: published / skipped while busy | {} / {} |\n",
+            "| depth node: published / skipped while busy / not requested | {} / {} / {} |\n",
             d.get("published").map_or("0", String::as_str),
-            d.get("skipped_busy").map_or("0", String::as_str)
+            d.get("skipped_busy").map_or("0", String::as_str),
+            d.get("skipped_not_requested").map_or("0", String::as_str)
         ));
     }
     if let Some(t) = r.status.get("edam/tracker") {

@@ -116,6 +116,16 @@ impl DepthNodeConfig {
     }
 }
 
+/// The counter for an image replaced before it was processed: on demand and not asked for,
+/// it was never meant to run; otherwise the node was busy (or rate-capped).
+fn skip_counter(demand_driven: bool, wanted: bool) -> &'static str {
+    if demand_driven && !wanted {
+        "skipped_not_requested"
+    } else {
+        "skipped_busy"
+    }
+}
+
 fn stamp_key(h: &Header) -> (i32, u32) {
     (h.stamp.sec, h.stamp.nanosec)
 }
@@ -221,7 +231,7 @@ async fn run_async(
                         if colours.len() == config.pairing_window { colours.pop_front(); stats.add("dropped_unpaired", 1); }
                         colours.push_back((img, info.source_timestamp()));
                     } else {
-                        if pending.take().is_some() { stats.add("skipped_busy", 1); }
+                        if pending.take().is_some() { stats.add(skip_counter(demand_driven, wanted), 1); }
                         pending = Some(Pending { image: img, depth: None, source_time: info.source_timestamp() });
                     }
                 }
@@ -285,14 +295,14 @@ async fn run_async(
                 let (img, t) = colours
                     .remove(i)
                     .map_or((msgs::Image::default(), None), |x| x);
-                stats.add("skipped_busy", i as u64);
+                stats.add(skip_counter(demand_driven, wanted), i as u64);
                 colours.drain(..i);
                 let key = stamp_key(&img.header);
                 let j = depths.iter().position(|d| stamp_key(&d.header) == key);
                 let depth = j.and_then(|j| depths.remove(j));
                 depths.retain(|d| stamp_key(&d.header) > key);
                 if pending.take().is_some() {
-                    stats.add("skipped_busy", 1);
+                    stats.add(skip_counter(demand_driven, wanted), 1);
                 }
                 pending = Some(Pending {
                     image: img,

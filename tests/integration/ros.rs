@@ -174,6 +174,8 @@ fn pipeline_tracks_and_maps_a_synthetic_sequence_over_dds() {
     let published = count("edam/depth", "published");
     assert!(count("edam/tracker", "depth_requests") >= keyframes, "{r}");
     assert!(count("edam/depth", "requests") > 0, "{r}");
+    // Images nobody asked depth for are counted as such, not as "busy".
+    assert!(count("edam/depth", "skipped_not_requested") > 0, "{r}");
     assert!(
         published >= keyframes && published <= keyframes + 2,
         "depth published {published} for {keyframes} keyframes\n{r}"
