@@ -16,7 +16,7 @@
 use rayon::prelude::*;
 
 use super::DepthError;
-use crate::image::{DepthImage, ImageError, Mask};
+use crate::image::{DepthImage, ImageError, Mask, linear_taps};
 
 /// Parameters of the disparity to depth conversion.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -130,27 +130,17 @@ pub fn depth_from_disparity(
     if w == 0 || h == 0 {
         return Ok(());
     }
-    let (sw, sh) = (disp_width as usize, disp_height as usize);
-    let sx = sw as f32 / w as f32;
-    let sy = sh as f32 / h as f32;
-    // Horizontal taps are the same for every row: precompute them once per call.
-    let taps: Vec<(usize, usize, f32)> = (0..w)
-        .map(|x| {
-            let fx = ((x as f32 + 0.5) * sx - 0.5).max(0.0);
-            let x0 = (fx as usize).min(sw - 1);
-            (x0, (x0 + 1).min(sw - 1), fx - x0 as f32)
-        })
-        .collect();
+    let sw = disp_width as usize;
+    // Taps are the same for every row and column: computed once per call.
+    let taps = linear_taps(sw, w);
+    let row_taps = linear_taps(disp_height as usize, h);
     let mask = invalid.map(|m| m.data());
     depth_m
         .data_mut()
         .par_chunks_mut(w)
         .enumerate()
         .for_each(|(y, out)| {
-            let fy = ((y as f32 + 0.5) * sy - 0.5).max(0.0);
-            let y0 = (fy as usize).min(sh - 1);
-            let y1 = (y0 + 1).min(sh - 1);
-            let wy = fy - y0 as f32;
+            let (y0, y1, wy) = row_taps[y];
             let r0 = &disp[y0 * sw..(y0 + 1) * sw];
             let r1 = &disp[y1 * sw..(y1 + 1) * sw];
             for (x, o) in out.iter_mut().enumerate() {

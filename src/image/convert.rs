@@ -20,6 +20,21 @@ pub fn grey_from_rgb(src: &Rgb8Image, dst: &mut GreyImage) -> Result<(), ImageEr
     Ok(())
 }
 
+/// Linear interpolation taps from `src_len` samples onto `dst_len`, edges onto edges
+/// (`align_corners = False`): per output index, the two source indices and the weight of the
+/// second. Shared by every bilinear resampler here, so they sample the same positions.
+pub fn linear_taps(src_len: usize, dst_len: usize) -> Vec<(usize, usize, f32)> {
+    let scale = src_len as f32 / dst_len as f32;
+    let last = src_len.saturating_sub(1);
+    (0..dst_len)
+        .map(|i| {
+            let f = ((i as f32 + 0.5) * scale - 0.5).max(0.0);
+            let i0 = (f as usize).min(last);
+            (i0, (i0 + 1).min(last), f - i0 as f32)
+        })
+        .collect()
+}
+
 /// Resizes RGB with bilinear interpolation, mapping image edges onto image edges
 /// (`align_corners = False`, as PyTorch and OpenCV `INTER_LINEAR`), output in `[0, 1]` as
 /// planar channels `[r..., g..., b...]` of `dst_width * dst_height` each, the layout an ONNX
@@ -45,21 +60,14 @@ pub fn resize_bilinear_rgb(
             height: src.height(),
         });
     }
-    let sx = src.width() as f32 / dst_width as f32;
-    let sy = src.height() as f32 / dst_height as f32;
-    let (sw, sh) = (src.width() as usize, src.height() as usize);
+    let sw = src.width() as usize;
     let data = src.data();
     let (r_plane, rest) = planar_out.split_at_mut(n);
     let (g_plane, b_plane) = rest.split_at_mut(n);
     let w = dst_width as usize;
-    // Column taps are the same for every row: computed once per call, not per pixel.
-    let taps: Vec<(usize, usize, f32)> = (0..w)
-        .map(|x| {
-            let fx = ((x as f32 + 0.5) * sx - 0.5).max(0.0);
-            let x0 = (fx as usize).min(sw - 1);
-            (x0, (x0 + 1).min(sw - 1), fx - x0 as f32)
-        })
-        .collect();
+    // Taps are computed once per call, not per pixel.
+    let taps = linear_taps(sw, w);
+    let row_taps = linear_taps(src.height() as usize, dst_height as usize);
     // Rows in blocks: one row of 320 pixels is too little work per rayon task.
     const ROWS: usize = 16;
     r_plane
@@ -74,11 +82,7 @@ pub fn resize_bilinear_rgb(
                 .zip(b_rows.chunks_mut(w))
                 .enumerate()
             {
-                let y = block * ROWS + i;
-                let fy = ((y as f32 + 0.5) * sy - 0.5).max(0.0);
-                let y0 = (fy as usize).min(sh - 1);
-                let y1 = (y0 + 1).min(sh - 1);
-                let wy = fy - y0 as f32;
+                let (y0, y1, wy) = row_taps[block * ROWS + i];
                 let row0 = &data[y0 * sw..(y0 + 1) * sw];
                 let row1 = &data[y1 * sw..(y1 + 1) * sw];
                 for (x, &(x0, x1, wx)) in taps.iter().enumerate() {

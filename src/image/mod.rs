@@ -14,7 +14,7 @@ mod sample;
 
 pub use border::{BlackBorderParams, black_border_mask};
 pub use buffer::{DepthImage, GreyImage, Image, ImageError, Mask, Rgb8Image};
-pub use convert::{grey_from_rgb, resize_bilinear_rgb};
+pub use convert::{grey_from_rgb, linear_taps, resize_bilinear_rgb};
 pub use gradient::{gradient_x, gradient_y, gradients};
 pub use pyramid::{pyr_down, pyr_down_depth, pyr_down_size};
 pub use sample::{sample_bilinear, sample_bilinear_in};
