@@ -196,17 +196,15 @@ impl TsdfVolume {
         out.extend_from_slice(&(self.block_count() as u64).to_le_bytes());
         let body = out.len();
         out.resize(body + self.block_count() * BLOCK_BYTES, 0);
-        let blocks = out[body..].chunks_exact_mut(BLOCK_BYTES);
+        let dst = &mut out[body..];
         if c.parallel {
-            blocks
-                .collect::<Vec<_>>()
-                .into_par_iter()
+            dst.par_chunks_exact_mut(BLOCK_BYTES)
                 .zip(self.blocks().par_iter())
-                .for_each(|(dst, block)| write_block(dst, block));
+                .for_each(|(d, block)| write_block(d, block));
         } else {
-            blocks
+            dst.chunks_exact_mut(BLOCK_BYTES)
                 .zip(self.blocks())
-                .for_each(|(dst, block)| write_block(dst, block));
+                .for_each(|(d, block)| write_block(d, block));
         }
         UnsealedMap { bytes: out, start }
     }
