@@ -35,13 +35,15 @@ def _attr(node: onnx.NodeProto, name: str, default=None):
     return default
 
 
-def _consumers(graph: onnx.GraphProto) -> dict[str, list[onnx.NodeProto]]:
-    out: dict[str, list[onnx.NodeProto]] = {}
-    for n in graph.node:
-        for i in n.input:
-            out.setdefault(i, []).append(n)
+def _consumers(graph: onnx.GraphProto, nodes: list[onnx.NodeProto]) -> dict[str, list[int | None]]:
+    """Tensor name -> indices into `nodes` of the nodes that read it; None for a graph output,
+    a consumer that cannot move."""
+    out: dict[str, list[int | None]] = {}
+    for i, n in enumerate(nodes):
+        for x in n.input:
+            out.setdefault(x, []).append(i)
     for o in graph.output:
-        out.setdefault(o.name, []).append(None)  # a graph output is a consumer that cannot move
+        out.setdefault(o.name, []).append(None)
     return out
 
 
@@ -64,12 +66,7 @@ def _fold_pads(graph: onnx.GraphProto) -> tuple[int, set[int]]:
     """Returns how many Pads now read 8-bit tensors and the indices of the Q/DQ nodes to drop."""
     nodes = list(graph.node)
     prod = {o: i for i, n in enumerate(nodes) for o in n.output}
-    cons: dict[str, list[int | None]] = {}
-    for i, n in enumerate(nodes):
-        for x in n.input:
-            cons.setdefault(x, []).append(i)
-    for o in graph.output:
-        cons.setdefault(o.name, []).append(None)  # a graph output cannot move
+    cons = _consumers(graph, nodes)
     removed: set[int] = set()
     for n in nodes:
         if n.op_type != "Pad" or _attr(n, "mode", b"constant") not in (b"reflect", b"edge"):
@@ -92,15 +89,16 @@ def _fold_pads(graph: onnx.GraphProto) -> tuple[int, set[int]]:
 
 
 def _quantize_before_resize(graph: onnx.GraphProto) -> int:
-    cons = _consumers(graph)
+    nodes = list(graph.node)
+    cons = _consumers(graph, nodes)
     count = 0
-    for n in graph.node:
+    for n in nodes:
         if n.op_type != "Resize" or _attr(n, "mode", b"nearest") != b"nearest":
             continue
         after = cons.get(n.output[0], [])
-        if len(after) != 1 or after[0] is None or after[0].op_type != "QuantizeLinear":
+        if len(after) != 1 or after[0] is None or nodes[after[0]].op_type != "QuantizeLinear":
             continue
-        q = after[0]
+        q = nodes[after[0]]
         x, y = n.input[0], q.output[0]
         q.input[0] = x
         q.output[0] = x + "_quantized_for_resize"
