@@ -197,8 +197,9 @@ def make_synth(out, frames=150, width=320, height=256, seed=0):
 
 
 class Dataset:
-    def __init__(self, root, max_frames):
+    def __init__(self, root, max_frames, first=0):
         self.root = Path(root)
+        self.first = first
         k = np.loadtxt(self.root / "intrinsics.txt")
         self.k = k
         self.gt = None
@@ -223,10 +224,12 @@ class Dataset:
             self.units = 1000.0
         else:
             sys.exit(f"{root}: expected rgb.txt (TUM) or image01/ (Hamlyn)")
-        n = min(len(self.color), max_frames or len(self.color))
-        self.color, self.depth, self.stamps = self.color[:n], self.depth[:n], self.stamps[:n]
+        end = min(len(self.color), first + (max_frames or len(self.color)))
+        self.color, self.depth, self.stamps = self.color[first:end], self.depth[first:end], self.stamps[first:end]
         if self.gt is not None:
-            self.gt = self.gt[:n]
+            self.gt = self.gt[first:end]
+        if not self.color:
+            sys.exit(f"{root}: no frames from --first {first}")
         first = np.asarray(Image.open(self.color[0]).convert("RGB"))
         self.height, self.width = first.shape[:2]
 
@@ -286,7 +289,7 @@ def run_edam(ds, out_dir, config, depth_dir, edam_bin):
     traj = out_dir / f"edam_{config}.txt"
     stats = out_dir / f"edam_{config}.json"
     cmd = [str(edam_bin), "track", "--dataset", str(ds.root), "--config", config, "--out", str(traj),
-           "--json", str(stats), "--max-frames", str(len(ds)), "--sequential"]
+           "--json", str(stats), "--first", str(ds.first), "--max-frames", str(len(ds)), "--sequential"]
     if depth_dir:
         cmd += ["--depth", str(depth_dir)]
     env = dict(os.environ, RAYON_NUM_THREADS="1")
@@ -419,12 +422,15 @@ def main():
     ap.add_argument("--make-synth", metavar="OUT", help="write a synthetic TUM sequence to OUT and exit")
     ap.add_argument("--frames", type=int, default=150, help="frames of --make-synth")
     ap.add_argument("--max-frames", type=int)
+    ap.add_argument("--first", type=int, default=0, help="first frame index (a block of a longer sequence)")
+    ap.add_argument("--k", default="5,20,60,120", help="frame gaps of the consistency table")
+    ap.add_argument("--every", type=int, default=10, help="a consistency pair every this many frames")
     ap.add_argument("--corrupt-depth-scale", type=float)
     ap.add_argument("--corrupt-depth-noise", type=float, default=0.02)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--failure-mm", type=float, default=10.0)
-    ap.add_argument("--methods", default="static,edam_default,edam_original,color_legacy,hybrid_legacy,color_tensor,"
-                                         "hybrid_tensor,icp_p2p,icp_p2plane")
+    ap.add_argument("--methods", default="static,edam_default,edam_photometric,edam_original,color_legacy,hybrid_legacy,"
+                                         "color_tensor,hybrid_tensor,icp_p2p,icp_p2plane")
     ap.add_argument("--edam", default=str(ROOT / "target" / "release" / "edam"))
     ap.add_argument("--out", help="folder for trajectories and the JSON results (default: a temp dir)")
     args = ap.parse_args()
@@ -436,7 +442,7 @@ def main():
         ap.error("DATASET is required")
     import open3d as o3d
 
-    ds = Dataset(args.dataset, args.max_frames)
+    ds = Dataset(args.dataset, args.max_frames, args.first)
     out_dir = Path(args.out or tempfile.mkdtemp(prefix="edam-peers-"))
     out_dir.mkdir(parents=True, exist_ok=True)
     depth_dir = None
@@ -481,7 +487,22 @@ def main():
             row.update(ate_mm=float("nan"), rpe_mm=float("nan"), rpe_deg=float("nan"), until_failure=reported)
         rows.append(row)
         print(f"  {method}: done", file=sys.stderr)
-    (out_dir / "results.json").write_text(json.dumps(rows, indent=2))
+    # Ground-truth-free consistency of every method's trajectory, in one edam call (so every
+    # row is scored on the same pairs): frame i's depth moved by the estimated relative pose
+    # into frame i + k against that frame's depth.
+    consistency = None
+    if not args.corrupt_depth_scale:
+        cmd = [args.edam, "eval", "consistency", "--dataset", str(ds.root), "--k", args.k,
+               "--every", str(args.every), "--first", str(ds.first), "--last", str(ds.first + len(ds) - 1), "--json"]
+        for r in rows:
+            if r["method"] != "static":
+                cmd += ["--trajectory", f"{r['method']}={out_dir / (r['method'] + '.tum.txt')}"]
+        out = subprocess.run(cmd, capture_output=True, text=True)
+        if out.returncode == 0:
+            consistency = json.loads(out.stdout)
+        else:
+            print(f"  edam eval consistency: {out.stderr.strip()}", file=sys.stderr)
+    (out_dir / "results.json").write_text(json.dumps({"rows": rows, "consistency": consistency}, indent=2))
     title = f"{ds.root.name}, {len(ds)} frames, {ds.width}x{ds.height}"
     if args.corrupt_depth_scale:
         title += f", depth corrupted (scale +-{args.corrupt_depth_scale:g}, noise {args.corrupt_depth_noise:g}, seed {args.seed})"
@@ -491,6 +512,15 @@ def main():
     for r in rows:
         print(f"| {r['method']} | {r['ate_mm']:.3f} | {r['rpe_mm']:.4f} | {r['rpe_deg']:.4f} | {r['until_failure']} / {r['frames']} "
               f"| {r['warp_mm']:.3f} | {r['cpu_ms_per_frame']:.2f} | {r['ms_per_frame']:.2f} |")
+    if consistency is not None:
+        ks = [int(k) for k in args.k.split(",")]
+        print(f"\nConsistency, frames {consistency['first']}-{consistency['last']}, a pair every {args.every} frames: "
+              "median over pairs of the median |z moved - z| (mm)\n")
+        print("| method | " + " | ".join(f"k = {k}" for k in ks) + " |")
+        print("|---|" + "---|" * len(ks))
+        for r in consistency["rows"]:
+            cells = [f"{g['median_m'] * 1e3:.2f}" for g in r["gaps"]]
+            print(f"| {r['label']} | " + " | ".join(cells) + " |")
     print(f"\nresults and trajectories: {out_dir}")
 
 

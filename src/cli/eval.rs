@@ -13,6 +13,9 @@ pub enum EvalCommand {
     MeshDepth(super::eval_mesh_depth::EvalMeshDepthArgs),
     /// Depth: Eigen metrics (abs_rel, rmse, deltas) per image, averaged over images.
     Depth(super::eval_depth::EvalDepthArgs),
+    /// Tracking without ground truth: frame i's depth moved by the estimated relative pose
+    /// into frame i + k, compared with that frame's depth, for several gaps k.
+    Consistency(super::eval_consistency::EvalConsistencyArgs),
 }
 
 /// Runs an evaluation subcommand.
@@ -22,5 +25,6 @@ pub fn run(cmd: EvalCommand) -> anyhow::Result<()> {
         EvalCommand::Mesh(args) => super::eval_mesh::run(args),
         EvalCommand::Depth(args) => super::eval_depth::run(args),
         EvalCommand::MeshDepth(args) => super::eval_mesh_depth::run(args),
+        EvalCommand::Consistency(args) => super::eval_consistency::run(args),
     }
 }

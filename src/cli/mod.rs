@@ -4,6 +4,7 @@ pub mod bench;
 pub mod demo;
 pub mod depth;
 pub mod eval;
+pub mod eval_consistency;
 pub mod eval_depth;
 pub mod eval_mesh;
 pub mod eval_mesh_depth;

@@ -55,6 +55,9 @@ pub struct TrackArgs {
     /// Pyramid levels.
     #[arg(long)]
     pub levels: Option<u32>,
+    /// Turn the keyframe pose graph (drift correction with window and loop edges) on or off.
+    #[arg(long)]
+    pub graph: Option<bool>,
     /// Corrupt the depth: per-frame scale error up to this fraction (e.g. 0.05).
     #[arg(long)]
     pub corrupt_depth_scale: Option<f64>,
@@ -64,6 +67,12 @@ pub struct TrackArgs {
     /// Seed of the corruption.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// First frame index to track (it becomes the first keyframe, at the identity).
+    #[arg(long, default_value_t = 0)]
+    pub first: usize,
+    /// Last frame index to track, inclusive (default: the last frame).
+    #[arg(long)]
+    pub last: Option<usize>,
     /// Track at most this many frames.
     #[arg(long)]
     pub max_frames: Option<usize>,
@@ -83,6 +92,9 @@ pub struct TrackArgs {
 pub enum ConfigChoice {
     /// The improved tracker.
     Default,
+    /// The improved tracker as it was before real-video tuning: photometric only (no depth
+    /// term even with depth in every frame), no specular mask, no keyframe graph.
+    Photometric,
     /// The original EDaM Python tracker.
     Original,
 }
@@ -140,6 +152,7 @@ fn build_config(args: &TrackArgs) -> anyhow::Result<TrackerConfig> {
         }
         None => match args.config {
             ConfigChoice::Default => TrackerConfig::default(),
+            ConfigChoice::Photometric => TrackerConfig::photometric(),
             ConfigChoice::Original => TrackerConfig::original(),
         },
     };
@@ -173,6 +186,9 @@ fn build_config(args: &TrackArgs) -> anyhow::Result<TrackerConfig> {
     if let Some(v) = args.levels {
         config.levels = v;
     }
+    if let Some(v) = args.graph {
+        config.graph.enabled = v;
+    }
     if args.sequential {
         config.parallel = false;
     }
@@ -205,10 +221,20 @@ pub fn run(args: TrackArgs) -> anyhow::Result<()> {
         smooth_noise: args.corrupt_depth_noise,
         seed: args.seed,
     });
-    let n = args.max_frames.map_or(seq.len(), |m| m.min(seq.len()));
-    if n == 0 {
-        bail!("{}: no frames to track", args.dataset.display());
+    let end = args.last.map_or(seq.len(), |l| (l + 1).min(seq.len())).min(
+        args.max_frames
+            .map_or(usize::MAX, |m| args.first.saturating_add(m)),
+    );
+    if args.first >= end {
+        bail!(
+            "{}: no frames to track in --first {} .. --last {:?} ({} frames)",
+            args.dataset.display(),
+            args.first,
+            args.last,
+            seq.len()
+        );
     }
+    let n = end - args.first;
     let mut tracker = Tracker::new(seq.camera, config.clone())?;
     // Sequential runs happen on the single worker of a one-thread pool, so the image kernels'
     // rayon calls run inline on the same thread and its CPU time is the tracker's.
@@ -217,7 +243,7 @@ pub fn run(args: TrackArgs) -> anyhow::Result<()> {
         let mut poses = Vec::with_capacity(n);
         let mut stats: Vec<FrameStats> = Vec::with_capacity(n);
         let mut keyframe_depth: Option<DepthImage> = None;
-        for i in 0..n {
+        for i in args.first..end {
             let frame = seq
                 .load(i)
                 .with_context(|| format!("frame {i} of {}", seq.root.display()))?;
@@ -294,6 +320,34 @@ pub fn run(args: TrackArgs) -> anyhow::Result<()> {
     } else {
         track_all()?
     };
+    // With the keyframe graph the keyframes moved after their frames were tracked: each
+    // frame's final pose is its keyframe's final pose times its pose relative to it. (The
+    // live node publishes the pose it had at the time; this is the offline best estimate.)
+    let poses = if config.graph.enabled {
+        let kf = tracker.keyframe_poses();
+        poses
+            .iter()
+            .zip(&stats)
+            .map(|(p, f)| {
+                let r = &f.result;
+                let anchor = if r.is_keyframe {
+                    kf.get(&r.frame_index).copied()
+                } else if r.status == TrackingStatus::Lost {
+                    None
+                } else {
+                    r.keyframe_index
+                        .and_then(|k| kf.get(&k))
+                        .map(|w| w * r.keyframe_from_camera)
+                };
+                TimedPose {
+                    timestamp_s: p.timestamp_s,
+                    world_from_camera: anchor.unwrap_or(p.world_from_camera),
+                }
+            })
+            .collect()
+    } else {
+        poses
+    };
     write_tum(&args.out, &poses)?;
     let summary = summarise(&stats);
     println!(
@@ -322,6 +376,7 @@ pub fn run(args: TrackArgs) -> anyhow::Result<()> {
             "dataset": seq.root,
             "config": config,
             "summary": summary,
+            "graph": tracker.graph_totals(),
             "frames": stats,
         });
         std::fs::write(path, serde_json::to_string_pretty(&doc)?)

@@ -73,6 +73,32 @@ pub fn black_border_mask(src: &Rgb8Image, params: &BlackBorderParams, dst: &mut 
     }
 }
 
+/// Adds specular highlights to `mask` (`true` = ignore): pixels whose brightest channel is at
+/// least `saturation_level`, grown by `dilate_px` pixels. Highlights on wet tissue move with
+/// the light and the view, and their edges have the strongest gradients of the image, so a
+/// gradient-based point selection would pick exactly the points that lie about the motion.
+/// `mask` must have the image's size (e.g. the output of [`black_border_mask`]).
+pub fn add_specular_mask(src: &Rgb8Image, saturation_level: u8, dilate_px: u32, mask: &mut Mask) {
+    let (w, h) = (src.width() as usize, src.height() as usize);
+    if w == 0 || h == 0 || mask.size() != src.size() {
+        return;
+    }
+    let mut spec: Vec<bool> = src
+        .data()
+        .iter()
+        .map(|p| p.iter().copied().max().unwrap_or(0) >= saturation_level)
+        .collect();
+    if !spec.iter().any(|&b| b) {
+        return;
+    }
+    if dilate_px > 0 {
+        dilate(&mut spec, w, h, dilate_px as usize);
+    }
+    for (m, s) in mask.data_mut().iter_mut().zip(spec) {
+        *m |= s;
+    }
+}
+
 /// Square dilation by `r` pixels, separable (rows then columns). Each pass ORs `2r + 1`
 /// shifted copies of whole rows: straight-line byte loops the compiler vectorises, and the
 /// column pass walks memory in row order (a per-column walk was 8x slower on 640x480).
@@ -122,6 +148,22 @@ mod tests {
                     });
                     assert_eq!(got[y * w + x], want, "r {r}, pixel ({x}, {y})");
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn specular_mask_grows_saturated_pixels_and_keeps_the_border() {
+        let (w, h) = (30u32, 20u32);
+        let mut img = Image::new(w, h, [120u8, 60, 50]);
+        img.set(15, 10, [255, 250, 248]);
+        let mut mask = Mask::new(w, h, false);
+        mask.set(0, 0, true);
+        add_specular_mask(&img, 245, 2, &mut mask);
+        for y in 0..h {
+            for x in 0..w {
+                let near = x.abs_diff(15) <= 2 && y.abs_diff(10) <= 2;
+                assert_eq!(mask.get(x, y), near || (x, y) == (0, 0), "({x}, {y})");
             }
         }
     }

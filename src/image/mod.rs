@@ -12,7 +12,7 @@ mod gradient;
 mod pyramid;
 mod sample;
 
-pub use border::{BlackBorderParams, black_border_mask};
+pub use border::{BlackBorderParams, add_specular_mask, black_border_mask};
 pub use buffer::{DepthImage, GreyImage, Image, ImageError, Mask, Rgb8Image};
 pub use convert::{grey_from_rgb, linear_taps, resize_bilinear_rgb};
 pub use gradient::{gradient_x, gradient_y, gradients};

@@ -158,6 +158,58 @@ impl Default for StatusThresholds {
     }
 }
 
+/// Drift correction: each new keyframe is aligned (photometric + depth) to the recent
+/// keyframes and to older ones it overlaps (loop closures); the alignments are edges of a pose
+/// graph over the keyframes (`geometry::pose_graph`), optimised after each new keyframe.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct GraphSettings {
+    /// Turn the keyframe graph on.
+    pub enabled: bool,
+    /// A new keyframe is aligned to this many of the most recent keyframes (the previous one
+    /// included).
+    pub window: usize,
+    /// At most this many older keyframes (outside the window) are tried as loop closures.
+    pub loop_candidates: usize,
+    /// An older keyframe is a loop candidate when at least this fraction of its points
+    /// project into the new keyframe at the current pose estimates.
+    pub min_loop_overlap: f64,
+    /// Keyframes kept for loop closure (oldest dropped first); bounds memory and time.
+    pub max_stored: usize,
+    /// An alignment counts when at least this fraction of the in-view points are inliers.
+    pub min_inlier_ratio: f64,
+    /// An alignment counts when it moves the relative pose by at most this much from the
+    /// current estimate: rotation, radians.
+    pub max_correction_rad: f64,
+    /// The same for translation, metres.
+    pub max_correction_m: f64,
+    /// Use the depth residual in keyframe-to-keyframe alignment (both have depth).
+    pub depth_term: bool,
+    /// Huber threshold of loop-closure edges, Mahalanobis units (`sqrt(chi2)`).
+    pub loop_huber: f64,
+    /// Keyframe-to-keyframe alignment stops at this pyramid level (0 = full resolution): the
+    /// alignments run in the tracker's loop, several per keyframe, and level 1 costs a quarter.
+    pub finest_level: u32,
+}
+
+impl Default for GraphSettings {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            window: 4,
+            loop_candidates: 2,
+            min_loop_overlap: 0.5,
+            max_stored: 300,
+            min_inlier_ratio: 0.5,
+            max_correction_rad: 0.1,
+            max_correction_m: 0.02,
+            depth_term: true,
+            loop_huber: 30.0,
+            finest_level: 1,
+        }
+    }
+}
+
 /// Per-level optimisation settings.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -214,6 +266,9 @@ pub struct TrackerConfig {
     pub depth_residual: bool,
     /// Scale of the depth residual: metres that count as one grey level.
     pub depth_sigma_m: f64,
+    /// Depth at which `depth_sigma_m` holds when the noise grows with depth squared (stereo);
+    /// 0 = constant `depth_sigma_m`.
+    pub depth_sigma_ref_m: f64,
     /// Initialise each frame with a constant-velocity prediction instead of the previous pose.
     pub constant_velocity: bool,
     /// Keyframe policy.
@@ -227,6 +282,12 @@ pub struct TrackerConfig {
     pub max_keyframe_intensity: f32,
     /// Mask the black border of rectified frames (`image::black_border_mask`).
     pub mask_black_border: bool,
+    /// Keyframe pixels whose brightest channel is at least this (0-255) are specular
+    /// highlights and are masked, grown by `specular_dilate_px` (`image::add_specular_mask`);
+    /// 256 = off.
+    pub specular_level: u16,
+    /// Growth of the specular mask, level-0 pixels (the highlight's blurred rim moves with it).
+    pub specular_dilate_px: u32,
     /// Minimum gradient magnitude (grey levels / pixel) of a selected point.
     pub min_gradient: f32,
     /// Typical scene depth used to compare translation steps with rotation steps, metres.
@@ -235,6 +296,8 @@ pub struct TrackerConfig {
     pub inlier_residual: f64,
     /// Status thresholds.
     pub status: StatusThresholds,
+    /// Drift correction by a keyframe pose graph.
+    pub graph: GraphSettings,
     /// Use rayon over point chunks; false runs single-threaded and bit-for-bit deterministic.
     pub parallel: bool,
 }
@@ -242,8 +305,11 @@ pub struct TrackerConfig {
 impl Default for TrackerConfig {
     /// The improved tracker: 3 levels with a pyramided keyframe and gradient-selected points
     /// (at most 3000 / 2000 / 1500 at levels 0 / 1 / 2), rotation stage at the coarsest level, Huber IRLS (k = 10
-    /// grey levels), Levenberg-Marquardt, affine brightness, constant velocity, depth residual
-    /// off (it needs depth in every frame), adaptive keyframes (at least every 5 frames: with the co-located light, appearance changes
+    /// grey levels), Levenberg-Marquardt, affine brightness, constant velocity, the depth
+    /// residual whenever the current frame has depth (stereo), weighted so that it dominates
+    /// (`depth_sigma_m` 0.01 mm: on real Hamlyn video the photometric term alone drifts, the
+    /// light moving with the scope; see ARCHITECTURE.md), specular highlights masked (>= 250,
+    /// grown by 3 px), the keyframe pose graph on, adaptive keyframes (at least every 5 frames: with the co-located light, appearance changes
     /// that the affine model cannot explain grow with the keyframe distance), 8 px margin.
     fn default() -> Self {
         Self {
@@ -277,8 +343,9 @@ impl Default for TrackerConfig {
             },
             affine_brightness: true,
             affine_prior_weight: 100.0,
-            depth_residual: false,
-            depth_sigma_m: 0.001,
+            depth_residual: true,
+            depth_sigma_m: 0.00001,
+            depth_sigma_ref_m: 0.0,
             constant_velocity: true,
             keyframe: KeyframePolicy::Adaptive {
                 min_overlap: 0.7,
@@ -290,16 +357,36 @@ impl Default for TrackerConfig {
             min_keyframe_intensity: 0.0,
             max_keyframe_intensity: 256.0,
             mask_black_border: true,
+            specular_level: 250,
+            specular_dilate_px: 3,
             min_gradient: 2.0,
             step_scale_m: 0.05,
             inlier_residual: 30.0,
             status: StatusThresholds::default(),
+            graph: GraphSettings::default(),
             parallel: true,
         }
     }
 }
 
 impl TrackerConfig {
+    /// The default tracker as it was before it was tuned on real video (session 4): the
+    /// photometric term alone (even when every frame has depth), no specular mask, no keyframe
+    /// graph. Kept as the "before" row of the benchmarks.
+    pub fn photometric() -> Self {
+        Self {
+            depth_residual: false,
+            depth_sigma_m: 0.001,
+            specular_level: 256,
+            specular_dilate_px: 0,
+            graph: GraphSettings {
+                enabled: false,
+                ..GraphSettings::default()
+            },
+            ..Self::default()
+        }
+    }
+
     /// The original EDaM tracker (`apps/tracking_ours`): 2 levels, full-resolution keyframe
     /// with every valid pixel, rotation-only stage, clamp at 120 grey levels with the Jacobian
     /// kept, undamped Gauss-Newton stopping at the first cost increase, 150 iterations per
@@ -328,16 +415,23 @@ impl TrackerConfig {
             affine_prior_weight: 0.0,
             depth_residual: false,
             depth_sigma_m: 0.001,
+            depth_sigma_ref_m: 0.0,
             constant_velocity: false,
             keyframe: KeyframePolicy::FixedInterval { every: 2 },
             margin_px: 12.0,
             min_keyframe_intensity: 0.0,
             max_keyframe_intensity: 256.0,
             mask_black_border: false,
+            specular_level: 256,
+            specular_dilate_px: 0,
             min_gradient: 0.0,
             step_scale_m: 0.05,
             inlier_residual: 30.0,
             status: StatusThresholds::default(),
+            graph: GraphSettings {
+                enabled: false,
+                ..GraphSettings::default()
+            },
             parallel: true,
         }
     }

@@ -25,13 +25,16 @@
 //! faster and more robust configuration.
 
 pub mod config;
+pub mod graph;
 pub mod pyramid;
 pub mod step;
 pub mod tracker;
 
 pub use config::{
-    KeyframePolicy, LevelSettings, RobustLoss, StatusThresholds, StepControl, TrackerConfig,
+    GraphSettings, KeyframePolicy, LevelSettings, RobustLoss, StatusThresholds, StepControl,
+    TrackerConfig,
 };
+pub use graph::{GraphTotals, GraphUpdate};
 pub use pyramid::{FramePyramid, KeyPoint, Keyframe};
 pub use step::{
     AffineBrightness, DepthTerm, Dofs, NormalEquations, PhotometricTerm, ResidualTerm, StepInputs,

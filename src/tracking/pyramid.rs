@@ -12,8 +12,9 @@
 
 use crate::geometry::PinholeCamera;
 use crate::image::{
-    BlackBorderParams, DepthImage, GreyImage, Image, Mask, Rgb8Image, black_border_mask,
-    gradient_x, gradient_y, grey_from_rgb, pyr_down, pyr_down_depth, pyr_down_size,
+    BlackBorderParams, DepthImage, GreyImage, Image, Mask, Rgb8Image, add_specular_mask,
+    black_border_mask, gradient_x, gradient_y, grey_from_rgb, pyr_down, pyr_down_depth,
+    pyr_down_size,
 };
 
 use super::TrackingError;
@@ -293,6 +294,14 @@ impl Keyframe {
             black_border_mask(color, &BlackBorderParams::default(), &mut self.border);
         } else {
             self.border.reset(color.width(), color.height(), false);
+        }
+        if config.specular_level <= 255 {
+            add_specular_mask(
+                color,
+                config.specular_level as u8,
+                config.specular_dilate_px,
+                &mut self.border,
+            );
         }
         let n_point_levels = if config.keyframe_full_resolution {
             1

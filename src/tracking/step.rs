@@ -176,8 +176,11 @@ pub struct DepthTerm<'a> {
     pub packed_depth: &'a [[f32; 3]],
     /// The current level's camera.
     pub camera: &'a PinholeCamera,
-    /// Metres per unit of residual.
+    /// Metres per unit of residual (at `sigma_ref_m` when that is set).
     pub sigma_m: f64,
+    /// When > 0, the depth noise grows with depth as stereo's does (`sigma_z ~ z^2 / (f B)`):
+    /// `sigma(z) = sigma_m * max(1, (z / sigma_ref_m)^2)`. 0 = constant `sigma_m`.
+    pub sigma_ref_m: f64,
     /// Robust loss (in units of `sigma_m`).
     pub loss: RobustLoss,
 }
@@ -196,7 +199,12 @@ impl ResidualTerm for DepthTerm<'_> {
         if !(z.is_finite() && gx.is_finite() && gy.is_finite()) {
             return None;
         }
-        let s = 1.0 / self.sigma_m;
+        let sigma = if self.sigma_ref_m > 0.0 {
+            self.sigma_m * (z / self.sigma_ref_m).powi(2).max(1.0)
+        } else {
+            self.sigma_m
+        };
+        let s = 1.0 / sigma;
         let zi = 1.0 / x.z;
         let gu = gx * self.camera.fx * zi;
         let gv = gy * self.camera.fy * zi;

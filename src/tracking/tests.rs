@@ -162,6 +162,7 @@ fn gradient_matches_central_differences_of_the_cost() {
         packed_depth: &depth,
         camera: &cam,
         sigma_m: 0.001,
+        sigma_ref_m: 0.0,
         loss: RobustLoss::L2,
     };
     let terms: [&dyn ResidualTerm; 2] = [&photometric, &depth_term];

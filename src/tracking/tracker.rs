@@ -19,12 +19,17 @@
 use nalgebra::{Translation3, UnitQuaternion, Vector3};
 
 use crate::geometry::lie::{pose_is_finite, se3_exp};
+use crate::geometry::pose_graph::PoseGraphOptions;
 use crate::geometry::{PinholeCamera, Pose, Vector6};
 use crate::image::{DepthImage, Rgb8Image};
 
 use super::TrackingError;
 use super::config::{KeyframePolicy, RobustLoss, StepControl, TrackerConfig};
-use super::pyramid::{FramePyramid, Keyframe};
+use super::graph::{
+    GraphTotals, GraphUpdate, KeyframeGraph, StoredKeyframe, fallback_information,
+    information_from_left_hessian, predicted_overlap,
+};
+use super::pyramid::{FramePyramid, KeyPoint, Keyframe};
 use super::step::{
     AffineBrightness, DepthTerm, Dofs, NormalEquations, PhotometricTerm, ResidualTerm, StepInputs,
     Vector8, linearise,
@@ -100,6 +105,13 @@ pub struct TrackResult {
     pub iterations: u32,
     /// Estimated affine brightness relative to the keyframe.
     pub affine: AffineBrightness,
+    /// The pose relative to the keyframe it was tracked against (identity for a keyframe):
+    /// with the keyframe graph, `keyframe_poses()[keyframe] * keyframe_from_camera` is the
+    /// frame's drift-corrected pose once the graph has moved that keyframe.
+    #[serde(skip)]
+    pub keyframe_from_camera: Pose,
+    /// What the keyframe graph did, when this frame became a keyframe with the graph on.
+    pub graph: Option<GraphUpdate>,
 }
 
 /// The photometric keyframe tracker. Owns every per-frame buffer.
@@ -118,6 +130,8 @@ pub struct Tracker {
     before_previous_t_s: f64,
     affine: AffineBrightness,
     keyframe_wanted: bool,
+    graph: KeyframeGraph,
+    last_graph_update: Option<GraphUpdate>,
 }
 
 impl Tracker {
@@ -148,6 +162,8 @@ impl Tracker {
             before_previous_t_s: f64::NAN,
             affine: AffineBrightness::default(),
             keyframe_wanted: false,
+            graph: KeyframeGraph::default(),
+            last_graph_update: None,
         })
     }
 
@@ -218,6 +234,24 @@ impl Tracker {
         self.previous = None;
         self.before_previous = None;
         self.affine = AffineBrightness::default();
+        self.graph.clear();
+    }
+
+    /// The latest pose of every keyframe of the current map by frame index: with the keyframe
+    /// graph on, these are the drift-corrected poses (they change as the graph is optimised).
+    pub fn keyframe_poses(&self) -> &std::collections::BTreeMap<usize, Pose> {
+        &self.graph.poses
+    }
+
+    /// Totals of the keyframe graph over this map.
+    pub fn graph_totals(&self) -> GraphTotals {
+        self.graph.totals
+    }
+
+    /// What the keyframe graph did for the most recent keyframe (`None` before the first, or
+    /// with the graph off).
+    pub fn last_graph_update(&self) -> Option<GraphUpdate> {
+        self.last_graph_update
     }
 
     fn predicted_pose(&self, timestamp_s: f64) -> Pose {
@@ -290,6 +324,8 @@ impl Tracker {
             condition: f64::INFINITY,
             iterations: 0,
             affine: AffineBrightness::default(),
+            keyframe_from_camera: Pose::identity(),
+            graph: None,
         };
         if !self.has_keyframe {
             // First frame (or after a reset / a failed start): anchor here.
@@ -344,6 +380,11 @@ impl Tracker {
             if frame.depth_m.is_some() {
                 result.reanchored = self.make_keyframe(frame, prediction)?;
                 result.is_keyframe = result.reanchored;
+                if result.reanchored {
+                    // The keyframe graph may have placed it against older keyframes.
+                    result.world_from_camera = self.keyframe.world_from_keyframe;
+                    result.graph = self.last_graph_update;
+                }
             }
             self.keyframe_wanted = !result.is_keyframe;
             // A lost frame's pose is the prediction itself: feeding it back would extrapolate
@@ -351,6 +392,7 @@ impl Tracker {
             return Ok(result);
         }
         result.world_from_camera = world_from_camera;
+        result.keyframe_from_camera = current_from_keyframe.inverse();
         self.affine = affine;
         if self.keyframe_first_cost.is_none() {
             self.keyframe_first_cost = Some(result.cost);
@@ -359,9 +401,14 @@ impl Tracker {
         let wants = self.keyframe_wanted || self.wants_keyframe(frame.frame_index, &result);
         if frame.depth_m.is_some() && wants {
             result.is_keyframe = self.make_keyframe(frame, world_from_camera)?;
+            if result.is_keyframe {
+                result.world_from_camera = self.keyframe.world_from_keyframe;
+                result.keyframe_from_camera = Pose::identity();
+                result.graph = self.last_graph_update;
+            }
         }
         self.keyframe_wanted = wants && !result.is_keyframe;
-        self.push_pose(world_from_camera, frame.timestamp_s);
+        self.push_pose(result.world_from_camera, frame.timestamp_s);
         Ok(result)
     }
 
@@ -445,7 +492,163 @@ impl Tracker {
         self.keyframe_age = 0;
         self.keyframe_first_cost = None;
         self.affine = AffineBrightness::default();
+        self.last_graph_update = None;
+        if ok && self.config.graph.enabled {
+            self.last_graph_update = Some(self.update_graph());
+        } else if ok {
+            self.graph
+                .poses
+                .insert(frame.frame_index, world_from_camera);
+        }
         Ok(ok)
+    }
+
+    /// Adds the new keyframe (now `self.keyframe`) to the graph: aligns it to the recent
+    /// keyframes and to loop candidates, adds the alignments that pass the gates as edges,
+    /// optimises, and moves the keyframe (and the motion model) to the corrected pose.
+    fn update_graph(&mut self) -> GraphUpdate {
+        let settings = self.config.graph;
+        let mut update = GraphUpdate::default();
+        let before = self.keyframe.world_from_keyframe;
+        let fixed = self.graph.stored.is_empty();
+        let Ok(node) = self.graph.graph.add_node(before, fixed) else {
+            return update;
+        };
+        let world_from_new = before;
+        let n_stored = self.graph.stored.len();
+        let window_start = n_stored.saturating_sub(settings.window.max(1));
+        let mut candidates: Vec<(usize, bool)> =
+            (window_start..n_stored).rev().map(|i| (i, false)).collect();
+        if settings.loop_candidates > 0 && window_start > 0 {
+            let camera = self.camera;
+            let mut loops: Vec<(f64, usize)> = (0..window_start)
+                .filter_map(|i| {
+                    let k = &self.graph.stored[i];
+                    let pose = self.graph.graph.pose(k.node).ok()?;
+                    let coarse = k.points.last()?;
+                    let o = predicted_overlap(&camera, coarse, &(world_from_new.inverse() * pose));
+                    (o >= settings.min_loop_overlap).then_some((o, i))
+                })
+                .collect();
+            loops.sort_by(|a, b| b.0.total_cmp(&a.0));
+            candidates.extend(
+                loops
+                    .iter()
+                    .take(settings.loop_candidates)
+                    .map(|&(_, i)| (i, true)),
+            );
+        }
+        let use_depth = settings.depth_term && self.keyframe.pyramid.has_depth();
+        let mut previous_linked = n_stored == 0;
+        for (i, is_loop) in candidates {
+            let k = &self.graph.stored[i];
+            let Ok(world_from_old) = self.graph.graph.pose(k.node) else {
+                continue;
+            };
+            let initial = world_from_new.inverse() * world_from_old;
+            let (estimate, _affine, ne, condition, _) = self.optimise_against(
+                &self.keyframe.pyramid,
+                &k.points,
+                initial,
+                AffineBrightness::default(),
+                use_depth,
+                settings.finest_level as usize,
+            );
+            let s = &self.config.status;
+            let rms = if ne.valid > 0 {
+                (ne.sum_sq_residual / ne.valid as f64).sqrt()
+            } else {
+                f64::INFINITY
+            };
+            let inlier_ratio = ne.inliers as f64 / ne.in_view.max(1) as f64;
+            let moved = crate::geometry::lie::se3_log(&(estimate * initial.inverse()));
+            let (moved_rad, moved_m) = (
+                Vector3::new(moved[0], moved[1], moved[2]).norm(),
+                Vector3::new(moved[3], moved[4], moved[5]).norm(),
+            );
+            let gate = if is_loop { 2.0 } else { 1.0 };
+            let passes = ne.valid >= s.min_valid_points
+                && inlier_ratio >= settings.min_inlier_ratio
+                && rms <= s.degraded_rms_residual
+                && condition.is_finite()
+                && condition <= s.degraded_condition
+                && moved_rad <= gate * settings.max_correction_rad
+                && moved_m <= gate * settings.max_correction_m
+                && pose_is_finite(&estimate);
+            if !passes {
+                update.rejected += 1;
+                continue;
+            }
+            // The normal equations are mean-normalised; the alignment's information is the
+            // summed Hessian over the residual variance (2 x the mean robust cost).
+            let h = ne.hessian.fixed_view::<6, 6>(0, 0).into_owned() * ne.valid as f64
+                / (2.0 * ne.mean_cost()).max(1.0);
+            let omega = information_from_left_hessian(&estimate, &h);
+            let robust = is_loop.then_some(settings.loop_huber);
+            if self
+                .graph
+                .graph
+                .add_edge(k.node, node, estimate, omega, robust)
+                .is_err()
+            {
+                update.rejected += 1;
+                continue;
+            }
+            if is_loop {
+                update.loop_edges += 1;
+            } else {
+                update.window_edges += 1;
+                if i + 1 == n_stored {
+                    previous_linked = true;
+                }
+            }
+        }
+        if !previous_linked && let Some(prev) = self.graph.stored.back() {
+            // No alignment to the previous keyframe passed: keep the chain with the tracked
+            // relative pose, weakly.
+            if let Ok(world_from_prev) = self.graph.graph.pose(prev.node) {
+                let measured = world_from_new.inverse() * world_from_prev;
+                if self
+                    .graph
+                    .graph
+                    .add_edge(prev.node, node, measured, fallback_information(), None)
+                    .is_ok()
+                {
+                    self.graph.totals.fallback_edges += 1;
+                }
+            }
+        }
+        self.graph.stored.push_back(StoredKeyframe {
+            frame_index: self.keyframe.frame_index,
+            node,
+            points: self.keyframe.points.clone(),
+        });
+        if update.window_edges + update.loop_edges > 0 {
+            let options = PoseGraphOptions {
+                max_iterations: 20,
+                cost_tolerance: 1e-9,
+                ..Default::default()
+            };
+            if self.graph.graph.optimise(&options).is_err() {
+                self.graph.totals.failed_optimisations += 1;
+            }
+        }
+        self.graph.refresh_poses();
+        self.graph.trim(settings.max_stored);
+        let after = self.graph.graph.pose(node).unwrap_or(before);
+        let correction = after * before.inverse();
+        let c = crate::geometry::lie::se3_log(&correction);
+        update.correction_rad = Vector3::new(c[0], c[1], c[2]).norm();
+        update.correction_m = (after.translation.vector - before.translation.vector).norm();
+        self.keyframe.world_from_keyframe = after;
+        // The motion model's poses were relative to the uncorrected keyframe: move them with it.
+        self.previous = self.previous.map(|p| correction * p);
+        self.before_previous = self.before_previous.map(|p| correction * p);
+        self.graph.totals.keyframes += 1;
+        self.graph.totals.window_edges += u64::from(update.window_edges);
+        self.graph.totals.loop_edges += u64::from(update.loop_edges);
+        self.graph.totals.rejected += u64::from(update.rejected);
+        update
     }
 
     /// Coarse-to-fine optimisation of `current_from_keyframe`; returns the pose, the affine
@@ -455,21 +658,42 @@ impl Tracker {
         initial: Pose,
         use_depth_term: bool,
     ) -> (Pose, AffineBrightness, NormalEquations, f64, u32) {
+        self.optimise_against(
+            &self.current,
+            &self.keyframe.points,
+            initial,
+            self.affine,
+            use_depth_term,
+            0,
+        )
+    }
+
+    /// [`Tracker::optimise`] of the frame in `current` against the reference `points` (a
+    /// keyframe's, per level), from `initial` (`current_from_reference`) and `affine`.
+    fn optimise_against(
+        &self,
+        current: &FramePyramid,
+        reference_points: &[Vec<KeyPoint>],
+        initial: Pose,
+        affine: AffineBrightness,
+        use_depth_term: bool,
+        finest_level: usize,
+    ) -> (Pose, AffineBrightness, NormalEquations, f64, u32) {
         let cfg = &self.config;
         let mut pose = initial;
-        let mut affine = self.affine;
+        let mut affine = affine;
         let mut iterations = 0;
         let mut last = NormalEquations::default();
         let mut condition = f64::INFINITY;
-        let n_levels = self.current.levels().len();
-        for level in (0..n_levels).rev() {
-            let cur = &self.current.levels()[level];
+        let n_levels = current.levels().len();
+        for level in (finest_level.min(n_levels.saturating_sub(1))..n_levels).rev() {
+            let cur = &current.levels()[level];
             let kf_level = if cfg.keyframe_full_resolution {
                 0
             } else {
-                level.min(self.keyframe.points.len().saturating_sub(1))
+                level.min(reference_points.len().saturating_sub(1))
             };
-            let Some(points) = self.keyframe.points.get(kf_level) else {
+            let Some(points) = reference_points.get(kf_level) else {
                 break;
             };
             let photometric = PhotometricTerm {
@@ -481,6 +705,7 @@ impl Tracker {
                 packed_depth: &cur.packed_depth,
                 camera: &cur.camera,
                 sigma_m: cfg.depth_sigma_m,
+                sigma_ref_m: cfg.depth_sigma_ref_m,
                 loss: DEPTH_LOSS,
             };
             let both: [&dyn ResidualTerm; 2] = [&photometric, &depth];
