@@ -169,6 +169,21 @@ pub fn se3_left_jacobian(xi: &Vector6) -> Matrix6<f64> {
     out
 }
 
+/// The inverse of [`se3_left_jacobian`]: `[[J_l^-1, 0], [-J_l^-1 Q J_l^-1, J_l^-1]]`, so that
+/// `log(exp(d) * exp(xi)) ~ xi + J^-1 * d` for small `d`.
+pub fn se3_left_jacobian_inverse(xi: &Vector6) -> Matrix6<f64> {
+    let omega = xi.fixed_rows::<3>(0).into_owned();
+    let upsilon = xi.fixed_rows::<3>(3).into_owned();
+    let j_inv = so3_left_jacobian_inverse(&omega);
+    let q = se3_q(&omega, &upsilon);
+    let mut out = Matrix6::zeros();
+    out.fixed_view_mut::<3, 3>(0, 0).copy_from(&j_inv);
+    out.fixed_view_mut::<3, 3>(3, 3).copy_from(&j_inv);
+    out.fixed_view_mut::<3, 3>(3, 0)
+        .copy_from(&(-(j_inv * q * j_inv)));
+    out
+}
+
 /// Barfoot's `Q(rho, phi)` block of the SE(3) left Jacobian.
 fn se3_q(phi: &Vector3<f64>, rho: &Vector3<f64>) -> Matrix3<f64> {
     let p = hat(phi);
@@ -330,6 +345,12 @@ mod tests {
                 let numeric = (plus - minus) / (2.0 * h);
                 prop_assert!((numeric - j.column(i)).norm() < 1e-6, "col {i}: {numeric} vs {}", j.column(i));
             }
+        }
+
+        #[test]
+        fn se3_left_jacobian_inverse_inverts(xi in tangent()) {
+            let product = se3_left_jacobian_inverse(&xi) * se3_left_jacobian(&xi);
+            prop_assert!((product - Matrix6::identity()).norm() < 1e-9);
         }
 
         #[test]

@@ -1,5 +1,5 @@
-//! Geometry: pinhole cameras, the SO(3)/SE(3) Lie groups, rigid and similarity alignment, and
-//! triangle meshes.
+//! Geometry: pinhole cameras, the SO(3)/SE(3) Lie groups, rigid and similarity alignment,
+//! pose-graph optimisation, and triangle meshes.
 //!
 //! Conventions, used everywhere in edam:
 //! - Poses are rigid transforms named `b_from_a`: `world_from_camera * point_in_camera =
@@ -13,9 +13,11 @@
 pub mod camera;
 pub mod lie;
 pub mod mesh;
+pub mod pose_graph;
 pub mod umeyama;
 
 pub use camera::{CameraError, PinholeCamera};
 pub use lie::{Pose, Vector6};
 pub use mesh::TriangleMesh;
+pub use pose_graph::{PoseGraph, PoseGraphError, PoseGraphOptions, PoseGraphReport};
 pub use umeyama::{AlignmentError, Sim3, umeyama};
