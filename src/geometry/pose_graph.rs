@@ -33,6 +33,12 @@
 //! [`PoseGraph::optimise`] (keyframe chains with edges to a few recent keyframes and the
 //! occasional loop closure fill in little under it).
 //!
+//! **Cost.** A graph of 300 keyframes, each joined to the 3 before it, plus 10 loop closures
+//! (904 edges, all Huber) converges from a few-centimetre perturbation in 13 iterations, about
+//! 18 ms in a release build on a shared 2-core machine (about 60 ms in the dev profile); per
+//! iteration roughly half is linearisation and half the block factorisation (the test
+//! `three_hundred_nodes_nine_hundred_edges` prints the figure).
+//!
 //! **Gauge.** A pose graph only determines poses up to a common rigid motion, so each
 //! connected component of the graph needs a fixed node. A component without one has its
 //! lowest-id node held fixed for the optimisation (the stored flag is unchanged); these nodes
