@@ -63,6 +63,9 @@ pub struct SynthArgs {
     /// A rectification-like black border with invalid depth.
     #[arg(long)]
     pub black_border: bool,
+    /// Go out and come back over the same tissue (the last frame at the first frame's pose).
+    #[arg(long)]
+    pub revisit: bool,
     /// Sensor noise, standard deviation in grey levels.
     #[arg(long, default_value_t = 2.0)]
     pub noise: f64,
@@ -107,6 +110,7 @@ impl SynthArgs {
             },
             stereo_baseline_m: self.stereo_baseline_mm * 1e-3,
             deform: self.deform,
+            revisit: self.revisit,
             black_border: self.black_border,
             noise_sigma: self.noise,
             ..SynthConfig::default()
@@ -189,6 +193,7 @@ mod tests {
             light: LightArg::CoLocated,
             stereo_baseline_mm: 4.0,
             deform: false,
+            revisit: false,
             black_border: true,
             noise: 2.0,
             fps: 30.0,

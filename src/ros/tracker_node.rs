@@ -100,6 +100,8 @@ impl TrackerNodeConfig {
 }
 
 /// What happened to one input.
+// One outcome per frame, moved once: boxing the large variant would only add an allocation.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, PartialEq)]
 pub enum Outcome {
     /// The frame was tracked.

@@ -127,6 +127,11 @@ pub struct SynthConfig {
     pub stereo_baseline_m: f64,
     /// Slow breathing deformation (vertices move along their normals). Default false.
     pub deform: bool,
+    /// The camera goes out and comes back over the same tissue: frame `i` past the middle
+    /// takes the path's pose of frame `frames - 1 - i`, so the last frame is at the first
+    /// frame's pose (a revisit for loop closure; breathing and noise still follow real time).
+    /// Default false.
+    pub revisit: bool,
     /// Breathing amplitude, metres. Default 1 mm.
     pub breathing_amplitude_m: f64,
     /// Breathing period, seconds. Default 4 s.
@@ -183,6 +188,7 @@ impl Default for SynthConfig {
             breathing_period_s: 4.0,
             black_border: false,
             noise_sigma: 2.0,
+            revisit: false,
             focal_scale: 0.6,
             edge_length_m: 0.0008,
             texel_size_m: 0.0002,
@@ -219,6 +225,17 @@ fn check(
 }
 
 impl SynthConfig {
+    /// The path time of frame `index`, seconds: `index / fps`, mirrored past the middle of
+    /// the sequence when `revisit` is set.
+    pub fn path_time_s(&self, index: usize) -> f64 {
+        let i = if self.revisit && self.frames > 1 && index >= self.frames / 2 {
+            (self.frames - 1).saturating_sub(index)
+        } else {
+            index
+        };
+        i as f64 / self.fps
+    }
+
     /// Checks every field's range; the error names the field, its value and what was expected.
     pub fn validate(&self) -> Result<(), SynthError> {
         let pos = |v: f64| v.is_finite() && v > 0.0;

@@ -231,7 +231,7 @@ impl SynthScene {
         let poses = (0..config.frames)
             .map(|i| match i {
                 0 => Pose::identity(),
-                _ => world_from_scene * path.scene_from_camera(i as f64 / config.fps),
+                _ => world_from_scene * path.scene_from_camera(config.path_time_s(i)),
             })
             .collect();
         let (wu, hu) = (w as usize, h as usize);

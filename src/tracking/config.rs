@@ -187,6 +187,10 @@ pub struct GraphSettings {
     pub depth_term: bool,
     /// Huber threshold of loop-closure edges, Mahalanobis units (`sqrt(chi2)`).
     pub loop_huber: f64,
+    /// Information of the edges to keyframes other than the previous one, relative to their
+    /// Hessian's: alignments over wider baselines suffer more from what the model does not
+    /// capture (the light moving with the scope), which their Hessian does not show.
+    pub wide_edge_weight: f64,
     /// Keyframe-to-keyframe alignment stops at this pyramid level (0 = full resolution): the
     /// alignments run in the tracker's loop, several per keyframe, and level 1 costs a quarter.
     pub finest_level: u32,
@@ -205,7 +209,8 @@ impl Default for GraphSettings {
             max_correction_m: 0.02,
             depth_term: true,
             loop_huber: 30.0,
-            finest_level: 1,
+            wide_edge_weight: 1.0,
+            finest_level: 0,
         }
     }
 }

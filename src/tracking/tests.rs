@@ -501,3 +501,73 @@ fn late_depth_is_promoted_at_the_tracked_pose() {
         );
     }
 }
+
+/// Out and back over the same texture with noisy depth (as a stereo scope's): the keyframe
+/// graph's window and loop edges must at least
+/// halve the error of the final pose (which is the first pose again).
+#[test]
+fn the_keyframe_graph_halves_the_drift_of_a_revisit() {
+    let cam = camera(128, 96);
+    let plane = TexturedPlane::default();
+    let step = motion([0.5, 0.25, 0.1], [0.003, -0.002, 0.001]);
+    let n = 60usize;
+    let run = |graph: bool| -> (f64, f64, GraphTotals) {
+        let mut cfg = sequential(TrackerConfig::default());
+        cfg.graph.enabled = graph;
+        let mut tracker = Tracker::new(cam, cfg).expect("valid");
+        let mut gt = Pose::identity();
+        let mut last = Pose::identity();
+        for i in 0..n {
+            let (c, mut d) = render(&plane, &cam, &gt, 1.0, 0.0);
+            // Deterministic per-pixel noise of up to +-1 mm (stereo-like; fresh every frame).
+            for (j, v) in d.data_mut().iter_mut().enumerate() {
+                let h = (j as u64 ^ ((i as u64) << 32)).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+                *v += ((h >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 0.002;
+            }
+            let r = tracker
+                .track(&FrameInput {
+                    frame_index: i,
+                    timestamp_s: i as f64 * 0.04,
+                    color: &c,
+                    depth_m: Some(&d),
+                })
+                .expect("sizes");
+            assert_ne!(r.status, TrackingStatus::Lost, "frame {i}: {r:?}");
+            // The graph's final estimate of this frame: its keyframe's latest pose.
+            last = match r.keyframe_index {
+                Some(k) if !r.is_keyframe => {
+                    tracker
+                        .keyframe_poses()
+                        .get(&k)
+                        .copied()
+                        .unwrap_or(r.world_from_camera)
+                        * r.keyframe_from_camera
+                }
+                _ => r.world_from_camera,
+            };
+            if i + 1 < n / 2 {
+                gt *= step;
+            } else if i + 1 < n {
+                gt *= step.inverse();
+            }
+        }
+        let (rot_deg, t_m) = pose_error(&last, &gt);
+        (t_m, rot_deg, tracker.graph_totals())
+    };
+    let (t_off, r_off, _) = run(false);
+    let (t_on, r_on, totals) = run(true);
+    eprintln!(
+        "revisit: final error {:.4} mm / {r_on:.4} deg with the graph, {:.4} mm / {r_off:.4} deg without ({totals:?})",
+        t_on * 1e3,
+        t_off * 1e3
+    );
+    assert!(totals.loop_edges > 0, "no loop closed: {totals:?}");
+    assert!(
+        t_on <= 0.5 * t_off,
+        "final translation error with the graph {t_on} m, without {t_off} m ({totals:?})"
+    );
+    assert!(
+        r_on <= r_off.max(0.01),
+        "rotation {r_on} deg vs {r_off} deg"
+    );
+}

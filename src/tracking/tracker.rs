@@ -583,7 +583,10 @@ impl Tracker {
             // summed Hessian over the residual variance (2 x the mean robust cost).
             let h = ne.hessian.fixed_view::<6, 6>(0, 0).into_owned() * ne.valid as f64
                 / (2.0 * ne.mean_cost()).max(1.0);
-            let omega = information_from_left_hessian(&estimate, &h);
+            let mut omega = information_from_left_hessian(&estimate, &h);
+            if i + 1 != n_stored {
+                omega *= settings.wide_edge_weight;
+            }
             let robust = is_loop.then_some(settings.loop_huber);
             if self
                 .graph
