@@ -33,6 +33,8 @@ tracker:
     trajectory_out: ""        # TUM file appended frame by frame; empty: none
     tracker:
       levels: 3
+      graph:                  # keyframe pose graph (drift correction); see ARCHITECTURE.md
+        enabled: false        # off in the node until it runs off the tracking loop; on for stereo depth if p99 allows
       keyframe:               # or: kind: fixed_interval, every: 2 (the original's -fr)
         kind: adaptive
         min_overlap: 0.7

@@ -64,7 +64,15 @@ impl Default for TrackerNodeConfig {
             status_period_s: 1.0,
             history_frames: 90,
             trajectory_out: String::new(),
-            tracker: TrackerConfig::default(),
+            // The keyframe graph is off in the node for now: its alignments run in the
+            // tracking loop (image-to-pose p99 95 ms against 38 ms without it, 60 s Hamlyn
+            // runs of `edam bench pipeline --depth network`), and with the network's depth,
+            // whose scale changes from keyframe to keyframe, it was not shown to help.
+            // `tracker.graph.enabled: true` turns it on (a stereo scope's depth).
+            tracker: TrackerConfig {
+                graph: node_graph_settings(),
+                ..TrackerConfig::default()
+            },
         }
     }
 }
@@ -96,6 +104,13 @@ impl TrackerNodeConfig {
             .validate()
             .map_err(|e| bad("tracker", &e.to_string()))?;
         Ok(())
+    }
+}
+
+fn node_graph_settings() -> crate::tracking::GraphSettings {
+    crate::tracking::GraphSettings {
+        enabled: false,
+        ..Default::default()
     }
 }
 
