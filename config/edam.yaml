@@ -34,7 +34,8 @@ tracker:
     tracker:
       levels: 3
       graph:                  # keyframe pose graph (drift correction); see ARCHITECTURE.md
-        enabled: false        # off in the node until it runs off the tracking loop; on for stereo depth if p99 allows
+        enabled: false        # off in the node for now (p99 57 ms with it at 30 Hz on 2 cores, 38 without)
+        alignments_per_frame: 1   # spread a keyframe's alignments over the next frames
       keyframe:               # or: kind: fixed_interval, every: 2 (the original's -fr)
         kind: adaptive
         min_overlap: 0.7

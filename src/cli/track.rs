@@ -324,6 +324,7 @@ pub fn run(args: TrackArgs) -> anyhow::Result<()> {
     // frame's final pose is its keyframe's final pose times its pose relative to it. (The
     // live node publishes the pose it had at the time; this is the offline best estimate.)
     let poses = if config.graph.enabled {
+        tracker.flush_graph();
         let kf = tracker.keyframe_poses();
         poses
             .iter()

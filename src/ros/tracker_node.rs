@@ -65,10 +65,11 @@ impl Default for TrackerNodeConfig {
             history_frames: 90,
             trajectory_out: String::new(),
             // The keyframe graph is off in the node for now: its alignments run in the
-            // tracking loop (image-to-pose p99 95 ms against 38 ms without it, 60 s Hamlyn
-            // runs of `edam bench pipeline --depth network`), and with the network's depth,
-            // whose scale changes from keyframe to keyframe, it was not shown to help.
-            // `tracker.graph.enabled: true` turns it on (a stereo scope's depth).
+            // tracking loop. 60 s Hamlyn runs of `edam bench pipeline --depth network`:
+            // image-to-pose p99 38 ms without it, 95 ms with all of a keyframe's alignments at
+            // once, 57 ms with one per frame (`alignments_per_frame: 1`, the node's setting);
+            // and with the network's depth, whose scale changes from keyframe to keyframe, it
+            // was not shown to help. `tracker.graph.enabled: true` turns it on.
             tracker: TrackerConfig {
                 graph: node_graph_settings(),
                 ..TrackerConfig::default()
@@ -107,9 +108,11 @@ impl TrackerNodeConfig {
     }
 }
 
+/// The node's keyframe graph settings: off, and one alignment per frame when turned on.
 fn node_graph_settings() -> crate::tracking::GraphSettings {
     crate::tracking::GraphSettings {
         enabled: false,
+        alignments_per_frame: 1,
         ..Default::default()
     }
 }

@@ -191,6 +191,10 @@ pub struct GraphSettings {
     /// Hessian's: alignments over wider baselines suffer more from what the model does not
     /// capture (the light moving with the scope), which their Hessian does not show.
     pub wide_edge_weight: f64,
+    /// Alignments run after each tracked frame (0: all of a keyframe's at once, when it is
+    /// made). A live tracker sets 1 so that no frame waits for a keyframe's several
+    /// alignments; the graph is then optimised a few frames after the keyframe.
+    pub alignments_per_frame: usize,
     /// Keyframe-to-keyframe alignment stops at this pyramid level (0 = full resolution): the
     /// alignments run in the tracker's loop, several per keyframe, and level 1 costs a quarter.
     pub finest_level: u32,
@@ -210,6 +214,7 @@ impl Default for GraphSettings {
             depth_term: true,
             loop_huber: 30.0,
             wide_edge_weight: 1.0,
+            alignments_per_frame: 0,
             finest_level: 0,
         }
     }

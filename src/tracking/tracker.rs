@@ -19,9 +19,10 @@
 use nalgebra::{Translation3, UnitQuaternion, Vector3};
 
 use crate::geometry::lie::{pose_is_finite, se3_exp};
-use crate::geometry::pose_graph::PoseGraphOptions;
+use crate::geometry::pose_graph::{NodeId, PoseGraphOptions};
 use crate::geometry::{PinholeCamera, Pose, Vector6};
 use crate::image::{DepthImage, Rgb8Image};
+use std::collections::VecDeque;
 
 use super::TrackingError;
 use super::config::{KeyframePolicy, RobustLoss, StepControl, TrackerConfig};
@@ -132,6 +133,26 @@ pub struct Tracker {
     keyframe_wanted: bool,
     graph: KeyframeGraph,
     last_graph_update: Option<GraphUpdate>,
+    /// The current keyframe's alignments still to run (see `begin_graph`).
+    pending_graph: Option<PendingGraph>,
+    /// The graph node of the current keyframe.
+    keyframe_node: Option<NodeId>,
+    /// A graph update finished since the last result was returned.
+    graph_update_ready: bool,
+}
+
+/// The alignments of a new keyframe still to run, and what they found so far.
+#[derive(Debug)]
+struct PendingGraph {
+    node: NodeId,
+    /// The keyframe's pose when its alignments were planned.
+    before: Pose,
+    /// The previous keyframe's node.
+    previous: Option<NodeId>,
+    /// An alignment to the previous keyframe became an edge.
+    previous_linked: bool,
+    candidates: VecDeque<(NodeId, bool)>,
+    update: GraphUpdate,
 }
 
 impl Tracker {
@@ -164,6 +185,9 @@ impl Tracker {
             keyframe_wanted: false,
             graph: KeyframeGraph::default(),
             last_graph_update: None,
+            pending_graph: None,
+            keyframe_node: None,
+            graph_update_ready: false,
         })
     }
 
@@ -235,12 +259,22 @@ impl Tracker {
         self.before_previous = None;
         self.affine = AffineBrightness::default();
         self.graph.clear();
+        self.pending_graph = None;
+        self.keyframe_node = None;
+        self.graph_update_ready = false;
     }
 
     /// The latest pose of every keyframe of the current map by frame index: with the keyframe
     /// graph on, these are the drift-corrected poses (they change as the graph is optimised).
     pub fn keyframe_poses(&self) -> &std::collections::BTreeMap<usize, Pose> {
         &self.graph.poses
+    }
+
+    /// Runs the current keyframe's pending alignments and optimises the graph now (at the end
+    /// of a sequence, so that the last keyframe's edges count).
+    pub fn flush_graph(&mut self) {
+        self.finish_graph();
+        self.graph_update_ready = false;
     }
 
     /// Totals of the keyframe graph over this map.
@@ -285,8 +319,23 @@ impl Tracker {
     }
 
     /// Tracks one frame. Errors only on inputs that do not match the camera; tracking
-    /// failure is a [`TrackingStatus`].
+    /// failure is a [`TrackingStatus`]. With the keyframe graph on, up to
+    /// `graph.alignments_per_frame` of the current keyframe's pending alignments run after
+    /// the frame (all at once when it is 0).
     pub fn track(&mut self, frame: &FrameInput<'_>) -> Result<TrackResult, TrackingError> {
+        let mut result = self.track_frame(frame)?;
+        let budget = match self.config.graph.alignments_per_frame {
+            0 => usize::MAX,
+            n => n,
+        };
+        self.advance_graph(budget);
+        if std::mem::take(&mut self.graph_update_ready) {
+            result.graph = self.last_graph_update;
+        }
+        Ok(result)
+    }
+
+    fn track_frame(&mut self, frame: &FrameInput<'_>) -> Result<TrackResult, TrackingError> {
         let use_depth_term = self.config.depth_residual && frame.depth_m.is_some();
         self.current.build(
             &self.camera,
@@ -383,7 +432,6 @@ impl Tracker {
                 if result.reanchored {
                     // The keyframe graph may have placed it against older keyframes.
                     result.world_from_camera = self.keyframe.world_from_keyframe;
-                    result.graph = self.last_graph_update;
                 }
             }
             self.keyframe_wanted = !result.is_keyframe;
@@ -404,7 +452,6 @@ impl Tracker {
             if result.is_keyframe {
                 result.world_from_camera = self.keyframe.world_from_keyframe;
                 result.keyframe_from_camera = Pose::identity();
-                result.graph = self.last_graph_update;
             }
         }
         self.keyframe_wanted = wants && !result.is_keyframe;
@@ -481,6 +528,8 @@ impl Tracker {
         if !self.current.has_depth() {
             self.current.add_depth(depth)?;
         }
+        // The previous keyframe's pending alignments need its images: finish them first.
+        self.finish_graph();
         // Swap buffers so that neither pyramid reallocates.
         std::mem::swap(&mut self.current, &mut self.keyframe.pyramid);
         self.keyframe.frame_index = frame.frame_index;
@@ -492,9 +541,9 @@ impl Tracker {
         self.keyframe_age = 0;
         self.keyframe_first_cost = None;
         self.affine = AffineBrightness::default();
-        self.last_graph_update = None;
+        self.keyframe_node = None;
         if ok && self.config.graph.enabled {
-            self.last_graph_update = Some(self.update_graph());
+            self.begin_graph();
         } else if ok {
             self.graph
                 .poses
@@ -503,31 +552,35 @@ impl Tracker {
         Ok(ok)
     }
 
-    /// Adds the new keyframe (now `self.keyframe`) to the graph: aligns it to the recent
-    /// keyframes and to loop candidates, adds the alignments that pass the gates as edges,
-    /// optimises, and moves the keyframe (and the motion model) to the corrected pose.
-    fn update_graph(&mut self) -> GraphUpdate {
+    /// Adds the new keyframe (now `self.keyframe`) to the graph and plans its alignments to
+    /// the recent keyframes and to loop candidates. With `alignments_per_frame` 0 they all
+    /// run now and the graph is optimised at once; otherwise that many run after each
+    /// tracked frame ([`Tracker::track`]) and the graph is optimised after the last one, so a
+    /// live tracker never stalls on a keyframe. Pending work is finished before the next
+    /// keyframe replaces this one's images.
+    fn begin_graph(&mut self) {
         let settings = self.config.graph;
-        let mut update = GraphUpdate::default();
         let before = self.keyframe.world_from_keyframe;
         let fixed = self.graph.stored.is_empty();
         let Ok(node) = self.graph.graph.add_node(before, fixed) else {
-            return update;
+            return;
         };
-        let world_from_new = before;
+        self.keyframe_node = Some(node);
         let n_stored = self.graph.stored.len();
         let window_start = n_stored.saturating_sub(settings.window.max(1));
-        let mut candidates: Vec<(usize, bool)> =
-            (window_start..n_stored).rev().map(|i| (i, false)).collect();
+        let mut candidates: VecDeque<(NodeId, bool)> = (window_start..n_stored)
+            .rev()
+            .map(|i| (self.graph.stored[i].node, false))
+            .collect();
         if settings.loop_candidates > 0 && window_start > 0 {
             let camera = self.camera;
-            let mut loops: Vec<(f64, usize)> = (0..window_start)
+            let mut loops: Vec<(f64, NodeId)> = (0..window_start)
                 .filter_map(|i| {
                     let k = &self.graph.stored[i];
                     let pose = self.graph.graph.pose(k.node).ok()?;
                     let coarse = k.points.last()?;
-                    let o = predicted_overlap(&camera, coarse, &(world_from_new.inverse() * pose));
-                    (o >= settings.min_loop_overlap).then_some((o, i))
+                    let o = predicted_overlap(&camera, coarse, &(before.inverse() * pose));
+                    (o >= settings.min_loop_overlap).then_some((o, k.node))
                 })
                 .collect();
             loops.sort_by(|a, b| b.0.total_cmp(&a.0));
@@ -535,97 +588,150 @@ impl Tracker {
                 loops
                     .iter()
                     .take(settings.loop_candidates)
-                    .map(|&(_, i)| (i, true)),
+                    .map(|&(_, n)| (n, true)),
             );
         }
-        let use_depth = settings.depth_term && self.keyframe.pyramid.has_depth();
-        let mut previous_linked = n_stored == 0;
-        for (i, is_loop) in candidates {
-            let k = &self.graph.stored[i];
-            let Ok(world_from_old) = self.graph.graph.pose(k.node) else {
-                continue;
-            };
-            let initial = world_from_new.inverse() * world_from_old;
-            let (estimate, _affine, ne, condition, _) = self.optimise_against(
-                &self.keyframe.pyramid,
-                &k.points,
-                initial,
-                AffineBrightness::default(),
-                use_depth,
-                settings.finest_level as usize,
-            );
-            let s = &self.config.status;
-            let rms = if ne.valid > 0 {
-                (ne.sum_sq_residual / ne.valid as f64).sqrt()
-            } else {
-                f64::INFINITY
-            };
-            let inlier_ratio = ne.inliers as f64 / ne.in_view.max(1) as f64;
-            let moved = crate::geometry::lie::se3_log(&(estimate * initial.inverse()));
-            let (moved_rad, moved_m) = (
-                Vector3::new(moved[0], moved[1], moved[2]).norm(),
-                Vector3::new(moved[3], moved[4], moved[5]).norm(),
-            );
-            let gate = if is_loop { 2.0 } else { 1.0 };
-            let passes = ne.valid >= s.min_valid_points
-                && inlier_ratio >= settings.min_inlier_ratio
-                && rms <= s.degraded_rms_residual
-                && condition.is_finite()
-                && condition <= s.degraded_condition
-                && moved_rad <= gate * settings.max_correction_rad
-                && moved_m <= gate * settings.max_correction_m
-                && pose_is_finite(&estimate);
-            if !passes {
-                update.rejected += 1;
-                continue;
-            }
-            // The normal equations are mean-normalised; the alignment's information is the
-            // summed Hessian over the residual variance (2 x the mean robust cost).
-            let h = ne.hessian.fixed_view::<6, 6>(0, 0).into_owned() * ne.valid as f64
-                / (2.0 * ne.mean_cost()).max(1.0);
-            let mut omega = information_from_left_hessian(&estimate, &h);
-            if i + 1 != n_stored {
-                omega *= settings.wide_edge_weight;
-            }
-            let robust = is_loop.then_some(settings.loop_huber);
-            if self
-                .graph
-                .graph
-                .add_edge(k.node, node, estimate, omega, robust)
-                .is_err()
-            {
-                update.rejected += 1;
-                continue;
-            }
-            if is_loop {
-                update.loop_edges += 1;
-            } else {
-                update.window_edges += 1;
-                if i + 1 == n_stored {
-                    previous_linked = true;
-                }
-            }
-        }
-        if !previous_linked && let Some(prev) = self.graph.stored.back() {
-            // No alignment to the previous keyframe passed: keep the chain with the tracked
-            // relative pose, weakly.
-            if let Ok(world_from_prev) = self.graph.graph.pose(prev.node) {
-                let measured = world_from_new.inverse() * world_from_prev;
-                if self
-                    .graph
-                    .graph
-                    .add_edge(prev.node, node, measured, fallback_information(), None)
-                    .is_ok()
-                {
-                    self.graph.totals.fallback_edges += 1;
-                }
-            }
-        }
+        self.pending_graph = Some(PendingGraph {
+            node,
+            before,
+            previous: self.graph.stored.back().map(|k| k.node),
+            previous_linked: n_stored == 0,
+            candidates,
+            update: GraphUpdate::default(),
+        });
         self.graph.stored.push_back(StoredKeyframe {
             frame_index: self.keyframe.frame_index,
             node,
             points: self.keyframe.points.clone(),
         });
+        if settings.alignments_per_frame == 0 {
+            self.finish_graph();
+        }
+    }
+
+    /// Runs up to `budget` pending alignments (all when `budget` is `usize::MAX`) and, when
+    /// none is left, optimises the graph and moves the keyframe.
+    fn advance_graph(&mut self, budget: usize) {
+        for _ in 0..budget {
+            if !self.align_one() {
+                break;
+            }
+        }
+        if self
+            .pending_graph
+            .as_ref()
+            .is_some_and(|p| p.candidates.is_empty())
+        {
+            self.finish_graph();
+        }
+    }
+
+    /// Aligns the current keyframe to its next candidate and adds the edge when it passes the
+    /// gates. False when no candidate was left.
+    fn align_one(&mut self) -> bool {
+        let settings = self.config.graph;
+        let Some(pending) = self.pending_graph.as_mut() else {
+            return false;
+        };
+        let Some((old_node, is_loop)) = pending.candidates.pop_front() else {
+            return false;
+        };
+        let (new_node, before, previous) = (pending.node, pending.before, pending.previous);
+        let Some(k) = self.graph.stored.iter().find(|k| k.node == old_node) else {
+            return true;
+        };
+        let Ok(world_from_old) = self.graph.graph.pose(old_node) else {
+            return true;
+        };
+        let initial = before.inverse() * world_from_old;
+        let use_depth = settings.depth_term && self.keyframe.pyramid.has_depth();
+        let (estimate, _affine, ne, condition, _) = self.optimise_against(
+            &self.keyframe.pyramid,
+            &k.points,
+            initial,
+            AffineBrightness::default(),
+            use_depth,
+            settings.finest_level as usize,
+        );
+        let s = &self.config.status;
+        let rms = if ne.valid > 0 {
+            (ne.sum_sq_residual / ne.valid as f64).sqrt()
+        } else {
+            f64::INFINITY
+        };
+        let inlier_ratio = ne.inliers as f64 / ne.in_view.max(1) as f64;
+        let moved = crate::geometry::lie::se3_log(&(estimate * initial.inverse()));
+        let (moved_rad, moved_m) = (
+            Vector3::new(moved[0], moved[1], moved[2]).norm(),
+            Vector3::new(moved[3], moved[4], moved[5]).norm(),
+        );
+        let gate = if is_loop { 2.0 } else { 1.0 };
+        let passes = ne.valid >= s.min_valid_points
+            && inlier_ratio >= settings.min_inlier_ratio
+            && rms <= s.degraded_rms_residual
+            && condition.is_finite()
+            && condition <= s.degraded_condition
+            && moved_rad <= gate * settings.max_correction_rad
+            && moved_m <= gate * settings.max_correction_m
+            && pose_is_finite(&estimate);
+        let is_previous = Some(old_node) == previous;
+        let mut added = false;
+        if passes {
+            // The normal equations are mean-normalised; the alignment's information is the
+            // summed Hessian over the residual variance (2 x the mean robust cost).
+            let h = ne.hessian.fixed_view::<6, 6>(0, 0).into_owned() * ne.valid as f64
+                / (2.0 * ne.mean_cost()).max(1.0);
+            let mut omega = information_from_left_hessian(&estimate, &h);
+            if !is_previous {
+                omega *= settings.wide_edge_weight;
+            }
+            let robust = is_loop.then_some(settings.loop_huber);
+            added = self
+                .graph
+                .graph
+                .add_edge(old_node, new_node, estimate, omega, robust)
+                .is_ok();
+        }
+        if let Some(p) = self.pending_graph.as_mut() {
+            if !added {
+                p.update.rejected += 1;
+            } else if is_loop {
+                p.update.loop_edges += 1;
+            } else {
+                p.update.window_edges += 1;
+                p.previous_linked |= is_previous;
+            }
+        }
+        true
+    }
+
+    /// Adds the fallback edge if the chain broke, optimises, and moves the keyframe and the
+    /// motion model by the correction of the keyframe.
+    fn finish_graph(&mut self) {
+        // Anything still planned runs now (the keyframe is about to be replaced, or the
+        // whole job runs at once).
+        while self.align_one() {}
+        let Some(pending) = self.pending_graph.take() else {
+            return;
+        };
+        let mut update = pending.update;
+        let node = pending.node;
+        if !pending.previous_linked
+            && let Some(prev) = pending.previous
+            && let Ok(world_from_prev) = self.graph.graph.pose(prev)
+        {
+            // No alignment to the previous keyframe passed: keep the chain with the tracked
+            // relative pose, weakly.
+            let measured = pending.before.inverse() * world_from_prev;
+            if self
+                .graph
+                .graph
+                .add_edge(prev, node, measured, fallback_information(), None)
+                .is_ok()
+            {
+                self.graph.totals.fallback_edges += 1;
+            }
+        }
         if update.window_edges + update.loop_edges > 0 {
             let options = PoseGraphOptions {
                 max_iterations: 20,
@@ -637,21 +743,28 @@ impl Tracker {
             }
         }
         self.graph.refresh_poses();
-        self.graph.trim(settings.max_stored);
+        self.graph.trim(self.config.graph.max_stored);
+        // The correction of the keyframe since its alignments were planned (the tracker has
+        // used `self.keyframe.world_from_keyframe`, unchanged, in between).
+        let before = self.keyframe.world_from_keyframe;
         let after = self.graph.graph.pose(node).unwrap_or(before);
         let correction = after * before.inverse();
         let c = crate::geometry::lie::se3_log(&correction);
         update.correction_rad = Vector3::new(c[0], c[1], c[2]).norm();
         update.correction_m = (after.translation.vector - before.translation.vector).norm();
-        self.keyframe.world_from_keyframe = after;
-        // The motion model's poses were relative to the uncorrected keyframe: move them with it.
-        self.previous = self.previous.map(|p| correction * p);
-        self.before_previous = self.before_previous.map(|p| correction * p);
+        if self.keyframe_node == Some(node) {
+            self.keyframe.world_from_keyframe = after;
+            // The motion model's poses were relative to the uncorrected keyframe: move them
+            // with it.
+            self.previous = self.previous.map(|p| correction * p);
+            self.before_previous = self.before_previous.map(|p| correction * p);
+        }
         self.graph.totals.keyframes += 1;
         self.graph.totals.window_edges += u64::from(update.window_edges);
         self.graph.totals.loop_edges += u64::from(update.loop_edges);
         self.graph.totals.rejected += u64::from(update.rejected);
-        update
+        self.last_graph_update = Some(update);
+        self.graph_update_ready = true;
     }
 
     /// Coarse-to-fine optimisation of `current_from_keyframe`; returns the pose, the affine
