@@ -78,16 +78,23 @@ pub fn read_npy_f32(path: &Path) -> Result<DepthImage, IoError> {
     let [h, w] = squeezed.as_slice() else {
         return Err(err(format!("expected a 2-D array, shape ({shape_text})")));
     };
-    let body = &bytes[start + header_len..];
-    let n = h * w;
+    let body = bytes.get(start + header_len..).unwrap_or(&[]);
     let item = if f64_data { 8 } else { 4 };
-    if body.len() < n * item {
+    // Sizes from the header are checked against what the file holds before anything is
+    // allocated: a shape like (99999999999, 99999999999) overflows `h * w`.
+    let n_bytes = h
+        .checked_mul(*w)
+        .and_then(|n| n.checked_mul(item))
+        .filter(|_| u32::try_from(*h).is_ok() && u32::try_from(*w).is_ok())
+        .ok_or_else(|| err(format!("shape ({shape_text}) is too large for an image")))?;
+    let n = n_bytes / item;
+    if body.len() < n_bytes {
         return Err(err(format!(
             "truncated: {} data bytes for {n} values",
             body.len()
         )));
     }
-    let data = body[..n * item]
+    let data = body[..n_bytes]
         .chunks_exact(item)
         .map(|c| {
             if f64_data {
@@ -124,5 +131,32 @@ mod tests {
         );
         std::fs::write(&p, b"hello world").expect("write");
         assert!(read_npy_f32(&p).unwrap_err().to_string().contains("magic"));
+    }
+
+    /// A header whose shape multiplies past `usize` (or past an image's `u32` sides) is a
+    /// clear error, not an overflow or an allocation failure.
+    #[test]
+    fn a_huge_shape_is_refused() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let p = dir.path().join("huge.npy");
+        for shape in ["(99999999999, 99999999999)", "(5000000000, 1)"] {
+            let mut header =
+                format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {shape}, }}");
+            while (10 + header.len() + 1) % 64 != 0 {
+                header.push(' ');
+            }
+            header.push('\n');
+            let mut bytes = b"\x93NUMPY\x01\x00".to_vec();
+            bytes.extend_from_slice(&(header.len() as u16).to_le_bytes());
+            bytes.extend_from_slice(header.as_bytes());
+            bytes.extend_from_slice(&[0u8; 16]);
+            std::fs::write(&p, &bytes).expect("write");
+            let err = read_npy_f32(&p).unwrap_err().to_string();
+            assert!(
+                err.contains("huge.npy")
+                    && (err.contains("too large") || err.contains("truncated")),
+                "{shape}: {err}"
+            );
+        }
     }
 }

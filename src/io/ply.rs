@@ -138,6 +138,26 @@ impl<'a> Reader<'a> {
         }
     }
 
+    /// Refuses an element count that the rest of the file cannot hold, before anything is
+    /// allocated for it: a record takes at least `min_binary_bytes` (binary) or two bytes per
+    /// value (ASCII: a digit and a separator).
+    fn check_count(&self, element: &Element, min_binary_bytes: usize) -> Result<(), IoError> {
+        let remaining = self.bytes.len().saturating_sub(self.pos);
+        let per_record = if self.ascii_tokens.is_some() {
+            2 * element.properties.len().max(1)
+        } else {
+            min_binary_bytes.max(1)
+        };
+        let most = remaining / per_record;
+        if element.count > most {
+            return Err(self.err(format!(
+                "the header declares {} '{}' elements, but the {} bytes after it hold at most {most}",
+                element.count, element.name, remaining
+            )));
+        }
+        Ok(())
+    }
+
     fn read(&mut self, ty: Scalar) -> Result<f64, IoError> {
         if let Some(tokens) = self.ascii_tokens.as_mut() {
             let tok = tokens.next().ok_or_else(|| IoError::Format {
@@ -315,6 +335,15 @@ fn read_vertices(
     let rgb = [index_of("red"), index_of("green"), index_of("blue")];
     let has_colors = rgb.iter().all(Option::is_some);
     let mut values = vec![0.0f64; element.properties.len()];
+    let record: usize = element
+        .properties
+        .iter()
+        .map(|p| match p {
+            Property::Scalar { ty, .. } => ty.size(),
+            Property::List { count, .. } => count.size(),
+        })
+        .sum();
+    reader.check_count(element, record)?;
     mesh.vertices.reserve(element.count);
     for _ in 0..element.count {
         for (k, p) in element.properties.iter().enumerate() {
@@ -344,6 +373,15 @@ fn read_faces(
     element: &Element,
     mesh: &mut TriangleMesh,
 ) -> Result<(), IoError> {
+    let record: usize = element
+        .properties
+        .iter()
+        .map(|p| match p {
+            Property::Scalar { ty, .. } => ty.size(),
+            Property::List { count, .. } => count.size(),
+        })
+        .sum();
+    reader.check_count(element, record)?;
     mesh.triangles.reserve(element.count);
     for f in 0..element.count {
         for p in &element.properties {
@@ -429,6 +467,29 @@ mod tests {
         assert_eq!(m.triangles, vec![[0, 1, 2], [0, 2, 3]]);
         assert_eq!(m.colors[0], [1, 2, 3]);
         assert!(m.normals.is_empty());
+    }
+
+    /// The abort found by hand (`memory allocation of 1199999999999988 bytes failed`): a
+    /// header that claims more vertices or faces than the file holds is refused before any
+    /// allocation, in both encodings.
+    #[test]
+    fn a_header_count_larger_than_the_file_is_refused_without_allocating() {
+        for format in ["binary_little_endian", "ascii"] {
+            for (v, f) in [("99999999999999", "0"), ("3", "99999999999999")] {
+                let text = format!(
+                    "ply\nformat {format} 1.0\nelement vertex {v}\nproperty float x\nproperty float y\n\
+                     property float z\nelement face {f}\nproperty list uchar int vertex_indices\n\
+                     end_header\n0 0 0 1 0 0 0 1 0 0 0 0 0 0 0 0 0 0 0 0\n"
+                );
+                let err = parse_ply(text.as_bytes(), Path::new("huge.ply"))
+                    .expect_err("must be refused")
+                    .to_string();
+                assert!(
+                    err.contains("huge.ply") && err.contains("declares 99999999999999"),
+                    "{format} {v} {f}: {err}"
+                );
+            }
+        }
     }
 
     #[test]

@@ -494,7 +494,7 @@ async fn run_async(
     });
     let mut service_tick = interval(0.05);
     // Wakes the loop for a deferred re-mesh when no keyframe arrives to do it.
-    let remesh_period = std::time::Duration::from_secs_f64(config.remesh_period_s);
+    let remesh_period = super::runtime::duration_s(config.remesh_period_s);
     let mut remesh_tick = interval(config.remesh_period_s.max(0.01));
     let mut last_remesh: Option<std::time::Instant> = None;
     let mut chunk_subscribers = 0;

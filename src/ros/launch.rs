@@ -125,7 +125,7 @@ fn stop_all(nodes: &mut [Managed], grace_s: f64) {
     for m in nodes.iter() {
         terminate(&m.child);
     }
-    let deadline = Instant::now() + Duration::from_secs_f64(grace_s);
+    let deadline = Instant::now() + super::runtime::duration_s(grace_s);
     for m in nodes.iter_mut() {
         loop {
             match m.child.try_wait() {

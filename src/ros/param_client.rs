@@ -83,7 +83,7 @@ pub fn call(
     timeout_s: f64,
 ) -> Result<ParamReply, RosError> {
     let mut rt = NodeRuntime::start("param_client", ros2_client::NodeOptions::new(), net, false)?;
-    let timeout = Duration::from_secs_f64(timeout_s.max(0.1));
+    let timeout = super::runtime::duration_s(timeout_s.max(0.1));
     let unreachable = |what: &str| RosError::Runtime(format!("{node}: {what}"));
     tokio_runtime()?.block_on(async {
         match request {

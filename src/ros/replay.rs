@@ -178,7 +178,7 @@ pub fn replay_dataset(
         };
         let now_s = start.elapsed().as_secs_f64();
         if due_s > now_s {
-            std::thread::sleep(Duration::from_secs_f64(due_s - now_s));
+            std::thread::sleep(super::runtime::duration_s(due_s - now_s));
         } else if now_s - due_s > period_s && !options.fast {
             report.late_frames += 1;
         }

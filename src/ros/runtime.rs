@@ -156,10 +156,36 @@ pub fn tokio_runtime() -> Result<tokio::runtime::Runtime, RosError> {
         .map_err(|e| RosError::Runtime(format!("cannot start tokio: {e}")))
 }
 
+/// `seconds` as a `Duration`, saturating: NaN and negative values give zero, values past a
+/// century give a century. `Duration::from_secs_f64` panics on values past about 1.8e19 s,
+/// and periods and timeouts come from parameter files.
+pub fn duration_s(seconds: f64) -> Duration {
+    const CENTURY_S: f64 = 100.0 * 365.25 * 86400.0;
+    if seconds.is_nan() || seconds <= 0.0 {
+        return Duration::ZERO;
+    }
+    Duration::from_secs_f64(seconds.min(CENTURY_S))
+}
+
 /// A periodic tick (first tick after one period; missed ticks are skipped, not bunched).
 pub fn interval(period_s: f64) -> tokio::time::Interval {
-    let period = Duration::from_secs_f64(period_s.max(0.001));
+    let period = duration_s(period_s.max(0.001));
     let mut i = tokio::time::interval_at(tokio::time::Instant::now() + period, period);
     i.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     i
+}
+
+#[cfg(test)]
+mod duration_tests {
+    use super::*;
+
+    #[test]
+    fn durations_from_parameters_saturate_instead_of_panicking() {
+        assert_eq!(duration_s(f64::NAN), Duration::ZERO);
+        assert_eq!(duration_s(-3.0), Duration::ZERO);
+        assert_eq!(duration_s(1.5), Duration::from_millis(1500));
+        let century = duration_s(1e300);
+        assert!(century >= Duration::from_secs(3_000_000_000));
+        assert_eq!(duration_s(f64::INFINITY), century);
+    }
 }
