@@ -63,6 +63,87 @@ pub struct PipelineArgs {
     /// ROS_LOCALHOST_ONLY=1 is enough for you).
     #[arg(long)]
     pub no_isolate: bool,
+    /// Pin everything (the nodes, the replay, the probe, the burners) to these CPUs, as
+    /// `taskset -c` does (`0`, `0,2`, `0-1`): overload on purpose, on any machine.
+    #[arg(long)]
+    pub cpus: Option<String>,
+    /// Run N busy-loop threads (niceness 0, like the tracker) beside the nodes while the
+    /// camera plays: a slower CPU, on purpose.
+    #[arg(long, default_value_t = 0)]
+    pub burn_cpu: usize,
+}
+
+/// The CPUs of a `taskset -c` style list (`0`, `0,2`, `1-3`).
+pub fn parse_cpu_list(list: &str) -> anyhow::Result<Vec<usize>> {
+    let mut cpus = Vec::new();
+    for part in list.split(',').map(str::trim).filter(|p| !p.is_empty()) {
+        let (lo, hi) = match part.split_once('-') {
+            Some((a, b)) => (a.trim().parse::<usize>(), b.trim().parse::<usize>()),
+            None => (part.parse::<usize>(), part.parse::<usize>()),
+        };
+        let (Ok(lo), Ok(hi)) = (lo, hi) else {
+            bail!("--cpus {list}: {part:?} is not a CPU number or range (expected e.g. 0,2 or 0-1)");
+        };
+        anyhow::ensure!(lo <= hi, "--cpus {list}: range {part} is backwards");
+        cpus.extend(lo..=hi);
+    }
+    anyhow::ensure!(!cpus.is_empty(), "--cpus {list:?}: no CPU named");
+    cpus.sort_unstable();
+    cpus.dedup();
+    Ok(cpus)
+}
+
+/// Restricts this process's main thread, and so every thread and child process it starts
+/// from now on, to `cpus` (sched_setaffinity). Refused when a CPU is not one this process
+/// may already use.
+pub fn pin_to_cpus(cpus: &[usize]) -> anyhow::Result<()> {
+    use rustix::thread::{CpuSet, sched_getaffinity, sched_setaffinity};
+    let allowed = sched_getaffinity(None).context("cannot read this process's CPU affinity")?;
+    let mut set = CpuSet::new();
+    for &c in cpus {
+        anyhow::ensure!(
+            c < CpuSet::MAX_CPU && allowed.is_set(c),
+            "--cpus: CPU {c} is not available to this process"
+        );
+        set.set(c);
+    }
+    sched_setaffinity(None, &set).context("cannot set the CPU affinity (--cpus)")
+}
+
+/// `n` busy-loop threads until the returned guard is dropped.
+struct Burners {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    threads: Vec<std::thread::JoinHandle<()>>,
+}
+
+impl Burners {
+    fn start(n: usize) -> anyhow::Result<Self> {
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let mut threads = Vec::new();
+        for i in 0..n {
+            let flag = stop.clone();
+            threads.push(
+                std::thread::Builder::new()
+                    .name(format!("burn-cpu-{i}"))
+                    .spawn(move || {
+                        while !flag.load(std::sync::atomic::Ordering::Relaxed) {
+                            std::hint::spin_loop();
+                        }
+                    })
+                    .context("cannot start a --burn-cpu thread")?,
+            );
+        }
+        Ok(Self { stop, threads })
+    }
+}
+
+impl Drop for Burners {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        for t in self.threads.drain(..) {
+            let _ = t.join();
+        }
+    }
 }
 
 /// True when the only network interface is loopback (read from /proc/self/net/dev, which
@@ -110,6 +191,10 @@ pub struct PipelineReport {
     pub fps: f64,
     /// Image size.
     pub size: [u32; 2],
+    /// The CPUs everything was pinned to (`--cpus`), when asked.
+    pub cpus: Option<Vec<usize>>,
+    /// Busy-loop threads beside the nodes (`--burn-cpu`).
+    pub burn_cpu: usize,
     /// Poses received by the probe.
     pub poses: usize,
     /// Poses received per image published.
@@ -294,9 +379,13 @@ pub fn run_pipeline(args: &PipelineArgs) -> anyhow::Result<PipelineReport> {
             ..ReplayOptions::default()
         };
         let started = Instant::now();
+        // The burners run while the camera plays and the last frames drain, not during the
+        // start-up or the scoring.
+        let burners = Burners::start(args.burn_cpu)?;
         let replay = replay_dataset(&dataset, &options, &net)?;
         // Let the last frames through the pipeline.
         std::thread::sleep(Duration::from_millis(1500));
+        drop(burners);
         edam::ros::launch::terminate(&launch);
         let deadline = Instant::now() + Duration::from_secs(30);
         loop {
@@ -377,6 +466,8 @@ pub fn run_pipeline(args: &PipelineArgs) -> anyhow::Result<PipelineReport> {
             play_s: replay.elapsed_s,
             fps: args.fps,
             size: [0, 0],
+            cpus: args.cpus.as_deref().map(parse_cpu_list).transpose()?,
+            burn_cpu: args.burn_cpu,
             poses: report.poses.len(),
             pose_ratio: report.poses.len() as f64 / replay.images.max(1) as f64,
             pose_rate_hz: report.poses.len() as f64 / replay.elapsed_s.max(1e-9),
@@ -450,14 +541,44 @@ pub fn table(r: &PipelineReport) -> String {
             d.get("skipped_not_requested").map_or("0", String::as_str)
         ));
     }
-    if let Some(t) = r.status.get("edam/tracker") {
+    let get = |node: &str, key: &str| -> String {
+        r.status
+            .get(node)
+            .and_then(|m| m.get(key))
+            .map_or("0".to_string(), String::clone)
+    };
+    if r.status.contains_key("edam/tracker") {
+        let t = |k: &str| get("edam/tracker", k);
         s.push_str(&format!(
             "| tracker: keyframes / ok / degraded / lost | {} / {} / {} / {} |\n",
-            t.get("keyframes").map_or("0", String::as_str),
-            t.get("ok").map_or("0", String::as_str),
-            t.get("degraded").map_or("0", String::as_str),
-            t.get("lost").map_or("0", String::as_str)
+            t("keyframes"),
+            t("ok"),
+            t("degraded"),
+            t("lost")
         ));
+        s.push_str(&format!(
+            "| tracker: images skipped (overload) / missed / overloaded periods | {} / {} / {} |\n",
+            t("images_skipped_overload"),
+            t("images_missed"),
+            t("overloaded_periods")
+        ));
+    }
+    if r.status.contains_key("edam/fusion") {
+        let f = |k: &str| get("edam/fusion", k);
+        s.push_str(&format!(
+            "| fusion: keyframes fused / missed / overloaded periods | {} / {} / {} |\n",
+            f("keyframes_fused"),
+            f("keyframes_missed"),
+            f("overloaded_periods")
+        ));
+    }
+    if let Some(cpus) = &r.cpus {
+        s.push_str(&format!(
+            "| constrained | CPUs {cpus:?}, {} busy-loop threads |\n",
+            r.burn_cpu
+        ));
+    } else if r.burn_cpu > 0 {
+        s.push_str(&format!("| constrained | {} busy-loop threads |\n", r.burn_cpu));
     }
     for (node, [start, end, max]) in &r.memory_mb {
         s.push_str(&format!(
@@ -480,6 +601,11 @@ pub fn table(r: &PipelineReport) -> String {
 
 /// `edam bench pipeline`.
 pub fn run(args: PipelineArgs) -> anyhow::Result<()> {
+    if let Some(list) = &args.cpus {
+        // Before any other thread or child exists: all of them inherit it (the re-run in the
+        // namespace sets it again, to the same CPUs).
+        pin_to_cpus(&parse_cpu_list(list)?)?;
+    }
     if !args.no_isolate && !isolated() {
         let status = rerun_isolated()?;
         if !status.success() {

@@ -111,6 +111,14 @@ impl FusionNodeConfig {
     }
 }
 
+/// A re-mesh runs at most once per this many of its own costs (and at most every
+/// `remesh_period_s`): on a core too slow for the map, chunks come later rather than
+/// keyframes being dropped.
+const REMESH_COST_FACTOR: u32 = 3;
+
+/// `/edam/status` says "overloaded" when a keyframe waited longer than this for integration.
+const KEYFRAME_WAIT_OVERLOAD_MS: f64 = 1000.0;
+
 /// Snapshot file: magic, version, map epoch, keyframes fused, then the volume's own format
 /// (which has its own magic, version and checksum).
 const SNAPSHOT_MAGIC: &[u8; 8] = b"EDAMSNAP";
@@ -508,15 +516,54 @@ async fn run_async(
     let mut remesh_pending = core.volume().block_count() > 0;
     let mut pending_latency_from: Option<ros2_client::ROSTime> = None;
 
+    // The longest a keyframe waited for integration in this status period (ms): over
+    // KEYFRAME_WAIT_OVERLOAD_MS the node is behind and says so.
+    let mut period_max_wait_ms = 0.0_f64;
+    let mut last_remesh_cost = std::time::Duration::ZERO;
+
     loop {
+        // Background work waits for the keyframes: a re-mesh only when none is queued, and at
+        // most one REMESH_COST_FACTOR-th of the time (a re-mesh of a large map on a loaded
+        // core took 330 ms, and every 0.5 s it left integration 1/3 of the node's time: the
+        // keyframe queue, keep last 64, overflowed and keyframes were never fused).
+        let remesh_due = remesh_pending
+            && last_remesh.is_none_or(|t| {
+                t.elapsed() >= remesh_period.max(last_remesh_cost * REMESH_COST_FACTOR)
+            });
         tokio::select! {
+            // In this order: a keyframe that is waiting goes before a re-mesh, the marker and
+            // a snapshot; the timers before it are cheap and fire once per period.
+            biased;
             sig = &mut shutdown => {
                 tracing::info!("{}: stopping the fusion", sig?);
                 break;
             }
+            _ = status_tick.tick() => {
+                stats.update_rates(rt.uptime_s());
+                stats.set("blocks", core.volume().block_count());
+                stats.set("memory_bytes", core.volume().memory_bytes());
+                stats.set("map_epoch", core.map_epoch.map_or("none".to_string(), |e| e.to_string()));
+                stats.add("keyframes_missed", core.keyframes_missed.saturating_sub(stats.count("keyframes_missed")));
+                let level = if stats.count("malformed_keyframes") + stats.count("keyframes_refused") > 0 { LEVEL_WARN } else { LEVEL_OK };
+                let mut message = format!("{} keyframes fused, {} blocks", core.keyframes, core.volume().block_count());
+                let overloaded = period_max_wait_ms > KEYFRAME_WAIT_OVERLOAD_MS;
+                stats.set("overloaded", overloaded);
+                if overloaded {
+                    stats.add("overloaded_periods", 1);
+                    message.push_str(&format!("; overloaded: a keyframe waited {period_max_wait_ms:.0} ms for integration (re-meshing every {:.1} s)", remesh_period.max(last_remesh_cost * REMESH_COST_FACTOR).as_secs_f64()));
+                }
+                period_max_wait_ms = 0.0;
+                stats.status(if overloaded { LEVEL_WARN } else { level }, message);
+                if let Err(e) = publish(&status_pub, &topics::STATUS, stats.to_message(rt.header(&config.map_frame))) { tracing::warn!("{e}"); }
+            }
             Some(r) = keyframes.next() => match r {
                 Ok((kf, info)) => {
                     stats.add("keyframes_received", 1);
+                    if let Some(t) = info.source_timestamp() {
+                        let waited = wall_ms_since(t);
+                        stats.latency("keyframe_wait", waited);
+                        period_max_wait_ms = period_max_wait_ms.max(waited);
+                    }
                     let decoded = RgbdFrame::try_from(&kf.frame)
                         .map_err(RosError::from)
                         .and_then(|f| Pose::try_from(&kf.pose).map(|p| (f, p)).map_err(RosError::from));
@@ -555,6 +602,21 @@ async fn run_async(
                 }
                 Err(e) => { stats.add("malformed_keyframes", 1); log_limited(stats.count("malformed_keyframes"), "undecodable /edam/keyframe dropped", &format!("{e:?}")); }
             },
+            _ = std::future::ready(()), if remesh_due => {
+                remesh_pending = false;
+                let start = std::time::Instant::now();
+                last_remesh = Some(start);
+                remesh_and_publish(
+                    &mut core,
+                    &rt,
+                    &config,
+                    &chunk_pub,
+                    &mut stats,
+                    pending_latency_from.take(),
+                );
+                last_remesh_cost = start.elapsed();
+            }
+            // Wakes the loop when a deferred re-mesh falls due and no keyframe comes to do it.
             _ = remesh_tick.tick(), if remesh_pending => {}
             _ = service_tick.tick() => {
                 // A viewer that joins gets the whole current map, not only the chunk messages
@@ -614,28 +676,6 @@ async fn run_async(
                     }));
                 }
             }
-            _ = status_tick.tick() => {
-                stats.update_rates(rt.uptime_s());
-                stats.set("blocks", core.volume().block_count());
-                stats.set("memory_bytes", core.volume().memory_bytes());
-                stats.set("map_epoch", core.map_epoch.map_or("none".to_string(), |e| e.to_string()));
-                stats.add("keyframes_missed", core.keyframes_missed.saturating_sub(stats.count("keyframes_missed")));
-                let level = if stats.count("malformed_keyframes") + stats.count("keyframes_refused") > 0 { LEVEL_WARN } else { LEVEL_OK };
-                stats.status(level, format!("{} keyframes fused, {} blocks", core.keyframes, core.volume().block_count()));
-                if let Err(e) = publish(&status_pub, &topics::STATUS, stats.to_message(rt.header(&config.map_frame))) { tracing::warn!("{e}"); }
-            }
-        }
-        if remesh_pending && last_remesh.is_none_or(|t| t.elapsed() >= remesh_period) {
-            remesh_pending = false;
-            last_remesh = Some(std::time::Instant::now());
-            remesh_and_publish(
-                &mut core,
-                &rt,
-                &config,
-                &chunk_pub,
-                &mut stats,
-                pending_latency_from.take(),
-            );
         }
     }
     // Keyframes fused since the last re-mesh still reach the viewers before the node exits.

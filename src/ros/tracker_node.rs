@@ -9,7 +9,7 @@
 
 use std::collections::VecDeque;
 
-use futures::StreamExt;
+use futures::{FutureExt, StreamExt};
 use serde::{Deserialize, Serialize};
 
 use super::RosError;
@@ -49,6 +49,13 @@ pub struct TrackerNodeConfig {
     pub history_frames: usize,
     /// TUM file the trajectory is appended to, frame by frame; empty: none.
     pub trajectory_out: String,
+    /// `/edam/status` says "overloaded" when at least this share of the images of a status
+    /// period was skipped (the tracker always takes the newest image; older ones still queued
+    /// when it is free are skipped and counted as `images_skipped_overload`).
+    pub overload_skipped_fraction: f64,
+    /// ... or when tracking took at least this share of the period's wall time (the frame
+    /// time is near the frame period: the next burst of images will be skipped).
+    pub overload_busy_fraction: f64,
     /// The tracker itself.
     pub tracker: TrackerConfig,
 }
@@ -64,6 +71,8 @@ impl Default for TrackerNodeConfig {
             status_period_s: 1.0,
             history_frames: 90,
             trajectory_out: String::new(),
+            overload_skipped_fraction: 0.05,
+            overload_busy_fraction: 0.9,
             tracker: TrackerConfig::default(),
         }
     }
@@ -92,6 +101,14 @@ impl TrackerNodeConfig {
         if self.history_frames == 0 {
             return Err(bad("history_frames", "must be at least 1"));
         }
+        for (name, v) in [
+            ("overload_skipped_fraction", self.overload_skipped_fraction),
+            ("overload_busy_fraction", self.overload_busy_fraction),
+        ] {
+            if !(v.is_finite() && v > 0.0 && v <= 1.0) {
+                return Err(bad(name, "must be a fraction in (0, 1]"));
+            }
+        }
         self.tracker
             .validate()
             .map_err(|e| bad("tracker", &e.to_string()))?;
@@ -115,6 +132,9 @@ pub enum Outcome {
         /// The frame had been lost: its pose is the motion model's guess (a re-anchor for
         /// tracking, not to be fused).
         reanchored: bool,
+        /// The frame itself was skipped (overload): its pose is interpolated between the
+        /// tracked frames on either side.
+        interpolated: bool,
     },
     /// Not used, and why.
     Dropped(DropReason),
@@ -274,8 +294,15 @@ impl TrackerCore {
             let Some(depth) = depth_m else {
                 return Ok(Outcome::Dropped(DropReason::Stale));
             };
-            let Some(&(_, pose, status)) = self.history.iter().find(|(s, _, _)| *s == stamp_ns)
-            else {
+            let exact = self
+                .history
+                .iter()
+                .find(|(s, _, _)| *s == stamp_ns)
+                .map(|&(_, pose, status)| (pose, status, false));
+            let Some((pose, status, interpolated)) = exact.or_else(|| {
+                interpolated_pose(&self.history, stamp_ns)
+                    .map(|(pose, status)| (pose, status, true))
+            }) else {
                 return Ok(Outcome::Dropped(DropReason::Stale));
             };
             let anchoring = !self.anchored;
@@ -300,6 +327,7 @@ impl TrackerCore {
                     world_from_camera: pose,
                     keyframe_id: id,
                     reanchored,
+                    interpolated,
                 });
             }
             return Ok(Outcome::Dropped(DropReason::Stale));
@@ -326,6 +354,135 @@ impl TrackerCore {
             anchored: self.anchored,
             keyframe_id,
         }))
+    }
+}
+
+/// The widest gap between two tracked frames across which a skipped frame's pose is
+/// interpolated (a tracker that keeps a third of the images at 30 Hz leaves 0.1 s gaps).
+const MAX_INTERPOLATION_GAP_NS: i64 = 250_000_000;
+
+/// The pose of a frame that was not tracked (skipped under overload) but lies between two
+/// consecutive tracked frames of `history` at most [`MAX_INTERPOLATION_GAP_NS`] apart:
+/// interpolated (linear in translation, slerp in rotation) at its stamp. Depth for a skipped
+/// frame can then still become a keyframe: the depth node takes the newest image, which the
+/// tracker, busy with an older one, may never see. The status is the worse of the two.
+fn interpolated_pose(
+    history: &VecDeque<(i64, Pose, TrackingStatus)>,
+    stamp_ns: i64,
+) -> Option<(Pose, TrackingStatus)> {
+    let (a, b) = history
+        .iter()
+        .zip(history.iter().skip(1))
+        .find(|(a, b)| a.0 < stamp_ns && stamp_ns < b.0)?;
+    if b.0 - a.0 > MAX_INTERPOLATION_GAP_NS {
+        return None;
+    }
+    let t = (stamp_ns - a.0) as f64 / (b.0 - a.0) as f64;
+    let status = match (a.2, b.2) {
+        (TrackingStatus::Lost, _) | (_, TrackingStatus::Lost) => TrackingStatus::Lost,
+        (TrackingStatus::Degraded, _) | (_, TrackingStatus::Degraded) => TrackingStatus::Degraded,
+        _ => TrackingStatus::Ok,
+    };
+    Some((a.1.lerp_slerp(&b.1, t), status))
+}
+
+/// Whether the tracker keeps up with the camera, one status period at a time: how many
+/// images it skipped (it always takes the newest) and how much of the period it spent
+/// tracking.
+#[derive(Debug, Clone, Default)]
+pub struct LoadMonitor {
+    busy_ms: f64,
+    tracked: u64,
+    images_at: u64,
+    skipped_at: u64,
+}
+
+/// One status period's load, from [`LoadMonitor::close`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct LoadReport {
+    /// Seconds the period lasted.
+    pub period_s: f64,
+    /// Images received in it.
+    pub images: u64,
+    /// Of which skipped (newer ones were already waiting).
+    pub skipped: u64,
+    /// Frames tracked (images and depth frames).
+    pub tracked: u64,
+    /// Share of the period's wall time spent tracking.
+    pub busy_fraction: f64,
+    /// The thresholds were crossed.
+    pub overloaded: bool,
+}
+
+impl LoadMonitor {
+    /// Records one tracked frame that took `ms` of wall time.
+    pub fn tracked(&mut self, ms: f64) {
+        if ms.is_finite() {
+            self.busy_ms += ms;
+        }
+        self.tracked += 1;
+    }
+
+    /// Closes a period of `period_s` seconds, given the running totals of images received and
+    /// skipped, against the node's thresholds.
+    pub fn close(
+        &mut self,
+        period_s: f64,
+        images_total: u64,
+        skipped_total: u64,
+        config: &TrackerNodeConfig,
+    ) -> LoadReport {
+        let images = images_total.saturating_sub(self.images_at);
+        let skipped = skipped_total.saturating_sub(self.skipped_at);
+        let busy_fraction = if period_s > 0.0 {
+            self.busy_ms * 1e-3 / period_s
+        } else {
+            0.0
+        };
+        let overloaded = (skipped > 0
+            && skipped as f64 >= config.overload_skipped_fraction * images as f64)
+            || busy_fraction >= config.overload_busy_fraction;
+        let report = LoadReport {
+            period_s,
+            images,
+            skipped,
+            tracked: self.tracked,
+            busy_fraction,
+            overloaded,
+        };
+        *self = Self {
+            images_at: images_total,
+            skipped_at: skipped_total,
+            ..Self::default()
+        };
+        report
+    }
+}
+
+impl LoadReport {
+    /// Why the period counts as overloaded (`None` when it does not).
+    pub fn reason(&self) -> Option<String> {
+        if !self.overloaded {
+            return None;
+        }
+        let per_frame_ms = if self.tracked > 0 {
+            self.busy_fraction * self.period_s * 1e3 / self.tracked as f64
+        } else {
+            0.0
+        };
+        let frame_period_ms = if self.images > 0 {
+            self.period_s * 1e3 / self.images as f64
+        } else {
+            f64::NAN
+        };
+        Some(format!(
+            "overloaded: skipped {} of {} images in the last {:.1} s, tracking busy {:.0} % \
+             ({per_frame_ms:.1} ms per frame, an image every {frame_period_ms:.1} ms)",
+            self.skipped,
+            self.images,
+            self.period_s,
+            self.busy_fraction * 100.0
+        ))
     }
 }
 
@@ -401,6 +558,13 @@ async fn run_async(
     let mut request_sent: Option<std::time::Instant> = None;
     let mut newest_stamp = Time::default();
 
+    // Load per status period, and the newest frame's status, combined into the message at
+    // each status tick.
+    let mut load = LoadMonitor::default();
+    let mut load_since_s = rt.uptime_s();
+    let mut frame_status = (LEVEL_WARN, "waiting for camera_info and depth".to_string());
+    let mut last_overloaded = false;
+
     let mut images = std::pin::pin!(image_sub.async_stream());
     let mut infos = std::pin::pin!(info_sub.async_stream());
     let mut depths = std::pin::pin!(depth_sub.async_stream());
@@ -435,17 +599,36 @@ async fn run_async(
                 },
                 Err(e) => { stats.add("malformed_camera_info", 1); log_limited(stats.count("malformed_camera_info"), "undecodable /endoscope/camera_info", &format!("{e:?}")); }
             },
-            Some(r) = images.next() => match r {
-                Ok((img, info)) => {
-                    stats.add("images", 1);
-                    newest_stamp = img.header.stamp;
-                    image_gaps.observe(info.publisher_gid().to_bytes16(), info.sequence_number());
+            Some(r) = images.next() => {
+                // The newest image only: whatever else is already queued (the CPU did not keep
+                // up) is skipped and counted, so the pose latency is one frame's tracking, not
+                // a queue's. Taking them from the stream is cheap (no decoding), and they
+                // still count for the gap counter, so skipped is not reported as missed.
+                let mut newest: Option<(msgs::Image, ros2_client::MessageInfo)> = None;
+                let mut next = Some(r);
+                while let Some(r) = next.take() {
+                    match r {
+                        Ok((img, info)) => {
+                            stats.add("images", 1);
+                            newest_stamp = img.header.stamp;
+                            image_gaps.observe(info.publisher_gid().to_bytes16(), info.sequence_number());
+                            if newest.replace((img, info)).is_some() {
+                                stats.add("images_skipped_overload", 1);
+                            }
+                        }
+                        Err(e) => { stats.add("malformed_images", 1); log_limited(stats.count("malformed_images"), "undecodable image dropped", &format!("{e:?}")); }
+                    }
+                    next = images.next().now_or_never().flatten();
+                }
+                if let Some((img, info)) = newest {
                     match rgb_from_image(&img, "/endoscope/image_raw") {
                         Ok(color) => {
                             let start = std::time::Instant::now();
                             match core.image(stamp_ns(&img.header.stamp), &color) {
                                 Ok(o) => {
-                                    stats.latency("track", start.elapsed().as_secs_f64() * 1e3);
+                                    let ms = start.elapsed().as_secs_f64() * 1e3;
+                                    stats.latency("track", ms);
+                                    load.tracked(ms);
                                     let lat = info.source_timestamp().map_or(f64::NAN, wall_ms_since);
                                     tracked = Some((o, img.header.clone(), lat, None));
                                 }
@@ -455,7 +638,6 @@ async fn run_async(
                         Err(e) => { stats.add("malformed_images", 1); log_limited(stats.count("malformed_images"), "malformed image dropped", &e); }
                     }
                 }
-                Err(e) => { stats.add("malformed_images", 1); log_limited(stats.count("malformed_images"), "undecodable image dropped", &format!("{e:?}")); }
             },
             Some(r) = depths.next() => match r {
                 Ok((m, info)) => {
@@ -475,7 +657,9 @@ async fn run_async(
                             let start = std::time::Instant::now();
                             match core.rgbd(stamp_ns(&m.header.stamp), &color, &depth) {
                                 Ok(o) => {
-                                    stats.latency("track", start.elapsed().as_secs_f64() * 1e3);
+                                    let ms = start.elapsed().as_secs_f64() * 1e3;
+                                    stats.latency("track", ms);
+                                    load.tracked(ms);
                                     let lat = info.source_timestamp().map_or(f64::NAN, wall_ms_since);
                                     let header = m.header.clone();
                                     tracked = Some((o, header, lat, Some(m)));
@@ -513,8 +697,26 @@ async fn run_async(
                 }
             }
             _ = status_tick.tick() => {
-                stats.update_rates(rt.uptime_s());
+                let now_s = rt.uptime_s();
+                stats.update_rates(now_s);
                 stats.add("images_missed", image_gaps.missing.saturating_sub(stats.count("images_missed")));
+                let report = load.close(now_s - load_since_s, stats.count("images"), stats.count("images_skipped_overload"), &config);
+                load_since_s = now_s;
+                stats.set("busy_fraction", format!("{:.2}", report.busy_fraction));
+                stats.set("overloaded", report.overloaded);
+                match report.reason() {
+                    Some(why) => {
+                        stats.add("overloaded_periods", 1);
+                        if !last_overloaded {
+                            // Each onset, rate-limited: load can come and go every period.
+                            stats.add("overload_onsets", 1);
+                            log_limited(stats.count("overload_onsets"), "tracker", &why);
+                        }
+                        stats.status(frame_status.0.max(LEVEL_WARN), format!("{}; {why}", frame_status.1));
+                    }
+                    None => stats.status(frame_status.0, frame_status.1.clone()),
+                }
+                last_overloaded = report.overloaded;
                 if let Some(t) = trajectory.as_mut() && let Err(e) = t.flush() { tracing::warn!("{e}"); }
                 let header = rt.header(&config.map_frame);
                 if let Err(e) = publish(&status_pub, &topics::STATUS, stats.to_message(header)) { tracing::warn!("{e}"); }
@@ -544,9 +746,13 @@ async fn run_async(
                 world_from_camera,
                 keyframe_id,
                 reanchored,
+                interpolated,
             } => {
                 stats.add("keyframes", 1);
                 stats.add("keyframes_from_late_depth", 1);
+                if interpolated {
+                    stats.add("keyframes_interpolated", 1);
+                }
                 if reanchored {
                     stats.add("reanchors", 1);
                     tracing::warn!(
@@ -599,7 +805,7 @@ async fn run_async(
                     "degraded" => (LEVEL_WARN, "tracking degraded".to_string()),
                     _ => (LEVEL_OK, "tracking".to_string()),
                 };
-                stats.status(level, message);
+                frame_status = (level, message);
                 if t.anchored && r.status != TrackingStatus::Lost {
                     let frame_id = if header.frame_id.is_empty() {
                         config.camera_frame.clone()
@@ -810,5 +1016,98 @@ mod tests {
         core.reset();
         assert_eq!(core.map_epoch(), 6);
         assert!(!core.anchored());
+    }
+
+    #[test]
+    fn skipped_frames_keep_tracking_and_their_depth_still_makes_keyframes() {
+        let cam = camera(160, 128);
+        let plane = TexturedPlane::default();
+        let cfg = TrackerConfig {
+            parallel: false,
+            ..TrackerConfig::default()
+        };
+        let mut core = TrackerCore::new(cfg, 30, 1);
+        core.set_camera(cam).unwrap();
+        // A steady 6 mm/s sideways at 30 Hz; an overloaded tracker sees every 2nd to 4th
+        // image (real stamps, so the motion model predicts over the gaps).
+        const FRAME_NS: i64 = 33_333_333;
+        let pose = |i: i64| {
+            Pose::from_parts(
+                Translation3::new(0.0002 * i as f64, 0.0, 0.0),
+                UnitQuaternion::identity(),
+            )
+        };
+        let frame = |i: i64| render(&plane, &cam, &pose(i), 1.0, 0.0);
+        let (c0, d0) = frame(0);
+        assert!(matches!(
+            core.rgbd(0, &c0, &d0).unwrap(),
+            Outcome::Tracked(Tracked {
+                keyframe_id: Some(0),
+                ..
+            })
+        ));
+        let tracked: Vec<i64> = vec![2, 5, 9, 11, 14, 18, 21, 23, 27, 30];
+        for &i in &tracked {
+            let (c, _) = frame(i);
+            let Outcome::Tracked(t) = core.image(i * FRAME_NS, &c).unwrap() else {
+                panic!("frame {i} not tracked")
+            };
+            assert_ne!(t.result.status, TrackingStatus::Lost, "frame {i}: {t:?}");
+            let err = (t.result.world_from_camera.translation.vector
+                - pose(i).translation.vector)
+                .norm();
+            assert!(err < 2e-4, "frame {i}: {err} m off");
+        }
+        // Ten frames without depth since keyframe 0: the tracker wants one (max_interval 5).
+        // Depth for frame 25, which it skipped, is promoted at the pose interpolated between
+        // frames 23 and 27.
+        assert!(core.wants_depth());
+        let (c25, d25) = frame(25);
+        let o = core.rgbd(25 * FRAME_NS, &c25, &d25).unwrap();
+        let Outcome::Promoted {
+            world_from_camera,
+            interpolated,
+            reanchored,
+            ..
+        } = o
+        else {
+            panic!("{o:?}")
+        };
+        assert!(interpolated && !reanchored);
+        let err = (world_from_camera.translation.vector - pose(25).translation.vector).norm();
+        assert!(err < 2e-4, "interpolated pose {err} m off");
+        // Older than the history, or across a gap too wide to interpolate: stale.
+        let (c1, d1) = frame(1);
+        assert_eq!(
+            core.rgbd(FRAME_NS, &c1, &d1).unwrap(),
+            Outcome::Dropped(DropReason::Stale)
+        );
+    }
+
+    #[test]
+    fn load_monitor_says_overloaded_on_skips_or_busy_time() {
+        let config = TrackerNodeConfig::default();
+        let mut m = LoadMonitor::default();
+        // 30 images, 15 skipped, 15 tracked at 30 ms: overloaded on both counts.
+        for _ in 0..15 {
+            m.tracked(30.0);
+        }
+        let r = m.close(1.0, 30, 15, &config);
+        assert!(r.overloaded && r.skipped == 15 && r.images == 30, "{r:?}");
+        assert!((r.busy_fraction - 0.45).abs() < 1e-9);
+        let why = r.reason().unwrap();
+        assert!(why.contains("skipped 15 of 30 images"), "{why}");
+        // The next period counts from there: 30 more images, none skipped, 10 ms each.
+        for _ in 0..30 {
+            m.tracked(10.0);
+        }
+        let r = m.close(1.0, 60, 15, &config);
+        assert!(!r.overloaded && r.skipped == 0 && r.reason().is_none(), "{r:?}");
+        // Busy alone: no skips, but tracking took 95 % of the period.
+        for _ in 0..30 {
+            m.tracked(31.7);
+        }
+        let r = m.close(1.0, 90, 15, &config);
+        assert!(r.overloaded && r.skipped == 0, "{r:?}");
     }
 }
