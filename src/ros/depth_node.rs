@@ -205,6 +205,11 @@ async fn run_async(
     let topic_mode = config.source == DepthSource::Topic;
 
     loop {
+        // Back to the runtime once per message: while input is always ready (a CPU that
+        // does not keep up), the loop would never return Pending, the timer driver would
+        // never run, and the status, service and other ticks would stop (seen: 10 status
+        // messages in 53 s from an overloaded tracker).
+        tokio::task::yield_now().await;
         let rate_ready = last_run.is_none_or(|t| t.elapsed().as_secs_f64() >= min_period_s);
         let asked = !demand_driven || wanted;
         tokio::select! {

@@ -116,6 +116,10 @@ impl FusionNodeConfig {
 /// keyframes being dropped.
 const REMESH_COST_FACTOR: u32 = 3;
 
+/// A pending re-mesh goes before waiting keyframes once this long has passed since the last
+/// (and four times its usual spacing): chunks still come when integration never catches up.
+const REMESH_OVERDUE: std::time::Duration = std::time::Duration::from_secs(5);
+
 /// `/edam/status` says "overloaded" when a keyframe waited longer than this for integration.
 const KEYFRAME_WAIT_OVERLOAD_MS: f64 = 1000.0;
 
@@ -371,6 +375,21 @@ impl FusionCore {
         Ok(outcome)
     }
 
+    /// A keyframe received but deliberately not fused (a re-anchor): its id is not a gap, so
+    /// it is not counted in `keyframes_missed` (it was, and read as keyframes lost to load).
+    pub fn not_fused(&mut self, map_epoch: u32, keyframe_id: u32) {
+        if self.map_epoch != Some(map_epoch) {
+            return;
+        }
+        if let Some(last) = self.last_keyframe_id {
+            if keyframe_id <= last {
+                return;
+            }
+            self.keyframes_missed += u64::from(keyframe_id - last - 1);
+        }
+        self.last_keyframe_id = Some(keyframe_id);
+    }
+
     fn start_map(&mut self, map_epoch: u32) -> Result<(), RosError> {
         self.volume = TsdfVolume::new(self.config.tsdf)?;
         // The old map's chunks go out empty with the next remesh, so viewers drop them.
@@ -522,13 +541,24 @@ async fn run_async(
     let mut last_remesh_cost = std::time::Duration::ZERO;
 
     loop {
+        // Back to the runtime once per message: while input is always ready (a CPU that
+        // does not keep up), the loop would never return Pending, the timer driver would
+        // never run, and the status, service and other ticks would stop (seen: 10 status
+        // messages in 53 s from an overloaded tracker).
+        tokio::task::yield_now().await;
         // Background work waits for the keyframes: a re-mesh only when none is queued, and at
         // most one REMESH_COST_FACTOR-th of the time (a re-mesh of a large map on a loaded
         // core took 330 ms, and every 0.5 s it left integration 1/3 of the node's time: the
         // keyframe queue, keep last 64, overflowed and keyframes were never fused).
+        // A backlog that never clears (integration alone is more than the CPU gives) would
+        // keep the map unpublished: past REMESH_OVERDUE the re-mesh goes first.
+        let since_remesh = last_remesh.map(|t| t.elapsed());
         let remesh_due = remesh_pending
-            && last_remesh.is_none_or(|t| {
-                t.elapsed() >= remesh_period.max(last_remesh_cost * REMESH_COST_FACTOR)
+            && since_remesh
+                .is_none_or(|d| d >= remesh_period.max(last_remesh_cost * REMESH_COST_FACTOR));
+        let remesh_overdue = remesh_due
+            && since_remesh.is_some_and(|d| {
+                d >= REMESH_OVERDUE.max(last_remesh_cost * (4 * REMESH_COST_FACTOR))
             });
         tokio::select! {
             // In this order: a keyframe that is waiting goes before a re-mesh, the marker and
@@ -556,6 +586,12 @@ async fn run_async(
                 stats.status(if overloaded { LEVEL_WARN } else { level }, message);
                 if let Err(e) = publish(&status_pub, &topics::STATUS, stats.to_message(rt.header(&config.map_frame))) { tracing::warn!("{e}"); }
             }
+            _ = std::future::ready(()), if remesh_overdue => {
+                stats.add("remeshes_overdue", 1);
+                remesh_pending = false;
+                last_remesh_cost = remesh_now(&mut core, &rt, &config, &chunk_pub, &mut stats, pending_latency_from.take());
+                last_remesh = Some(std::time::Instant::now());
+            }
             Some(r) = keyframes.next() => match r {
                 Ok((kf, info)) => {
                     stats.add("keyframes_received", 1);
@@ -572,6 +608,7 @@ async fn run_async(
                             // The tracker lost this frame: its pose is a guess that anchors
                             // tracking, not a measurement to fuse.
                             stats.add("keyframes_reanchor_not_fused", 1);
+                            core.not_fused(kf.map_epoch, kf.keyframe_id);
                         }
                         Ok((frame, pose)) => {
                             let start = std::time::Instant::now();
@@ -604,17 +641,8 @@ async fn run_async(
             },
             _ = std::future::ready(()), if remesh_due => {
                 remesh_pending = false;
-                let start = std::time::Instant::now();
-                last_remesh = Some(start);
-                remesh_and_publish(
-                    &mut core,
-                    &rt,
-                    &config,
-                    &chunk_pub,
-                    &mut stats,
-                    pending_latency_from.take(),
-                );
-                last_remesh_cost = start.elapsed();
+                last_remesh_cost = remesh_now(&mut core, &rt, &config, &chunk_pub, &mut stats, pending_latency_from.take());
+                last_remesh = Some(std::time::Instant::now());
             }
             // Wakes the loop when a deferred re-mesh falls due and no keyframe comes to do it.
             _ = remesh_tick.tick(), if remesh_pending => {}
@@ -746,6 +774,20 @@ fn remesh_and_publish(
     if let Some(t) = latency_from {
         stats.latency("keyframe_to_chunk", wall_ms_since(t));
     }
+}
+
+/// [`remesh_and_publish`], returning what it cost.
+fn remesh_now(
+    core: &mut FusionCore,
+    rt: &NodeRuntime,
+    config: &FusionNodeConfig,
+    chunk_pub: &ros2_client::Publisher<msgs::MeshChunk>,
+    stats: &mut NodeStats,
+    latency_from: Option<ros2_client::ROSTime>,
+) -> std::time::Duration {
+    let start = std::time::Instant::now();
+    remesh_and_publish(core, rt, config, chunk_pub, stats, latency_from);
+    start.elapsed()
 }
 
 /// Publishes `chunks` with one header; returns how many went out (failures are logged).
@@ -880,6 +922,13 @@ mod tests {
             core.keyframe(7, 3, &id, &f).unwrap(),
             KeyframeOutcome::Duplicate
         );
+        // A re-anchor that is received but not fused is no gap.
+        core.not_fused(7, 4);
+        assert_eq!(
+            core.keyframe(7, 5, &id, &f).unwrap(),
+            KeyframeOutcome::Fused
+        );
+        assert_eq!(core.keyframes_missed, 2);
         let chunks = core.remesh();
         assert!(!chunks.is_empty() && core.mesh().triangles.len() > 10);
         // A new epoch starts a new map; the old chunks come back empty so viewers drop them.

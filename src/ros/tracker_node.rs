@@ -56,6 +56,13 @@ pub struct TrackerNodeConfig {
     /// ... or when tracking took at least this share of the period's wall time (the frame
     /// time is near the frame period: the next burst of images will be skipped).
     pub overload_busy_fraction: f64,
+    /// When a keyframe has been wanted this long (seconds) without depth and images are
+    /// being skipped, the tracker gives way to the depth node: after each frame it waits as
+    /// long as the frame took before taking the newest image (half the poses, the same
+    /// latency). On a CPU too slow for everything, the depth node (niced below the tracker)
+    /// otherwise got so little time that keyframes came seconds late and tracking was lost.
+    /// 0: never.
+    pub depth_overdue_s: f64,
     /// The tracker itself.
     pub tracker: TrackerConfig,
 }
@@ -73,6 +80,7 @@ impl Default for TrackerNodeConfig {
             trajectory_out: String::new(),
             overload_skipped_fraction: 0.05,
             overload_busy_fraction: 0.9,
+            depth_overdue_s: 0.2,
             tracker: TrackerConfig::default(),
         }
     }
@@ -100,6 +108,9 @@ impl TrackerNodeConfig {
         }
         if self.history_frames == 0 {
             return Err(bad("history_frames", "must be at least 1"));
+        }
+        if !(self.depth_overdue_s.is_finite() && self.depth_overdue_s >= 0.0) {
+            return Err(bad("depth_overdue_s", "must be a number of seconds >= 0"));
         }
         for (name, v) in [
             ("overload_skipped_fraction", self.overload_skipped_fraction),
@@ -556,6 +567,10 @@ async fn run_async(
     // again when depth arrives and a keyframe is still wanted, or after DEPTH_REQUEST_TIMEOUT
     // without depth (a lost request, a depth node that started later).
     let mut request_sent: Option<std::time::Instant> = None;
+    // Since when a keyframe has been wanted, and until when images wait so that the depth
+    // node gets the CPU (`depth_overdue_s`).
+    let mut depth_wanted_since: Option<std::time::Instant> = None;
+    let mut images_resume_at: Option<tokio::time::Instant> = None;
     let mut newest_stamp = Time::default();
 
     // Load per status period, and the newest frame's status, combined into the message at
@@ -576,9 +591,15 @@ async fn run_async(
     stats.update_rates(rt.uptime_s());
 
     loop {
+        // Back to the runtime once per message: while input is always ready (a CPU that
+        // does not keep up), the loop would never return Pending, the timer driver would
+        // never run, and the status, service and other ticks would stop (seen: 10 status
+        // messages in 53 s from an overloaded tracker).
+        tokio::task::yield_now().await;
         // Each arm finishes its message before the next select: a signal is handled between
         // frames, never in the middle of one.
         let mut tracked: Option<(Outcome, Header, f64, Option<msgs::PseudoRgbd>)> = None;
+        let resume_at = images_resume_at.filter(|t| *t > tokio::time::Instant::now());
         tokio::select! {
             sig = &mut shutdown => {
                 let sig = sig?;
@@ -599,12 +620,16 @@ async fn run_async(
                 },
                 Err(e) => { stats.add("malformed_camera_info", 1); log_limited(stats.count("malformed_camera_info"), "undecodable /endoscope/camera_info", &format!("{e:?}")); }
             },
-            Some(r) = images.next() => {
+            _ = tokio::time::sleep_until(resume_at.unwrap_or_else(tokio::time::Instant::now)), if resume_at.is_some() => {
+                images_resume_at = None;
+            }
+            Some(r) = images.next(), if resume_at.is_none() => {
                 // The newest image only: whatever else is already queued (the CPU did not keep
                 // up) is skipped and counted, so the pose latency is one frame's tracking, not
                 // a queue's. Taking them from the stream is cheap (no decoding), and they
                 // still count for the gap counter, so skipped is not reported as missed.
                 let mut newest: Option<(msgs::Image, ros2_client::MessageInfo)> = None;
+                let skipped_before = stats.count("images_skipped_overload");
                 let mut next = Some(r);
                 while let Some(r) = next.take() {
                     match r {
@@ -620,15 +645,23 @@ async fn run_async(
                     }
                     next = images.next().now_or_never().flatten();
                 }
+                let skipped_now = stats.count("images_skipped_overload") > skipped_before;
                 if let Some((img, info)) = newest {
                     match rgb_from_image(&img, "/endoscope/image_raw") {
                         Ok(color) => {
                             let start = std::time::Instant::now();
                             match core.image(stamp_ns(&img.header.stamp), &color) {
                                 Ok(o) => {
-                                    let ms = start.elapsed().as_secs_f64() * 1e3;
+                                    let took = start.elapsed();
+                                    let ms = took.as_secs_f64() * 1e3;
                                     stats.latency("track", ms);
                                     load.tracked(ms);
+                                    let overdue = config.depth_overdue_s > 0.0
+                                        && depth_wanted_since.is_some_and(|t| t.elapsed().as_secs_f64() >= config.depth_overdue_s);
+                                    if overdue && skipped_now && topics::has_subscribers(&request_pub, &rt.node) {
+                                        stats.add("yields_for_depth", 1);
+                                        images_resume_at = Some(tokio::time::Instant::now() + took);
+                                    }
                                     let lat = info.source_timestamp().map_or(f64::NAN, wall_ms_since);
                                     tracked = Some((o, img.header.clone(), lat, None));
                                 }
@@ -722,6 +755,11 @@ async fn run_async(
                 if let Err(e) = publish(&status_pub, &topics::STATUS, stats.to_message(header)) { tracing::warn!("{e}"); }
                 tracing::debug!("{}", stats.summary());
             }
+        }
+        if !core.wants_depth() {
+            depth_wanted_since = None;
+        } else if depth_wanted_since.is_none() {
+            depth_wanted_since = Some(std::time::Instant::now());
         }
         if !core.wants_depth() {
             request_sent = None;
