@@ -68,9 +68,84 @@ pub struct PipelineArgs {
     #[arg(long)]
     pub cpus: Option<String>,
     /// Run N busy-loop threads (niceness 0, like the tracker) beside the nodes while the
-    /// camera plays: a slower CPU, on purpose.
+    /// camera plays: other load at the tracker's priority. (It takes ten times more from the
+    /// niced depth and fusion nodes than from the tracker: see --cpu-share for a slower CPU.)
     #[arg(long, default_value_t = 0)]
     pub burn_cpu: usize,
+    /// Give the node processes only this share of the CPUs' time (a CPU cgroup with a
+    /// quota per 10 ms): a CPU that much slower for every node alike, their niceness still
+    /// deciding among them, while the camera and the probe keep real time. Needs a writable
+    /// cgroup (root).
+    #[arg(long, default_value_t = 1.0)]
+    pub cpu_share: f64,
+}
+
+/// A CPU cgroup (v1 `cpu` controller or v2 `cpu.max`) that gives the node processes
+/// `share` of the time of the CPUs they may use, in 10 ms periods: a slower CPU for all of
+/// them alike, their niceness still deciding among them. Removed on drop. (Stopping the
+/// nodes with SIGSTOP / SIGCONT, as `cpulimit` does, broke DDS discovery: epoll_wait fails
+/// with EINTR after a stop, which RustDDS does not retry.)
+struct CpuCgroup {
+    dir: PathBuf,
+}
+
+impl CpuCgroup {
+    const PERIOD_US: u64 = 10_000;
+
+    fn create(share: f64, cpus: usize) -> anyhow::Result<Self> {
+        anyhow::ensure!(
+            share.is_finite() && share > 0.0 && share < 1.0,
+            "--cpu-share {share}: expected a fraction in (0, 1)"
+        );
+        // The kernel's smallest quota is 1 ms.
+        let quota_us = ((share * cpus.max(1) as f64 * Self::PERIOD_US as f64) as u64).max(1000);
+        let name = format!("edam-bench-{}", std::process::id());
+        let v1 = Path::new("/sys/fs/cgroup/cpu");
+        let v2 = Path::new("/sys/fs/cgroup");
+        let write = |path: PathBuf, text: String| {
+            std::fs::write(&path, text).with_context(|| format!("cannot write {}", path.display()))
+        };
+        let hint = "--cpu-share needs a writable CPU cgroup (root, or a delegated cgroup); \
+                    --cpus and --burn-cpu need none";
+        if v1.join("cpu.cfs_quota_us").is_file() {
+            let dir = v1.join(name);
+            std::fs::create_dir(&dir)
+                .with_context(|| format!("cannot create {} ({hint})", dir.display()))?;
+            let cg = Self { dir };
+            write(cg.dir.join("cpu.cfs_period_us"), Self::PERIOD_US.to_string())?;
+            write(cg.dir.join("cpu.cfs_quota_us"), quota_us.to_string())?;
+            Ok(cg)
+        } else if std::fs::read_to_string(v2.join("cgroup.controllers"))
+            .is_ok_and(|c| c.split_whitespace().any(|w| w == "cpu"))
+        {
+            let dir = v2.join(name);
+            std::fs::create_dir(&dir)
+                .with_context(|| format!("cannot create {} ({hint})", dir.display()))?;
+            let cg = Self { dir };
+            write(cg.dir.join("cpu.max"), format!("{quota_us} {}", Self::PERIOD_US))?;
+            Ok(cg)
+        } else {
+            bail!("no CPU cgroup controller under /sys/fs/cgroup ({hint})");
+        }
+    }
+
+    /// The file a process writes its pid to, to join.
+    fn procs(&self) -> PathBuf {
+        self.dir.join("cgroup.procs")
+    }
+}
+
+impl Drop for CpuCgroup {
+    fn drop(&mut self) {
+        // The nodes have exited by now; their exit may take a moment to leave the group.
+        for _ in 0..50 {
+            if std::fs::remove_dir(&self.dir).is_ok() {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        tracing::warn!("cannot remove the cgroup {}", self.dir.display());
+    }
 }
 
 /// The CPUs of a `taskset -c` style list (`0`, `0,2`, `1-3`).
@@ -195,6 +270,8 @@ pub struct PipelineReport {
     pub cpus: Option<Vec<usize>>,
     /// Busy-loop threads beside the nodes (`--burn-cpu`).
     pub burn_cpu: usize,
+    /// Share of the time the nodes were let run (`--cpu-share`).
+    pub cpu_share: f64,
     /// Poses received by the probe.
     pub poses: usize,
     /// Poses received per image published.
@@ -344,7 +421,27 @@ pub fn run_pipeline(args: &PipelineArgs) -> anyhow::Result<PipelineReport> {
         localhost_only: true,
         ..NetworkSettings::from_env()?
     };
-    let mut launch: Child = Command::new(&exe)
+    let cgroup = if args.cpu_share < 1.0 {
+        let cpus = rustix::thread::sched_getaffinity(None)
+            .map(|s| s.count() as usize)
+            .unwrap_or(1);
+        Some(CpuCgroup::create(args.cpu_share, cpus)?)
+    } else {
+        None
+    };
+    let mut launch_cmd = match &cgroup {
+        // The launch joins the cgroup before it starts a node, so every node is in it from
+        // its first instruction; the replay and the probe stay outside (real time).
+        Some(cg) => {
+            let mut c = Command::new("sh");
+            c.args(["-c", "echo $$ > \"$0\" && exec \"$@\""])
+                .arg(cg.procs())
+                .arg(&exe);
+            c
+        }
+        None => Command::new(&exe),
+    };
+    let mut launch: Child = launch_cmd
         .args(["launch", "--localhost", "--params"])
         .arg(&params)
         .envs(net.to_env())
@@ -468,6 +565,7 @@ pub fn run_pipeline(args: &PipelineArgs) -> anyhow::Result<PipelineReport> {
             size: [0, 0],
             cpus: args.cpus.as_deref().map(parse_cpu_list).transpose()?,
             burn_cpu: args.burn_cpu,
+            cpu_share: args.cpu_share,
             poses: report.poses.len(),
             pose_ratio: report.poses.len() as f64 / replay.images.max(1) as f64,
             pose_rate_hz: report.poses.len() as f64 / replay.elapsed_s.max(1e-9),
@@ -572,13 +670,15 @@ pub fn table(r: &PipelineReport) -> String {
             f("overloaded_periods")
         ));
     }
-    if let Some(cpus) = &r.cpus {
+    if r.cpus.is_some() || r.burn_cpu > 0 || r.cpu_share < 1.0 {
         s.push_str(&format!(
-            "| constrained | CPUs {cpus:?}, {} busy-loop threads |\n",
-            r.burn_cpu
+            "| constrained | CPUs {}, {} busy-loop threads, nodes run {:.0} % of the time |\n",
+            r.cpus
+                .as_ref()
+                .map_or("all".to_string(), |c| format!("{c:?}")),
+            r.burn_cpu,
+            r.cpu_share * 100.0
         ));
-    } else if r.burn_cpu > 0 {
-        s.push_str(&format!("| constrained | {} busy-loop threads |\n", r.burn_cpu));
     }
     for (node, [start, end, max]) in &r.memory_mb {
         s.push_str(&format!(

@@ -56,12 +56,12 @@ pub struct TrackerNodeConfig {
     /// ... or when tracking took at least this share of the period's wall time (the frame
     /// time is near the frame period: the next burst of images will be skipped).
     pub overload_busy_fraction: f64,
-    /// When a keyframe has been wanted this long (seconds) without depth and images are
-    /// being skipped, the tracker gives way to the depth node: after each frame it waits as
-    /// long as the frame took before taking the newest image (half the poses, the same
-    /// latency). On a CPU too slow for everything, the depth node (niced below the tracker)
-    /// otherwise got so little time that keyframes came seconds late and tracking was lost.
-    /// 0: never.
+    /// When a keyframe has been wanted this long (seconds) without depth, the tracker gives
+    /// way to the depth node: after each frame it waits as long as the frame took before it
+    /// takes the newest image (fewer poses, the same latency). On a CPU too slow for
+    /// everything, the depth node (niced below the tracker) otherwise got so little time that
+    /// keyframes came most of a second late at 30 Hz and tracking was lost. On a CPU that
+    /// keeps up, depth comes well within this (image-to-depth p50 43 ms on 2 cores). 0: never.
     pub depth_overdue_s: f64,
     /// The tracker itself.
     pub tracker: TrackerConfig,
@@ -629,7 +629,6 @@ async fn run_async(
                 // a queue's. Taking them from the stream is cheap (no decoding), and they
                 // still count for the gap counter, so skipped is not reported as missed.
                 let mut newest: Option<(msgs::Image, ros2_client::MessageInfo)> = None;
-                let skipped_before = stats.count("images_skipped_overload");
                 let mut next = Some(r);
                 while let Some(r) = next.take() {
                     match r {
@@ -645,10 +644,14 @@ async fn run_async(
                     }
                     next = images.next().now_or_never().flatten();
                 }
-                let skipped_now = stats.count("images_skipped_overload") > skipped_before;
                 if let Some((img, info)) = newest {
                     match rgb_from_image(&img, "/endoscope/image_raw") {
                         Ok(color) => {
+                            // How old the image is when tracking starts: with the newest taken,
+                            // at most about a frame period plus what the last frame took.
+                            if let Some(t) = info.source_timestamp() {
+                                stats.latency("image_age", wall_ms_since(t));
+                            }
                             let start = std::time::Instant::now();
                             match core.image(stamp_ns(&img.header.stamp), &color) {
                                 Ok(o) => {
@@ -658,7 +661,7 @@ async fn run_async(
                                     load.tracked(ms);
                                     let overdue = config.depth_overdue_s > 0.0
                                         && depth_wanted_since.is_some_and(|t| t.elapsed().as_secs_f64() >= config.depth_overdue_s);
-                                    if overdue && skipped_now && topics::has_subscribers(&request_pub, &rt.node) {
+                                    if overdue && topics::has_subscribers(&request_pub, &rt.node) {
                                         stats.add("yields_for_depth", 1);
                                         images_resume_at = Some(tokio::time::Instant::now() + took);
                                     }
@@ -692,6 +695,9 @@ async fn run_async(
                                 Ok(o) => {
                                     let ms = start.elapsed().as_secs_f64() * 1e3;
                                     stats.latency("track", ms);
+                                    // Apart too: a frame with depth (tracked with it, or made a
+                                    // keyframe) costs more, and delays the next image by as much.
+                                    stats.latency("depth_frame", ms);
                                     load.tracked(ms);
                                     let lat = info.source_timestamp().map_or(f64::NAN, wall_ms_since);
                                     let header = m.header.clone();
