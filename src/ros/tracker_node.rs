@@ -57,8 +57,9 @@ pub struct TrackerNodeConfig {
     /// time is near the frame period: the next burst of images will be skipped).
     pub overload_busy_fraction: f64,
     /// When a keyframe has been wanted this long (seconds) without depth, the tracker gives
-    /// way to the depth node: after each frame it waits as long as the frame took before it
-    /// takes the newest image (fewer poses, the same latency). On a CPU too slow for
+    /// way to the depth node: after each frame it waits as long as the frame took, times how
+    /// many of these periods depth is late (at most 4), before it takes the newest image
+    /// (fewer poses, the same latency). On a CPU too slow for
     /// everything, the depth node (niced below the tracker) otherwise got so little time that
     /// keyframes came most of a second late at 30 Hz and tracking was lost. On a CPU that
     /// keeps up, depth comes well within this (image-to-depth p50 43 ms on 2 cores). 0: never.
@@ -659,11 +660,15 @@ async fn run_async(
                                     let ms = took.as_secs_f64() * 1e3;
                                     stats.latency("track", ms);
                                     load.tracked(ms);
-                                    let overdue = config.depth_overdue_s > 0.0
-                                        && depth_wanted_since.is_some_and(|t| t.elapsed().as_secs_f64() >= config.depth_overdue_s);
-                                    if overdue && topics::has_subscribers(&request_pub, &rt.node) {
+                                    // How many times over its deadline depth is: the tracker
+                                    // waits that many frame times (up to 4) before the next.
+                                    let overdue = match depth_wanted_since {
+                                        Some(t) if config.depth_overdue_s > 0.0 => t.elapsed().as_secs_f64() / config.depth_overdue_s,
+                                        _ => 0.0,
+                                    };
+                                    if overdue >= 1.0 && topics::has_subscribers(&request_pub, &rt.node) {
                                         stats.add("yields_for_depth", 1);
-                                        images_resume_at = Some(tokio::time::Instant::now() + took);
+                                        images_resume_at = Some(tokio::time::Instant::now() + took.mul_f64(overdue.min(4.0)));
                                     }
                                     let lat = info.source_timestamp().map_or(f64::NAN, wall_ms_since);
                                     tracked = Some((o, img.header.clone(), lat, None));

@@ -651,3 +651,88 @@ fn parameters_are_served_as_ros2_param_sees_them() {
     );
     assert_eq!(tracker.stop(20.0), Some(0), "{}", tracker.log_text());
 }
+
+/// The first CPU this process may run on (`Cpus_allowed_list` in /proc/self/status), so the
+/// overload test pins to a CPU that exists in any container.
+fn first_allowed_cpu() -> usize {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap();
+    let list = status
+        .lines()
+        .find_map(|l| l.strip_prefix("Cpus_allowed_list:"))
+        .unwrap()
+        .trim();
+    list.split([',', '-']).next().unwrap().parse().unwrap()
+}
+
+#[test]
+fn overloaded_tracker_skips_to_the_newest_image_and_keeps_tracking() {
+    if !netns::enter(
+        module_path!(),
+        "overloaded_tracker_skips_to_the_newest_image_and_keeps_tracking",
+    ) {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    // Overload on purpose: everything (nodes, camera, probe) on one CPU with two busy loops at
+    // the tracker's priority beside it, a 640x480 camera at 30 Hz: the tracker gets about a
+    // third of a core, less than 30 Hz needs.
+    let cpu = first_allowed_cpu().to_string();
+    let out = run(edam()
+        .args([
+            "bench",
+            "pipeline",
+            "--no-isolate",
+            "--frames",
+            "60",
+            "--width",
+            "640",
+            "--height",
+            "480",
+            "--bounce",
+            "--duration-s",
+            "8",
+            "--cpus",
+            &cpu,
+            "--burn-cpu",
+            "2",
+            "--json",
+            "--out",
+        ])
+        .arg(dir.path()));
+    assert!(out.status.success(), "{}", text(&out));
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    eprintln!("{r:#}");
+    let count = |node: &str, key: &str| -> u64 {
+        r["status"][node][key]
+            .as_str()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(0)
+    };
+    let images = r["images"].as_u64().unwrap();
+    let skipped = count("edam/tracker", "images_skipped_overload");
+    // The tracker could not track every image: it took the newest and counted the others,
+    // and said so on /edam/status.
+    assert!(skipped > 0, "nothing skipped: not overloaded?\n{r}");
+    assert!(count("edam/tracker", "overloaded_periods") > 0, "{r}");
+    // Skipped is not missed: every image reached the tracker and was accounted for.
+    assert_eq!(count("edam/tracker", "images"), images, "{r}");
+    assert_eq!(count("edam/tracker", "images_missed"), 0, "{r}");
+    // The poses it published are fresh: a pose is one frame's tracking behind its image, not
+    // a queue's. (Loose: a third of a shared core; before, p99 grew with the queue.)
+    let p99 = r["image_to_pose_ms_p99"].as_f64().unwrap();
+    assert!(p99 > 0.0 && p99 < 250.0, "image-to-pose p99 {p99} ms\n{r}");
+    // Load did not lose tracking, and every keyframe reached the map.
+    assert_eq!(count("edam/tracker", "lost"), 0, "{r}");
+    let keyframes = count("edam/tracker", "keyframes");
+    assert!(keyframes >= 3, "{r}");
+    assert_eq!(count("edam/fusion", "keyframes_missed"), 0, "{r}");
+    assert_eq!(
+        count("edam/fusion", "keyframes_fused")
+            + count("edam/fusion", "keyframes_reanchor_not_fused")
+            + count("edam/tracker", "keyframes_unsent_no_subscriber"),
+        keyframes,
+        "{r}"
+    );
+    // Every image not skipped got a pose but the few before the first keyframe.
+    assert!(r["poses"].as_u64().unwrap() + skipped + 10 >= images, "{r}");
+}
