@@ -31,6 +31,8 @@ tracker:
     status_period_s: 1.0
     history_frames: 90
     trajectory_out: ""        # TUM file appended frame by frame; empty: none
+    overload_skipped_fraction: 0.05  # /edam/status says "overloaded" past this share of images skipped in a status period...
+    overload_busy_fraction: 0.9      # ... or past this share of the period spent tracking
     tracker:
       levels: 3
       keyframe:               # or: kind: fixed_interval, every: 2 (the original's -fr)

@@ -112,7 +112,10 @@ impl CpuCgroup {
             std::fs::create_dir(&dir)
                 .with_context(|| format!("cannot create {} ({hint})", dir.display()))?;
             let cg = Self { dir };
-            write(cg.dir.join("cpu.cfs_period_us"), Self::PERIOD_US.to_string())?;
+            write(
+                cg.dir.join("cpu.cfs_period_us"),
+                Self::PERIOD_US.to_string(),
+            )?;
             write(cg.dir.join("cpu.cfs_quota_us"), quota_us.to_string())?;
             Ok(cg)
         } else if std::fs::read_to_string(v2.join("cgroup.controllers"))
@@ -122,7 +125,10 @@ impl CpuCgroup {
             std::fs::create_dir(&dir)
                 .with_context(|| format!("cannot create {} ({hint})", dir.display()))?;
             let cg = Self { dir };
-            write(cg.dir.join("cpu.max"), format!("{quota_us} {}", Self::PERIOD_US))?;
+            write(
+                cg.dir.join("cpu.max"),
+                format!("{quota_us} {}", Self::PERIOD_US),
+            )?;
             Ok(cg)
         } else {
             bail!("no CPU cgroup controller under /sys/fs/cgroup ({hint})");
@@ -157,7 +163,9 @@ pub fn parse_cpu_list(list: &str) -> anyhow::Result<Vec<usize>> {
             None => (part.parse::<usize>(), part.parse::<usize>()),
         };
         let (Ok(lo), Ok(hi)) = (lo, hi) else {
-            bail!("--cpus {list}: {part:?} is not a CPU number or range (expected e.g. 0,2 or 0-1)");
+            bail!(
+                "--cpus {list}: {part:?} is not a CPU number or range (expected e.g. 0,2 or 0-1)"
+            );
         };
         anyhow::ensure!(lo <= hi, "--cpus {list}: range {part} is backwards");
         cpus.extend(lo..=hi);

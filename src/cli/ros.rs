@@ -160,7 +160,7 @@ pub struct LaunchArgs {
     #[arg(
         long,
         value_delimiter = ',',
-        default_value = "depth=10,tracker=0,fusion=15"
+        default_value = "depth=10,tracker=0,fusion=10"
     )]
     pub nice: Vec<String>,
     #[command(flatten)]

@@ -56,14 +56,6 @@ pub struct TrackerNodeConfig {
     /// ... or when tracking took at least this share of the period's wall time (the frame
     /// time is near the frame period: the next burst of images will be skipped).
     pub overload_busy_fraction: f64,
-    /// When a keyframe has been wanted this long (seconds) without depth, the tracker gives
-    /// way to the depth node: after each frame it waits as long as the frame took, times how
-    /// many of these periods depth is late (at most 4), before it takes the newest image
-    /// (fewer poses, the same latency). On a CPU too slow for
-    /// everything, the depth node (niced below the tracker) otherwise got so little time that
-    /// keyframes came most of a second late at 30 Hz and tracking was lost. On a CPU that
-    /// keeps up, depth comes well within this (image-to-depth p50 43 ms on 2 cores). 0: never.
-    pub depth_overdue_s: f64,
     /// The tracker itself.
     pub tracker: TrackerConfig,
 }
@@ -81,7 +73,6 @@ impl Default for TrackerNodeConfig {
             trajectory_out: String::new(),
             overload_skipped_fraction: 0.05,
             overload_busy_fraction: 0.9,
-            depth_overdue_s: 0.2,
             tracker: TrackerConfig::default(),
         }
     }
@@ -109,9 +100,6 @@ impl TrackerNodeConfig {
         }
         if self.history_frames == 0 {
             return Err(bad("history_frames", "must be at least 1"));
-        }
-        if !(self.depth_overdue_s.is_finite() && self.depth_overdue_s >= 0.0) {
-            return Err(bad("depth_overdue_s", "must be a number of seconds >= 0"));
         }
         for (name, v) in [
             ("overload_skipped_fraction", self.overload_skipped_fraction),
@@ -568,10 +556,6 @@ async fn run_async(
     // again when depth arrives and a keyframe is still wanted, or after DEPTH_REQUEST_TIMEOUT
     // without depth (a lost request, a depth node that started later).
     let mut request_sent: Option<std::time::Instant> = None;
-    // Since when a keyframe has been wanted, and until when images wait so that the depth
-    // node gets the CPU (`depth_overdue_s`).
-    let mut depth_wanted_since: Option<std::time::Instant> = None;
-    let mut images_resume_at: Option<tokio::time::Instant> = None;
     let mut newest_stamp = Time::default();
 
     // Load per status period, and the newest frame's status, combined into the message at
@@ -600,7 +584,6 @@ async fn run_async(
         // Each arm finishes its message before the next select: a signal is handled between
         // frames, never in the middle of one.
         let mut tracked: Option<(Outcome, Header, f64, Option<msgs::PseudoRgbd>)> = None;
-        let resume_at = images_resume_at.filter(|t| *t > tokio::time::Instant::now());
         tokio::select! {
             sig = &mut shutdown => {
                 let sig = sig?;
@@ -621,10 +604,7 @@ async fn run_async(
                 },
                 Err(e) => { stats.add("malformed_camera_info", 1); log_limited(stats.count("malformed_camera_info"), "undecodable /endoscope/camera_info", &format!("{e:?}")); }
             },
-            _ = tokio::time::sleep_until(resume_at.unwrap_or_else(tokio::time::Instant::now)), if resume_at.is_some() => {
-                images_resume_at = None;
-            }
-            Some(r) = images.next(), if resume_at.is_none() => {
+            Some(r) = images.next() => {
                 // The newest image only: whatever else is already queued (the CPU did not keep
                 // up) is skipped and counted, so the pose latency is one frame's tracking, not
                 // a queue's. Taking them from the stream is cheap (no decoding), and they
@@ -656,20 +636,9 @@ async fn run_async(
                             let start = std::time::Instant::now();
                             match core.image(stamp_ns(&img.header.stamp), &color) {
                                 Ok(o) => {
-                                    let took = start.elapsed();
-                                    let ms = took.as_secs_f64() * 1e3;
+                                    let ms = start.elapsed().as_secs_f64() * 1e3;
                                     stats.latency("track", ms);
                                     load.tracked(ms);
-                                    // How many times over its deadline depth is: the tracker
-                                    // waits that many frame times (up to 4) before the next.
-                                    let overdue = match depth_wanted_since {
-                                        Some(t) if config.depth_overdue_s > 0.0 => t.elapsed().as_secs_f64() / config.depth_overdue_s,
-                                        _ => 0.0,
-                                    };
-                                    if overdue >= 1.0 && topics::has_subscribers(&request_pub, &rt.node) {
-                                        stats.add("yields_for_depth", 1);
-                                        images_resume_at = Some(tokio::time::Instant::now() + took.mul_f64(overdue.min(4.0)));
-                                    }
                                     let lat = info.source_timestamp().map_or(f64::NAN, wall_ms_since);
                                     tracked = Some((o, img.header.clone(), lat, None));
                                 }
@@ -766,11 +735,6 @@ async fn run_async(
                 if let Err(e) = publish(&status_pub, &topics::STATUS, stats.to_message(header)) { tracing::warn!("{e}"); }
                 tracing::debug!("{}", stats.summary());
             }
-        }
-        if !core.wants_depth() {
-            depth_wanted_since = None;
-        } else if depth_wanted_since.is_none() {
-            depth_wanted_since = Some(std::time::Instant::now());
         }
         if !core.wants_depth() {
             request_sent = None;
@@ -1102,9 +1066,8 @@ mod tests {
                 panic!("frame {i} not tracked")
             };
             assert_ne!(t.result.status, TrackingStatus::Lost, "frame {i}: {t:?}");
-            let err = (t.result.world_from_camera.translation.vector
-                - pose(i).translation.vector)
-                .norm();
+            let err =
+                (t.result.world_from_camera.translation.vector - pose(i).translation.vector).norm();
             assert!(err < 2e-4, "frame {i}: {err} m off");
         }
         // Ten frames without depth since keyframe 0: the tracker wants one (max_interval 5).
@@ -1151,7 +1114,10 @@ mod tests {
             m.tracked(10.0);
         }
         let r = m.close(1.0, 60, 15, &config);
-        assert!(!r.overloaded && r.skipped == 0 && r.reason().is_none(), "{r:?}");
+        assert!(
+            !r.overloaded && r.skipped == 0 && r.reason().is_none(),
+            "{r:?}"
+        );
         // Busy alone: no skips, but tracking took 95 % of the period.
         for _ in 0..30 {
             m.tracked(31.7);
