@@ -156,14 +156,11 @@ pub struct LaunchArgs {
     #[arg(long)]
     pub use_sim_time: bool,
     /// Niceness per node, `node=N`: the tracker is the latency-critical stage, depth and
-    /// fusion are throughput stages that may wait, and the fusion (re-meshing above all) waits
-    /// for depth, which the tracker's keyframes need: on a CPU too slow for 30 Hz (`edam bench
-    /// pipeline --cpus 0 --cpu-share 0.5`, network depth) fusion at 15 rather than 10 gave
-    /// 85-167 frames lost per minute instead of 189-235.
+    /// fusion are throughput stages that may wait.
     #[arg(
         long,
         value_delimiter = ',',
-        default_value = "depth=10,tracker=0,fusion=15"
+        default_value = "depth=10,tracker=0,fusion=10"
     )]
     pub nice: Vec<String>,
     #[command(flatten)]
