@@ -299,13 +299,20 @@ impl TrackerCore {
                 .iter()
                 .find(|(s, _, _)| *s == stamp_ns)
                 .map(|&(_, pose, status)| (pose, status, false));
-            let Some((pose, status, interpolated)) = exact.or_else(|| {
+            let anchoring = !self.anchored;
+            let found = exact.or_else(|| {
                 interpolated_pose(&self.history, stamp_ns)
                     .map(|(pose, status)| (pose, status, true))
-            }) else {
-                return Ok(Outcome::Dropped(DropReason::Stale));
+            });
+            let (pose, status, interpolated) = match found {
+                Some(f) => f,
+                // No map yet: any depth anchors one (at the identity), whichever frame it is
+                // for. Under load the depth node's frame is older than the tracker's newest
+                // and often one the tracker skipped: refused as stale, no map was anchored
+                // for 27 s of a 60 s overloaded run.
+                None if anchoring => (Pose::identity(), TrackingStatus::Lost, false),
+                None => return Ok(Outcome::Dropped(DropReason::Stale)),
             };
-            let anchoring = !self.anchored;
             if !tracker.wants_keyframe_now() {
                 return Ok(Outcome::Dropped(DropReason::Stale));
             }
@@ -1051,15 +1058,36 @@ mod tests {
             )
         };
         let frame = |i: i64| render(&plane, &cam, &pose(i), 1.0, 0.0);
-        let (c0, d0) = frame(0);
-        assert!(matches!(
-            core.rgbd(0, &c0, &d0).unwrap(),
-            Outcome::Tracked(Tracked {
-                keyframe_id: Some(0),
-                ..
-            })
-        ));
-        let tracked: Vec<i64> = vec![2, 5, 9, 11, 14, 18, 21, 23, 27, 30];
+        // Frames 0 and 2 are tracked before any depth (no map yet); depth comes for frame 1,
+        // which was skipped and lies outside any history entry: it anchors the map anyway.
+        for i in [0, 2] {
+            let (c, _) = frame(i);
+            let Outcome::Tracked(t) = core.image(i * FRAME_NS, &c).unwrap() else {
+                panic!("frame {i}")
+            };
+            assert!(!t.anchored);
+        }
+        let (c1, d1) = frame(1);
+        let o = core.rgbd(FRAME_NS, &c1, &d1).unwrap();
+        assert!(
+            matches!(
+                o,
+                Outcome::Promoted {
+                    keyframe_id: 0,
+                    reanchored: false,
+                    ..
+                }
+            ),
+            "{o:?}"
+        );
+        // The map is frame 1's camera: poses are relative to it from here on.
+        let pose = |i: i64| {
+            Pose::from_parts(
+                Translation3::new(0.0002 * (i - 1) as f64, 0.0, 0.0),
+                UnitQuaternion::identity(),
+            )
+        };
+        let tracked: Vec<i64> = vec![5, 9, 11, 14, 18, 21, 23, 27, 30];
         for &i in &tracked {
             let (c, _) = frame(i);
             let Outcome::Tracked(t) = core.image(i * FRAME_NS, &c).unwrap() else {
@@ -1088,8 +1116,7 @@ mod tests {
         assert!(interpolated && !reanchored);
         let err = (world_from_camera.translation.vector - pose(25).translation.vector).norm();
         assert!(err < 2e-4, "interpolated pose {err} m off");
-        // Older than the history, or across a gap too wide to interpolate: stale.
-        let (c1, d1) = frame(1);
+        // With a map, depth older than the history is stale.
         assert_eq!(
             core.rgbd(FRAME_NS, &c1, &d1).unwrap(),
             Outcome::Dropped(DropReason::Stale)

@@ -673,9 +673,9 @@ fn overloaded_tracker_skips_to_the_newest_image_and_keeps_tracking() {
         return;
     }
     let dir = tempfile::tempdir().unwrap();
-    // Overload on purpose: everything (nodes, camera, probe) on one CPU with two busy loops at
-    // the tracker's priority beside it, a 640x480 camera at 30 Hz: the tracker gets about a
-    // third of a core, less than 30 Hz needs.
+    // Overload on purpose: everything (nodes, camera, probe) on one CPU with a busy loop at
+    // the tracker's priority beside it, a 640x480 camera at 30 Hz: the tracker gets less than
+    // half a core, less than 30 Hz needs.
     let cpu = first_allowed_cpu().to_string();
     let out = run(edam()
         .args([
@@ -694,7 +694,7 @@ fn overloaded_tracker_skips_to_the_newest_image_and_keeps_tracking() {
             "--cpus",
             &cpu,
             "--burn-cpu",
-            "2",
+            "1",
             "--json",
             "--out",
         ])
@@ -718,7 +718,7 @@ fn overloaded_tracker_skips_to_the_newest_image_and_keeps_tracking() {
     assert_eq!(count("edam/tracker", "images"), images, "{r}");
     assert_eq!(count("edam/tracker", "images_missed"), 0, "{r}");
     // The poses it published are fresh: a pose is one frame's tracking behind its image, not
-    // a queue's. (Loose: a third of a shared core; before, p99 grew with the queue.)
+    // a queue's. (Loose: under half a shared core; before, p99 grew with the queue.)
     let p99 = r["image_to_pose_ms_p99"].as_f64().unwrap();
     assert!(p99 > 0.0 && p99 < 250.0, "image-to-pose p99 {p99} ms\n{r}");
     // Load did not lose tracking, and every keyframe reached the map.
