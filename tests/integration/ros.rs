@@ -673,9 +673,9 @@ fn overloaded_tracker_skips_to_the_newest_image_and_keeps_tracking() {
         return;
     }
     let dir = tempfile::tempdir().unwrap();
-    // Overload on purpose: everything (nodes, camera, probe) on one CPU with a busy loop at
-    // the tracker's priority beside it, a 640x480 camera at 30 Hz: the tracker gets less than
-    // half a core, less than 30 Hz needs.
+    // Overload on purpose: everything (nodes, camera, probe) on one CPU and a 90 Hz camera,
+    // more images than the tracker can track there. (No --burn-cpu: a busy loop at the
+    // tracker's priority leaves the niced depth node so little that no depth arrives.)
     let cpu = first_allowed_cpu().to_string();
     let out = run(edam()
         .args([
@@ -683,18 +683,18 @@ fn overloaded_tracker_skips_to_the_newest_image_and_keeps_tracking() {
             "pipeline",
             "--no-isolate",
             "--frames",
-            "60",
+            "90",
             "--width",
-            "640",
+            "320",
             "--height",
-            "480",
+            "256",
+            "--fps",
+            "90",
             "--bounce",
             "--duration-s",
             "8",
             "--cpus",
             &cpu,
-            "--burn-cpu",
-            "1",
             "--json",
             "--out",
         ])
@@ -718,9 +718,9 @@ fn overloaded_tracker_skips_to_the_newest_image_and_keeps_tracking() {
     assert_eq!(count("edam/tracker", "images"), images, "{r}");
     assert_eq!(count("edam/tracker", "images_missed"), 0, "{r}");
     // The poses it published are fresh: a pose is one frame's tracking behind its image, not
-    // a queue's. (Loose: under half a shared core; before, p99 grew with the queue.)
+    // a queue's. (Loose: one shared core, 37-41 ms when measured.)
     let p99 = r["image_to_pose_ms_p99"].as_f64().unwrap();
-    assert!(p99 > 0.0 && p99 < 250.0, "image-to-pose p99 {p99} ms\n{r}");
+    assert!(p99 > 0.0 && p99 < 150.0, "image-to-pose p99 {p99} ms\n{r}");
     // Load did not lose tracking, and every keyframe reached the map.
     assert_eq!(count("edam/tracker", "lost"), 0, "{r}");
     let keyframes = count("edam/tracker", "keyframes");
