@@ -177,20 +177,7 @@ fn check_layout(img: &Image, field: &'static str, bytes_per_pixel: usize) -> Res
 
 /// Colour from `rgb8`, `bgr8`, `rgba8`, `bgra8` or `mono8`.
 pub fn rgb_from_image(img: &Image, field: &'static str) -> Result<Rgb8Image, MsgError> {
-    let (bpp, order): (usize, [usize; 3]) = match img.encoding.as_str() {
-        "rgb8" => (3, [0, 1, 2]),
-        "bgr8" => (3, [2, 1, 0]),
-        "rgba8" => (4, [0, 1, 2]),
-        "bgra8" => (4, [2, 1, 0]),
-        "mono8" => (1, [0, 0, 0]),
-        other => {
-            return Err(MsgError::Encoding {
-                field,
-                got: other.into(),
-                expected: "rgb8, bgr8, rgba8, bgra8, mono8",
-            });
-        }
-    };
+    let (bpp, order) = colour_encoding(img, field)?;
     check_layout(img, field, bpp)?;
     let (w, h, step) = (img.width as usize, img.height as usize, img.step as usize);
     let mut data = Vec::with_capacity(w * h);
@@ -205,6 +192,29 @@ pub fn rgb_from_image(img: &Image, field: &'static str) -> Result<Rgb8Image, Msg
         field,
         message: e.to_string(),
     })
+}
+
+/// Whether [`rgb_from_image`] would accept `img` (encoding and layout), without converting
+/// it: cheap enough for the images a busy node skips, so a bad one is still counted as bad.
+pub fn check_colour_image(img: &Image, field: &'static str) -> Result<(), MsgError> {
+    let (bpp, _) = colour_encoding(img, field)?;
+    check_layout(img, field, bpp)
+}
+
+/// Bytes per pixel and the RGB channel order of a colour encoding.
+fn colour_encoding(img: &Image, field: &'static str) -> Result<(usize, [usize; 3]), MsgError> {
+    match img.encoding.as_str() {
+        "rgb8" => Ok((3, [0, 1, 2])),
+        "bgr8" => Ok((3, [2, 1, 0])),
+        "rgba8" => Ok((4, [0, 1, 2])),
+        "bgra8" => Ok((4, [2, 1, 0])),
+        "mono8" => Ok((1, [0, 0, 0])),
+        other => Err(MsgError::Encoding {
+            field,
+            got: other.into(),
+            expected: "rgb8, bgr8, rgba8, bgra8, mono8",
+        }),
+    }
 }
 
 /// Depth in metres from `32FC1` (metres, NaN invalid) or `16UC1` (millimetres, 0 invalid).

@@ -22,7 +22,9 @@ use super::topics::{self, publish};
 use crate::geometry::{PinholeCamera, Pose};
 use crate::image::{DepthImage, Rgb8Image};
 use crate::io::trajectory::{TimedPose, TumAppender};
-use crate::msgs::convert::{camera_from_info, depth_from_image, pose_msg, rgb_from_image};
+use crate::msgs::convert::{
+    camera_from_info, check_colour_image, depth_from_image, pose_msg, rgb_from_image,
+};
 use crate::msgs::{self, Header, Time};
 use crate::tracking::{
     FrameInput, TrackResult, Tracker, TrackerConfig, TrackingError, TrackingStatus,
@@ -624,7 +626,12 @@ async fn run_async(
                             stats.add("images", 1);
                             newest_stamp = img.header.stamp;
                             image_gaps.observe(info.publisher_gid().to_bytes16(), info.sequence_number());
-                            if newest.replace((img, info)).is_some() {
+                            // A bad image is counted as bad, skipped or not; only a good one
+                            // can be the newest to track.
+                            if let Err(e) = check_colour_image(&img, "/endoscope/image_raw") {
+                                stats.add("malformed_images", 1);
+                                log_limited(stats.count("malformed_images"), "malformed image dropped", &e);
+                            } else if newest.replace((img, info)).is_some() {
                                 stats.add("images_skipped_overload", 1);
                             }
                         }
