@@ -724,8 +724,8 @@ fn overloaded_tracker_skips_to_the_newest_image_and_keeps_tracking() {
     // Load did not lose tracking, and every keyframe reached the map.
     assert_eq!(count("edam/tracker", "lost"), 0, "{r}");
     // At least the anchor: how many more depth frames the niced depth node gets done on the
-    // one core depends on what else runs there (47-52 keyframes on a quiet machine, 1 when
-    // the lead's builds shared the core).
+    // one core depends on what else runs there (47-52 keyframes on a quiet machine, 1 with
+    // two compilers running beside it).
     let keyframes = count("edam/tracker", "keyframes");
     assert!(keyframes >= 1, "{r}");
     assert_eq!(count("edam/fusion", "keyframes_missed"), 0, "{r}");
