@@ -1,5 +1,6 @@
-//! Monocular depth: the [`DepthEstimator`] trait, the Endo-Depth post-processing
-//! ([`post`], pure) and its ONNX Runtime backend ([`onnx`]).
+//! Depth: the [`DepthEstimator`] trait, the Endo-Depth post-processing
+//! ([`post`], pure), its ONNX Runtime backend ([`onnx`]) and semi-global stereo matching
+//! ([`stereo`], pure) for rectified stereo endoscopes.
 //!
 //! Endo-Depth is Monodepth2 (a ResNet18 U-Net) trained self-supervised on endoscopy. The
 //! network maps an RGB image in `[0, 1]` (normalisation is inside the network) to a sigmoid
@@ -8,6 +9,7 @@
 
 pub mod onnx;
 pub mod post;
+pub mod stereo;
 
 use crate::image::{DepthImage, ImageError, Rgb8Image};
 use std::path::PathBuf;

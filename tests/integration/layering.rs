@@ -15,6 +15,7 @@ const CORE: &[&str] = &[
     "eval",
     "render",
     "depth/post.rs",
+    "depth/stereo.rs",
 ];
 
 /// Forbidden in core code, with the reason shown on failure.

@@ -1,0 +1,1237 @@
+//! Semi-global stereo matching on rectified pairs (pure: buffers in, depth out).
+//!
+//! Pipeline: census transform of both grey views, Hamming matching cost per (pixel,
+//! disparity), semi-global aggregation along 4 or 8 paths, winner-take-all with a parabola
+//! sub-pixel fit, a uniqueness (cost-margin) test, a left-right consistency check computed from
+//! the same aggregated volume, a speckle filter and finally `depth = fx * baseline / disparity`.
+//!
+//! Layout and speed: volumes are `(y, x, d)` with the disparity innermost so that every path
+//! step is a contiguous run of `num_disparities` lanes the compiler vectorises. Aggregated costs
+//! are `i16`, not `u16`: the baseline x86-64 target (SSE2) has a signed 16-bit minimum
+//! (`pminsw`) but no unsigned one, and the values never exceed a few thousand (the config check
+//! bounds them). The 8 paths run as two sweeps, one top-left to bottom-right (left, up,
+//! up-left, up-right neighbours) and one in reverse; each sweep owns its sum volume, so the
+//! two run on two threads with no synchronisation. All buffers live in [`StereoMatcher`] and
+//! are reused, so a stream of same-sized frames allocates nothing after the first.
+
+use crate::image::{BlackBorderParams, DepthImage, Image, Mask, Rgb8Image, black_border_mask};
+use rayon::prelude::*;
+use thiserror::Error;
+
+/// Errors from stereo matching.
+#[derive(Debug, Error, PartialEq)]
+pub enum StereoError {
+    /// A configuration field is out of range.
+    #[error("stereo config: {field} = {value}: expected {expected}")]
+    Config {
+        /// The field name.
+        field: &'static str,
+        /// The value given.
+        value: String,
+        /// What is allowed.
+        expected: &'static str,
+    },
+    /// The two views differ in size.
+    #[error(
+        "stereo pair: left is {left_width}x{left_height}, right is {right_width}x{right_height}; the views must have the same size"
+    )]
+    SizeMismatch {
+        /// Left width.
+        left_width: u32,
+        /// Left height.
+        left_height: u32,
+        /// Right width.
+        right_width: u32,
+        /// Right height.
+        right_height: u32,
+    },
+    /// The image is too small for the census window or the disparity range.
+    #[error("stereo pair: {width}x{height} is too small: {expected}")]
+    TooSmall {
+        /// Width.
+        width: u32,
+        /// Height.
+        height: u32,
+        /// What is needed.
+        expected: String,
+    },
+    /// Focal length or baseline is not a positive finite number.
+    #[error("stereo geometry: {field} = {value}: expected a positive finite number")]
+    Geometry {
+        /// `fx` or `baseline_m`.
+        field: &'static str,
+        /// The value given.
+        value: f64,
+    },
+}
+
+/// Which aggregation paths to use.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StereoPaths {
+    /// Horizontal and vertical (4 paths): about half the aggregation time.
+    Four,
+    /// Horizontal, vertical and the two diagonals (8 paths).
+    Eight,
+}
+
+/// Parameters of [`StereoMatcher`].
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct StereoConfig {
+    /// Smallest disparity searched, pixels (>= 0). Default 0.
+    pub min_disparity: u32,
+    /// Number of disparities searched (2-256). Default 64 (Hamlyn 640x480 at 5.4 mm baseline
+    /// reaches 64 px at about 32 mm depth).
+    pub num_disparities: u32,
+    /// Census window width, odd, 3-9 (width x height - 1 <= 64 bits). Default 9.
+    pub census_width: u32,
+    /// Census window height, odd, 3-9. Default 7.
+    pub census_height: u32,
+    /// Aggregation paths. Default eight.
+    pub paths: StereoPaths,
+    /// Penalty for a 1-pixel disparity change between neighbours (cost units = census bits).
+    /// Default 7.
+    pub p1: u16,
+    /// Penalty for a larger disparity jump; must exceed `p1`. Default 86.
+    pub p2: u16,
+    /// When > 0, P2 shrinks across intensity edges: `max(p1, p2 / (1 + |dI| / scale))`, so
+    /// depth discontinuities, which tend to sit on edges, are cheaper. 0 = constant P2.
+    /// Default 0 (on tissue the edges are mostly texture, not depth edges).
+    pub p2_gradient_scale: f32,
+    /// A match is kept when every disparity more than 1 px from the best costs at least
+    /// `best * (1 + uniqueness)`. 0 disables the test. Default 0.05.
+    pub uniqueness: f32,
+    /// Largest left-right disagreement, pixels; negative disables the check. Default 1.
+    pub lr_max_diff: f32,
+    /// Connected disparity regions of at most this many pixels are removed; 0 disables the
+    /// speckle filter. Default 150.
+    pub speckle_max_size: u32,
+    /// Neighbours differing by at most this many pixels of disparity belong to one region.
+    /// Default 1.
+    pub speckle_range: f32,
+    /// Mask the black border of rectified frames (both views) so that no depth comes from it.
+    /// Default true.
+    pub mask_border: bool,
+    /// Black-border detection parameters.
+    pub border: BlackBorderParams,
+}
+
+impl Default for StereoConfig {
+    fn default() -> Self {
+        Self {
+            min_disparity: 0,
+            num_disparities: 64,
+            census_width: 9,
+            census_height: 7,
+            paths: StereoPaths::Eight,
+            p1: 7,
+            p2: 86,
+            p2_gradient_scale: 0.0,
+            uniqueness: 0.05,
+            lr_max_diff: 1.0,
+            speckle_max_size: 150,
+            speckle_range: 1.0,
+            mask_border: true,
+            border: BlackBorderParams::default(),
+        }
+    }
+}
+
+/// Padding value of the aggregation rows (outside the disparity range): large enough never to
+/// win a minimum, small enough that adding a penalty cannot overflow `i16`.
+const PAD: i16 = 8192;
+
+impl StereoConfig {
+    /// Checks every field; the error names the first bad one.
+    pub fn validate(&self) -> Result<(), StereoError> {
+        fn bad<T: std::fmt::Display>(
+            field: &'static str,
+            value: T,
+            expected: &'static str,
+        ) -> Result<(), StereoError> {
+            Err(StereoError::Config {
+                field,
+                value: value.to_string(),
+                expected,
+            })
+        }
+        if !(2..=256).contains(&self.num_disparities) {
+            return bad("num_disparities", self.num_disparities, "2 to 256");
+        }
+        if self.min_disparity > 4096 {
+            return bad("min_disparity", self.min_disparity, "0 to 4096");
+        }
+        for (field, v) in [
+            ("census_width", self.census_width),
+            ("census_height", self.census_height),
+        ] {
+            if !(3..=9).contains(&v) || v % 2 == 0 {
+                return bad(field, v, "an odd number from 3 to 9");
+            }
+        }
+        if self.census_width * self.census_height > 65 {
+            return bad(
+                "census_height",
+                self.census_height,
+                "census_width x census_height - 1 <= 64 bits",
+            );
+        }
+        if self.p1 == 0 || self.p1 > 1000 {
+            return bad("p1", self.p1, "1 to 1000");
+        }
+        // 8 paths x (max census cost 64 + p2) must stay below PAD and i16::MAX.
+        if self.p2 <= self.p1 || self.p2 > 900 {
+            return bad("p2", self.p2, "greater than p1 and at most 900");
+        }
+        if !(self.p2_gradient_scale.is_finite() && self.p2_gradient_scale >= 0.0) {
+            return bad(
+                "p2_gradient_scale",
+                self.p2_gradient_scale,
+                "a finite number >= 0",
+            );
+        }
+        if !(self.uniqueness.is_finite() && (0.0..1.0).contains(&self.uniqueness)) {
+            return bad("uniqueness", self.uniqueness, "0 <= uniqueness < 1");
+        }
+        if !self.lr_max_diff.is_finite() {
+            return bad("lr_max_diff", self.lr_max_diff, "a finite number");
+        }
+        if !(self.speckle_range.is_finite() && self.speckle_range >= 0.0) {
+            return bad("speckle_range", self.speckle_range, "a finite number >= 0");
+        }
+        Ok(())
+    }
+}
+
+/// What [`StereoMatcher::compute`] writes.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StereoOutput {
+    /// Depth of the left view, metres, NaN invalid.
+    pub depth: DepthImage,
+    /// Sub-pixel disparity of the left view, pixels, NaN invalid.
+    pub disparity: Image<f32>,
+    /// Cost margin of each valid match, `(second_best - best) / second_best` in `[0, 1]` over
+    /// disparities more than 1 px from the best; 0 where invalid.
+    pub confidence: Image<f32>,
+}
+
+impl Default for StereoOutput {
+    fn default() -> Self {
+        Self {
+            depth: Image::new(0, 0, f32::NAN),
+            disparity: Image::new(0, 0, f32::NAN),
+            confidence: Image::new(0, 0, 0.0),
+        }
+    }
+}
+
+/// Why pixels were rejected, counted over one frame.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+pub struct StereoStats {
+    /// Pixels with a depth.
+    pub valid: usize,
+    /// In the black border of the left view, or matched into the right view's border.
+    pub border: usize,
+    /// Disparity range falls off the image (left columns), or the best disparity is at the
+    /// range's edge where no parabola fits.
+    pub out_of_range: usize,
+    /// Failed the uniqueness test.
+    pub ambiguous: usize,
+    /// Failed the left-right check.
+    pub lr_inconsistent: usize,
+    /// Removed by the speckle filter.
+    pub speckle: usize,
+}
+
+/// Per-pixel verdict before the speckle filter.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Verdict {
+    Valid,
+    Border,
+    OutOfRange,
+    Ambiguous,
+}
+
+/// A reusable semi-global matcher: holds the config and every per-frame buffer.
+#[derive(Debug, Clone)]
+pub struct StereoMatcher {
+    config: StereoConfig,
+    width: usize,
+    height: usize,
+    grey_l: Vec<u8>,
+    grey_r: Vec<u8>,
+    padded: Vec<u8>,
+    census_l: Vec<u64>,
+    census_r: Vec<u64>,
+    cost: Vec<u8>,
+    sum_fwd: Vec<i16>,
+    sum_bwd: Vec<i16>,
+    sweep_fwd: SweepBuffers,
+    sweep_bwd: SweepBuffers,
+    right_best: Vec<u16>,
+    right_cost: Vec<i16>,
+    verdict: Vec<Verdict>,
+    border_l: Mask,
+    border_r: Mask,
+    labels: Vec<u32>,
+    region: Vec<u32>,
+    queue: Vec<u32>,
+}
+
+/// Row buffers of one sweep: previous and current rows of each direction, padded per pixel.
+#[derive(Debug, Clone, Default)]
+struct SweepBuffers {
+    prev: Vec<i16>,
+    cur: Vec<i16>,
+    prev_min: Vec<i16>,
+    cur_min: Vec<i16>,
+    horiz: [Vec<i16>; 2],
+    init: Vec<i16>,
+}
+
+impl StereoMatcher {
+    /// A matcher with `config` (validated).
+    pub fn new(config: StereoConfig) -> Result<Self, StereoError> {
+        config.validate()?;
+        Ok(Self {
+            config,
+            width: 0,
+            height: 0,
+            grey_l: Vec::new(),
+            grey_r: Vec::new(),
+            padded: Vec::new(),
+            census_l: Vec::new(),
+            census_r: Vec::new(),
+            cost: Vec::new(),
+            sum_fwd: Vec::new(),
+            sum_bwd: Vec::new(),
+            sweep_fwd: SweepBuffers::default(),
+            sweep_bwd: SweepBuffers::default(),
+            right_best: Vec::new(),
+            right_cost: Vec::new(),
+            verdict: Vec::new(),
+            border_l: Image::new(0, 0, false),
+            border_r: Image::new(0, 0, false),
+            labels: Vec::new(),
+            region: Vec::new(),
+            queue: Vec::new(),
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &StereoConfig {
+        &self.config
+    }
+
+    /// Matches a rectified colour pair: depth of the left view from focal length `fx`
+    /// (pixels) and `baseline_m` (metres). `out` is resized to the image.
+    pub fn compute(
+        &mut self,
+        left: &Rgb8Image,
+        right: &Rgb8Image,
+        fx: f64,
+        baseline_m: f64,
+        out: &mut StereoOutput,
+    ) -> Result<StereoStats, StereoError> {
+        check_pair(left.size(), right.size())?;
+        self.resize(left.width(), left.height(), fx, baseline_m)?;
+        to_grey(left, &mut self.grey_l);
+        to_grey(right, &mut self.grey_r);
+        if self.config.mask_border {
+            black_border_mask(left, &self.config.border, &mut self.border_l);
+            black_border_mask(right, &self.config.border, &mut self.border_r);
+        } else {
+            self.border_l.reset(left.width(), left.height(), false);
+            self.border_r.reset(left.width(), left.height(), false);
+        }
+        Ok(self.run(fx, baseline_m, out))
+    }
+
+    /// Matches a rectified grey pair (`u8` levels); no border masking.
+    pub fn compute_grey(
+        &mut self,
+        left: &Image<u8>,
+        right: &Image<u8>,
+        fx: f64,
+        baseline_m: f64,
+        out: &mut StereoOutput,
+    ) -> Result<StereoStats, StereoError> {
+        check_pair(left.size(), right.size())?;
+        self.resize(left.width(), left.height(), fx, baseline_m)?;
+        self.grey_l.clear();
+        self.grey_l.extend_from_slice(left.data());
+        self.grey_r.clear();
+        self.grey_r.extend_from_slice(right.data());
+        self.border_l.reset(left.width(), left.height(), false);
+        self.border_r.reset(left.width(), left.height(), false);
+        Ok(self.run(fx, baseline_m, out))
+    }
+
+    fn resize(
+        &mut self,
+        width: u32,
+        height: u32,
+        fx: f64,
+        baseline_m: f64,
+    ) -> Result<(), StereoError> {
+        for (field, value) in [("fx", fx), ("baseline_m", baseline_m)] {
+            if !(value.is_finite() && value > 0.0) {
+                return Err(StereoError::Geometry { field, value });
+            }
+        }
+        let c = &self.config;
+        let need_w = c.min_disparity + c.num_disparities + c.census_width;
+        if width < need_w || height < c.census_height {
+            return Err(StereoError::TooSmall {
+                width,
+                height,
+                expected: format!(
+                    "at least {need_w} columns (min_disparity + num_disparities + census_width) and {} rows",
+                    c.census_height
+                ),
+            });
+        }
+        let (w, h, d) = (width as usize, height as usize, c.num_disparities as usize);
+        self.width = w;
+        self.height = h;
+        let n = w * h;
+        // resize() keeps the allocation when the size repeats; contents are overwritten.
+        self.census_l.resize(n, 0);
+        self.census_r.resize(n, 0);
+        self.cost.resize(n * d, 0);
+        self.sum_fwd.resize(n * d, 0);
+        self.sum_bwd.resize(n * d, 0);
+        self.right_best.resize(n, 0);
+        self.right_cost.resize(n, 0);
+        self.verdict.resize(n, Verdict::Valid);
+        self.labels.resize(n, 0);
+        let dirs = match c.paths {
+            StereoPaths::Four => 1,
+            StereoPaths::Eight => 3,
+        };
+        for s in [&mut self.sweep_fwd, &mut self.sweep_bwd] {
+            s.prev.resize(dirs * w * (d + 2), 0);
+            s.cur.resize(dirs * w * (d + 2), 0);
+            s.prev_min.resize(dirs * w, 0);
+            s.cur_min.resize(dirs * w, 0);
+            for hb in &mut s.horiz {
+                hb.resize(d + 2, 0);
+            }
+            s.init.clear();
+            s.init.resize(d + 2, 0);
+            s.init[0] = PAD;
+            s.init[d + 1] = PAD;
+        }
+        Ok(())
+    }
+
+    fn run(&mut self, fx: f64, baseline_m: f64, out: &mut StereoOutput) -> StereoStats {
+        let (w, h) = (self.width, self.height);
+        let c = self.config.clone();
+        let nd = c.num_disparities as usize;
+        let (cw, ch) = (c.census_width as usize, c.census_height as usize);
+        census(
+            &self.grey_l,
+            w,
+            h,
+            cw,
+            ch,
+            &mut self.padded,
+            &mut self.census_l,
+        );
+        census(
+            &self.grey_r,
+            w,
+            h,
+            cw,
+            ch,
+            &mut self.padded,
+            &mut self.census_r,
+        );
+        let bits = (cw * ch - 1) as u8;
+        matching_cost(
+            &self.census_l,
+            &self.census_r,
+            w,
+            c.min_disparity as usize,
+            nd,
+            bits,
+            &mut self.cost,
+        );
+        let params = SweepParams {
+            width: w,
+            height: h,
+            nd,
+            eight: c.paths == StereoPaths::Eight,
+            p1: c.p1 as i16,
+            p2: c.p2 as i16,
+            p2_scale: c.p2_gradient_scale,
+        };
+        let (cost, grey) = (&self.cost, &self.grey_l);
+        let (sf, sb) = (&mut self.sum_fwd, &mut self.sum_bwd);
+        let (bf, bb) = (&mut self.sweep_fwd, &mut self.sweep_bwd);
+        rayon::join(
+            || sweep::<false>(cost, grey, &params, bf, sf),
+            || sweep::<true>(cost, grey, &params, bb, sb),
+        );
+        out.depth.reset(w as u32, h as u32, f32::NAN);
+        out.disparity.reset(w as u32, h as u32, f32::NAN);
+        out.confidence.reset(w as u32, h as u32, 0.0);
+        self.winner_take_all(out);
+        let mut stats = StereoStats::default();
+        self.lr_check(out, &mut stats);
+        if c.speckle_max_size > 0 {
+            stats.speckle = speckle_filter(
+                out.disparity.data_mut(),
+                w,
+                h,
+                c.speckle_max_size as usize,
+                c.speckle_range,
+                &mut self.labels,
+                &mut self.region,
+                &mut self.queue,
+            );
+        }
+        let fb = (fx * baseline_m) as f32;
+        for ((z, &disp), conf) in out
+            .depth
+            .data_mut()
+            .iter_mut()
+            .zip(out.disparity.data())
+            .zip(out.confidence.data_mut())
+        {
+            if disp.is_finite() && disp > 0.0 {
+                *z = fb / disp;
+                stats.valid += 1;
+            } else {
+                *z = f32::NAN;
+                *conf = 0.0;
+            }
+        }
+        stats
+    }
+
+    /// Best disparity per left pixel (sub-pixel, with the uniqueness test) and best integer
+    /// disparity per right pixel from the same volume, row-parallel.
+    fn winner_take_all(&mut self, out: &mut StereoOutput) {
+        let (w, nd) = (self.width, self.config.num_disparities as usize);
+        let min_d = self.config.min_disparity as usize;
+        let uniq = 1.0 + self.config.uniqueness;
+        let (sf, sb) = (&self.sum_fwd, &self.sum_bwd);
+        let (bl, br) = (self.border_l.data(), self.border_r.data());
+        out.disparity
+            .data_mut()
+            .par_chunks_mut(w)
+            .zip(out.confidence.data_mut().par_chunks_mut(w))
+            .zip(self.right_best.par_chunks_mut(w))
+            .zip(self.right_cost.par_chunks_mut(w))
+            .zip(self.verdict.par_chunks_mut(w))
+            .enumerate()
+            .for_each(|(y, ((((disp, conf), rbest), rcost), verdict))| {
+                let mut total = [0i16; 256];
+                // Best cost seen per right pixel, for the left-right check.
+                rcost.fill(i16::MAX);
+                rbest.fill(u16::MAX);
+                for x in 0..w {
+                    let base = (y * w + x) * nd;
+                    let t = &mut total[..nd];
+                    for ((t, &a), &b) in t
+                        .iter_mut()
+                        .zip(&sf[base..base + nd])
+                        .zip(&sb[base..base + nd])
+                    {
+                        *t = a + b;
+                    }
+                    // Disparities whose right pixel is inside the image.
+                    let valid_nd = (x + 1).saturating_sub(min_d).min(nd);
+                    for k in 0..valid_nd {
+                        let xr = x - min_d - k;
+                        if t[k] < rcost[xr] {
+                            rcost[xr] = t[k];
+                            rbest[xr] = k as u16;
+                        }
+                    }
+                    if bl[y * w + x] {
+                        verdict[x] = Verdict::Border;
+                        continue;
+                    }
+                    if valid_nd < 3 {
+                        verdict[x] = Verdict::OutOfRange;
+                        continue;
+                    }
+                    let mut best = 0usize;
+                    let mut best_c = i16::MAX;
+                    for (k, &v) in t[..valid_nd].iter().enumerate() {
+                        if v < best_c {
+                            best_c = v;
+                            best = k;
+                        }
+                    }
+                    let mut second = i16::MAX;
+                    for (k, &v) in t[..valid_nd].iter().enumerate() {
+                        if k + 1 < best || k > best + 1 {
+                            second = second.min(v);
+                        }
+                    }
+                    if br[y * w + x - min_d - best] {
+                        verdict[x] = Verdict::Border;
+                        continue;
+                    }
+                    if (second as f32) < best_c as f32 * uniq {
+                        verdict[x] = Verdict::Ambiguous;
+                        continue;
+                    }
+                    if best == 0 || best + 1 >= valid_nd {
+                        verdict[x] = Verdict::OutOfRange;
+                        continue;
+                    }
+                    let (cm, c0, cp) = (t[best - 1] as f32, best_c as f32, t[best + 1] as f32);
+                    let denom = cm + cp - 2.0 * c0;
+                    let offset = if denom > 0.0 {
+                        ((cm - cp) / (2.0 * denom)).clamp(-0.5, 0.5)
+                    } else {
+                        0.0
+                    };
+                    disp[x] = (min_d + best) as f32 + offset;
+                    conf[x] = if second > 0 {
+                        (second - best_c) as f32 / second as f32
+                    } else {
+                        0.0
+                    };
+                    verdict[x] = Verdict::Valid;
+                }
+            });
+    }
+
+    fn lr_check(&self, out: &mut StereoOutput, stats: &mut StereoStats) {
+        let (w, h) = (self.width, self.height);
+        let min_d = self.config.min_disparity as f32;
+        let max_diff = self.config.lr_max_diff;
+        let disp = out.disparity.data_mut();
+        for y in 0..h {
+            for x in 0..w {
+                let i = y * w + x;
+                match self.verdict[i] {
+                    Verdict::Border => stats.border += 1,
+                    Verdict::OutOfRange => stats.out_of_range += 1,
+                    Verdict::Ambiguous => stats.ambiguous += 1,
+                    Verdict::Valid => {
+                        if max_diff < 0.0 {
+                            continue;
+                        }
+                        let d = disp[i];
+                        let xr = (x as f32 - d).round();
+                        let ok = xr >= 0.0 && {
+                            let rb = self.right_best[y * w + xr as usize];
+                            rb != u16::MAX && (rb as f32 + min_d - d).abs() <= max_diff
+                        };
+                        if !ok {
+                            disp[i] = f32::NAN;
+                            stats.lr_inconsistent += 1;
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+fn check_pair(l: (u32, u32), r: (u32, u32)) -> Result<(), StereoError> {
+    if l != r {
+        return Err(StereoError::SizeMismatch {
+            left_width: l.0,
+            left_height: l.1,
+            right_width: r.0,
+            right_height: r.1,
+        });
+    }
+    Ok(())
+}
+
+/// Grey level with the weights of [`crate::image::grey_from_rgb`], as `u8`.
+fn to_grey(src: &Rgb8Image, dst: &mut Vec<u8>) {
+    dst.clear();
+    dst.extend(src.data().iter().map(|p| {
+        ((p[0] as u32 * 4899 + p[1] as u32 * 9617 + p[2] as u32 * 1868 + 8192) >> 14) as u8
+    }));
+}
+
+/// Census transform with edge replication: bit set where the neighbour is darker than the
+/// centre, window offsets in raster order (centre skipped).
+fn census(
+    src: &[u8],
+    w: usize,
+    h: usize,
+    cw: usize,
+    ch: usize,
+    padded: &mut Vec<u8>,
+    dst: &mut [u64],
+) {
+    let (rx, ry) = (cw / 2, ch / 2);
+    let pw = w + 2 * rx;
+    padded.clear();
+    for py in 0..h + 2 * ry {
+        let row = &src[py.saturating_sub(ry).min(h - 1) * w..][..w];
+        padded.extend(std::iter::repeat_n(row[0], rx));
+        padded.extend_from_slice(row);
+        padded.extend(std::iter::repeat_n(row[w - 1], rx));
+    }
+    let padded = &padded[..];
+    dst.par_chunks_mut(w).enumerate().for_each(|(y, out)| {
+        out.fill(0);
+        let centre = &padded[(y + ry) * pw + rx..][..w];
+        for dy in 0..ch {
+            for dx in 0..cw {
+                if dy == ry && dx == rx {
+                    continue;
+                }
+                let nb = &padded[(y + dy) * pw + dx..][..w];
+                for ((o, &n), &c) in out.iter_mut().zip(nb).zip(centre) {
+                    *o = (*o << 1) | u64::from(n < c);
+                }
+            }
+        }
+    });
+}
+
+/// Hamming cost per (pixel, disparity index); disparities whose right pixel falls off the
+/// image get the largest cost.
+fn matching_cost(
+    cl: &[u64],
+    cr: &[u64],
+    w: usize,
+    min_d: usize,
+    nd: usize,
+    bits: u8,
+    cost: &mut [u8],
+) {
+    cost.par_chunks_mut(w * nd)
+        .enumerate()
+        .for_each(|(y, row)| {
+            let (l, r) = (&cl[y * w..][..w], &cr[y * w..][..w]);
+            for x in 0..w {
+                let c = &mut row[x * nd..][..nd];
+                let valid = (x + 1).saturating_sub(min_d).min(nd);
+                let lx = l[x];
+                for k in 0..valid {
+                    c[k] = (lx ^ r[x - min_d - k]).count_ones() as u8;
+                }
+                c[valid..].fill(bits);
+            }
+        });
+}
+
+struct SweepParams {
+    width: usize,
+    height: usize,
+    nd: usize,
+    eight: bool,
+    p1: i16,
+    p2: i16,
+    p2_scale: f32,
+}
+
+/// One path step for a pixel: `cur = C + min(prev, prev(d±1) + P1, min(prev) + P2) - min(prev)`,
+/// accumulated into `sum` (set when `FIRST`). `prev` and `cur` are padded by one `PAD` on
+/// each side. Returns `min(cur)`.
+#[inline(always)]
+fn step<const FIRST: bool>(
+    c: &[u8],
+    prev: &[i16],
+    prev_min: i16,
+    p1: i16,
+    p2: i16,
+    cur: &mut [i16],
+    sum: &mut [i16],
+) -> i16 {
+    let n = c.len();
+    let (lo, mid, hi) = (&prev[..n], &prev[1..n + 1], &prev[2..n + 2]);
+    let out = &mut cur[1..n + 1];
+    let sum = &mut sum[..n];
+    let cap = prev_min + p2;
+    let mut m = i16::MAX;
+    for d in 0..n {
+        let v = mid[d].min(lo[d].min(hi[d]) + p1).min(cap);
+        let l = c[d] as i16 + v - prev_min;
+        out[d] = l;
+        if FIRST {
+            sum[d] = l;
+        } else {
+            sum[d] += l;
+        }
+        m = m.min(l);
+    }
+    m
+}
+
+/// One sweep over the image: forward (`REV = false`) runs top to bottom, left to right with
+/// the left, up, up-left and up-right neighbours; reverse runs the mirror image. In 4-path
+/// mode only the horizontal and vertical neighbours are used.
+fn sweep<const REV: bool>(
+    cost: &[u8],
+    grey: &[u8],
+    p: &SweepParams,
+    buf: &mut SweepBuffers,
+    sum: &mut [i16],
+) {
+    let (w, h, nd) = (p.width, p.height, p.nd);
+    let dp = nd + 2;
+    let dirs = if p.eight { 3 } else { 1 };
+    // The path start: zeros (L = C) with the padding on both ends.
+    let init = &buf.init[..];
+    for v in buf.prev.chunks_exact_mut(dp) {
+        v.copy_from_slice(init);
+    }
+    for v in buf.cur.chunks_exact_mut(dp) {
+        v[0] = PAD;
+        v[dp - 1] = PAD;
+    }
+    for hb in &mut buf.horiz {
+        hb.copy_from_slice(init);
+    }
+    buf.prev_min.fill(0);
+    let p2_for = |a: u8, b: u8| -> i16 {
+        if p.p2_scale > 0.0 {
+            let g = (a as f32 - b as f32).abs();
+            ((p.p2 as f32 / (1.0 + g / p.p2_scale)) as i16).max(p.p1)
+        } else {
+            p.p2
+        }
+    };
+    for iy in 0..h {
+        let y = if REV { h - 1 - iy } else { iy };
+        let py = if REV { y + 1 } else { y.wrapping_sub(1) };
+        let first_row = iy == 0;
+        let mut h_min = 0i16;
+        let mut hcur = 0usize;
+        let [h0, h1] = &mut buf.horiz;
+        h0.copy_from_slice(init);
+        for ix in 0..w {
+            let x = if REV { w - 1 - ix } else { ix };
+            let i = y * w + x;
+            let c = &cost[i * nd..][..nd];
+            let s = &mut sum[i * nd..][..nd];
+            let g = grey[i];
+            // Horizontal path from the previous pixel in this row.
+            let (hp, hc) = if hcur == 0 {
+                (&*h0, &mut *h1)
+            } else {
+                (&*h1, &mut *h0)
+            };
+            let p2h = if ix == 0 {
+                p.p2
+            } else {
+                p2_for(g, grey[if REV { i + 1 } else { i - 1 }])
+            };
+            h_min = step::<true>(c, hp, h_min, p.p1, p2h, hc, s);
+            hcur ^= 1;
+            // Vertical and diagonal paths from the previous row (iteration space).
+            for dir in 0..dirs {
+                // dir 0: straight; 1: from ix - 1; 2: from ix + 1.
+                let src_ix = match dir {
+                    0 => Some(ix),
+                    1 => ix.checked_sub(1),
+                    _ => (ix + 1 < w).then_some(ix + 1),
+                };
+                let (prev, pmin, p2v) = match src_ix {
+                    Some(sx) if !first_row => {
+                        let sxr = if REV { w - 1 - sx } else { sx };
+                        let j = dir * w + sx;
+                        (
+                            &buf.prev[j * dp..][..dp],
+                            buf.prev_min[j],
+                            p2_for(g, grey[py * w + sxr]),
+                        )
+                    }
+                    _ => (init, 0, p.p2),
+                };
+                let j = dir * w + ix;
+                let cur = &mut buf.cur[j * dp..][..dp];
+                buf.cur_min[j] = step::<false>(c, prev, pmin, p.p1, p2v, cur, s);
+            }
+        }
+        std::mem::swap(&mut buf.prev, &mut buf.cur);
+        std::mem::swap(&mut buf.prev_min, &mut buf.cur_min);
+    }
+}
+
+/// Removes connected regions (4-neighbours within `range` disparity) of at most `max_size`
+/// pixels; returns how many pixels were removed.
+fn speckle_filter(
+    disp: &mut [f32],
+    w: usize,
+    h: usize,
+    max_size: usize,
+    range: f32,
+    labels: &mut [u32],
+    region: &mut Vec<u32>,
+    queue: &mut Vec<u32>,
+) -> usize {
+    labels.fill(0);
+    let mut removed = 0;
+    let mut label = 0u32;
+    for start in 0..w * h {
+        if labels[start] != 0 || !disp[start].is_finite() {
+            continue;
+        }
+        label += 1;
+        region.clear();
+        queue.clear();
+        labels[start] = label;
+        queue.push(start as u32);
+        while let Some(i) = queue.pop() {
+            let i = i as usize;
+            region.push(i as u32);
+            let (x, y) = (i % w, i / w);
+            let d = disp[i];
+            let mut visit = |j: usize, queue: &mut Vec<u32>| {
+                if labels[j] == 0 && disp[j].is_finite() && (disp[j] - d).abs() <= range {
+                    labels[j] = label;
+                    queue.push(j as u32);
+                }
+            };
+            if x > 0 {
+                visit(i - 1, queue);
+            }
+            if x + 1 < w {
+                visit(i + 1, queue);
+            }
+            if y > 0 {
+                visit(i - w, queue);
+            }
+            if y + 1 < h {
+                visit(i + w, queue);
+            }
+        }
+        if region.len() <= max_size {
+            for &j in region.iter() {
+                disp[j as usize] = f32::NAN;
+            }
+            removed += region.len();
+        }
+    }
+    removed
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Deterministic pseudo-random numbers in [0, 1) (SplitMix64).
+    struct Rng(u64);
+    impl Rng {
+        fn next(&mut self) -> f32 {
+            self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+            let mut z = self.0;
+            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+            ((z ^ (z >> 31)) >> 40) as f32 / (1u64 << 24) as f32
+        }
+    }
+
+    /// A random texture on a 2-px grid, sampled bilinearly anywhere (continuous, so that a
+    /// sub-pixel shift is exact).
+    struct Texture {
+        grid: Vec<f32>,
+        gw: usize,
+    }
+    impl Texture {
+        fn new(w: usize, h: usize, seed: u64) -> Self {
+            let gw = w / 2 + 4;
+            let gh = h / 2 + 4;
+            let mut rng = Rng(seed);
+            Self {
+                grid: (0..gw * gh).map(|_| 20.0 + 215.0 * rng.next()).collect(),
+                gw,
+            }
+        }
+        fn at(&self, x: f32, y: f32) -> u8 {
+            let (u, v) = (x / 2.0 + 1.0, y / 2.0 + 1.0);
+            let (iu, iv) = (u.floor() as usize, v.floor() as usize);
+            let (a, b) = (u - iu as f32, v - iv as f32);
+            let g = |i: usize, j: usize| self.grid[j * self.gw + i];
+            let top = g(iu, iv) * (1.0 - a) + g(iu + 1, iv) * a;
+            let bot = g(iu, iv + 1) * (1.0 - a) + g(iu + 1, iv + 1) * a;
+            (top * (1.0 - b) + bot * b).round() as u8
+        }
+    }
+
+    const W: usize = 192;
+    const H: usize = 96;
+
+    fn image(f: impl Fn(usize, usize) -> u8) -> Image<u8> {
+        let data = (0..W * H).map(|i| f(i % W, i / W)).collect();
+        Image::from_vec(W as u32, H as u32, data).expect("size")
+    }
+
+    fn small_config() -> StereoConfig {
+        StereoConfig {
+            num_disparities: 32,
+            speckle_max_size: 20,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn sloped_plane_recovered_to_subpixel() {
+        // Disparity plane d = A + B x + C y; the right pixel xr sees the left point at
+        // x = (xr + A + C y) / (1 - B).
+        let (a, b, c) = (6.0f32, 0.05f32, 0.04f32);
+        let tex = Texture::new(W + 64, H, 7);
+        let left = image(|x, y| tex.at(x as f32, y as f32));
+        let right = image(|xr, y| tex.at((xr as f32 + a + c * y as f32) / (1.0 - b), y as f32));
+        for paths in [StereoPaths::Four, StereoPaths::Eight] {
+            let mut m = StereoMatcher::new(StereoConfig {
+                paths,
+                ..small_config()
+            })
+            .expect("config");
+            let mut out = StereoOutput::default();
+            let (fx, bl) = (500.0, 0.005);
+            let stats = m
+                .compute_grey(&left, &right, fx, bl, &mut out)
+                .expect("match");
+            let mut errs = Vec::new();
+            let mut depth_errs = Vec::new();
+            for y in 4..H - 4 {
+                for x in 40..W - 4 {
+                    let truth = a + b * x as f32 + c * y as f32;
+                    let d = out.disparity.get(x as u32, y as u32);
+                    if d.is_finite() {
+                        errs.push((d - truth).abs());
+                        let z = out.depth.get(x as u32, y as u32);
+                        let zt = (fx * bl) as f32 / truth;
+                        depth_errs.push((z - zt).abs() / zt);
+                    }
+                }
+            }
+            let total = (H - 8) * (W - 44);
+            errs.sort_by(f32::total_cmp);
+            let median = errs[errs.len() / 2];
+            assert!(
+                errs.len() * 10 > total * 9,
+                "{paths:?}: coverage {} of {total} ({stats:?})",
+                errs.len()
+            );
+            assert!(median < 0.25, "{paths:?}: median disparity error {median}");
+            let p95 = errs[errs.len() * 95 / 100];
+            assert!(p95 < 1.0, "{paths:?}: 95th percentile error {p95}");
+            assert_eq!(stats.valid, out.depth.count_finite());
+        }
+    }
+
+    /// Background at disparity 8, a foreground strip (left columns 100..140) at 20: the
+    /// background just left of the strip (left columns 88..100) is hidden in the right view.
+    fn occlusion_pair() -> (Image<u8>, Image<u8>) {
+        let bg = Texture::new(W + 64, H, 11);
+        let fg = Texture::new(W + 64, H, 12);
+        let in_fg = |x: usize| (100..140).contains(&x);
+        let left = image(|x, y| {
+            if in_fg(x) {
+                fg.at(x as f32, y as f32)
+            } else {
+                bg.at(x as f32, y as f32)
+            }
+        });
+        let right = image(|xr, y| {
+            if in_fg(xr + 20) {
+                fg.at((xr + 20) as f32, y as f32)
+            } else {
+                bg.at((xr + 8) as f32, y as f32)
+            }
+        });
+        (left, right)
+    }
+
+    #[test]
+    fn lr_check_invalidates_the_occluded_band() {
+        let (left, right) = occlusion_pair();
+        let band_valid = |lr_max_diff: f32| {
+            let mut m = StereoMatcher::new(StereoConfig {
+                lr_max_diff,
+                uniqueness: 0.0,
+                speckle_max_size: 0,
+                ..small_config()
+            })
+            .expect("config");
+            let mut out = StereoOutput::default();
+            let stats = m
+                .compute_grey(&left, &right, 500.0, 0.005, &mut out)
+                .expect("match");
+            let (mut band, mut band_n, mut bg_ok, mut bg_n) = (0, 0, 0, 0);
+            for y in 4..H - 4 {
+                for x in 40..W - 4 {
+                    let d = out.disparity.get(x as u32, y as u32);
+                    if (90..98).contains(&x) {
+                        band_n += 1;
+                        band += usize::from(d.is_finite());
+                    } else if !(86..142).contains(&x) {
+                        bg_n += 1;
+                        bg_ok += usize::from((d - 8.0).abs() < 0.5);
+                    }
+                }
+            }
+            (
+                band as f32 / band_n as f32,
+                bg_ok as f32 / bg_n as f32,
+                stats,
+            )
+        };
+        let (without, _, _) = band_valid(-1.0);
+        let (with, bg, stats) = band_valid(1.0);
+        assert!(
+            without > 0.9,
+            "without the check the band is matched somewhere: {without}"
+        );
+        assert!(
+            with < 0.2,
+            "the check leaves {with} of the occluded band ({stats:?})"
+        );
+        assert!(bg > 0.9, "background kept: {bg}");
+        assert!(stats.lr_inconsistent > 0);
+    }
+
+    #[test]
+    fn speckle_filter_removes_an_isolated_blob() {
+        let (w, h) = (40, 30);
+        let mut disp = vec![10.0f32; w * h];
+        // A 4x4 blob far from its surroundings, and a larger 10x10 one.
+        for y in 5..9 {
+            for x in 5..9 {
+                disp[y * w + x] = 30.0;
+            }
+        }
+        for y in 12..22 {
+            for x in 20..30 {
+                disp[y * w + x] = 40.0 + 0.1 * x as f32;
+            }
+        }
+        let (mut labels, mut region, mut queue) = (vec![0; w * h], Vec::new(), Vec::new());
+        let removed = speckle_filter(
+            &mut disp,
+            w,
+            h,
+            50,
+            1.0,
+            &mut labels,
+            &mut region,
+            &mut queue,
+        );
+        assert_eq!(removed, 16);
+        assert!(disp[6 * w + 6].is_nan());
+        assert_eq!(disp[15 * w + 25], 42.5);
+        assert_eq!(disp[0], 10.0);
+    }
+
+    #[test]
+    fn bad_inputs_give_errors() {
+        let bad = |c: StereoConfig, field: &str| {
+            let err = StereoMatcher::new(c).expect_err("invalid");
+            assert!(
+                matches!(&err, StereoError::Config { field: f, .. } if *f == field),
+                "{err}"
+            );
+            assert!(err.to_string().contains(field), "{err}");
+        };
+        bad(
+            StereoConfig {
+                p2: 5,
+                ..Default::default()
+            },
+            "p2",
+        );
+        bad(
+            StereoConfig {
+                census_width: 8,
+                ..Default::default()
+            },
+            "census_width",
+        );
+        bad(
+            StereoConfig {
+                num_disparities: 1,
+                ..Default::default()
+            },
+            "num_disparities",
+        );
+        bad(
+            StereoConfig {
+                uniqueness: f32::NAN,
+                ..Default::default()
+            },
+            "uniqueness",
+        );
+        let json = r#"{"num_disparities": 48, "p3": 1}"#;
+        assert!(serde_json::from_str::<StereoConfig>(json).is_err());
+        let c: StereoConfig = serde_json::from_str(r#"{"paths": "four"}"#).expect("json");
+        assert_eq!(c.paths, StereoPaths::Four);
+        assert_eq!(c.num_disparities, 64);
+
+        let mut m = StereoMatcher::new(small_config()).expect("config");
+        let mut out = StereoOutput::default();
+        let a = Image::new(W as u32, H as u32, [0u8; 3]);
+        let b = Image::new(W as u32 - 2, H as u32, [0u8; 3]);
+        assert!(matches!(
+            m.compute(&a, &b, 500.0, 0.005, &mut out),
+            Err(StereoError::SizeMismatch { .. })
+        ));
+        assert!(matches!(
+            m.compute(&a, &a, 0.0, 0.005, &mut out),
+            Err(StereoError::Geometry { field: "fx", .. })
+        ));
+        assert!(matches!(
+            m.compute(&a, &a, 500.0, f64::NAN, &mut out),
+            Err(StereoError::Geometry {
+                field: "baseline_m",
+                ..
+            })
+        ));
+        let tiny = Image::new(20, 5, [0u8; 3]);
+        assert!(matches!(
+            m.compute(&tiny, &tiny, 500.0, 0.005, &mut out),
+            Err(StereoError::TooSmall { .. })
+        ));
+    }
+
+    #[test]
+    fn black_border_gives_no_depth() {
+        let tex = Texture::new(W + 64, H, 3);
+        let rgb = |f: &dyn Fn(usize, usize) -> u8| {
+            let data = (0..W * H)
+                .map(|i| {
+                    let (x, y) = (i % W, i / W);
+                    let v = if x < 50 { 0 } else { f(x, y) };
+                    [v, v, v]
+                })
+                .collect();
+            Image::from_vec(W as u32, H as u32, data).expect("size")
+        };
+        let left = rgb(&|x, y| tex.at(x as f32, y as f32));
+        let right = rgb(&|x, y| tex.at(x as f32 + 8.0, y as f32));
+        let mut m = StereoMatcher::new(small_config()).expect("config");
+        let mut out = StereoOutput::default();
+        let stats = m
+            .compute(&left, &right, 500.0, 0.005, &mut out)
+            .expect("match");
+        for y in 0..H as u32 {
+            for x in 0..53 {
+                assert!(out.depth.get(x, y).is_nan(), "depth at ({x}, {y})");
+            }
+        }
+        assert!(stats.border > 0 && stats.valid > 0, "{stats:?}");
+        // Reuse with the same size: same result.
+        let first = out.clone();
+        m.compute(&left, &right, 500.0, 0.005, &mut out)
+            .expect("match");
+        assert_eq!(first.disparity.data().len(), out.disparity.data().len());
+        assert!(
+            first
+                .disparity
+                .data()
+                .iter()
+                .zip(out.disparity.data())
+                .all(|(a, b)| a == b || (a.is_nan() && b.is_nan()))
+        );
+    }
+}
