@@ -1,4 +1,5 @@
-//! `edam depth`: batch depth inference over a dataset with the ONNX backend.
+//! `edam depth`: batch depth inference over a dataset with the ONNX backend, or, with
+//! `--stereo`, semi-global matching of the dataset's rectified left/right pairs.
 
 use std::path::{Path, PathBuf};
 
@@ -47,6 +48,124 @@ pub struct DepthArgs {
     /// Override the model's metric scale (metres per network unit).
     #[arg(long)]
     pub metres_per_unit: Option<f64>,
+    /// Every this many frames from `--first` (1 = all).
+    #[arg(long, default_value_t = 1)]
+    pub step: usize,
+    /// Stereo matching of the rectified left/right pairs instead of the network (needs the
+    /// dataset's right views: Hamlyn `image02/`, `right.txt` of `edam synth --stereo-baseline-mm`).
+    #[arg(long)]
+    pub stereo: bool,
+    /// Stereo baseline, millimetres (default: `config.stereo_baseline_m` of the dataset's
+    /// `scene.json`, as `edam synth` writes it). Hamlyn rectified01: 5.382236.
+    #[arg(long)]
+    pub baseline_mm: Option<f64>,
+    /// JSON file with a full or partial stereo matcher config (`edam::depth::stereo::StereoConfig`).
+    #[arg(long)]
+    pub stereo_config: Option<PathBuf>,
+}
+
+/// The baseline `edam synth` records in `scene.json`, metres.
+fn dataset_baseline_m(root: &Path) -> anyhow::Result<Option<f64>> {
+    let path = root.join("scene.json");
+    if !path.is_file() {
+        return Ok(None);
+    }
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("cannot read {}", path.display()))?;
+    let json: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{}: invalid JSON", path.display()))?;
+    Ok(json
+        .pointer("/config/stereo_baseline_m")
+        .and_then(serde_json::Value::as_f64)
+        .filter(|b| *b > 0.0))
+}
+
+fn output_stem(seq: &edam::io::dataset::Sequence, i: usize) -> String {
+    seq.frames[i]
+        .color_path
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| format!("{i:06}"))
+}
+
+fn write_depth(
+    format: DepthFormat,
+    out: &Path,
+    stem: &str,
+    depth: &edam::image::DepthImage,
+) -> anyhow::Result<()> {
+    match format {
+        DepthFormat::PngMm => {
+            edam::io::png::write_depth_png(&out.join(format!("{stem}.png")), depth, 1000.0)?
+        }
+        DepthFormat::Npy => edam::io::npy::write_npy_f32(&out.join(format!("{stem}.npy")), depth)?,
+    }
+    Ok(())
+}
+
+/// `edam depth --stereo`.
+fn run_stereo(
+    args: &DepthArgs,
+    seq: &edam::io::dataset::Sequence,
+    last: usize,
+) -> anyhow::Result<()> {
+    use edam::depth::stereo::{StereoConfig, StereoMatcher, StereoOutput};
+    let baseline_m = match args.baseline_mm {
+        Some(mm) => mm * 1e-3,
+        None => dataset_baseline_m(&args.dataset)?.with_context(|| {
+            format!(
+                "{}: no --baseline-mm given and the dataset records no stereo baseline (scene.json config.stereo_baseline_m)",
+                args.dataset.display()
+            )
+        })?,
+    };
+    let mut config = match &args.stereo_config {
+        Some(p) => {
+            let text = std::fs::read_to_string(p)
+                .with_context(|| format!("cannot read {}", p.display()))?;
+            serde_json::from_str::<StereoConfig>(&text)
+                .with_context(|| format!("{}: invalid stereo config", p.display()))?
+        }
+        None => StereoConfig::default(),
+    };
+    if args.no_border_mask {
+        config.mask_border = false;
+    }
+    let mut matcher = StereoMatcher::new(config)?;
+    let fx = seq.camera.fx;
+    tracing::info!("stereo: fx {fx:.3} px, baseline {:.4} mm", baseline_m * 1e3);
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create {}", args.out.display()))?;
+    let frames: Vec<usize> = (args.first..=last).step_by(args.step).collect();
+    let bar = super::progress_bar(frames.len() as u64, "stereo");
+    let mut out = StereoOutput::default();
+    let (mut total_s, mut valid, mut pixels) = (0.0f64, 0usize, 0usize);
+    for &i in &frames {
+        let frame = seq.load(i)?;
+        let right = frame.right.as_ref().with_context(|| {
+            format!("frame {i}: the dataset has no right view (Hamlyn image02/, TUM right.txt)")
+        })?;
+        // Matching time only (decoding and writing excluded), for the peers table.
+        let t0 = std::time::Instant::now();
+        let stats = matcher
+            .compute(&frame.color, right, fx, baseline_m, &mut out)
+            .with_context(|| format!("frame {i}"))?;
+        total_s += t0.elapsed().as_secs_f64();
+        valid += stats.valid;
+        pixels += out.depth.len();
+        tracing::debug!("frame {i}: {stats:?}");
+        write_depth(args.format, &args.out, &output_stem(seq, i), &out.depth)?;
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    println!(
+        "wrote {} stereo depth maps to {} ({:.1} ms per frame matching, {:.1} % of pixels with depth)",
+        frames.len(),
+        args.out.display(),
+        total_s * 1e3 / frames.len().max(1) as f64,
+        100.0 * valid as f64 / pixels.max(1) as f64
+    );
+    Ok(())
 }
 
 /// The model edam ships, looked up beside the executable's repository and the current folder.
@@ -75,7 +194,6 @@ pub fn resolve_model(model: Option<PathBuf>) -> anyhow::Result<PathBuf> {
 
 /// Runs `edam depth`.
 pub fn run(args: DepthArgs) -> anyhow::Result<()> {
-    let model = resolve_model(args.model)?;
     let seq = open_dataset(&args.dataset, &DatasetOptions::default())?;
     let last = args.last.unwrap_or(seq.len() - 1);
     if args.first > last || last >= seq.len() {
@@ -85,6 +203,13 @@ pub fn run(args: DepthArgs) -> anyhow::Result<()> {
             seq.len()
         );
     }
+    if args.step == 0 {
+        bail!("--step must be at least 1");
+    }
+    if args.stereo {
+        return run_stereo(&args, &seq, last);
+    }
+    let model = resolve_model(args.model)?;
     let mut config = OnnxConfig {
         intra_threads: args.threads,
         optimization_level: OptimizationLevel::All,
@@ -106,10 +231,11 @@ pub fn run(args: DepthArgs) -> anyhow::Result<()> {
     );
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;
-    let bar = super::progress_bar((last - args.first + 1) as u64, "depth");
+    let frames: Vec<usize> = (args.first..=last).step_by(args.step).collect();
+    let bar = super::progress_bar(frames.len() as u64, "depth");
     let mut mask = Image::new(1, 1, false);
     let mut depth = Image::new(seq.camera.width, seq.camera.height, 0.0f32);
-    for i in args.first..=last {
+    for &i in &frames {
         let frame = seq.load(i)?;
         let invalid = if args.no_border_mask {
             None
@@ -119,27 +245,13 @@ pub fn run(args: DepthArgs) -> anyhow::Result<()> {
         };
         net.estimate(&frame.color, invalid, &mut depth)
             .with_context(|| format!("frame {i}"))?;
-        let stem = seq.frames[i]
-            .color_path
-            .file_stem()
-            .map(|s| s.to_string_lossy().into_owned())
-            .unwrap_or_else(|| format!("{i:06}"));
-        match args.format {
-            DepthFormat::PngMm => edam::io::png::write_depth_png(
-                &args.out.join(format!("{stem}.png")),
-                &depth,
-                1000.0,
-            )?,
-            DepthFormat::Npy => {
-                edam::io::npy::write_npy_f32(&args.out.join(format!("{stem}.npy")), &depth)?
-            }
-        }
+        write_depth(args.format, &args.out, &output_stem(&seq, i), &depth)?;
         bar.inc(1);
     }
     bar.finish_and_clear();
     println!(
         "wrote {} depth maps to {}",
-        last - args.first + 1,
+        frames.len(),
         args.out.display()
     );
     Ok(())

@@ -270,7 +270,7 @@ pub struct StereoMatcher {
     sweep_fwd: SweepBuffers,
     sweep_bwd: SweepBuffers,
     right_best: Vec<u16>,
-    right_cost: Vec<i16>,
+    right_cost: Vec<i32>,
     verdict: Vec<Verdict>,
     border_l: Mask,
     border_r: Mask,
@@ -282,10 +282,10 @@ pub struct StereoMatcher {
 /// Row buffers of one sweep: previous and current rows of each direction, padded per pixel.
 #[derive(Debug, Clone, Default)]
 struct SweepBuffers {
-    prev: Vec<i16>,
-    cur: Vec<i16>,
-    prev_min: Vec<i16>,
-    cur_min: Vec<i16>,
+    prev: Vec<Vec<i16>>,
+    cur: Vec<Vec<i16>>,
+    prev_min: Vec<Vec<i16>>,
+    cur_min: Vec<Vec<i16>>,
     horiz: [Vec<i16>; 2],
     init: Vec<i16>,
 }
@@ -411,10 +411,18 @@ impl StereoMatcher {
             StereoPaths::Eight => 3,
         };
         for s in [&mut self.sweep_fwd, &mut self.sweep_bwd] {
-            s.prev.resize(dirs * w * (d + 2), 0);
-            s.cur.resize(dirs * w * (d + 2), 0);
-            s.prev_min.resize(dirs * w, 0);
-            s.cur_min.resize(dirs * w, 0);
+            for rows in [&mut s.prev, &mut s.cur] {
+                rows.resize(dirs, Vec::new());
+                for r in rows.iter_mut() {
+                    r.resize(w * (d + 2), 0);
+                }
+            }
+            for mins in [&mut s.prev_min, &mut s.cur_min] {
+                mins.resize(dirs, Vec::new());
+                for r in mins.iter_mut() {
+                    r.resize(w, 0);
+                }
+            }
             for hb in &mut s.horiz {
                 hb.resize(d + 2, 0);
             }
@@ -528,11 +536,13 @@ impl StereoMatcher {
             .zip(self.right_cost.par_chunks_mut(w))
             .zip(self.verdict.par_chunks_mut(w))
             .enumerate()
-            .for_each(|(y, ((((disp, conf), rbest), rcost), verdict))| {
+            .for_each(|(y, ((((disp, conf), rbest), rkey), verdict))| {
                 let mut total = [0i16; 256];
-                // Best cost seen per right pixel, for the left-right check.
-                rcost.fill(i16::MAX);
-                rbest.fill(u16::MAX);
+                let mut keys = [0i32; 256];
+                // Best (cost << 8 | disparity index) seen per right pixel, for the
+                // left-right check: one i32 minimum keeps cost and index together, and
+                // vectorises where a compare-and-branch would not.
+                rkey.fill(i32::MAX);
                 for x in 0..w {
                     let base = (y * w + x) * nd;
                     let t = &mut total[..nd];
@@ -545,11 +555,15 @@ impl StereoMatcher {
                     }
                     // Disparities whose right pixel is inside the image.
                     let valid_nd = (x + 1).saturating_sub(min_d).min(nd);
-                    for k in 0..valid_nd {
-                        let xr = x - min_d - k;
-                        if t[k] < rcost[xr] {
-                            rcost[xr] = t[k];
-                            rbest[xr] = k as u16;
+                    if valid_nd > 0 {
+                        let keys = &mut keys[..valid_nd];
+                        for (k, (key, &v)) in keys.iter_mut().zip(t.iter()).enumerate() {
+                            *key = (i32::from(v) << 8) | k as i32;
+                        }
+                        // Right pixel x - min_d - k for k = valid_nd - 1 down to 0.
+                        let lo = x + 1 - min_d - valid_nd;
+                        for (r, &key) in rkey[lo..lo + valid_nd].iter_mut().zip(keys.iter().rev()) {
+                            *r = (*r).min(key);
                         }
                     }
                     if bl[y * w + x] {
@@ -560,20 +574,21 @@ impl StereoMatcher {
                         verdict[x] = Verdict::OutOfRange;
                         continue;
                     }
-                    let mut best = 0usize;
-                    let mut best_c = i16::MAX;
-                    for (k, &v) in t[..valid_nd].iter().enumerate() {
-                        if v < best_c {
-                            best_c = v;
-                            best = k;
-                        }
-                    }
-                    let mut second = i16::MAX;
-                    for (k, &v) in t[..valid_nd].iter().enumerate() {
-                        if k + 1 < best || k > best + 1 {
-                            second = second.min(v);
-                        }
-                    }
+                    let tv = &t[..valid_nd];
+                    let best_c = tv.iter().copied().fold(i16::MAX, i16::min);
+                    let best = tv.iter().position(|&v| v == best_c).unwrap_or(0);
+                    // Two separate reductions (a chained iterator would not vectorise).
+                    let below = tv[..best.saturating_sub(1)]
+                        .iter()
+                        .copied()
+                        .fold(i16::MAX, i16::min);
+                    let above = tv
+                        .get(best + 2..)
+                        .unwrap_or(&[])
+                        .iter()
+                        .copied()
+                        .fold(i16::MAX, i16::min);
+                    let second = below.min(above);
                     if br[y * w + x - min_d - best] {
                         verdict[x] = Verdict::Border;
                         continue;
@@ -600,6 +615,13 @@ impl StereoMatcher {
                         0.0
                     };
                     verdict[x] = Verdict::Valid;
+                }
+                for (b, &key) in rbest.iter_mut().zip(rkey.iter()) {
+                    *b = if key == i32::MAX {
+                        u16::MAX
+                    } else {
+                        (key & 0xFF) as u16
+                    };
                 }
             });
     }
@@ -732,35 +754,39 @@ struct SweepParams {
     p2_scale: f32,
 }
 
-/// One path step for a pixel: `cur = C + min(prev, prev(d±1) + P1, min(prev) + P2) - min(prev)`,
-/// accumulated into `sum` (set when `FIRST`). `prev` and `cur` are padded by one `PAD` on
-/// each side. Returns `min(cur)`.
+/// One step of `N` paths for a pixel: per path
+/// `cur = C + min(prev, prev(d±1) + P1, min(prev) + P2) - min(prev)`, and `sum` = the sum
+/// over the paths. The paths are fused in one loop over `d` so that the cost is widened and
+/// the sum stored once. `prev` and `cur` are padded by one `PAD` on each side. Returns the
+/// minimum of each `cur`.
 #[inline(always)]
-fn step<const FIRST: bool>(
+fn step<const N: usize>(
     c: &[u8],
-    prev: &[i16],
-    prev_min: i16,
+    prev: [&[i16]; N],
+    prev_min: [i16; N],
     p1: i16,
-    p2: i16,
-    cur: &mut [i16],
+    p2: [i16; N],
+    cur: [&mut [i16]; N],
     sum: &mut [i16],
-) -> i16 {
+) -> [i16; N] {
     let n = c.len();
-    let (lo, mid, hi) = (&prev[..n], &prev[1..n + 1], &prev[2..n + 2]);
-    let out = &mut cur[1..n + 1];
+    let prev = prev.map(|p| &p[..n + 2]);
+    let cur = cur.map(|c| &mut c[1..n + 1]);
     let sum = &mut sum[..n];
-    let cap = prev_min + p2;
-    let mut m = i16::MAX;
+    let cap: [i16; N] = std::array::from_fn(|j| prev_min[j] + p2[j]);
+    let mut m = [i16::MAX; N];
     for d in 0..n {
-        let v = mid[d].min(lo[d].min(hi[d]) + p1).min(cap);
-        let l = c[d] as i16 + v - prev_min;
-        out[d] = l;
-        if FIRST {
-            sum[d] = l;
-        } else {
-            sum[d] += l;
+        let cd = c[d] as i16;
+        let mut s = 0i16;
+        for j in 0..N {
+            let p = prev[j];
+            let v = p[d + 1].min(p[d].min(p[d + 2]) + p1).min(cap[j]);
+            let l = cd + v - prev_min[j];
+            cur[j][d] = l;
+            s += l;
+            m[j] = m[j].min(l);
         }
-        m = m.min(l);
+        sum[d] = s;
     }
     m
 }
@@ -775,22 +801,42 @@ fn sweep<const REV: bool>(
     buf: &mut SweepBuffers,
     sum: &mut [i16],
 ) {
+    if p.eight {
+        sweep_n::<REV, 4>(cost, grey, p, buf, sum);
+    } else {
+        sweep_n::<REV, 2>(cost, grey, p, buf, sum);
+    }
+}
+
+/// [`sweep`] with `N` paths: the horizontal one and `N - 1` from the previous row (straight,
+/// then the diagonals).
+fn sweep_n<const REV: bool, const N: usize>(
+    cost: &[u8],
+    grey: &[u8],
+    p: &SweepParams,
+    buf: &mut SweepBuffers,
+    sum: &mut [i16],
+) {
     let (w, h, nd) = (p.width, p.height, p.nd);
     let dp = nd + 2;
-    let dirs = if p.eight { 3 } else { 1 };
+    let SweepBuffers {
+        prev,
+        cur,
+        prev_min,
+        cur_min,
+        horiz,
+        init,
+    } = buf;
     // The path start: zeros (L = C) with the padding on both ends.
-    let init = &buf.init[..];
-    for v in buf.prev.chunks_exact_mut(dp) {
-        v.copy_from_slice(init);
-    }
-    for v in buf.cur.chunks_exact_mut(dp) {
+    let init = &init[..];
+    for v in cur
+        .iter_mut()
+        .chain(prev.iter_mut())
+        .flat_map(|r| r.chunks_exact_mut(dp))
+    {
         v[0] = PAD;
         v[dp - 1] = PAD;
     }
-    for hb in &mut buf.horiz {
-        hb.copy_from_slice(init);
-    }
-    buf.prev_min.fill(0);
     let p2_for = |a: u8, b: u8| -> i16 {
         if p.p2_scale > 0.0 {
             let g = (a as f32 - b as f32).abs();
@@ -804,55 +850,67 @@ fn sweep<const REV: bool>(
         let py = if REV { y + 1 } else { y.wrapping_sub(1) };
         let first_row = iy == 0;
         let mut h_min = 0i16;
-        let mut hcur = 0usize;
-        let [h0, h1] = &mut buf.horiz;
+        let [h0, h1] = horiz;
         h0.copy_from_slice(init);
+        h1[0] = PAD;
+        h1[dp - 1] = PAD;
         for ix in 0..w {
             let x = if REV { w - 1 - ix } else { ix };
             let i = y * w + x;
             let c = &cost[i * nd..][..nd];
             let s = &mut sum[i * nd..][..nd];
             let g = grey[i];
-            // Horizontal path from the previous pixel in this row.
-            let (hp, hc) = if hcur == 0 {
-                (&*h0, &mut *h1)
+            // Horizontal path from the previous pixel in this row; the two row buffers
+            // alternate.
+            let (hp, hc) = if ix % 2 == 0 {
+                (&h0[..], &mut h1[..])
             } else {
-                (&*h1, &mut *h0)
+                (&h1[..], &mut h0[..])
             };
-            let p2h = if ix == 0 {
-                p.p2
-            } else {
-                p2_for(g, grey[if REV { i + 1 } else { i - 1 }])
-            };
-            h_min = step::<true>(c, hp, h_min, p.p1, p2h, hc, s);
-            hcur ^= 1;
+            let mut prevs: [&[i16]; N] = [init; N];
+            let mut mins = [0i16; N];
+            let mut p2s = [p.p2; N];
+            prevs[0] = hp;
+            mins[0] = h_min;
+            if ix > 0 {
+                p2s[0] = p2_for(g, grey[if REV { i + 1 } else { i - 1 }]);
+            }
             // Vertical and diagonal paths from the previous row (iteration space).
-            for dir in 0..dirs {
-                // dir 0: straight; 1: from ix - 1; 2: from ix + 1.
+            for dir in 0..N - 1 {
                 let src_ix = match dir {
                     0 => Some(ix),
                     1 => ix.checked_sub(1),
                     _ => (ix + 1 < w).then_some(ix + 1),
                 };
-                let (prev, pmin, p2v) = match src_ix {
-                    Some(sx) if !first_row => {
-                        let sxr = if REV { w - 1 - sx } else { sx };
-                        let j = dir * w + sx;
-                        (
-                            &buf.prev[j * dp..][..dp],
-                            buf.prev_min[j],
-                            p2_for(g, grey[py * w + sxr]),
-                        )
+                if let (Some(sx), false) = (src_ix, first_row) {
+                    let sxr = if REV { w - 1 - sx } else { sx };
+                    prevs[dir + 1] = &prev[dir][sx * dp..][..dp];
+                    mins[dir + 1] = prev_min[dir][sx];
+                    p2s[dir + 1] = p2_for(g, grey[py * w + sxr]);
+                }
+            }
+            let mut curs_it = cur.iter_mut();
+            let curs: [&mut [i16]; N] = std::array::from_fn(|j| {
+                if j == 0 {
+                    // Placeholder, replaced below: the horizontal output is `hc`.
+                    &mut [][..]
+                } else {
+                    match curs_it.next() {
+                        Some(r) => &mut r[ix * dp..][..dp],
+                        None => &mut [][..],
                     }
-                    _ => (init, 0, p.p2),
-                };
-                let j = dir * w + ix;
-                let cur = &mut buf.cur[j * dp..][..dp];
-                buf.cur_min[j] = step::<false>(c, prev, pmin, p.p1, p2v, cur, s);
+                }
+            });
+            let mut curs = curs;
+            curs[0] = hc;
+            let m = step::<N>(c, prevs, mins, p.p1, p2s, curs, s);
+            h_min = m[0];
+            for dir in 0..N - 1 {
+                cur_min[dir][ix] = m[dir + 1];
             }
         }
-        std::mem::swap(&mut buf.prev, &mut buf.cur);
-        std::mem::swap(&mut buf.prev_min, &mut buf.cur_min);
+        std::mem::swap(prev, cur);
+        std::mem::swap(prev_min, cur_min);
     }
 }
 
