@@ -97,10 +97,41 @@ pub fn pair_consistency(
     target_from_source: &Pose,
     options: &PairOptions,
 ) -> Result<Option<PairConsistency>, TrajectoryError> {
-    for (what, d) in [
+    let valid = |z: f64| z.is_finite() && z > options.min_depth_m && z < options.max_depth_m;
+    let (mut errors, source_valid) = warped_depth_differences(
+        camera,
         ("source depth", source_depth_m),
         ("target depth", target_depth_m),
-    ] {
+        target_from_source,
+        options.stride,
+        valid,
+    )?;
+    if errors.len() < options.min_compared.max(1) {
+        return Ok(None);
+    }
+    let compared = errors.len();
+    Ok(Some(PairConsistency {
+        pair,
+        median_abs_m: median_in_place(&mut errors),
+        compared,
+        overlap: compared as f64 / source_valid.max(1) as f64,
+    }))
+}
+
+/// Moves every `stride`-th valid pixel of `source` by `target_from_source` into the target
+/// and returns `|z_target - z_moved|` at the nearest target pixel where that is valid, and
+/// the number of valid source pixels. `valid` decides both. The shared kernel of
+/// [`pair_consistency`] and `trajectory::depth_warp_error`; each image comes with its name
+/// for the size error.
+pub(crate) fn warped_depth_differences(
+    camera: &PinholeCamera,
+    source: (&'static str, &DepthImage),
+    target: (&'static str, &DepthImage),
+    target_from_source: &Pose,
+    stride: u32,
+    valid: impl Fn(f64) -> bool,
+) -> Result<(Vec<f64>, usize), TrajectoryError> {
+    for (what, d) in [source, target] {
         if d.size() != (camera.width, camera.height) {
             return Err(TrajectoryError::SizeMismatch {
                 what,
@@ -111,14 +142,14 @@ pub fn pair_consistency(
             });
         }
     }
-    let valid = |z: f64| z.is_finite() && z > options.min_depth_m && z < options.max_depth_m;
-    let stride = options.stride.max(1) as usize;
+    let (source, target) = (source.1, target.1);
+    let stride = stride.max(1) as usize;
     let (w, h) = (camera.width as f64, camera.height as f64);
     let mut errors = Vec::new();
     let mut source_valid = 0usize;
     for y in (0..camera.height).step_by(stride) {
         for x in (0..camera.width).step_by(stride) {
-            let z = source_depth_m.get(x, y) as f64;
+            let z = source.get(x, y) as f64;
             if !valid(z) {
                 continue;
             }
@@ -132,22 +163,13 @@ pub fn pair_consistency(
             if !(u >= 0.0 && v >= 0.0 && u < w && v < h) {
                 continue;
             }
-            let zt = target_depth_m.get(u as u32, v as u32) as f64;
+            let zt = target.get(u as u32, v as u32) as f64;
             if valid(zt) {
                 errors.push((zt - p.z).abs());
             }
         }
     }
-    if errors.len() < options.min_compared.max(1) {
-        return Ok(None);
-    }
-    let compared = errors.len();
-    Ok(Some(PairConsistency {
-        pair,
-        median_abs_m: median_in_place(&mut errors),
-        compared,
-        overlap: compared as f64 / source_valid.max(1) as f64,
-    }))
+    Ok((errors, source_valid))
 }
 
 /// The summary of one gap over its pairs.

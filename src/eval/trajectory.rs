@@ -296,45 +296,14 @@ pub fn depth_warp_error(
     target_from_keyframe: &Pose,
     stride: u32,
 ) -> Result<Option<DepthWarpError>, TrajectoryError> {
-    for (what, d) in [
+    let (errors, valid) = super::consistency::warped_depth_differences(
+        camera,
         ("keyframe depth", keyframe_depth_m),
         ("target depth", target_depth_m),
-    ] {
-        if d.size() != (camera.width, camera.height) {
-            return Err(TrajectoryError::SizeMismatch {
-                what,
-                expected_width: camera.width,
-                expected_height: camera.height,
-                got_width: d.width(),
-                got_height: d.height(),
-            });
-        }
-    }
-    let stride = stride.max(1);
-    let mut errors = Vec::new();
-    let mut valid = 0usize;
-    for y in (0..camera.height).step_by(stride as usize) {
-        for x in (0..camera.width).step_by(stride as usize) {
-            let z = keyframe_depth_m.get(x, y) as f64;
-            if !(z.is_finite() && z > 0.0) {
-                continue;
-            }
-            valid += 1;
-            let p: Point3<f64> =
-                target_from_keyframe * Point3::from(camera.unproject(x as f64, y as f64, z));
-            let Some(uv) = camera.project(&p.coords) else {
-                continue;
-            };
-            let (u, v) = (uv.x.round(), uv.y.round());
-            if !(u >= 0.0 && v >= 0.0 && u < camera.width as f64 && v < camera.height as f64) {
-                continue;
-            }
-            let zt = target_depth_m.get(u as u32, v as u32) as f64;
-            if zt.is_finite() && zt > 0.0 {
-                errors.push((zt - p.z).abs());
-            }
-        }
-    }
+        target_from_keyframe,
+        stride,
+        |z| z.is_finite() && z > 0.0,
+    )?;
     if errors.is_empty() {
         return Ok(None);
     }

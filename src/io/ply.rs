@@ -139,14 +139,22 @@ impl<'a> Reader<'a> {
     }
 
     /// Refuses an element count that the rest of the file cannot hold, before anything is
-    /// allocated for it: a record takes at least `min_binary_bytes` (binary) or two bytes per
-    /// value (ASCII: a digit and a separator).
-    fn check_count(&self, element: &Element, min_binary_bytes: usize) -> Result<(), IoError> {
+    /// allocated for it: a binary record takes at least its scalars and list lengths, an
+    /// ASCII one two bytes per value (a digit and a separator).
+    fn check_count(&self, element: &Element) -> Result<(), IoError> {
         let remaining = self.bytes.len().saturating_sub(self.pos);
         let per_record = if self.ascii_tokens.is_some() {
             2 * element.properties.len().max(1)
         } else {
-            min_binary_bytes.max(1)
+            element
+                .properties
+                .iter()
+                .map(|p| match p {
+                    Property::Scalar { ty, .. } => ty.size(),
+                    Property::List { count, .. } => count.size(),
+                })
+                .sum::<usize>()
+                .max(1)
         };
         let most = remaining / per_record;
         if element.count > most {
@@ -335,15 +343,7 @@ fn read_vertices(
     let rgb = [index_of("red"), index_of("green"), index_of("blue")];
     let has_colors = rgb.iter().all(Option::is_some);
     let mut values = vec![0.0f64; element.properties.len()];
-    let record: usize = element
-        .properties
-        .iter()
-        .map(|p| match p {
-            Property::Scalar { ty, .. } => ty.size(),
-            Property::List { count, .. } => count.size(),
-        })
-        .sum();
-    reader.check_count(element, record)?;
+    reader.check_count(element)?;
     mesh.vertices.reserve(element.count);
     for _ in 0..element.count {
         for (k, p) in element.properties.iter().enumerate() {
@@ -373,15 +373,7 @@ fn read_faces(
     element: &Element,
     mesh: &mut TriangleMesh,
 ) -> Result<(), IoError> {
-    let record: usize = element
-        .properties
-        .iter()
-        .map(|p| match p {
-            Property::Scalar { ty, .. } => ty.size(),
-            Property::List { count, .. } => count.size(),
-        })
-        .sum();
-    reader.check_count(element, record)?;
+    reader.check_count(element)?;
     mesh.triangles.reserve(element.count);
     for f in 0..element.count {
         for p in &element.properties {
