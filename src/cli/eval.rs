@@ -16,6 +16,9 @@ pub enum EvalCommand {
     /// Tracking without ground truth: frame i's depth moved by the estimated relative pose
     /// into frame i + k, compared with that frame's depth, for several gaps k.
     Consistency(super::eval_consistency::EvalConsistencyArgs),
+    /// Depth stability: the scale ratio between consecutive predicted depth maps after
+    /// moving one into the other with a trajectory's poses.
+    DepthStability(super::eval_depth_stability::EvalDepthStabilityArgs),
 }
 
 /// Runs an evaluation subcommand.
@@ -26,5 +29,6 @@ pub fn run(cmd: EvalCommand) -> anyhow::Result<()> {
         EvalCommand::Depth(args) => super::eval_depth::run(args),
         EvalCommand::MeshDepth(args) => super::eval_mesh_depth::run(args),
         EvalCommand::Consistency(args) => super::eval_consistency::run(args),
+        EvalCommand::DepthStability(args) => super::eval_depth_stability::run(args),
     }
 }

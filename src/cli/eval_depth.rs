@@ -55,6 +55,10 @@ pub struct EvalDepthArgs {
     /// Score a trivial baseline instead of `--pred`.
     #[arg(long, value_enum)]
     pub baseline: Option<Baseline>,
+    /// Skip ground-truth frames without a prediction (e.g. only keyframes were written)
+    /// instead of failing; the count is printed.
+    #[arg(long)]
+    pub allow_missing: bool,
     /// Print JSON.
     #[arg(long)]
     pub json: bool,
@@ -95,7 +99,7 @@ fn gt_frames(gt: &Path) -> anyhow::Result<Vec<(String, PathBuf, f64)>> {
     }
 }
 
-fn read_pred(dir: &Path, stem: &str) -> anyhow::Result<DepthImage> {
+pub(crate) fn read_pred(dir: &Path, stem: &str) -> anyhow::Result<DepthImage> {
     for name in [format!("{stem}.png"), format!("{stem}_depth.png")] {
         let p = dir.join(&name);
         if p.is_file() {
@@ -110,6 +114,17 @@ fn read_pred(dir: &Path, stem: &str) -> anyhow::Result<DepthImage> {
         "{}: no prediction for ground-truth frame {stem} (expected {stem}.png, {stem}_depth.png or {stem}.npy)",
         dir.display()
     )
+}
+
+/// Whether `dir` holds a prediction for frame `stem` (any of [`read_pred`]'s names).
+pub(crate) fn has_pred(dir: &Path, stem: &str) -> bool {
+    [
+        format!("{stem}.png"),
+        format!("{stem}_depth.png"),
+        format!("{stem}.npy"),
+    ]
+    .iter()
+    .any(|n| dir.join(n).is_file())
 }
 
 /// Runs `edam eval depth`.
@@ -157,10 +172,15 @@ pub fn run(args: EvalDepthArgs) -> anyhow::Result<()> {
     };
     let mut rows: Vec<(String, DepthMetrics)> = Vec::new();
     let mut skipped = 0usize;
+    let mut missing = 0usize;
     for (stem, gt, size) in &gts {
         let pred: Vec<f32> = match (constant_mm, &args.pred) {
             (Some(c), _) => vec![c; gt.len()],
             (None, Some(dir)) => {
+                if args.allow_missing && !has_pred(dir, stem) {
+                    missing += 1;
+                    continue;
+                }
                 let p = read_pred(dir, stem)?;
                 if p.size() != *size {
                     bail!(
@@ -217,14 +237,16 @@ pub fn run(args: EvalDepthArgs) -> anyhow::Result<()> {
             "{}",
             serde_json::to_string_pretty(&serde_json::json!({
                 "prediction": what, "images": rows.len(), "skipped_images": skipped,
+                "frames_without_prediction": missing,
                 "scaling": format!("{:?}", args.scaling).to_lowercase(), "mean": mean,
             }))?
         );
     } else {
         println!(
-            "{} images ({} skipped without valid pixels), scaling {:?}, GT in ({}, {}) mm, prediction: {what}",
+            "{} images ({} skipped without valid pixels, {} without a prediction), scaling {:?}, GT in ({}, {}) mm, prediction: {what}",
             rows.len(),
             skipped,
+            missing,
             args.scaling,
             args.min_mm,
             args.max_mm

@@ -74,9 +74,45 @@ pub struct FuseArgs {
     /// Start from a saved map instead of an empty one (its voxel size and truncation win).
     #[arg(long)]
     pub load_map: Option<PathBuf>,
+    /// Fuse this folder's depth instead of the dataset's: `edam depth` output (uint16 mm
+    /// PNGs or float metre `.npy`, named after the colour frames).
+    #[arg(long)]
+    pub depth: Option<PathBuf>,
+    /// Refine each frame's depth against the map before fusing it: fit a robust scale (and
+    /// shift) to the map's depth ray-cast from the frame's pose (`edam::depth::refine`).
+    #[arg(long, value_enum, default_value_t = RefineArg::Off)]
+    pub refine: RefineArg,
+    /// Frame offsets of the views for `--refine multiview` (their poses from the trajectory;
+    /// the live fusion node has only past keyframes: use negative offsets to mimic it).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        allow_hyphen_values = true,
+        default_value = "-10,-5,5,10"
+    )]
+    pub refine_views: Vec<i64>,
+    /// Write the depth that was fused (after refinement) here, float metre `.npy` named after
+    /// the colour frames, for `edam eval depth` / `edam eval depth-stability`.
+    #[arg(long)]
+    pub integrated_depth_out: Option<PathBuf>,
     /// Print the statistics as JSON on stdout.
     #[arg(long)]
     pub json: bool,
+}
+
+/// `--refine` values.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum RefineArg {
+    /// Fuse the depth as given.
+    Off,
+    /// A scale per frame.
+    Scale,
+    /// A scale and a shift per frame.
+    ScaleShift,
+    /// Multi-view photometric refinement with the frames at `--refine-views` offsets.
+    Multiview,
+    /// Multi-view refinement, then a scale against the map.
+    MultiviewScale,
 }
 
 /// `--sdf-mode` values.
@@ -105,6 +141,12 @@ struct FuseStats {
     surface_area_cm2: f64,
     bytes_per_cm2: f64,
     threads: usize,
+    /// Frames whose depth was corrected against the map (`--refine`).
+    frames_refined: usize,
+    /// Median over refined frames of `|scale - 1|`, percent.
+    median_scale_change_pct: f64,
+    /// Median over refined frames of `|shift|`, mm.
+    median_shift_mm: f64,
 }
 
 /// Runs `edam fuse`.
@@ -205,6 +247,44 @@ fn fuse(args: &FuseArgs) -> anyhow::Result<()> {
         })?,
     };
 
+    let refine = edam::depth::refine::RefineSettings {
+        mode: match args.refine {
+            RefineArg::Off => edam::depth::refine::RefineMode::Off,
+            RefineArg::Scale => edam::depth::refine::RefineMode::Scale,
+            RefineArg::ScaleShift => edam::depth::refine::RefineMode::ScaleShift,
+            RefineArg::Multiview => edam::depth::refine::RefineMode::Off,
+            RefineArg::MultiviewScale => edam::depth::refine::RefineMode::Scale,
+        },
+        ..Default::default()
+    };
+    let raycast = edam::fusion::raycast::RaycastOptions {
+        max_depth_m: args.max_depth_m,
+        ..Default::default()
+    };
+    if let Some(dir) = &args.integrated_depth_out {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    }
+    let mut corrections: Vec<edam::depth::refine::DepthCorrection> = Vec::new();
+    let multiview = matches!(
+        args.refine,
+        RefineArg::Multiview | RefineArg::MultiviewScale
+    );
+    let mv_settings = edam::depth::multiview::MultiViewSettings::default();
+    let mut mv_stats: Vec<edam::depth::multiview::MultiViewStats> = Vec::new();
+    // Poses of every frame (not only the fused ones), for the multi-view neighbours.
+    let all_poses: Vec<Option<edam::geometry::Pose>> = match (&args.trajectory, multiview) {
+        (Some(path), true) => {
+            let trajectory = read_tum(path)?;
+            let times: Vec<f64> = trajectory.iter().map(|p| p.timestamp_s).collect();
+            let frame_times: Vec<f64> = seq.frames.iter().map(|f| f.timestamp_s).collect();
+            edam::fusion::match_poses_to_frames(&frame_times, &times, ASSOCIATION_TOLERANCE_S)
+                .into_iter()
+                .map(|m| m.map(|k| trajectory[k].world_from_camera))
+                .collect()
+        }
+        (None, true) => seq.frames.iter().map(|f| f.world_from_camera_gt).collect(),
+        _ => Vec::new(),
+    };
     let bar = super::progress_bar(picked.len() as u64, "fusing");
     let mut integration_s = 0.0;
     let mut fused = 0usize;
@@ -218,15 +298,48 @@ fn fuse(args: &FuseArgs) -> anyhow::Result<()> {
         let frame = seq
             .load(i)
             .with_context(|| format!("frame {i} of {}", seq.root.display()))?;
-        let depth = frame
-            .depth_m
-            .as_ref()
-            .with_context(|| format!("frame {i} of {} has no depth image", seq.root.display()))?;
+        let stem = seq.frames[i]
+            .color_path
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let mut depth = match &args.depth {
+            Some(dir) => super::eval_depth::read_pred(dir, &stem)
+                .with_context(|| format!("depth of frame {i}"))?,
+            None => frame.depth_m.clone().with_context(|| {
+                format!("frame {i} of {} has no depth image", seq.root.display())
+            })?,
+        };
         let start = Instant::now();
+        if multiview {
+            let (refined, st) = refine_multiview_frame(
+                &seq,
+                i,
+                &frame,
+                pose,
+                &depth,
+                &all_poses,
+                &args.refine_views,
+                &mv_settings,
+            )?;
+            depth = refined;
+            mv_stats.push(st);
+        }
+        if refine.mode != edam::depth::refine::RefineMode::Off {
+            let map_depth =
+                edam::fusion::raycast::render_depth(&volume, &seq.camera, pose, &raycast);
+            if let Ok(c) = edam::depth::refine::fit_to_reference(&depth, &map_depth, &refine) {
+                edam::depth::refine::apply(&mut depth, &c);
+                corrections.push(c);
+            }
+        }
         volume
-            .integrate(&seq.camera, pose, depth, Some(&frame.color))
+            .integrate(&seq.camera, pose, &depth, Some(&frame.color))
             .with_context(|| format!("integrating frame {i}"))?;
         integration_s += start.elapsed().as_secs_f64();
+        if let Some(dir) = &args.integrated_depth_out {
+            edam::io::npy::write_npy_f32(&dir.join(format!("{stem}.npy")), &depth)?;
+        }
         fused += 1;
         bar.inc(1);
     }
@@ -241,6 +354,13 @@ fn fuse(args: &FuseArgs) -> anyhow::Result<()> {
             .with_context(|| format!("cannot write {}", path.display()))?;
     }
     let area_cm2 = mesh.area_m2() * 1e4;
+    let median = |mut v: Vec<f64>| -> f64 {
+        if v.is_empty() {
+            return f64::NAN;
+        }
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
     let stats = FuseStats {
         frames_fused: fused,
         frames_skipped_without_pose: skipped,
@@ -254,6 +374,14 @@ fn fuse(args: &FuseArgs) -> anyhow::Result<()> {
         surface_area_cm2: area_cm2,
         bytes_per_cm2: volume.memory_bytes() as f64 / area_cm2.max(1e-12),
         threads: rayon::current_num_threads(),
+        frames_refined: corrections.len(),
+        median_scale_change_pct: median(
+            corrections
+                .iter()
+                .map(|c| (c.scale - 1.0).abs() * 100.0)
+                .collect(),
+        ),
+        median_shift_mm: median(corrections.iter().map(|c| c.shift_m.abs() * 1e3).collect()),
     };
     if args.json {
         println!("{}", serde_json::to_string_pretty(&stats)?);
@@ -279,6 +407,87 @@ fn fuse(args: &FuseArgs) -> anyhow::Result<()> {
             stats.surface_area_cm2,
             args.out.display()
         );
+        if multiview {
+            let measured: usize = mv_stats.iter().map(|s| s.measured).sum();
+            let cells: usize = mv_stats.iter().map(|s| s.cells).sum();
+            let mut change: Vec<f64> = mv_stats.iter().map(|s| s.median_change_rel).collect();
+            change.sort_by(f64::total_cmp);
+            println!(
+                "multi-view refinement of {} frames: {:.1} % of grid cells measured, median change {:.2} %",
+                mv_stats.len(),
+                100.0 * measured as f64 / cells.max(1) as f64,
+                100.0 * change.get(change.len() / 2).copied().unwrap_or(0.0)
+            );
+        }
+        if refine.mode != edam::depth::refine::RefineMode::Off {
+            println!(
+                "refined {} of {} frames against the map: median |scale - 1| {:.2} %, median |shift| {:.3} mm",
+                stats.frames_refined,
+                stats.frames_fused,
+                stats.median_scale_change_pct,
+                stats.median_shift_mm
+            );
+        }
     }
     Ok(())
+}
+
+/// Multi-view refinement of frame `i`'s depth with the frames at `offsets` that have poses.
+#[allow(clippy::too_many_arguments)]
+fn refine_multiview_frame(
+    seq: &edam::io::dataset::Sequence,
+    i: usize,
+    frame: &edam::io::dataset::Frame,
+    world_from_keyframe: &edam::geometry::Pose,
+    depth: &edam::image::DepthImage,
+    poses: &[Option<edam::geometry::Pose>],
+    offsets: &[i64],
+    settings: &edam::depth::multiview::MultiViewSettings,
+) -> anyhow::Result<(
+    edam::image::DepthImage,
+    edam::depth::multiview::MultiViewStats,
+)> {
+    use edam::image::{GreyImage, Mask};
+    let grey_of = |rgb: &edam::image::Rgb8Image| -> anyhow::Result<GreyImage> {
+        let mut g = GreyImage::new(rgb.width(), rgb.height(), 0.0);
+        edam::image::grey_from_rgb(rgb, &mut g)?;
+        Ok(g)
+    };
+    let grey = grey_of(&frame.color)?;
+    let mut ignore = Mask::new(1, 1, false);
+    edam::image::black_border_mask(&frame.color, &Default::default(), &mut ignore);
+    edam::image::add_specular_mask(&frame.color, 250, 3, &mut ignore);
+    let mut images = Vec::new();
+    for &o in offsets {
+        let j = i as i64 + o;
+        if j < 0 || j as usize >= seq.len() || o == 0 {
+            continue;
+        }
+        let j = j as usize;
+        let Some(Some(world_from_view)) = poses.get(j) else {
+            continue;
+        };
+        let other = seq
+            .load(j)
+            .with_context(|| format!("frame {j} of {}", seq.root.display()))?;
+        images.push((
+            grey_of(&other.color)?,
+            world_from_view.inverse() * world_from_keyframe,
+        ));
+    }
+    let views: Vec<edam::depth::multiview::View<'_>> = images
+        .iter()
+        .map(|(g, p)| edam::depth::multiview::View {
+            grey: g,
+            view_from_keyframe: *p,
+        })
+        .collect();
+    Ok(edam::depth::multiview::refine_multiview(
+        &seq.camera,
+        &grey,
+        Some(&ignore),
+        depth,
+        &views,
+        settings,
+    ))
 }

@@ -6,6 +6,7 @@ pub mod depth;
 pub mod eval;
 pub mod eval_consistency;
 pub mod eval_depth;
+pub mod eval_depth_stability;
 pub mod eval_mesh;
 pub mod eval_mesh_depth;
 pub mod eval_traj;

@@ -7,8 +7,10 @@
 //! disparity; [`post`] turns that into metric depth exactly as the original `test_simple` does
 //! (see `../shared/docs/original-implementation.md` section 1).
 
+pub mod multiview;
 pub mod onnx;
 pub mod post;
+pub mod refine;
 pub mod stereo;
 
 use crate::image::{DepthImage, ImageError, Rgb8Image};

@@ -131,6 +131,26 @@ pub(crate) fn warped_depth_differences(
     stride: u32,
     valid: impl Fn(f64) -> bool,
 ) -> Result<(Vec<f64>, usize), TrajectoryError> {
+    let (pairs, source_valid) =
+        warped_depth_pairs(camera, source, target, target_from_source, stride, valid)?;
+    Ok((
+        pairs
+            .into_iter()
+            .map(|(moved, t)| (t - moved).abs())
+            .collect(),
+        source_valid,
+    ))
+}
+
+/// As [`warped_depth_differences`], but returns the pairs `(z_moved, z_target)` themselves.
+pub fn warped_depth_pairs(
+    camera: &PinholeCamera,
+    source: (&'static str, &DepthImage),
+    target: (&'static str, &DepthImage),
+    target_from_source: &Pose,
+    stride: u32,
+    valid: impl Fn(f64) -> bool,
+) -> Result<(Vec<(f64, f64)>, usize), TrajectoryError> {
     for (what, d) in [source, target] {
         if d.size() != (camera.width, camera.height) {
             return Err(TrajectoryError::SizeMismatch {
@@ -145,7 +165,7 @@ pub(crate) fn warped_depth_differences(
     let (source, target) = (source.1, target.1);
     let stride = stride.max(1) as usize;
     let (w, h) = (camera.width as f64, camera.height as f64);
-    let mut errors = Vec::new();
+    let mut pairs = Vec::new();
     let mut source_valid = 0usize;
     for y in (0..camera.height).step_by(stride) {
         for x in (0..camera.width).step_by(stride) {
@@ -165,11 +185,38 @@ pub(crate) fn warped_depth_differences(
             }
             let zt = target.get(u as u32, v as u32) as f64;
             if valid(zt) {
-                errors.push((zt - p.z).abs());
+                pairs.push((p.z, zt));
             }
         }
     }
-    Ok((errors, source_valid))
+    Ok((pairs, source_valid))
+}
+
+/// The **scale jitter** of a depth sequence between two frames: the median of
+/// `z_target / z_moved` over the source's pixels moved into the target by
+/// `target_from_source` (1 for depth of a stable scale; 1.05 when the target's depth came out
+/// 5 % farther). `None` with fewer than `min_pairs` overlapping pixels.
+pub fn depth_scale_ratio(
+    camera: &PinholeCamera,
+    source_depth_m: &DepthImage,
+    target_depth_m: &DepthImage,
+    target_from_source: &Pose,
+    options: &PairOptions,
+) -> Result<Option<f64>, TrajectoryError> {
+    let valid = |z: f64| z.is_finite() && z > options.min_depth_m && z < options.max_depth_m;
+    let (pairs, _) = warped_depth_pairs(
+        camera,
+        ("source depth", source_depth_m),
+        ("target depth", target_depth_m),
+        target_from_source,
+        options.stride,
+        valid,
+    )?;
+    if pairs.len() < options.min_compared.max(1) {
+        return Ok(None);
+    }
+    let mut ratios: Vec<f64> = pairs.iter().map(|(moved, t)| t / moved).collect();
+    Ok(Some(median_in_place(&mut ratios)))
 }
 
 /// The summary of one gap over its pairs.

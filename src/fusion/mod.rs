@@ -95,6 +95,7 @@ pub mod chunks;
 pub mod config;
 pub mod marching_cubes;
 pub mod poses;
+pub mod raycast;
 pub mod serialize;
 pub mod volume;
 

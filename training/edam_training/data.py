@@ -150,8 +150,17 @@ class StereoDataset(torch.utils.data.Dataset):
     """
 
     def __init__(self, seq: StereoSequence, indices, height: int, width: int,
-                 augment: bool = True, neighbours: bool = False, cache: bool = True):
+                 augment: bool = True, neighbours: bool = False, cache: bool = True,
+                 crop_zoom: float = 1.0, colour: str = "basic"):
         self.seq, self.h, self.w = seq, height, width
+        if not crop_zoom >= 1.0:
+            raise ValueError(f"crop_zoom = {crop_zoom}: expected at least 1 (1 = no crops)")
+        if colour not in ("basic", "strong"):
+            raise ValueError(f"colour = {colour!r}: expected 'basic' or 'strong'")
+        # Random resized crops (zoom up to crop_zoom) need the full-resolution frames; they are
+        # cached as uint8 (600 stereo pairs at 640x480: 1.1 GB) and cropped per sample.
+        self.crop_zoom, self.colour = crop_zoom, colour
+        self.full_cache: dict[tuple[str, int], torch.Tensor] = {}
         lo, hi = min(indices), max(indices)
         # Temporal neighbours must exist inside the range.
         self.indices = [i for i in indices if not neighbours or (lo < i < hi)]
@@ -177,10 +186,50 @@ class StereoDataset(torch.utils.data.Dataset):
             self.cache[key] = t
         return t
 
+    def _full(self, side: str, i: int) -> torch.Tensor:
+        key = (side, i)
+        t = self.full_cache.get(key)
+        if t is None:
+            path = (self.seq.left if side == "l" else self.seq.right)[i]
+            t = torch.from_numpy(np.asarray(Image.open(path).convert("RGB"), dtype=np.uint8).copy())
+            t = t.permute(2, 0, 1).contiguous()
+            self.full_cache[key] = t
+        return t
+
+    def _crop(self, side: str, i: int, box: tuple[int, int, int, int]) -> torch.Tensor:
+        x0, y0, cw, ch = box
+        t = self._full(side, i)[:, y0:y0 + ch, x0:x0 + cw].float()[None] / 255.0
+        return F.interpolate(t, size=(self.h, self.w), mode="bilinear", align_corners=False)[0]
+
+    def _crop_box(self) -> tuple[int, int, int, int] | None:
+        """A random window of the full frame, zoomed by up to ``crop_zoom``, with the frame's
+        aspect ratio (the same window for every view of the sample keeps the pair rectified)."""
+        if not (self.augment and self.crop_zoom > 1.0):
+            return None
+        zoom = float(torch.empty(()).uniform_(1.0, self.crop_zoom))
+        W, H = self.seq.width, self.seq.height
+        cw, ch = max(8, round(W / zoom)), max(8, round(H / zoom))
+        x0 = int(torch.randint(0, W - cw + 1, ()))
+        y0 = int(torch.randint(0, H - ch + 1, ()))
+        return x0, y0, cw, ch
+
     def __getitem__(self, k: int) -> dict[str, torch.Tensor]:
         i = self.indices[k]
-        left, right = self._img("l", i), self._img("r", i)
-        sample = {"K": self.K.clone()}
+        box = self._crop_box()
+        if box is None:
+            get = self._img
+            sample = {"K": self.K.clone()}
+        else:
+            x0, y0, cw, ch = box
+            get = lambda side, j: self._crop(side, j, box)  # noqa: E731
+            sx, sy = self.w / cw, self.h / ch
+            # The crop's camera: pixel centres at integers, as for the whole-frame K above.
+            sample = {"K": torch.tensor([
+                [self.seq.fx * sx, 0, (self.seq.cx - x0 + 0.5) * sx - 0.5],
+                [0, self.seq.fy * sy, (self.seq.cy - y0 + 0.5) * sy - 0.5],
+                [0, 0, 1],
+            ], dtype=torch.float32)}
+        left, right = get("l", i), get("r", i)
         flip = self.augment and torch.rand(()) < 0.5
         if flip:
             # Mirror and swap: flip(right) is a left view of the mirrored scene. The principal
@@ -189,19 +238,25 @@ class StereoDataset(torch.utils.data.Dataset):
             sample["K"][0, 2] = self.w - 1 - sample["K"][0, 2]
         sample["target"], sample["stereo"] = left, right
         if self.neighbours:
-            prev, nxt = self._img("l", i - 1), self._img("l", i + 1)
+            prev, nxt = get("l", i - 1), get("l", i + 1)
             if flip:
                 # The temporal neighbours must be of the same (mirrored right) camera.
-                prev, nxt = self._img("r", i - 1).flip(-1), self._img("r", i + 1).flip(-1)
+                prev, nxt = get("r", i - 1).flip(-1), get("r", i + 1).flip(-1)
             sample["prev"], sample["next"] = prev, nxt
         if self.augment:
             # Colour jitter applied identically to all views (brightness, contrast, saturation).
             b = 1 + (torch.rand(()) - 0.5) * 0.4
             c = 1 + (torch.rand(()) - 0.5) * 0.4
             s = 1 + (torch.rand(()) - 0.5) * 0.4
+            # "strong": also a gamma in [0.7, 1.4] and per-channel gains of +-10 % (the tint
+            # and exposure of another scope or light source), still the same for every view.
+            g = float(torch.empty(()).uniform_(0.7, 1.4)) if self.colour == "strong" else 1.0
+            gains = (1 + (torch.rand(3, 1, 1) - 0.5) * 0.2) if self.colour == "strong" else None
             for key in ("target", "stereo", "prev", "next"):
                 if key in sample:
                     x = sample[key]
+                    if gains is not None:
+                        x = (x.clamp(0, 1) ** g * gains).clamp(0, 1)
                     sample[key + "_aug"] = _jitter(x, b, c, s)
         sample["mask"] = border_mask(sample["target"]) * border_mask(sample["stereo"])
         return sample

@@ -47,7 +47,8 @@ class Model(torch.nn.Module):
             self.pose_decoder = PoseDecoder(self.pose_encoder.num_ch_enc)
 
 
-def compute_loss(model: Model, batch: dict, loss_kind: str, automask: bool = True):
+def compute_loss(model: Model, batch: dict, loss_kind: str, automask: bool = True,
+                 smoothness_weight: float = losses.SMOOTHNESS_WEIGHT):
     target = batch["target"]
     net_in = batch.get("target_aug", target)
     outputs = model.decoder(model.encoder(net_in))
@@ -78,7 +79,7 @@ def compute_loss(model: Model, batch: dict, loss_kind: str, automask: bool = Tru
         rep = losses.reprojection_loss(target, warped, [s for _, s in sources], mask, automask)
         img_s = F.interpolate(target, size=disp.shape[-2:], mode="bilinear", align_corners=False)
         smooth = losses.smoothness(disp, img_s)
-        total = total + rep + losses.SMOOTHNESS_WEIGHT / (2**scale) * smooth
+        total = total + rep + smoothness_weight / (2**scale) * smooth
     return total / len(outputs)
 
 
@@ -131,7 +132,8 @@ def save(out: str, name: str, model: Model, opt, args, state: dict) -> None:
         "train_frames": args.train_frames, "val_frames": args.val_frames,
         "data": os.path.abspath(args.data), "history": state["history"],
         "train_seconds": state["train_seconds"], "batch": args.batch, "lr": args.lr,
-        "height": args.height, "width": args.width,
+        "height": args.height, "width": args.width, "crop_zoom": args.crop_zoom,
+        "colour": args.colour, "smoothness": args.smoothness, "extra_data": args.extra_data,
     }
     save_depth(folder, model.encoder, model.decoder, args.height, args.width,
                "stereo" in args.loss, info)
@@ -178,6 +180,14 @@ def main(argv=None) -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--max-minutes", type=float, help="stop (after saving) when this much time has passed")
     ap.add_argument("--no-automask", action="store_true")
+    ap.add_argument("--smoothness", type=float, default=losses.SMOOTHNESS_WEIGHT,
+                    help="edge-aware smoothness weight (Monodepth2: 1e-3)")
+    ap.add_argument("--crop-zoom", type=float, default=1.0,
+                    help="random resized crops zoomed up to this factor, K changed to match (1 = off)")
+    ap.add_argument("--colour", choices=["basic", "strong"], default="basic",
+                    help="colour augmentation: brightness/contrast/saturation, or also gamma and tint")
+    ap.add_argument("--extra-data", action="append", default=[],
+                    help="another stereo sequence (e.g. edam synth --stereo-baseline-mm) mixed into training, all its frames")
     args = ap.parse_args(argv)
 
     torch.manual_seed(args.seed)
@@ -187,7 +197,17 @@ def main(argv=None) -> None:
     seq = open_sequence(args.data, args.baseline_mm)
     metres_per_unit = seq.baseline_m / BASELINE_UNITS
     neighbours = "mono" in args.loss
-    train = StereoDataset(seq, parse_range(args.train_frames), args.height, args.width, True, neighbours)
+    train = StereoDataset(seq, parse_range(args.train_frames), args.height, args.width, True, neighbours,
+                          crop_zoom=args.crop_zoom, colour=args.colour)
+    if args.extra_data:
+        parts = [train]
+        for extra in args.extra_data:
+            eseq = open_sequence(extra)
+            parts.append(StereoDataset(eseq, range(len(eseq.left)), args.height, args.width, True, neighbours,
+                                       crop_zoom=args.crop_zoom, colour=args.colour))
+        # The network's output is in units of 0.1 baselines, so sequences with another baseline
+        # still teach it the same thing: disparity in baseline units.
+        train = torch.utils.data.ConcatDataset(parts)
     val = StereoDataset(seq, parse_range(args.val_frames), args.height, args.width, False, False)
     model = Model(args.loss, args.encoder_width).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=args.lr)
@@ -214,7 +234,7 @@ def main(argv=None) -> None:
             lr = args.lr * (0.1 if state["step"] >= args.lr_drop_at * args.steps else 1.0)
             for g in opt.param_groups:
                 g["lr"] = lr
-            loss = compute_loss(model, batch, args.loss, not args.no_automask)
+            loss = compute_loss(model, batch, args.loss, not args.no_automask, args.smoothness)
             opt.zero_grad()
             loss.backward()
             opt.step()
