@@ -94,22 +94,59 @@ def synthetic_stereo_batch(n=4, h=64, w=96, d=4.0):
     return {"target": left, "stereo": right, "K": K, "mask": torch.ones(n, 1, h, w)}
 
 
-def test_twenty_steps_lower_the_loss():
-    from edam_training.train import Model, compute_loss
+def smooth_stereo_batch(n=4, h=64, w=96, d=8, fx=30.0, texture_px=8):
+    """A rectified pair of smooth random textures (features about ``texture_px`` wide) with a
+    constant disparity of ``d`` pixels, so the true depth is ``fx * 0.1 / d`` network units."""
+    g = torch.Generator().manual_seed(0)
+    base = torch.rand(n, 3, h // texture_px, (w + 32) // texture_px, generator=g)
+    big = torch.nn.functional.interpolate(base, size=(h, w + 32), mode="bicubic", align_corners=False).clamp(0, 1)
+    left = big[..., 16 : 16 + w]
+    right = big[..., 16 + d : 16 + d + w]  # u_r = u_l - d
+    K = torch.tensor([[fx, 0, w / 2], [0, fx, h / 2], [0, 0, 1]]).repeat(n, 1, 1)
+    return {"target": left, "stereo": right, "K": K, "mask": torch.ones(n, 1, h, w)}
 
-    torch.manual_seed(0)
-    model = Model("stereo", encoder_width=0.25)
-    opt = torch.optim.Adam(model.parameters(), lr=3e-4)
-    batch = synthetic_stereo_batch()
-    history = []
-    for _ in range(20):
-        loss = compute_loss(model, batch, "stereo")
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        history.append(float(loss.detach()))
-    # Measured 0.347 -> 0.286 (18 % lower) on this seed; 10 % is the bar.
-    assert history[-1] < 0.9 * history[0], history
+
+def test_the_stereo_loss_pulls_the_disparity_to_the_truth():
+    """What training must do, checked on the quantity itself instead of a loss margin that
+    depends on the CPU's rounding: an untrained network predicts about 15 px of disparity
+    here (sigmoid 0.5: depth 0.2 units, fx * 0.1 / 0.2 = 15 px); the pair's true disparity is
+    8 px and the texture is smooth enough (8 px features) for the photometric error to see
+    the difference. 30 Adam steps must close most of the gap (measured 15.08 -> 8.29 px and
+    loss 0.335 -> 0.184 on one and on two threads; the bar is half the gap and 20 % of loss).
+    One thread, so the run is the same whatever the machine's core count."""
+    from edam_training.networks import disp_to_depth
+    from edam_training.train import MAX_DEPTH, MIN_DEPTH, Model, compute_loss
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        torch.manual_seed(0)
+        model = Model("stereo", encoder_width=0.25)
+        opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+        fx, d = 30.0, 8
+        batch = smooth_stereo_batch(d=d, fx=fx)
+
+        def median_disparity_px():
+            with torch.no_grad():
+                disp = model.decoder(model.encoder(batch["target"]))[0]
+                _, depth = disp_to_depth(disp, MIN_DEPTH, MAX_DEPTH)
+                # Away from the borders, where the warp leaves the image.
+                return float((fx * 0.1 / depth)[..., 8:-8, 16:-16].median())
+
+        before = median_disparity_px()
+        history = []
+        for _ in range(30):
+            loss = compute_loss(model, batch, "stereo")
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            history.append(float(loss.detach()))
+        after = median_disparity_px()
+    finally:
+        torch.set_num_threads(threads)
+    assert abs(before - d) > 5, before  # the test only means something if it starts far off
+    assert abs(after - d) < 0.5 * abs(before - d), (before, after)
+    assert history[-1] < 0.8 * history[0], history
 
 
 def test_mono_loss_runs_with_the_pose_network():
