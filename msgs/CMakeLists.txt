@@ -11,6 +11,8 @@ find_package(geometry_msgs REQUIRED)
 rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/PseudoRgbd.msg"
   "msg/Keyframe.msg"
+  "msg/KeyframePose.msg"
+  "msg/KeyframePoses.msg"
   "msg/MeshChunk.msg"
   "srv/SaveMap.srv"
   "srv/ResetTracker.srv"

@@ -95,6 +95,7 @@ pub mod chunks;
 pub mod config;
 pub mod marching_cubes;
 pub mod poses;
+pub mod reintegrate;
 pub mod serialize;
 pub mod volume;
 
@@ -106,6 +107,9 @@ mod tests;
 pub use chunks::{ChunkId, ChunkMesher, MeshChunk, merge_chunks};
 pub use config::{SdfMode, TsdfConfig};
 pub use poses::{match_poses_to_frames, require_pose_for_every_frame};
+pub use reintegrate::{
+    KeyframeStore, ReintegrationConfig, ReintegrationStats, ReintegrationTotals,
+};
 pub use volume::{BLOCK_SIDE, BlockCoord, IntegrationStats, TsdfVolume, VOXELS_PER_BLOCK};
 
 use thiserror::Error;

@@ -135,6 +135,8 @@ struct FrameContext<'a> {
     max_weight: f32,
     sdf_mode: SdfMode,
     generation: u64,
+    /// Subtract the frame's observations instead of adding them.
+    deintegrate: bool,
 }
 
 /// A voxel-hashed TSDF volume. See the [module docs](super) for the maths.
@@ -283,6 +285,41 @@ impl TsdfVolume {
         depth_m: &DepthImage,
         color: Option<&Rgb8Image>,
     ) -> Result<IntegrationStats, FusionError> {
+        self.update(camera, world_from_camera, depth_m, color, false)
+    }
+
+    /// Removes what [`TsdfVolume::integrate`] added for this frame (the same camera, pose,
+    /// depth and colour): each voxel the frame observed gets its running average back without
+    /// that observation, `tsdf' = (tsdf w - x w_obs) / (w - w_obs)`, `w' = w - w_obs`, and a
+    /// voxel left with no weight is unobserved again. No block is allocated (blocks the frame
+    /// allocated stay, empty).
+    ///
+    /// This is the exact inverse (to `f32` round-off; colours to 8-bit rounding) as long as
+    /// the voxels' weights were below `max_weight`. Once a voxel's weight is capped, the
+    /// running average no longer holds its observations' sum: the inverse then removes the
+    /// frame's observation as if it were an average member of weight `w_obs` out of `w`, which
+    /// leaves a residue of the order of `w_obs / max_weight` of the difference between the
+    /// frame's value and the voxel's (measured in the fusion tests).
+    ///
+    /// Errors as for [`TsdfVolume::integrate`].
+    pub fn deintegrate(
+        &mut self,
+        camera: &PinholeCamera,
+        world_from_camera: &Pose,
+        depth_m: &DepthImage,
+        color: Option<&Rgb8Image>,
+    ) -> Result<IntegrationStats, FusionError> {
+        self.update(camera, world_from_camera, depth_m, color, true)
+    }
+
+    fn update(
+        &mut self,
+        camera: &PinholeCamera,
+        world_from_camera: &Pose,
+        depth_m: &DepthImage,
+        color: Option<&Rgb8Image>,
+        deintegrate: bool,
+    ) -> Result<IntegrationStats, FusionError> {
         check_pose(world_from_camera)?;
         check_size("depth", camera, depth_m.width(), depth_m.height())?;
         if let Some(c) = color {
@@ -290,7 +327,7 @@ impl TsdfVolume {
         }
         self.generation += 1;
         let generation = self.generation;
-        let blocks_allocated = self.allocate(camera, world_from_camera, depth_m);
+        let blocks_allocated = self.allocate(camera, world_from_camera, depth_m, !deintegrate);
         if self.config.sdf_mode == SdfMode::PointToPlane {
             fill_pixel_planes(
                 &mut self.planes,
@@ -327,6 +364,7 @@ impl TsdfVolume {
             max_weight: self.config.max_weight,
             sdf_mode: self.config.sdf_mode,
             generation,
+            deintegrate,
         };
 
         // Disjoint mutable borrows of the touched blocks: walk the block list once, in order.
@@ -360,6 +398,7 @@ impl TsdfVolume {
         camera: &PinholeCamera,
         world_from_camera: &Pose,
         depth_m: &DepthImage,
+        allocate_new: bool,
     ) -> usize {
         let height = depth_m.height() as usize;
         let width = depth_m.width() as usize;
@@ -447,6 +486,7 @@ impl TsdfVolume {
             for &c in coords {
                 let index = match self.index.get(&c) {
                     Some(&i) => i as usize,
+                    None if !allocate_new => continue,
                     None => {
                         let i = self.blocks.len();
                         self.blocks.push(Box::new(Block::new(c)));
@@ -826,6 +866,33 @@ fn update_block(block: &mut Block, ctx: &FrameContext<'_>) -> usize {
                 }
                 let idx = local_index(i, j, k);
                 let w = block.weight[idx];
+                if ctx.deintegrate {
+                    if w <= 0.0 {
+                        continue;
+                    }
+                    let new_w = w - w_obs;
+                    // Below a thousandth of an observation the voxel was this frame's alone
+                    // (round-off, or a residue of the cap): unobserved again.
+                    if new_w <= 1e-3 {
+                        block.tsdf[idx] = 1.0;
+                        block.weight[idx] = 0.0;
+                        block.color[idx] = [0; 3];
+                    } else {
+                        block.tsdf[idx] =
+                            ((block.tsdf[idx] * w - tsdf * w_obs) / new_w).clamp(-1.0, 1.0);
+                        if let Some(colors) = ctx.color {
+                            let c_obs = colors[pixel];
+                            let c = &mut block.color[idx];
+                            for ch in 0..3 {
+                                let v = (c[ch] as f32 * w - c_obs[ch] as f32 * w_obs) / new_w;
+                                c[ch] = (v.clamp(0.0, 255.0) + 0.5) as u8;
+                            }
+                        }
+                        block.weight[idx] = new_w;
+                    }
+                    updated += 1;
+                    continue;
+                }
                 let new_w = w + w_obs;
                 block.tsdf[idx] = (block.tsdf[idx] * w + tsdf * w_obs) / new_w;
                 if let Some(colors) = ctx.color {

@@ -197,6 +197,14 @@ const DEFINITIONS: &[(&str, &str)] = &[
         "edam_msgs/msg/MeshChunk",
         include_str!("../../msgs/msg/MeshChunk.msg"),
     ),
+    (
+        "edam_msgs/msg/KeyframePose",
+        include_str!("../../msgs/msg/KeyframePose.msg"),
+    ),
+    (
+        "edam_msgs/msg/KeyframePoses",
+        include_str!("../../msgs/msg/KeyframePoses.msg"),
+    ),
 ];
 
 const PRIMITIVES: &[&str] = &[

@@ -373,6 +373,26 @@ impl Keyframe {
     pub const STATUS_REANCHORED: u8 = 2;
 }
 
+/// `edam_msgs/KeyframePose`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct KeyframePose {
+    /// The keyframe ([`Keyframe::keyframe_id`]).
+    pub keyframe_id: u32,
+    /// `map_from_camera`.
+    pub pose: PoseMsg,
+}
+
+/// `edam_msgs/KeyframePoses`: keyframe poses moved by the tracker's keyframe graph.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct KeyframePoses {
+    /// Stamp (when the graph was optimised) and map frame.
+    pub header: Header,
+    /// Map epoch of the keyframes.
+    pub map_epoch: u32,
+    /// The moved keyframes' new poses.
+    pub poses: Vec<KeyframePose>,
+}
+
 /// `edam_msgs/MeshChunk`.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct MeshChunk {

@@ -120,6 +120,10 @@ macro_rules! dispatch {
                 type $T = msgs::MeshChunk;
                 Some($body)
             }
+            "edam_msgs/msg/KeyframePoses" => {
+                type $T = msgs::KeyframePoses;
+                Some($body)
+            }
             _ => None,
         }
     };

@@ -17,7 +17,10 @@ use super::diag::{LEVEL_OK, LEVEL_WARN, NodeStats, log_limited};
 use super::runtime::{NodeRuntime, interval, shutdown_signal, tokio_runtime, wall_ms_since};
 use super::topics::{self, publish};
 use crate::fusion::serialize::UnsealedMap;
-use crate::fusion::{ChunkMesher, MeshChunk, TsdfConfig, TsdfVolume, merge_chunks};
+use crate::fusion::{
+    ChunkMesher, KeyframeStore, MeshChunk, ReintegrationConfig, ReintegrationStats, TsdfConfig,
+    TsdfVolume, merge_chunks,
+};
 use crate::geometry::{Pose, TriangleMesh};
 use crate::msgs::convert::RgbdFrame;
 use crate::msgs::{self, Header};
@@ -55,6 +58,9 @@ pub struct FusionNodeConfig {
     pub mesh_out: String,
     /// Folder for `SaveMap` requests with an empty path.
     pub output_dir: String,
+    /// Following the keyframe poses the tracker's graph corrects (`/edam/keyframe_poses`):
+    /// keyframes kept, thresholds, budget.
+    pub reintegration: ReintegrationConfig,
 }
 
 impl Default for FusionNodeConfig {
@@ -72,6 +78,7 @@ impl Default for FusionNodeConfig {
             resume: true,
             mesh_out: String::new(),
             output_dir: ".".into(),
+            reintegration: ReintegrationConfig::default(),
         }
     }
 }
@@ -87,6 +94,9 @@ impl FusionNodeConfig {
         self.tsdf
             .validate()
             .map_err(|e| bad("tsdf", e.to_string()))?;
+        self.reintegration
+            .validate()
+            .map_err(|e| bad("reintegration", e.to_string()))?;
         ChunkMesher::new(self.chunk_size_blocks)
             .map_err(|e| bad("chunk_size_blocks", e.to_string()))?;
         for (name, v) in [
@@ -279,6 +289,8 @@ pub struct FusionCore {
     dirty_since_snapshot: bool,
     changed_since_marker: bool,
     pending_deletions: Vec<MeshChunk>,
+    /// The fused keyframes, for re-integration at corrected poses.
+    store: KeyframeStore,
 }
 
 /// What a keyframe did.
@@ -300,7 +312,9 @@ impl FusionCore {
     pub fn new(config: FusionNodeConfig) -> Result<Self, RosError> {
         let volume = TsdfVolume::new(config.tsdf)?;
         let mesher = ChunkMesher::new(config.chunk_size_blocks)?;
+        let store = KeyframeStore::new(config.reintegration)?;
         Ok(Self {
+            store,
             config,
             volume,
             mesher,
@@ -317,6 +331,9 @@ impl FusionCore {
 
     /// Continues from a snapshot.
     pub fn restore(&mut self, s: Snapshot) {
+        // The snapshot has the volume, not the keyframes: what it holds can no longer follow
+        // pose corrections.
+        self.store.clear();
         self.volume = s.volume;
         self.mesher.reset();
         self.chunks.clear();
@@ -362,7 +379,9 @@ impl FusionCore {
             }
             self.keyframes_missed += u64::from(keyframe_id - last - 1);
         }
-        self.volume.integrate(
+        self.store.fuse(
+            &mut self.volume,
+            keyframe_id,
             &frame.camera,
             world_from_camera,
             &frame.depth_m,
@@ -390,8 +409,36 @@ impl FusionCore {
         self.last_keyframe_id = Some(keyframe_id);
     }
 
+    /// New poses of keyframes of map `map_epoch` (from the tracker's keyframe graph): those
+    /// that moved beyond the thresholds are queued for re-integration. Updates for another
+    /// map are ignored (false).
+    pub fn keyframe_poses(&mut self, map_epoch: u32, poses: &[(u32, Pose)]) -> bool {
+        if self.map_epoch != Some(map_epoch) {
+            return false;
+        }
+        self.store.update_poses(poses);
+        true
+    }
+
+    /// Re-integrates queued keyframes as far as the budget accrued up to `now_s` (monotonic
+    /// seconds) allows; the changed chunks go out with the next re-mesh.
+    pub fn reintegrate(&mut self, now_s: f64) -> ReintegrationStats {
+        let s = self.store.step(&mut self.volume, now_s);
+        if s.reintegrated > 0 {
+            self.dirty_since_snapshot = true;
+            self.changed_since_marker = true;
+        }
+        s
+    }
+
+    /// The keyframe store (for its counters).
+    pub fn keyframe_store(&self) -> &KeyframeStore {
+        &self.store
+    }
+
     fn start_map(&mut self, map_epoch: u32) -> Result<(), RosError> {
         self.volume = TsdfVolume::new(self.config.tsdf)?;
+        self.store.clear();
         // The old map's chunks go out empty with the next remesh, so viewers drop them.
         self.pending_deletions = self.mesher.clear_published();
         self.chunks.clear();
@@ -499,6 +546,7 @@ async fn run_async(
     let mut rt = NodeRuntime::start("fusion", options, &net, use_sim_time)?;
     let node = &mut rt.node;
     let keyframe_sub = topics::subscription::<msgs::Keyframe>(node, &topics::KEYFRAME)?;
+    let poses_sub = topics::subscription::<msgs::KeyframePoses>(node, &topics::KEYFRAME_POSES)?;
     let chunk_pub = topics::publisher::<msgs::MeshChunk>(node, &topics::MAP_CHUNK)?;
     let marker_pub = topics::publisher::<msgs::Marker>(node, &topics::MESH_MARKER)?;
     let status_pub = topics::publisher::<msgs::DiagnosticArray>(node, &topics::STATUS)?;
@@ -508,6 +556,10 @@ async fn run_async(
     let mut stats = NodeStats::new("fusion");
     stats.status(LEVEL_OK, "waiting for keyframes");
     let mut keyframes = std::pin::pin!(keyframe_sub.async_stream());
+    let mut pose_updates = std::pin::pin!(poses_sub.async_stream());
+    // Re-integrations are spent from the budget on this tick, after waiting keyframes.
+    let mut reintegrate_tick = interval(0.1);
+    let mut reintegrated_at: Option<std::time::Instant> = None;
     let mut status_tick = interval(config.status_period_s);
     let mut marker_tick = interval(if config.marker_period_s > 0.0 {
         config.marker_period_s
@@ -572,6 +624,13 @@ async fn run_async(
                 stats.update_rates(rt.uptime_s());
                 stats.set("blocks", core.volume().block_count());
                 stats.set("memory_bytes", core.volume().memory_bytes());
+                stats.set("keyframes_kept", core.keyframe_store().len());
+                stats.set("keyframes_kept_bytes", core.keyframe_store().memory_bytes());
+                stats.set("reintegration_queue", core.keyframe_store().queued());
+                let t = core.keyframe_store().totals();
+                stats.set("pose_updates_applied", t.pose_updates);
+                stats.set("pose_updates_unknown", t.pose_updates_unknown);
+                stats.set("pose_updates_below_threshold", t.pose_updates_below_threshold);
                 stats.set("map_epoch", core.map_epoch.map_or("none".to_string(), |e| e.to_string()));
                 stats.add("keyframes_missed", core.keyframes_missed.saturating_sub(stats.count("keyframes_missed")));
                 let level = if stats.count("malformed_keyframes") + stats.count("keyframes_refused") > 0 { LEVEL_WARN } else { LEVEL_OK };
@@ -639,10 +698,39 @@ async fn run_async(
                 }
                 Err(e) => { stats.add("malformed_keyframes", 1); log_limited(stats.count("malformed_keyframes"), "undecodable /edam/keyframe dropped", &format!("{e:?}")); }
             },
+            Some(r) = pose_updates.next() => match r {
+                Ok((m, _)) => {
+                    stats.add("pose_updates_received", 1);
+                    let poses: Result<Vec<(u32, Pose)>, _> = m.poses.iter().map(|p| Pose::try_from(&p.pose).map(|pose| (p.keyframe_id, pose))).collect();
+                    match poses {
+                        Ok(poses) => {
+                            if !core.keyframe_poses(m.map_epoch, &poses) {
+                                stats.add("pose_updates_other_map", 1);
+                            }
+                        }
+                        Err(e) => { stats.add("malformed_pose_updates", 1); log_limited(stats.count("malformed_pose_updates"), "malformed /edam/keyframe_poses dropped", &e); }
+                    }
+                }
+                Err(e) => { stats.add("malformed_pose_updates", 1); log_limited(stats.count("malformed_pose_updates"), "undecodable /edam/keyframe_poses dropped", &format!("{e:?}")); }
+            },
             _ = std::future::ready(()), if remesh_due => {
                 remesh_pending = false;
                 last_remesh_cost = remesh_now(&mut core, &rt, &config, &chunk_pub, &mut stats, pending_latency_from.take());
                 last_remesh = Some(std::time::Instant::now());
+                if let Some(t) = reintegrated_at.take() {
+                    stats.latency("reintegration_to_chunk", t.elapsed().as_secs_f64() * 1e3);
+                }
+            }
+            _ = reintegrate_tick.tick(), if core.keyframe_store().queued() > 0 => {
+                let start = std::time::Instant::now();
+                let s = core.reintegrate(rt.uptime_s());
+                if s.reintegrated > 0 {
+                    stats.latency("reintegrate", start.elapsed().as_secs_f64() * 1e3 / s.reintegrated as f64);
+                    stats.add("keyframes_reintegrated", s.reintegrated as u64);
+                    remesh_pending = true;
+                    reintegrated_at.get_or_insert(start);
+                }
+                stats.set("reintegration_queue", s.queued);
             }
             // Wakes the loop when a deferred re-mesh falls due and no keyframe comes to do it.
             _ = remesh_tick.tick(), if remesh_pending => {}

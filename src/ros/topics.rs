@@ -26,6 +26,7 @@ messages!(
     msgs::Clock,
     msgs::PseudoRgbd,
     msgs::Keyframe,
+    msgs::KeyframePoses,
     msgs::MeshChunk,
     msgs::SaveMapRequest,
     msgs::SaveMapResponse,
@@ -68,6 +69,9 @@ pub enum QosKind {
     Tf,
     /// Keyframes: reliable, keep last 64 (bounded; the fusion node counts gaps by id).
     Keyframe,
+    /// Keyframe pose updates: reliable, keep last 16 (each lists every keyframe moved since
+    /// its last update, so a newer message supersedes what an older one said).
+    KeyframePoses,
     /// Map chunks: reliable, transient local, keep last 256 (late viewers get recent chunks).
     MapChunk,
     /// Diagnostics: reliable, keep last 10.
@@ -92,6 +96,7 @@ impl QosKind {
             Self::Pose => (Reliability::BestEffort, Durability::Volatile, 10),
             Self::Tf => (reliable, Durability::Volatile, 100),
             Self::Keyframe => (reliable, Durability::Volatile, 64),
+            Self::KeyframePoses => (reliable, Durability::Volatile, 16),
             Self::MapChunk => (reliable, Durability::TransientLocal, 256),
             Self::Status => (reliable, Durability::Volatile, 10),
             Self::Clock => (Reliability::BestEffort, Durability::Volatile, 1),
@@ -187,6 +192,14 @@ topic!(
     "Keyframes for the fusion."
 );
 topic!(
+    KEYFRAME_POSES,
+    "/edam/keyframe_poses",
+    "edam_msgs",
+    "KeyframePoses",
+    KeyframePoses,
+    "Keyframe poses moved by the tracker's keyframe graph (drift correction)."
+);
+topic!(
     MAP_CHUNK,
     "/edam/map_chunk",
     "edam_msgs",
@@ -220,7 +233,7 @@ topic!(
 );
 
 /// Every topic above.
-pub const ALL: [TopicSpec; 13] = [
+pub const ALL: [TopicSpec; 14] = [
     IMAGE,
     CAMERA_INFO,
     SENSOR_DEPTH,
@@ -230,6 +243,7 @@ pub const ALL: [TopicSpec; 13] = [
     PATH,
     TF,
     KEYFRAME,
+    KEYFRAME_POSES,
     MAP_CHUNK,
     MESH_MARKER,
     STATUS,

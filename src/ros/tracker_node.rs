@@ -58,6 +58,9 @@ pub struct TrackerNodeConfig {
     /// ... or when tracking took at least this share of the period's wall time (the frame
     /// time is near the frame period: the next burst of images will be skipped).
     pub overload_busy_fraction: f64,
+    /// Niceness of the keyframe graph's worker thread, relative to the tracker's (0..=19):
+    /// the graph's alignments must not take the CPU the frame-to-keyframe tracking needs.
+    pub graph_worker_nice: i32,
     /// The tracker itself.
     pub tracker: TrackerConfig,
 }
@@ -75,12 +78,8 @@ impl Default for TrackerNodeConfig {
             trajectory_out: String::new(),
             overload_skipped_fraction: 0.05,
             overload_busy_fraction: 0.9,
-            // The keyframe graph is off in the node for now: its alignments run in the
-            // tracking loop. 60 s Hamlyn runs of `edam bench pipeline --depth network`:
-            // image-to-pose p99 38 ms without it, 95 ms with all of a keyframe's alignments at
-            // once, 57 ms with one per frame (`alignments_per_frame: 1`, the node's setting);
-            // and with the network's depth, whose scale changes from keyframe to keyframe, it
-            // was not shown to help. `tracker.graph.enabled: true` turns it on.
+            graph_worker_nice: 10,
+            // See node_graph_settings.
             tracker: TrackerConfig {
                 graph: node_graph_settings(),
                 ..TrackerConfig::default()
@@ -112,6 +111,9 @@ impl TrackerNodeConfig {
         if self.history_frames == 0 {
             return Err(bad("history_frames", "must be at least 1"));
         }
+        if !(0..=19).contains(&self.graph_worker_nice) {
+            return Err(bad("graph_worker_nice", "must be a niceness in 0..=19"));
+        }
         for (name, v) in [
             ("overload_skipped_fraction", self.overload_skipped_fraction),
             ("overload_busy_fraction", self.overload_busy_fraction),
@@ -127,10 +129,15 @@ impl TrackerNodeConfig {
     }
 }
 
-/// The node's keyframe graph settings: off, and one alignment per frame when turned on.
+/// The node's keyframe graph settings: on a worker thread (`on_worker`), so the keyframe
+/// alignments and the optimisation never run in the tracking loop. Before (alignments in the
+/// loop), 60 s Hamlyn runs of `edam bench pipeline --depth network` gave image-to-pose p99
+/// 38 ms without the graph, 95 ms with all of a keyframe's alignments at once and 57 ms with
+/// one per frame, so it was off. `tracker.graph.enabled` turns it on or off.
 fn node_graph_settings() -> crate::tracking::GraphSettings {
     crate::tracking::GraphSettings {
         enabled: false,
+        on_worker: true,
         alignments_per_frame: 1,
         ..Default::default()
     }
@@ -210,6 +217,51 @@ pub struct TrackerCore {
     anchored: bool,
     map_epoch: u32,
     next_keyframe_id: u32,
+    /// Keyframe id of each keyframe serial of the tracker (bounded by the graph's store), and
+    /// the pose of that keyframe last sent (in its `Keyframe` or a `KeyframePoses`).
+    keyframe_ids: std::collections::BTreeMap<u64, (u32, Pose)>,
+}
+
+/// A keyframe moved less than this since its last sent pose is not sent again (metres; and
+/// the same number in radians).
+const POSE_UPDATE_EPSILON: f64 = 1e-6;
+
+/// A graph job for the worker thread, with what the worker needs to know that the map or the
+/// camera changed.
+#[derive(Debug)]
+pub struct WorkerJob {
+    /// The core's map epoch when the job was made.
+    pub map_epoch: u32,
+    /// The camera.
+    pub camera: PinholeCamera,
+    /// The job.
+    pub job: crate::tracking::GraphJob,
+}
+
+/// What the worker hands back.
+#[derive(Debug)]
+pub struct WorkerResult {
+    /// The job's map epoch.
+    pub map_epoch: u32,
+    /// The correction.
+    pub correction: crate::tracking::GraphCorrection,
+    /// The job's pyramid, for reuse.
+    pub pyramid: crate::tracking::FramePyramid,
+    /// Wall time of the job, ms.
+    pub job_ms: f64,
+    /// The job ran with only the previous-keyframe alignment (the worker was behind).
+    pub reduced: bool,
+    /// Jobs waiting when this one started (itself included).
+    pub backlog: usize,
+}
+
+/// Keyframe poses to send after a correction was adopted.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PoseUpdate {
+    /// Map epoch.
+    pub map_epoch: u32,
+    /// `(keyframe_id, world_from_keyframe)` of each keyframe that moved.
+    pub poses: Vec<(u32, Pose)>,
 }
 
 impl TrackerCore {
@@ -226,6 +278,64 @@ impl TrackerCore {
             anchored: false,
             map_epoch,
             next_keyframe_id: 0,
+            keyframe_ids: Default::default(),
+        }
+    }
+
+    /// The newest keyframe's graph job (keyframe graph on a worker), to send to the worker.
+    pub fn take_graph_job(&mut self) -> Option<WorkerJob> {
+        let (tracker, camera) = (self.tracker.as_mut()?, self.camera?);
+        let job = tracker.take_graph_job()?;
+        Some(WorkerJob {
+            map_epoch: self.map_epoch,
+            camera,
+            job,
+        })
+    }
+
+    /// Adopts a correction from the worker (between frames): the tracker moves its frame, the
+    /// remembered poses of recent frames move with it (late depth is promoted at them), and
+    /// the keyframes that moved are returned for `/edam/keyframe_poses`. `None` for a
+    /// correction of an older map or camera.
+    pub fn adopt(&mut self, result: WorkerResult) -> Option<PoseUpdate> {
+        let tracker = self.tracker.as_mut()?;
+        if result.map_epoch != self.map_epoch {
+            return None;
+        }
+        tracker.recycle_pyramid(result.pyramid);
+        let moved = tracker.adopt_graph_correction(&result.correction)?;
+        for entry in self.history.iter_mut() {
+            entry.1 = moved * entry.1;
+        }
+        let mut poses = Vec::new();
+        for k in &result.correction.keyframe_poses {
+            let Some((id, sent)) = self.keyframe_ids.get_mut(&k.serial) else {
+                continue;
+            };
+            let d = crate::geometry::lie::se3_log(&(k.world_from_keyframe * sent.inverse()));
+            let (rad, m) = (
+                nalgebra::Vector3::new(d[0], d[1], d[2]).norm(),
+                (k.world_from_keyframe.translation.vector - sent.translation.vector).norm(),
+            );
+            if rad > POSE_UPDATE_EPSILON || m > POSE_UPDATE_EPSILON {
+                *sent = k.world_from_keyframe;
+                poses.push((*id, k.world_from_keyframe));
+            }
+        }
+        // Keyframes that left the graph's store can no longer move.
+        if let Some(oldest) = result.correction.keyframe_poses.first() {
+            self.keyframe_ids = self.keyframe_ids.split_off(&oldest.serial);
+        }
+        Some(PoseUpdate {
+            map_epoch: self.map_epoch,
+            poses,
+        })
+    }
+
+    /// Remembers keyframe `id` (just made, at `pose`) for pose updates.
+    fn note_keyframe(&mut self, id: u32, pose: Pose) {
+        if let Some(serial) = self.tracker.as_ref().and_then(|t| t.keyframe_serial()) {
+            self.keyframe_ids.insert(serial, (id, pose));
         }
     }
 
@@ -271,6 +381,7 @@ impl TrackerCore {
     fn start_epoch(&mut self) {
         self.map_epoch = self.map_epoch.wrapping_add(1);
         self.next_keyframe_id = 0;
+        self.keyframe_ids.clear();
         self.anchored = false;
         self.history.clear();
         self.frames = 0;
@@ -351,6 +462,7 @@ impl TrackerCore {
                 self.anchored = true;
                 let id = self.next_keyframe_id;
                 self.next_keyframe_id += 1;
+                self.note_keyframe(id, pose);
                 return Ok(Outcome::Promoted {
                     stamp_ns,
                     world_from_camera: pose,
@@ -368,6 +480,7 @@ impl TrackerCore {
             self.anchored = true;
             let id = self.next_keyframe_id;
             self.next_keyframe_id += 1;
+            self.note_keyframe(id, result.world_from_camera);
             Some(id)
         } else {
             None
@@ -519,6 +632,116 @@ fn stamp_ns(t: &Time) -> i64 {
     t.sec as i64 * 1_000_000_000 + t.nanosec as i64
 }
 
+/// The keyframe graph's worker thread: jobs in (from the tracking loop), corrections out (to
+/// it, through a tokio channel so the loop can `select!` on them).
+struct GraphWorker {
+    jobs: Option<std::sync::mpsc::Sender<WorkerJob>>,
+    handle: Option<std::thread::JoinHandle<()>>,
+}
+
+impl GraphWorker {
+    /// Starts the thread at `nice` below the caller's priority. The alignments run
+    /// single-threaded: the tracker's own frames use rayon's pool, and a worker job there
+    /// would hold a frame up.
+    fn start(
+        mut config: TrackerConfig,
+        nice: i32,
+        results: tokio::sync::mpsc::UnboundedSender<WorkerResult>,
+    ) -> Result<Self, RosError> {
+        config.parallel = false;
+        let (tx, rx) = std::sync::mpsc::channel::<WorkerJob>();
+        let handle = std::thread::Builder::new()
+            .name("edam-graph".into())
+            .spawn(move || {
+                // Linux: a thread id names one thread for setpriority.
+                let tid = rustix::thread::gettid();
+                if let Err(e) = rustix::process::setpriority_process(Some(tid), nice) {
+                    tracing::warn!("graph worker: cannot set niceness {nice}: {e}");
+                }
+                let mut optimiser: Option<(u32, PinholeCamera, crate::tracking::GraphOptimiser)> =
+                    None;
+                while let Ok(first) = rx.recv() {
+                    // Whatever waits is done now; all but the newest with the previous
+                    // keyframe's alignment only, so a worker that fell behind catches up.
+                    let mut batch = vec![first];
+                    batch.extend(rx.try_iter());
+                    let n = batch.len();
+                    for (i, w) in batch.into_iter().enumerate() {
+                        let start = std::time::Instant::now();
+                        let fresh = optimiser
+                            .as_ref()
+                            .is_none_or(|(e, c, _)| *e != w.map_epoch || *c != w.camera);
+                        if fresh {
+                            optimiser = Some((
+                                w.map_epoch,
+                                w.camera,
+                                crate::tracking::GraphOptimiser::new(w.camera, config.clone()),
+                            ));
+                        }
+                        let Some((_, _, opt)) = optimiser.as_mut() else {
+                            continue;
+                        };
+                        let reduced = i + 1 < n;
+                        let (correction, pyramid) =
+                            opt.run(w.job, if reduced { 1 } else { usize::MAX });
+                        let result = WorkerResult {
+                            map_epoch: w.map_epoch,
+                            correction,
+                            pyramid,
+                            job_ms: start.elapsed().as_secs_f64() * 1e3,
+                            reduced,
+                            backlog: n - i,
+                        };
+                        if results.send(result).is_err() {
+                            return;
+                        }
+                    }
+                }
+            })
+            .map_err(|e| RosError::create("graph worker thread", e))?;
+        Ok(Self {
+            jobs: Some(tx),
+            handle: Some(handle),
+        })
+    }
+
+    fn send(&self, job: WorkerJob) -> bool {
+        self.jobs.as_ref().is_some_and(|tx| tx.send(job).is_ok())
+    }
+}
+
+impl Drop for GraphWorker {
+    fn drop(&mut self) {
+        // Closing the channel ends the thread after its current job.
+        self.jobs = None;
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
+}
+
+fn keyframe_poses_msg(
+    config: &TrackerNodeConfig,
+    stamp: Time,
+    update: &PoseUpdate,
+) -> msgs::KeyframePoses {
+    msgs::KeyframePoses {
+        header: Header {
+            stamp,
+            frame_id: config.map_frame.clone(),
+        },
+        map_epoch: update.map_epoch,
+        poses: update
+            .poses
+            .iter()
+            .map(|(id, p)| msgs::KeyframePose {
+                keyframe_id: *id,
+                pose: pose_msg(p),
+            })
+            .collect(),
+    }
+}
+
 /// How long a depth request waits for depth before it is sent again.
 const DEPTH_REQUEST_TIMEOUT: std::time::Duration = std::time::Duration::from_millis(500);
 
@@ -547,6 +770,7 @@ async fn run_async(
     let path_pub = topics::publisher::<msgs::Path>(node, &topics::PATH)?;
     let tf_pub = topics::publisher::<msgs::TfMessage>(node, &topics::TF)?;
     let keyframe_pub = topics::publisher::<msgs::Keyframe>(node, &topics::KEYFRAME)?;
+    let poses_pub = topics::publisher::<msgs::KeyframePoses>(node, &topics::KEYFRAME_POSES)?;
     let status_pub = topics::publisher::<msgs::DiagnosticArray>(node, &topics::STATUS)?;
     let request_pub = topics::publisher::<msgs::Header>(node, &topics::DEPTH_WANTED)?;
     let reset_server = topics::server::<msgs::ResetTrackerRequest, msgs::ResetTrackerResponse>(
@@ -593,6 +817,23 @@ async fn run_async(
     let mut load_since_s = rt.uptime_s();
     let mut frame_status = (LEVEL_WARN, "waiting for camera_info and depth".to_string());
     let mut last_overloaded = false;
+
+    // The keyframe graph off the tracking loop: keyframes go to the worker, corrections come
+    // back through `corrections` and are adopted between frames.
+    let (results_tx, mut corrections) = tokio::sync::mpsc::unbounded_channel::<WorkerResult>();
+    let graph = &config.tracker.graph;
+    let worker = if graph.enabled && graph.on_worker {
+        Some(GraphWorker::start(
+            config.tracker.clone(),
+            config.graph_worker_nice,
+            results_tx,
+        )?)
+    } else {
+        drop(results_tx);
+        None
+    };
+    let mut jobs_in_flight = 0u64;
+    let mut backlog_max = 0usize;
 
     let mut images = std::pin::pin!(image_sub.async_stream());
     let mut infos = std::pin::pin!(info_sub.async_stream());
@@ -719,6 +960,38 @@ async fn run_async(
                 }
                 Err(e) => { stats.add("malformed_depth", 1); log_limited(stats.count("malformed_depth"), "undecodable /edam/depth dropped", &format!("{e:?}")); }
             },
+            Some(result) = corrections.recv() => {
+                jobs_in_flight = jobs_in_flight.saturating_sub(1);
+                stats.add("graph_jobs_done", 1);
+                stats.latency("graph_job", result.job_ms);
+                if result.reduced {
+                    stats.add("graph_jobs_reduced", 1);
+                }
+                backlog_max = backlog_max.max(result.backlog);
+                stats.set("graph_backlog_max", backlog_max);
+                let update = result.correction.update;
+                let totals = result.correction.totals;
+                let start = std::time::Instant::now();
+                if let Some(u) = core.adopt(result) {
+                    stats.latency("graph_adopt", start.elapsed().as_secs_f64() * 1e3);
+                    stats.set("graph_window_edges", totals.window_edges);
+                    stats.set("graph_loop_edges", totals.loop_edges);
+                    stats.set("graph_fallback_edges", totals.fallback_edges);
+                    stats.latency("graph_correction_mm", update.correction_m * 1e3);
+                    if !u.poses.is_empty() {
+                        stats.add("keyframe_pose_updates", 1);
+                        stats.add("keyframe_poses_sent", u.poses.len() as u64);
+                        if topics::has_subscribers(&poses_pub, &rt.node) {
+                            let m = keyframe_poses_msg(&config, newest_stamp, &u);
+                            if let Err(e) = publish(&poses_pub, &topics::KEYFRAME_POSES, m) { tracing::warn!("{e}"); }
+                        } else {
+                            stats.add("keyframe_pose_updates_unsent_no_subscriber", 1);
+                        }
+                    }
+                } else {
+                    stats.add("graph_corrections_stale", 1);
+                }
+            }
             _ = service_tick.tick() => {
                 while let Ok(Some((id, _req))) = reset_server.receive_request() {
                     core.reset();
@@ -768,6 +1041,17 @@ async fn run_async(
                 let header = rt.header(&config.map_frame);
                 if let Err(e) = publish(&status_pub, &topics::STATUS, stats.to_message(header)) { tracing::warn!("{e}"); }
                 tracing::debug!("{}", stats.summary());
+            }
+        }
+        if let Some(w) = worker.as_ref()
+            && let Some(job) = core.take_graph_job()
+        {
+            if w.send(job) {
+                jobs_in_flight += 1;
+                stats.add("graph_jobs", 1);
+                stats.set("graph_jobs_in_flight", jobs_in_flight);
+            } else {
+                stats.add("graph_worker_gone", 1);
             }
         }
         if !core.wants_depth() {
@@ -1148,6 +1432,68 @@ mod tests {
             core.rgbd(FRAME_NS, &c1, &d1).unwrap(),
             Outcome::Dropped(DropReason::Stale)
         );
+    }
+
+    /// The graph-on-a-worker protocol of the core, without the thread: keyframes become jobs,
+    /// corrections come back as keyframe ids and poses; a reset makes old ones stale.
+    #[test]
+    fn graph_jobs_come_back_as_keyframe_pose_updates() {
+        let cam = camera(128, 96);
+        let plane = TexturedPlane::default();
+        let mut cfg = TrackerConfig {
+            parallel: false,
+            ..TrackerConfig::default()
+        };
+        cfg.graph.enabled = true;
+        cfg.graph.on_worker = true;
+        cfg.keyframe = KeyframePolicy::FixedInterval { every: 3 };
+        let mut core = TrackerCore::new(cfg.clone(), 30, 7);
+        core.set_camera(cam).unwrap();
+        let mut optimiser = crate::tracking::GraphOptimiser::new(cam, cfg);
+        let mut results = Vec::new();
+        let mut ids = Vec::new();
+        for i in 0..20i64 {
+            let p = Pose::from_parts(
+                Translation3::new(0.0003 * i as f64, 0.0001 * i as f64, 0.0),
+                UnitQuaternion::from_scaled_axis(nalgebra::Vector3::new(
+                    0.0,
+                    0.001 * i as f64,
+                    0.0,
+                )),
+            );
+            let (c, d) = render(&plane, &cam, &p, 1.0, 0.0);
+            let Outcome::Tracked(t) = core.rgbd(i * 33_000_000, &c, &d).unwrap() else {
+                panic!("frame {i}")
+            };
+            ids.extend(t.keyframe_id);
+            if let Some(job) = core.take_graph_job() {
+                assert_eq!(job.map_epoch, 7);
+                let (correction, pyramid) = optimiser.run(job.job, usize::MAX);
+                results.push(WorkerResult {
+                    map_epoch: job.map_epoch,
+                    correction,
+                    pyramid,
+                    job_ms: 0.0,
+                    reduced: false,
+                    backlog: 1,
+                });
+            }
+            // Adopted one frame late, as from a worker.
+            if results.len() > 1 {
+                let r = results.remove(0);
+                let u = core.adopt(r).expect("same map");
+                assert_eq!(u.map_epoch, 7);
+                for (id, pose) in &u.poses {
+                    assert!(ids.contains(id), "{id} is a keyframe id");
+                    assert!(crate::geometry::lie::pose_is_finite(pose));
+                }
+            }
+        }
+        assert!(ids.len() >= 6, "{ids:?}");
+        // A correction made before a reset is stale.
+        let stale = results.pop().expect("one left");
+        core.reset();
+        assert!(core.adopt(stale).is_none());
     }
 
     #[test]

@@ -198,6 +198,11 @@ pub struct GraphSettings {
     /// Keyframe-to-keyframe alignment stops at this pyramid level (0 = full resolution): the
     /// alignments run in the tracker's loop, several per keyframe, and level 1 costs a quarter.
     pub finest_level: u32,
+    /// The alignments and the optimisation run elsewhere (the tracker node's worker thread):
+    /// the tracker only hands each new keyframe out (`Tracker::take_graph_job`) and adopts the
+    /// corrections between frames (`Tracker::adopt_graph_correction`);
+    /// `alignments_per_frame` is then unused.
+    pub on_worker: bool,
 }
 
 impl Default for GraphSettings {
@@ -216,6 +221,7 @@ impl Default for GraphSettings {
             wide_edge_weight: 1.0,
             alignments_per_frame: 0,
             finest_level: 0,
+            on_worker: false,
         }
     }
 }

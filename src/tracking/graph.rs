@@ -1,22 +1,42 @@
 //! The keyframe store and pose graph of the tracker's drift correction (see
 //! [`GraphSettings`](super::GraphSettings)). The alignment itself is the tracker's own
-//! coarse-to-fine optimisation (`Tracker::optimise_against`); this module keeps the keyframes'
-//! points, their graph nodes and their latest poses, and picks the candidates to align to.
+//! coarse-to-fine optimisation (`Aligner`); this module keeps the keyframes' points, their
+//! graph nodes and their latest poses, picks the candidates to align to, and runs one new
+//! keyframe's alignments and the optimisation ([`GraphOptimiser`]).
+//!
+//! The optimiser owns everything it needs, so it can run where the tracker is not: the
+//! tracker either drives it itself, between frames ([`GraphSettings::on_worker`] off), or
+//! hands each new keyframe out as a [`GraphJob`] ([`Tracker::take_graph_job`]) to be run on
+//! another thread, and adopts the returned [`GraphCorrection`] between two frames
+//! ([`Tracker::adopt_graph_correction`]).
+//!
+//! A keyframe enters the graph *relative to its parent* (the keyframe made before it): its
+//! initial pose is `world_from_parent (graph) * parent_from_keyframe (tracker)`. The tracker
+//! and the graph may then disagree on where the parent is (corrections still in flight), and
+//! the new node still starts where the tracker's relative motion puts it.
+//!
+//! [`Tracker::take_graph_job`]: super::Tracker::take_graph_job
+//! [`Tracker::adopt_graph_correction`]: super::Tracker::adopt_graph_correction
 
 use std::collections::{BTreeMap, VecDeque};
 
-use nalgebra::Matrix6;
+use nalgebra::{Matrix6, Vector3};
 
-use crate::geometry::pose_graph::{NodeId, PoseGraph};
+use crate::geometry::lie::pose_is_finite;
+use crate::geometry::pose_graph::{NodeId, PoseGraph, PoseGraphOptions};
 use crate::geometry::{PinholeCamera, Pose};
 
-use super::pyramid::KeyPoint;
+use super::TrackerConfig;
+use super::pyramid::{FramePyramid, KeyPoint};
+use super::step::AffineBrightness;
+use super::tracker::Aligner;
 
 /// A keyframe kept for alignment: its points (per level) and its graph node. The pyramid is
 /// not kept: a new keyframe is the "current" image of the alignment, old ones only give
 /// points, so a stored keyframe costs its points (about 150 kB at 640x480), not its images.
 #[derive(Debug, Clone)]
 pub(crate) struct StoredKeyframe {
+    pub serial: u64,
     pub frame_index: usize,
     pub node: NodeId,
     pub points: Vec<Vec<KeyPoint>>,
@@ -63,6 +83,8 @@ pub(crate) struct KeyframeGraph {
     /// keyframes dropped from the store stay as they were last optimised).
     pub poses: BTreeMap<usize, Pose>,
     pub totals: GraphTotals,
+    /// Graph node of each stored keyframe, by serial.
+    pub nodes: BTreeMap<u64, NodeId>,
 }
 
 impl KeyframeGraph {
@@ -86,7 +108,9 @@ impl KeyframeGraph {
             return;
         }
         while self.stored.len() > max {
-            self.stored.pop_front();
+            if let Some(k) = self.stored.pop_front() {
+                self.nodes.remove(&k.serial);
+            }
         }
         if let Some(first) = self.stored.front() {
             self.graph.remove_nodes_before(first.node);
@@ -141,4 +165,384 @@ pub(crate) fn fallback_information() -> Matrix6<f64> {
         1.0 / (st * st),
         1.0 / (st * st),
     ))
+}
+
+/// A new keyframe for the graph: what [`GraphOptimiser`] needs to align it to the stored
+/// keyframes, owned, so that it can be sent to another thread.
+#[derive(Debug, Clone)]
+pub struct GraphJob {
+    /// The map (a tracker reset starts a new one; the optimiser then forgets the old graph).
+    pub map: u64,
+    /// The keyframe's serial number in its map (0, 1, ...; one per keyframe the tracker made).
+    pub serial: u64,
+    /// Its frame index.
+    pub frame_index: usize,
+    /// Its pose in the tracker's frame when it was made.
+    pub world_from_keyframe: Pose,
+    /// The keyframe made before it (its serial) and that one's pose in the tracker's frame at
+    /// the same moment: the graph places the new keyframe relative to it.
+    pub parent: Option<(u64, Pose)>,
+    /// The keyframe's selected points, per level.
+    pub(crate) points: Vec<Vec<KeyPoint>>,
+    /// The keyframe's pyramid (grey, gradients, depth): the "current" image of its
+    /// alignments. Handed back with the correction for reuse.
+    pub pyramid: FramePyramid,
+}
+
+/// One keyframe's pose after an optimisation.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct KeyframePose {
+    /// Serial number in its map.
+    pub serial: u64,
+    /// Frame index.
+    pub frame_index: usize,
+    /// The optimised pose.
+    pub world_from_keyframe: Pose,
+}
+
+/// What the graph did for one [`GraphJob`].
+#[derive(Debug, Clone)]
+pub struct GraphCorrection {
+    /// The job's map.
+    pub map: u64,
+    /// The job's keyframe.
+    pub serial: u64,
+    /// Its frame index.
+    pub frame_index: usize,
+    /// Its optimised pose.
+    pub world_from_keyframe: Pose,
+    /// Edges added, alignments refused, how far the optimisation moved it.
+    pub update: GraphUpdate,
+    /// The poses of every keyframe still in the graph, oldest first (the job's included).
+    pub keyframe_poses: Vec<KeyframePose>,
+    /// Totals of the graph over the map.
+    pub totals: GraphTotals,
+}
+
+/// The alignments of a new keyframe still to run, and what they found so far.
+#[derive(Debug)]
+struct Pending {
+    map: u64,
+    serial: u64,
+    frame_index: usize,
+    node: NodeId,
+    /// The keyframe's initial pose in the graph.
+    before: Pose,
+    /// The previous keyframe's node.
+    previous: Option<NodeId>,
+    /// An alignment to the previous keyframe became an edge.
+    previous_linked: bool,
+    candidates: VecDeque<(NodeId, bool)>,
+    update: GraphUpdate,
+}
+
+/// The keyframe graph and its optimisation, independent of the tracker: keyframes go in
+/// ([`GraphOptimiser::run`], or [`GraphOptimiser::begin`], [`GraphOptimiser::align_one`],
+/// [`GraphOptimiser::finish`] for a tracker that spreads the alignments over frames), and
+/// corrected poses come out.
+#[derive(Debug)]
+pub struct GraphOptimiser {
+    config: TrackerConfig,
+    camera: PinholeCamera,
+    graph: KeyframeGraph,
+    map: u64,
+    pending: Option<Pending>,
+}
+
+impl GraphOptimiser {
+    /// An empty graph for keyframes of `camera`, with `config`'s graph and alignment settings.
+    pub fn new(camera: PinholeCamera, config: TrackerConfig) -> Self {
+        Self {
+            config,
+            camera,
+            graph: KeyframeGraph::default(),
+            map: 0,
+            pending: None,
+        }
+    }
+
+    /// Forgets every keyframe.
+    pub fn clear(&mut self) {
+        self.graph.clear();
+        self.pending = None;
+    }
+
+    /// The latest pose of every keyframe of the current map, by frame index.
+    pub fn keyframe_poses(&self) -> &BTreeMap<usize, Pose> {
+        &self.graph.poses
+    }
+
+    /// Totals over the current map.
+    pub fn totals(&self) -> GraphTotals {
+        self.graph.totals
+    }
+
+    /// Aligns `job`'s keyframe to at most `max_alignments` stored keyframes (the previous one
+    /// first) and optimises the graph. A worker that falls behind passes 1 for all but the
+    /// newest of its waiting jobs: each keyframe still joins the graph, linked to its
+    /// predecessor, and the wide and loop edges are kept for the newest.
+    pub fn run(&mut self, job: GraphJob, max_alignments: usize) -> (GraphCorrection, FramePyramid) {
+        self.begin(&job);
+        let mut done = 0;
+        while done < max_alignments && self.align_one(&job.pyramid) {
+            done += 1;
+        }
+        if let Some(p) = self.pending.as_mut() {
+            p.candidates.clear();
+        }
+        let correction = self.finish();
+        (correction, job.pyramid)
+    }
+
+    /// Adds the job's keyframe to the graph and plans its alignments (its pyramid is not
+    /// kept: pass it to [`GraphOptimiser::align_one`]). Anything still pending is finished
+    /// first (its correction is returned).
+    pub fn begin(&mut self, job: &GraphJob) -> Option<GraphCorrection> {
+        let previous = if self.pending.is_some() {
+            // Without the pyramid the remaining alignments cannot run: optimise with the
+            // edges found so far.
+            if let Some(p) = self.pending.as_mut() {
+                p.candidates.clear();
+            }
+            Some(self.finish())
+        } else {
+            None
+        };
+        if job.map != self.map {
+            self.clear();
+            self.map = job.map;
+        }
+        let settings = self.config.graph;
+        // Placed relative to its parent, where the graph has the parent now.
+        let before = match job.parent {
+            Some((parent, world_from_parent_tracked)) => self
+                .graph
+                .nodes
+                .get(&parent)
+                .and_then(|&n| self.graph.graph.pose(n).ok())
+                .map_or(job.world_from_keyframe, |world_from_parent| {
+                    world_from_parent
+                        * world_from_parent_tracked.inverse()
+                        * job.world_from_keyframe
+                }),
+            None => job.world_from_keyframe,
+        };
+        let fixed = self.graph.stored.is_empty();
+        let Ok(node) = self.graph.graph.add_node(before, fixed) else {
+            return previous;
+        };
+        let n_stored = self.graph.stored.len();
+        let window_start = n_stored.saturating_sub(settings.window.max(1));
+        let mut candidates: VecDeque<(NodeId, bool)> = (window_start..n_stored)
+            .rev()
+            .map(|i| (self.graph.stored[i].node, false))
+            .collect();
+        if settings.loop_candidates > 0 && window_start > 0 {
+            let camera = self.camera;
+            let mut loops: Vec<(f64, NodeId)> = (0..window_start)
+                .filter_map(|i| {
+                    let k = &self.graph.stored[i];
+                    let pose = self.graph.graph.pose(k.node).ok()?;
+                    let coarse = k.points.last()?;
+                    let o = predicted_overlap(&camera, coarse, &(before.inverse() * pose));
+                    (o >= settings.min_loop_overlap).then_some((o, k.node))
+                })
+                .collect();
+            loops.sort_by(|a, b| b.0.total_cmp(&a.0));
+            candidates.extend(
+                loops
+                    .iter()
+                    .take(settings.loop_candidates)
+                    .map(|&(_, n)| (n, true)),
+            );
+        }
+        self.pending = Some(Pending {
+            map: job.map,
+            serial: job.serial,
+            frame_index: job.frame_index,
+            node,
+            before,
+            previous: self.graph.stored.back().map(|k| k.node),
+            previous_linked: n_stored == 0,
+            candidates,
+            update: GraphUpdate::default(),
+        });
+        self.graph.stored.push_back(StoredKeyframe {
+            serial: job.serial,
+            frame_index: job.frame_index,
+            node,
+            points: job.points.clone(),
+        });
+        self.graph.nodes.insert(job.serial, node);
+        previous
+    }
+
+    /// Whether a keyframe's alignments are planned and not yet finished.
+    pub fn has_pending(&self) -> bool {
+        self.pending.is_some()
+    }
+
+    /// Whether alignments are still planned for the pending keyframe.
+    pub fn has_candidates(&self) -> bool {
+        self.pending
+            .as_ref()
+            .is_some_and(|p| !p.candidates.is_empty())
+    }
+
+    /// Aligns the pending keyframe (whose pyramid is `pyramid`) to its next candidate and adds
+    /// the edge when it passes the gates. False when no candidate was left.
+    pub fn align_one(&mut self, pyramid: &FramePyramid) -> bool {
+        let settings = self.config.graph;
+        let Some(pending) = self.pending.as_mut() else {
+            return false;
+        };
+        let Some((old_node, is_loop)) = pending.candidates.pop_front() else {
+            return false;
+        };
+        let (new_node, before, previous) = (pending.node, pending.before, pending.previous);
+        let Some(k) = self.graph.stored.iter().find(|k| k.node == old_node) else {
+            return true;
+        };
+        let Ok(world_from_old) = self.graph.graph.pose(old_node) else {
+            return true;
+        };
+        let initial = before.inverse() * world_from_old;
+        let use_depth = settings.depth_term && pyramid.has_depth();
+        let aligner = Aligner {
+            config: &self.config,
+        };
+        let (estimate, _affine, ne, condition, _) = aligner.optimise_against(
+            pyramid,
+            &k.points,
+            initial,
+            AffineBrightness::default(),
+            use_depth,
+            settings.finest_level as usize,
+        );
+        let s = &self.config.status;
+        let rms = if ne.valid > 0 {
+            (ne.sum_sq_residual / ne.valid as f64).sqrt()
+        } else {
+            f64::INFINITY
+        };
+        let inlier_ratio = ne.inliers as f64 / ne.in_view.max(1) as f64;
+        let moved = crate::geometry::lie::se3_log(&(estimate * initial.inverse()));
+        let (moved_rad, moved_m) = (
+            Vector3::new(moved[0], moved[1], moved[2]).norm(),
+            Vector3::new(moved[3], moved[4], moved[5]).norm(),
+        );
+        let gate = if is_loop { 2.0 } else { 1.0 };
+        let passes = ne.valid >= s.min_valid_points
+            && inlier_ratio >= settings.min_inlier_ratio
+            && rms <= s.degraded_rms_residual
+            && condition.is_finite()
+            && condition <= s.degraded_condition
+            && moved_rad <= gate * settings.max_correction_rad
+            && moved_m <= gate * settings.max_correction_m
+            && pose_is_finite(&estimate);
+        let is_previous = Some(old_node) == previous;
+        let mut added = false;
+        if passes {
+            // The normal equations are mean-normalised; the alignment's information is the
+            // summed Hessian over the residual variance (2 x the mean robust cost).
+            let h = ne.hessian.fixed_view::<6, 6>(0, 0).into_owned() * ne.valid as f64
+                / (2.0 * ne.mean_cost()).max(1.0);
+            let mut omega = information_from_left_hessian(&estimate, &h);
+            if !is_previous {
+                omega *= settings.wide_edge_weight;
+            }
+            let robust = is_loop.then_some(settings.loop_huber);
+            added = self
+                .graph
+                .graph
+                .add_edge(old_node, new_node, estimate, omega, robust)
+                .is_ok();
+        }
+        if let Some(p) = self.pending.as_mut() {
+            if !added {
+                p.update.rejected += 1;
+            } else if is_loop {
+                p.update.loop_edges += 1;
+            } else {
+                p.update.window_edges += 1;
+                p.previous_linked |= is_previous;
+            }
+        }
+        true
+    }
+
+    /// Adds the fallback edge if the chain broke and optimises; the pending keyframe's
+    /// candidates not yet aligned are dropped. Returns the poses.
+    pub fn finish(&mut self) -> GraphCorrection {
+        let Some(pending) = self.pending.take() else {
+            return GraphCorrection {
+                map: self.map,
+                serial: 0,
+                frame_index: 0,
+                world_from_keyframe: Pose::identity(),
+                update: GraphUpdate::default(),
+                keyframe_poses: Vec::new(),
+                totals: self.graph.totals,
+            };
+        };
+        let mut update = pending.update;
+        let node = pending.node;
+        if !pending.previous_linked
+            && let Some(prev) = pending.previous
+            && let Ok(world_from_prev) = self.graph.graph.pose(prev)
+        {
+            // No alignment to the previous keyframe passed: keep the chain with the tracked
+            // relative pose, weakly.
+            let measured = pending.before.inverse() * world_from_prev;
+            if self
+                .graph
+                .graph
+                .add_edge(prev, node, measured, fallback_information(), None)
+                .is_ok()
+            {
+                self.graph.totals.fallback_edges += 1;
+            }
+        }
+        if update.window_edges + update.loop_edges > 0 {
+            let options = PoseGraphOptions {
+                max_iterations: 20,
+                cost_tolerance: 1e-9,
+                ..Default::default()
+            };
+            if self.graph.graph.optimise(&options).is_err() {
+                self.graph.totals.failed_optimisations += 1;
+            }
+        }
+        self.graph.refresh_poses();
+        let keyframe_poses = self
+            .graph
+            .stored
+            .iter()
+            .filter_map(|k| {
+                Some(KeyframePose {
+                    serial: k.serial,
+                    frame_index: k.frame_index,
+                    world_from_keyframe: self.graph.graph.pose(k.node).ok()?,
+                })
+            })
+            .collect();
+        let after = self.graph.graph.pose(node).unwrap_or(pending.before);
+        self.graph.trim(self.config.graph.max_stored);
+        let c = crate::geometry::lie::se3_log(&(after * pending.before.inverse()));
+        update.correction_rad = Vector3::new(c[0], c[1], c[2]).norm();
+        update.correction_m = (after.translation.vector - pending.before.translation.vector).norm();
+        self.graph.totals.keyframes += 1;
+        self.graph.totals.window_edges += u64::from(update.window_edges);
+        self.graph.totals.loop_edges += u64::from(update.loop_edges);
+        self.graph.totals.rejected += u64::from(update.rejected);
+        GraphCorrection {
+            map: pending.map,
+            serial: pending.serial,
+            frame_index: pending.frame_index,
+            world_from_keyframe: after,
+            update,
+            keyframe_poses,
+            totals: self.graph.totals,
+        }
+    }
 }

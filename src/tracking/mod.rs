@@ -34,7 +34,9 @@ pub use config::{
     GraphSettings, KeyframePolicy, LevelSettings, RobustLoss, StatusThresholds, StepControl,
     TrackerConfig,
 };
-pub use graph::{GraphTotals, GraphUpdate};
+pub use graph::{
+    GraphCorrection, GraphJob, GraphOptimiser, GraphTotals, GraphUpdate, KeyframePose,
+};
 pub use pyramid::{FramePyramid, KeyPoint, Keyframe};
 pub use step::{
     AffineBrightness, DepthTerm, Dofs, NormalEquations, PhotometricTerm, ResidualTerm, StepInputs,

@@ -505,57 +505,100 @@ fn late_depth_is_promoted_at_the_tracked_pose() {
 /// Out and back over the same texture with noisy depth (as a stereo scope's): the keyframe
 /// graph's window and loop edges must at least
 /// halve the error of the final pose (which is the first pose again).
-#[test]
-fn the_keyframe_graph_halves_the_drift_of_a_revisit() {
+/// How the revisit test runs the keyframe graph.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum GraphMode {
+    Off,
+    /// In the tracker, all of a keyframe's alignments at once.
+    InLoop,
+    /// On a "worker": each job run at once and adopted before the next frame.
+    WorkerNow,
+    /// On a "worker" that lags: each correction adopted `n` frames after its job.
+    WorkerLate(usize),
+}
+
+/// Out and back over the same texture with noisy depth (as a stereo scope's); returns the
+/// final pose's translation and rotation error, the graph totals and every pose.
+fn revisit(mode: GraphMode) -> (f64, f64, GraphTotals, Vec<(usize, Pose)>) {
     let cam = camera(128, 96);
     let plane = TexturedPlane::default();
     let step = motion([0.5, 0.25, 0.1], [0.003, -0.002, 0.001]);
     let n = 60usize;
-    let run = |graph: bool| -> (f64, f64, GraphTotals) {
-        let mut cfg = sequential(TrackerConfig::default());
-        cfg.graph.enabled = graph;
-        let mut tracker = Tracker::new(cam, cfg).expect("valid");
-        let mut gt = Pose::identity();
-        let mut last = Pose::identity();
-        for i in 0..n {
-            let (c, mut d) = render(&plane, &cam, &gt, 1.0, 0.0);
-            // Deterministic per-pixel noise of up to +-1 mm (stereo-like; fresh every frame).
-            for (j, v) in d.data_mut().iter_mut().enumerate() {
-                let h = (j as u64 ^ ((i as u64) << 32)).wrapping_mul(0x9E37_79B9_7F4A_7C15);
-                *v += ((h >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 0.002;
-            }
-            let r = tracker
-                .track(&FrameInput {
-                    frame_index: i,
-                    timestamp_s: i as f64 * 0.04,
-                    color: &c,
-                    depth_m: Some(&d),
-                })
-                .expect("sizes");
-            assert_ne!(r.status, TrackingStatus::Lost, "frame {i}: {r:?}");
-            // The graph's final estimate of this frame: its keyframe's latest pose.
-            last = match r.keyframe_index {
-                Some(k) if !r.is_keyframe => {
-                    tracker
-                        .keyframe_poses()
-                        .get(&k)
-                        .copied()
-                        .unwrap_or(r.world_from_camera)
-                        * r.keyframe_from_camera
-                }
-                _ => r.world_from_camera,
-            };
-            if i + 1 < n / 2 {
-                gt *= step;
-            } else if i + 1 < n {
-                gt *= step.inverse();
-            }
+    let mut cfg = sequential(TrackerConfig::default());
+    cfg.graph.enabled = mode != GraphMode::Off;
+    cfg.graph.on_worker = matches!(mode, GraphMode::WorkerNow | GraphMode::WorkerLate(_));
+    let mut tracker = Tracker::new(cam, cfg.clone()).expect("valid");
+    let mut optimiser = GraphOptimiser::new(cam, cfg);
+    let mut in_flight: std::collections::VecDeque<(usize, GraphCorrection)> = Default::default();
+    let mut gt = Pose::identity();
+    let mut last = Pose::identity();
+    let mut poses = Vec::new();
+    for i in 0..n {
+        let (c, mut d) = render(&plane, &cam, &gt, 1.0, 0.0);
+        // Deterministic per-pixel noise of up to +-1 mm (stereo-like; fresh every frame).
+        for (j, v) in d.data_mut().iter_mut().enumerate() {
+            let h = (j as u64 ^ ((i as u64) << 32)).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+            *v += ((h >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 0.002;
         }
-        let (rot_deg, t_m) = pose_error(&last, &gt);
-        (t_m, rot_deg, tracker.graph_totals())
-    };
-    let (t_off, r_off, _) = run(false);
-    let (t_on, r_on, totals) = run(true);
+        // Corrections that are due are adopted between frames, as the node does.
+        while in_flight.front().is_some_and(|(due, _)| *due <= i) {
+            let (_, c) = in_flight.pop_front().expect("front");
+            assert!(tracker.adopt_graph_correction(&c).is_some());
+        }
+        let r = tracker
+            .track(&FrameInput {
+                frame_index: i,
+                timestamp_s: i as f64 * 0.04,
+                color: &c,
+                depth_m: Some(&d),
+            })
+            .expect("sizes");
+        assert_ne!(r.status, TrackingStatus::Lost, "frame {i}: {r:?}");
+        if let Some(job) = tracker.take_graph_job() {
+            let (correction, pyramid) = optimiser.run(job, usize::MAX);
+            tracker.recycle_pyramid(pyramid);
+            let delay = match mode {
+                GraphMode::WorkerLate(k) => k,
+                _ => 0,
+            };
+            in_flight.push_back((i + 1 + delay, correction));
+        }
+        // The graph's final estimate of this frame: its keyframe's latest pose.
+        last = match r.keyframe_index {
+            Some(k) if !r.is_keyframe => {
+                tracker
+                    .keyframe_poses()
+                    .get(&k)
+                    .copied()
+                    .unwrap_or(r.world_from_camera)
+                    * r.keyframe_from_camera
+            }
+            _ => r.world_from_camera,
+        };
+        // A keyframe's own pose is reported before (worker) or after (in the tracker) its
+        // correction; the frames between keyframes are comparable.
+        if !r.is_keyframe {
+            poses.push((i, r.world_from_camera));
+        }
+        if i + 1 < n / 2 {
+            gt *= step;
+        } else if i + 1 < n {
+            gt *= step.inverse();
+        }
+    }
+    for (_, c) in in_flight {
+        tracker.adopt_graph_correction(&c);
+    }
+    let (rot_deg, t_m) = pose_error(&last, &gt);
+    (t_m, rot_deg, tracker.graph_totals(), poses)
+}
+
+/// The graph's window and loop edges must at least halve the error of the final pose of the
+/// revisit (which is the first pose again).
+#[test]
+fn the_keyframe_graph_halves_the_drift_of_a_revisit() {
+    let (t_off, r_off, _, _) = revisit(GraphMode::Off);
+    let (t_on, r_on, totals, _) = revisit(GraphMode::InLoop);
     eprintln!(
         "revisit: final error {:.4} mm / {r_on:.4} deg with the graph, {:.4} mm / {r_off:.4} deg without ({totals:?})",
         t_on * 1e3,
@@ -569,5 +612,39 @@ fn the_keyframe_graph_halves_the_drift_of_a_revisit() {
     assert!(
         r_on <= r_off.max(0.01),
         "rotation {r_on} deg vs {r_off} deg"
+    );
+}
+
+/// The graph on a worker whose corrections come back before the next frame is the graph in
+/// the tracker, pose for pose (to round-off: the worker's path composes the correction once
+/// more, and the optimisations' stopping rules amplify 1e-16 differences to about 1e-8); one
+/// that lags by a few frames still halves the drift.
+#[test]
+fn the_graph_on_a_worker_matches_the_graph_in_the_tracker() {
+    let (t_in, _, totals_in, poses_in) = revisit(GraphMode::InLoop);
+    let (t_now, _, totals_now, poses_now) = revisit(GraphMode::WorkerNow);
+    assert_eq!(totals_in, totals_now);
+    assert_eq!(poses_in.len(), poses_now.len());
+    for ((i, a), (j, b)) in poses_in.iter().zip(&poses_now) {
+        assert_eq!(i, j, "the same frames are keyframes");
+        let (rot_deg, t_m) = pose_error(a, b);
+        assert!(
+            t_m < 1e-7 && rot_deg < 1e-4,
+            "frame {i}: {t_m} m {rot_deg} deg"
+        );
+    }
+    assert!((t_in - t_now).abs() < 1e-7);
+    let (t_off, _, _, _) = revisit(GraphMode::Off);
+    let (t_late, _, totals_late, _) = revisit(GraphMode::WorkerLate(3));
+    eprintln!(
+        "revisit final error: off {:.4} mm, in the tracker {:.4} mm, worker 3 frames late {:.4} mm ({totals_late:?})",
+        t_off * 1e3,
+        t_in * 1e3,
+        t_late * 1e3
+    );
+    assert!(totals_late.loop_edges > 0, "{totals_late:?}");
+    assert!(
+        t_late <= 0.5 * t_off,
+        "late worker {t_late} m, off {t_off} m"
     );
 }

@@ -19,17 +19,13 @@
 use nalgebra::{Translation3, UnitQuaternion, Vector3};
 
 use crate::geometry::lie::{pose_is_finite, se3_exp};
-use crate::geometry::pose_graph::{NodeId, PoseGraphOptions};
 use crate::geometry::{PinholeCamera, Pose, Vector6};
 use crate::image::{DepthImage, Rgb8Image};
-use std::collections::VecDeque;
+use std::collections::BTreeMap;
 
 use super::TrackingError;
 use super::config::{KeyframePolicy, RobustLoss, StepControl, TrackerConfig};
-use super::graph::{
-    GraphTotals, GraphUpdate, KeyframeGraph, StoredKeyframe, fallback_information,
-    information_from_left_hessian, predicted_overlap,
-};
+use super::graph::{GraphCorrection, GraphJob, GraphOptimiser, GraphTotals, GraphUpdate};
 use super::pyramid::{FramePyramid, KeyPoint, Keyframe};
 use super::step::{
     AffineBrightness, DepthTerm, Dofs, NormalEquations, PhotometricTerm, ResidualTerm, StepInputs,
@@ -131,28 +127,28 @@ pub struct Tracker {
     before_previous_t_s: f64,
     affine: AffineBrightness,
     keyframe_wanted: bool,
-    graph: KeyframeGraph,
+    /// The keyframe graph when it runs in the tracker (`graph.on_worker` off).
+    graph: GraphOptimiser,
     last_graph_update: Option<GraphUpdate>,
-    /// The current keyframe's alignments still to run (see `begin_graph`).
-    pending_graph: Option<PendingGraph>,
-    /// The graph node of the current keyframe.
-    keyframe_node: Option<NodeId>,
     /// A graph update finished since the last result was returned.
     graph_update_ready: bool,
-}
-
-/// The alignments of a new keyframe still to run, and what they found so far.
-#[derive(Debug)]
-struct PendingGraph {
-    node: NodeId,
-    /// The keyframe's pose when its alignments were planned.
-    before: Pose,
-    /// The previous keyframe's node.
-    previous: Option<NodeId>,
-    /// An alignment to the previous keyframe became an edge.
-    previous_linked: bool,
-    candidates: VecDeque<(NodeId, bool)>,
-    update: GraphUpdate,
+    /// The map number (a reset starts a new one) and the serial of the next keyframe in it.
+    map: u64,
+    next_serial: u64,
+    /// Serial of the current keyframe.
+    keyframe_serial: Option<u64>,
+    /// Poses of the keyframes not yet corrected by the graph, in the tracker's current frame
+    /// (each adopted correction moves them), by serial: the newest is the parent of the next
+    /// keyframe.
+    live_poses: BTreeMap<u64, (usize, Pose)>,
+    /// The latest pose of every keyframe of the map by frame index.
+    keyframe_poses: BTreeMap<usize, Pose>,
+    /// Graph totals as of the last adopted correction.
+    graph_totals: GraphTotals,
+    /// With `graph.on_worker`: the new keyframe's job, until taken.
+    outbox: Option<GraphJob>,
+    /// Pyramids handed back by the graph worker, reused for the next keyframes.
+    spare_pyramids: Vec<FramePyramid>,
 }
 
 impl Tracker {
@@ -170,7 +166,6 @@ impl Tracker {
             });
         }
         Ok(Self {
-            config,
             camera,
             current: FramePyramid::new(),
             keyframe: Keyframe::default(),
@@ -183,11 +178,18 @@ impl Tracker {
             before_previous_t_s: f64::NAN,
             affine: AffineBrightness::default(),
             keyframe_wanted: false,
-            graph: KeyframeGraph::default(),
+            graph: GraphOptimiser::new(camera, config.clone()),
+            config,
             last_graph_update: None,
-            pending_graph: None,
-            keyframe_node: None,
             graph_update_ready: false,
+            map: 0,
+            next_serial: 0,
+            keyframe_serial: None,
+            live_poses: BTreeMap::new(),
+            keyframe_poses: BTreeMap::new(),
+            graph_totals: GraphTotals::default(),
+            outbox: None,
+            spare_pyramids: Vec::new(),
         })
     }
 
@@ -259,15 +261,22 @@ impl Tracker {
         self.before_previous = None;
         self.affine = AffineBrightness::default();
         self.graph.clear();
-        self.pending_graph = None;
-        self.keyframe_node = None;
         self.graph_update_ready = false;
+        // A new map: corrections of the old one still in flight are ignored, and a worker's
+        // optimiser forgets its graph on the first job of the new map.
+        self.map += 1;
+        self.next_serial = 0;
+        self.keyframe_serial = None;
+        self.live_poses.clear();
+        self.keyframe_poses.clear();
+        self.graph_totals = GraphTotals::default();
+        self.outbox = None;
     }
 
     /// The latest pose of every keyframe of the current map by frame index: with the keyframe
     /// graph on, these are the drift-corrected poses (they change as the graph is optimised).
-    pub fn keyframe_poses(&self) -> &std::collections::BTreeMap<usize, Pose> {
-        &self.graph.poses
+    pub fn keyframe_poses(&self) -> &BTreeMap<usize, Pose> {
+        &self.keyframe_poses
     }
 
     /// Runs the current keyframe's pending alignments and optimises the graph now (at the end
@@ -277,9 +286,79 @@ impl Tracker {
         self.graph_update_ready = false;
     }
 
-    /// Totals of the keyframe graph over this map.
+    /// Totals of the keyframe graph over this map (as of the last correction adopted).
     pub fn graph_totals(&self) -> GraphTotals {
-        self.graph.totals
+        self.graph_totals
+    }
+
+    /// The serial number (0, 1, ... in the current map) of the current keyframe.
+    pub fn keyframe_serial(&self) -> Option<u64> {
+        self.keyframe_serial
+    }
+
+    /// With `graph.on_worker`: the newest keyframe's graph job, to run with a
+    /// [`GraphOptimiser`] (on another thread) and hand back with
+    /// [`Tracker::adopt_graph_correction`]. Take it after every frame: a keyframe whose job is
+    /// not taken before the next keyframe is made never joins the graph.
+    pub fn take_graph_job(&mut self) -> Option<GraphJob> {
+        self.outbox.take()
+    }
+
+    /// Gives a pyramid back (from a finished [`GraphJob`]) for the next keyframes to reuse.
+    pub fn recycle_pyramid(&mut self, pyramid: FramePyramid) {
+        if self.spare_pyramids.len() < 2 {
+            self.spare_pyramids.push(pyramid);
+        }
+    }
+
+    /// Adopts a graph correction, between two frames: the whole live frame of the tracker
+    /// (the current keyframe, the keyframes still waiting for the graph, the motion model) is
+    /// moved rigidly by the correction of the corrected keyframe, `world_from_keyframe (graph)
+    /// * world_from_keyframe (tracker)^-1`, so tracking continues relative to the corrected
+    /// keyframe and nothing relative changes. Returns that rigid move (poses the caller holds
+    /// in the tracker's frame, such as recently tracked frames, should move with it), or
+    /// `None` for a correction of an old map (before a reset), which is ignored. Corrections
+    /// must come in the order the jobs were taken.
+    pub fn adopt_graph_correction(&mut self, correction: &GraphCorrection) -> Option<Pose> {
+        if correction.map != self.map {
+            return None;
+        }
+        for k in &correction.keyframe_poses {
+            self.keyframe_poses
+                .insert(k.frame_index, k.world_from_keyframe);
+        }
+        self.graph_totals = correction.totals;
+        self.last_graph_update = Some(correction.update);
+        self.graph_update_ready = true;
+        let Some(&(_, tracked)) = self.live_poses.get(&correction.serial) else {
+            return Some(Pose::identity());
+        };
+        let moved = correction.world_from_keyframe * tracked.inverse();
+        // The corrected keyframe is no longer live; the newer ones move with it.
+        self.live_poses = self
+            .live_poses
+            .split_off(&correction.serial)
+            .into_iter()
+            .map(|(serial, (frame, pose))| (serial, (frame, moved * pose)))
+            .collect();
+        if let Some(entry) = self.live_poses.get_mut(&correction.serial) {
+            entry.1 = correction.world_from_keyframe;
+        }
+        // Keep the newest (the next keyframe's parent); the older corrected ones can go.
+        let newest = self.live_poses.keys().next_back().copied();
+        self.live_poses
+            .retain(|&s, _| s > correction.serial || Some(s) == newest);
+        for (_, (frame, pose)) in self.live_poses.iter() {
+            self.keyframe_poses.insert(*frame, *pose);
+        }
+        self.keyframe_poses
+            .insert(correction.frame_index, correction.world_from_keyframe);
+        if self.has_keyframe {
+            self.keyframe.world_from_keyframe = moved * self.keyframe.world_from_keyframe;
+        }
+        self.previous = self.previous.map(|p| moved * p);
+        self.before_previous = self.before_previous.map(|p| moved * p);
+        Some(moved)
     }
 
     /// What the keyframe graph did for the most recent keyframe (`None` before the first, or
@@ -528,8 +607,11 @@ impl Tracker {
         if !self.current.has_depth() {
             self.current.add_depth(depth)?;
         }
-        // The previous keyframe's pending alignments need its images: finish them first.
-        self.finish_graph();
+        // The previous keyframe's pending alignments need its images: finish them first. The
+        // correction moves the tracker's frame, and the new keyframe's pose, tracked in the
+        // old frame, with it.
+        let moved = self.finish_graph();
+        let world_from_camera = moved * world_from_camera;
         // Swap buffers so that neither pyramid reallocates.
         std::mem::swap(&mut self.current, &mut self.keyframe.pyramid);
         self.keyframe.frame_index = frame.frame_index;
@@ -541,230 +623,77 @@ impl Tracker {
         self.keyframe_age = 0;
         self.keyframe_first_cost = None;
         self.affine = AffineBrightness::default();
-        self.keyframe_node = None;
-        if ok && self.config.graph.enabled {
-            self.begin_graph();
-        } else if ok {
-            self.graph
-                .poses
-                .insert(frame.frame_index, world_from_camera);
+        self.keyframe_serial = None;
+        if !ok {
+            return Ok(false);
         }
-        Ok(ok)
+        let serial = self.next_serial;
+        self.next_serial += 1;
+        self.keyframe_serial = Some(serial);
+        self.keyframe_poses
+            .insert(frame.frame_index, world_from_camera);
+        if self.config.graph.enabled {
+            let parent = self.live_poses.last_key_value().map(|(&s, &(_, p))| (s, p));
+            self.live_poses
+                .insert(serial, (frame.frame_index, world_from_camera));
+            let on_worker = self.config.graph.on_worker;
+            let pyramid = if on_worker {
+                // The tracker needs only the keyframe's points from here on: its pyramid goes
+                // to the worker, and a spare takes its place.
+                let spare = self.spare_pyramids.pop().unwrap_or_default();
+                std::mem::replace(&mut self.keyframe.pyramid, spare)
+            } else {
+                FramePyramid::new()
+            };
+            let job = GraphJob {
+                map: self.map,
+                serial,
+                frame_index: frame.frame_index,
+                world_from_keyframe: world_from_camera,
+                parent,
+                points: self.keyframe.points.clone(),
+                pyramid,
+            };
+            if on_worker {
+                self.outbox = Some(job);
+            } else {
+                self.graph.begin(&job);
+                if self.config.graph.alignments_per_frame == 0 {
+                    // All at once: the keyframe (and the motion model) move now.
+                    self.finish_graph();
+                }
+            }
+        }
+        Ok(true)
     }
 
-    /// Adds the new keyframe (now `self.keyframe`) to the graph and plans its alignments to
-    /// the recent keyframes and to loop candidates. With `alignments_per_frame` 0 they all
-    /// run now and the graph is optimised at once; otherwise that many run after each
-    /// tracked frame ([`Tracker::track`]) and the graph is optimised after the last one, so a
-    /// live tracker never stalls on a keyframe. Pending work is finished before the next
-    /// keyframe replaces this one's images.
-    fn begin_graph(&mut self) {
-        let settings = self.config.graph;
-        let before = self.keyframe.world_from_keyframe;
-        let fixed = self.graph.stored.is_empty();
-        let Ok(node) = self.graph.graph.add_node(before, fixed) else {
-            return;
-        };
-        self.keyframe_node = Some(node);
-        let n_stored = self.graph.stored.len();
-        let window_start = n_stored.saturating_sub(settings.window.max(1));
-        let mut candidates: VecDeque<(NodeId, bool)> = (window_start..n_stored)
-            .rev()
-            .map(|i| (self.graph.stored[i].node, false))
-            .collect();
-        if settings.loop_candidates > 0 && window_start > 0 {
-            let camera = self.camera;
-            let mut loops: Vec<(f64, NodeId)> = (0..window_start)
-                .filter_map(|i| {
-                    let k = &self.graph.stored[i];
-                    let pose = self.graph.graph.pose(k.node).ok()?;
-                    let coarse = k.points.last()?;
-                    let o = predicted_overlap(&camera, coarse, &(before.inverse() * pose));
-                    (o >= settings.min_loop_overlap).then_some((o, k.node))
-                })
-                .collect();
-            loops.sort_by(|a, b| b.0.total_cmp(&a.0));
-            candidates.extend(
-                loops
-                    .iter()
-                    .take(settings.loop_candidates)
-                    .map(|&(_, n)| (n, true)),
-            );
-        }
-        self.pending_graph = Some(PendingGraph {
-            node,
-            before,
-            previous: self.graph.stored.back().map(|k| k.node),
-            previous_linked: n_stored == 0,
-            candidates,
-            update: GraphUpdate::default(),
-        });
-        self.graph.stored.push_back(StoredKeyframe {
-            frame_index: self.keyframe.frame_index,
-            node,
-            points: self.keyframe.points.clone(),
-        });
-        if settings.alignments_per_frame == 0 {
-            self.finish_graph();
-        }
-    }
-
-    /// Runs up to `budget` pending alignments (all when `budget` is `usize::MAX`) and, when
-    /// none is left, optimises the graph and moves the keyframe.
+    /// Runs up to `budget` of the pending keyframe's alignments (all when `budget` is
+    /// `usize::MAX`) and, when none is left, optimises the graph and moves the keyframe.
     fn advance_graph(&mut self, budget: usize) {
+        if !self.graph.has_pending() {
+            return;
+        }
         for _ in 0..budget {
-            if !self.align_one() {
+            if !self.graph.align_one(&self.keyframe.pyramid) {
                 break;
             }
         }
-        if self
-            .pending_graph
-            .as_ref()
-            .is_some_and(|p| p.candidates.is_empty())
-        {
+        if !self.graph.has_candidates() {
             self.finish_graph();
         }
     }
 
-    /// Aligns the current keyframe to its next candidate and adds the edge when it passes the
-    /// gates. False when no candidate was left.
-    fn align_one(&mut self) -> bool {
-        let settings = self.config.graph;
-        let Some(pending) = self.pending_graph.as_mut() else {
-            return false;
-        };
-        let Some((old_node, is_loop)) = pending.candidates.pop_front() else {
-            return false;
-        };
-        let (new_node, before, previous) = (pending.node, pending.before, pending.previous);
-        let Some(k) = self.graph.stored.iter().find(|k| k.node == old_node) else {
-            return true;
-        };
-        let Ok(world_from_old) = self.graph.graph.pose(old_node) else {
-            return true;
-        };
-        let initial = before.inverse() * world_from_old;
-        let use_depth = settings.depth_term && self.keyframe.pyramid.has_depth();
-        let (estimate, _affine, ne, condition, _) = self.optimise_against(
-            &self.keyframe.pyramid,
-            &k.points,
-            initial,
-            AffineBrightness::default(),
-            use_depth,
-            settings.finest_level as usize,
-        );
-        let s = &self.config.status;
-        let rms = if ne.valid > 0 {
-            (ne.sum_sq_residual / ne.valid as f64).sqrt()
-        } else {
-            f64::INFINITY
-        };
-        let inlier_ratio = ne.inliers as f64 / ne.in_view.max(1) as f64;
-        let moved = crate::geometry::lie::se3_log(&(estimate * initial.inverse()));
-        let (moved_rad, moved_m) = (
-            Vector3::new(moved[0], moved[1], moved[2]).norm(),
-            Vector3::new(moved[3], moved[4], moved[5]).norm(),
-        );
-        let gate = if is_loop { 2.0 } else { 1.0 };
-        let passes = ne.valid >= s.min_valid_points
-            && inlier_ratio >= settings.min_inlier_ratio
-            && rms <= s.degraded_rms_residual
-            && condition.is_finite()
-            && condition <= s.degraded_condition
-            && moved_rad <= gate * settings.max_correction_rad
-            && moved_m <= gate * settings.max_correction_m
-            && pose_is_finite(&estimate);
-        let is_previous = Some(old_node) == previous;
-        let mut added = false;
-        if passes {
-            // The normal equations are mean-normalised; the alignment's information is the
-            // summed Hessian over the residual variance (2 x the mean robust cost).
-            let h = ne.hessian.fixed_view::<6, 6>(0, 0).into_owned() * ne.valid as f64
-                / (2.0 * ne.mean_cost()).max(1.0);
-            let mut omega = information_from_left_hessian(&estimate, &h);
-            if !is_previous {
-                omega *= settings.wide_edge_weight;
-            }
-            let robust = is_loop.then_some(settings.loop_huber);
-            added = self
-                .graph
-                .graph
-                .add_edge(old_node, new_node, estimate, omega, robust)
-                .is_ok();
+    /// Runs what is left of the pending keyframe's alignments, optimises and adopts the
+    /// correction; returns how it moved the tracker's frame (identity when nothing was
+    /// pending).
+    fn finish_graph(&mut self) -> Pose {
+        if !self.graph.has_pending() {
+            return Pose::identity();
         }
-        if let Some(p) = self.pending_graph.as_mut() {
-            if !added {
-                p.update.rejected += 1;
-            } else if is_loop {
-                p.update.loop_edges += 1;
-            } else {
-                p.update.window_edges += 1;
-                p.previous_linked |= is_previous;
-            }
-        }
-        true
-    }
-
-    /// Adds the fallback edge if the chain broke, optimises, and moves the keyframe and the
-    /// motion model by the correction of the keyframe.
-    fn finish_graph(&mut self) {
-        // Anything still planned runs now (the keyframe is about to be replaced, or the
-        // whole job runs at once).
-        while self.align_one() {}
-        let Some(pending) = self.pending_graph.take() else {
-            return;
-        };
-        let mut update = pending.update;
-        let node = pending.node;
-        if !pending.previous_linked
-            && let Some(prev) = pending.previous
-            && let Ok(world_from_prev) = self.graph.graph.pose(prev)
-        {
-            // No alignment to the previous keyframe passed: keep the chain with the tracked
-            // relative pose, weakly.
-            let measured = pending.before.inverse() * world_from_prev;
-            if self
-                .graph
-                .graph
-                .add_edge(prev, node, measured, fallback_information(), None)
-                .is_ok()
-            {
-                self.graph.totals.fallback_edges += 1;
-            }
-        }
-        if update.window_edges + update.loop_edges > 0 {
-            let options = PoseGraphOptions {
-                max_iterations: 20,
-                cost_tolerance: 1e-9,
-                ..Default::default()
-            };
-            if self.graph.graph.optimise(&options).is_err() {
-                self.graph.totals.failed_optimisations += 1;
-            }
-        }
-        self.graph.refresh_poses();
-        self.graph.trim(self.config.graph.max_stored);
-        // The correction of the keyframe since its alignments were planned (the tracker has
-        // used `self.keyframe.world_from_keyframe`, unchanged, in between).
-        let before = self.keyframe.world_from_keyframe;
-        let after = self.graph.graph.pose(node).unwrap_or(before);
-        let correction = after * before.inverse();
-        let c = crate::geometry::lie::se3_log(&correction);
-        update.correction_rad = Vector3::new(c[0], c[1], c[2]).norm();
-        update.correction_m = (after.translation.vector - before.translation.vector).norm();
-        if self.keyframe_node == Some(node) {
-            self.keyframe.world_from_keyframe = after;
-            // The motion model's poses were relative to the uncorrected keyframe: move them
-            // with it.
-            self.previous = self.previous.map(|p| correction * p);
-            self.before_previous = self.before_previous.map(|p| correction * p);
-        }
-        self.graph.totals.keyframes += 1;
-        self.graph.totals.window_edges += u64::from(update.window_edges);
-        self.graph.totals.loop_edges += u64::from(update.loop_edges);
-        self.graph.totals.rejected += u64::from(update.rejected);
-        self.last_graph_update = Some(update);
-        self.graph_update_ready = true;
+        while self.graph.align_one(&self.keyframe.pyramid) {}
+        let correction = self.graph.finish();
+        self.adopt_graph_correction(&correction)
+            .unwrap_or_else(Pose::identity)
     }
 
     /// Coarse-to-fine optimisation of `current_from_keyframe`; returns the pose, the affine
@@ -774,7 +703,10 @@ impl Tracker {
         initial: Pose,
         use_depth_term: bool,
     ) -> (Pose, AffineBrightness, NormalEquations, f64, u32) {
-        self.optimise_against(
+        Aligner {
+            config: &self.config,
+        }
+        .optimise_against(
             &self.current,
             &self.keyframe.points,
             initial,
@@ -783,10 +715,18 @@ impl Tracker {
             0,
         )
     }
+}
 
+/// The coarse-to-fine optimisation on its own (the tracker's frame-to-keyframe tracking and
+/// the graph's keyframe-to-keyframe alignments), with the settings of a [`TrackerConfig`].
+pub(crate) struct Aligner<'a> {
+    pub config: &'a TrackerConfig,
+}
+
+impl Aligner<'_> {
     /// [`Tracker::optimise`] of the frame in `current` against the reference `points` (a
     /// keyframe's, per level), from `initial` (`current_from_reference`) and `affine`.
-    fn optimise_against(
+    pub(crate) fn optimise_against(
         &self,
         current: &FramePyramid,
         reference_points: &[Vec<KeyPoint>],

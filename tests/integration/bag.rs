@@ -84,6 +84,7 @@ fn cdr_golden_bytes_match_rosbags_for_every_type() {
             "edam_msgs/msg/PseudoRgbd" => check_golden::<PseudoRgbd>(name, sample),
             "edam_msgs/msg/Keyframe" => check_golden::<Keyframe>(name, sample),
             "edam_msgs/msg/MeshChunk" => check_golden::<MeshChunk>(name, sample),
+            "edam_msgs/msg/KeyframePoses" => check_golden::<KeyframePoses>(name, sample),
             "edam_msgs/srv/SaveMap_Request" => check_golden::<SaveMapRequest>(name, sample),
             "edam_msgs/srv/SaveMap_Response" => check_golden::<SaveMapResponse>(name, sample),
             "edam_msgs/srv/ResetTracker_Request" => {
@@ -112,6 +113,7 @@ fn cdr_golden_bytes_match_rosbags_for_every_type() {
         "edam_msgs/msg/PseudoRgbd",
         "edam_msgs/msg/Keyframe",
         "edam_msgs/msg/MeshChunk",
+        "edam_msgs/msg/KeyframePoses",
         "edam_msgs/srv/SaveMap_Request",
         "edam_msgs/srv/SaveMap_Response",
         "edam_msgs/srv/ResetTracker_Request",

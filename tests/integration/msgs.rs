@@ -149,6 +149,8 @@ fn edam_messages_match_msgs_folder() {
     check::<PseudoRgbd>("edam_msgs/PseudoRgbd");
     check::<Keyframe>("edam_msgs/Keyframe");
     check::<MeshChunk>("edam_msgs/MeshChunk");
+    check::<KeyframePose>("edam_msgs/KeyframePose");
+    check::<KeyframePoses>("edam_msgs/KeyframePoses");
     check_srv::<SaveMapRequest, SaveMapResponse>("SaveMap");
     check_srv::<ResetTrackerRequest, ResetTrackerResponse>("ResetTracker");
 }
