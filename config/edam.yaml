@@ -33,11 +33,13 @@ tracker:
     trajectory_out: ""        # TUM file appended frame by frame; empty: none
     overload_skipped_fraction: 0.05  # /edam/status says "overloaded" past this share of images skipped in a status period...
     overload_busy_fraction: 0.9      # ... or past this share of the period spent tracking
+    graph_worker_nice: 10     # the keyframe graph's worker thread runs this much nicer than tracking
     tracker:
       levels: 3
       graph:                  # keyframe pose graph (drift correction); see ARCHITECTURE.md
-        enabled: false        # off in the node for now (p99 57 ms with it at 30 Hz on 2 cores, 38 without)
-        alignments_per_frame: 1   # spread a keyframe's alignments over the next frames
+        enabled: false
+        on_worker: true       # alignments + optimisation on a worker thread; corrected poses on /edam/keyframe_poses
+        alignments_per_frame: 1   # (on_worker: false) spread a keyframe's alignments over the next frames
       keyframe:               # or: kind: fixed_interval, every: 2 (the original's -fr)
         kind: adaptive
         min_overlap: 0.7
@@ -63,3 +65,9 @@ fusion:
     resume: true
     mesh_out: ""              # binary PLY written at exit
     output_dir: out
+    reintegration:            # the map follows /edam/keyframe_poses (de-integrate, re-integrate)
+      enabled: true
+      reintegrations_per_s: 4.0   # budget; largest pose change first, at most 1 s of budget banked
+      min_translation_m: 0.0005   # re-integrate a keyframe moved at least this far ...
+      min_rotation_rad: 0.002     # ... or rotated this much from where it is fused
+      max_keyframes: 150          # keyframes kept (1.5 MB each at 640x480); older ones stay as fused

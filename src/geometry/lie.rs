@@ -134,6 +134,16 @@ pub fn se3_exp(xi: &Vector6) -> Pose {
     )
 }
 
+/// `pose` with its rotation quaternion scaled back to unit norm. nalgebra takes a unit
+/// quaternion's inverse as its conjugate, so a chain like `a * b.inverse() * c` multiplies
+/// any norm error instead of cancelling it; poses that are composed again and again (the
+/// tracker's frame moved by every graph correction) must be renormalised each time, or the
+/// error grows geometrically (seen: unit quaternions of norm 1742 after 50 keyframes).
+pub fn renormalised(mut pose: Pose) -> Pose {
+    pose.rotation.renormalize();
+    pose
+}
+
 /// SE(3) logarithm, `[omega; upsilon]`.
 pub fn se3_log(pose: &Pose) -> Vector6 {
     let omega = so3_log(&pose.rotation.to_rotation_matrix());

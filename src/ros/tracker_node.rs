@@ -305,7 +305,7 @@ impl TrackerCore {
         tracker.recycle_pyramid(result.pyramid);
         let moved = tracker.adopt_graph_correction(&result.correction)?;
         for entry in self.history.iter_mut() {
-            entry.1 = moved * entry.1;
+            entry.1 = crate::geometry::lie::renormalised(moved * entry.1);
         }
         let mut poses = Vec::new();
         for k in &result.correction.keyframe_poses {
@@ -1494,6 +1494,81 @@ mod tests {
         let stale = results.pop().expect("one left");
         core.reset();
         assert!(core.adopt(stale).is_none());
+    }
+
+    /// As in the live pipeline: images tracked, depth for an older frame promoted, graph
+    /// corrections adopted a few frames late. Poses stay valid and tracking is not lost.
+    #[test]
+    fn late_depth_and_late_corrections_keep_tracking() {
+        let cam = camera(128, 96);
+        let plane = TexturedPlane::default();
+        let mut cfg = TrackerConfig {
+            parallel: false,
+            ..TrackerConfig::default()
+        };
+        cfg.graph.enabled = true;
+        cfg.graph.on_worker = true;
+        let mut core = TrackerCore::new(cfg.clone(), 30, 7);
+        core.set_camera(cam).unwrap();
+        let mut optimiser = crate::tracking::GraphOptimiser::new(cam, cfg);
+        let mut results: Vec<(i64, WorkerResult)> = Vec::new();
+        let pose = |i: i64| {
+            Pose::from_parts(
+                Translation3::new(0.0002 * i as f64, 0.0001 * i as f64, 0.0),
+                UnitQuaternion::from_scaled_axis(nalgebra::Vector3::new(
+                    0.0,
+                    0.0005 * i as f64,
+                    0.0,
+                )),
+            )
+        };
+        let mut lost = 0;
+        let mut keyframes = 0;
+        for i in 0..80i64 {
+            let (c, _) = render(&plane, &cam, &pose(i), 1.0, 0.0);
+            if let Outcome::Tracked(t) = core.image(i * 33_000_000, &c).unwrap() {
+                if t.anchored && t.result.status == TrackingStatus::Lost {
+                    lost += 1;
+                }
+                let q = t.result.world_from_camera.rotation.into_inner().norm();
+                assert!((q - 1.0).abs() < 1e-9, "frame {i}: |q| = {q}");
+            }
+            if i >= 2 && core.wants_depth() {
+                let (c, d) = render(&plane, &cam, &pose(i - 2), 1.0, 0.0);
+                if let Outcome::Promoted {
+                    world_from_camera, ..
+                } = core.rgbd((i - 2) * 33_000_000, &c, &d).unwrap()
+                {
+                    keyframes += 1;
+                    let q = world_from_camera.rotation.into_inner().norm();
+                    assert!((q - 1.0).abs() < 1e-9, "keyframe at {i}: |q| = {q}");
+                }
+            }
+            if let Some(job) = core.take_graph_job() {
+                let (correction, pyramid) = optimiser.run(job.job, usize::MAX);
+                results.push((
+                    i + 4,
+                    WorkerResult {
+                        map_epoch: job.map_epoch,
+                        correction,
+                        pyramid,
+                        job_ms: 0.0,
+                        reduced: false,
+                        backlog: 1,
+                    },
+                ));
+            }
+            while results.first().is_some_and(|(due, _)| *due <= i) {
+                let (_, r) = results.remove(0);
+                let u = core.adopt(r).expect("same map");
+                for (_, p) in &u.poses {
+                    let q = p.rotation.into_inner().norm();
+                    assert!((q - 1.0).abs() < 1e-9, "update at {i}: |q| = {q}");
+                }
+            }
+        }
+        assert!(keyframes >= 8, "{keyframes} keyframes");
+        assert_eq!(lost, 0, "frames lost");
     }
 
     #[test]

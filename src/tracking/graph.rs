@@ -22,7 +22,7 @@ use std::collections::{BTreeMap, VecDeque};
 
 use nalgebra::{Matrix6, Vector3};
 
-use crate::geometry::lie::pose_is_finite;
+use crate::geometry::lie::{pose_is_finite, renormalised};
 use crate::geometry::pose_graph::{NodeId, PoseGraph, PoseGraphOptions};
 use crate::geometry::{PinholeCamera, Pose};
 
@@ -321,9 +321,11 @@ impl GraphOptimiser {
                 .get(&parent)
                 .and_then(|&n| self.graph.graph.pose(n).ok())
                 .map_or(job.world_from_keyframe, |world_from_parent| {
-                    world_from_parent
-                        * world_from_parent_tracked.inverse()
-                        * job.world_from_keyframe
+                    renormalised(
+                        world_from_parent
+                            * world_from_parent_tracked.inverse()
+                            * job.world_from_keyframe,
+                    )
                 }),
             None => job.world_from_keyframe,
         };

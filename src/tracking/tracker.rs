@@ -18,7 +18,7 @@
 
 use nalgebra::{Translation3, UnitQuaternion, Vector3};
 
-use crate::geometry::lie::{pose_is_finite, se3_exp};
+use crate::geometry::lie::{pose_is_finite, renormalised, se3_exp};
 use crate::geometry::{PinholeCamera, Pose, Vector6};
 use crate::image::{DepthImage, Rgb8Image};
 use std::collections::BTreeMap;
@@ -333,13 +333,13 @@ impl Tracker {
         let Some(&(_, tracked)) = self.live_poses.get(&correction.serial) else {
             return Some(Pose::identity());
         };
-        let moved = correction.world_from_keyframe * tracked.inverse();
+        let moved = renormalised(correction.world_from_keyframe * tracked.inverse());
         // The corrected keyframe is no longer live; the newer ones move with it.
         self.live_poses = self
             .live_poses
             .split_off(&correction.serial)
             .into_iter()
-            .map(|(serial, (frame, pose))| (serial, (frame, moved * pose)))
+            .map(|(serial, (frame, pose))| (serial, (frame, renormalised(moved * pose))))
             .collect();
         if let Some(entry) = self.live_poses.get_mut(&correction.serial) {
             entry.1 = correction.world_from_keyframe;
@@ -354,10 +354,11 @@ impl Tracker {
         self.keyframe_poses
             .insert(correction.frame_index, correction.world_from_keyframe);
         if self.has_keyframe {
-            self.keyframe.world_from_keyframe = moved * self.keyframe.world_from_keyframe;
+            self.keyframe.world_from_keyframe =
+                renormalised(moved * self.keyframe.world_from_keyframe);
         }
-        self.previous = self.previous.map(|p| moved * p);
-        self.before_previous = self.before_previous.map(|p| moved * p);
+        self.previous = self.previous.map(|p| renormalised(moved * p));
+        self.before_previous = self.before_previous.map(|p| renormalised(moved * p));
         Some(moved)
     }
 
@@ -499,7 +500,7 @@ impl Tracker {
         };
         result.condition = condition;
         result.affine = affine;
-        let world_from_camera = world_from_keyframe * current_from_keyframe.inverse();
+        let world_from_camera = renormalised(world_from_keyframe * current_from_keyframe.inverse());
         result.status = self.classify(&result, &world_from_camera);
         self.keyframe_age += 1;
         if result.status == TrackingStatus::Lost {
@@ -611,7 +612,7 @@ impl Tracker {
         // correction moves the tracker's frame, and the new keyframe's pose, tracked in the
         // old frame, with it.
         let moved = self.finish_graph();
-        let world_from_camera = moved * world_from_camera;
+        let world_from_camera = renormalised(moved * world_from_camera);
         // Swap buffers so that neither pyramid reallocates.
         std::mem::swap(&mut self.current, &mut self.keyframe.pyramid);
         self.keyframe.frame_index = frame.frame_index;
