@@ -79,6 +79,11 @@ pub struct TrackArgs {
     /// Output trajectory (TUM format, `world_from_camera`).
     #[arg(long)]
     pub out: PathBuf,
+    /// Also write the poses as the tracker returned them frame by frame, before the keyframe
+    /// graph's later corrections (what a live map fused without re-integration has; `--out`
+    /// has the final, corrected poses, which re-integration converges to).
+    #[arg(long)]
+    pub live_out: Option<PathBuf>,
     /// Per-frame statistics and a summary as JSON.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -323,6 +328,9 @@ pub fn run(args: TrackArgs) -> anyhow::Result<()> {
     // With the keyframe graph the keyframes moved after their frames were tracked: each
     // frame's final pose is its keyframe's final pose times its pose relative to it. (The
     // live node publishes the pose it had at the time; this is the offline best estimate.)
+    if let Some(path) = &args.live_out {
+        write_tum(path, &poses)?;
+    }
     let poses = if config.graph.enabled {
         tracker.flush_graph();
         let kf = tracker.keyframe_poses();

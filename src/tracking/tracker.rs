@@ -313,8 +313,9 @@ impl Tracker {
 
     /// Adopts a graph correction, between two frames: the whole live frame of the tracker
     /// (the current keyframe, the keyframes still waiting for the graph, the motion model) is
-    /// moved rigidly by the correction of the corrected keyframe, `world_from_keyframe (graph)
-    /// * world_from_keyframe (tracker)^-1`, so tracking continues relative to the corrected
+    /// moved rigidly by the correction of the corrected keyframe,
+    /// `world_from_keyframe (graph) * world_from_keyframe (tracker)^-1`, so tracking continues
+    /// relative to the corrected
     /// keyframe and nothing relative changes. Returns that rigid move (poses the caller holds
     /// in the tracker's frame, such as recently tracked frames, should move with it), or
     /// `None` for a correction of an old map (before a reset), which is ignored. Corrections

@@ -601,7 +601,7 @@ fn bag_with_every_message_type_decodes_in_rosbags() {
         w.write(&topic, T0_NS + i as u64, &golden).expect("write");
         written.push((topic, sample.clone()));
     }
-    assert_eq!(written.len(), 14);
+    assert_eq!(written.len(), 15);
     w.finish().expect("finish");
     let Some(py) = python() else { return };
     let summary = bag_check(&py, "read", &dir);

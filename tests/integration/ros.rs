@@ -739,3 +739,151 @@ fn overloaded_tracker_skips_to_the_newest_image_and_keeps_tracking() {
     // Every image not skipped got a pose but the few before the first keyframe.
     assert!(r["poses"].as_u64().unwrap() + skipped + 10 >= images, "{r}");
 }
+
+/// Keyframes of a wall 40 mm away, keyframe 2 at a pose 3 mm too far forward (its wall lands
+/// at 43 mm and drags the fused surface); then `/edam/keyframe_poses` corrects keyframe 2, and
+/// the fusion node re-integrates it and sends the changed chunks again, with the surface back
+/// at 40 mm.
+#[test]
+fn a_keyframe_pose_update_moves_the_map_and_resends_its_chunks() {
+    if !netns::enter(
+        module_path!(),
+        "a_keyframe_pose_update_moves_the_map_and_resends_its_chunks",
+    ) {
+        return;
+    }
+    use edam::geometry::{PinholeCamera, Pose};
+    use edam::msgs::convert::{camera_info, image_from_depth, image_from_rgb, pose_msg};
+    use edam::msgs::{self, Header};
+    use edam::ros::context::NetworkSettings;
+    use edam::ros::topics;
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let params = write_params(
+        d,
+        "    remesh_period_s: 0.1\n    reintegration:\n      reintegrations_per_s: 20.0\n",
+    );
+    let mut fusion = node("fusion", &params, d, "");
+    let net = NetworkSettings::loopback(0);
+    let mut rt = edam::ros::runtime::NodeRuntime::start(
+        "keyframe_source",
+        ros2_client::NodeOptions::new(),
+        &net,
+        false,
+    )
+    .unwrap();
+    let kf_pub = topics::publisher::<msgs::Keyframe>(&mut rt.node, &topics::KEYFRAME).unwrap();
+    let poses_pub =
+        topics::publisher::<msgs::KeyframePoses>(&mut rt.node, &topics::KEYFRAME_POSES).unwrap();
+    let probe = edam::ros::probe::Probe::start(net).unwrap();
+    let deadline = std::time::Instant::now() + Duration::from_secs(30);
+    while !(topics::has_subscribers(&kf_pub, &rt.node)
+        && topics::has_subscribers(&poses_pub, &rt.node))
+    {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "the fusion node never subscribed:\n{}",
+            fusion.log_text()
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let camera = PinholeCamera {
+        width: 160,
+        height: 128,
+        fx: 150.0,
+        fy: 150.0,
+        cx: 79.5,
+        cy: 63.5,
+    };
+    let header = Header {
+        stamp: msgs::Time { sec: 1, nanosec: 0 },
+        frame_id: "endoscope_optical".into(),
+    };
+    let depth = edam::image::DepthImage::new(160, 128, 0.04);
+    let mut color = edam::image::Rgb8Image::new(160, 128, [0; 3]);
+    for v in 0..128 {
+        for u in 0..160 {
+            color.set(u, v, [(u + v) as u8, 120, 90]);
+        }
+    }
+    let frame = msgs::PseudoRgbd {
+        header: header.clone(),
+        color: image_from_rgb(&color, &header),
+        depth: image_from_depth(&depth, &header),
+        camera_info: camera_info(&camera, &header),
+        inference_duration_s: 0.0,
+    };
+    let at = |x: f64, z: f64| Pose::translation(x, 0.0, z);
+    let truth = [at(0.0, 0.0), at(0.001, 0.0), at(0.002, 0.0)];
+    let sent = [truth[0], truth[1], at(0.002, 0.003)];
+    for (id, pose) in sent.iter().enumerate() {
+        let kf = msgs::Keyframe {
+            header: Header {
+                stamp: msgs::Time {
+                    sec: 1,
+                    nanosec: id as u32 * 100_000_000,
+                },
+                frame_id: "map".into(),
+            },
+            keyframe_id: id as u32,
+            map_epoch: 5,
+            pose: pose_msg(pose),
+            frame: frame.clone(),
+            status: msgs::Keyframe::STATUS_OK,
+        };
+        topics::publish(&kf_pub, &topics::KEYFRAME, kf).unwrap();
+    }
+    std::thread::sleep(Duration::from_millis(3000));
+    let before = probe.finish().unwrap();
+    // A second viewer: it gets the whole map on joining, then what changes.
+    let probe = edam::ros::probe::Probe::start(net).unwrap();
+    std::thread::sleep(Duration::from_millis(1500));
+    let update = msgs::KeyframePoses {
+        header: Header {
+            stamp: msgs::Time { sec: 2, nanosec: 0 },
+            frame_id: "map".into(),
+        },
+        map_epoch: 5,
+        poses: vec![msgs::KeyframePose {
+            keyframe_id: 2,
+            pose: pose_msg(&truth[2]),
+        }],
+    };
+    topics::publish(&poses_pub, &topics::KEYFRAME_POSES, update).unwrap();
+    std::thread::sleep(Duration::from_millis(3000));
+    let after = probe.finish().unwrap();
+    assert_eq!(fusion.stop(20.0), Some(0), "{}", fusion.log_text());
+    let log = fusion.log_text();
+    assert_eq!(counter(&log, "keyframes_fused"), 3, "{log}");
+    assert_eq!(counter(&log, "keyframes_reintegrated"), 1, "{log}");
+    let mean_z_mm = |r: &edam::ros::probe::ProbeReport| {
+        let z: Vec<f32> = r
+            .chunks
+            .values()
+            .flat_map(|c| c.vertices_m.chunks(3).map(|v| v[2]))
+            .collect();
+        assert!(!z.is_empty(), "no vertices");
+        z.iter().map(|&v| f64::from(v)).sum::<f64>() / z.len() as f64 * 1e3
+    };
+    let (z_before, z_after) = (mean_z_mm(&before), mean_z_mm(&after));
+    // Chunks re-sent: a higher version than the first viewer saw for some chunk.
+    let resent = after
+        .chunks
+        .iter()
+        .filter(|(k, c)| before.chunks.get(k).is_some_and(|b| c.version > b.version))
+        .count();
+    eprintln!(
+        "pose update: wall at {z_before:.3} mm before, {z_after:.3} mm after; {resent} chunks re-sent ({} chunk messages)",
+        after.chunk_messages
+    );
+    assert!(resent > 0, "no chunk re-sent");
+    assert!(
+        z_before > 40.5,
+        "the wrong pose drags the wall: {z_before} mm"
+    );
+    assert!(
+        (z_after - 40.0).abs() < 0.3,
+        "corrected wall at {z_after} mm"
+    );
+    assert_eq!(after.invalid_chunks, 0);
+}
