@@ -195,6 +195,11 @@ pub struct KeyframeStore {
     budget: f64,
     last_step_s: Option<f64>,
     totals: ReintegrationTotals,
+    /// Keyframes are kept only once pose updates come (a tracker without the keyframe
+    /// graph sends none, and 150 kept keyframes are 230 MB at 640x480). The keyframes fused
+    /// before the first update are not kept: the first is the graph's fixed node, and the
+    /// first update comes with the second keyframe's optimisation.
+    active: bool,
 }
 
 /// Early poses remembered at most (a keyframe that never comes must not grow the map).
@@ -213,6 +218,7 @@ impl KeyframeStore {
             budget: 0.0,
             last_step_s: None,
             totals: ReintegrationTotals::default(),
+            active: false,
         })
     }
 
@@ -223,6 +229,7 @@ impl KeyframeStore {
         self.early.clear();
         self.queued.clear();
         self.totals = ReintegrationTotals::default();
+        self.active = false;
     }
 
     /// Totals over the map.
@@ -267,6 +274,13 @@ impl KeyframeStore {
             return Ok(*world_from_camera);
         }
         let pose = self.early.remove(&id).unwrap_or(*world_from_camera);
+        if !self.active {
+            volume.integrate(camera, &pose, depth_m, color)?;
+            return Ok(pose);
+        }
+        // Keyframes come in id order: early poses of older ids (keyframes never fused, such as
+        // re-anchors) will not be used.
+        self.early.retain(|&k, _| k > id);
         let frame = CompactFrame::new(*camera, depth_m, color);
         // Fused from the quantised copy, so that a de-integration removes exactly this.
         volume.integrate(camera, &pose, &frame.depth(), frame.color.as_ref())?;
@@ -298,6 +312,7 @@ impl KeyframeStore {
         if !self.config.enabled {
             return;
         }
+        self.active = true;
         for (id, pose) in poses {
             if !crate::geometry::lie::pose_is_finite(pose) {
                 continue;
@@ -489,6 +504,8 @@ mod tests {
         let camera = test_camera();
         let mut volume = TsdfVolume::new(config(max_weight)).expect("valid");
         let mut store = KeyframeStore::new(ReintegrationConfig::default()).expect("valid");
+        // Keyframes are kept once pose updates come.
+        store.update_poses(&[]);
         for (i, ((_, depth, color), pose)) in views().iter().zip(poses).enumerate() {
             store
                 .fuse(&mut volume, i as u32, &camera, pose, depth, Some(color))
@@ -633,6 +650,29 @@ mod tests {
             )
             .unwrap();
         assert_eq!(fused_at, truth[0]);
+    }
+
+    #[test]
+    fn nothing_is_kept_until_pose_updates_come() {
+        let camera = test_camera();
+        let v = views();
+        let mut volume = TsdfVolume::new(config(64.0)).expect("valid");
+        let mut store = KeyframeStore::new(ReintegrationConfig::default()).expect("valid");
+        store
+            .fuse(&mut volume, 0, &camera, &v[0].0, &v[0].1, Some(&v[0].2))
+            .unwrap();
+        assert!(store.is_empty() && store.memory_bytes() == 0);
+        store.update_poses(&[(0, v[0].0)]);
+        assert_eq!(store.totals().pose_updates_unknown, 1);
+        store
+            .fuse(&mut volume, 1, &camera, &v[1].0, &v[1].1, Some(&v[1].2))
+            .unwrap();
+        assert_eq!(store.len(), 1);
+        store.clear();
+        store
+            .fuse(&mut volume, 2, &camera, &v[2].0, &v[2].1, Some(&v[2].2))
+            .unwrap();
+        assert!(store.is_empty(), "a new map waits for updates again");
     }
 
     #[test]

@@ -129,11 +129,14 @@ impl TrackerNodeConfig {
     }
 }
 
-/// The node's keyframe graph settings: on a worker thread (`on_worker`), so the keyframe
-/// alignments and the optimisation never run in the tracking loop. Before (alignments in the
-/// loop), 60 s Hamlyn runs of `edam bench pipeline --depth network` gave image-to-pose p99
-/// 38 ms without the graph, 95 ms with all of a keyframe's alignments at once and 57 ms with
-/// one per frame, so it was off. `tracker.graph.enabled` turns it on or off.
+/// The node's keyframe graph settings: on a worker thread (`on_worker`) when enabled, so the
+/// keyframe alignments and the optimisation never run in the tracking loop. Still off by
+/// default: six interleaved 60 s Hamlyn runs of `edam bench pipeline --depth network` on the
+/// 2-core machine gave image-to-pose p99 49.7 ms with it (median; 46-64 ms, 3 of 6 over
+/// 50 ms) against 36.2 ms without, more lost frames and keyframe-to-chunk p99 3.4 s against
+/// 1.3 s: the worker and the re-integration take CPU the depth network needs (ARCHITECTURE.md,
+/// "Drift correction live"). With the alignments in the loop it had been 95 ms (all at once)
+/// and 57 ms (one per frame). `tracker.graph.enabled: true` turns it on.
 fn node_graph_settings() -> crate::tracking::GraphSettings {
     crate::tracking::GraphSettings {
         enabled: false,

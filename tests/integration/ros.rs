@@ -816,39 +816,55 @@ fn a_keyframe_pose_update_moves_the_map_and_resends_its_chunks() {
     let at = |x: f64, z: f64| Pose::translation(x, 0.0, z);
     let truth = [at(0.0, 0.0), at(0.001, 0.0), at(0.002, 0.0)];
     let sent = [truth[0], truth[1], at(0.002, 0.003)];
-    for (id, pose) in sent.iter().enumerate() {
-        let kf = msgs::Keyframe {
-            header: Header {
-                stamp: msgs::Time {
-                    sec: 1,
-                    nanosec: id as u32 * 100_000_000,
-                },
-                frame_id: "map".into(),
+    let poses_update = |poses: Vec<msgs::KeyframePose>| msgs::KeyframePoses {
+        header: Header {
+            stamp: msgs::Time { sec: 2, nanosec: 0 },
+            frame_id: "map".into(),
+        },
+        map_epoch: 5,
+        poses,
+    };
+    let keyframe = |id: usize| msgs::Keyframe {
+        header: Header {
+            stamp: msgs::Time {
+                sec: 1,
+                nanosec: id as u32 * 100_000_000,
             },
-            keyframe_id: id as u32,
-            map_epoch: 5,
-            pose: pose_msg(pose),
-            frame: frame.clone(),
-            status: msgs::Keyframe::STATUS_OK,
-        };
-        topics::publish(&kf_pub, &topics::KEYFRAME, kf).unwrap();
+            frame_id: "map".into(),
+        },
+        keyframe_id: id as u32,
+        map_epoch: 5,
+        pose: pose_msg(&sent[id]),
+        frame: frame.clone(),
+        status: msgs::Keyframe::STATUS_OK,
+    };
+    topics::publish(&kf_pub, &topics::KEYFRAME, keyframe(0)).unwrap();
+    std::thread::sleep(Duration::from_millis(1000));
+    // The fusion node keeps keyframes for re-integration once pose updates come (a tracker
+    // with the graph on sends one per keyframe after the first); this one says keyframe 0
+    // stays put.
+    topics::publish(
+        &poses_pub,
+        &topics::KEYFRAME_POSES,
+        poses_update(vec![msgs::KeyframePose {
+            keyframe_id: 0,
+            pose: pose_msg(&truth[0]),
+        }]),
+    )
+    .unwrap();
+    std::thread::sleep(Duration::from_millis(500));
+    for id in 1..3 {
+        topics::publish(&kf_pub, &topics::KEYFRAME, keyframe(id)).unwrap();
     }
     std::thread::sleep(Duration::from_millis(3000));
     let before = probe.finish().unwrap();
     // A second viewer: it gets the whole map on joining, then what changes.
     let probe = edam::ros::probe::Probe::start(net).unwrap();
     std::thread::sleep(Duration::from_millis(1500));
-    let update = msgs::KeyframePoses {
-        header: Header {
-            stamp: msgs::Time { sec: 2, nanosec: 0 },
-            frame_id: "map".into(),
-        },
-        map_epoch: 5,
-        poses: vec![msgs::KeyframePose {
-            keyframe_id: 2,
-            pose: pose_msg(&truth[2]),
-        }],
-    };
+    let update = poses_update(vec![msgs::KeyframePose {
+        keyframe_id: 2,
+        pose: pose_msg(&truth[2]),
+    }]);
     topics::publish(&poses_pub, &topics::KEYFRAME_POSES, update).unwrap();
     std::thread::sleep(Duration::from_millis(3000));
     let after = probe.finish().unwrap();
