@@ -71,3 +71,9 @@ fusion:
       min_translation_m: 0.0005   # re-integrate a keyframe moved at least this far ...
       min_rotation_rad: 0.002     # ... or rotated this much from where it is fused
       max_keyframes: 150          # keyframes kept (1.5 MB each at 640x480); older ones stay as fused
+    depth_refine:             # fit each keyframe's depth to the map's ray-cast depth before fusing it
+      mode: off               # off | scale | scale_shift (on Hamlyn: fused abs_rel within 0.002 either way)
+      min_pairs: 300          # fewer overlapping pixels: fuse the depth as received
+      gate_rel: 0.15          # pixels disagreeing by more than this fraction are left out of the fit
+      max_scale_change: 1.5   # a fitted scale beyond [1/1.5, 1.5] is refused
+      max_shift_m: 0.01

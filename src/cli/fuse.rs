@@ -59,6 +59,12 @@ pub struct FuseArgs {
     /// Depth PNG units per metre (default: the layout's).
     #[arg(long)]
     pub depth_scale: Option<f64>,
+    /// First frame index to fuse (inclusive).
+    #[arg(long, default_value_t = 0)]
+    pub first: usize,
+    /// Last frame index to fuse (inclusive; default: the last frame).
+    #[arg(long)]
+    pub last: Option<usize>,
     /// Fuse at most this many frames (after --every).
     #[arg(long)]
     pub max_frames: Option<usize>,
@@ -166,7 +172,11 @@ fn fuse(args: &FuseArgs) -> anyhow::Result<()> {
             depth_units_per_m: args.depth_scale,
         },
     )?;
-    let mut picked: Vec<usize> = (0..seq.len()).step_by(args.every).collect();
+    let last = args.last.unwrap_or(usize::MAX).min(seq.len().saturating_sub(1));
+    let mut picked: Vec<usize> = (args.first..=last)
+        .step_by(args.every)
+        .filter(|&i| i < seq.len())
+        .collect();
     if let Some(max) = args.max_frames {
         picked.truncate(max);
     }

@@ -22,6 +22,7 @@ use crate::fusion::{
     TsdfVolume, merge_chunks,
 };
 use crate::geometry::{Pose, TriangleMesh};
+use crate::image::DepthImage;
 use crate::msgs::convert::RgbdFrame;
 use crate::msgs::{self, Header};
 
@@ -61,6 +62,11 @@ pub struct FusionNodeConfig {
     /// Following the keyframe poses the tracker's graph corrects (`/edam/keyframe_poses`):
     /// keyframes kept, thresholds, budget.
     pub reintegration: ReintegrationConfig,
+    /// Refining each keyframe's depth against the map before fusing it (`depth::refine`:
+    /// a robust scale, or scale and shift, fitted to the map's ray-cast depth). Off by
+    /// default: on Hamlyn it changed the fused depth's abs_rel by under 0.002 (ARCHITECTURE,
+    /// "Depth refinement at run time").
+    pub depth_refine: crate::depth::refine::RefineSettings,
 }
 
 impl Default for FusionNodeConfig {
@@ -79,6 +85,7 @@ impl Default for FusionNodeConfig {
             mesh_out: String::new(),
             output_dir: ".".into(),
             reintegration: ReintegrationConfig::default(),
+            depth_refine: crate::depth::refine::RefineSettings::default(),
         }
     }
 }
@@ -97,6 +104,9 @@ impl FusionNodeConfig {
         self.reintegration
             .validate()
             .map_err(|e| bad("reintegration", e.to_string()))?;
+        self.depth_refine
+            .validate()
+            .map_err(|e| bad("depth_refine", e))?;
         ChunkMesher::new(self.chunk_size_blocks)
             .map_err(|e| bad("chunk_size_blocks", e.to_string()))?;
         for (name, v) in [
@@ -291,6 +301,10 @@ pub struct FusionCore {
     pending_deletions: Vec<MeshChunk>,
     /// The fused keyframes, for re-integration at corrected poses.
     store: KeyframeStore,
+    /// Keyframes whose depth was corrected against the map (`depth_refine`).
+    pub keyframes_refined: u64,
+    /// The last correction applied.
+    pub last_depth_correction: Option<crate::depth::refine::DepthCorrection>,
 }
 
 /// What a keyframe did.
@@ -326,6 +340,8 @@ impl FusionCore {
             dirty_since_snapshot: false,
             changed_since_marker: false,
             pending_deletions: Vec::new(),
+            keyframes_refined: 0,
+            last_depth_correction: None,
         })
     }
 
@@ -379,12 +395,13 @@ impl FusionCore {
             }
             self.keyframes_missed += u64::from(keyframe_id - last - 1);
         }
+        let refined = self.refine_depth(frame, world_from_camera);
         self.store.fuse(
             &mut self.volume,
             keyframe_id,
             &frame.camera,
             world_from_camera,
-            &frame.depth_m,
+            refined.as_ref().unwrap_or(&frame.depth_m),
             Some(&frame.color),
         )?;
         self.last_keyframe_id = Some(keyframe_id);
@@ -392,6 +409,32 @@ impl FusionCore {
         self.dirty_since_snapshot = true;
         self.changed_since_marker = true;
         Ok(outcome)
+    }
+
+    /// The keyframe's depth corrected against the map, when `depth_refine` is on and the
+    /// fit is accepted; `None`: fuse the depth as received.
+    fn refine_depth(&mut self, frame: &RgbdFrame, world_from_camera: &Pose) -> Option<DepthImage> {
+        use crate::depth::refine::{RefineMode, apply, fit_to_reference};
+        if self.config.depth_refine.mode == RefineMode::Off || self.volume.block_count() == 0 {
+            return None;
+        }
+        let options = crate::fusion::raycast::RaycastOptions {
+            max_depth_m: self.config.tsdf.max_depth_m,
+            ..Default::default()
+        };
+        let map_depth = crate::fusion::raycast::render_depth(
+            &self.volume,
+            &frame.camera,
+            world_from_camera,
+            &options,
+        );
+        let correction =
+            fit_to_reference(&frame.depth_m, &map_depth, &self.config.depth_refine).ok()?;
+        let mut depth = frame.depth_m.clone();
+        apply(&mut depth, &correction);
+        self.keyframes_refined += 1;
+        self.last_depth_correction = Some(correction);
+        Some(depth)
     }
 
     /// A keyframe received but deliberately not fused (a re-anchor): its id is not a gap, so
@@ -684,6 +727,9 @@ async fn run_async(
                                     }
                                     if outcome != KeyframeOutcome::Duplicate {
                                         stats.add("keyframes_fused", 1);
+                                        if config.depth_refine.mode != crate::depth::refine::RefineMode::Off {
+                                            stats.set("keyframes_depth_refined", core.keyframes_refined);
+                                        }
                                         remesh_pending = true;
                                         if pending_latency_from.is_none() {
                                             pending_latency_from = info.source_timestamp();
