@@ -108,7 +108,7 @@ elif [ ! -f "$ort_lib" ]; then
     need_disk 200 "$root" "the onnxruntime wheel and its library"
     tmp=$(mktemp -d "$root/.cache/ort-wheel.XXXXXX")
     trap 'rm -rf "$tmp"' EXIT
-    say "downloading onnxruntime==$ort_version (wheel only, about 17 MB) from PyPI"
+    say "downloading onnxruntime==$ort_version (wheel only, about 24 MB) from PyPI"
     "$py" -m pip download -q --no-cache-dir --disable-pip-version-check --no-deps \
       --only-binary=:all: -d "$tmp" "onnxruntime==$ort_version" \
       || die "pip download onnxruntime==$ort_version failed (no network to PyPI, or no wheel for this platform/Python)"
