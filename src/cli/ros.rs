@@ -65,7 +65,8 @@ pub struct NodeArgs {
     #[arg(long)]
     pub print_params: bool,
     /// Scheduling niceness (0-19) set before any thread starts: `edam launch` runs depth and
-    /// fusion niced so that the tracker, the latency-critical stage, wins the CPU.
+    /// fusion niced so that the tracker, the latency-critical stage, wins the CPU. A process
+    /// already nicer than this keeps its niceness.
     #[arg(long, default_value_t = 0)]
     pub nice: i32,
     #[command(flatten)]
@@ -83,7 +84,11 @@ pub fn run_node(args: NodeArgs) -> anyhow::Result<()> {
         "--nice {}: expected 0 to 19",
         args.nice
     );
-    if args.nice > 0 {
+    // A process that already runs at least this nice (started under `nice -n 15`, say) keeps
+    // its niceness: lowering it needs privileges an unprivileged user (or a user namespace)
+    // lacks, and `--nice` asks for "at least this nice", not for more priority.
+    let current = rustix::process::getpriority_process(None).unwrap_or(0);
+    if args.nice > current {
         // Before any thread exists, so that every thread of the node inherits it.
         rustix::process::setpriority_process(None, args.nice)
             .with_context(|| format!("cannot set niceness {}", args.nice))?;

@@ -85,7 +85,7 @@ impl MultiViewSettings {
         if self.grid_px == 0 || self.patch_step_px == 0 {
             return Err("grid_px and patch_step_px must be at least 1".into());
         }
-        if self.hypotheses < 3 || self.hypotheses % 2 == 0 {
+        if self.hypotheses < 3 || self.hypotheses.is_multiple_of(2) {
             return Err(format!(
                 "hypotheses = {}: expected an odd number of at least 3",
                 self.hypotheses

@@ -3,6 +3,12 @@
 //! `ros2_client::Context::new()` always joins domain 0 and every network interface; it ignores
 //! `ROS_DOMAIN_ID`, `ROS_LOCALHOST_ONLY` and `ROS_AUTOMATIC_DISCOVERY_RANGE`. We read them
 //! here and build the RustDDS participant ourselves.
+//!
+//! User data goes by unicast only: the participant announces no multicast user-data locator
+//! (discovery still uses multicast). Upstream RustDDS announces 239.255.0.1:7401 on every
+//! reader, which ROS 2 on Fast DDS does not do and which made a Fast DDS reliable writer abort
+//! (issue 15), and which would put endoscope images on every host of a real network that
+//! joined the group. `EDAM_DDS_MULTICAST_USER_DATA=1` brings the multicast locator back.
 
 use std::net::Ipv4Addr;
 
@@ -18,7 +24,14 @@ pub struct NetworkSettings {
     pub domain_id: u16,
     /// Restrict discovery and traffic to 127.0.0.1.
     pub localhost_only: bool,
+    /// Also announce (and listen on) the shared multicast user-data locator
+    /// (239.255.0.1, port 7401 + 250 * domain), as upstream RustDDS does; off by default, so
+    /// remote writers send user data by unicast (`EDAM_DDS_MULTICAST_USER_DATA=1`).
+    pub multicast_user_data: bool,
 }
+
+/// The variable that sets [`NetworkSettings::multicast_user_data`] (`1` or `0`).
+pub const MULTICAST_USER_DATA_VAR: &str = "EDAM_DDS_MULTICAST_USER_DATA";
 
 impl NetworkSettings {
     /// Loopback only on `domain_id`: what the demo and the tests use, so that they never
@@ -27,12 +40,14 @@ impl NetworkSettings {
         Self {
             domain_id,
             localhost_only: true,
+            multicast_user_data: false,
         }
     }
 
     /// From the ROS 2 environment: `ROS_DOMAIN_ID` (default 0), `ROS_LOCALHOST_ONLY=1`
     /// (Humble) or `ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST` (Jazzy; `OFF` is treated as
-    /// localhost too, since we have no static peers to fall back on).
+    /// localhost too, since we have no static peers to fall back on), and
+    /// `EDAM_DDS_MULTICAST_USER_DATA=1` ([`MULTICAST_USER_DATA_VAR`], default 0).
     pub fn from_env() -> Result<Self, RosError> {
         Self::from_vars(|name| std::env::var(name).ok())
     }
@@ -79,9 +94,25 @@ impl NetworkSettings {
                 }
             }
         }
+        let multicast_user_data =
+            match get(MULTICAST_USER_DATA_VAR).filter(|v| !v.trim().is_empty()) {
+                None => false,
+                Some(v) => match v.trim() {
+                    "1" => true,
+                    "0" => false,
+                    _ => {
+                        return Err(RosError::Env {
+                            name: MULTICAST_USER_DATA_VAR,
+                            value: v,
+                            expected: "0 or 1",
+                        });
+                    }
+                },
+            };
         Ok(Self {
             domain_id,
             localhost_only,
+            multicast_user_data,
         })
     }
 
@@ -92,13 +123,18 @@ impl NetworkSettings {
             out.push(("ROS_LOCALHOST_ONLY", "1".into()));
             out.push(("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST".into()));
         }
+        if self.multicast_user_data {
+            out.push((MULTICAST_USER_DATA_VAR, "1".into()));
+        }
         out
     }
 }
 
 /// A ROS 2 context on a participant built with `settings`.
 pub fn create_context(settings: &NetworkSettings) -> Result<Context, RosError> {
-    let mut builder = DomainParticipantBuilder::new(settings.domain_id);
+    // The user_traffic_multicast option is edam's patch of RustDDS (vendor/rustdds/EDAM-PATCH.md).
+    let mut builder = DomainParticipantBuilder::new(settings.domain_id)
+        .user_traffic_multicast(settings.multicast_user_data);
     if settings.localhost_only {
         builder = builder.with_only_networks([Ipv4Addr::LOCALHOST]);
     }
@@ -132,7 +168,8 @@ mod tests {
             s,
             NetworkSettings {
                 domain_id: 0,
-                localhost_only: false
+                localhost_only: false,
+                multicast_user_data: false,
             }
         );
         let s = NetworkSettings::from_vars(vars(&[
@@ -144,7 +181,8 @@ mod tests {
             s,
             NetworkSettings {
                 domain_id: 42,
-                localhost_only: true
+                localhost_only: true,
+                multicast_user_data: false,
             }
         );
         let s = NetworkSettings::from_vars(vars(&[("ROS_AUTOMATIC_DISCOVERY_RANGE", "localhost")]))
@@ -157,6 +195,13 @@ mod tests {
         .unwrap();
         let env = back.to_env();
         assert!(env.contains(&("ROS_DOMAIN_ID", "7".to_string())));
+        assert!(!env.iter().any(|(k, _)| *k == MULTICAST_USER_DATA_VAR));
+        let s = NetworkSettings::from_vars(vars(&[(MULTICAST_USER_DATA_VAR, "1")])).unwrap();
+        assert!(s.multicast_user_data);
+        assert!(
+            s.to_env()
+                .contains(&(MULTICAST_USER_DATA_VAR, "1".to_string()))
+        );
     }
 
     #[test]
@@ -166,6 +211,7 @@ mod tests {
             ("ROS_DOMAIN_ID", "x"),
             ("ROS_LOCALHOST_ONLY", "yes"),
             ("ROS_AUTOMATIC_DISCOVERY_RANGE", "WAN"),
+            (MULTICAST_USER_DATA_VAR, "yes"),
         ] {
             let err = NetworkSettings::from_vars(vars(&[(k, v)]))
                 .unwrap_err()

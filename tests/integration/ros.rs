@@ -903,3 +903,74 @@ fn a_keyframe_pose_update_moves_the_map_and_resends_its_chunks() {
     );
     assert_eq!(after.invalid_chunks, 0);
 }
+
+/// What another participant learns, through discovery, about the locators of the readers of
+/// an edam participant built with `net`: (unicast, multicast) of the `/edam/pose` reader.
+fn announced_pose_reader_locators(
+    net: edam::ros::context::NetworkSettings,
+) -> (Vec<std::net::SocketAddr>, Vec<std::net::SocketAddr>) {
+    // The observer is a plain RustDDS participant; only its discovery data is read.
+    let observer = rustdds::DomainParticipantBuilder::new(0)
+        .with_only_networks([std::net::Ipv4Addr::LOCALHOST])
+        .build()
+        .unwrap();
+    let mut rt = edam::ros::runtime::NodeRuntime::start(
+        "locator_probe",
+        ros2_client::NodeOptions::new(),
+        &net,
+        false,
+    )
+    .unwrap();
+    let _sub = edam::ros::topics::subscription::<edam::msgs::PoseStamped>(
+        &mut rt.node,
+        &edam::ros::topics::POSE,
+    )
+    .unwrap();
+    let deadline = std::time::Instant::now() + Duration::from_secs(20);
+    loop {
+        if let Some(r) = observer
+            .discovered_readers()
+            .into_iter()
+            .find(|r| r.subscription_topic_data.topic_name() == "rt/edam/pose")
+        {
+            let addrs = |ls: Vec<_>| ls.into_iter().map(std::net::SocketAddr::from).collect();
+            return (
+                addrs(r.reader_proxy.unicast_locator_list),
+                addrs(r.reader_proxy.multicast_locator_list),
+            );
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "the observer never discovered the rt/edam/pose reader"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+#[test]
+fn readers_announce_unicast_user_data_locators_only_unless_multicast_is_asked_for() {
+    if !netns::enter(
+        module_path!(),
+        "readers_announce_unicast_user_data_locators_only_unless_multicast_is_asked_for",
+    ) {
+        return;
+    }
+    let net = edam::ros::context::NetworkSettings::loopback(0);
+    let (unicast, multicast) = announced_pose_reader_locators(net);
+    eprintln!("default: unicast {unicast:?}, multicast {multicast:?}");
+    assert!(!unicast.is_empty(), "no unicast locator announced");
+    assert!(
+        multicast.is_empty(),
+        "multicast user-data locator announced: {multicast:?}"
+    );
+    // The option brings back upstream RustDDS's shared group, 239.255.0.1:7401.
+    let with_mc = edam::ros::context::NetworkSettings {
+        multicast_user_data: true,
+        ..net
+    };
+    let (unicast, multicast) = announced_pose_reader_locators(with_mc);
+    eprintln!("multicast_user_data: unicast {unicast:?}, multicast {multicast:?}");
+    assert!(!unicast.is_empty());
+    let group: std::net::SocketAddr = "239.255.0.1:7401".parse().unwrap();
+    assert!(multicast.contains(&group), "{multicast:?}");
+}
