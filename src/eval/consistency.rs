@@ -142,7 +142,7 @@ pub(crate) fn warped_depth_differences(
     ))
 }
 
-/// As [`warped_depth_differences`], but returns the pairs `(z_moved, z_target)` themselves.
+/// As `warped_depth_differences`, but returns the pairs `(z_moved, z_target)` themselves.
 pub fn warped_depth_pairs(
     camera: &PinholeCamera,
     source: (&'static str, &DepthImage),

@@ -24,11 +24,11 @@ impl NodeRuntime {
     /// Creates node `/edam/<name>` on a participant built from `settings`.
     ///
     /// With `use_sim_time`, the node's clock ([`NodeRuntime::now`]) is the newest
-    /// `rosgraph_msgs/Clock` on `/clock`, read by our own subscription: ros2-client 0.12.1's
-    /// built-in one declares `/clock` as `builtin_interfaces/Time`. A DDS that matches on type
-    /// names, as Fast DDS (Jazzy's default) does, would not pair that reader with the
-    /// `rosgraph_msgs/Clock` writer of `ros2 bag play --clock`. (Cyclone DDS 11 paired either
-    /// in `tests/interop`; Fast DDS is not available here to check.)
+    /// `rosgraph_msgs/Clock` on `/clock`, read by our own subscription. (Upstream ros2-client 0.12.1's spinner declared its own `/clock`
+    /// reader as `builtin_interfaces/Time`, which a DDS that matches on type names, as Fast DDS
+    /// does, never pairs with `ros2 bag play --clock`; the vendored copy types it
+    /// `rosgraph_msgs/Clock`, see `vendor/ros2-client/EDAM-PATCH.md`, and it feeds only
+    /// ros2-client's `Node::time_now`, which edam does not use.)
     pub fn start(
         name: &str,
         options: NodeOptions,

@@ -5,7 +5,7 @@
 //! keyframe's alignments and the optimisation ([`GraphOptimiser`]).
 //!
 //! The optimiser owns everything it needs, so it can run where the tracker is not: the
-//! tracker either drives it itself, between frames ([`GraphSettings::on_worker`] off), or
+//! tracker either drives it itself, between frames ([`GraphSettings::on_worker`](crate::tracking::config::GraphSettings::on_worker) off), or
 //! hands each new keyframe out as a [`GraphJob`] ([`Tracker::take_graph_job`]) to be run on
 //! another thread, and adopts the returned [`GraphCorrection`] between two frames
 //! ([`Tracker::adopt_graph_correction`]).

@@ -974,3 +974,46 @@ fn readers_announce_unicast_user_data_locators_only_unless_multicast_is_asked_fo
     let group: std::net::SocketAddr = "239.255.0.1:7401".parse().unwrap();
     assert!(multicast.contains(&group), "{multicast:?}");
 }
+
+#[test]
+fn every_clock_reader_of_a_node_is_typed_rosgraph_msgs_clock() {
+    if !netns::enter(
+        module_path!(),
+        "every_clock_reader_of_a_node_is_typed_rosgraph_msgs_clock",
+    ) {
+        return;
+    }
+    let observer = rustdds::DomainParticipantBuilder::new(0)
+        .with_only_networks([std::net::Ipv4Addr::LOCALHOST])
+        .build()
+        .unwrap();
+    // On simulated time: then the node has two /clock readers, ros2-client's spinner's and
+    // edam's own (src/ros/runtime.rs); both must carry ROS 2's type, or a DDS that matches on
+    // type names (Fast DDS) never pairs them with `ros2 bag play --clock`.
+    let _rt = edam::ros::runtime::NodeRuntime::start(
+        "clock_probe",
+        ros2_client::NodeOptions::new(),
+        &edam::ros::context::NetworkSettings::loopback(0),
+        true,
+    )
+    .unwrap();
+    let deadline = std::time::Instant::now() + Duration::from_secs(20);
+    let types = loop {
+        let types: Vec<String> = observer
+            .discovered_readers()
+            .into_iter()
+            .filter(|r| r.subscription_topic_data.topic_name() == "rt/clock")
+            .map(|r| r.subscription_topic_data.type_name().clone())
+            .collect();
+        if types.len() >= 2 || std::time::Instant::now() > deadline {
+            break types;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    eprintln!("rt/clock readers: {types:?}");
+    assert_eq!(
+        types,
+        vec!["rosgraph_msgs::msg::dds_::Clock_".to_string(); 2],
+        "rt/clock readers"
+    );
+}
