@@ -172,7 +172,10 @@ fn fuse(args: &FuseArgs) -> anyhow::Result<()> {
             depth_units_per_m: args.depth_scale,
         },
     )?;
-    let last = args.last.unwrap_or(usize::MAX).min(seq.len().saturating_sub(1));
+    let last = args
+        .last
+        .unwrap_or(usize::MAX)
+        .min(seq.len().saturating_sub(1));
     let mut picked: Vec<usize> = (args.first..=last)
         .step_by(args.every)
         .filter(|&i| i < seq.len())
