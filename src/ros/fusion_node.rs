@@ -1077,6 +1077,26 @@ mod tests {
     }
 
     #[test]
+    fn depth_refine_pulls_a_misscaled_keyframe_to_the_map() {
+        let mut config = config();
+        config.depth_refine.mode = crate::depth::refine::RefineMode::Scale;
+        let mut core = FusionCore::new(config).unwrap();
+        let id = Pose::identity();
+        let f = frame();
+        // Two keyframes build the map of the wall at 50 mm (the ray cast counts voxels seen
+        // at least twice, so neither of them is refined).
+        core.keyframe(0, 0, &id, &f).unwrap();
+        core.keyframe(0, 1, &id, &f).unwrap();
+        // The network's depth of the third came out 8 % too far.
+        let mut far = frame();
+        far.depth_m = far.depth_m.map(|z| z * 1.08);
+        core.keyframe(0, 2, &id, &far).unwrap();
+        assert_eq!(core.keyframes_refined, 1);
+        let c = core.last_depth_correction.expect("a correction");
+        assert!((c.scale * 1.08 - 1.0).abs() < 0.01, "{c:?}");
+    }
+
+    #[test]
     fn snapshot_round_trip_and_refusals() {
         let mut core = FusionCore::new(config()).unwrap();
         core.keyframe(3, 5, &Pose::identity(), &frame()).unwrap();
