@@ -190,10 +190,14 @@ fn fuse(args: &FuseArgs) -> anyhow::Result<()> {
     );
 
     // One pose per picked frame: from the trajectory by time stamp, or the dataset's GT.
+    // The trajectory is read once; `--refine multiview` also needs the other frames' poses.
+    let trajectory = match &args.trajectory {
+        Some(path) => Some((path, read_tum(path)?)),
+        None => None,
+    };
     let frame_times: Vec<f64> = picked.iter().map(|&i| seq.frames[i].timestamp_s).collect();
-    let poses: Vec<Option<edam::geometry::Pose>> = match &args.trajectory {
-        Some(path) => {
-            let trajectory = read_tum(path)?;
+    let poses: Vec<Option<edam::geometry::Pose>> = match &trajectory {
+        Some((path, trajectory)) => {
             let times: Vec<f64> = trajectory.iter().map(|p| p.timestamp_s).collect();
             let matched = if args.allow_missing_poses {
                 edam::fusion::match_poses_to_frames(&frame_times, &times, ASSOCIATION_TOLERANCE_S)
@@ -285,9 +289,8 @@ fn fuse(args: &FuseArgs) -> anyhow::Result<()> {
     let mv_settings = edam::depth::multiview::MultiViewSettings::default();
     let mut mv_stats: Vec<edam::depth::multiview::MultiViewStats> = Vec::new();
     // Poses of every frame (not only the fused ones), for the multi-view neighbours.
-    let all_poses: Vec<Option<edam::geometry::Pose>> = match (&args.trajectory, multiview) {
-        (Some(path), true) => {
-            let trajectory = read_tum(path)?;
+    let all_poses: Vec<Option<edam::geometry::Pose>> = match (&trajectory, multiview) {
+        (Some((_, trajectory)), true) => {
             let times: Vec<f64> = trajectory.iter().map(|p| p.timestamp_s).collect();
             let frame_times: Vec<f64> = seq.frames.iter().map(|f| f.timestamp_s).collect();
             edam::fusion::match_poses_to_frames(&frame_times, &times, ASSOCIATION_TOLERANCE_S)

@@ -15,6 +15,7 @@ use crate::geometry::{PinholeCamera, Pose};
 use crate::image::DepthImage;
 
 use super::trajectory::TrajectoryError;
+use super::{median_in_place, median_sorted};
 
 /// One pair of frames to compare.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
@@ -97,18 +98,17 @@ pub fn pair_consistency(
     target_from_source: &Pose,
     options: &PairOptions,
 ) -> Result<Option<PairConsistency>, TrajectoryError> {
-    let valid = |z: f64| z.is_finite() && z > options.min_depth_m && z < options.max_depth_m;
-    let (mut errors, source_valid) = warped_depth_differences(
+    let (pairs, source_valid) = option_pairs(
         camera,
-        ("source depth", source_depth_m),
-        ("target depth", target_depth_m),
+        source_depth_m,
+        target_depth_m,
         target_from_source,
-        options.stride,
-        valid,
+        options,
     )?;
-    if errors.len() < options.min_compared.max(1) {
+    if pairs.len() < options.min_compared.max(1) {
         return Ok(None);
     }
+    let mut errors: Vec<f64> = pairs.iter().map(|(moved, t)| (t - moved).abs()).collect();
     let compared = errors.len();
     Ok(Some(PairConsistency {
         pair,
@@ -116,6 +116,26 @@ pub fn pair_consistency(
         compared,
         overlap: compared as f64 / source_valid.max(1) as f64,
     }))
+}
+
+/// [`warped_depth_pairs`] with the validity and stride of `options` (the step that
+/// [`pair_consistency`] and [`depth_scale_ratio`] share).
+fn option_pairs(
+    camera: &PinholeCamera,
+    source_depth_m: &DepthImage,
+    target_depth_m: &DepthImage,
+    target_from_source: &Pose,
+    options: &PairOptions,
+) -> Result<(Vec<(f64, f64)>, usize), TrajectoryError> {
+    let valid = |z: f64| z.is_finite() && z > options.min_depth_m && z < options.max_depth_m;
+    warped_depth_pairs(
+        camera,
+        ("source depth", source_depth_m),
+        ("target depth", target_depth_m),
+        target_from_source,
+        options.stride,
+        valid,
+    )
 }
 
 /// Moves every `stride`-th valid pixel of `source` by `target_from_source` into the target
@@ -203,14 +223,12 @@ pub fn depth_scale_ratio(
     target_from_source: &Pose,
     options: &PairOptions,
 ) -> Result<Option<f64>, TrajectoryError> {
-    let valid = |z: f64| z.is_finite() && z > options.min_depth_m && z < options.max_depth_m;
-    let (pairs, _) = warped_depth_pairs(
+    let (pairs, _) = option_pairs(
         camera,
-        ("source depth", source_depth_m),
-        ("target depth", target_depth_m),
+        source_depth_m,
+        target_depth_m,
         target_from_source,
-        options.stride,
-        valid,
+        options,
     )?;
     if pairs.len() < options.min_compared.max(1) {
         return Ok(None);
@@ -280,20 +298,6 @@ pub fn summarise(planned: &[FramePair], results: &[PairConsistency]) -> Vec<GapC
             }
         })
         .collect()
-}
-
-fn median_sorted(v: &[f64]) -> f64 {
-    let n = v.len();
-    if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        0.5 * (v[n / 2 - 1] + v[n / 2])
-    }
-}
-
-fn median_in_place(v: &mut [f64]) -> f64 {
-    v.sort_by(f64::total_cmp);
-    median_sorted(v)
 }
 
 #[cfg(test)]

@@ -95,13 +95,7 @@ pub struct DepthMetrics {
 }
 
 fn median(values: &mut [f64]) -> f64 {
-    values.sort_by(f64::total_cmp);
-    let n = values.len();
-    if n % 2 == 1 {
-        values[n / 2]
-    } else {
-        0.5 * (values[n / 2 - 1] + values[n / 2])
-    }
+    super::median_in_place(values)
 }
 
 /// Metrics of one image, depths in mm (NaN = invalid). `None` when no pixel is valid.

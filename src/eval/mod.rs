@@ -6,3 +6,20 @@ pub mod depth;
 pub mod mesh;
 pub mod perturb;
 pub mod trajectory;
+
+/// The median of values already sorted ascending (the mean of the two middle ones for an even
+/// count); the caller handles the empty case.
+pub(crate) fn median_sorted(v: &[f64]) -> f64 {
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
+}
+
+/// Sorts `v` and returns its median ([`median_sorted`]).
+pub(crate) fn median_in_place(v: &mut [f64]) -> f64 {
+    v.sort_by(f64::total_cmp);
+    median_sorted(v)
+}
