@@ -37,7 +37,7 @@ tracker:
     tracker:
       levels: 3
       graph:                  # keyframe pose graph (drift correction); see ARCHITECTURE.md
-        enabled: false        # off: image-to-pose p99 49.7 ms with it vs 36.2 without (2 cores, network depth)
+        enabled: true         # k = 120 consistency 7.6 mm vs 19.7 without (Hamlyn, network depth); false: off
         on_worker: true       # alignments + optimisation on a worker thread; corrected poses on /edam/keyframe_poses
         alignments_per_frame: 1   # (on_worker: false) spread a keyframe's alignments over the next frames
       keyframe:               # or: kind: fixed_interval, every: 2 (the original's -fr)

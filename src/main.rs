@@ -23,6 +23,9 @@ enum Command {
     Info(cli::info::InfoArgs),
     /// Track the camera through a dataset with the photometric keyframe tracker.
     Track(cli::track::TrackArgs),
+    /// Run the tracker node's logic over a dataset with the live timing simulated (skipped
+    /// images, late depth, late corrections): overload reproduced without DDS.
+    TrackLive(cli::track_live::TrackLiveArgs),
     /// Estimate depth for every frame of a dataset with the ONNX depth network.
     Depth(cli::depth::DepthArgs),
     /// Fuse registered RGB-D frames into a TSDF and extract a mesh.
@@ -57,6 +60,7 @@ fn main() -> std::process::ExitCode {
         Command::Synth(args) => cli::synth::run(args),
         Command::Info(args) => cli::info::run(args),
         Command::Track(args) => cli::track::run(args),
+        Command::TrackLive(args) => cli::track_live::run(args),
         Command::Depth(args) => cli::depth::run(args),
         Command::Fuse(args) => cli::fuse::run(args),
         Command::Render(args) => cli::render::run(args),

@@ -17,6 +17,7 @@ pub mod render;
 pub mod ros;
 pub mod synth;
 pub mod track;
+pub mod track_live;
 
 use indicatif::{ProgressBar, ProgressStyle};
 

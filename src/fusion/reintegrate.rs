@@ -348,8 +348,16 @@ fn priority(config: &ReintegrationConfig, k: &Kept) -> f64 {
 
 impl KeyframeStore {
     /// Re-integrates queued keyframes, largest pose change first, as far as the budget
-    /// accrued up to `now_s` allows.
-    pub fn step(&mut self, volume: &mut TsdfVolume, now_s: f64) -> ReintegrationStats {
+    /// accrued up to `now_s` allows and at most `max_count` of them: a live caller passes 1
+    /// and calls often, so the budget banked during a stall (up to a second's worth) is spent
+    /// over the next calls and one call never holds a waiting keyframe up for more than one
+    /// re-integration (four at once took 320-600 ms on a loaded 2-core machine).
+    pub fn step(
+        &mut self,
+        volume: &mut TsdfVolume,
+        now_s: f64,
+        max_count: usize,
+    ) -> ReintegrationStats {
         let rate = self.config.reintegrations_per_s;
         if let Some(last) = self.last_step_s {
             let dt = (now_s - last).max(0.0);
@@ -357,7 +365,7 @@ impl KeyframeStore {
         }
         self.last_step_s = Some(now_s);
         let mut done = 0;
-        while self.budget >= 1.0 && !self.queued.is_empty() {
+        while self.budget >= 1.0 && !self.queued.is_empty() && done < max_count {
             let Some(id) = self
                 .queued
                 .iter()
@@ -557,8 +565,8 @@ mod tests {
         store.update_poses(&[(1, small)]);
         assert_eq!(store.queued(), 3);
         assert_eq!(store.totals().pose_updates_below_threshold, 1);
-        store.step(&mut volume, 0.0);
-        let s = store.step(&mut volume, 10.0);
+        store.step(&mut volume, 0.0, usize::MAX);
+        let s = store.step(&mut volume, 10.0, usize::MAX);
         assert_eq!(
             s,
             ReintegrationStats {
@@ -618,11 +626,11 @@ mod tests {
             .collect();
         store.update_poses(&updates);
         assert_eq!(
-            store.step(&mut volume, 100.0).reintegrated,
+            store.step(&mut volume, 100.0, usize::MAX).reintegrated,
             0,
             "no budget yet"
         );
-        let s = store.step(&mut volume, 100.5);
+        let s = store.step(&mut volume, 100.5, usize::MAX);
         assert_eq!(
             s,
             ReintegrationStats {
@@ -631,9 +639,13 @@ mod tests {
             }
         );
         assert!(!store.queued.contains(&5), "the largest went first");
-        // A long pause banks at most one second of budget.
-        let s = store.step(&mut volume, 1000.0);
-        assert_eq!(s.reintegrated, 2);
+        // A long pause banks at most one second of budget, spent one per call when the
+        // caller asks for one at a time.
+        let s = store.step(&mut volume, 1000.0, 1);
+        assert_eq!(s.reintegrated, 1);
+        let s = store.step(&mut volume, 1000.0, usize::MAX);
+        assert_eq!(s.reintegrated, 1, "the rest of the banked budget");
+        assert_eq!(store.step(&mut volume, 1000.0, usize::MAX).reintegrated, 0);
         assert!(store.queued.contains(&1) && store.queued.contains(&2));
         // An update before the keyframe arrives is applied when it does.
         store.update_poses(&[(40, truth[0])]);

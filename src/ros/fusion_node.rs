@@ -466,7 +466,8 @@ impl FusionCore {
     /// Re-integrates queued keyframes as far as the budget accrued up to `now_s` (monotonic
     /// seconds) allows; the changed chunks go out with the next re-mesh.
     pub fn reintegrate(&mut self, now_s: f64) -> ReintegrationStats {
-        let s = self.store.step(&mut self.volume, now_s);
+        // One at a time: the node's loop comes back between them for waiting keyframes.
+        let s = self.store.step(&mut self.volume, now_s, 1);
         if s.reintegrated > 0 {
             self.dirty_since_snapshot = true;
             self.changed_since_marker = true;

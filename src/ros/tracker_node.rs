@@ -129,17 +129,17 @@ impl TrackerNodeConfig {
     }
 }
 
-/// The node's keyframe graph settings: on a worker thread (`on_worker`) when enabled, so the
-/// keyframe alignments and the optimisation never run in the tracking loop. Still off by
-/// default: six interleaved 60 s Hamlyn runs of `edam bench pipeline --depth network` on the
-/// 2-core machine gave image-to-pose p99 49.7 ms with it (median; 46-64 ms, 3 of 6 over
-/// 50 ms) against 36.2 ms without, more lost frames and keyframe-to-chunk p99 3.4 s against
-/// 1.3 s: the worker and the re-integration take CPU the depth network needs (ARCHITECTURE.md,
-/// "Drift correction live"). With the alignments in the loop it had been 95 ms (all at once)
-/// and 57 ms (one per frame). `tracker.graph.enabled: true` turns it on.
+/// The node's keyframe graph settings: on, on a worker thread (`on_worker`), so the keyframe
+/// alignments and the optimisation never run in the tracking loop. On by default since
+/// session 7: with network depth on Hamlyn it cuts the k = 120 consistency from 19.7 to
+/// 7.6 mm (`edam track-live`, depth 3 frames late) and from 34 to 6.2 mm live (`edam bench
+/// pipeline`, one pass); image-to-pose p99 stays where it is without it (interleaved 60 s
+/// runs on the loaded 2-core machine: 49-57 ms against 43-56), keyframe-to-chunk p99 rises
+/// from 0.8-1.4 s to 1.4-1.6 s (the fusion node's re-integrations). See ARCHITECTURE.md,
+/// "Drift correction live". `tracker.graph.enabled: false` turns it off.
 fn node_graph_settings() -> crate::tracking::GraphSettings {
     crate::tracking::GraphSettings {
-        enabled: false,
+        enabled: true,
         on_worker: true,
         alignments_per_frame: 1,
         ..Default::default()

@@ -314,6 +314,9 @@ pub struct TrackerConfig {
     pub status: StatusThresholds,
     /// Drift correction by a keyframe pose graph.
     pub graph: GraphSettings,
+    /// A frame lost against the newest keyframe is tried against the one before it (live,
+    /// where keyframes come from late depth; see `Tracker`). Only lost frames pay for it.
+    pub fallback_keyframe: bool,
     /// Use rayon over point chunks; false runs single-threaded and bit-for-bit deterministic.
     pub parallel: bool,
 }
@@ -380,6 +383,7 @@ impl Default for TrackerConfig {
             inlier_residual: 30.0,
             status: StatusThresholds::default(),
             graph: GraphSettings::default(),
+            fallback_keyframe: true,
             parallel: true,
         }
     }
@@ -399,6 +403,7 @@ impl TrackerConfig {
                 enabled: false,
                 ..GraphSettings::default()
             },
+            fallback_keyframe: false,
             ..Self::default()
         }
     }
@@ -448,6 +453,8 @@ impl TrackerConfig {
                 enabled: false,
                 ..GraphSettings::default()
             },
+            // The original has none.
+            fallback_keyframe: false,
             parallel: true,
         }
     }

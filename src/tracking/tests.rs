@@ -648,3 +648,69 @@ fn the_graph_on_a_worker_matches_the_graph_in_the_tracker() {
         "late worker {t_late} m, off {t_off} m"
     );
 }
+
+/// Live, a keyframe comes from late depth; when a frame is lost against it (here: the frame
+/// the depth came with is garbage, as a motion-blurred or smeared frame in a fast motion
+/// is), the frame is tracked against the keyframe before it, the pose stays right, and a
+/// fresher keyframe is asked for. Without the fallback the frame is lost.
+#[test]
+fn a_frame_lost_against_a_bad_new_keyframe_tracks_against_the_previous_one() {
+    let cam = camera(160, 128);
+    let plane = TexturedPlane::default();
+    let poses: Vec<Pose> = (0..4)
+        .map(|i| {
+            motion(
+                [0.3 * i as f64, -0.1 * i as f64, 0.2 * i as f64],
+                [0.002 * i as f64, 0.0, 0.0],
+            )
+        })
+        .collect();
+    let frames: Vec<_> = poses
+        .iter()
+        .map(|p| render(&plane, &cam, p, 1.0, 0.0))
+        .collect();
+    let garbage = super::testkit::noise_image(160, 128, 3);
+    let run = |fallback: bool| {
+        let mut config = sequential(TrackerConfig::default());
+        config.fallback_keyframe = fallback;
+        config.graph.enabled = false;
+        config.keyframe = KeyframePolicy::FixedInterval { every: 1000 };
+        let mut tracker = Tracker::new(cam, config).unwrap();
+        let input = |i: usize, depth: bool| FrameInput {
+            frame_index: i,
+            timestamp_s: i as f64 * 0.033,
+            color: &frames[i].0,
+            depth_m: depth.then_some(&frames[i].1),
+        };
+        assert!(tracker.track(&input(0, true)).unwrap().is_keyframe);
+        for i in 1..3 {
+            let r = tracker.track(&input(i, false)).unwrap();
+            assert_eq!(r.status, TrackingStatus::Ok, "frame {i}: {r:?}");
+        }
+        let bad = FrameInput {
+            color: &garbage,
+            ..input(2, true)
+        };
+        assert!(tracker.promote_keyframe(&bad, poses[2]).unwrap());
+        let r = tracker.track(&input(3, false)).unwrap();
+        (r, tracker.fallbacks(), tracker.wants_keyframe_now())
+    };
+    let (r, fallbacks, wants) = run(true);
+    let (r_deg, t_m) = pose_error(&r.world_from_camera, &poses[3]);
+    assert_ne!(r.status, TrackingStatus::Lost, "{r:?}");
+    assert_eq!(
+        r.keyframe_index,
+        Some(0),
+        "tracked against the previous keyframe"
+    );
+    assert_eq!(fallbacks, 1);
+    assert!(wants, "a fresher keyframe is wanted");
+    assert!(t_m < 2e-4 && r_deg < 0.1, "error {t_m} m, {r_deg} deg");
+    let (r, fallbacks, _) = run(false);
+    assert_eq!(fallbacks, 0);
+    assert_eq!(
+        r.status,
+        TrackingStatus::Lost,
+        "without the fallback: {r:?}"
+    );
+}

@@ -149,6 +149,27 @@ pub struct Tracker {
     outbox: Option<GraphJob>,
     /// Pyramids handed back by the graph worker, reused for the next keyframes.
     spare_pyramids: Vec<FramePyramid>,
+    /// The keyframe before the current one (its points and pose): a frame lost against a new
+    /// keyframe is tried against it once more. Live, keyframes come from depth that arrives
+    /// late, so the newest keyframe is several frames behind the image, and under load (the
+    /// depth network slower) the first frames tracked against it failed where the previous
+    /// keyframe, tracked frame after frame, still held (`edam track-live`: 35 of 600 Hamlyn
+    /// frames lost at 8 frames of depth latency).
+    fallback: Option<FallbackKeyframe>,
+    /// Frames tracked against the fallback keyframe.
+    fallbacks: u64,
+    /// The newest tracked frame was lost: the motion model's poses are older than it.
+    last_lost: bool,
+}
+
+/// What tracking against an earlier keyframe needs.
+#[derive(Debug, Clone)]
+struct FallbackKeyframe {
+    frame_index: usize,
+    world_from_keyframe: Pose,
+    points: Vec<Vec<KeyPoint>>,
+    reference_points: usize,
+    affine: AffineBrightness,
 }
 
 impl Tracker {
@@ -190,6 +211,9 @@ impl Tracker {
             graph_totals: GraphTotals::default(),
             outbox: None,
             spare_pyramids: Vec::new(),
+            fallback: None,
+            fallbacks: 0,
+            last_lost: false,
         })
     }
 
@@ -243,11 +267,12 @@ impl Tracker {
         // swapped out), so the tracker waits for the next frame with depth.
         if ok {
             self.keyframe_wanted = false;
-            if !had_keyframe {
-                // A first anchor: the motion model starts here.
-                self.previous = Some(world_from_camera);
-                self.previous_t_s = frame.timestamp_s;
-                self.before_previous = None;
+            if !had_keyframe || self.last_lost {
+                // A first anchor, or a re-anchor after a loss: the motion model starts here,
+                // at rest. (After a loss its last trusted poses are older than the anchor,
+                // which is itself their extrapolation: predicting from them put the next
+                // frames so far off the anchor that no point of it was in view.)
+                self.restart_motion(self.keyframe.world_from_keyframe, frame.timestamp_s);
             }
         }
         Ok(ok)
@@ -271,6 +296,7 @@ impl Tracker {
         self.keyframe_poses.clear();
         self.graph_totals = GraphTotals::default();
         self.outbox = None;
+        self.fallback = None;
     }
 
     /// The latest pose of every keyframe of the current map by frame index: with the keyframe
@@ -289,6 +315,12 @@ impl Tracker {
     /// Totals of the keyframe graph over this map (as of the last correction adopted).
     pub fn graph_totals(&self) -> GraphTotals {
         self.graph_totals
+    }
+
+    /// Frames so far that were lost against the current keyframe and tracked against the one
+    /// before it.
+    pub fn fallbacks(&self) -> u64 {
+        self.fallbacks
     }
 
     /// The serial number (0, 1, ... in the current map) of the current keyframe.
@@ -357,6 +389,9 @@ impl Tracker {
         if self.has_keyframe {
             self.keyframe.world_from_keyframe =
                 renormalised(moved * self.keyframe.world_from_keyframe);
+        }
+        if let Some(f) = self.fallback.as_mut() {
+            f.world_from_keyframe = renormalised(moved * f.world_from_keyframe);
         }
         self.previous = self.previous.map(|p| renormalised(moved * p));
         self.before_previous = self.before_previous.map(|p| renormalised(moved * p));
@@ -482,37 +517,81 @@ impl Tracker {
         let initial = prediction.inverse() * world_from_keyframe;
         let (current_from_keyframe, affine, stats, condition, iterations) =
             self.optimise(initial, use_depth_term);
-        let n_points = self.keyframe.reference_points.max(1);
-        result.iterations = iterations;
-        result.valid = stats.valid;
-        result.inliers = stats.inliers;
-        result.cost = stats.mean_cost();
-        result.rms_residual = if stats.valid > 0 {
-            (stats.sum_sq_residual / stats.valid as f64).sqrt()
-        } else {
-            f64::INFINITY
-        };
-        result.inlier_ratio = (stats.inliers as f64 / n_points as f64).min(1.0);
-        result.overlap = (stats.in_view as f64 / n_points as f64).min(1.0);
-        result.mean_flow_px = if stats.in_view > 0 {
-            stats.flow_sum_px / stats.in_view as f64
-        } else {
-            f64::INFINITY
-        };
-        result.condition = condition;
-        result.affine = affine;
+        fill_statistics(
+            &mut result,
+            &stats,
+            self.keyframe.reference_points,
+            condition,
+            iterations,
+            affine,
+        );
         let world_from_camera = renormalised(world_from_keyframe * current_from_keyframe.inverse());
         result.status = self.classify(&result, &world_from_camera);
         self.keyframe_age += 1;
+        if result.status == TrackingStatus::Lost
+            && self.config.fallback_keyframe
+            && let Some(f) = self.fallback.as_ref()
+        {
+            // Lost against the newest keyframe: the one before it may still hold.
+            let (c_from_f, f_affine, f_stats, f_condition, f_iterations) = Aligner {
+                config: &self.config,
+            }
+            .optimise_against(
+                &self.current,
+                &f.points,
+                prediction.inverse() * f.world_from_keyframe,
+                f.affine,
+                use_depth_term,
+                0,
+            );
+            let mut retry = result.clone();
+            fill_statistics(
+                &mut retry,
+                &f_stats,
+                f.reference_points,
+                f_condition,
+                f_iterations,
+                f_affine,
+            );
+            retry.keyframe_index = Some(f.frame_index);
+            let pose = renormalised(f.world_from_keyframe * c_from_f.inverse());
+            retry.status = self.classify(&retry, &pose);
+            if retry.status != TrackingStatus::Lost {
+                let mut result = retry;
+                self.fallbacks += 1;
+                // The current keyframe's affine model stays its own.
+                if let Some(f) = self.fallback.as_mut() {
+                    f.affine = f_affine;
+                }
+                result.world_from_camera = pose;
+                result.keyframe_from_camera = c_from_f.inverse();
+                // With depth this frame becomes the keyframe (it tracked); without, the pose
+                // goes to the motion model as any tracked frame's.
+                if frame.depth_m.is_some() {
+                    result.is_keyframe = self.make_keyframe(frame, pose)?;
+                    if result.is_keyframe {
+                        result.world_from_camera = self.keyframe.world_from_keyframe;
+                        result.keyframe_from_camera = Pose::identity();
+                    }
+                }
+                // The newest keyframe did not hold: a fresher one is wanted.
+                self.keyframe_wanted = !result.is_keyframe;
+                self.last_lost = false;
+                self.push_pose(result.world_from_camera, frame.timestamp_s);
+                return Ok(result);
+            }
+        }
         if result.status == TrackingStatus::Lost {
             // Do not trust the estimate: keep the prediction and re-anchor if depth allows.
             result.world_from_camera = prediction;
+            self.last_lost = true;
             if frame.depth_m.is_some() {
                 result.reanchored = self.make_keyframe(frame, prediction)?;
                 result.is_keyframe = result.reanchored;
                 if result.reanchored {
                     // The keyframe graph may have placed it against older keyframes.
                     result.world_from_camera = self.keyframe.world_from_keyframe;
+                    self.restart_motion(result.world_from_camera, frame.timestamp_s);
                 }
             }
             self.keyframe_wanted = !result.is_keyframe;
@@ -522,6 +601,7 @@ impl Tracker {
         }
         result.world_from_camera = world_from_camera;
         result.keyframe_from_camera = current_from_keyframe.inverse();
+        self.last_lost = false;
         self.affine = affine;
         if self.keyframe_first_cost.is_none() {
             self.keyframe_first_cost = Some(result.cost);
@@ -551,6 +631,15 @@ impl Tracker {
         self.before_previous_t_s = self.previous_t_s;
         self.previous = Some(pose);
         self.previous_t_s = timestamp_s;
+    }
+
+    /// The motion model at rest at `pose`: the next prediction is `pose` itself.
+    fn restart_motion(&mut self, pose: Pose, timestamp_s: f64) {
+        self.previous = Some(pose);
+        self.previous_t_s = timestamp_s;
+        self.before_previous = None;
+        self.before_previous_t_s = f64::NAN;
+        self.last_lost = false;
     }
 
     fn classify(&self, r: &TrackResult, pose: &Pose) -> TrackingStatus {
@@ -614,6 +703,16 @@ impl Tracker {
         // old frame, with it.
         let moved = self.finish_graph();
         let world_from_camera = renormalised(moved * world_from_camera);
+        if self.has_keyframe {
+            // Cloned, not taken: the selection below refills the buffers in place.
+            self.fallback = Some(FallbackKeyframe {
+                frame_index: self.keyframe.frame_index,
+                world_from_keyframe: self.keyframe.world_from_keyframe,
+                points: self.keyframe.points.clone(),
+                reference_points: self.keyframe.reference_points,
+                affine: self.affine,
+            });
+        }
         // Swap buffers so that neither pyramid reallocates.
         std::mem::swap(&mut self.current, &mut self.keyframe.pyramid);
         self.keyframe.frame_index = frame.frame_index;
@@ -717,6 +816,37 @@ impl Tracker {
             0,
         )
     }
+}
+
+/// The finest level's statistics of an optimisation into `result`; `reference_points` is the
+/// keyframe's (the ratios' denominator).
+fn fill_statistics(
+    result: &mut TrackResult,
+    stats: &NormalEquations,
+    reference_points: usize,
+    condition: f64,
+    iterations: u32,
+    affine: AffineBrightness,
+) {
+    let n_points = reference_points.max(1);
+    result.iterations = iterations;
+    result.valid = stats.valid;
+    result.inliers = stats.inliers;
+    result.cost = stats.mean_cost();
+    result.rms_residual = if stats.valid > 0 {
+        (stats.sum_sq_residual / stats.valid as f64).sqrt()
+    } else {
+        f64::INFINITY
+    };
+    result.inlier_ratio = (stats.inliers as f64 / n_points as f64).min(1.0);
+    result.overlap = (stats.in_view as f64 / n_points as f64).min(1.0);
+    result.mean_flow_px = if stats.in_view > 0 {
+        stats.flow_sum_px / stats.in_view as f64
+    } else {
+        f64::INFINITY
+    };
+    result.condition = condition;
+    result.affine = affine;
 }
 
 /// The coarse-to-fine optimisation on its own (the tracker's frame-to-keyframe tracking and

@@ -1,0 +1,293 @@
+//! `edam track-live`: the tracker node's logic ([`TrackerCore`]) over a dataset with the live
+//! pipeline's timing simulated, deterministically and without DDS: images at the camera's
+//! rate, only some of them tracked (a tracker that cannot keep up sheds the rest), depth for
+//! the image after each request arriving some frames later (the depth network's latency),
+//! graph corrections adopted some frames after their keyframe (the worker's latency).
+//!
+//! It answers "is tracking lost because of load?" on any machine and in seconds: an overload
+//! that `edam bench pipeline` shows only on a slow or busy CPU, and never twice the same way,
+//! is a pair of numbers here (`--track-every`, `--depth-latency-frames`).
+
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, bail};
+use edam::image::DepthImage;
+use edam::io::dataset::{DatasetOptions, open_dataset};
+use edam::io::png::read_depth_png;
+use edam::io::trajectory::{TimedPose, write_tum};
+use edam::ros::tracker_node::{Outcome, TrackerCore, TrackerNodeConfig, WorkerResult};
+use edam::tracking::{GraphOptimiser, TrackingStatus};
+
+/// Arguments of `edam track-live`.
+#[derive(Debug, clap::Args)]
+pub struct TrackLiveArgs {
+    /// Dataset folder (TUM RGB-D, Hamlyn rectified or EDaM test layout).
+    #[arg(long)]
+    pub dataset: PathBuf,
+    /// Depth the depth node would send: `gt` (the dataset's own) or a folder of 16-bit PNGs
+    /// named like the colour frames (`edam depth` output), in the dataset's depth units.
+    #[arg(long, default_value = "gt")]
+    pub depth: String,
+    /// Depth PNG units per metre (default: the layout's).
+    #[arg(long)]
+    pub depth_scale: Option<f64>,
+    /// Tracker node parameters (a params file's `tracker:` section, as `edam node tracker`
+    /// reads it); default: the node's defaults.
+    #[arg(long)]
+    pub params: Option<PathBuf>,
+    /// Turn the keyframe graph on or off (overrides the parameters).
+    #[arg(long)]
+    pub graph: Option<bool>,
+    /// Track one image in this many (the others are skipped, as an overloaded tracker node
+    /// sheds them).
+    #[arg(long, default_value_t = 1)]
+    pub track_every: usize,
+    /// Frames between a depth request and the depth's arrival (the network's latency in
+    /// camera frames; the depth is for the first image after the request, as the on-demand
+    /// depth node computes it). One request is in flight at a time.
+    #[arg(long, default_value_t = 3)]
+    pub depth_latency_frames: usize,
+    /// Frames between a keyframe's graph job and the adoption of its correction.
+    #[arg(long, default_value_t = 3)]
+    pub graph_latency_frames: usize,
+    /// Camera rate, frames per second (the stamps are frame / fps, as replay makes them).
+    #[arg(long, default_value_t = 30.0)]
+    pub fps: f64,
+    /// First frame index.
+    #[arg(long, default_value_t = 0)]
+    pub first: usize,
+    /// Last frame index, inclusive (default: the last frame).
+    #[arg(long)]
+    pub last: Option<usize>,
+    /// Output trajectory (TUM, the poses the node would publish, as published).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Print the summary as JSON.
+    #[arg(long)]
+    pub json: bool,
+    /// Per tracked image, one CSV line: frame, keyframe frame, status, inlier ratio, RMS
+    /// residual, overlap, mean flow (px), valid points, iterations, log gain, condition.
+    #[arg(long)]
+    pub frames_csv: Option<PathBuf>,
+}
+
+/// What a simulated run did.
+#[derive(Debug, Default, serde::Serialize)]
+pub struct LiveSummary {
+    /// Images played.
+    pub images: usize,
+    /// Images given to the tracker.
+    pub tracked: usize,
+    /// Images skipped (`--track-every`).
+    pub skipped: usize,
+    /// Tracked images by status once the map was anchored.
+    pub ok: usize,
+    /// See `ok`.
+    pub degraded: usize,
+    /// See `ok`.
+    pub lost: usize,
+    /// Depth frames delivered.
+    pub depth_frames: usize,
+    /// Depth frames that became keyframes.
+    pub keyframes: usize,
+    /// Of those, re-anchors (the frame had been lost).
+    pub reanchors: usize,
+    /// Graph corrections adopted.
+    pub corrections: usize,
+    /// Poses published.
+    pub poses: usize,
+}
+
+/// Runs `edam track-live`.
+pub fn run(args: TrackLiveArgs) -> anyhow::Result<()> {
+    if args.track_every == 0 {
+        bail!("--track-every 0: expected at least 1");
+    }
+    if !(args.fps.is_finite() && args.fps > 0.0) {
+        bail!("--fps {}: expected a positive rate", args.fps);
+    }
+    let mut node = match &args.params {
+        Some(p) => {
+            edam::ros::params::ParamsFile::read(p)?.config_for::<TrackerNodeConfig>("tracker")?
+        }
+        None => TrackerNodeConfig::default(),
+    };
+    if let Some(g) = args.graph {
+        node.tracker.graph.enabled = g;
+    }
+    node.validate()?;
+    let config = node.tracker.clone();
+    let seq = open_dataset(
+        &args.dataset,
+        &DatasetOptions {
+            depth_units_per_m: args.depth_scale,
+        },
+    )?;
+    let depth_dir = match args.depth.as_str() {
+        "gt" => None,
+        dir => {
+            let p = PathBuf::from(dir);
+            if !p.is_dir() {
+                bail!("--depth {dir}: expected gt or a folder of depth PNGs");
+            }
+            Some(p)
+        }
+    };
+    let end = args.last.map_or(seq.len(), |l| (l + 1).min(seq.len()));
+    if args.first >= end {
+        bail!(
+            "{}: no frames in --first {} .. --last {:?} ({} frames)",
+            args.dataset.display(),
+            args.first,
+            args.last,
+            seq.len()
+        );
+    }
+    let stamp_ns = |i: usize| ((i - args.first) as f64 / args.fps * 1e9).round() as i64;
+    let mut core = TrackerCore::new(config.clone(), node.history_frames, 1);
+    core.set_camera(seq.camera)?;
+    let graph_on = config.graph.enabled && config.graph.on_worker;
+    let mut optimiser = graph_on.then(|| GraphOptimiser::new(seq.camera, config.clone()));
+    let mut corrections: VecDeque<(usize, WorkerResult)> = VecDeque::new();
+    // (frame index the depth is for, frame index it arrives at)
+    let mut in_flight: Option<(usize, usize)> = None;
+    let mut summary = LiveSummary::default();
+    let mut poses: Vec<TimedPose> = Vec::new();
+    let mut csv = String::from(
+        "frame,keyframe,status,inlier_ratio,rms_residual,overlap,mean_flow_px,valid,iterations,log_gain,condition\n",
+    );
+    let bar = super::progress_bar((end - args.first) as u64, "tracking");
+    for i in args.first..end {
+        bar.inc(1);
+        summary.images += 1;
+        // Depth arrives between images.
+        if let Some((for_frame, due)) = in_flight
+            && due <= i
+        {
+            in_flight = None;
+            let frame = seq
+                .load(for_frame)
+                .with_context(|| format!("frame {for_frame} of {}", seq.root.display()))?;
+            let depth = depth_for(&depth_dir, &seq, for_frame, frame.depth_m)?;
+            summary.depth_frames += 1;
+            if let Outcome::Promoted { reanchored, .. } =
+                core.rgbd(stamp_ns(for_frame), &frame.color, &depth)?
+            {
+                summary.keyframes += 1;
+                summary.reanchors += usize::from(reanchored);
+            }
+        }
+        while corrections.front().is_some_and(|(due, _)| *due <= i) {
+            if let Some((_, r)) = corrections.pop_front()
+                && core.adopt(r).is_some()
+            {
+                summary.corrections += 1;
+            }
+        }
+        if (i - args.first) % args.track_every == 0 {
+            let frame = seq
+                .load(i)
+                .with_context(|| format!("frame {i} of {}", seq.root.display()))?;
+            summary.tracked += 1;
+            if let Outcome::Tracked(t) = core.image(stamp_ns(i), &frame.color)?
+                && t.anchored
+            {
+                let r = &t.result;
+                csv.push_str(&format!(
+                    "{i},{},{:?},{:.3},{:.2},{:.3},{:.1},{},{},{:.3},{:.3e}\n",
+                    r.keyframe_index.map_or(-1, |k| k as i64),
+                    r.status,
+                    r.inlier_ratio,
+                    r.rms_residual,
+                    r.overlap,
+                    r.mean_flow_px,
+                    r.valid,
+                    r.iterations,
+                    r.affine.log_gain,
+                    r.condition
+                ));
+                match t.result.status {
+                    TrackingStatus::Ok => summary.ok += 1,
+                    TrackingStatus::Degraded => summary.degraded += 1,
+                    TrackingStatus::Lost => summary.lost += 1,
+                }
+                summary.poses += 1;
+                poses.push(TimedPose {
+                    timestamp_s: stamp_ns(i) as f64 * 1e-9,
+                    world_from_camera: t.result.world_from_camera,
+                });
+            }
+        } else {
+            summary.skipped += 1;
+        }
+        // The node asks after each frame; the depth node takes the next image.
+        if in_flight.is_none() && core.wants_depth() && i + 1 < end {
+            in_flight = Some((i + 1, i + 1 + args.depth_latency_frames));
+        }
+        if let (Some(opt), Some(job)) = (optimiser.as_mut(), core.take_graph_job()) {
+            let (correction, pyramid) = opt.run(job.job, usize::MAX);
+            corrections.push_back((
+                i + args.graph_latency_frames,
+                WorkerResult {
+                    map_epoch: job.map_epoch,
+                    correction,
+                    pyramid,
+                    job_ms: 0.0,
+                    reduced: false,
+                    backlog: 1,
+                },
+            ));
+        }
+    }
+    bar.finish_and_clear();
+    if let Some(out) = &args.out {
+        write_tum(out, &poses)?;
+    }
+    if let Some(p) = &args.frames_csv {
+        std::fs::write(p, csv).with_context(|| format!("cannot write {}", p.display()))?;
+    }
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        println!(
+            "{} images, {} tracked ({} skipped), after anchoring {} ok / {} degraded / {} lost; {} depth frames, {} keyframes ({} re-anchors), {} corrections",
+            summary.images,
+            summary.tracked,
+            summary.skipped,
+            summary.ok,
+            summary.degraded,
+            summary.lost,
+            summary.depth_frames,
+            summary.keyframes,
+            summary.reanchors,
+            summary.corrections
+        );
+    }
+    Ok(())
+}
+
+fn depth_for(
+    dir: &Option<PathBuf>,
+    seq: &edam::io::dataset::Sequence,
+    i: usize,
+    own: Option<DepthImage>,
+) -> anyhow::Result<DepthImage> {
+    match dir {
+        Some(d) => load_png(d, &seq.frames[i].color_path, seq.depth_units_per_m),
+        None => own.with_context(|| {
+            format!(
+                "frame {i} of {}: the dataset has no depth (pass --depth DIR)",
+                seq.root.display()
+            )
+        }),
+    }
+}
+
+fn load_png(dir: &Path, color_path: &Path, units_per_m: f64) -> anyhow::Result<DepthImage> {
+    let stem = color_path
+        .file_stem()
+        .with_context(|| format!("{}: no file name", color_path.display()))?;
+    let path = dir.join(stem).with_extension("png");
+    Ok(read_depth_png(&path, units_per_m)?)
+}
