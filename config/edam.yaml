@@ -56,7 +56,7 @@ fusion:
       max_depth_m: 0.3
       max_weight: 64.0
     chunk_size_blocks: 4
-    remesh_period_s: 0.5      # at least this long between re-meshes (0: after every keyframe)
+    remesh_period_s: 0.3      # at least this long between re-meshes (0: after every keyframe)
     marker_period_s: 1.0
     marker_max_triangles: 300000
     status_period_s: 1.0

@@ -41,6 +41,10 @@ pub struct FusionNodeConfig {
     /// keyframes costs about what one after each costs: at 640x480 and 1 mm voxels re-meshing
     /// took 150 ms against 33 ms of integration, and re-meshing every keyframe (6 per second)
     /// saturated the node. Chunks then lag the keyframe by at most this period plus one re-mesh.
+    /// Default 0.3 s (was 0.5): with the keyframe graph's re-integrations on, keyframe-to-chunk
+    /// p50 went from 0.54-0.67 s to 0.43 s in interleaved Hamlyn runs, image-to-pose p99
+    /// unchanged within the machine's noise (re-meshing runs niced, and every at least three
+    /// re-mesh costs apart).
     pub remesh_period_s: f64,
     /// Seconds between `/edam/mesh_marker` updates (the whole mesh; 0 = never).
     pub marker_period_s: f64,
@@ -75,7 +79,7 @@ impl Default for FusionNodeConfig {
             map_frame: "map".into(),
             tsdf: TsdfConfig::default(),
             chunk_size_blocks: 4,
-            remesh_period_s: 0.5,
+            remesh_period_s: 0.3,
             marker_period_s: 1.0,
             marker_max_triangles: 300_000,
             status_period_s: 1.0,

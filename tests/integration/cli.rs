@@ -1,6 +1,6 @@
 //! The command line: errors name the file and what was expected, with a failure exit code.
 
-use super::kit::{edam, run, text};
+use super::kit::{self, edam, run, text};
 
 #[test]
 fn info_on_a_missing_folder_fails_clearly() {
@@ -20,4 +20,71 @@ fn info_on_an_empty_folder_names_the_layouts() {
     assert_eq!(out.status.code(), Some(1), "{}", text(&out));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("rgb.txt") && err.contains("image01"), "{err}");
+}
+
+/// `edam track-live` runs the tracker node's core with skipped images, late depth and late
+/// graph corrections: on the synthetic tube it tracks every image it is given, anchors from
+/// late depth, adopts corrections, and its poses match the ground truth.
+#[test]
+fn track_live_tracks_with_late_depth_and_skipped_images() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let seq = kit::synth_sequence(dir.path(), 40);
+    let traj = dir.path().join("live.txt");
+    let out = kit::run(
+        kit::edam()
+            .args(["track-live", "--dataset"])
+            .arg(&seq)
+            .args([
+                "--depth-latency-frames",
+                "4",
+                "--track-every",
+                "2",
+                "--graph",
+                "true",
+                "--json",
+                "--out",
+            ])
+            .arg(&traj),
+    );
+    assert!(out.status.success(), "{}", kit::text(&out));
+    let s: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON summary");
+    assert_eq!(s["images"], 40, "{s}");
+    assert_eq!(s["tracked"], 20, "{s}");
+    assert_eq!(s["skipped"], 20, "{s}");
+    assert_eq!(s["lost"], 0, "{s}");
+    assert!(s["keyframes"].as_u64() >= Some(3), "{s}");
+    assert!(s["corrections"].as_u64() >= Some(2), "{s}");
+    // Poses start once late depth anchored the map: all but the first few tracked images.
+    let poses = s["poses"].as_u64().expect("poses");
+    assert!((15..=20).contains(&poses), "{s}");
+    let eval = kit::run(
+        kit::edam()
+            .args(["eval", "traj", "--json", "--gt"])
+            .arg(seq.join("groundtruth.txt"))
+            .arg("--est")
+            .arg(&traj),
+    );
+    assert!(eval.status.success(), "{}", kit::text(&eval));
+    let e: serde_json::Value = serde_json::from_slice(&eval.stdout).expect("JSON");
+    assert_eq!(e["metrics"]["matched"].as_u64(), Some(poses), "{e}");
+    let ate_mm = e["ate_rmse_mm"].as_f64().expect("ATE");
+    assert!(ate_mm < 0.3, "ATE {ate_mm} mm");
+}
+
+/// Bad arguments of `edam track-live` are refused with the argument named.
+#[test]
+fn track_live_refuses_bad_arguments() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let out = kit::run(
+        kit::edam()
+            .args(["track-live", "--dataset"])
+            .arg(dir.path())
+            .args(["--track-every", "0"]),
+    );
+    assert!(!out.status.success());
+    assert!(
+        kit::text(&out).contains("--track-every 0"),
+        "{}",
+        kit::text(&out)
+    );
 }
