@@ -8,7 +8,9 @@
 #         unpacked from the pinned PyPI `onnxruntime` wheel alone (no venv, no dependencies).
 #   tools/setup.sh full      (the default) runtime plus the test and training tools (tools/run test,
 #       .ci/run): a Python venv at .venv with tools/requirements.txt (pytest, PyTorch for the
-#       training package and the ONNX export, onnx, onnxruntime, rosbags, cyclonedds).
+#       training package and the ONNX export, onnx, onnxruntime, rosbags, cyclonedds), and
+#       Debian's Fast DDS 2.9 (libfastrtps-dev) with g++ for the Fast DDS interop test, which
+#       builds its peer (tests/interop/fastdds_peer.cpp) itself and caches it under target/.
 #
 # Each step checks first and does nothing when its result is already in place. With
 # ORT_DYLIB_PATH set to an existing libonnxruntime.so, the library step is skipped.
@@ -58,6 +60,13 @@ fi
 
 # --- full: the Python venv of the test suite and the training tools -------------------------
 if [ "$mode" = full ]; then
+  # Fast DDS (ROS 2's default DDS) for tests/integration/interop.rs: the headers and libraries
+  # only (14 MB download, 176 MB installed with Boost's headers; about 25 s here). The peer's
+  # types are written by hand, so neither fastddsgen (a Java tool) nor fastdds-tools is needed.
+  if [ ! -f /usr/include/fastdds/dds/domain/DomainParticipant.hpp ] || ! command -v g++ >/dev/null; then
+    say "installing libfastrtps-dev and g++ (Fast DDS 2.9, for the Fast DDS interop test)"
+    apt_install libfastrtps-dev g++
+  fi
   req="$root/tools/requirements.txt"
   venv="$root/.venv"
   command -v python3 >/dev/null || die "python3 not found: the test suite needs Python 3 with venv"

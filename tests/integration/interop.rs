@@ -270,3 +270,439 @@ fn cyclone_dds_peer_drives_the_nodes() {
         "the fusion node wrote no mesh"
     );
 }
+
+// ------------------------------------------------------------------------- Fast DDS
+//
+// eProsima Fast DDS 2.9 (Debian 12's `libfastrtps-dev`; ROS 2's default DDS) as the camera:
+// `tests/interop/fastdds_peer.cpp`, compiled here, publishes camera_info, images and depth
+// at 10 Hz and counts the poses, `/tf` and map chunks that come back.
+
+/// Frames and rate of the Fast DDS run (issue 15's target: at least 95 % of 120 images sent
+/// at 10 Hz produce a pose that Fast DDS receives).
+const FASTDDS_FRAMES: usize = 120;
+const FASTDDS_RATE_HZ: f64 = 10.0;
+/// Share of the images that must come back as a pose (and as a `/tf` transform).
+const FASTDDS_MIN_POSE_SHARE: f64 = 0.95;
+
+/// Skips with a printed reason, except under CI (`CI` set), where `tools/setup.sh full` has
+/// installed what is missing: there the test fails.
+fn skip_unless_ci(what: &str, reason: &str) {
+    assert!(
+        std::env::var_os("CI").is_none(),
+        "CI must have {what} (tools/setup.sh full installs it): {reason}"
+    );
+    eprintln!("SKIPPED: {reason}");
+}
+
+/// FNV-1a, for the peer binary's cache key.
+fn fnv1a(parts: &[&[u8]]) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for part in parts {
+        for &b in *part {
+            h ^= u64::from(b);
+            h = h.wrapping_mul(0x0100_0000_01b3);
+        }
+        // Separate the parts, so that ("ab", "c") and ("a", "bc") differ.
+        h ^= 0xff;
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    h
+}
+
+/// The Fast DDS peer binary, compiled from `tests/interop/fastdds_peer.cpp` with `g++` (or
+/// `$CXX`) against the system's Fast DDS and cached under the target directory, keyed by the
+/// source, the flags and the compiler's version. `None`, with a printed reason, when the
+/// compiler or Fast DDS is missing (a failure under CI, see [`skip_unless_ci`]). A source that
+/// does not compile fails the test wherever it runs.
+fn fastdds_peer() -> Option<PathBuf> {
+    const FLAGS: [&str; 4] = ["-std=c++17", "-O2", "-Wall", "-Wextra"];
+    const LIBS: [&str; 2] = ["-lfastrtps", "-lfastcdr"];
+    let src = kit::repo_root().join("tests/interop/fastdds_peer.cpp");
+    let source = std::fs::read(&src).unwrap_or_else(|e| panic!("{}: {e}", src.display()));
+    let cxx = std::env::var("CXX").unwrap_or_else(|_| "g++".to_string());
+    let version = match Command::new(&cxx).arg("--version").output() {
+        Ok(o) if o.status.success() => o.stdout,
+        _ => {
+            skip_unless_ci(
+                "a C++ compiler",
+                &format!("fastdds interop: no C++ compiler `{cxx}` (apt-get install g++)"),
+            );
+            return None;
+        }
+    };
+    // Debian's libfastrtps-dev puts the headers here; without them there is nothing to build.
+    let header = Path::new("/usr/include/fastdds/dds/domain/DomainParticipant.hpp");
+    if !header.is_file() {
+        skip_unless_ci(
+            "Fast DDS",
+            &format!(
+                "fastdds interop: {} not found (apt-get install libfastrtps-dev)",
+                header.display()
+            ),
+        );
+        return None;
+    }
+    let key = fnv1a(&[
+        &source,
+        FLAGS.join(" ").as_bytes(),
+        LIBS.join(" ").as_bytes(),
+        cxx.as_bytes(),
+        &version,
+    ]);
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("fastdds-peer");
+    let exe = dir.join(format!("fastdds_peer-{key:016x}"));
+    if exe.is_file() {
+        return Some(exe);
+    }
+    std::fs::create_dir_all(&dir).expect("peer cache folder");
+    // Built to a private name and renamed into place, so that a concurrent test never runs
+    // a half-written binary.
+    let tmp = dir.join(format!("fastdds_peer-{key:016x}.{}.tmp", std::process::id()));
+    let started = Instant::now();
+    let out = Command::new(&cxx)
+        .args(FLAGS)
+        .arg(&src)
+        .arg("-o")
+        .arg(&tmp)
+        .args(LIBS)
+        .output()
+        .unwrap_or_else(|e| panic!("cannot run {cxx}: {e}"));
+    assert!(
+        out.status.success(),
+        "{cxx} could not build {}:\n{}",
+        src.display(),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    std::fs::rename(&tmp, &exe).expect("move the peer binary into place");
+    eprintln!(
+        "fastdds interop: built {} in {:.1} s",
+        exe.display(),
+        started.elapsed().as_secs_f64()
+    );
+    Some(exe)
+}
+
+/// The peer's input (see `read_manifest` in the peer): the sequence decoded to raw rgb8 and
+/// little-endian f32 metre files with a manifest, so that the C++ side needs no PNG library.
+/// Returns the manifest's path and the frames' stamps in ns.
+fn write_peer_input(seq: &Path, out: &Path) -> (PathBuf, Vec<i64>) {
+    use edam::io::dataset::{DatasetOptions, open_dataset};
+    use std::fmt::Write as _;
+    let s = open_dataset(seq, &DatasetOptions::default()).expect("the synthetic sequence opens");
+    std::fs::create_dir_all(out).expect("peer input folder");
+    let c = &s.camera;
+    let k = c.k();
+    let mut manifest = format!("{} {}\n", c.width, c.height);
+    for v in k {
+        write!(manifest, "{v:.17e} ").unwrap();
+    }
+    manifest.push('\n');
+    let mut stamps = Vec::new();
+    for i in 0..s.len() {
+        let f = s.load(i).expect("frame loads");
+        let ns = (f.timestamp_s * 1e9).round() as i64;
+        let rgb: Vec<u8> = f.color.data().iter().flatten().copied().collect();
+        std::fs::write(out.join(format!("{i:04}.rgb")), rgb).expect("rgb file");
+        let depth = f.depth_m.expect("the synthetic sequence has depth");
+        let bytes: Vec<u8> = depth.data().iter().flat_map(|v| v.to_le_bytes()).collect();
+        std::fs::write(out.join(format!("{i:04}.depth")), bytes).expect("depth file");
+        writeln!(manifest, "{ns} {i:04}.rgb {i:04}.depth").unwrap();
+        stamps.push(ns);
+    }
+    let path = out.join("manifest.txt");
+    std::fs::write(&path, manifest).expect("manifest");
+    (path, stamps)
+}
+
+fn u64_of(v: &serde_json::Value, key: &str) -> u64 {
+    v[key]
+        .as_u64()
+        .unwrap_or_else(|| panic!("{key} missing from the report"))
+}
+
+/// Runs the Fast DDS peer against `edam launch` (depth source `topic`, simulated time from
+/// the peer's `/clock`) and returns the peer's exit code, its JSON report (if it printed one),
+/// the launch's exit code and both logs.
+struct FastDdsRun {
+    peer_rc: i32,
+    report: Option<serde_json::Value>,
+    launch_rc: Option<i32>,
+    context: String,
+    launch_log: String,
+}
+
+fn run_fastdds_peer(peer: &Path, dir: &Path, manifest: &Path, extra: &[&str]) -> FastDdsRun {
+    let params = write_params(dir);
+    let mut launch_cmd = kit::edam();
+    launch_cmd
+        .args(["launch", "--localhost", "--params"])
+        .arg(&params);
+    let mut launch = kit::Proc::spawn("edam launch", launch_cmd, &dir.join("launch.log"));
+    assert!(
+        launch.wait_for_log("tracker started", 60.0),
+        "the tracker did not start\n{}",
+        launch.log_text()
+    );
+    let mut peer_cmd = Command::new(peer);
+    peer_cmd
+        .arg(manifest)
+        .args([
+            "--rate-hz",
+            &FASTDDS_RATE_HZ.to_string(),
+            "--image-readers",
+            "2",
+            "--camera-info-readers",
+            "2",
+            "--timeout-s",
+            "60",
+            "--clock",
+        ])
+        .args(extra)
+        // Fast DDS would also read an XML profile from these; the peer sets its transport in
+        // code, and nothing from the environment should change it.
+        .env_remove("FASTRTPS_DEFAULT_PROFILES_FILE")
+        .env_remove("FASTDDS_DEFAULT_PROFILES_FILE")
+        .current_dir(dir);
+    let mut p = kit::Proc::spawn("fastdds peer", peer_cmd, &dir.join("peer.log"));
+    let peer_rc = wait_exit(&mut p, 240.0);
+    let peer_log = p.log_text();
+    let launch_rc = launch.stop(30.0);
+    let launch_log = launch.log_text();
+    let report = peer_log
+        .lines()
+        .rev()
+        .find(|l| l.starts_with('{'))
+        .map(|l| serde_json::from_str(l).expect("the peer's report is JSON"));
+    FastDdsRun {
+        peer_rc,
+        report,
+        launch_rc,
+        context: format!("--- peer log\n{peer_log}\n--- launch log\n{launch_log}"),
+        launch_log,
+    }
+}
+
+/// Angle between two unit quaternions `[x, y, z, w]`, radians.
+fn quat_angle(a: [f64; 4], b: [f64; 4]) -> f64 {
+    let dot: f64 = a.iter().zip(&b).map(|(x, y)| x * y).sum();
+    2.0 * dot.abs().min(1.0).acos()
+}
+
+#[test]
+fn fastdds_peer_drives_the_nodes() {
+    let Some(peer) = fastdds_peer() else {
+        return;
+    };
+    if !kit::netns::enter(module_path!(), "fastdds_peer_drives_the_nodes") {
+        return;
+    }
+    let started = Instant::now();
+    let dir = tempfile::tempdir().unwrap();
+    let seq = kit::synth_sequence(dir.path(), FASTDDS_FRAMES);
+    let (manifest, stamps) = write_peer_input(&seq, &dir.path().join("peer-input"));
+    let run = run_fastdds_peer(&peer, dir.path(), &manifest, &["--match-timeout-s", "60"]);
+    let context = &run.context;
+    // A Fast DDS 2.9 abort (issue 15: `OutputTrafficManager.hpp:87` when its reliable
+    // camera_info writer matched a second edam reader that announced a multicast user-data
+    // locator) shows as SIGABRT here: no exit code, no report.
+    assert_eq!(run.peer_rc, 0, "the Fast DDS peer failed\n{context}");
+    assert_eq!(
+        run.launch_rc,
+        Some(0),
+        "edam launch did not stop cleanly\n{context}"
+    );
+    let r = run
+        .report
+        .unwrap_or_else(|| panic!("no JSON report from the peer\n{context}"));
+    let brief = {
+        let mut b = r.clone();
+        b["poses"] = serde_json::json!("(left out)");
+        b
+    };
+    eprintln!("fastdds peer report: {brief}");
+
+    // Both edam readers of camera_info and of the images matched (the second camera_info
+    // reader is where Fast DDS used to abort), and everything went out.
+    assert_eq!(r["matched"]["camera_info_readers"], 2, "{brief}");
+    assert_eq!(r["matched"]["image_readers"], 2, "{brief}");
+    assert_eq!(u64_of(&r, "images_sent"), FASTDDS_FRAMES as u64, "{brief}");
+    assert_eq!(u64_of(&r, "depths_sent"), FASTDDS_FRAMES as u64, "{brief}");
+    assert_eq!(u64_of(&r, "write_failures"), 0, "{brief}");
+
+    // Poses back at Fast DDS: at least 95 % of the images, each at a stamp the peer sent,
+    // in order, near the ground truth (unaligned: the map frame is the first camera, which
+    // is the GT world here).
+    let want = (FASTDDS_FRAMES as f64 * FASTDDS_MIN_POSE_SHARE).ceil() as usize;
+    let poses = r["poses"].as_array().unwrap();
+    let mut frames_with_pose: Vec<usize> = poses
+        .iter()
+        .filter_map(|p| usize::try_from(p[1].as_i64().unwrap()).ok())
+        .collect();
+    frames_with_pose.sort_unstable();
+    frames_with_pose.dedup();
+    let missing: Vec<usize> = (0..FASTDDS_FRAMES)
+        .filter(|i| frames_with_pose.binary_search(i).is_err())
+        .collect();
+    assert!(
+        frames_with_pose.len() >= want,
+        "poses reached Fast DDS for {} of {FASTDDS_FRAMES} images (want >= {want}); none for \
+         frames {missing:?}\n{brief}\n{context}",
+        frames_with_pose.len()
+    );
+    assert_eq!(
+        r["poses_stamp_unmatched"].as_array().unwrap().len(),
+        0,
+        "{brief}"
+    );
+    assert_eq!(r["poses_stamp_matched"], r["poses_received"], "{brief}");
+    assert_eq!(r["pose_stamps_increasing"], true, "{brief}");
+    assert_eq!(r["poses_finite"], true, "{brief}");
+    assert!(f64_of(&r, "pose_quaternion_norm_error_max") < 1e-6, "{brief}");
+    assert_eq!(r["pose_frame_ids"], serde_json::json!(["map"]), "{brief}");
+    let s = edam::io::dataset::open_dataset(&seq, &Default::default()).unwrap();
+    let (mut pos_err_max, mut rot_err_max) = (0.0f64, 0.0f64);
+    for p in poses {
+        let i = usize::try_from(p[1].as_i64().unwrap()).unwrap();
+        assert_eq!(p[0].as_i64().unwrap(), stamps[i]);
+        let gt = s.frames[i].world_from_camera_gt.expect("synth writes GT");
+        let v: Vec<f64> = (2..9).map(|j| p[j].as_f64().unwrap()).collect();
+        let t = gt.translation.vector;
+        let d = ((v[0] - t[0]).powi(2) + (v[1] - t[1]).powi(2) + (v[2] - t[2]).powi(2)).sqrt();
+        let q = gt.rotation.coords; // x, y, z, w
+        let a = quat_angle([v[3], v[4], v[5], v[6]], [q[0], q[1], q[2], q[3]]);
+        pos_err_max = pos_err_max.max(d);
+        rot_err_max = rot_err_max.max(a);
+    }
+    assert!(
+        pos_err_max < 2e-3,
+        "pose position error against the GT up to {:.3} mm (want < 2 mm)",
+        pos_err_max * 1e3
+    );
+    assert!(
+        rot_err_max < 0.5f64.to_radians(),
+        "pose rotation error against the GT up to {:.3} deg (want < 0.5)",
+        rot_err_max.to_degrees()
+    );
+
+    // /tf (reliable) at Fast DDS: map -> endoscope_optical, one per pose, at the same stamps
+    // and positions.
+    assert_eq!(
+        r["tf_frame_pairs"],
+        serde_json::json!(["map -> endoscope_optical"]),
+        "{brief}"
+    );
+    let tf = u64_of(&r, "tf_transforms");
+    assert!(
+        tf >= want as u64,
+        "{tf} /tf transforms reached Fast DDS (want >= {want})\n{brief}"
+    );
+    assert_eq!(u64_of(&r, "tf_stamp_matched"), tf, "{brief}");
+    assert!(u64_of(&r, "tf_compared_with_pose") >= want as u64, "{brief}");
+    assert!(f64_of(&r, "tf_pose_position_diff_m_max") < 1e-9, "{brief}");
+
+    // Map chunks (reliable, transient local): every chunk the fusion node published, well
+    // formed, inside the GT mesh's box plus 5 mm, on the peer's clock.
+    let chunks = u64_of(&r, "chunks_received");
+    let published = counter_in_log(&run.launch_log, "chunks_published")
+        .unwrap_or_else(|| panic!("no chunks_published in the fusion's summary\n{context}"));
+    assert!(chunks > 0, "no map chunks reached Fast DDS\n{context}");
+    assert_eq!(
+        chunks, published,
+        "the fusion node published {published} chunks, Fast DDS got {chunks}"
+    );
+    assert!(u64_of(&r, "triangles_total") >= 1000, "{brief}");
+    assert_eq!(u64_of(&r, "chunks_bad_layout"), 0, "{brief}");
+    assert_eq!(u64_of(&r, "chunks_bad_index"), 0, "{brief}");
+    assert_eq!(u64_of(&r, "vertices_nonfinite"), 0, "{brief}");
+    assert_eq!(r["chunk_frame_ids"], serde_json::json!(["map"]), "{brief}");
+    let gt_mesh = edam::io::ply::read_ply(&seq.join("mesh_gt.ply")).expect("synth writes a GT mesh");
+    let margin = 0.005f32;
+    for axis in 0..3 {
+        let lo = gt_mesh.vertices.iter().map(|v| v[axis]).fold(f32::INFINITY, f32::min) - margin;
+        let hi = gt_mesh.vertices.iter().map(|v| v[axis]).fold(f32::NEG_INFINITY, f32::max) + margin;
+        let (got_lo, got_hi) = (
+            r["vertices_min_m"][axis].as_f64().unwrap(),
+            r["vertices_max_m"][axis].as_f64().unwrap(),
+        );
+        assert!(
+            f64::from(lo) <= got_lo && got_hi <= f64::from(hi),
+            "map axis {axis}: {got_lo}..{got_hi} m is outside the GT mesh's box {lo}..{hi} m"
+        );
+    }
+    let (lo, hi) = (
+        f64_of(&r, "chunk_stamp_ns_min"),
+        f64_of(&r, "chunk_stamp_ns_max"),
+    );
+    let (first, last) = (
+        f64_of(&r, "first_sent_stamp_ns"),
+        f64_of(&r, "last_sent_stamp_ns"),
+    );
+    assert!(
+        first <= lo && hi <= last + 1e9,
+        "chunk stamps {lo}..{hi} ns are not on the peer's /clock ({first}..{last} ns)"
+    );
+
+    eprintln!(
+        "fastdds interop: poses for {} of {FASTDDS_FRAMES} images at {FASTDDS_RATE_HZ} Hz \
+         (missing {missing:?}), {tf} /tf, {chunks} chunks ({} triangles), pose error vs GT max \
+         {:.4} mm / {:.4} deg, image-to-pose p50 {} ms p95 {} ms, test {:.1} s",
+        frames_with_pose.len(),
+        r["triangles_total"],
+        pos_err_max * 1e3,
+        rot_err_max.to_degrees(),
+        r["image_to_pose_ms_p50"],
+        r["image_to_pose_ms_p95"],
+        started.elapsed().as_secs_f64()
+    );
+}
+
+#[test]
+fn fastdds_xcdr2_writers_are_named_in_a_warning() {
+    let Some(peer) = fastdds_peer() else {
+        return;
+    };
+    if !kit::netns::enter(module_path!(), "fastdds_xcdr2_writers_are_named_in_a_warning") {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let seq = kit::synth_sequence(dir.path(), 2);
+    let (manifest, _) = write_peer_input(&seq, &dir.path().join("peer-input"));
+    // Writers that offer XCDR2 only: edam's readers (XCDR1) must not match them, and must say
+    // which writer on which topic they refused, and why. The peer gives up after 15 s.
+    let run = run_fastdds_peer(
+        &peer,
+        dir.path(),
+        &manifest,
+        &["--xcdr2", "--match-timeout-s", "15"],
+    );
+    let context = &run.context;
+    assert_eq!(run.peer_rc, 1, "the peer should not have matched\n{context}");
+    assert_eq!(run.launch_rc, Some(0), "edam launch did not stop cleanly\n{context}");
+    let r = run
+        .report
+        .unwrap_or_else(|| panic!("no JSON report from the peer\n{context}"));
+    assert_eq!(r["writer_representation"], serde_json::json!(["XCDR2"]));
+    for (topic, key, matched) in [
+        ("rt/endoscope/image_raw", "image_raw", "image_readers"),
+        ("rt/endoscope/camera_info", "camera_info", "camera_info_readers"),
+        ("rt/endoscope/depth", "depth", "depth_readers"),
+    ] {
+        assert_eq!(r["matched"][matched], 0, "{r}");
+        let guid = r["writer_guids"][key].as_str().unwrap();
+        let line = run
+            .launch_log
+            .lines()
+            .find(|l| {
+                l.contains("not matching remote writer")
+                    && l.contains(guid)
+                    && l.contains(&format!("{topic:?}"))
+            })
+            .unwrap_or_else(|| {
+                panic!("no warning names the XCDR2 writer {guid} on {topic}\n{context}")
+            });
+        assert!(
+            line.contains("WARN") && line.contains("offers data representation XCDR2"),
+            "{line}"
+        );
+    }
+}
