@@ -431,7 +431,15 @@ def run(args, frames, messages, k, width, height, gt, box, box_from) -> int:
     r_pose = DataReader(dp, t_pose, qos=qos_pose)
     r_chunk = DataReader(dp, t_chunk, qos=qos_chunk)
 
-    report: dict = {"peer": "cyclonedds", "frames_in_dataset": len(frames)}
+    # GUIDs as edam's warning about an incompatible writer prints them: 24 hex digits of
+    # prefix, `|`, 8 of entity id (vendor/rustdds/EDAM-PATCH.md).
+    def guid_text(entity) -> str:
+        h = entity.guid.bytes.hex()
+        return f"{h[:24]}|{h[24:]}"
+
+    report: dict = {"peer": "cyclonedds", "frames_in_dataset": len(frames),
+                    "writer_guids": {"camera_info": guid_text(w_info), "image_raw": guid_text(w_image),
+                                     "depth": guid_text(w_depth)}}
 
     # Wait until edam's nodes are there: depth node reads the three inputs, the tracker
     # writes poses, the fusion node writes chunks.

@@ -280,16 +280,12 @@ struct Options {
   double settle_s = 3.0;
   double timeout_s = 60.0;
   bool clock = false;
-  bool xcdr2 = false;
 };
 
 const char* USAGE =
     "usage: fastdds_peer MANIFEST [--rate-hz R] [--image-readers N] [--camera-info-readers N]\n"
-    "         [--domain D] [--match-timeout-s S] [--settle-s S] [--timeout-s S] [--clock] "
-    "[--xcdr2]\n"
-    "  --clock   also publish /clock (rosgraph_msgs/Clock) at each frame's stamp\n"
-    "  --xcdr2   the writers offer only XCDR2 (DataRepresentationQosPolicy): edam's RustDDS\n"
-    "            readers accept only XCDR1, so they do not match (edam warns, naming them)\n";
+    "         [--domain D] [--match-timeout-s S] [--settle-s S] [--timeout-s S] [--clock]\n"
+    "  --clock   also publish /clock (rosgraph_msgs/Clock) at each frame's stamp\n";
 
 Options parse_args(int argc, char** argv) {
   Options o;
@@ -308,7 +304,6 @@ Options parse_args(int argc, char** argv) {
       else if (a == "--settle-s") o.settle_s = std::stod(value(i));
       else if (a == "--timeout-s") o.timeout_s = std::stod(value(i));
       else if (a == "--clock") o.clock = true;
-      else if (a == "--xcdr2") o.xcdr2 = true;
       else if (a == "-h" || a == "--help") {
         std::fputs(USAGE, stdout);
         std::exit(0);
@@ -459,17 +454,6 @@ std::string representation_names(const DataRepresentationQosPolicy& p) {
   return json_strs(names);
 }
 
-// 24 hex digits of prefix, `|`, 8 of entity id: as edam's warning about an incompatible writer
-// prints a GUID (vendor/rustdds/EDAM-PATCH.md).
-std::string guid_text(const eprosima::fastrtps::rtps::GUID_t& g) {
-  std::ostringstream o;
-  o << std::hex << std::setfill('0');
-  for (auto b : g.guidPrefix.value) o << std::setw(2) << int(b);
-  o << '|';
-  for (auto b : g.entityId.value) o << std::setw(2) << int(b);
-  return o.str();
-}
-
 struct ReceivedPose {
   double t_s;  // since the start of publishing
   PoseStamped msg;
@@ -502,13 +486,10 @@ int main(int argc, char** argv) {
     q.durability().kind = latched ? TRANSIENT_LOCAL_DURABILITY_QOS : VOLATILE_DURABILITY_QOS;
     q.history().kind = KEEP_LAST_HISTORY_QOS;
     q.history().depth = depth;
+    // No data representation is set: Fast DDS 2.9 announces none in its discovery data
+    // (no PID_DATA_REPRESENTATION, which means XCDR1) even when the policy is set to XCDR2,
+    // and Fast CDR 1.0 writes XCDR1 only (tests/interop/README.md).
     q.data_sharing().off();
-    if (opt.xcdr2) {
-      // Only the offer changes; the payload stays plain CDR, as the samples never reach a
-      // reader that did not match.
-      q.representation().m_value.clear();
-      q.representation().m_value.push_back(XCDR2_DATA_REPRESENTATION);
-    }
     return q;
   };
   // Readers may keep more than edam's writers do without changing matching; polling is coarse,
@@ -537,11 +518,7 @@ int main(int argc, char** argv) {
   std::ostringstream report;
   report << "{\"peer\":\"fastdds\",\"fastdds_version\":\"2.9\",\"frames_in_input\":"
          << in.frames.size() << ",\"writer_representation\":"
-         << representation_names(w_image->get_qos().representation())
-         << ",\"xcdr2\":" << (opt.xcdr2 ? "true" : "false") << ",\"writer_guids\":{"
-         << "\"camera_info\":" << json_str(guid_text(w_info->guid()))
-         << ",\"image_raw\":" << json_str(guid_text(w_image->guid()))
-         << ",\"depth\":" << json_str(guid_text(w_depth->guid())) << "}";
+         << representation_names(w_image->get_qos().representation());
 
   // Wait until edam's nodes are there: the depth node and the tracker read camera_info and
   // the images, the depth node the depth; the tracker writes poses and /tf, the fusion node
