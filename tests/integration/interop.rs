@@ -12,13 +12,17 @@ use crate::kit;
 
 const FRAMES: usize = 60;
 
-/// `.venv/bin/python` if it can import cyclonedds; `None` with a printed reason otherwise.
+/// `.venv/bin/python` if it can import cyclonedds; `None` with a printed reason otherwise
+/// (a failure under CI, see [`skip_unless_ci`]).
 fn cyclone_python() -> Option<PathBuf> {
     let py = kit::repo_root().join(".venv/bin/python");
     if !py.is_file() {
-        eprintln!(
-            "SKIPPED: interop: {} not found (tools/setup.sh creates it)",
-            py.display()
+        skip_unless_ci(
+            "the test venv",
+            &format!(
+                "interop: {} not found (tools/setup.sh creates it)",
+                py.display()
+            ),
         );
         return None;
     }
@@ -28,22 +32,38 @@ fn cyclone_python() -> Option<PathBuf> {
     match ok {
         Ok(o) if o.status.success() => Some(py),
         Ok(o) => {
-            eprintln!(
-                "SKIPPED: interop: cyclonedds is not importable from {} (tools/setup.sh installs \
-                 tools/requirements.txt): {}",
-                py.display(),
-                String::from_utf8_lossy(&o.stderr)
-                    .lines()
-                    .last()
-                    .unwrap_or("")
+            skip_unless_ci(
+                "cyclonedds",
+                &format!(
+                    "interop: cyclonedds is not importable from {} (tools/setup.sh installs \
+                     tools/requirements.txt): {}",
+                    py.display(),
+                    String::from_utf8_lossy(&o.stderr)
+                        .lines()
+                        .last()
+                        .unwrap_or("")
+                ),
             );
             None
         }
         Err(e) => {
-            eprintln!("SKIPPED: interop: cannot run {}: {e}", py.display());
+            skip_unless_ci(
+                "the test venv",
+                &format!("interop: cannot run {}: {e}", py.display()),
+            );
             None
         }
     }
+}
+
+/// Skips with a printed reason, except under CI (`CI` set, as CI services do), where
+/// `tools/setup.sh full` has installed what is missing: there the test fails.
+fn skip_unless_ci(what: &str, reason: &str) {
+    assert!(
+        std::env::var_os("CI").is_none(),
+        "CI must have {what} (tools/setup.sh full installs it): {reason}"
+    );
+    eprintln!("SKIPPED: {reason}");
 }
 
 /// The nodes' parameters; `tracker_extra` and `fusion_extra` are more YAML lines (indented
@@ -286,16 +306,6 @@ const FASTDDS_RATE_HZ: f64 = 10.0;
 /// Share of the images that must come back as a pose (and as a `/tf` transform).
 const FASTDDS_MIN_POSE_SHARE: f64 = 0.95;
 
-/// Skips with a printed reason, except under CI (`CI` set), where `tools/setup.sh full` has
-/// installed what is missing: there the test fails.
-fn skip_unless_ci(what: &str, reason: &str) {
-    assert!(
-        std::env::var_os("CI").is_none(),
-        "CI must have {what} (tools/setup.sh full installs it): {reason}"
-    );
-    eprintln!("SKIPPED: {reason}");
-}
-
 /// FNV-1a, for the peer binary's cache key.
 fn fnv1a(parts: &[&[u8]]) -> u64 {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
@@ -392,14 +402,13 @@ fn fastdds_peer() -> Option<PathBuf> {
 /// Returns the manifest's path and the frames' stamps in ns.
 fn write_peer_input(seq: &Path, out: &Path) -> (PathBuf, Vec<i64>) {
     use edam::io::dataset::{DatasetOptions, open_dataset};
-    use std::fmt::Write as _;
     let s = open_dataset(seq, &DatasetOptions::default()).expect("the synthetic sequence opens");
     std::fs::create_dir_all(out).expect("peer input folder");
     let c = &s.camera;
     let k = c.k();
     let mut manifest = format!("{} {}\n", c.width, c.height);
     for v in k {
-        write!(manifest, "{v:.17e} ").unwrap();
+        manifest.push_str(&format!("{v:.17e} "));
     }
     manifest.push('\n');
     let mut stamps = Vec::new();
@@ -411,7 +420,7 @@ fn write_peer_input(seq: &Path, out: &Path) -> (PathBuf, Vec<i64>) {
         let depth = f.depth_m.expect("the synthetic sequence has depth");
         let bytes: Vec<u8> = depth.data().iter().flat_map(|v| v.to_le_bytes()).collect();
         std::fs::write(out.join(format!("{i:04}.depth")), bytes).expect("depth file");
-        writeln!(manifest, "{ns} {i:04}.rgb {i:04}.depth").unwrap();
+        manifest.push_str(&format!("{ns} {i:04}.rgb {i:04}.depth\n"));
         stamps.push(ns);
     }
     let path = out.join("manifest.txt");
@@ -425,21 +434,24 @@ fn u64_of(v: &serde_json::Value, key: &str) -> u64 {
         .unwrap_or_else(|| panic!("{key} missing from the report"))
 }
 
-/// Runs the Fast DDS peer against `edam launch` (depth source `topic`, simulated time from
-/// the peer's `/clock`) and returns the peer's exit code, its JSON report (if it printed one),
-/// the launch's exit code and both logs.
+/// What [`run_fastdds_peer`] saw.
 struct FastDdsRun {
+    /// The peer's exit code (-1: killed by a signal, such as Fast DDS's abort).
     peer_rc: i32,
+    /// Its JSON line, if it printed one.
     report: Option<serde_json::Value>,
+    /// `edam launch`'s exit code after SIGTERM (`None`: it had to be killed).
     launch_rc: Option<i32>,
+    /// Both logs, for assertion messages.
     context: String,
     launch_log: String,
 }
 
 /// Lighter settings than the defaults, for a test that runs beside the rest of the suite on
-/// 2 cores: the tracker skips an image whenever one takes it longer than the 100 ms frame
-/// period (it always tracks the newest), so a loaded CPU would show up as missing poses. A
-/// quarter of the default points per pyramid level, and a 2 mm map (an eighth of the voxels).
+/// 2 cores: the tracker skips an image whenever tracking one takes it longer than the 100 ms
+/// frame period (it always tracks the newest), so a busy CPU shows up as missing poses (up to
+/// 31 of 120 here, with the defaults and a load average of 10). A quarter of the default
+/// points per pyramid level (then none skipped in 8 runs), and 2 mm voxels instead of 1 mm.
 const FASTDDS_TRACKER_PARAMS: &str = "    tracker:\n      level_settings:\n\
      \x20       - {max_iterations: 8, min_step: 0.00002, min_relative_decrease: 0.001, max_points: 750}\n\
      \x20       - {max_iterations: 10, min_step: 0.00002, min_relative_decrease: 0.001, max_points: 500}\n\
@@ -447,6 +459,8 @@ const FASTDDS_TRACKER_PARAMS: &str = "    tracker:\n      level_settings:\n\
 const FASTDDS_FUSION_PARAMS: &str =
     "    tsdf:\n      voxel_size_m: 0.002\n      truncation_m: 0.008\n";
 
+/// Runs the Fast DDS peer (plus `extra` arguments) against `edam launch` (depth source
+/// `topic`, simulated time from the peer's `/clock`).
 fn run_fastdds_peer(peer: &Path, dir: &Path, manifest: &Path, extra: &[&str]) -> FastDdsRun {
     let params = write_params(dir, FASTDDS_TRACKER_PARAMS, FASTDDS_FUSION_PARAMS);
     let mut launch_cmd = kit::edam();
@@ -474,8 +488,10 @@ fn run_fastdds_peer(peer: &Path, dir: &Path, manifest: &Path, extra: &[&str]) ->
             "--clock",
         ])
         .args(extra)
-        // Fast DDS would also read an XML profile from these; the peer sets its transport in
-        // code, and nothing from the environment should change it.
+        // Fast DDS also loads an XML profile named by these variables, or
+        // DEFAULT_FASTRTPS_PROFILES.xml from its working directory (the test's own folder,
+        // which has none): the peer's transport is set in code, and nothing around it should
+        // change it.
         .env_remove("FASTRTPS_DEFAULT_PROFILES_FILE")
         .env_remove("FASTDDS_DEFAULT_PROFILES_FILE")
         .current_dir(dir);
