@@ -1,8 +1,15 @@
-//! Interop with an independent DDS: Eclipse Cyclone DDS (PyPI `cyclonedds`, its own C
-//! `libddsc`) is the only camera. `tests/interop/cyclone_peer.py` publishes a synthetic
-//! sequence's camera_info, images and depth to the three node processes and checks the poses
-//! and map chunks it gets back; this test checks its report and the tracker's trajectory
-//! against the ground truth.
+//! Interop with independent DDS implementations, each as the only camera:
+//!
+//! - Eclipse Cyclone DDS (PyPI `cyclonedds`, its own C `libddsc`):
+//!   `tests/interop/cyclone_peer.py` publishes a synthetic sequence's camera_info, images and
+//!   depth to the three node processes and checks the poses and map chunks it gets back; this
+//!   test checks its report and the tracker's trajectory against the ground truth. With
+//!   `--xcdr2` its writers offer XCDR2, which edam's readers must refuse by name.
+//! - eProsima Fast DDS 2.9 (Debian's `libfastrtps-dev`, ROS 2's default DDS):
+//!   `tests/interop/fastdds_peer.cpp`, built here, does the same at 10 Hz for 120 frames and
+//!   also counts `/tf`.
+//!
+//! `tests/interop/README.md` has the details.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
