@@ -34,6 +34,7 @@ tracker:
     overload_skipped_fraction: 0.05  # /edam/status says "overloaded" past this share of images skipped in a status period...
     overload_busy_fraction: 0.9      # ... or past this share of the period spent tracking
     graph_worker_nice: 10     # the keyframe graph's worker thread runs this much nicer than tracking
+    graph_reduce_above_depth_wait_ms: 250.0  # depth this late after its request: graph jobs run reduced (the CPU is short)
     tracker:
       levels: 3
       graph:                  # keyframe pose graph (drift correction); see ARCHITECTURE.md

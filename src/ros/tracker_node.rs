@@ -61,6 +61,14 @@ pub struct TrackerNodeConfig {
     /// Niceness of the keyframe graph's worker thread, relative to the tracker's (0..=19):
     /// the graph's alignments must not take the CPU the frame-to-keyframe tracking needs.
     pub graph_worker_nice: i32,
+    /// When depth takes longer than this to arrive after its request (ms, smoothed over the
+    /// last few requests), the CPU is short of what the depth network needs: keyframe graph
+    /// jobs then run with the previous-keyframe alignment only (`graph_jobs_reduced`; the
+    /// drift correction pauses, tracking keeps its depth). 0: never. On a CPU at a quarter
+    /// of this machine's speed (`edam bench pipeline --cpus 0 --cpu-share 0.5`, 15 Hz) the
+    /// full graph took the depth network from 210 to 495 ms per frame and 24-34 frames were
+    /// lost, against 2 with the graph off; a quiet 2-core machine waits 100-160 ms.
+    pub graph_reduce_above_depth_wait_ms: f64,
     /// The tracker itself.
     pub tracker: TrackerConfig,
 }
@@ -79,6 +87,7 @@ impl Default for TrackerNodeConfig {
             overload_skipped_fraction: 0.05,
             overload_busy_fraction: 0.9,
             graph_worker_nice: 10,
+            graph_reduce_above_depth_wait_ms: 250.0,
             // See node_graph_settings.
             tracker: TrackerConfig {
                 graph: node_graph_settings(),
@@ -110,6 +119,14 @@ impl TrackerNodeConfig {
         }
         if self.history_frames == 0 {
             return Err(bad("history_frames", "must be at least 1"));
+        }
+        if !(self.graph_reduce_above_depth_wait_ms.is_finite()
+            && self.graph_reduce_above_depth_wait_ms >= 0.0)
+        {
+            return Err(bad(
+                "graph_reduce_above_depth_wait_ms",
+                "must be a finite number of milliseconds, at least 0",
+            ));
         }
         if !(0..=19).contains(&self.graph_worker_nice) {
             return Err(bad("graph_worker_nice", "must be a niceness in 0..=19"));
@@ -239,6 +256,8 @@ pub struct WorkerJob {
     pub camera: PinholeCamera,
     /// The job.
     pub job: crate::tracking::GraphJob,
+    /// Run it with the previous-keyframe alignment only (the CPU is short).
+    pub reduced: bool,
 }
 
 /// What the worker hands back.
@@ -293,6 +312,7 @@ impl TrackerCore {
             map_epoch: self.map_epoch,
             camera,
             job,
+            reduced: false,
         })
     }
 
@@ -684,7 +704,7 @@ impl GraphWorker {
                         let Some((_, _, opt)) = optimiser.as_mut() else {
                             continue;
                         };
-                        let reduced = i + 1 < n;
+                        let reduced = w.reduced || i + 1 < n;
                         let (correction, pyramid) =
                             opt.run(w.job, if reduced { 1 } else { usize::MAX });
                         let result = WorkerResult {
@@ -812,6 +832,8 @@ async fn run_async(
     // again when depth arrives and a keyframe is still wanted, or after DEPTH_REQUEST_TIMEOUT
     // without depth (a lost request, a depth node that started later).
     let mut request_sent: Option<std::time::Instant> = None;
+    // How long depth took to come after its request, smoothed (ms).
+    let mut depth_wait_ms: Option<f64> = None;
     let mut newest_stamp = Time::default();
 
     // Load per status period, and the newest frame's status, combined into the message at
@@ -930,7 +952,12 @@ async fn run_async(
             Some(r) = depths.next() => match r {
                 Ok((m, info)) => {
                     stats.add("depth_frames", 1);
-                    request_sent = None;
+                    if let Some(t) = request_sent.take() {
+                        // Smoothed over a few requests: one slow frame is not a slow CPU.
+                        let ms = t.elapsed().as_secs_f64() * 1e3;
+                        stats.latency("depth_wait", ms);
+                        depth_wait_ms = Some(depth_wait_ms.map_or(ms, |m| 0.7 * m + 0.3 * ms));
+                    }
                     let decoded = rgb_from_image(&m.color, "/edam/depth color")
                         .and_then(|c| depth_from_image(&m.depth, "/edam/depth depth").map(|d| (c, d)));
                     match decoded {
@@ -1047,8 +1074,10 @@ async fn run_async(
             }
         }
         if let Some(w) = worker.as_ref()
-            && let Some(job) = core.take_graph_job()
+            && let Some(mut job) = core.take_graph_job()
         {
+            job.reduced = config.graph_reduce_above_depth_wait_ms > 0.0
+                && depth_wait_ms.is_some_and(|ms| ms > config.graph_reduce_above_depth_wait_ms);
             if w.send(job) {
                 jobs_in_flight += 1;
                 stats.add("graph_jobs", 1);
