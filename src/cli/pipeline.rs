@@ -78,6 +78,11 @@ pub struct PipelineArgs {
     /// cgroup (root).
     #[arg(long, default_value_t = 1.0)]
     pub cpu_share: f64,
+    /// Run a viewer beside the nodes that subscribes to every output topic (reliable where
+    /// the topic is) and never reads: a slow consumer; the report's memory shows whether it
+    /// grows any node.
+    #[arg(long)]
+    pub stalled_viewer: bool,
 }
 
 /// A CPU cgroup (v1 `cpu` controller or v2 `cpu.max`) that gives the node processes
@@ -280,6 +285,8 @@ pub struct PipelineReport {
     pub burn_cpu: usize,
     /// Share of the time the nodes were let run (`--cpu-share`).
     pub cpu_share: f64,
+    /// A viewer that never reads was subscribed to every output topic (`--stalled-viewer`).
+    pub stalled_viewer: bool,
     /// Poses received by the probe.
     pub poses: usize,
     /// Poses received per image published.
@@ -457,6 +464,11 @@ pub fn run_pipeline(args: &PipelineArgs) -> anyhow::Result<PipelineReport> {
         .context("cannot start edam launch")?;
     let result = (|| -> anyhow::Result<PipelineReport> {
         let probe = Probe::start(net)?;
+        let stalled = if args.stalled_viewer {
+            Some(edam::ros::probe::StalledViewer::start(net)?)
+        } else {
+            None
+        };
         // Memory sampler.
         let launch_pid = launch.id();
         let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
@@ -506,6 +518,9 @@ pub fn run_pipeline(args: &PipelineArgs) -> anyhow::Result<PipelineReport> {
         stop.store(true, std::sync::atomic::Ordering::SeqCst);
         let samples = sampler.join().unwrap_or_default();
         let report = probe.finish()?;
+        if let Some(v) = stalled {
+            v.finish()?;
+        }
         tracing::debug!("pipeline ran {:.1} s", started.elapsed().as_secs_f64());
 
         let sent: BTreeMap<(i32, u32), i64> = replay
@@ -573,6 +588,7 @@ pub fn run_pipeline(args: &PipelineArgs) -> anyhow::Result<PipelineReport> {
             size: [0, 0],
             cpus: args.cpus.as_deref().map(parse_cpu_list).transpose()?,
             burn_cpu: args.burn_cpu,
+            stalled_viewer: args.stalled_viewer,
             cpu_share: args.cpu_share,
             poses: report.poses.len(),
             pose_ratio: report.poses.len() as f64 / replay.images.max(1) as f64,

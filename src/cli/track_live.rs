@@ -185,7 +185,7 @@ pub fn run(args: TrackLiveArgs) -> anyhow::Result<()> {
                 summary.corrections += 1;
             }
         }
-        if (i - args.first) % args.track_every == 0 {
+        if (i - args.first).is_multiple_of(args.track_every) {
             let frame = seq
                 .load(i)
                 .with_context(|| format!("frame {i} of {}", seq.root.display()))?;

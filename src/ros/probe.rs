@@ -140,3 +140,68 @@ async fn run(
     }
     Ok(report)
 }
+
+/// A viewer that subscribes to every topic the nodes publish, with each topic's QoS (reliable
+/// where the topic is), and never takes a sample: the slow consumer of issue #16 (a viewer
+/// that hung, or a recorder whose disk is full). Reliable writers must neither grow without
+/// bound nor stall their node because of it; `edam bench pipeline --stalled-viewer` runs one
+/// beside the nodes and reports their memory.
+pub struct StalledViewer {
+    stop: Arc<AtomicBool>,
+    handle: JoinHandle<Result<(), RosError>>,
+}
+
+impl StalledViewer {
+    /// Starts the viewer on its own thread and participant; returns once its readers exist.
+    pub fn start(net: NetworkSettings) -> Result<Self, RosError> {
+        let stop = Arc::new(AtomicBool::new(false));
+        let flag = stop.clone();
+        let (ready_tx, ready_rx) = std::sync::mpsc::channel();
+        let handle = std::thread::Builder::new()
+            .name("stalled-viewer".into())
+            .spawn(move || tokio_runtime()?.block_on(stall(net, flag, ready_tx)))
+            .map_err(|e| RosError::Runtime(format!("cannot start the stalled viewer: {e}")))?;
+        let _ = ready_rx.recv();
+        Ok(Self { stop, handle })
+    }
+
+    /// Stops the viewer.
+    pub fn finish(self) -> Result<(), RosError> {
+        self.stop.store(true, Ordering::SeqCst);
+        self.handle
+            .join()
+            .map_err(|_| RosError::Runtime("the stalled viewer's thread panicked".into()))?
+    }
+}
+
+async fn stall(
+    net: NetworkSettings,
+    stop: Arc<AtomicBool>,
+    ready: std::sync::mpsc::Sender<()>,
+) -> Result<(), RosError> {
+    let mut rt = NodeRuntime::start(
+        "stalled_viewer",
+        ros2_client::NodeOptions::new(),
+        &net,
+        false,
+    )?;
+    let node = &mut rt.node;
+    // Held, never read.
+    let _subs = (
+        topics::subscription::<msgs::PoseStamped>(node, &topics::POSE)?,
+        topics::subscription::<msgs::Path>(node, &topics::PATH)?,
+        topics::subscription::<msgs::TfMessage>(node, &topics::TF)?,
+        topics::subscription::<msgs::PseudoRgbd>(node, &topics::DEPTH)?,
+        topics::subscription::<msgs::Keyframe>(node, &topics::KEYFRAME)?,
+        topics::subscription::<msgs::KeyframePoses>(node, &topics::KEYFRAME_POSES)?,
+        topics::subscription::<msgs::MeshChunk>(node, &topics::MAP_CHUNK)?,
+        topics::subscription::<msgs::Marker>(node, &topics::MESH_MARKER)?,
+        topics::subscription::<msgs::DiagnosticArray>(node, &topics::STATUS)?,
+    );
+    let _ = ready.send(());
+    let mut tick = interval(0.1);
+    while !stop.load(Ordering::SeqCst) {
+        tick.tick().await;
+    }
+    Ok(())
+}

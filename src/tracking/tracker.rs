@@ -544,7 +544,7 @@ impl Tracker {
                 use_depth_term,
                 0,
             );
-            let mut retry = result.clone();
+            let mut retry = result;
             fill_statistics(
                 &mut retry,
                 &f_stats,

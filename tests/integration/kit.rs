@@ -30,7 +30,7 @@ pub fn repo_root() -> &'static Path {
 
 /// The Hamlyn rectified01 folder: `EDAM_HAMLYN_DIR`, else `../shared/data/hamlyn/rectified01`
 /// beside the repository. `None` (and a printed reason) when it is absent, so tests that need
-/// real data skip instead of failing on machines without it.
+/// real data skip instead of failing on machines without it; under CI a missing data set fails.
 pub fn hamlyn_dir() -> Option<PathBuf> {
     let dir = std::env::var_os("EDAM_HAMLYN_DIR")
         .map(PathBuf::from)
@@ -38,6 +38,13 @@ pub fn hamlyn_dir() -> Option<PathBuf> {
     if dir.join("image01").is_dir() {
         Some(dir)
     } else {
+        // Under CI (`CI` set; `.ci/run` sets it) the data set must be there: a skip would hide
+        // that the real-data tests never ran.
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "CI must have the Hamlyn data at {} (set EDAM_HAMLYN_DIR)",
+            dir.display()
+        );
         eprintln!(
             "SKIPPED: Hamlyn data not found at {} (set EDAM_HAMLYN_DIR)",
             dir.display()
