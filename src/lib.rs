@@ -11,6 +11,7 @@
 pub mod depth;
 pub mod eval;
 pub mod fusion;
+pub mod fuzzing;
 pub mod geometry;
 pub mod image;
 pub mod io;

@@ -30,6 +30,11 @@ pub fn write_npy_f32(path: &Path, img: &DepthImage) -> Result<(), IoError> {
 /// Reads a 2-D `<f4` (or `<f8`) array written by NumPy or [`write_npy_f32`].
 pub fn read_npy_f32(path: &Path) -> Result<DepthImage, IoError> {
     let bytes = std::fs::read(path).map_err(|e| os_error(path, "cannot read", e))?;
+    parse_npy_f32(&bytes, path)
+}
+
+/// Parses the bytes of a 2-D `<f4` (or `<f8`) `.npy` file; `path` names the source in errors.
+pub fn parse_npy_f32(bytes: &[u8], path: &Path) -> Result<DepthImage, IoError> {
     let err = |message: String| IoError::Format {
         path: path.to_path_buf(),
         message,

@@ -18,6 +18,23 @@ fn open(path: &Path) -> Result<DynamicImage, IoError> {
     })
 }
 
+/// Decodes image bytes as [`open`] decodes a file: the content decides the format, the
+/// extension of `path` is the fallback. The codec's default limits (512 MiB per allocation)
+/// bound what a header's width and height can make it allocate.
+fn decode(bytes: &[u8], path: &Path) -> Result<DynamicImage, IoError> {
+    let mut reader = ImageReader::new(std::io::Cursor::new(bytes));
+    if let Ok(format) = image::ImageFormat::from_path(path) {
+        reader.set_format(format);
+    }
+    let reader = reader
+        .with_guessed_format()
+        .map_err(|source| os_error(path, "cannot read image", source))?;
+    reader.decode().map_err(|source| IoError::Image {
+        path: path.to_path_buf(),
+        source,
+    })
+}
+
 fn color_name(img: &DynamicImage) -> String {
     format!("{:?}", img.color())
 }
@@ -25,7 +42,15 @@ fn color_name(img: &DynamicImage) -> String {
 /// Reads an 8-bit colour image (PNG or JPEG). Grey images are expanded to RGB and an alpha
 /// channel is dropped; 16-bit colour is refused (the pipeline works on 8-bit video).
 pub fn read_rgb(path: &Path) -> Result<Rgb8Image, IoError> {
-    let img = open(path)?;
+    rgb_from_dynamic(open(path)?, path)
+}
+
+/// [`read_rgb`] on the bytes of an image file; `path` names the source in errors.
+pub fn decode_rgb(bytes: &[u8], path: &Path) -> Result<Rgb8Image, IoError> {
+    rgb_from_dynamic(decode(bytes, path)?, path)
+}
+
+fn rgb_from_dynamic(img: DynamicImage, path: &Path) -> Result<Rgb8Image, IoError> {
     let rgb = match img {
         DynamicImage::ImageRgb8(rgb) => rgb,
         DynamicImage::ImageRgba8(_)
@@ -69,7 +94,23 @@ pub fn write_rgb_png(path: &Path, img: &Rgb8Image) -> Result<(), IoError> {
 /// Reads a single-channel 16-bit depth PNG holding `units_per_m` units per metre (1000 for
 /// millimetres, 5000 for TUM RGB-D). Zero means "no depth" and becomes NaN.
 pub fn read_depth_png(path: &Path, units_per_m: f64) -> Result<DepthImage, IoError> {
-    let img = open(path)?;
+    depth_from_dynamic(open(path)?, path, units_per_m)
+}
+
+/// [`read_depth_png`] on the bytes of a PNG file; `path` names the source in errors.
+pub fn decode_depth_png(
+    bytes: &[u8],
+    path: &Path,
+    units_per_m: f64,
+) -> Result<DepthImage, IoError> {
+    depth_from_dynamic(decode(bytes, path)?, path, units_per_m)
+}
+
+fn depth_from_dynamic(
+    img: DynamicImage,
+    path: &Path,
+    units_per_m: f64,
+) -> Result<DepthImage, IoError> {
     let DynamicImage::ImageLuma16(buf) = img else {
         return Err(IoError::PixelFormat {
             path: path.to_path_buf(),

@@ -7,6 +7,7 @@ mod bag;
 mod cli;
 mod datasets;
 mod depth;
+mod fuzz_corpus;
 mod interop;
 mod layering;
 mod msgs;

@@ -182,9 +182,14 @@ impl McapFile {
                     .map_err(|e| format_error(&self.path, "bad MCAP index", e))?;
                 let file =
                     File::open(&self.path).map_err(|e| os_error(&self.path, "cannot open", e))?;
+                let file_len = file
+                    .metadata()
+                    .map_err(|e| os_error(&self.path, "cannot stat", e))?
+                    .len();
                 Ok(Box::new(IndexedMessages {
                     path: self.path.clone(),
                     file,
+                    file_len,
                     reader,
                     keep,
                     buf: Vec::new(),
@@ -287,6 +292,9 @@ fn add_topic(topics: &mut Vec<BagTopic>, channel: &mcap::Channel, count: u64) {
 struct IndexedMessages {
     path: PathBuf,
     file: File,
+    /// The file's length: a chunk index entry that points past it is refused before its
+    /// length is allocated.
+    file_len: u64,
     reader: IndexedReader,
     keep: HashMap<u16, String>,
     buf: Vec<u8>,
@@ -314,6 +322,18 @@ impl IndexedMessages {
                 Some(Ok(IndexedReadEvent::ReadChunkRequest { offset, length })) => (offset, length),
             };
             let (offset, length) = request;
+            // The chunk index comes from the file: a length it cannot hold is a corrupt index,
+            // not an allocation to attempt.
+            if offset.saturating_add(length as u64) > self.file_len {
+                return Err(IoError::BagTruncated {
+                    path: self.path.clone(),
+                    message: format!(
+                        "the chunk index points at {length} bytes from byte {offset}, past the \
+                         end of the {}-byte file",
+                        self.file_len
+                    ),
+                });
+            }
             self.buf.resize(length, 0);
             self.file
                 .seek(SeekFrom::Start(offset))

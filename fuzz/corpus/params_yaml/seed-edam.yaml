@@ -1,0 +1,79 @@
+# edam node parameters, in the ROS 2 params format. Every key below is also a ROS parameter
+# of its node (`ros2 param list /edam/tracker`); nested keys become dotted names
+# (`tsdf.voxel_size_m`). Parameters are read at start: change them here and restart the node.
+# Missing keys take the documented defaults (`edam node NODE --print-params` shows them all).
+
+/**:
+  ros__parameters:
+    use_sim_time: false
+
+depth:
+  ros__parameters:
+    # network: the ONNX depth network (monocular scope); topic: pair each image with
+    # /endoscope/depth (32FC1 metres) of the same stamp (a stereo scope, or ground truth).
+    source: network
+    model: models/endo_depth.onnx
+    onnx:
+      intra_threads: 1
+      optimization_level: all
+    mask_black_border: true
+    on_demand: true           # once the tracker asks on /edam/depth_wanted, run only when asked
+    max_rate_hz: 8.0          # keyframes need depth at most ~6 Hz; 0: as fast as the node can, always on the newest image
+    status_period_s: 1.0
+
+tracker:
+  ros__parameters:
+    map_frame: map
+    camera_frame: endoscope_optical
+    publish_tf: true
+    path_max_poses: 2000
+    path_period_s: 0.5
+    status_period_s: 1.0
+    history_frames: 90
+    trajectory_out: ""        # TUM file appended frame by frame; empty: none
+    overload_skipped_fraction: 0.05  # /edam/status says "overloaded" past this share of images skipped in a status period...
+    overload_busy_fraction: 0.9      # ... or past this share of the period spent tracking
+    graph_worker_nice: 10     # the keyframe graph's worker thread runs this much nicer than tracking
+    tracker:
+      levels: 3
+      graph:                  # keyframe pose graph (drift correction); see ARCHITECTURE.md
+        enabled: false        # off: image-to-pose p99 49.7 ms with it vs 36.2 without (2 cores, network depth)
+        on_worker: true       # alignments + optimisation on a worker thread; corrected poses on /edam/keyframe_poses
+        alignments_per_frame: 1   # (on_worker: false) spread a keyframe's alignments over the next frames
+      keyframe:               # or: kind: fixed_interval, every: 2 (the original's -fr)
+        kind: adaptive
+        min_overlap: 0.7
+        max_mean_flow_px: 20.0
+        max_cost_growth: 2.0
+        max_interval: 5
+
+fusion:
+  ros__parameters:
+    map_frame: map
+    tsdf:
+      voxel_size_m: 0.001
+      truncation_m: 0.005
+      max_depth_m: 0.3
+      max_weight: 64.0
+    chunk_size_blocks: 4
+    remesh_period_s: 0.5      # at least this long between re-meshes (0: after every keyframe)
+    marker_period_s: 1.0
+    marker_max_triangles: 300000
+    status_period_s: 1.0
+    snapshot_path: ""         # e.g. out/map.edamsnap: written every snapshot_period_s, resumed at start
+    snapshot_period_s: 5.0
+    resume: true
+    mesh_out: ""              # binary PLY written at exit
+    output_dir: out
+    reintegration:            # the map follows /edam/keyframe_poses (de-integrate, re-integrate)
+      enabled: true
+      reintegrations_per_s: 4.0   # budget; largest pose change first, at most 1 s of budget banked
+      min_translation_m: 0.0005   # re-integrate a keyframe moved at least this far ...
+      min_rotation_rad: 0.002     # ... or rotated this much from where it is fused
+      max_keyframes: 150          # keyframes kept (1.5 MB each at 640x480); older ones stay as fused
+    depth_refine:             # fit each keyframe's depth to the map's ray-cast depth before fusing it
+      mode: off               # off | scale | scale_shift (on Hamlyn: fused abs_rel within 0.002 either way)
+      min_pairs: 300          # fewer overlapping pixels: fuse the depth as received
+      gate_rel: 0.15          # pixels disagreeing by more than this fraction are left out of the fit
+      max_scale_change: 1.5   # a fitted scale beyond [1/1.5, 1.5] is refused
+      max_shift_m: 0.01
