@@ -427,12 +427,30 @@ mod seeds {
                 _ => {}
             }
         }
-        // As other tools write MCAP: unchunked (read linearly).
-        let plain = tmp.path().join("plain.mcap");
-        {
-            let file = std::io::BufWriter::new(std::fs::File::create(&plain).expect("create"));
-            let mut w = mcap::WriteOptions::new()
-                .use_chunks(false)
+        // As other tools write MCAP: unchunked (read linearly), and chunked uncompressed and
+        // LZ4; without CRCs, so that the fuzzer's changes to records are not all stopped by
+        // a checksum.
+        let variants = [
+            (
+                "unchunked.mcap",
+                mcap::WriteOptions::new().use_chunks(false),
+            ),
+            (
+                "chunked-plain.mcap",
+                mcap::WriteOptions::new().compression(None),
+            ),
+            (
+                "chunked-lz4.mcap",
+                mcap::WriteOptions::new().compression(Some(mcap::Compression::Lz4)),
+            ),
+        ];
+        for (name, options) in variants {
+            let path = tmp.path().join(name);
+            let file = std::io::BufWriter::new(std::fs::File::create(&path).expect("create"));
+            let mut w = options
+                .calculate_chunk_crcs(false)
+                .calculate_data_section_crc(false)
+                .calculate_summary_section_crc(false)
                 .profile("ros2")
                 .create(file)
                 .expect("writer");
@@ -451,12 +469,9 @@ mod seeds {
                 w.write_to_known_channel(&header, data).expect("write");
             }
             w.finish().expect("finish");
+            drop(w);
+            out.push(("bag_mcap", name.into(), std::fs::read(&path).expect("read")));
         }
-        out.push((
-            "bag_mcap",
-            "unchunked.mcap".into(),
-            std::fs::read(&plain).expect("read"),
-        ));
         // rosbag2's sqlite3 schema (Jazzy's).
         let db3 = tmp.path().join("bag.db3");
         {
