@@ -300,7 +300,11 @@ pub fn parse_ply(bytes: &[u8], path: &Path) -> Result<TriangleMesh, IoError> {
         match element.name.as_str() {
             "vertex" => read_vertices(&mut reader, element, &mut mesh)?,
             "face" => read_faces(&mut reader, element, &mut mesh)?,
+            // An element without properties holds no bytes, whatever its count says: looping
+            // over a count of 10^18 would hang.
+            _ if element.properties.is_empty() => {}
             _ => {
+                reader.check_count(element)?;
                 for _ in 0..element.count {
                     for p in &element.properties {
                         match p {
@@ -480,6 +484,31 @@ mod tests {
                     err.contains("huge.ply") && err.contains("declares 99999999999999"),
                     "{format} {v} {f}: {err}"
                 );
+            }
+        }
+    }
+
+    /// Found while writing the fuzz target: an element other than vertex and face with a
+    /// count of 10^18 was looped over record by record (without properties, 10^18 empty
+    /// iterations unless the optimiser removed them; with properties, until the body ended).
+    /// Both are now answered at once.
+    #[test]
+    fn a_huge_count_of_another_element_is_answered_at_once() {
+        for (props, ok) in [("", true), ("property int a\n", false)] {
+            let text = format!(
+                "ply\nformat binary_little_endian 1.0\nelement vertex 0\nproperty float x\n\
+                 property float y\nproperty float z\nelement edge 999999999999999999\n{props}\
+                 end_header\n"
+            );
+            let start = std::time::Instant::now();
+            let result = parse_ply(text.as_bytes(), Path::new("edge.ply"));
+            assert!(start.elapsed().as_secs() < 2, "took {:?}", start.elapsed());
+            match result {
+                Ok(m) => assert!(ok && m.vertices.is_empty()),
+                Err(e) => assert!(
+                    !ok && e.to_string().contains("declares 999999999999999999 'edge'"),
+                    "{e}"
+                ),
             }
         }
     }

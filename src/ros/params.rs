@@ -17,6 +17,9 @@ use serde_json::{Map, Value};
 
 use super::RosError;
 
+/// The most components (`a.b.c` has 3) a parameter name may have; edam's own have at most a few.
+pub const MAX_NAME_DEPTH: usize = 64;
+
 /// The parsed parameter file: node name -> its (nested) parameters.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct ParamsFile {
@@ -63,6 +66,19 @@ impl ParamsFile {
             }
             // Accept both nested maps and dotted keys, as ROS 2 does.
             let flat = flatten(&params);
+            // Rebuilding the tree recurses once per name component: a name of thousands of
+            // components (possible with YAML's explicit keys) would overflow the stack.
+            if let Some((name, depth)) = flat
+                .keys()
+                .map(|k| (k, k.split('.').count()))
+                .find(|(_, depth)| *depth > MAX_NAME_DEPTH)
+            {
+                let shown: String = name.chars().take(40).collect();
+                return Err(err(format!(
+                    "`{node}.ros__parameters`: the parameter name `{shown}...` has {depth} \
+                     components, at most {MAX_NAME_DEPTH} are read"
+                )));
+            }
             let node = node.trim_start_matches('/').to_string();
             sections.insert(node, unflatten(flat));
         }
@@ -365,6 +381,28 @@ mod tests {
         assert!(ParamsFile::parse("node: 3\n", "p.yaml").is_err());
         assert!(ParamsFile::parse("node:\n  other: {}\n", "p.yaml").is_err());
         assert!(ParamsFile::parse(": : :\n", "p.yaml").is_err());
+    }
+
+    /// Found by reading the parser for the fuzz target: a dotted name of 100 000 components
+    /// recursed once per component (insert, array rebuild, drop) and overflowed the stack. Names
+    /// deeper than [`MAX_NAME_DEPTH`] are refused with an error naming the section.
+    #[test]
+    fn a_parameter_name_with_too_many_components_is_refused() {
+        let key = vec!["a"; 100_000].join(".");
+        // An explicit key (`? key`): YAML's implicit keys stop at 1024 characters.
+        let text = format!("node:\n  ros__parameters:\n    ? {key}\n    : 1\n");
+        let e = ParamsFile::parse(&text, "deep.yaml")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("deep.yaml") && e.contains("node") && e.contains("100000 components"),
+            "{e}"
+        );
+        let ok = format!(
+            "node:\n  ros__parameters:\n    {}: 1\n",
+            vec!["a"; 8].join(".")
+        );
+        assert!(ParamsFile::parse(&ok, "ok.yaml").is_ok());
     }
 
     #[test]
