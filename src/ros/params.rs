@@ -398,10 +398,7 @@ mod tests {
             e.contains("deep.yaml") && e.contains("node") && e.contains("100000 components"),
             "{e}"
         );
-        let ok = format!(
-            "node:\n  ros__parameters:\n    {}: 1\n",
-            vec!["a"; 8].join(".")
-        );
+        let ok = format!("node:\n  ros__parameters:\n    {}: 1\n", ["a"; 8].join("."));
         assert!(ParamsFile::parse(&ok, "ok.yaml").is_ok());
     }
 

@@ -543,7 +543,7 @@ mod seeds {
         out.push(("npy", "f4.npy".into(), std::fs::read(&npy).expect("read")));
         let mut header =
             "{'descr': '<f8', 'fortran_order': False, 'shape': (1, 2, 3), }".to_string();
-        while (10 + header.len() + 1) % 64 != 0 {
+        while !(10 + header.len() + 1).is_multiple_of(64) {
             header.push(' ');
         }
         header.push('\n');
