@@ -667,3 +667,17 @@ mod seeds {
         out.push(("image", "colour.png".into(), [&[1u8][..], &bytes].concat()));
     }
 }
+
+/// Issue 16's fuzzing found: an MCAP chunk index entry whose compressed size points past the
+/// end of the file made the reader allocate that size (`memory allocation of
+/// 4611686018427387904 bytes failed`, an abort). It is now a truncation error naming the file.
+#[test]
+fn fuzz_regression_mcap_chunk_index_past_the_file_is_a_truncation_error() {
+    let file = fuzz_dir().join("regressions/bag_mcap/chunk-index-compressed-size-past-the-file");
+    let bytes = std::fs::read(&file).expect("regression input");
+    let err = edam::fuzzing::bag_mcap(&bytes).expect_err("refused");
+    assert!(
+        err.contains("fuzz.mcap") && err.contains("truncated") && err.contains("past the end"),
+        "{err}"
+    );
+}
