@@ -48,9 +48,12 @@ for t in $targets; do
     log="$logs/$t.log"
     start=$(date +%s)
     # -timeout: an input that takes 10 s is a hang; -rss_limit_mb: the default, stated.
+    # -malloc_limit_mb above it: the mcap crate (0.26, through binrw) reserves a string's
+    # declared length (up to 4 GiB) before reading it; the reservation is never touched and
+    # the read then fails with an error (fuzz/README.md, "Open"), so only RSS is limited to 2 GiB.
     if ! nice -n 19 "$bin_dir/$t" "$work/$t" "corpus/$t" \
         -artifact_prefix="artifacts/$t/" -max_total_time="$seconds" -timeout=10 \
-        -rss_limit_mb=2048 -print_final_stats=1 >"$log" 2>&1; then
+        -rss_limit_mb=2048 -malloc_limit_mb=4400 -print_final_stats=1 >"$log" 2>&1; then
         echo "$t: FAILED (see $log and artifacts/$t/)"
         status=1
     fi
