@@ -7,20 +7,17 @@ use image::{DynamicImage, ImageBuffer, ImageReader, Luma, Rgb};
 use super::{IoError, os_error};
 use crate::image::{DepthImage, Image, Rgb8Image};
 
+/// Reads and decodes an image file (through [`decode`], the code the `image` fuzz target runs).
 fn open(path: &Path) -> Result<DynamicImage, IoError> {
-    let reader = ImageReader::open(path)
-        .map_err(|source| os_error(path, "cannot open image", source))?
-        .with_guessed_format()
-        .map_err(|source| os_error(path, "cannot read image", source))?;
-    reader.decode().map_err(|source| IoError::Image {
-        path: path.to_path_buf(),
-        source,
-    })
+    let bytes =
+        std::fs::read(path).map_err(|source| os_error(path, "cannot open image", source))?;
+    decode(&bytes, path)
 }
 
-/// Decodes image bytes as [`open`] decodes a file: the content decides the format, the
-/// extension of `path` is the fallback. The codec's default limits (512 MiB per allocation)
-/// bound what a header's width and height can make it allocate.
+/// Decodes image bytes: the content decides the format, the extension of `path` is the
+/// fallback (as `ImageReader::open` then `with_guessed_format` do). The codec's default
+/// limits (512 MiB per allocation) bound what a header's width and height can make it
+/// allocate.
 fn decode(bytes: &[u8], path: &Path) -> Result<DynamicImage, IoError> {
     let mut reader = ImageReader::new(std::io::Cursor::new(bytes));
     if let Ok(format) = image::ImageFormat::from_path(path) {
