@@ -86,6 +86,10 @@ pub const TARGETS: &[Target] = &[
         name: "image",
         run: image,
     },
+    Target {
+        name: "dataset",
+        run: dataset,
+    },
 ];
 
 /// The message types [`cdr_message`] decodes, by ROS name; the input's first byte picks one
@@ -488,4 +492,81 @@ pub fn image(data: &[u8]) -> Outcome {
         _ => decode_depth_png(bytes, Path::new("fuzz.png"), 1000.0).map(drop),
     };
     result.map_err(|e| e.to_string())
+}
+
+/// The text files a [`dataset`] input may write into its folder.
+pub const DATASET_FILES: &[&str] = &[
+    "rgb.txt",
+    "depth.txt",
+    "associations.txt",
+    "right.txt",
+    "groundtruth.txt",
+    "depth_scale.txt",
+    "intrinsics.txt",
+];
+
+/// A 4x3 colour PNG and a 4x3 16-bit depth PNG, encoded once.
+fn fixture_pngs() -> &'static (Vec<u8>, Vec<u8>) {
+    static PNGS: std::sync::OnceLock<(Vec<u8>, Vec<u8>)> = std::sync::OnceLock::new();
+    PNGS.get_or_init(|| {
+        let encode = |img: ::image::DynamicImage| {
+            let mut out = std::io::Cursor::new(Vec::new());
+            // Encoding a 4x3 image in memory cannot fail; an empty file would only make the
+            // target refuse every input, which the corpus replay test notices.
+            let _ = img.write_to(&mut out, ::image::ImageFormat::Png);
+            out.into_inner()
+        };
+        let rgb =
+            ::image::RgbImage::from_fn(4, 3, |x, y| ::image::Rgb([x as u8 * 60, y as u8 * 80, 7]));
+        let depth = ::image::ImageBuffer::<::image::Luma<u16>, Vec<u16>>::from_fn(4, 3, |x, y| {
+            ::image::Luma([50 + (x + 4 * y) as u16])
+        });
+        (
+            encode(::image::DynamicImage::ImageRgb8(rgb)),
+            encode(::image::DynamicImage::ImageLuma16(depth)),
+        )
+    })
+}
+
+/// A dataset folder opened and read as `edam track` / `edam replay` do (layout detection, list
+/// files, associations, ground truth, depth scale, intrinsics, then every frame decoded). The
+/// input is text: sections `#= <name>` followed by the file's content, for the names in
+/// [`DATASET_FILES`]; a section `#= hamlyn` makes a Hamlyn layout instead. The folder always
+/// holds 4x3 images `rgb/0.png`, `rgb/1.png`, `depth/0.png` (and `image01/`, `depth01/`
+/// for Hamlyn), so the lists have files to name.
+pub fn dataset(data: &[u8]) -> Outcome {
+    let text = std::str::from_utf8(data).map_err(|e| e.to_string())?;
+    with_file("input.txt", data, |input| {
+        let dir = input.parent().unwrap_or(Path::new("."));
+        let (rgb_png, depth_png) = fixture_pngs();
+        let io = |e: std::io::Error| e.to_string();
+        let mut hamlyn = false;
+        for section in text.split("#= ").skip(1) {
+            let (name, content) = section.split_once('\n').unwrap_or((section, ""));
+            let name = name.trim();
+            if name == "hamlyn" {
+                hamlyn = true;
+            } else if DATASET_FILES.contains(&name) {
+                std::fs::write(dir.join(name), content).map_err(io)?;
+            }
+        }
+        let (colour, depth) = if hamlyn {
+            ("image01", "depth01")
+        } else {
+            ("rgb", "depth")
+        };
+        std::fs::create_dir_all(dir.join(colour)).map_err(io)?;
+        std::fs::create_dir_all(dir.join(depth)).map_err(io)?;
+        for name in ["0.png", "1.png"] {
+            std::fs::write(dir.join(colour).join(name), rgb_png).map_err(io)?;
+        }
+        std::fs::write(dir.join(depth).join("0.png"), depth_png).map_err(io)?;
+        let options = crate::io::dataset::DatasetOptions::default();
+        let sequence =
+            crate::io::dataset::open_dataset(dir, &options).map_err(|e| e.to_string())?;
+        for i in 0..sequence.len().min(4) {
+            sequence.load(i).map_err(|e| e.to_string())?;
+        }
+        Ok(())
+    })
 }

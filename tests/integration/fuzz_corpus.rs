@@ -635,6 +635,22 @@ mod seeds {
             ]
             .concat(),
         ));
+        // Dataset folders: TUM (lists, associations, ground truth, depth scale) and Hamlyn.
+        let intrinsics = "3.0 0 1.5\n0 3.0 1.0\n0 0 1\n";
+        let tum = format!(
+            "#= rgb.txt\n# timestamp filename\n0.000 rgb/0.png\n0.033 rgb/1.png\n\
+             #= depth.txt\n0.001 depth/0.png\n#= right.txt\n0.0 rgb/1.png\n\
+             #= groundtruth.txt\n{}#= depth_scale.txt\n1000\n#= intrinsics.txt\n{intrinsics}",
+            format_tum(&poses)
+        );
+        out.push(("dataset", "tum.txt".into(), tum.into_bytes()));
+        let assoc = format!(
+            "#= rgb.txt\n0.0 rgb/0.png\n#= associations.txt\n0.0 rgb/0.png 0.0 depth/0.png\n\
+             #= intrinsics.txt\n{intrinsics}"
+        );
+        out.push(("dataset", "tum-associations.txt".into(), assoc.into_bytes()));
+        let hamlyn = format!("#= hamlyn\n#= intrinsics.txt\n{intrinsics}");
+        out.push(("dataset", "hamlyn.txt".into(), hamlyn.into_bytes()));
         // Images: a JPEG (as Hamlyn's image01/), the test data's colour and 16-bit depth PNGs,
         // and an RGB PNG as edam writes it.
         let mut jpg = Vec::new();
