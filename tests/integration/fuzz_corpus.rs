@@ -686,14 +686,27 @@ mod seeds {
 
 /// Issue 16's fuzzing found: an MCAP chunk index entry whose compressed size points past the
 /// end of the file made the reader allocate that size (`memory allocation of
-/// 4611686018427387904 bytes failed`, an abort). It is now a truncation error naming the file.
+/// 4611686018427387904 bytes failed`, an abort). It is now an error naming the file (the
+/// reader's record length limit, and behind it edam's own check against the file's length).
 #[test]
-fn fuzz_regression_mcap_chunk_index_past_the_file_is_a_truncation_error() {
+fn fuzz_regression_mcap_chunk_index_past_the_file_is_an_error() {
     let file = fuzz_dir().join("regressions/bag_mcap/chunk-index-compressed-size-past-the-file");
     let bytes = std::fs::read(&file).expect("regression input");
     let err = edam::fuzzing::bag_mcap(&bytes).expect_err("refused");
     assert!(
-        err.contains("fuzz.mcap") && err.contains("truncated") && err.contains("past the end"),
+        err.contains("fuzz.mcap")
+            && (err.contains("exceeds limit") || err.contains("past the end")),
         "{err}"
     );
+}
+
+/// Issue 16's fuzzing found: in an MCAP file without a chunk index (read linearly) a record
+/// declaring 7.5e17 bytes made the reader grow its buffer to that (ASan: allocation-size-too-big;
+/// without ASan an abort). The linear reader now has a record length limit.
+#[test]
+fn fuzz_regression_mcap_linear_record_longer_than_any_message_is_an_error() {
+    let file = fuzz_dir().join("regressions/bag_mcap/linear-scan-record-length-7e17");
+    let bytes = std::fs::read(&file).expect("regression input");
+    let err = edam::fuzzing::bag_mcap(&bytes).expect_err("refused");
+    assert!(err.contains("fuzz.mcap"), "{err}");
 }

@@ -172,7 +172,14 @@ impl McapFile {
         }
         match &self.summary {
             Some(summary) => {
+                let file =
+                    File::open(&self.path).map_err(|e| os_error(&self.path, "cannot open", e))?;
+                let file_len = file
+                    .metadata()
+                    .map_err(|e| os_error(&self.path, "cannot stat", e))?
+                    .len();
                 let mut options = IndexedReaderOptions::new();
+                options.record_length_limit = Some(record_length_limit(file_len));
                 if wanted.is_some() {
                     // Lets the reader skip chunks without these channels; messages are
                     // filtered again below, so an empty selection cannot mean "all".
@@ -180,12 +187,6 @@ impl McapFile {
                 }
                 let reader = IndexedReader::new_with_options(summary, options)
                     .map_err(|e| format_error(&self.path, "bad MCAP index", e))?;
-                let file =
-                    File::open(&self.path).map_err(|e| os_error(&self.path, "cannot open", e))?;
-                let file_len = file
-                    .metadata()
-                    .map_err(|e| os_error(&self.path, "cannot stat", e))?
-                    .len();
                 Ok(Box::new(IndexedMessages {
                     path: self.path.clone(),
                     file,
@@ -226,8 +227,11 @@ fn read_up_to(file: &mut File, buf: &mut [u8]) -> std::io::Result<usize> {
 }
 
 fn read_summary(file: &mut File, path: &Path, len: u64) -> Result<Option<mcap::Summary>, IoError> {
+    // Summary records are never compressed: none can be longer than the file.
     let mut reader = SummaryReader::new_with_options(
-        mcap::sans_io::SummaryReaderOptions::default().with_file_size(len),
+        mcap::sans_io::SummaryReaderOptions::default()
+            .with_file_size(len)
+            .with_record_length_limit(usize::try_from(len).unwrap_or(usize::MAX)),
     );
     while let Some(event) = reader.next_event() {
         match event.map_err(|e| format_error(path, "bad MCAP summary", e))? {
@@ -248,9 +252,28 @@ fn read_summary(file: &mut File, path: &Path, len: u64) -> Result<Option<mcap::S
     Ok(reader.finish())
 }
 
+/// The longest record the readers accept from a file of `file_len` bytes: a record in the file
+/// cannot be longer than the file, but one inside a compressed chunk can (a black frame
+/// compresses a thousandfold), so the limit is the file's length or 256 MiB, whichever is
+/// more. Without a limit the readers allocate whatever length a corrupt record declares
+/// (fuzzing found 7.5e17 bytes: an abort).
+fn record_length_limit(file_len: u64) -> usize {
+    const LARGEST_MESSAGE: u64 = 256 << 20;
+    usize::try_from(file_len.max(LARGEST_MESSAGE)).unwrap_or(usize::MAX)
+}
+
 fn linear_reader(path: &Path) -> Result<mcap::io::MessageReader<BufReader<File>>, IoError> {
     let file = File::open(path).map_err(|e| os_error(path, "cannot open", e))?;
-    Ok(mcap::io::MessageReader::new(BufReader::new(file)))
+    let len = file
+        .metadata()
+        .map_err(|e| os_error(path, "cannot stat", e))?
+        .len();
+    let options = mcap::sans_io::LinearReaderOptions::default()
+        .with_record_length_limit(record_length_limit(len));
+    Ok(mcap::io::MessageReader::new_with_options(
+        BufReader::new(file),
+        options,
+    ))
 }
 
 fn check_encoding(path: &Path, channel: &mcap::Channel) -> Result<(), IoError> {
