@@ -410,7 +410,12 @@ fn cpu_ns(this_thread: bool) -> Option<u64> {
     Some(total)
 }
 
-fn load_depth_for(dir: &Path, color_path: &Path, units_per_m: f64) -> anyhow::Result<DepthImage> {
+/// The depth PNG of `dir` named like the colour frame `color_path` (`<stem>.png`).
+pub(crate) fn load_depth_for(
+    dir: &Path,
+    color_path: &Path,
+    units_per_m: f64,
+) -> anyhow::Result<DepthImage> {
     let stem = color_path
         .file_stem()
         .with_context(|| format!("{}: no file name", color_path.display()))?;

@@ -9,12 +9,11 @@
 //! is a pair of numbers here (`--track-every`, `--depth-latency-frames`).
 
 use std::collections::VecDeque;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::{Context, bail};
 use edam::image::DepthImage;
 use edam::io::dataset::{DatasetOptions, open_dataset};
-use edam::io::png::read_depth_png;
 use edam::io::trajectory::{TimedPose, write_tum};
 use edam::ros::tracker_node::{Outcome, TrackerCore, TrackerNodeConfig, WorkerResult};
 use edam::tracking::{GraphOptimiser, TrackingStatus};
@@ -274,7 +273,9 @@ fn depth_for(
     own: Option<DepthImage>,
 ) -> anyhow::Result<DepthImage> {
     match dir {
-        Some(d) => load_png(d, &seq.frames[i].color_path, seq.depth_units_per_m),
+        Some(d) => {
+            super::track::load_depth_for(d, &seq.frames[i].color_path, seq.depth_units_per_m)
+        }
         None => own.with_context(|| {
             format!(
                 "frame {i} of {}: the dataset has no depth (pass --depth DIR)",
@@ -282,12 +283,4 @@ fn depth_for(
             )
         }),
     }
-}
-
-fn load_png(dir: &Path, color_path: &Path, units_per_m: f64) -> anyhow::Result<DepthImage> {
-    let stem = color_path
-        .file_stem()
-        .with_context(|| format!("{}: no file name", color_path.display()))?;
-    let path = dir.join(stem).with_extension("png");
-    Ok(read_depth_png(&path, units_per_m)?)
 }
