@@ -10,13 +10,24 @@
 depth:
   ros__parameters:
     # network: the ONNX depth network (monocular scope); topic: pair each image with
-    # /endoscope/depth (32FC1 metres) of the same stamp (a stereo scope, or ground truth).
+    # /endoscope/depth (32FC1 metres) of the same stamp (a stereo scope's depth, or ground
+    # truth); stereo: pair it with /endoscope/right/image_raw of the same stamp and match the
+    # rectified pair here (baseline from /endoscope/right/camera_info P[3] = -fx * baseline).
     source: network
+    # raw: sensor_msgs/Image on /endoscope/image_raw; compressed: sensor_msgs/CompressedImage
+    # (JPEG or PNG, image_transport's compressed transport) on /endoscope/image_raw/compressed.
+    image_transport: raw
     model: models/endo_depth.onnx
     onnx:
       intra_threads: 1
       optimization_level: all
     mask_black_border: true
+    stereo:                   # source: stereo (census + semi-global matching)
+      num_disparities: 64     # Hamlyn 640x480, 5.4 mm baseline: 64 px is about 32 mm depth
+      paths: eight
+      lr_max_diff: 1.0        # 2.0: 85 % of Hamlyn's pixels with depth instead of 67 %, abs_rel 0.038 vs 0.034 (bench/peers/README.md, Stereo)
+      uniqueness: 0.05
+      speckle_max_size: 150
     on_demand: true           # once the tracker asks on /edam/depth_wanted, run only when asked
     max_rate_hz: 8.0          # keyframes need depth at most ~6 Hz; 0: as fast as the node can, always on the newest image
     status_period_s: 1.0
@@ -25,6 +36,7 @@ tracker:
   ros__parameters:
     map_frame: map
     camera_frame: endoscope_optical
+    image_transport: raw      # raw | compressed (JPEG/PNG on /endoscope/image_raw/compressed), as for the depth node
     publish_tf: true
     path_max_poses: 2000
     path_period_s: 0.5
@@ -57,7 +69,9 @@ fusion:
       max_depth_m: 0.3
       max_weight: 64.0
     chunk_size_blocks: 4
+    max_blocks: 30000         # memory bound (~170 MB of voxels); past it the least recently changed blocks go; 0: unbounded
     remesh_period_s: 0.3      # at least this long between re-meshes (0: after every keyframe)
+    chunk_latency_target_s: 0.7  # a keyframe this old not yet meshed: re-meshes may come closer (half the node's time)
     marker_period_s: 1.0
     marker_max_triangles: 300000
     status_period_s: 1.0

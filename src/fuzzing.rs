@@ -160,7 +160,15 @@ pub fn decode_as(type_name: &str, bytes: &[u8]) -> Outcome {
             colour.or(depth).map_err(|e| e.to_string())
         }
         "sensor_msgs/msg/CompressedImage" => {
-            decode_checked::<msgs::CompressedImage>(bytes, what).map(drop)
+            // What the nodes on `image_transport: compressed` run: the header check for a
+            // skipped frame, the JPEG / PNG decoder for the one they take.
+            let m: msgs::CompressedImage = decode_checked(bytes, what)?;
+            let checked = crate::msgs::compressed::check_compressed(&m, "image");
+            let decoded = crate::msgs::compressed::rgb_from_compressed(&m, "image");
+            if let (Ok(size), Ok(img)) = (&checked, &decoded) {
+                assert_eq!(*size, img.size(), "the header's size is the decoded size");
+            }
+            checked.and(decoded).map(drop).map_err(|e| e.to_string())
         }
         "sensor_msgs/msg/CameraInfo" => {
             let info: msgs::CameraInfo = decode_checked(bytes, what)?;

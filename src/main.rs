@@ -4,6 +4,12 @@ mod cli;
 
 use clap::{Parser, Subcommand};
 
+/// mimalloc instead of glibc's malloc: the fusion node frees and allocates thousands of 5.6 kB
+/// voxel blocks a second (evictions, copy-on-write for snapshots) from rayon's threads, and
+/// glibc's per-thread arenas kept growing with it (see ARCHITECTURE, "A bounded map").
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 /// edam: monocular endoscope video to camera trajectory and dense 3D map.
 #[derive(Debug, Parser)]
 #[command(name = "edam", version, about, long_about = None)]
@@ -49,6 +55,9 @@ enum Command {
     /// List, get or set a running node's parameters over DDS (as `ros2 param`).
     #[command(subcommand)]
     Param(cli::ros::ParamCommand),
+    /// DDS Security: keystores and enclaves as `ros2 security` makes them (README "Security").
+    #[command(subcommand)]
+    Security(cli::security::SecurityCommand),
     /// Run the demo: synthesise a sequence and run every stage that exists on it.
     Demo(cli::demo::DemoArgs),
 }
@@ -72,6 +81,7 @@ fn main() -> std::process::ExitCode {
         Command::Replay(args) => cli::ros::run_replay(args),
         Command::Record(args) => cli::ros::run_record(args),
         Command::Param(cmd) => cli::ros::run_param(cmd),
+        Command::Security(cmd) => cli::security::run(cmd),
     };
     // The one place where an error becomes an exit code.
     match result {

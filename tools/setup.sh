@@ -8,7 +8,8 @@
 #         unpacked from the pinned PyPI `onnxruntime` wheel alone (no venv, no dependencies).
 #   tools/setup.sh full      (the default) runtime plus the test and training tools (tools/run test,
 #       .ci/run): a Python venv at .venv with tools/requirements.txt (pytest, PyTorch for the
-#       training package and the ONNX export, onnx, onnxruntime, rosbags, cyclonedds), and
+#       training package and the ONNX export, onnx, onnxruntime, rosbags, cyclonedds, and mcap with mcap-ros2-support,
+#       Foxglove's MCAP reader, for tests/integration/viewers.rs), and
 #       Debian's Fast DDS 2.9 (libfastrtps-dev) with g++ for the Fast DDS interop test, which
 #       builds its peer (tests/interop/fastdds_peer.cpp) itself and caches it under target/.
 #
@@ -52,6 +53,13 @@ need_disk() {
 if ! command -v ip >/dev/null; then
   say "installing iproute2"
   apt_install iproute2
+fi
+
+# --- full: OpenSSL headers and pkg-config for the `security` feature (RustDDS's DDS Security,
+# `edam security`), which the test command builds.
+if [ "$mode" = full ] && { [ ! -f /usr/include/openssl/ssl.h ] || ! command -v pkg-config >/dev/null; }; then
+  say "installing libssl-dev and pkg-config (for cargo's --features security)"
+  apt_install libssl-dev pkg-config
 fi
 
 if ! command -v cargo >/dev/null; then

@@ -20,6 +20,26 @@ pub enum BenchCommand {
     /// The three nodes over DDS fed by the headless publisher: rates, latencies, memory,
     /// accuracy (in a loopback-only network namespace).
     Pipeline(super::pipeline::PipelineArgs),
+    /// Camera input per frame: the raw `sensor_msgs/Image` conversion against decoding the
+    /// same frame as a `CompressedImage` (JPEG, PNG), as the depth and tracker nodes do.
+    Decode(BenchDecodeArgs),
+}
+
+/// Arguments of `edam bench decode`.
+#[derive(Debug, clap::Args)]
+pub struct BenchDecodeArgs {
+    /// A colour frame (e.g. a Hamlyn image01 frame; default: a 640x480 synthetic texture).
+    #[arg(long)]
+    pub frame: Option<PathBuf>,
+    /// JPEG quality of the encoded frame.
+    #[arg(long, default_value_t = 90)]
+    pub jpeg_quality: u8,
+    /// Timed runs per case.
+    #[arg(long, default_value_t = 200)]
+    pub iterations: usize,
+    /// Print JSON lines instead of a table.
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// Arguments of `edam bench depth`.
@@ -47,6 +67,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
         BenchCommand::Depth(args) => depth(args),
         BenchCommand::Pipeline(args) => super::pipeline::run(args),
+        BenchCommand::Decode(args) => decode(args),
     }
 }
 
@@ -191,6 +212,82 @@ fn depth(args: BenchDepthArgs) -> anyhow::Result<()> {
                 "| {name} | {w}x{h} | {threads} | {net_ms:.1} | {ratio:.2} | {pre_ms:.2} | {post_ms:.2} | {:.2} | {total_ms:.1} |",
                 pre_ms + post_ms
             );
+        }
+    }
+    Ok(())
+}
+
+/// `edam bench decode`: what the camera input costs per frame on each transport, through the
+/// nodes' own code (`ros::image_input::CameraImage::decode`), in interleaved rounds.
+fn decode(args: BenchDecodeArgs) -> anyhow::Result<()> {
+    use edam::msgs::compressed::{Codec, compressed_from_rgb};
+    use edam::ros::image_input::CameraImage;
+    let frame = match &args.frame {
+        Some(p) => edam::io::png::read_rgb(p)?,
+        None => test_frame(),
+    };
+    let header = edam::msgs::Header::default();
+    let raw = edam::msgs::convert::image_from_rgb(&frame, &header);
+    let jpeg = compressed_from_rgb(&frame, &header, Codec::Jpeg, args.jpeg_quality)?;
+    let png = compressed_from_rgb(&frame, &header, Codec::Png, 0)?;
+    let cases = [
+        ("raw rgb8", raw.data.len(), CameraImage::Raw(raw)),
+        (
+            "jpeg",
+            jpeg.data.len(),
+            CameraImage::Compressed(jpeg.clone()),
+        ),
+        ("png", png.data.len(), CameraImage::Compressed(png)),
+    ];
+    // The decoded JPEG against the frame: what the lossy transport changes.
+    let back = CameraImage::Compressed(jpeg).decode()?;
+    let mean_abs = frame
+        .data()
+        .iter()
+        .zip(back.data())
+        .flat_map(|(a, b)| (0..3).map(move |k| (a[k] as f64 - b[k] as f64).abs()))
+        .sum::<f64>()
+        / (frame.data().len() * 3) as f64;
+    let iterations = args.iterations.max(3);
+    let mut samples: Vec<Vec<f64>> = vec![Vec::new(); cases.len()];
+    let mut done = 0;
+    while done < iterations {
+        let runs = RUNS_PER_ROUND.min(iterations - done);
+        for (case, times) in cases.iter().zip(samples.iter_mut()) {
+            for _ in 0..runs {
+                let t0 = Instant::now();
+                let img = case.2.decode()?;
+                times.push(t0.elapsed().as_secs_f64() * 1e3);
+                std::hint::black_box(img);
+            }
+        }
+        done += runs;
+    }
+    if !args.json {
+        println!(
+            "frame {}x{}, {iterations} timed runs each in interleaved rounds of {RUNS_PER_ROUND}, \
+             medians in ms; ratio = time / the raw conversion's; JPEG quality {}, mean abs \
+             error after JPEG {mean_abs:.2} of 255",
+            frame.width(),
+            frame.height(),
+            args.jpeg_quality
+        );
+        println!("| input | bytes | decode ms | ratio to raw |");
+        println!("|---|---|---|---|");
+    }
+    let mut raw_ms = None;
+    for ((name, bytes, _), times) in cases.iter().zip(samples.iter_mut()) {
+        let ms = median_ms(times);
+        let ratio = ms / *raw_ms.get_or_insert(ms);
+        if args.json {
+            println!(
+                "{}",
+                serde_json::json!({"input": name, "bytes": bytes, "decode_ms": ms,
+                    "ratio_to_raw": ratio, "jpeg_quality": args.jpeg_quality,
+                    "jpeg_mean_abs_error": mean_abs})
+            );
+        } else {
+            println!("| {name} | {bytes} | {ms:.3} | {ratio:.1} |");
         }
     }
     Ok(())

@@ -41,6 +41,40 @@ pub struct DemoArgs {
     /// Do not re-run inside a loopback-only network namespace (the caller isolated it).
     #[arg(long)]
     pub no_isolate: bool,
+    /// Real endoscopy (a Hamlyn rectified folder) for the monocular demo. Default:
+    /// `EDAM_HAMLYN_DIR`, else `../shared/data/hamlyn/rectified01` when it exists; without one
+    /// the demo runs on a synthetic sequence.
+    #[arg(long)]
+    pub hamlyn: Option<PathBuf>,
+    /// Run the synthetic demo even when Hamlyn frames are found.
+    #[arg(long)]
+    pub synthetic: bool,
+}
+
+/// The Hamlyn folder the demo uses, if any (see [`DemoArgs::hamlyn`]).
+fn hamlyn_dir(args: &DemoArgs) -> anyhow::Result<Option<PathBuf>> {
+    if args.synthetic {
+        return Ok(None);
+    }
+    if let Some(d) = &args.hamlyn {
+        anyhow::ensure!(
+            d.join("image01").is_dir(),
+            "--hamlyn {}: expected a Hamlyn rectified folder (image01/, image02/, depth01/, intrinsics.txt)",
+            d.display()
+        );
+        return Ok(Some(d.clone()));
+    }
+    if let Some(d) = std::env::var_os("EDAM_HAMLYN_DIR") {
+        let d = PathBuf::from(d);
+        anyhow::ensure!(
+            d.join("image01").is_dir(),
+            "EDAM_HAMLYN_DIR={}: expected a Hamlyn rectified folder (image01/, ...)",
+            d.display()
+        );
+        return Ok(Some(d));
+    }
+    let d = PathBuf::from("../shared/data/hamlyn/rectified01");
+    Ok(d.join("image01").is_dir().then_some(d))
 }
 
 struct Step {
@@ -80,6 +114,49 @@ fn p(path: &Path) -> String {
     path.display().to_string()
 }
 
+/// Runs the steps in order; the first that fails stops the demo.
+fn run_plan(plan: Vec<(&'static str, Vec<&str>)>) -> anyhow::Result<Vec<Step>> {
+    plan.into_iter()
+        .map(|(name, args)| run_step(name, args.into_iter().map(String::from).collect()))
+        .collect()
+}
+
+/// Each step's name, command line and duration, for `summary.json`.
+fn steps_json(steps: &[Step]) -> Vec<serde_json::Value> {
+    steps
+        .iter()
+        .map(|s| {
+            serde_json::json!({
+                "name": s.name, "command": format!("edam {}", s.args.join(" ")), "seconds": s.seconds,
+            })
+        })
+        .collect()
+}
+
+/// The rows of the summary's step table.
+fn steps_table(steps: &[Step]) -> String {
+    steps
+        .iter()
+        .map(|s| format!("| {} | {:.2} |\n", s.name, s.seconds))
+        .collect()
+}
+
+/// A number of a step's JSON output, NaN when it is missing.
+fn num(v: &serde_json::Value, key: &str) -> f64 {
+    v.get(key).and_then(|x| x.as_f64()).unwrap_or(f64::NAN)
+}
+
+/// Writes `summary.json` and `summary.md` into `out` and prints the latter.
+fn write_summary(out: &Path, summary: &serde_json::Value, md: &str) -> anyhow::Result<()> {
+    let json = out.join("summary.json");
+    std::fs::write(&json, serde_json::to_string_pretty(summary)?)
+        .with_context(|| format!("cannot write {}", json.display()))?;
+    let md_path = out.join("summary.md");
+    std::fs::write(&md_path, md).with_context(|| format!("cannot write {}", md_path.display()))?;
+    println!("{md}");
+    Ok(())
+}
+
 fn json_of(step: &Step) -> serde_json::Value {
     serde_json::from_str(step.stdout.trim()).unwrap_or(serde_json::Value::Null)
 }
@@ -95,6 +172,9 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     }
     let out = &args.out;
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    if let Some(h) = hamlyn_dir(&args)? {
+        return run_hamlyn(&h, out);
+    }
     let seq = out.join("sequence");
     let traj = out.join("trajectory.txt");
     let mesh = out.join("mesh.ply");
@@ -148,7 +228,20 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         ),
         (
             "eval mesh",
-            vec!["eval", "mesh", "--gt", &gt_mesh, "--est", &mesh_s, "--json"],
+            // Anchored at the tracker's first pose (its world starts at its first keyframe).
+            vec![
+                "eval",
+                "mesh",
+                "--gt",
+                &gt_mesh,
+                "--est",
+                &mesh_s,
+                "--gt-trajectory",
+                &gt_traj,
+                "--est-trajectory",
+                &traj_s,
+                "--json",
+            ],
         ),
         (
             "render",
@@ -183,13 +276,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
             ],
         ),
     ];
-    let mut steps = Vec::with_capacity(plan.len());
-    for (name, step_args) in plan {
-        steps.push(run_step(
-            name,
-            step_args.into_iter().map(String::from).collect(),
-        )?);
-    }
+    let steps = run_plan(plan)?;
     let pipeline = json_of(&steps[1]);
     let traj_eval = json_of(&steps[2]);
     let mesh_eval = json_of(&steps[3]);
@@ -205,24 +292,13 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         "mesh_metrics": mesh_eval,
         "depth_metrics": depth_eval,
         "pipeline": pipeline,
-        "steps": steps.iter().map(|s| serde_json::json!({
-            "name": s.name, "command": format!("edam {}", s.args.join(" ")), "seconds": s.seconds,
-        })).collect::<Vec<_>>(),
+        "steps": steps_json(&steps),
     });
-    std::fs::write(
-        out.join("summary.json"),
-        serde_json::to_string_pretty(&summary)?,
-    )
-    .with_context(|| format!("cannot write {}", out.join("summary.json").display()))?;
     let mut md = format!(
         "# edam demo\n\n{} synthetic frames ({}x{}, {} scene, seed {}).\n\n| step | seconds |\n|---|---|\n",
         args.frames, args.width, args.height, args.scene, args.seed
     );
-    for s in &steps {
-        md.push_str(&format!("| {} | {:.2} |\n", s.name, s.seconds));
-    }
-    let num =
-        |v: &serde_json::Value, key: &str| v.get(key).and_then(|x| x.as_f64()).unwrap_or(f64::NAN);
+    md.push_str(&steps_table(&steps));
     md.push_str(&format!(
         "\nThe sequence went through the three ROS 2 nodes (depth, tracker, fusion: separate \
          processes) over DDS on loopback, played as a {:.0} Hz camera; the depth node forwarded \
@@ -274,8 +350,151 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         p(&mesh),
         p(&view),
     ));
-    std::fs::write(out.join("summary.md"), &md)
-        .with_context(|| format!("cannot write {}", out.join("summary.md").display()))?;
-    println!("{md}");
-    Ok(())
+    write_summary(out, &summary, &md)
+}
+
+/// The monocular demo on real endoscopy: the Hamlyn frames played as a 30 Hz camera into the
+/// three nodes, the depth node running the shipped network (no stereo, no ground truth in the
+/// loop); then what can be scored without ground-truth poses.
+fn run_hamlyn(hamlyn: &Path, out: &Path) -> anyhow::Result<()> {
+    let traj = out.join("trajectory.txt");
+    let mesh = out.join("mesh.ply");
+    let view = out.join("view.png");
+    let pred = out.join("depth_pred");
+    let (h, traj_s, mesh_s, view_s, pred_s, out_s) =
+        (p(hamlyn), p(&traj), p(&mesh), p(&view), p(&pred), p(out));
+    let edam_traj = format!("edam={traj_s}");
+    let plan: Vec<(&'static str, Vec<&str>)> = vec![
+        (
+            "pipeline",
+            vec![
+                "bench",
+                "pipeline",
+                "--no-isolate",
+                "--dataset",
+                &h,
+                "--depth",
+                "network",
+                "--out",
+                &out_s,
+                "--json",
+            ],
+        ),
+        // GT-free: each frame's stereo depth moved by the estimated motion onto a later frame.
+        (
+            "eval consistency",
+            vec![
+                "eval",
+                "consistency",
+                "--dataset",
+                &h,
+                "--trajectory",
+                &edam_traj,
+            ],
+        ),
+        (
+            "render",
+            vec!["render", &mesh_s, "--trajectory", &traj_s, "--out", &view_s],
+        ),
+        (
+            "depth",
+            vec![
+                "depth",
+                "--dataset",
+                &h,
+                "--out",
+                &pred_s,
+                "--format",
+                "png-mm",
+                "--step",
+                "10",
+            ],
+        ),
+        (
+            "eval depth",
+            vec![
+                "eval",
+                "depth",
+                "--pred",
+                &pred_s,
+                "--gt",
+                &h,
+                "--scaling",
+                "none",
+                "--allow-missing",
+                "--json",
+            ],
+        ),
+    ];
+    let steps = run_plan(plan)?;
+    let pipeline = json_of(&steps[0]);
+    let consistency = steps[1].stdout.trim().to_string();
+    let depth_eval = json_of(&steps[4]);
+    let summary = serde_json::json!({
+        "dataset": h,
+        "trajectory": traj_s,
+        "mesh": mesh_s,
+        "picture": view_s,
+        "pipeline": pipeline,
+        "consistency": consistency,
+        "depth_metrics": depth_eval,
+        "steps": steps_json(&steps),
+    });
+    let mut md = format!(
+        "# edam demo: monocular, real endoscopy\n\n`{h}` (Hamlyn, da Vinci, left view only) \
+         played as a {:.0} Hz camera into the three ROS 2 nodes (separate processes, DDS on \
+         loopback). The depth node ran the shipped network on the images the tracker asked \
+         for; nothing from the stereo pair or its depth went into the pipeline.\n\n\
+         | step | seconds |\n|---|---|\n",
+        num(&pipeline, "fps")
+    );
+    md.push_str(&steps_table(&steps));
+    let status = |node: &str, key: &str| {
+        pipeline["status"][node][key]
+            .as_str()
+            .unwrap_or("?")
+            .to_string()
+    };
+    md.push_str(&format!(
+        "\n| pipeline | value |\n|---|---|\n\
+         | images sent / poses received | {} / {} |\n\
+         | image-to-pose latency p50 / p99 | {:.1} / {:.1} ms |\n\
+         | keyframe-to-mesh-chunk latency p50 / p99 | {:.0} / {:.0} ms |\n\
+         | keyframes / depth frames from the network | {} / {} |\n\
+         | tracking lost (re-anchored) | {} |\n\
+         | map chunks (newest versions) / triangles | {} / {} |\n",
+        num(&pipeline, "images"),
+        num(&pipeline, "poses"),
+        num(&pipeline, "image_to_pose_ms_p50"),
+        num(&pipeline, "image_to_pose_ms_p99"),
+        num(&pipeline, "keyframe_to_chunk_ms_p50"),
+        num(&pipeline, "keyframe_to_chunk_ms_p99"),
+        status("edam/tracker", "keyframes"),
+        status("edam/depth", "published"),
+        pipeline["status"]["edam/tracker"]["reanchors"]
+            .as_str()
+            .unwrap_or("0"),
+        num(&pipeline, "chunks"),
+        num(&pipeline, "triangles"),
+    ));
+    md.push_str(&format!(
+        "\nThere are no ground-truth poses for these frames. Tracking is scored by consistency \
+         (`edam eval consistency`): frame i's stereo depth (`depth01`, used only here) moved by \
+         the estimated motion onto frame i+k, median |z - z(i+k)|; the still camera is the \
+         reference a tracker must beat.\n\n```\n{consistency}\n```\n"
+    ));
+    md.push_str(&format!(
+        "\nDepth network against `depth01` (every 10th frame, no scaling: the metric depth the \
+         map is built from): abs_rel {:.3}, RMSE {:.2} mm. The shipped model was trained on all \
+         600 of these frames, so this shows the stage working, not how it generalises (its card, \
+         `models/README.md`, has the held-out figures).\n\nPicture: `{view_s}` (the map and the \
+         camera path). Files: `{traj_s}`, `{mesh_s}`, `summary.json`.\n",
+        depth_eval
+            .get("mean")
+            .map_or(f64::NAN, |m| num(m, "abs_rel")),
+        depth_eval
+            .get("mean")
+            .map_or(f64::NAN, |m| num(m, "rmse_mm")),
+    ));
+    write_summary(out, &summary, &md)
 }

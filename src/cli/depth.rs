@@ -64,22 +64,6 @@ pub struct DepthArgs {
     pub stereo_config: Option<PathBuf>,
 }
 
-/// The baseline `edam synth` records in `scene.json`, metres.
-fn dataset_baseline_m(root: &Path) -> anyhow::Result<Option<f64>> {
-    let path = root.join("scene.json");
-    if !path.is_file() {
-        return Ok(None);
-    }
-    let text = std::fs::read_to_string(&path)
-        .with_context(|| format!("cannot read {}", path.display()))?;
-    let json: serde_json::Value =
-        serde_json::from_str(&text).with_context(|| format!("{}: invalid JSON", path.display()))?;
-    Ok(json
-        .pointer("/config/stereo_baseline_m")
-        .and_then(serde_json::Value::as_f64)
-        .filter(|b| *b > 0.0))
-}
-
 fn output_stem(seq: &edam::io::dataset::Sequence, i: usize) -> String {
     seq.frames[i]
         .color_path
@@ -112,9 +96,9 @@ fn run_stereo(
     use edam::depth::stereo::{StereoConfig, StereoMatcher, StereoOutput};
     let baseline_m = match args.baseline_mm {
         Some(mm) => mm * 1e-3,
-        None => dataset_baseline_m(&args.dataset)?.with_context(|| {
+        None => edam::io::dataset::stereo_baseline_m(&args.dataset)?.with_context(|| {
             format!(
-                "{}: no --baseline-mm given and the dataset records no stereo baseline (scene.json config.stereo_baseline_m)",
+                "{}: no --baseline-mm given and the dataset records no stereo baseline (scene.json config.stereo_baseline_m, or \"Stereo baseline: B mm\" in its README.md)",
                 args.dataset.display()
             )
         })?,

@@ -3,8 +3,11 @@
 
 use std::path::PathBuf;
 
+use anyhow::Context;
 use edam::eval::mesh::{MeshEvalConfig, evaluate_mesh};
+use edam::eval::trajectory::{StampedPose, anchor_at_first_pose};
 use edam::io::ply::read_ply;
+use edam::io::trajectory::read_tum;
 
 /// Arguments of `edam eval mesh`.
 #[derive(Debug, clap::Args)]
@@ -12,9 +15,22 @@ pub struct EvalMeshArgs {
     /// Ground-truth mesh (PLY).
     #[arg(long)]
     pub gt: PathBuf,
-    /// Estimated mesh (PLY), in the same frame.
+    /// Estimated mesh (PLY), in the same frame (or in the estimated trajectory's world, with
+    /// `--gt-trajectory` and `--est-trajectory`).
     #[arg(long)]
     pub est: PathBuf,
+    /// Ground-truth trajectory (TUM) for anchoring the estimate's world frame: the mesh is
+    /// moved by `gt(t0) est(t0)^-1` at the first estimated pose `t0` before it is scored (a
+    /// tracker starts its world at its first keyframe, not always frame 0). Needs
+    /// `--est-trajectory`.
+    #[arg(long, requires = "est_trajectory")]
+    pub gt_trajectory: Option<PathBuf>,
+    /// The trajectory (TUM) whose world frame the estimated mesh is in.
+    #[arg(long, requires = "gt_trajectory")]
+    pub est_trajectory: Option<PathBuf>,
+    /// Largest timestamp difference when matching the two trajectories, seconds.
+    #[arg(long, default_value_t = 0.01)]
+    pub max_dt: f64,
     /// Completeness tolerance, millimetres.
     #[arg(long, default_value_t = 1.0)]
     pub tolerance_mm: f64,
@@ -40,7 +56,30 @@ pub struct EvalMeshArgs {
 /// Runs `edam eval mesh`.
 pub fn run(args: EvalMeshArgs) -> anyhow::Result<()> {
     let gt = read_ply(&args.gt)?;
-    let est = read_ply(&args.est)?;
+    let mut est = read_ply(&args.est)?;
+    let mut anchor = None;
+    if let (Some(g), Some(e)) = (&args.gt_trajectory, &args.est_trajectory) {
+        let load = |p: &PathBuf| -> anyhow::Result<Vec<StampedPose>> {
+            Ok(read_tum(p)?
+                .into_iter()
+                .map(|t| StampedPose {
+                    timestamp_s: t.timestamp_s,
+                    world_from_camera: t.world_from_camera,
+                })
+                .collect())
+        };
+        let (gt_from_est, t0) = anchor_at_first_pose(&load(g)?, &load(e)?, args.max_dt)
+            .with_context(|| {
+                format!(
+                    "no pose of {} matches a pose of {} within {} s: cannot anchor the mesh",
+                    e.display(),
+                    g.display(),
+                    args.max_dt
+                )
+            })?;
+        est = est.transformed(&gt_from_est);
+        anchor = Some((gt_from_est, t0));
+    }
     let config = MeshEvalConfig {
         tolerance_m: args.tolerance_mm * 1e-3,
         sample_spacing_m: args.sample_spacing_mm * 1e-3,
@@ -50,8 +89,23 @@ pub fn run(args: EvalMeshArgs) -> anyhow::Result<()> {
     };
     let m = evaluate_mesh(&gt, &est, &config)?;
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&m)?);
+        let mut doc = serde_json::to_value(&m)?;
+        if let (Some((p, t0)), Some(obj)) = (anchor, doc.as_object_mut()) {
+            obj.insert("anchored_at_s".into(), t0.into());
+            obj.insert(
+                "anchor_offset_mm".into(),
+                (p.translation.vector.norm() * 1e3).into(),
+            );
+        }
+        println!("{}", serde_json::to_string_pretty(&doc)?);
     } else {
+        if let Some((p, t0)) = anchor {
+            println!(
+                "anchored at the estimate's first pose (t = {t0:.6} s): its world is {:.4} mm \
+                 from the ground truth's",
+                p.translation.vector.norm() * 1e3
+            );
+        }
         println!(
             "accuracy (estimate -> GT surface): mean {:.4} mm, median {:.4} mm, p95 {:.4} mm \
              over {} vertices ({} beyond the GT border left out)",

@@ -1,6 +1,7 @@
 //! Subcommands of the `edam` binary: argument parsing and glue around the library.
 
 pub mod bench;
+pub mod bench_security;
 pub mod demo;
 pub mod depth;
 pub mod eval;
@@ -15,6 +16,7 @@ pub mod info;
 pub mod pipeline;
 pub mod render;
 pub mod ros;
+pub mod security;
 pub mod synth;
 pub mod track;
 pub mod track_live;

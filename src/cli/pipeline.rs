@@ -83,6 +83,14 @@ pub struct PipelineArgs {
     /// grows any node.
     #[arg(long)]
     pub stalled_viewer: bool,
+    /// Compare with DDS Security: run the pipeline plain and secured with this keystore
+    /// (Enforce; the enclaves of `edam security keystore create DIR --edam-enclaves`),
+    /// alternating, --pairs times each, and report both and their medians.
+    #[arg(long)]
+    pub security: Option<PathBuf>,
+    /// Plain + secure run pairs with --security.
+    #[arg(long, default_value_t = 1)]
+    pub pairs: usize,
 }
 
 /// A CPU cgroup (v1 `cpu` controller or v2 `cpu.max`) that gives the node processes
@@ -386,6 +394,37 @@ fn write_params(path: &Path, out: &Path, depth: &str) -> anyhow::Result<()> {
     std::fs::write(path, text).with_context(|| format!("cannot write {}", path.display()))
 }
 
+/// Writes what a soak needs to show growth over time: `OUT/memory.csv` (each node's resident
+/// memory, one sample a second) and `OUT/status_history.jsonl` (each node's status values
+/// about every 10 s, with the seconds since the first).
+fn write_timeline(
+    out: &Path,
+    memory: &BTreeMap<String, Vec<f64>>,
+    report: &edam::ros::probe::ProbeReport,
+) -> anyhow::Result<()> {
+    let mut csv = String::from("second,node,rss_mb\n");
+    for (node, v) in memory {
+        for (i, mb) in v.iter().enumerate() {
+            csv.push_str(&format!("{i},{node},{mb:.1}\n"));
+        }
+    }
+    let path = out.join("memory.csv");
+    std::fs::write(&path, csv).with_context(|| format!("cannot write {}", path.display()))?;
+    let t0 = report.status_history.first().map_or(0, |(t, _, _)| *t);
+    let mut lines = String::new();
+    for (t, node, values) in &report.status_history {
+        let line = serde_json::json!({
+            "s": (t - t0) as f64 * 1e-9,
+            "node": node,
+            "values": values,
+        });
+        lines.push_str(&line.to_string());
+        lines.push('\n');
+    }
+    let path = out.join("status_history.jsonl");
+    std::fs::write(&path, lines).with_context(|| format!("cannot write {}", path.display()))
+}
+
 /// Runs the pipeline once and returns the report (the caller prints it).
 pub fn run_pipeline(args: &PipelineArgs) -> anyhow::Result<PipelineReport> {
     let out = &args.out;
@@ -536,6 +575,7 @@ pub fn run_pipeline(args: &PipelineArgs) -> anyhow::Result<PipelineReport> {
                     .map(|w| (recv - w) as f64 * 1e-6)
             })
             .collect();
+        write_timeline(out, &samples, &report)?;
         let memory_mb = samples
             .into_iter()
             .filter(|(_, v)| !v.is_empty())
@@ -562,17 +602,18 @@ pub fn run_pipeline(args: &PipelineArgs) -> anyhow::Result<PipelineReport> {
                 ])
             })
             .flatten();
+        // The map is in the tracker's world, which starts at its first keyframe: anchored at
+        // the first pose (when the tracker skipped the first images under load, frame 0 is
+        // not it; see `anchor_at_first_pose`).
         let mesh_metrics = (gt_mesh.is_file() && mesh.is_file())
             .then(|| {
-                eval_json(&[
-                    "eval",
-                    "mesh",
-                    "--gt",
-                    &gt_mesh.display().to_string(),
-                    "--est",
-                    &mesh.display().to_string(),
-                    "--json",
-                ])
+                let (gt_mesh, mesh) = (gt_mesh.display().to_string(), mesh.display().to_string());
+                let (gt, traj) = (gt.display().to_string(), traj.display().to_string());
+                let mut a = vec!["eval", "mesh", "--gt", &gt_mesh, "--est", &mesh, "--json"];
+                if trajectory_metrics.is_some() {
+                    a.extend(["--gt-trajectory", &gt, "--est-trajectory", &traj]);
+                }
+                eval_json(&a)
             })
             .flatten();
         let chunks = report
@@ -736,6 +777,9 @@ pub fn run(args: PipelineArgs) -> anyhow::Result<()> {
             bail!("edam bench pipeline failed inside its network namespace ({status})");
         }
         return Ok(());
+    }
+    if let Some(keystore) = &args.security {
+        return super::bench_security::run_pairs(&args, keystore);
     }
     let report = run_pipeline(&args)?;
     if args.json {

@@ -247,6 +247,23 @@ pub struct ReplayArgs {
     /// Wait for this many subscribers on the image topic before playing.
     #[arg(long, default_value_t = 0)]
     pub wait_for_subscribers: usize,
+    /// Publish a dataset's images compressed (jpeg or png) on /endoscope/image_raw/compressed,
+    /// as image_transport's `compressed` transport, instead of raw on /endoscope/image_raw.
+    #[arg(long, value_name = "CODEC")]
+    pub compressed: Option<edam::msgs::compressed::Codec>,
+    /// JPEG quality 1-100 with --compressed jpeg (image_transport's default).
+    #[arg(long, default_value_t = edam::msgs::compressed::DEFAULT_JPEG_QUALITY,
+          value_parser = clap::value_parser!(u8).range(1..=100))]
+    pub jpeg_quality: u8,
+    /// Play a stereo scope: also the right views on /endoscope/right/image_raw and the right
+    /// camera (baseline in P[3]) on /endoscope/right/camera_info, for the depth node's
+    /// `source: stereo`. The baseline is --baseline-mm or what the dataset records
+    /// (scene.json of `edam synth --stereo-baseline-mm`, Hamlyn's README.md).
+    #[arg(long)]
+    pub stereo: bool,
+    /// Stereo baseline, millimetres (with --stereo).
+    #[arg(long, requires = "stereo")]
+    pub baseline_mm: Option<f64>,
     /// Print the report as JSON.
     #[arg(long)]
     pub json: bool,
@@ -268,6 +285,14 @@ pub fn run_replay(args: ReplayArgs) -> anyhow::Result<()> {
     );
     let net = args.net.settings()?;
     if edam::ros::replay::is_bag(&args.source) {
+        anyhow::ensure!(
+            !args.stereo,
+            "--stereo: a bag is played as recorded (record /endoscope/right/image_raw and /endoscope/right/camera_info)"
+        );
+        anyhow::ensure!(
+            args.compressed.is_none(),
+            "--compressed: a bag is played as recorded (record the /compressed topic, or play a dataset folder with --compressed)"
+        );
         let counts = edam::ros::bag::replay_bag(
             &args.source,
             args.rate,
@@ -285,7 +310,21 @@ pub fn run_replay(args: ReplayArgs) -> anyhow::Result<()> {
         }
         return Ok(());
     }
+    let stereo_baseline_m = if args.stereo {
+        Some(match args.baseline_mm {
+            Some(mm) => mm * 1e-3,
+            None => edam::io::dataset::stereo_baseline_m(&args.source)?.with_context(|| {
+                format!(
+                    "{}: --stereo without --baseline-mm, and the dataset records no baseline (scene.json config.stereo_baseline_m, or \"Stereo baseline: B mm\" in README.md)",
+                    args.source.display()
+                )
+            })?,
+        })
+    } else {
+        None
+    };
     let options = edam::ros::replay::ReplayOptions {
+        stereo_baseline_m,
         rate: args.rate,
         fast: args.fast,
         looping: args.looping,
@@ -298,6 +337,8 @@ pub fn run_replay(args: ReplayArgs) -> anyhow::Result<()> {
         inject_faults_every: args.inject_faults_every,
         max_frames: args.max_frames,
         wait_for_subscribers: args.wait_for_subscribers,
+        compressed: args.compressed,
+        jpeg_quality: args.jpeg_quality,
         ..Default::default()
     };
     let report = edam::ros::replay::replay_dataset(&args.source, &options, &net)?;

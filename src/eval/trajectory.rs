@@ -172,6 +172,39 @@ pub fn associate(
     pairs
 }
 
+/// Where an estimate's world frame lies in the ground truth's, from the estimate's first pose
+/// alone: `gt_world_from_est_world = gt(t0) est(t0)^-1`, `t0` the earliest estimated pose that
+/// associates with a ground-truth pose (within `max_time_difference_s`). Returns it with `t0`.
+///
+/// A tracker sets its world frame at its first keyframe, which is frame 0 only when the first
+/// image was tracked: a live tracker that skipped the first images under load starts its world
+/// a few frames later. A map compared with a ground-truth mesh without this anchor then scores
+/// that start-up offset (0.5-1 mm on `edam synth`), not the map. Unlike the ATE's best-fit
+/// alignment, the anchor uses one pose, so it hides no drift of the map's later parts.
+pub fn anchor_at_first_pose(
+    ground_truth: &[StampedPose],
+    estimate: &[StampedPose],
+    max_time_difference_s: f64,
+) -> Option<(Pose, f64)> {
+    associate(ground_truth, estimate, max_time_difference_s)
+        .into_iter()
+        .filter(|&(gi, ei)| {
+            crate::geometry::lie::pose_is_finite(&ground_truth[gi].world_from_camera)
+                && crate::geometry::lie::pose_is_finite(&estimate[ei].world_from_camera)
+        })
+        .min_by(|a, b| {
+            estimate[a.1]
+                .timestamp_s
+                .total_cmp(&estimate[b.1].timestamp_s)
+        })
+        .map(|(gi, ei)| {
+            (
+                ground_truth[gi].world_from_camera * estimate[ei].world_from_camera.inverse(),
+                estimate[ei].timestamp_s,
+            )
+        })
+}
+
 fn rmse_mean(values: &[f64]) -> (f64, f64) {
     if values.is_empty() {
         return (0.0, 0.0);
@@ -412,6 +445,39 @@ mod tests {
             "{m:?}"
         );
         assert!(m.rpe_translation_rmse_m < 1e-9, "{m:?}");
+    }
+
+    #[test]
+    fn the_anchor_maps_a_world_started_at_a_later_frame_onto_the_ground_truth() {
+        let gt = ground_truth(20);
+        // A tracker that started at frame 3 (identity there), and has no pose before it.
+        let start = gt[3].world_from_camera;
+        let est: Vec<StampedPose> = gt[3..]
+            .iter()
+            .rev() // the order of the file does not matter
+            .map(|p| StampedPose {
+                timestamp_s: p.timestamp_s,
+                world_from_camera: start.inverse() * p.world_from_camera,
+            })
+            .collect();
+        let (gt_from_est, t0) = anchor_at_first_pose(&gt, &est, 0.01).expect("anchored");
+        assert!((t0 - 0.3).abs() < 1e-12, "{t0}");
+        for (e, g) in est.iter().rev().zip(&gt[3..]) {
+            let moved = gt_from_est * e.world_from_camera;
+            assert!(
+                (moved.translation.vector - g.world_from_camera.translation.vector).norm() < 1e-12
+            );
+            assert!(moved.rotation.angle_to(&g.world_from_camera.rotation) < 1e-9);
+        }
+        // No common timestamp: no anchor.
+        let late: Vec<StampedPose> = est
+            .iter()
+            .map(|p| StampedPose {
+                timestamp_s: p.timestamp_s + 100.0,
+                ..*p
+            })
+            .collect();
+        assert!(anchor_at_first_pose(&gt, &late, 0.01).is_none());
     }
 
     #[test]

@@ -80,7 +80,8 @@ impl ChunkMesher {
     /// The chunks whose mesh may have changed since the last [`Self::update`].
     pub fn dirty_chunks(&self, volume: &TsdfVolume) -> Vec<ChunkId> {
         let mut dirty: CoordMap<ChunkId, ()> = CoordMap::default();
-        for coord in volume.blocks_modified_since(self.last_generation) {
+        let changed = volume.blocks_modified_since(self.last_generation);
+        for coord in changed.chain(volume.blocks_freed_since(self.last_generation)) {
             for n in 0..27 {
                 let d = [n % 3 - 1, (n / 3) % 3 - 1, n / 9 - 1];
                 dirty.insert(self.chunk_of(coord.offset(d[0], d[1], d[2])), ());

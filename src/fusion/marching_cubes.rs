@@ -26,7 +26,9 @@
 use rayon::prelude::*;
 
 use super::TsdfVolume;
-use super::volume::{BLOCK_SIDE, Block, BlockCoord, CoordMap, local_index};
+use super::volume::{
+    BLOCK_SIDE, Block, BlockCoord, CoordMap, SIGN_NEGATIVE, SIGN_POSITIVE, local_index,
+};
 use crate::geometry::TriangleMesh;
 
 /// Most triangles one case produces (a single loop through all 12 edges gives 10).
@@ -308,6 +310,40 @@ struct BlockMeshData {
     triangles: Vec<[EdgeRef; 3]>,
 }
 
+impl BlockMeshData {
+    fn empty() -> Self {
+        Self {
+            positions: Vec::new(),
+            normals: Vec::new(),
+            colors: Vec::new(),
+            // No edge of a block without surface carries a vertex: an empty table reads as
+            // `NO_VERTEX` everywhere (see `assemble`).
+            edge_vertex: Vec::new(),
+            triangles: Vec::new(),
+        }
+    }
+}
+
+/// Whether block `coord` can own no vertex and no triangle: its edges and cubes join its
+/// voxels to its own and its 7 upper neighbours' voxels only, so if none of those blocks has
+/// ever held both signs between them, no edge crosses the surface. Most blocks of the band
+/// are wholly in front of or behind the surface; this skips them without gathering their
+/// 11^3 neighbourhood.
+fn holds_no_surface(volume: &TsdfVolume, coord: BlockCoord) -> bool {
+    let both = SIGN_NEGATIVE | SIGN_POSITIVE;
+    let mut bits = 0u8;
+    for n in 0..8 {
+        let c = coord.offset(n & 1, (n >> 1) & 1, (n >> 2) & 1);
+        if let Some(i) = volume.block_index(c) {
+            bits |= volume.block(i).sign_bits;
+            if bits == both {
+                return false;
+            }
+        }
+    }
+    true
+}
+
 /// One meshing pass over a set of blocks: the blocks to triangulate and the blocks whose
 /// vertices they use.
 pub(crate) struct MeshPass {
@@ -345,7 +381,11 @@ impl MeshPass {
             }
         }
         let work = |scratch: &mut Neighbourhood, &(index, triangulate): &(usize, bool)| {
-            mesh_block(volume, volume.block(index).coord, triangulate, scratch)
+            let coord = volume.block(index).coord;
+            if holds_no_surface(volume, coord) {
+                return BlockMeshData::empty();
+            }
+            mesh_block(volume, coord, triangulate, scratch)
         };
         let data: Vec<BlockMeshData> = if volume.config().parallel {
             jobs.par_iter().map_init(Neighbourhood::new, work).collect()
@@ -394,7 +434,11 @@ impl MeshPass {
                     let Some(owner) = owners[r.neighbour as usize] else {
                         continue 'triangles;
                     };
-                    let local = self.data[owner].edge_vertex[r.edge as usize];
+                    let local = self.data[owner]
+                        .edge_vertex
+                        .get(r.edge as usize)
+                        .copied()
+                        .unwrap_or(NO_VERTEX);
                     if local == NO_VERTEX {
                         continue 'triangles;
                     }
@@ -581,6 +625,25 @@ impl TsdfVolume {
 mod tests {
     use super::*;
     use nalgebra::Vector3;
+
+    /// The skip is exact: every block it skips would have given no vertex and no triangle,
+    /// and it does skip most of the band (else it is not worth its lookups).
+    #[test]
+    fn blocks_skipped_as_surface_free_mesh_to_nothing() {
+        let volume = crate::fusion::tests::fused_sphere();
+        let mut hood = Neighbourhood::new();
+        let (mut skipped, mut total) = (0, 0);
+        for block in volume.blocks() {
+            total += 1;
+            if holds_no_surface(&volume, block.coord) {
+                skipped += 1;
+                let full = mesh_block(&volume, block.coord, true, &mut hood);
+                assert!(full.positions.is_empty() && full.triangles.is_empty());
+            }
+        }
+        eprintln!("{skipped} of {total} blocks skipped");
+        assert!(skipped > 0);
+    }
 
     #[test]
     fn table_loops_use_every_crossing_edge_twice() {

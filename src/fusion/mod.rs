@@ -111,7 +111,9 @@ pub use poses::{match_poses_to_frames, require_pose_for_every_frame};
 pub use reintegrate::{
     KeyframeStore, ReintegrationConfig, ReintegrationStats, ReintegrationTotals,
 };
-pub use volume::{BLOCK_SIDE, BlockCoord, IntegrationStats, TsdfVolume, VOXELS_PER_BLOCK};
+pub use volume::{
+    BLOCK_SIDE, BlockCoord, FrozenVolume, IntegrationStats, TsdfVolume, VOXELS_PER_BLOCK,
+};
 
 use thiserror::Error;
 

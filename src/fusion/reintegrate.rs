@@ -539,9 +539,116 @@ mod tests {
         let blocks = with.block_count();
         let stats = with.deintegrate(&camera, p, d, Some(c)).unwrap();
         assert_eq!(stats.blocks_allocated, 0);
-        assert_eq!(with.block_count(), blocks, "no block allocated or freed");
+        // The blocks only the removed frame observed are freed: the map holds exactly the
+        // blocks of the map that never saw it.
+        assert!(
+            with.block_count() < blocks,
+            "the frame's own blocks are freed"
+        );
+        assert_eq!(with.block_count(), without.block_count());
         let (max, _, max_w) = difference(&with, &without);
         assert!(max < 1e-5 && max_w < 1e-5, "tsdf {max}, weight {max_w}");
+    }
+
+    /// The map's memory bound: the blocks changed longest ago go first, and their chunks are
+    /// emptied.
+    #[test]
+    fn eviction_frees_the_least_recently_changed_blocks() {
+        let camera = test_camera();
+        let v = views();
+        let mut volume = TsdfVolume::new(config(64.0)).expect("valid");
+        let mut mesher = crate::fusion::ChunkMesher::new(4).expect("valid");
+        for (pose, depth, color) in &v[..4] {
+            volume.integrate(&camera, pose, depth, Some(color)).unwrap();
+        }
+        mesher.update(&volume);
+        let stamps: Vec<(crate::fusion::BlockCoord, u64)> = volume
+            .blocks()
+            .iter()
+            .map(|b| (b.coord, b.modified_generation))
+            .collect();
+        let n = volume.block_count();
+        assert_eq!(
+            volume.evict_least_recent(n, n / 2),
+            0,
+            "under the bound: nothing"
+        );
+        let evicted = volume.evict_least_recent(n - 1, n / 2);
+        assert_eq!(evicted, n - n / 2);
+        assert_eq!(volume.block_count(), n / 2);
+        assert_eq!(volume.blocks_evicted(), evicted as u64);
+        // Every survivor was changed at least as recently as every evicted block.
+        let kept: std::collections::BTreeSet<_> = volume.block_coords().collect();
+        let newest_evicted = stamps
+            .iter()
+            .filter(|(c, _)| !kept.contains(c))
+            .map(|s| s.1)
+            .max();
+        let oldest_kept = stamps
+            .iter()
+            .filter(|(c, _)| kept.contains(c))
+            .map(|s| s.1)
+            .min();
+        assert!(
+            newest_evicted <= oldest_kept,
+            "{newest_evicted:?} > {oldest_kept:?}"
+        );
+        // The evicted places are re-meshed (emptied) by the next update.
+        let after = mesher.update(&volume);
+        assert!(!after.is_empty());
+        let mut check = crate::fusion::ChunkMesher::new(4).expect("valid");
+        let fresh = check.update(&volume);
+        let fresh_ids: std::collections::BTreeMap<_, _> = fresh
+            .iter()
+            .map(|c| (c.id, c.mesh.triangles.len()))
+            .collect();
+        for c in &after {
+            assert_eq!(
+                c.mesh.triangles.len(),
+                fresh_ids.get(&c.id).copied().unwrap_or(0),
+                "chunk {:?} equals a fresh mesh of the bounded map",
+                c.id
+            );
+        }
+    }
+
+    /// Pose corrections must not grow the map: a keyframe re-fused elsewhere leaves no empty
+    /// blocks behind, and the mesh of the place it left is emptied.
+    #[test]
+    fn removing_every_frame_frees_every_block_and_empties_the_mesh() {
+        let camera = test_camera();
+        let v = views();
+        let mut volume = TsdfVolume::new(config(64.0)).expect("valid");
+        let mut mesher = crate::fusion::ChunkMesher::new(4).expect("valid");
+        for (pose, depth, color) in &v[..4] {
+            volume.integrate(&camera, pose, depth, Some(color)).unwrap();
+        }
+        let published = mesher.update(&volume);
+        assert!(published.iter().any(|c| !c.mesh.triangles.is_empty()));
+        let freed_before = volume.blocks_freed();
+        for (pose, depth, color) in &v[..4] {
+            volume
+                .deintegrate(&camera, pose, depth, Some(color))
+                .unwrap();
+        }
+        assert_eq!(volume.block_count(), 0, "every block freed");
+        assert!(volume.blocks_freed() > freed_before);
+        let after = mesher.update(&volume);
+        let published_ids: std::collections::BTreeSet<_> = published
+            .iter()
+            .filter(|c| !c.mesh.triangles.is_empty())
+            .map(|c| c.id)
+            .collect();
+        let emptied: std::collections::BTreeSet<_> = after
+            .iter()
+            .filter(|c| c.mesh.triangles.is_empty())
+            .map(|c| c.id)
+            .collect();
+        assert!(
+            published_ids.is_subset(&emptied),
+            "every chunk with triangles is re-sent empty"
+        );
+        assert!(after.iter().all(|c| c.mesh.triangles.is_empty()));
     }
 
     /// The check: keyframes fused at wrong poses, then corrected, give the map fused
@@ -581,6 +688,11 @@ mod tests {
         );
         assert!(before.0 > 0.5, "the wrong poses change the map: {before:?}");
         assert!(after.0 < 1e-4 && after.2 < 1e-4, "corrected: {after:?}");
+        assert_eq!(
+            volume.block_count(),
+            reference.block_count(),
+            "no empty block left where the wrong poses put the keyframes"
+        );
     }
 
     /// With the weight cap reached the de-integration is approximate: measured, and still far

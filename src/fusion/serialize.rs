@@ -16,11 +16,13 @@
 //! checksum and the values (finite, weights non-negative, no duplicate block) before building
 //! anything, so a bad file is refused whole.
 
+use std::sync::Arc;
+
 use rayon::prelude::*;
 use thiserror::Error;
 
 use super::config::{SdfMode, TsdfConfig};
-use super::volume::{BLOCK_SIDE, Block, BlockCoord, VOXELS_PER_BLOCK};
+use super::volume::{BLOCK_SIDE, Block, BlockCoord, FrozenVolume, VOXELS_PER_BLOCK};
 use super::{FusionError, TsdfVolume};
 
 /// First bytes of a serialised map.
@@ -165,6 +167,54 @@ fn write_block(dst: &mut [u8], block: &Block) {
     }
 }
 
+/// The bytes of a map with this configuration, generation and blocks, after `prefix`.
+fn unsealed_bytes(
+    c: &TsdfConfig,
+    generation: u64,
+    blocks: &[Arc<Block>],
+    prefix: Vec<u8>,
+) -> UnsealedMap {
+    let start = prefix.len();
+    let mut out = prefix;
+    out.reserve(HEADER_BYTES + blocks.len() * BLOCK_BYTES + CHECKSUM_BYTES);
+    out.extend_from_slice(MAGIC);
+    out.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
+    for v in [c.voxel_size_m, c.truncation_m, c.min_depth_m, c.max_depth_m] {
+        out.extend_from_slice(&v.to_le_bytes());
+    }
+    out.extend_from_slice(&c.max_weight.to_le_bytes());
+    out.push(match c.sdf_mode {
+        SdfMode::AlongZ => 0,
+        SdfMode::AlongRay => 1,
+        SdfMode::PointToPlane => 2,
+    });
+    out.extend_from_slice(&c.behind_band_voxels.to_le_bytes());
+    out.extend_from_slice(&c.depth_noise_rel.to_le_bytes());
+    out.extend_from_slice(&generation.to_le_bytes());
+    out.extend_from_slice(&(blocks.len() as u64).to_le_bytes());
+    let body = out.len();
+    out.resize(body + blocks.len() * BLOCK_BYTES, 0);
+    let dst = &mut out[body..];
+    if c.parallel {
+        dst.par_chunks_exact_mut(BLOCK_BYTES)
+            .zip(blocks.par_iter())
+            .for_each(|(d, block)| write_block(d, block));
+    } else {
+        dst.chunks_exact_mut(BLOCK_BYTES)
+            .zip(blocks)
+            .for_each(|(d, block)| write_block(d, block));
+    }
+    UnsealedMap { bytes: out, start }
+}
+
+impl FrozenVolume {
+    /// The frozen map's bytes after `prefix`, exactly what [`TsdfVolume::to_unsealed_bytes`]
+    /// gave at the moment it was frozen.
+    pub fn to_unsealed_bytes(&self, prefix: Vec<u8>) -> UnsealedMap {
+        unsealed_bytes(&self.config, self.generation, &self.blocks, prefix)
+    }
+}
+
 impl TsdfVolume {
     /// The whole map (configuration, generation and every block) as bytes; see the
     /// [`serialize`](super::serialize) module for the layout.
@@ -175,38 +225,7 @@ impl TsdfVolume {
     /// The map's bytes appended to `prefix`, without the checksum ([`UnsealedMap::seal`]).
     /// Blocks are written in parallel when the volume's configuration says `parallel`.
     pub fn to_unsealed_bytes(&self, prefix: Vec<u8>) -> UnsealedMap {
-        let c = self.config();
-        let start = prefix.len();
-        let mut out = prefix;
-        out.reserve(HEADER_BYTES + self.block_count() * BLOCK_BYTES + CHECKSUM_BYTES);
-        out.extend_from_slice(MAGIC);
-        out.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
-        for v in [c.voxel_size_m, c.truncation_m, c.min_depth_m, c.max_depth_m] {
-            out.extend_from_slice(&v.to_le_bytes());
-        }
-        out.extend_from_slice(&c.max_weight.to_le_bytes());
-        out.push(match c.sdf_mode {
-            SdfMode::AlongZ => 0,
-            SdfMode::AlongRay => 1,
-            SdfMode::PointToPlane => 2,
-        });
-        out.extend_from_slice(&c.behind_band_voxels.to_le_bytes());
-        out.extend_from_slice(&c.depth_noise_rel.to_le_bytes());
-        out.extend_from_slice(&self.generation().to_le_bytes());
-        out.extend_from_slice(&(self.block_count() as u64).to_le_bytes());
-        let body = out.len();
-        out.resize(body + self.block_count() * BLOCK_BYTES, 0);
-        let dst = &mut out[body..];
-        if c.parallel {
-            dst.par_chunks_exact_mut(BLOCK_BYTES)
-                .zip(self.blocks().par_iter())
-                .for_each(|(d, block)| write_block(d, block));
-        } else {
-            dst.chunks_exact_mut(BLOCK_BYTES)
-                .zip(self.blocks())
-                .for_each(|(d, block)| write_block(d, block));
-        }
-        UnsealedMap { bytes: out, start }
+        unsealed_bytes(self.config(), self.generation(), self.blocks(), prefix)
     }
 
     /// Rebuilds a map from [`Self::to_bytes`] output. `parallel` is not stored (it is a
@@ -295,7 +314,7 @@ impl TsdfVolume {
                 }
                 .into());
             }
-            let mut block = Box::new(Block::new(coord));
+            let mut block = Block::new(coord);
             block.modified_generation = r.u64();
             for t in block.tsdf.iter_mut() {
                 *t = r.f32();
@@ -317,7 +336,8 @@ impl TsdfVolume {
                 }
                 .into());
             }
-            blocks.push(block);
+            block.recompute_sign_bits();
+            blocks.push(Arc::new(block));
         }
         debug_assert_eq!(r.at, body.len());
         let _ = BLOCK_SIDE;

@@ -39,7 +39,7 @@ fn fuse_views(volume: &mut TsdfVolume, views: &[Vector3<f64>]) {
     }
 }
 
-fn fused_sphere() -> TsdfVolume {
+pub(crate) fn fused_sphere() -> TsdfVolume {
     let mut volume = TsdfVolume::new(sphere_config()).expect("valid");
     fuse_views(&mut volume, &views_all_around());
     volume

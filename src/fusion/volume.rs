@@ -2,6 +2,7 @@
 
 use std::collections::HashMap;
 use std::hash::{BuildHasherDefault, Hasher};
+use std::sync::Arc;
 
 use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
@@ -81,8 +82,11 @@ pub(crate) struct Block {
     pub(crate) color: [[u8; 3]; VOXELS_PER_BLOCK],
     /// Generation of the last integration that changed a voxel of this block.
     pub(crate) modified_generation: u64,
-    /// Generation of the last integration whose allocation touched this block (dedup).
-    touched_generation: u64,
+    /// Which signs its observed voxels have had: [`SIGN_NEGATIVE`], [`SIGN_POSITIVE`]
+    /// (set on every update, never cleared, so a superset of the signs present). A block
+    /// whose signs and its upper neighbours' are all one sign holds no surface: the mesher
+    /// skips it without gathering its neighbourhood.
+    pub(crate) sign_bits: u8,
 }
 
 impl Block {
@@ -93,8 +97,32 @@ impl Block {
             weight: [0.0; VOXELS_PER_BLOCK],
             color: [[0; 3]; VOXELS_PER_BLOCK],
             modified_generation: 0,
-            touched_generation: 0,
+            sign_bits: 0,
         }
+    }
+
+    /// The exact [`Block::sign_bits`] of its current voxels (after loading).
+    pub(crate) fn recompute_sign_bits(&mut self) {
+        self.sign_bits = self
+            .tsdf
+            .iter()
+            .zip(&self.weight)
+            .filter(|(_, w)| **w > 0.0)
+            .fold(0, |bits, (t, _)| bits | sign_bit(*t));
+    }
+}
+
+/// [`Block::sign_bits`]: some observed voxel had a negative TSDF (behind the surface).
+pub(crate) const SIGN_NEGATIVE: u8 = 1;
+/// [`Block::sign_bits`]: some observed voxel had a TSDF >= 0 (in front of the surface).
+pub(crate) const SIGN_POSITIVE: u8 = 2;
+
+#[inline]
+fn sign_bit(tsdf: f32) -> u8 {
+    if tsdf < 0.0 {
+        SIGN_NEGATIVE
+    } else {
+        SIGN_POSITIVE
     }
 }
 
@@ -139,11 +167,37 @@ struct FrameContext<'a> {
     deintegrate: bool,
 }
 
+/// A read-only copy of a [`TsdfVolume`] at one moment ([`TsdfVolume::freeze`]), sharing
+/// its blocks: what a snapshot writer serialises while the map goes on changing.
+#[derive(Clone)]
+pub struct FrozenVolume {
+    pub(crate) config: TsdfConfig,
+    pub(crate) generation: u64,
+    pub(crate) blocks: Vec<Arc<Block>>,
+}
+
+impl FrozenVolume {
+    /// Number of blocks.
+    pub fn block_count(&self) -> usize {
+        self.blocks.len()
+    }
+
+    /// Serialise with one thread (a background writer should not compete with the
+    /// tracking for the pool) or with rayon's pool.
+    pub fn set_parallel(&mut self, parallel: bool) {
+        self.config.parallel = parallel;
+    }
+}
+
 /// A voxel-hashed TSDF volume. See the [module docs](super) for the maths.
 #[derive(Clone)]
 pub struct TsdfVolume {
     config: TsdfConfig,
-    blocks: Vec<Box<Block>>,
+    /// Shared with [`FrozenVolume`]s (snapshots being written): a block is copied only when
+    /// it is changed while a snapshot still holds it (`Arc::make_mut`).
+    blocks: Vec<Arc<Block>>,
+    /// Per block, the generation of the last integration whose allocation touched it (dedup).
+    touched_stamps: Vec<u64>,
     index: CoordMap<BlockCoord, u32>,
     generation: u64,
     /// Per image row, the block coordinates its rays touch (reused between frames).
@@ -154,6 +208,14 @@ pub struct TsdfVolume {
     planes: Vec<PixelPlane>,
     /// Scratch of the pixel planes.
     plane_scratch: PlaneScratch,
+    /// Blocks freed because they held no observation any more, with the generation that
+    /// freed them, so that the mesher re-meshes (empties) their chunks. An entry leaves when
+    /// its block is allocated again, so this holds at most one entry per place ever mapped.
+    freed: CoordMap<BlockCoord, u64>,
+    /// Blocks freed so far because they were empty.
+    blocks_freed: u64,
+    /// Blocks evicted so far by [`Self::evict_least_recent`].
+    blocks_evicted: u64,
 }
 
 impl std::fmt::Debug for TsdfVolume {
@@ -173,12 +235,16 @@ impl TsdfVolume {
         Ok(Self {
             config,
             blocks: Vec::new(),
+            touched_stamps: Vec::new(),
             index: CoordMap::default(),
             generation: 0,
             row_coords: Vec::new(),
             touched: Vec::new(),
             planes: Vec::new(),
             plane_scratch: PlaneScratch::default(),
+            freed: CoordMap::default(),
+            blocks_freed: 0,
+            blocks_evicted: 0,
         })
     }
 
@@ -202,7 +268,8 @@ impl TsdfVolume {
         self.generation
     }
 
-    /// Coordinates of all allocated blocks, in allocation order.
+    /// Coordinates of all allocated blocks (in allocation order until a block is freed: the
+    /// last block then takes the freed one's place).
     pub fn block_coords(&self) -> impl Iterator<Item = BlockCoord> + '_ {
         self.blocks.iter().map(|b| b.coord)
     }
@@ -215,11 +282,37 @@ impl TsdfVolume {
             .map(|b| b.coord)
     }
 
-    /// Bytes held by the voxel data and the hash map (the per-frame scratch buffers excluded).
+    /// Coordinates of the blocks freed after generation `since` (see
+    /// [`Self::blocks_freed`]): places whose mesh must go.
+    pub fn blocks_freed_since(&self, since: u64) -> impl Iterator<Item = BlockCoord> + '_ {
+        self.freed
+            .iter()
+            .filter(move |&(_, &g)| g > since)
+            .map(|(&c, _)| c)
+    }
+
+    /// Blocks freed so far because no voxel of theirs held an observation any more: after a
+    /// de-integration (a keyframe re-fused elsewhere leaves its old place empty) or an
+    /// integration whose band crossed a block without observing a voxel of it. An empty block
+    /// means the same as no block (every voxel unobserved), so freeing it changes no TSDF
+    /// value and no mesh; keeping it would grow the map with every pose correction.
+    pub fn blocks_freed(&self) -> u64 {
+        self.blocks_freed
+    }
+
+    /// Blocks evicted so far by [`Self::evict_least_recent`].
+    pub fn blocks_evicted(&self) -> u64 {
+        self.blocks_evicted
+    }
+
+    /// Bytes held by the voxel data and the hash maps (the per-frame scratch buffers excluded).
     pub fn memory_bytes(&self) -> usize {
-        let per_block = std::mem::size_of::<Block>() + std::mem::size_of::<Box<Block>>();
+        let per_block = std::mem::size_of::<Block>() + std::mem::size_of::<Arc<Block>>();
         let per_entry = std::mem::size_of::<(BlockCoord, u32)>() + 1;
-        self.blocks.len() * per_block + self.index.capacity() * per_entry
+        let per_freed = std::mem::size_of::<(BlockCoord, u64)>() + 1;
+        self.blocks.len() * per_block
+            + self.index.capacity() * per_entry
+            + self.freed.capacity() * per_freed
     }
 
     /// The block index of a block coordinate, if allocated.
@@ -235,7 +328,7 @@ impl TsdfVolume {
     }
 
     /// All blocks.
-    pub(crate) fn blocks(&self) -> &[Box<Block>] {
+    pub(crate) fn blocks(&self) -> &[Arc<Block>] {
         &self.blocks
     }
 
@@ -243,7 +336,7 @@ impl TsdfVolume {
     pub(crate) fn from_parts(
         config: TsdfConfig,
         generation: u64,
-        blocks: Vec<Box<Block>>,
+        blocks: Vec<Arc<Block>>,
     ) -> Result<Self, FusionError> {
         let mut volume = Self::new(config)?;
         volume.generation = generation;
@@ -251,8 +344,21 @@ impl TsdfVolume {
         for (i, block) in blocks.iter().enumerate() {
             volume.index.insert(block.coord, i as u32);
         }
+        volume.touched_stamps = vec![0; blocks.len()];
         volume.blocks = blocks;
         Ok(volume)
+    }
+
+    /// The map as it is now, for writing a snapshot off the fusion thread: it shares the
+    /// blocks (no copy now); a block changed later is copied then, once, while the frozen map
+    /// is alive. Copying a 28k-block map (160 MB) took the fusion loop 200-700 ms per
+    /// snapshot, and keyframes waited behind it.
+    pub fn freeze(&self) -> FrozenVolume {
+        FrozenVolume {
+            config: self.config,
+            generation: self.generation,
+            blocks: self.blocks.clone(),
+        }
     }
 
     /// The TSDF (truncation units) and weight of voxel `g` (global voxel index), or `None`
@@ -291,8 +397,8 @@ impl TsdfVolume {
     /// Removes what [`TsdfVolume::integrate`] added for this frame (the same camera, pose,
     /// depth and colour): each voxel the frame observed gets its running average back without
     /// that observation, `tsdf' = (tsdf w - x w_obs) / (w - w_obs)`, `w' = w - w_obs`, and a
-    /// voxel left with no weight is unobserved again. No block is allocated (blocks the frame
-    /// allocated stay, empty).
+    /// voxel left with no weight is unobserved again. No block is allocated, and blocks left
+    /// with no observed voxel are freed ([`Self::blocks_freed`]).
     ///
     /// This is the exact inverse (to `f32` round-off; colours to 8-bit rounding) as long as
     /// the voxels' weights were below `max_weight`. Once a voxel's weight is capped, the
@@ -370,7 +476,7 @@ impl TsdfVolume {
         // Disjoint mutable borrows of the touched blocks: walk the block list once, in order.
         self.touched.sort_unstable();
         let mut wanted = self.touched.iter().peekable();
-        let mut selected: Vec<&mut Block> = Vec::with_capacity(self.touched.len());
+        let mut selected: Vec<&mut Arc<Block>> = Vec::with_capacity(self.touched.len());
         for (i, block) in self.blocks.iter_mut().enumerate() {
             if wanted.peek().is_some_and(|&&w| w as usize == i) {
                 wanted.next();
@@ -379,15 +485,92 @@ impl TsdfVolume {
         }
         let blocks_visited = selected.len();
         let voxels_updated = if self.config.parallel {
-            selected.par_iter_mut().map(|b| update_block(b, &ctx)).sum()
+            selected
+                .par_iter_mut()
+                .map(|b| update_block(Arc::make_mut(b), &ctx))
+                .sum()
         } else {
-            selected.iter_mut().map(|b| update_block(b, &ctx)).sum()
+            selected
+                .iter_mut()
+                .map(|b| update_block(Arc::make_mut(b), &ctx))
+                .sum()
         };
+        self.free_touched(generation, false);
         Ok(IntegrationStats {
             blocks_allocated,
             blocks_visited,
             voxels_updated,
         })
+    }
+
+    /// Bounds the map: when more than `max_blocks` blocks are allocated, frees the least
+    /// recently changed ones (oldest integration stamp first) until `keep_blocks` are left,
+    /// and returns how many were freed. Their chunks are re-meshed (emptied) by the mesher, as
+    /// for [`Self::blocks_freed`]. What goes first is what no recent frame has observed: on a
+    /// long run that is the surface seen longest ago, and, after tracking drifted, the copies
+    /// of the tissue left at the old poses.
+    pub fn evict_least_recent(&mut self, max_blocks: usize, keep_blocks: usize) -> usize {
+        if self.blocks.len() <= max_blocks {
+            return 0;
+        }
+        let keep = keep_blocks.min(max_blocks);
+        let n = self.blocks.len() - keep;
+        let mut order: Vec<(u64, u32)> = self
+            .blocks
+            .iter()
+            .enumerate()
+            .map(|(i, b)| (b.modified_generation, i as u32))
+            .collect();
+        order.select_nth_unstable(n - 1);
+        order.truncate(n);
+        // One generation for the whole eviction, so the mesher sees it after its last pass.
+        self.generation += 1;
+        self.touched.clear();
+        self.touched.extend(order.iter().map(|&(_, i)| i));
+        self.free_touched(self.generation, true);
+        n
+    }
+
+    /// Frees the blocks of `self.touched`: all of them (`all`, an eviction), or those that
+    /// hold no observed voxel (see [`Self::blocks_freed`]); records them for the mesher
+    /// under `generation`.
+    fn free_touched(&mut self, generation: u64, all: bool) {
+        let mut empty: Vec<u32> = Vec::new();
+        for &i in &self.touched {
+            let block = &self.blocks[i as usize];
+            if all || block.weight.iter().all(|&w| w <= 0.0) {
+                empty.push(i);
+            } else if !self.freed.is_empty() {
+                // Mapped again: its own generation stamp now tells the mesher.
+                self.freed.remove(&block.coord);
+            }
+        }
+        if empty.is_empty() {
+            return;
+        }
+        // Highest index first: the block `swap_remove` moves into a freed slot comes from the
+        // end, past every index still to free, so it is never one of them.
+        empty.sort_unstable_by(|a, b| b.cmp(a));
+        for i in empty {
+            let i = i as usize;
+            let block = self.blocks.swap_remove(i);
+            self.touched_stamps.swap_remove(i);
+            self.index.remove(&block.coord);
+            if let Some(moved) = self.blocks.get(i) {
+                self.index.insert(moved.coord, i as u32);
+            }
+            // A block that never held an observation (allocated by this frame's band, not
+            // observed) had no mesh: no chunk needs re-meshing for it.
+            if block.modified_generation != 0 {
+                self.freed.insert(block.coord, generation);
+            }
+            if all {
+                self.blocks_evicted += 1;
+            } else {
+                self.blocks_freed += 1;
+            }
+        }
+        self.touched.clear();
     }
 
     /// Allocates the blocks crossed by the band of every valid pixel's ray (from one truncation
@@ -489,15 +672,18 @@ impl TsdfVolume {
                     None if !allocate_new => continue,
                     None => {
                         let i = self.blocks.len();
-                        self.blocks.push(Box::new(Block::new(c)));
+                        self.blocks.push(Arc::new(Block::new(c)));
+                        self.touched_stamps.push(0);
                         self.index.insert(c, i as u32);
                         allocated += 1;
                         i
                     }
                 };
-                let block = &mut self.blocks[index];
-                if block.touched_generation != generation {
-                    block.touched_generation = generation;
+                // The dedup stamp lives beside the block, not in it, so marking a block
+                // touched never copies a block that a snapshot shares.
+                let stamp = &mut self.touched_stamps[index];
+                if *stamp != generation {
+                    *stamp = generation;
                     self.touched.push(index as u32);
                 }
             }
@@ -810,6 +996,7 @@ fn update_block(block: &mut Block, ctx: &FrameContext<'_>) -> usize {
     let width_f = ctx.width as f32;
     let height_f = ctx.height as f32;
     let mut updated = 0;
+    let mut signs = 0u8;
     for k in 0..BLOCK_SIDE {
         for j in 0..BLOCK_SIDE {
             let row_start = base + step_y * j as f32 + step_z * k as f32;
@@ -889,6 +1076,7 @@ fn update_block(block: &mut Block, ctx: &FrameContext<'_>) -> usize {
                             }
                         }
                         block.weight[idx] = new_w;
+                        signs |= sign_bit(block.tsdf[idx]);
                     }
                     updated += 1;
                     continue;
@@ -904,10 +1092,12 @@ fn update_block(block: &mut Block, ctx: &FrameContext<'_>) -> usize {
                     }
                 }
                 block.weight[idx] = new_w.min(ctx.max_weight);
+                signs |= sign_bit(block.tsdf[idx]);
                 updated += 1;
             }
         }
     }
+    block.sign_bits |= signs;
     if updated > 0 {
         block.modified_generation = ctx.generation;
     }

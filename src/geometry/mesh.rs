@@ -16,6 +16,23 @@ pub struct TriangleMesh {
 }
 
 impl TriangleMesh {
+    /// The mesh moved by `to_from_mesh` (vertices and normals; colours and triangles kept).
+    pub fn transformed(&self, to_from_mesh: &crate::geometry::Pose) -> TriangleMesh {
+        let r = to_from_mesh.rotation.to_rotation_matrix().into_inner();
+        let t = to_from_mesh.translation.vector;
+        let apply = |v: &[f32; 3], with_t: bool| -> [f32; 3] {
+            let p = Vector3::new(v[0] as f64, v[1] as f64, v[2] as f64);
+            let q = if with_t { r * p + t } else { r * p };
+            [q.x as f32, q.y as f32, q.z as f32]
+        };
+        TriangleMesh {
+            vertices: self.vertices.iter().map(|v| apply(v, true)).collect(),
+            normals: self.normals.iter().map(|n| apply(n, false)).collect(),
+            colors: self.colors.clone(),
+            triangles: self.triangles.clone(),
+        }
+    }
+
     /// Checks that normals and colours are either absent or one per vertex and that every
     /// index is in range. Returns a description of the first problem.
     pub fn validate(&self) -> Result<(), String> {

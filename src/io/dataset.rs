@@ -173,6 +173,60 @@ impl Sequence {
     }
 }
 
+/// The stereo baseline of a dataset folder, metres, where the folder records one: `edam synth
+/// --stereo-baseline-mm` writes it to `scene.json` (`config.stereo_baseline_m`); Hamlyn's
+/// rectified folders state it in their `README.md` ("Stereo baseline: 5.382236 mm"). `None`
+/// when neither says; an error when a file says something unreadable.
+pub fn stereo_baseline_m(root: &Path) -> Result<Option<f64>, IoError> {
+    let scene = root.join("scene.json");
+    if scene.is_file() {
+        let text = read_text(&scene)?;
+        let json: serde_json::Value = serde_json::from_str(&text).map_err(|e| IoError::Format {
+            path: scene.clone(),
+            message: format!("invalid JSON: {e}"),
+        })?;
+        if let Some(b) = json.pointer("/config/stereo_baseline_m") {
+            return match b.as_f64() {
+                Some(b) if b.is_finite() && b > 0.0 => Ok(Some(b)),
+                // edam synth writes 0 (or null) for a monocular sequence.
+                Some(0.0) => Ok(None),
+                None if b.is_null() => Ok(None),
+                _ => Err(IoError::Format {
+                    path: scene,
+                    message: format!(
+                        "config.stereo_baseline_m = {b}: expected a baseline in metres > 0"
+                    ),
+                }),
+            };
+        }
+    }
+    let readme = root.join("README.md");
+    if readme.is_file() {
+        let text = read_text(&readme)?;
+        for (n, line) in text.lines().enumerate() {
+            let Some(rest) = line.split("Stereo baseline:").nth(1) else {
+                continue;
+            };
+            let rest = rest.trim_start();
+            let value = rest.split_whitespace().next().unwrap_or("");
+            let mm: Option<f64> = value.parse().ok();
+            let unit_ok = rest[value.len()..].trim_start().starts_with("mm");
+            return match mm {
+                Some(mm) if unit_ok && mm.is_finite() && mm > 0.0 => Ok(Some(mm * 1e-3)),
+                _ => Err(IoError::Parse {
+                    path: readme,
+                    line: n + 1,
+                    message: format!(
+                        "'{}': expected \"Stereo baseline: <millimetres> mm\"",
+                        line.trim()
+                    ),
+                }),
+            };
+        }
+    }
+    Ok(None)
+}
+
 /// Opens a dataset folder, detecting its layout.
 pub fn open_dataset(root: &Path, options: &DatasetOptions) -> Result<Sequence, IoError> {
     if !root.is_dir() {
@@ -659,6 +713,42 @@ mod tests {
     use super::*;
     use crate::geometry::{Vector6, lie::se3_exp};
     use crate::image::Image;
+
+    #[test]
+    fn the_stereo_baseline_comes_from_scene_json_or_the_hamlyn_readme() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let d = dir.path();
+        assert_eq!(stereo_baseline_m(d).expect("nothing"), None);
+        std::fs::write(
+            d.join("README.md"),
+            "# x\nStereo baseline: 5.382236 mm (rectified01)\n",
+        )
+        .expect("write");
+        let b = stereo_baseline_m(d).expect("readme").expect("a baseline");
+        assert!((b - 0.005382236).abs() < 1e-12);
+        std::fs::write(d.join("README.md"), "Stereo baseline: five mm\n").expect("write");
+        let e = stereo_baseline_m(d).expect_err("unparsable");
+        assert!(e.to_string().contains("README.md:1"), "{e}");
+        // scene.json wins; 0 means monocular.
+        std::fs::write(
+            d.join("scene.json"),
+            r#"{"config":{"stereo_baseline_m":0.004}}"#,
+        )
+        .expect("write");
+        assert_eq!(stereo_baseline_m(d).expect("scene"), Some(0.004));
+        std::fs::write(
+            d.join("scene.json"),
+            r#"{"config":{"stereo_baseline_m":0.0}}"#,
+        )
+        .expect("write");
+        assert_eq!(stereo_baseline_m(d).expect("mono"), None);
+        std::fs::write(
+            d.join("scene.json"),
+            r#"{"config":{"stereo_baseline_m":-1}}"#,
+        )
+        .expect("write");
+        assert!(stereo_baseline_m(d).is_err());
+    }
 
     fn camera() -> PinholeCamera {
         PinholeCamera::new(20.0, 20.0, 7.5, 5.5, 16, 12).expect("valid")

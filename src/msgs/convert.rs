@@ -37,6 +37,14 @@ pub enum MsgError {
         /// What was expected.
         message: String,
     },
+    /// Compressed image bytes that do not decode (or do not match their format string).
+    #[error("{field}: {message}")]
+    Compressed {
+        /// Which topic or field.
+        field: &'static str,
+        /// What is wrong.
+        message: String,
+    },
     /// Serialized CDR bytes do not hold the expected message, or a message cannot be encoded.
     #[error("{what}: {message}")]
     Cdr {
@@ -141,6 +149,32 @@ pub fn camera_info(camera: &PinholeCamera, header: &Header) -> CameraInfo {
         binning_y: 0,
         roi: Default::default(),
     }
+}
+
+/// The right camera's `CameraInfo` of a rectified pair with baseline `baseline_m`: as
+/// `camera_info`, with `P[3] = Tx = -fx * baseline` (the convention of `stereo_image_proc`
+/// and the camera calibration tools: Tx in metres times pixels, negative for the right view).
+pub fn right_camera_info(camera: &PinholeCamera, baseline_m: f64, header: &Header) -> CameraInfo {
+    let mut info = camera_info(camera, header);
+    info.p[3] = -camera.fx * baseline_m;
+    info
+}
+
+/// The stereo baseline (metres) from the right camera's `CameraInfo`: `-P[3] / P[0]`, as
+/// `stereo_image_proc` reads it. It must be positive and finite; the error names the field.
+pub fn stereo_baseline_from_info(info: &CameraInfo, field: &'static str) -> Result<f64, MsgError> {
+    let (fx, tx) = (info.p[0], info.p[3]);
+    let baseline_m = -tx / fx;
+    if !(fx.is_finite() && fx > 0.0 && baseline_m.is_finite() && baseline_m > 0.0) {
+        return Err(MsgError::Value {
+            field,
+            message: format!(
+                "P[0] = {fx}, P[3] = {tx}: expected the right view of a rectified pair \
+                 (fx > 0 and Tx = -fx * baseline < 0)"
+            ),
+        });
+    }
+    Ok(baseline_m)
 }
 
 fn check_layout(img: &Image, field: &'static str, bytes_per_pixel: usize) -> Result<(), MsgError> {

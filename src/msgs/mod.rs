@@ -6,6 +6,7 @@
 //! Field order is checked against the `.msg` files by `tests/integration/msgs.rs`.
 
 pub mod cdr;
+pub mod compressed;
 pub mod convert;
 
 use serde::{Deserialize, Serialize};

@@ -278,11 +278,22 @@ pub fn replay_bag(
     let has_clock = sinks.contains_key(topics::CLOCK.name);
     let clock = topics::publisher::<msgs::Clock>(&mut rt.node, &topics::CLOCK)?;
     if wait_for_subscribers > 0 {
-        let probe = topics::publisher::<msgs::Image>(&mut rt.node, &topics::IMAGE)?;
+        // Count the subscribers of the camera topic the bag holds: raw, or (a bag of only
+        // compressed images) image_transport's compressed one.
+        let compressed_only = sinks.contains_key(topics::IMAGE_COMPRESSED.name)
+            && !sinks.contains_key(topics::IMAGE.name);
+        let raw_probe = topics::publisher::<msgs::Image>(&mut rt.node, &topics::IMAGE)?;
+        let compressed_probe =
+            topics::publisher::<msgs::CompressedImage>(&mut rt.node, &topics::IMAGE_COMPRESSED)?;
+        let matched = |rt: &NodeRuntime| {
+            if compressed_only {
+                compressed_probe.get_subscription_count(&rt.node)
+            } else {
+                raw_probe.get_subscription_count(&rt.node)
+            }
+        };
         let t0 = Instant::now();
-        while probe.get_subscription_count(&rt.node) < wait_for_subscribers
-            && t0.elapsed() < Duration::from_secs(60)
-        {
+        while matched(&rt) < wait_for_subscribers && t0.elapsed() < Duration::from_secs(60) {
             std::thread::sleep(Duration::from_millis(50));
         }
         std::thread::sleep(Duration::from_millis(500));

@@ -130,36 +130,80 @@ impl NetworkSettings {
     }
 }
 
-/// A ROS 2 context on a participant built with `settings`.
-pub fn create_context(settings: &NetworkSettings) -> Result<Context, RosError> {
+/// A ROS 2 context on a participant built with `settings`, for node `node_name`: secured with
+/// its enclave when the `ROS_SECURITY_*` variables ask for it ([`super::security::resolve`]).
+pub fn create_context(settings: &NetworkSettings, node_name: &str) -> Result<Context, RosError> {
+    let security =
+        super::security::resolve(&super::security::SecuritySettings::from_env()?, node_name)?;
+    let participant = match build_participant(settings, &security) {
+        Ok(p) => p,
+        Err(e) => match &security {
+            super::security::ParticipantSecurity::Secure {
+                enclave,
+                dir,
+                enforce,
+            } => {
+                let err = super::security::SecurityError::Refused {
+                    enclave: enclave.clone(),
+                    dir: dir.clone(),
+                    reason: e,
+                };
+                if *enforce {
+                    return Err(err.into());
+                }
+                tracing::warn!("DDS Security NOT active for node {node_name} (Permissive): {err}");
+                build_participant(settings, &super::security::ParticipantSecurity::Plain)
+                    .map_err(|e| RosError::create("DDS participant", e))?
+            }
+            super::security::ParticipantSecurity::Plain => {
+                return Err(RosError::create("DDS participant", e));
+            }
+        },
+    };
+    if let super::security::ParticipantSecurity::Secure { enclave, dir, .. } = &security {
+        tracing::info!(
+            "DDS Security on: node {node_name} joins as enclave {enclave} ({})",
+            dir.display()
+        );
+    }
+    Context::from_domain_participant(participant).map_err(|e| RosError::create("ROS 2 context", e))
+}
+
+fn build_participant(
+    settings: &NetworkSettings,
+    security: &super::security::ParticipantSecurity,
+) -> Result<rustdds::DomainParticipant, String> {
     // The user_traffic_multicast option is edam's patch of RustDDS (vendor/rustdds/EDAM-PATCH.md).
     let mut builder = DomainParticipantBuilder::new(settings.domain_id)
         .user_traffic_multicast(settings.multicast_user_data);
     if settings.localhost_only {
         builder = builder.with_only_networks([Ipv4Addr::LOCALHOST]);
     }
-    let participant = builder
-        .build()
-        .map_err(|e| RosError::create("DDS participant", e))?;
-    Context::from_domain_participant(participant).map_err(|e| RosError::create("ROS 2 context", e))
+    match security {
+        super::security::ParticipantSecurity::Plain => {}
+        #[cfg(feature = "security")]
+        super::security::ParticipantSecurity::Secure { dir, .. } => {
+            // The file names rmw_dds_common uses; keys are unencrypted (no password).
+            builder = builder.builtin_security(
+                rustdds::DomainParticipantSecurityConfigFiles::with_ros_default_names(
+                    dir,
+                    String::new(),
+                ),
+            );
+        }
+        // resolve() never gives Secure without the feature.
+        #[cfg(not(feature = "security"))]
+        super::security::ParticipantSecurity::Secure { .. } => {
+            return Err(super::security::SecurityError::NotBuilt.to_string());
+        }
+    }
+    builder.build().map_err(|e| e.to_string())
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn vars(pairs: &[(&str, &str)]) -> impl Fn(&str) -> Option<String> {
-        let owned: Vec<(String, String)> = pairs
-            .iter()
-            .map(|(a, b)| (a.to_string(), b.to_string()))
-            .collect();
-        move |name| {
-            owned
-                .iter()
-                .find(|(k, _)| k == name)
-                .map(|(_, v)| v.clone())
-        }
-    }
+    use crate::ros::test_vars as vars;
 
     #[test]
     fn environment_is_honoured() {

@@ -90,6 +90,7 @@ pub struct NodeStats {
     window_start_s: f64,
     window_counts: BTreeMap<&'static str, u64>,
     rates_hz: BTreeMap<&'static str, f64>,
+    declared: Vec<&'static str>,
 }
 
 impl NodeStats {
@@ -105,11 +106,35 @@ impl NodeStats {
             window_start_s: f64::NAN,
             window_counts: BTreeMap::new(),
             rates_hz: BTreeMap::new(),
+            declared: Vec::new(),
         }
+    }
+
+    /// Declares the node's counters: each is published (as 0) from the first status on, so
+    /// a reader can tell "none yet" from "no such counter", and, in debug builds, adding to a
+    /// counter that was not declared is a bug caught by the tests (a typo would otherwise
+    /// publish a counter nobody reads and leave the one they read at 0).
+    pub fn declare(&mut self, keys: &[&'static str]) {
+        for &k in keys {
+            self.counters.entry(k).or_default();
+            self.declared.push(k);
+        }
+    }
+
+    /// Adds to a counter and logs `what` with `err`, rate-limited ([`log_limited`]): the one
+    /// way the nodes count and report a dropped message.
+    pub fn error(&mut self, key: &'static str, what: &str, err: &dyn std::fmt::Display) {
+        self.add(key, 1);
+        log_limited(self.count(key), what, err);
     }
 
     /// Adds `n` to counter `key` (also counted for its rate).
     pub fn add(&mut self, key: &'static str, n: u64) {
+        debug_assert!(
+            self.declared.is_empty() || self.declared.contains(&key),
+            "{}: counter {key} was not declared",
+            self.name
+        );
         *self.counters.entry(key).or_default() += n;
         *self.window_counts.entry(key).or_default() += n;
     }
@@ -224,6 +249,54 @@ impl NodeStats {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Every counter literal a node's source adds to is declared by it: the debug check in
+    /// [`NodeStats::add`] catches only the paths a test runs, this catches the rest.
+    #[test]
+    fn every_counter_a_node_adds_to_is_declared() {
+        let nodes: [(&str, &str, &[&str]); 3] = [
+            (
+                "depth_core.rs",
+                include_str!("depth_core.rs"),
+                crate::ros::depth_core::COUNTERS,
+            ),
+            (
+                "tracker_node.rs",
+                include_str!("tracker_node.rs"),
+                crate::ros::tracker_node::COUNTERS,
+            ),
+            (
+                "fusion_node.rs",
+                include_str!("fusion_node.rs"),
+                crate::ros::fusion_node::COUNTERS,
+            ),
+        ];
+        for (file, source, declared) in nodes {
+            let mut found = 0;
+            for call in ["stats.add(\"", "stats.error(\""] {
+                for (at, _) in source.match_indices(call) {
+                    let rest = &source[at + call.len()..];
+                    let key = &rest[..rest.find('"').expect("closing quote")];
+                    assert!(
+                        declared.contains(&key),
+                        "{file}: counter {key} is not declared"
+                    );
+                    found += 1;
+                }
+            }
+            assert!(found >= 5, "{file}: only {found} counter calls found");
+        }
+    }
+
+    #[test]
+    #[cfg(debug_assertions)]
+    #[should_panic(expected = "not declared")]
+    fn adding_to_an_undeclared_counter_panics_in_debug_builds() {
+        let mut s = NodeStats::new("test");
+        s.declare(&["known"]);
+        s.add("known", 1);
+        s.add("typo", 1);
+    }
 
     #[test]
     fn quantiles_and_gaps() {

@@ -13,10 +13,9 @@ use serde::{Deserialize, Serialize};
 
 use super::RosError;
 use super::context::NetworkSettings;
-use super::diag::{LEVEL_OK, LEVEL_WARN, NodeStats, log_limited};
+use super::diag::{LEVEL_OK, LEVEL_WARN, NodeStats};
 use super::runtime::{NodeRuntime, interval, shutdown_signal, tokio_runtime, wall_ms_since};
 use super::topics::{self, publish};
-use crate::fusion::serialize::UnsealedMap;
 use crate::fusion::{
     ChunkMesher, KeyframeStore, MeshChunk, ReintegrationConfig, ReintegrationStats, TsdfConfig,
     TsdfVolume, merge_chunks,
@@ -71,6 +70,17 @@ pub struct FusionNodeConfig {
     /// default: on Hamlyn it changed the fused depth's abs_rel by under 0.002 (ARCHITECTURE,
     /// "Depth refinement at run time").
     pub depth_refine: crate::depth::refine::RefineSettings,
+    /// The map's memory bound, in blocks of 8^3 voxels (about 5.6 kB each: 30000 is about
+    /// 170 MB, 2.5x the 11.6k blocks of all 600 Hamlyn frames fused at consistent poses).
+    /// Past it the blocks changed longest ago are evicted down to 90 % of it
+    /// (`TsdfVolume::evict_least_recent`) and their chunks re-sent empty; 0: unbounded. Without
+    /// a bound the map of a monocular run grows for as long as it runs (Hamlyn at 30 Hz:
+    /// 18k blocks after 3 minutes, 76k after 10), because every drift of the poses leaves a
+    /// copy of the tissue at the old place.
+    pub max_blocks: usize,
+    /// The latency the node aims at from a keyframe to its chunks, seconds: past it (less a
+    /// re-mesh's cost) re-meshing may take half of the node's time instead of a third.
+    pub chunk_latency_target_s: f64,
 }
 
 impl Default for FusionNodeConfig {
@@ -90,6 +100,8 @@ impl Default for FusionNodeConfig {
             output_dir: ".".into(),
             reintegration: ReintegrationConfig::default(),
             depth_refine: crate::depth::refine::RefineSettings::default(),
+            max_blocks: 30_000,
+            chunk_latency_target_s: 0.7,
         }
     }
 }
@@ -117,6 +129,7 @@ impl FusionNodeConfig {
             ("marker_period_s", self.marker_period_s),
             ("remesh_period_s", self.remesh_period_s),
             ("snapshot_period_s", self.snapshot_period_s),
+            ("chunk_latency_target_s", self.chunk_latency_target_s),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(bad(
@@ -287,6 +300,19 @@ pub fn marker_message(mesh: &TriangleMesh, header: Header, max_triangles: usize)
     }
 }
 
+/// A snapshot taken but not yet serialised: the node's header and the frozen map.
+pub struct PendingSnapshot {
+    prefix: Vec<u8>,
+    volume: crate::fusion::FrozenVolume,
+}
+
+impl PendingSnapshot {
+    /// The snapshot file's bytes (serialised and sealed with the map's checksum).
+    pub fn seal(self) -> Vec<u8> {
+        self.volume.to_unsealed_bytes(self.prefix).seal()
+    }
+}
+
 /// The map and its bookkeeping, without DDS.
 pub struct FusionCore {
     config: FusionNodeConfig,
@@ -363,9 +389,9 @@ impl FusionCore {
         self.changed_since_marker = true;
     }
 
-    /// The snapshot bytes of the current map, before the map's checksum: the caller seals
-    /// them ([`UnsealedMap::seal`]), off the fusion loop.
-    pub fn snapshot(&self) -> UnsealedMap {
+    /// The current map, frozen for a snapshot: [`PendingSnapshot::seal`] gives its bytes,
+    /// off the fusion loop (freezing copies nothing; see [`TsdfVolume::freeze`]).
+    pub fn snapshot(&self) -> PendingSnapshot {
         let mut out = Vec::new();
         out.extend_from_slice(SNAPSHOT_MAGIC);
         out.extend_from_slice(&SNAPSHOT_VERSION.to_le_bytes());
@@ -374,7 +400,13 @@ impl FusionCore {
         out.extend_from_slice(&self.keyframes.to_le_bytes());
         out.push(u8::from(self.last_keyframe_id.is_some()));
         out.extend_from_slice(&self.last_keyframe_id.unwrap_or(0).to_le_bytes());
-        self.volume.to_unsealed_bytes(out)
+        let mut volume = self.volume.freeze();
+        // The writer runs beside the tracking: one thread, not rayon's pool.
+        volume.set_parallel(false);
+        PendingSnapshot {
+            prefix: out,
+            volume,
+        }
     }
 
     /// Fuses one keyframe.
@@ -410,9 +442,18 @@ impl FusionCore {
         )?;
         self.last_keyframe_id = Some(keyframe_id);
         self.keyframes += 1;
+        self.bound_map();
         self.dirty_since_snapshot = true;
         self.changed_since_marker = true;
         Ok(outcome)
+    }
+
+    /// Applies `max_blocks` (see [`FusionNodeConfig::max_blocks`]).
+    fn bound_map(&mut self) {
+        let max = self.config.max_blocks;
+        if max > 0 {
+            self.volume.evict_least_recent(max, max - max / 10);
+        }
     }
 
     /// The keyframe's depth corrected against the map, when `depth_refine` is on and the
@@ -473,6 +514,7 @@ impl FusionCore {
         // One at a time: the node's loop comes back between them for waiting keyframes.
         let s = self.store.step(&mut self.volume, now_s, 1);
         if s.reintegrated > 0 {
+            self.bound_map();
             self.dirty_since_snapshot = true;
             self.changed_since_marker = true;
         }
@@ -551,6 +593,31 @@ fn save_mesh(mesh: &TriangleMesh, path: &Path) -> Result<(), RosError> {
     Ok(())
 }
 
+/// The fusion node's counters, declared up front ([`NodeStats::declare`]): each is on
+/// `/edam/status` from the first message, and adding to another is a bug (debug builds panic).
+pub const COUNTERS: &[&str] = &[
+    "keyframes_received",
+    "keyframes_fused",
+    "keyframes_duplicate",
+    "keyframes_missed",
+    "keyframes_reanchor_not_fused",
+    "keyframes_refused",
+    "keyframes_reintegrated",
+    "malformed_keyframes",
+    "malformed_pose_updates",
+    "pose_updates_received",
+    "pose_updates_other_map",
+    "new_maps",
+    "chunks_published",
+    "chunks_republished_for_new_subscribers",
+    "chunks_unsent_no_subscriber",
+    "markers_published",
+    "remeshes_overdue",
+    "overloaded_periods",
+    "snapshots",
+    "snapshot_failures",
+];
+
 /// Runs the fusion node until SIGINT/SIGTERM.
 pub fn run(
     config: FusionNodeConfig,
@@ -602,6 +669,7 @@ async fn run_async(
         topics::server::<msgs::SaveMapRequest, msgs::SaveMapResponse>(node, "save_map", "SaveMap")?;
 
     let mut stats = NodeStats::new("fusion");
+    stats.declare(COUNTERS);
     stats.status(LEVEL_OK, "waiting for keyframes");
     let mut keyframes = std::pin::pin!(keyframe_sub.async_stream());
     let mut pose_updates = std::pin::pin!(poses_sub.async_stream());
@@ -652,10 +720,17 @@ async fn run_async(
         // keyframe queue, keep last 64, overflowed and keyframes were never fused).
         // A backlog that never clears (integration alone is more than the CPU gives) would
         // keep the map unpublished: past REMESH_OVERDUE the re-mesh goes first.
+        // A keyframe's chunks are owed within `chunk_latency_target_s`: once the oldest
+        // keyframe not yet meshed is that old (less what a re-mesh costs), re-meshes may come
+        // one cost apart (half the node's time) instead of REMESH_COST_FACTOR costs apart.
+        let owed = pending_latency_from.is_some_and(|t| {
+            wall_ms_since(t) * 1e-3 + last_remesh_cost.as_secs_f64()
+                >= config.chunk_latency_target_s
+        });
+        let spacing = last_remesh_cost * if owed { 1 } else { REMESH_COST_FACTOR };
         let since_remesh = last_remesh.map(|t| t.elapsed());
-        let remesh_due = remesh_pending
-            && since_remesh
-                .is_none_or(|d| d >= remesh_period.max(last_remesh_cost * REMESH_COST_FACTOR));
+        let remesh_due =
+            remesh_pending && since_remesh.is_none_or(|d| d >= remesh_period.max(spacing));
         let remesh_overdue = remesh_due
             && since_remesh.is_some_and(|d| {
                 d >= REMESH_OVERDUE.max(last_remesh_cost * (4 * REMESH_COST_FACTOR))
@@ -672,6 +747,8 @@ async fn run_async(
                 stats.update_rates(rt.uptime_s());
                 stats.set("blocks", core.volume().block_count());
                 stats.set("memory_bytes", core.volume().memory_bytes());
+                stats.set("blocks_freed_empty", core.volume().blocks_freed());
+                stats.set("blocks_evicted", core.volume().blocks_evicted());
                 stats.set("keyframes_kept", core.keyframe_store().len());
                 stats.set("keyframes_kept_bytes", core.keyframe_store().memory_bytes());
                 stats.set("reintegration_queue", core.keyframe_store().queued());
@@ -741,13 +818,13 @@ async fn run_async(
                                         }
                                     }
                                 }
-                                Err(e) => { stats.add("keyframes_refused", 1); log_limited(stats.count("keyframes_refused"), "keyframe refused", &e); }
+                                Err(e) => { stats.error("keyframes_refused", "keyframe refused", &e); }
                             }
                         }
-                        Err(e) => { stats.add("malformed_keyframes", 1); log_limited(stats.count("malformed_keyframes"), "malformed /edam/keyframe dropped", &e); }
+                        Err(e) => { stats.error("malformed_keyframes", "malformed /edam/keyframe dropped", &e); }
                     }
                 }
-                Err(e) => { stats.add("malformed_keyframes", 1); log_limited(stats.count("malformed_keyframes"), "undecodable /edam/keyframe dropped", &format!("{e:?}")); }
+                Err(e) => { stats.error("malformed_keyframes", "undecodable /edam/keyframe dropped", &format!("{e:?}")); }
             },
             Some(r) = pose_updates.next() => match r {
                 Ok((m, _)) => {
@@ -759,10 +836,10 @@ async fn run_async(
                                 stats.add("pose_updates_other_map", 1);
                             }
                         }
-                        Err(e) => { stats.add("malformed_pose_updates", 1); log_limited(stats.count("malformed_pose_updates"), "malformed /edam/keyframe_poses dropped", &e); }
+                        Err(e) => { stats.error("malformed_pose_updates", "malformed /edam/keyframe_poses dropped", &e); }
                     }
                 }
-                Err(e) => { stats.add("malformed_pose_updates", 1); log_limited(stats.count("malformed_pose_updates"), "undecodable /edam/keyframe_poses dropped", &format!("{e:?}")); }
+                Err(e) => { stats.error("malformed_pose_updates", "undecodable /edam/keyframe_poses dropped", &format!("{e:?}")); }
             },
             _ = std::future::ready(()), if remesh_due => {
                 remesh_pending = false;

@@ -7,15 +7,18 @@
 
 pub mod bag;
 pub mod context;
+pub mod depth_core;
 pub mod depth_node;
 pub mod diag;
 pub mod fusion_node;
+pub mod image_input;
 pub mod launch;
 pub mod param_client;
 pub mod params;
 pub mod probe;
 pub mod replay;
 pub mod runtime;
+pub mod security;
 pub mod topics;
 pub mod tracker_node;
 
@@ -83,6 +86,9 @@ pub enum RosError {
     /// The fusion.
     #[error(transparent)]
     Fusion(#[from] crate::fusion::FusionError),
+    /// DDS Security: variables, keystore or credentials.
+    #[error(transparent)]
+    Security(#[from] security::SecurityError),
     /// The async runtime or a signal handler.
     #[error("runtime: {0}")]
     Runtime(String),
@@ -95,5 +101,20 @@ impl RosError {
             what: what.into(),
             message: err.to_string(),
         }
+    }
+}
+
+/// An environment for `from_vars` constructors in tests: the given pairs, nothing else.
+#[cfg(test)]
+pub(crate) fn test_vars(pairs: &[(&str, &str)]) -> impl Fn(&str) -> Option<String> + use<> {
+    let owned: Vec<(String, String)> = pairs
+        .iter()
+        .map(|(a, b)| (a.to_string(), b.to_string()))
+        .collect();
+    move |name| {
+        owned
+            .iter()
+            .find(|(k, _)| k == name)
+            .map(|(_, v)| v.clone())
     }
 }

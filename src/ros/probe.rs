@@ -29,7 +29,13 @@ pub struct ProbeReport {
     pub status: BTreeMap<String, BTreeMap<String, String>>,
     /// Undecodable messages.
     pub errors: usize,
+    /// Every node's status values about every [`STATUS_HISTORY_PERIOD_NS`]: wall time of
+    /// arrival (ns since the epoch), node name, values. What a soak needs to show growth.
+    pub status_history: Vec<(i64, String, BTreeMap<String, String>)>,
 }
+
+/// How often the probe keeps a node's status in [`ProbeReport::status_history`].
+pub const STATUS_HISTORY_PERIOD_NS: i64 = 10_000_000_000;
 
 impl ProbeReport {
     /// A status value of `node` (`"tracker"`) as a number.
@@ -102,6 +108,7 @@ async fn run(
     let mut status = std::pin::pin!(status_sub.async_stream());
     let mut tick = interval(0.02);
     let mut report = ProbeReport::default();
+    let mut last_kept: BTreeMap<String, i64> = BTreeMap::new();
     loop {
         tokio::select! {
             Some(r) = poses.next() => match r {
@@ -123,11 +130,19 @@ async fn run(
             },
             Some(r) = status.next() => match r {
                 Ok((d, _)) => for s in d.status {
-                    let entry = report.status.entry(s.name).or_default();
+                    let entry = report.status.entry(s.name.clone()).or_default();
                     for kv in s.values {
                         entry.insert(kv.key, kv.value);
                     }
                     entry.insert("message".into(), s.message);
+                    let now = wall_now_ns();
+                    let due = last_kept
+                        .get(&s.name)
+                        .is_none_or(|&t| now - t >= STATUS_HISTORY_PERIOD_NS);
+                    if due {
+                        last_kept.insert(s.name.clone(), now);
+                        report.status_history.push((now, s.name, entry.clone()));
+                    }
                 },
                 Err(_) => report.errors += 1,
             },

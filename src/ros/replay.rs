@@ -12,7 +12,10 @@ use super::context::NetworkSettings;
 use super::runtime::NodeRuntime;
 use super::topics::{self, publish};
 use crate::io::dataset::{DatasetOptions, Frame, Sequence, open_dataset};
-use crate::msgs::convert::{camera_info, image_from_depth, image_from_rgb, time_from_seconds};
+use crate::msgs::compressed::{Codec, compressed_from_rgb};
+use crate::msgs::convert::{
+    camera_info, image_from_depth, image_from_rgb, right_camera_info, time_from_seconds,
+};
 use crate::msgs::{self, Header};
 
 /// How to play.
@@ -46,6 +49,17 @@ pub struct ReplayOptions {
     pub wait_timeout_s: f64,
     /// The frame of the images' headers.
     pub camera_frame: String,
+    /// Publish the images as `sensor_msgs/CompressedImage` in this codec on
+    /// `/endoscope/image_raw/compressed` (image_transport's `compressed` transport) instead of
+    /// raw on `/endoscope/image_raw`. Frames are encoded on the prefetch thread.
+    pub compressed: Option<Codec>,
+    /// JPEG quality (1-100) with `compressed: Some(Codec::Jpeg)`.
+    pub jpeg_quality: u8,
+    /// Also publish the right views (Hamlyn `image02/`, `edam synth --stereo-baseline-mm`) on
+    /// `/endoscope/right/image_raw`, and the right camera on `/endoscope/right/camera_info`
+    /// with this baseline (metres) in `P[3]`: a stereo scope, for the depth node's `stereo`
+    /// source. Every frame must have its right view.
+    pub stereo_baseline_m: Option<f64>,
 }
 
 impl Default for ReplayOptions {
@@ -65,6 +79,9 @@ impl Default for ReplayOptions {
             wait_for_subscribers: 0,
             wait_timeout_s: 30.0,
             camera_frame: "endoscope_optical".into(),
+            compressed: None,
+            jpeg_quality: crate::msgs::compressed::DEFAULT_JPEG_QUALITY,
+            stereo_baseline_m: None,
         }
     }
 }
@@ -80,6 +97,8 @@ pub struct ReplayReport {
     pub dropped: usize,
     /// Depth messages published.
     pub depths: usize,
+    /// Right views published (stereo).
+    pub right_images: usize,
     /// Malformed messages published.
     pub faults: usize,
     /// Frames published later than their schedule by more than one frame period.
@@ -114,10 +133,13 @@ fn frame_index(k: usize, n: usize, bounce: bool) -> (usize, usize) {
 
 struct Publishers {
     image: Publisher<msgs::Image>,
+    compressed: Publisher<msgs::CompressedImage>,
     info: Publisher<msgs::CameraInfo>,
+    right: Option<(Publisher<msgs::Image>, Publisher<msgs::CameraInfo>)>,
     depth: Publisher<msgs::Image>,
     clock: Publisher<msgs::Clock>,
     fault_image: Option<Publisher<msgs::Image>>,
+    fault_compressed: Option<Publisher<msgs::CompressedImage>>,
     fault_info: Option<Publisher<msgs::CameraInfo>>,
     fault_rgbd: Option<Publisher<msgs::PseudoRgbd>>,
     fault_keyframe: Option<Publisher<msgs::Keyframe>>,
@@ -138,14 +160,42 @@ pub fn replay_dataset(
         }));
     }
     let mut rt = NodeRuntime::start("replay", ros2_client::NodeOptions::new(), net, false)?;
-    let pubs = make_publishers(&mut rt, options.inject_faults_every > 0)?;
-    wait_for_subscribers(&rt, &pubs.image, options)?;
+    if let Some(b) = options.stereo_baseline_m {
+        if !(b.is_finite() && b > 0.0) {
+            return Err(RosError::Param {
+                node: "replay".into(),
+                name: "stereo baseline".into(),
+                message: format!("{b} m: expected a baseline > 0"),
+            });
+        }
+        if let Some(f) = seq.frames.iter().find(|f| f.right_path.is_none()) {
+            return Err(RosError::Io(crate::io::IoError::Missing {
+                path: f.color_path.clone(),
+                expected: "a right view for this frame (stereo replay: Hamlyn image02/, or edam synth --stereo-baseline-mm)".into(),
+            }));
+        }
+    }
+    let pubs = make_publishers(
+        &mut rt,
+        options.inject_faults_every > 0,
+        options.stereo_baseline_m.is_some(),
+    )?;
+    match options.compressed {
+        None => wait_for_subscribers(&rt, &pubs.image, &topics::IMAGE, options)?,
+        Some(_) => wait_for_subscribers(&rt, &pubs.compressed, &topics::IMAGE_COMPRESSED, options)?,
+    }
     let header0 = Header {
         stamp: msgs::Time::default(),
         frame_id: options.camera_frame.clone(),
     };
     let info = camera_info(&seq.camera, &header0);
     publish(&pubs.info, &topics::CAMERA_INFO, info.clone())?;
+    let right_info = options
+        .stereo_baseline_m
+        .map(|b| right_camera_info(&seq.camera, b, &header0));
+    if let (Some((_, p)), Some(i)) = (&pubs.right, &right_info) {
+        publish(p, &topics::CAMERA_INFO_RIGHT, i.clone())?;
+    }
 
     let n = seq.len();
     let total = match (options.looping || options.bounce, options.max_frames) {
@@ -159,11 +209,11 @@ pub fn replay_dataset(
         nominal_period(&seq)
     };
     let span_s = seq.frames[n - 1].timestamp_s - seq.frames[0].timestamp_s + period_s;
-    let rx = prefetch(seq.clone(), total, options.bounce, options.with_depth);
+    let rx = prefetch(seq.clone(), total, options);
     let start = Instant::now();
     let mut report = ReplayReport::default();
     for (k, item) in rx.iter().enumerate() {
-        let (frame, lap) = item?;
+        let (frame, lap, compressed) = item?;
         // Stamps keep increasing over laps; a bounced lap plays the frames in reverse, so its
         // stamps come from the play position, not the file.
         let t_s = if options.bounce || options.fps > 0.0 {
@@ -196,6 +246,9 @@ pub fn replay_dataset(
         if k % 30 == 0 {
             // Re-announce the camera now and then for nodes that (re)started since.
             publish(&pubs.info, &topics::CAMERA_INFO, info.clone())?;
+            if let (Some((_, p)), Some(i)) = (&pubs.right, &right_info) {
+                publish(p, &topics::CAMERA_INFO_RIGHT, i.clone())?;
+            }
         }
         if options.with_depth
             && let Some(d) = &frame.depth_m
@@ -212,11 +265,22 @@ pub fn replay_dataset(
         {
             report.dropped += 1;
         } else {
-            publish(
-                &pubs.image,
-                &topics::IMAGE,
-                image_from_rgb(&frame.color, &header),
-            )?;
+            // The right view first: the depth node pairs them by stamp when the left comes.
+            if let (Some((p, _)), Some(r)) = (&pubs.right, &frame.right) {
+                publish(p, &topics::IMAGE_RIGHT, image_from_rgb(r, &header))?;
+                report.right_images += 1;
+            }
+            match compressed {
+                Some(mut m) => {
+                    m.header = header.clone();
+                    publish(&pubs.compressed, &topics::IMAGE_COMPRESSED, m)?;
+                }
+                None => publish(
+                    &pubs.image,
+                    &topics::IMAGE,
+                    image_from_rgb(&frame.color, &header),
+                )?,
+            }
             report.images += 1;
             report
                 .published
@@ -246,20 +310,30 @@ fn nominal_period(seq: &Sequence) -> f64 {
     1.0 / crate::io::dataset::NOMINAL_FPS
 }
 
-type Prefetched = Result<(Frame, usize), RosError>;
+/// A frame, its lap, and its compressed image (header to be filled in) when asked for.
+type Prefetched = Result<(Frame, usize, Option<msgs::CompressedImage>), RosError>;
 
-fn prefetch(seq: Sequence, total: usize, bounce: bool, with_depth: bool) -> Receiver<Prefetched> {
+fn prefetch(seq: Sequence, total: usize, options: &ReplayOptions) -> Receiver<Prefetched> {
     let (tx, rx) = sync_channel::<Prefetched>(8);
+    let (bounce, with_depth) = (options.bounce, options.with_depth);
+    let (codec, quality) = (options.compressed, options.jpeg_quality);
+    let stereo = options.stereo_baseline_m.is_some();
     std::thread::spawn(move || {
         let n = seq.len();
         for k in 0..total {
             let (i, lap) = frame_index(k, n, bounce);
-            let item = seq.load(i).map_err(RosError::from).map(|mut f| {
+            let item = seq.load(i).map_err(RosError::from).and_then(|mut f| {
                 if !with_depth {
                     f.depth_m = None;
                 }
-                f.right = None;
-                (f, lap)
+                // Stereo: every frame has its right view (checked before playing).
+                if !stereo {
+                    f.right = None;
+                }
+                let c = codec
+                    .map(|c| compressed_from_rgb(&f.color, &Header::default(), c, quality))
+                    .transpose()?;
+                Ok((f, lap, c))
             });
             let failed = item.is_err();
             if tx.send(item).is_err() || failed {
@@ -270,15 +344,32 @@ fn prefetch(seq: Sequence, total: usize, bounce: bool, with_depth: bool) -> Rece
     rx
 }
 
-fn make_publishers(rt: &mut NodeRuntime, faults: bool) -> Result<Publishers, RosError> {
+fn make_publishers(
+    rt: &mut NodeRuntime,
+    faults: bool,
+    stereo: bool,
+) -> Result<Publishers, RosError> {
     let node = &mut rt.node;
+    let right = if stereo {
+        Some((
+            topics::publisher(node, &topics::IMAGE_RIGHT)?,
+            topics::publisher(node, &topics::CAMERA_INFO_RIGHT)?,
+        ))
+    } else {
+        None
+    };
     Ok(Publishers {
         image: topics::publisher(node, &topics::IMAGE)?,
+        compressed: topics::publisher(node, &topics::IMAGE_COMPRESSED)?,
         info: topics::publisher(node, &topics::CAMERA_INFO)?,
+        right,
         depth: topics::publisher(node, &topics::SENSOR_DEPTH)?,
         clock: topics::publisher(node, &topics::CLOCK)?,
         fault_image: faults
             .then(|| topics::publisher(node, &topics::IMAGE))
+            .transpose()?,
+        fault_compressed: faults
+            .then(|| topics::publisher(node, &topics::IMAGE_COMPRESSED))
             .transpose()?,
         // A second writer: the good camera stays latched on the first one. (Its QoS must be
         // transient local like the readers', or it would not match them at all.)
@@ -294,9 +385,10 @@ fn make_publishers(rt: &mut NodeRuntime, faults: bool) -> Result<Publishers, Ros
     })
 }
 
-fn wait_for_subscribers(
+fn wait_for_subscribers<M: serde::Serialize>(
     rt: &NodeRuntime,
-    image: &Publisher<msgs::Image>,
+    image: &Publisher<M>,
+    spec: &topics::TopicSpec,
     options: &ReplayOptions,
 ) -> Result<(), RosError> {
     if options.wait_for_subscribers == 0 {
@@ -306,7 +398,7 @@ fn wait_for_subscribers(
     loop {
         let n = image.get_subscription_count(&rt.node);
         if n >= options.wait_for_subscribers {
-            tracing::info!("{n} subscribers on {}: starting", topics::IMAGE.name);
+            tracing::info!("{n} subscribers on {}: starting", spec.name);
             // Matching is per writer; give the other topics' endpoints a moment too.
             std::thread::sleep(Duration::from_millis(500));
             return Ok(());
@@ -314,9 +406,7 @@ fn wait_for_subscribers(
         if start.elapsed().as_secs_f64() > options.wait_timeout_s {
             return Err(RosError::Runtime(format!(
                 "only {n} of {} subscribers matched {} after {:.0} s",
-                options.wait_for_subscribers,
-                topics::IMAGE.name,
-                options.wait_timeout_s
+                options.wait_for_subscribers, spec.name, options.wait_timeout_s
             )));
         }
         std::thread::sleep(Duration::from_millis(50));
@@ -344,6 +434,9 @@ fn publish_faults(
             publish(pub_, &topics::IMAGE, m)?;
             n += 1;
         }
+    }
+    if let Some(pub_) = &p.fault_compressed {
+        n += publish_compressed_faults(pub_, frame, header)?;
     }
     if let Some(pub_) = &p.fault_info {
         let mut bad = camera_info(&seq.camera, header);
@@ -393,6 +486,38 @@ fn publish_faults(
         kf.pose.orientation.w = f64::NAN;
         publish(pub_, &topics::KEYFRAME, kf)?;
         n += 2;
+    }
+    Ok(n)
+}
+
+/// Bad JPEG and PNG messages on the compressed topic: random bytes labelled JPEG, a JPEG cut
+/// in half, a JPEG whose data after the start-of-image marker is noise, a PNG labelled JPEG,
+/// and an unknown format. Returns how many.
+fn publish_compressed_faults(
+    p: &Publisher<msgs::CompressedImage>,
+    frame: &Frame,
+    header: &Header,
+) -> Result<usize, RosError> {
+    let jpeg = compressed_from_rgb(&frame.color, header, Codec::Jpeg, 90)?;
+    let png = compressed_from_rgb(&frame.color, header, Codec::Png, 0)?;
+    let mut noise = jpeg.clone();
+    noise.data = (0..4096u64)
+        .map(|i| (unit_random(header.stamp.nanosec as u64, i) * 256.0) as u8)
+        .collect();
+    let mut cut = jpeg.clone();
+    cut.data.truncate(cut.data.len() / 2);
+    let mut scrambled = jpeg.clone();
+    for (i, b) in scrambled.data.iter_mut().enumerate().skip(3) {
+        *b = (unit_random(7, i as u64) * 256.0) as u8;
+    }
+    let mut mislabelled = png;
+    mislabelled.format = jpeg.format.clone();
+    let mut unknown = jpeg;
+    unknown.format = "rgb8; theora compressed".into();
+    let faults = [noise, cut, scrambled, mislabelled, unknown];
+    let n = faults.len();
+    for m in faults {
+        publish(p, &topics::IMAGE_COMPRESSED, m)?;
     }
     Ok(n)
 }

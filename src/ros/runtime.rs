@@ -35,7 +35,7 @@ impl NodeRuntime {
         settings: &NetworkSettings,
         use_sim_time: bool,
     ) -> Result<Self, RosError> {
-        let context = create_context(settings)?;
+        let context = create_context(settings, name)?;
         let node_name = NodeName::new("/edam", name)
             .map_err(|e| RosError::create(format!("node name {name}"), e))?;
         let mut node = context

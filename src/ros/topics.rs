@@ -128,12 +128,36 @@ topic!(
     "Camera frames (`rgb8`, `bgr8`, `mono8`)."
 );
 topic!(
+    IMAGE_COMPRESSED,
+    "/endoscope/image_raw/compressed",
+    "sensor_msgs",
+    "CompressedImage",
+    Sensor,
+    "Camera frames on `image_transport`'s `compressed` transport (JPEG or PNG)."
+);
+topic!(
     CAMERA_INFO,
     "/endoscope/camera_info",
     "sensor_msgs",
     "CameraInfo",
     Latched,
     "The camera."
+);
+topic!(
+    IMAGE_RIGHT,
+    "/endoscope/right/image_raw",
+    "sensor_msgs",
+    "Image",
+    Sensor,
+    "The right view of a rectified stereo scope (same stamps as `/endoscope/image_raw`, the left); the depth node's `stereo` source."
+);
+topic!(
+    CAMERA_INFO_RIGHT,
+    "/endoscope/right/camera_info",
+    "sensor_msgs",
+    "CameraInfo",
+    Latched,
+    "The right camera: `P[3] = Tx = -fx * baseline` gives the baseline, as `stereo_image_proc` reads it."
 );
 topic!(
     SENSOR_DEPTH,
@@ -150,6 +174,14 @@ topic!(
     "PseudoRgbd",
     Depth,
     "Colour + depth + camera of one frame."
+);
+topic!(
+    DEPTH_IMAGE,
+    "/edam/depth_image",
+    "sensor_msgs",
+    "Image",
+    Sensor,
+    "The depth node's depth, `32FC1` metres, NaN invalid (REP 118), for rviz2's image panel; published only while subscribed."
 );
 topic!(
     DEPTH_WANTED,
@@ -233,11 +265,15 @@ topic!(
 );
 
 /// Every topic above.
-pub const ALL: [TopicSpec; 14] = [
+pub const ALL: [TopicSpec; 18] = [
     IMAGE,
+    IMAGE_COMPRESSED,
     CAMERA_INFO,
+    IMAGE_RIGHT,
+    CAMERA_INFO_RIGHT,
     SENSOR_DEPTH,
     DEPTH,
+    DEPTH_IMAGE,
     DEPTH_WANTED,
     POSE,
     PATH,

@@ -14,7 +14,8 @@ use serde::{Deserialize, Serialize};
 
 use super::RosError;
 use super::context::NetworkSettings;
-use super::diag::{LEVEL_ERROR, LEVEL_OK, LEVEL_WARN, NodeStats, log_limited};
+use super::diag::{LEVEL_ERROR, LEVEL_OK, LEVEL_WARN, NodeStats};
+use super::image_input::{self, CameraImage, ImageTransport};
 use super::runtime::{
     NodeRuntime, interval, shutdown_signal, time_from_ns, tokio_runtime, wall_ms_since,
 };
@@ -22,9 +23,7 @@ use super::topics::{self, publish};
 use crate::geometry::{PinholeCamera, Pose};
 use crate::image::{DepthImage, Rgb8Image};
 use crate::io::trajectory::{TimedPose, TumAppender};
-use crate::msgs::convert::{
-    camera_from_info, check_colour_image, depth_from_image, pose_msg, rgb_from_image,
-};
+use crate::msgs::convert::{camera_from_info, depth_from_image, pose_msg, rgb_from_image};
 use crate::msgs::{self, Header, Time};
 use crate::tracking::{
     FrameInput, TrackResult, Tracker, TrackerConfig, TrackingError, TrackingStatus,
@@ -69,6 +68,9 @@ pub struct TrackerNodeConfig {
     /// full graph took the depth network from 210 to 495 ms per frame and 24-34 frames were
     /// lost, against 2 with the graph off; a quiet 2-core machine waits 100-160 ms.
     pub graph_reduce_above_depth_wait_ms: f64,
+    /// `raw`: `sensor_msgs/Image` on `/endoscope/image_raw`; `compressed`: JPEG or PNG
+    /// `sensor_msgs/CompressedImage` on `/endoscope/image_raw/compressed` (image_transport).
+    pub image_transport: ImageTransport,
     /// The tracker itself.
     pub tracker: TrackerConfig,
 }
@@ -88,6 +90,7 @@ impl Default for TrackerNodeConfig {
             overload_busy_fraction: 0.9,
             graph_worker_nice: 10,
             graph_reduce_above_depth_wait_ms: 250.0,
+            image_transport: ImageTransport::Raw,
             // See node_graph_settings.
             tracker: TrackerConfig {
                 graph: node_graph_settings(),
@@ -768,6 +771,43 @@ fn keyframe_poses_msg(
 /// How long a depth request waits for depth before it is sent again.
 const DEPTH_REQUEST_TIMEOUT: std::time::Duration = std::time::Duration::from_millis(500);
 
+/// The tracker node's counters, declared up front ([`NodeStats::declare`]): each is on
+/// `/edam/status` from the first message, and adding to another is a bug (debug builds panic).
+pub const COUNTERS: &[&str] = &[
+    "images",
+    "images_missed",
+    "images_skipped_overload",
+    "malformed_camera_info",
+    "malformed_images",
+    "malformed_depth",
+    "errors",
+    "initialising",
+    "ok",
+    "degraded",
+    "lost",
+    "reanchors",
+    "resets",
+    "depth_frames",
+    "depth_requests",
+    "dropped_no_camera_info",
+    "dropped_stale",
+    "dropped_wrong_size",
+    "keyframes",
+    "keyframes_from_late_depth",
+    "keyframes_interpolated",
+    "keyframes_unsent_no_subscriber",
+    "keyframe_pose_updates",
+    "keyframe_pose_updates_unsent_no_subscriber",
+    "keyframe_poses_sent",
+    "graph_jobs",
+    "graph_jobs_done",
+    "graph_jobs_reduced",
+    "graph_corrections_stale",
+    "graph_worker_gone",
+    "overload_onsets",
+    "overloaded_periods",
+];
+
 /// Runs the tracker node until SIGINT/SIGTERM.
 pub fn run(
     config: TrackerNodeConfig,
@@ -786,7 +826,7 @@ async fn run_async(
     let options = super::params::node_options(&config, use_sim_time);
     let mut rt = NodeRuntime::start("tracker", options, &net, use_sim_time)?;
     let node = &mut rt.node;
-    let image_sub = topics::subscription::<msgs::Image>(node, &topics::IMAGE)?;
+    let image_sub = image_input::subscribe(node, config.image_transport)?;
     let info_sub = topics::subscription::<msgs::CameraInfo>(node, &topics::CAMERA_INFO)?;
     let depth_sub = topics::subscription::<msgs::PseudoRgbd>(node, &topics::DEPTH)?;
     let pose_pub = topics::publisher::<msgs::PoseStamped>(node, &topics::POSE)?;
@@ -807,6 +847,7 @@ async fn run_async(
     let epoch0 = (super::runtime::wall_now_ns() / 1_000_000_000) as u32;
     let mut core = TrackerCore::new(config.tracker.clone(), config.history_frames, epoch0);
     let mut stats = NodeStats::new("tracker");
+    stats.declare(COUNTERS);
     stats.set("map_epoch", core.map_epoch());
     tracing::info!(
         "tracker started, map epoch {}: waiting for camera_info and depth",
@@ -860,7 +901,7 @@ async fn run_async(
     let mut jobs_in_flight = 0u64;
     let mut backlog_max = 0usize;
 
-    let mut images = std::pin::pin!(image_sub.async_stream());
+    let mut images = std::pin::pin!(image_sub.stream());
     let mut infos = std::pin::pin!(info_sub.async_stream());
     let mut depths = std::pin::pin!(depth_sub.async_stream());
     let mut status_tick = interval(config.status_period_s);
@@ -893,40 +934,39 @@ async fn run_async(
                             tracing::info!("camera {}x{} fx {:.1}: tracking (map epoch {})", camera.width, camera.height, camera.fx, core.map_epoch());
                         }
                         Ok(false) => {}
-                        Err(e) => { stats.add("malformed_camera_info", 1); log_limited(stats.count("malformed_camera_info"), "camera_info refused", &e); }
+                        Err(e) => { stats.error("malformed_camera_info", "camera_info refused", &e); }
                     },
-                    Err(e) => { stats.add("malformed_camera_info", 1); log_limited(stats.count("malformed_camera_info"), "malformed /endoscope/camera_info", &e); }
+                    Err(e) => { stats.error("malformed_camera_info", "malformed /endoscope/camera_info", &e); }
                 },
-                Err(e) => { stats.add("malformed_camera_info", 1); log_limited(stats.count("malformed_camera_info"), "undecodable /endoscope/camera_info", &format!("{e:?}")); }
+                Err(e) => { stats.error("malformed_camera_info", "undecodable /endoscope/camera_info", &format!("{e:?}")); }
             },
             Some(r) = images.next() => {
                 // The newest image only: whatever else is already queued (the CPU did not keep
                 // up) is skipped and counted, so the pose latency is one frame's tracking, not
                 // a queue's. Taking them from the stream is cheap (no decoding), and they
                 // still count for the gap counter, so skipped is not reported as missed.
-                let mut newest: Option<(msgs::Image, ros2_client::MessageInfo)> = None;
+                let mut newest: Option<(CameraImage, ros2_client::MessageInfo)> = None;
                 let mut next = Some(r);
                 while let Some(r) = next.take() {
                     match r {
                         Ok((img, info)) => {
                             stats.add("images", 1);
-                            newest_stamp = img.header.stamp;
+                            newest_stamp = img.header().stamp;
                             image_gaps.observe(info.publisher_gid().to_bytes16(), info.sequence_number());
                             // A bad image is counted as bad, skipped or not; only a good one
                             // can be the newest to track.
-                            if let Err(e) = check_colour_image(&img, "/endoscope/image_raw") {
-                                stats.add("malformed_images", 1);
-                                log_limited(stats.count("malformed_images"), "malformed image dropped", &e);
+                            if let Err(e) = img.check() {
+                                stats.error("malformed_images", "malformed image dropped", &e);
                             } else if newest.replace((img, info)).is_some() {
                                 stats.add("images_skipped_overload", 1);
                             }
                         }
-                        Err(e) => { stats.add("malformed_images", 1); log_limited(stats.count("malformed_images"), "undecodable image dropped", &format!("{e:?}")); }
+                        Err(e) => { stats.error("malformed_images", "undecodable image dropped", &format!("{e:?}")); }
                     }
                     next = images.next().now_or_never().flatten();
                 }
                 if let Some((img, info)) = newest {
-                    match rgb_from_image(&img, "/endoscope/image_raw") {
+                    match img.decode() {
                         Ok(color) => {
                             // How old the image is when tracking starts: with the newest taken,
                             // at most about a frame period plus what the last frame took.
@@ -934,18 +974,18 @@ async fn run_async(
                                 stats.latency("image_age", wall_ms_since(t));
                             }
                             let start = std::time::Instant::now();
-                            match core.image(stamp_ns(&img.header.stamp), &color) {
+                            match core.image(stamp_ns(&img.header().stamp), &color) {
                                 Ok(o) => {
                                     let ms = start.elapsed().as_secs_f64() * 1e3;
                                     stats.latency("track", ms);
                                     load.tracked(ms);
                                     let lat = info.source_timestamp().map_or(f64::NAN, wall_ms_since);
-                                    tracked = Some((o, img.header.clone(), lat, None));
+                                    tracked = Some((o, img.header().clone(), lat, None));
                                 }
-                                Err(e) => { stats.add("errors", 1); log_limited(stats.count("errors"), "tracking error", &e); }
+                                Err(e) => { stats.error("errors", "tracking error", &e); }
                             }
                         }
-                        Err(e) => { stats.add("malformed_images", 1); log_limited(stats.count("malformed_images"), "malformed image dropped", &e); }
+                        Err(e) => { stats.error("malformed_images", "malformed image dropped", &e); }
                     }
                 }
             },
@@ -982,13 +1022,13 @@ async fn run_async(
                                     let header = m.header.clone();
                                     tracked = Some((o, header, lat, Some(m)));
                                 }
-                                Err(e) => { stats.add("errors", 1); log_limited(stats.count("errors"), "tracking error", &e); }
+                                Err(e) => { stats.error("errors", "tracking error", &e); }
                             }
                         }
-                        Err(e) => { stats.add("malformed_depth", 1); log_limited(stats.count("malformed_depth"), "malformed /edam/depth dropped", &e); }
+                        Err(e) => { stats.error("malformed_depth", "malformed /edam/depth dropped", &e); }
                     }
                 }
-                Err(e) => { stats.add("malformed_depth", 1); log_limited(stats.count("malformed_depth"), "undecodable /edam/depth dropped", &format!("{e:?}")); }
+                Err(e) => { stats.error("malformed_depth", "undecodable /edam/depth dropped", &format!("{e:?}")); }
             },
             Some(result) = corrections.recv() => {
                 jobs_in_flight = jobs_in_flight.saturating_sub(1);
@@ -1059,8 +1099,7 @@ async fn run_async(
                         stats.add("overloaded_periods", 1);
                         if !last_overloaded {
                             // Each onset, rate-limited: load can come and go every period.
-                            stats.add("overload_onsets", 1);
-                            log_limited(stats.count("overload_onsets"), "tracker", &why);
+                            stats.error("overload_onsets", "tracker", &why);
                         }
                         stats.status(frame_status.0.max(LEVEL_WARN), format!("{}; {why}", frame_status.1));
                     }

@@ -13,9 +13,9 @@
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
-use crate::kit;
+use crate::kit::{self, wait_exit};
 
 const FRAMES: usize = 60;
 
@@ -92,34 +92,14 @@ fn write_params(dir: &Path, tracker_extra: &str, fusion_extra: &str) -> PathBuf 
     params
 }
 
-/// Waits for `p` to exit within `timeout_s`; kills it and fails otherwise.
-fn wait_exit(p: &mut kit::Proc, timeout_s: f64) -> i32 {
-    let deadline = Instant::now() + Duration::from_secs_f64(timeout_s);
-    loop {
-        if let Some(s) = p.child.try_wait().expect("child status") {
-            return s.code().unwrap_or(-1);
-        }
-        if Instant::now() > deadline {
-            p.kill();
-            panic!(
-                "{} did not finish within {timeout_s} s\n{}",
-                p.name,
-                p.log_text()
-            );
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    }
-}
-
-/// The last `name=N` in a node's log (the nodes' exit summaries).
+/// The last `name=N` in a node's log (the nodes' exit summaries), the key matched whole: the
+/// nodes declare their counters, so `images=` must not match `malformed_images=`.
 fn counter_in_log(log: &str, name: &str) -> Option<u64> {
     let key = format!("{name}=");
-    let at = log.rfind(&key)? + key.len();
-    log[at..]
-        .split(|c: char| !c.is_ascii_digit())
-        .next()?
-        .parse()
-        .ok()
+    log.split(|c: char| c == '(' || c == ',' || c == ')' || c.is_whitespace())
+        .rev()
+        .filter_map(|token| token.strip_prefix(key.as_str()))
+        .find_map(|v| v.parse().ok())
 }
 
 fn f64_of(v: &serde_json::Value, key: &str) -> f64 {
@@ -521,12 +501,6 @@ fn run_fastdds_peer(peer: &Path, dir: &Path, manifest: &Path, extra: &[&str]) ->
     }
 }
 
-/// Angle between two unit quaternions `[x, y, z, w]`, radians.
-fn quat_angle(a: [f64; 4], b: [f64; 4]) -> f64 {
-    let dot: f64 = a.iter().zip(&b).map(|(x, y)| x * y).sum();
-    2.0 * dot.abs().min(1.0).acos()
-}
-
 #[test]
 fn fastdds_peer_drives_the_nodes() {
     let Some(peer) = fastdds_peer() else {
@@ -623,16 +597,37 @@ fn fastdds_peer_drives_the_nodes() {
     );
     assert_eq!(r["pose_frame_ids"], serde_json::json!(["map"]), "{brief}");
     let s = edam::io::dataset::open_dataset(&seq, &Default::default()).unwrap();
+    // The tracker's world is its first keyframe's camera, which is frame 0 only when the
+    // first image was tracked (under load it skips to the newest: frames 0-3 had no pose in
+    // some runs, and unanchored that start-up offset alone read as 1.4 deg). So the poses
+    // are compared in the ground truth's frame through the first pose, as `edam eval mesh
+    // --gt-trajectory` does; one pose, so the drift over the sequence still counts.
+    let pose_of = |p: &serde_json::Value| -> edam::geometry::Pose {
+        let v: Vec<f64> = (2..9).map(|j| p[j].as_f64().unwrap()).collect();
+        edam::geometry::Pose::from_parts(
+            nalgebra::Translation3::new(v[0], v[1], v[2]),
+            nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+                v[6], v[3], v[4], v[5],
+            )),
+        )
+    };
+    let first = poses
+        .iter()
+        .min_by_key(|p| p[0].as_i64().unwrap())
+        .expect("poses");
+    let first_index = usize::try_from(first[1].as_i64().unwrap()).unwrap();
+    let gt_from_est = s.frames[first_index]
+        .world_from_camera_gt
+        .expect("synth writes GT")
+        * pose_of(first).inverse();
     let (mut pos_err_max, mut rot_err_max) = (0.0f64, 0.0f64);
     for p in poses {
         let i = usize::try_from(p[1].as_i64().unwrap()).unwrap();
         assert_eq!(p[0].as_i64().unwrap(), stamps[i]);
         let gt = s.frames[i].world_from_camera_gt.expect("synth writes GT");
-        let v: Vec<f64> = (2..9).map(|j| p[j].as_f64().unwrap()).collect();
-        let t = gt.translation.vector;
-        let d = ((v[0] - t[0]).powi(2) + (v[1] - t[1]).powi(2) + (v[2] - t[2]).powi(2)).sqrt();
-        let q = gt.rotation.coords; // x, y, z, w
-        let a = quat_angle([v[3], v[4], v[5], v[6]], [q[0], q[1], q[2], q[3]]);
+        let est = gt_from_est * pose_of(p);
+        let d = (est.translation.vector - gt.translation.vector).norm();
+        let a = est.rotation.angle_to(&gt.rotation);
         pos_err_max = pos_err_max.max(d);
         rot_err_max = rot_err_max.max(a);
     }
@@ -641,7 +636,8 @@ fn fastdds_peer_drives_the_nodes() {
         "pose position error against the GT up to {:.3} mm (want < 2 mm)",
         pos_err_max * 1e3
     );
-    // Unaligned, so this is the drift over the 120 frames too (0.57 deg measured at most).
+    // Anchored at the first pose only, so this is the drift over the 120 frames too (1.1-1.4
+    // deg measured in session 9, quiet and loaded).
     assert!(
         rot_err_max < 1.5f64.to_radians(),
         "pose rotation error against the GT up to {:.3} deg (want < 1.5)",

@@ -220,3 +220,61 @@ pub fn synth_sequence(dir: &Path, frames: usize) -> PathBuf {
     assert!(out.status.success(), "{}", text(&out));
     seq
 }
+
+/// `key=value` from a node's final summary line (`tracker: stopped (a=1, b=2, ...)`); `None`
+/// when the node has no such counter (a node that declares its counters lists every one).
+pub fn summary_counter(log: &str, key: &str) -> Option<u64> {
+    log.lines()
+        .rev()
+        .find(|l| l.contains(": stopped ("))
+        .and_then(|l| {
+            l.split(['(', ',', ')']).map(str::trim).find_map(|kv| {
+                kv.strip_prefix(&format!("{key}="))
+                    .and_then(|v| v.parse().ok())
+            })
+        })
+}
+
+/// Waits for `p` to exit within `timeout_s` and returns its exit code; kills it and fails the
+/// test otherwise.
+pub fn wait_exit(p: &mut Proc, timeout_s: f64) -> i32 {
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs_f64(timeout_s);
+    loop {
+        if let Some(s) = p.child.try_wait().expect("child status") {
+            return s.code().unwrap_or(-1);
+        }
+        if std::time::Instant::now() > deadline {
+            p.kill();
+            panic!(
+                "{} did not finish within {timeout_s} s:\n{}",
+                p.name,
+                p.log_text()
+            );
+        }
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+}
+
+/// Starts `edam node KIND --localhost --params PARAMS`, logging to `DIR/KIND{tag}.log`.
+pub fn node(kind: &str, params: &Path, dir: &Path, tag: &str) -> Proc {
+    let mut cmd = edam();
+    cmd.args(["node", kind, "--localhost", "--params"])
+        .arg(params);
+    Proc::spawn(
+        &format!("{kind} node"),
+        cmd,
+        &dir.join(format!("{kind}{tag}.log")),
+    )
+}
+
+/// ATE RMSE (mm, SE(3)-aligned) of trajectory `traj` against `seq`'s ground truth.
+pub fn ate_mm(seq: &Path, traj: &Path) -> f64 {
+    let out = run(edam()
+        .args(["eval", "traj", "--json", "--gt"])
+        .arg(seq.join("groundtruth.txt"))
+        .arg("--est")
+        .arg(traj));
+    assert!(out.status.success(), "{}", text(&out));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("eval traj JSON");
+    v["ate_rmse_mm"].as_f64().expect("ate_rmse_mm")
+}

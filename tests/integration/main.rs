@@ -5,6 +5,7 @@ mod kit;
 
 mod bag;
 mod cli;
+mod compressed;
 mod datasets;
 mod depth;
 mod fuzz_corpus;
@@ -12,3 +13,6 @@ mod interop;
 mod layering;
 mod msgs;
 mod ros;
+mod security;
+mod stereo;
+mod viewers;

@@ -7,7 +7,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use crate::kit::{self, Proc, edam, netns, run, text};
+use crate::kit::{self, Proc, ate_mm, edam, netns, node, run, text, wait_exit};
 
 fn write_params(dir: &Path, extra_fusion: &str) -> PathBuf {
     let p = dir.join("params.yaml");
@@ -19,17 +19,6 @@ fn write_params(dir: &Path, extra_fusion: &str) -> PathBuf {
     );
     std::fs::write(&p, text).unwrap();
     p
-}
-
-fn node(kind: &str, params: &Path, dir: &Path, tag: &str) -> Proc {
-    let mut cmd = edam();
-    cmd.args(["node", kind, "--localhost", "--params"])
-        .arg(params);
-    Proc::spawn(
-        &format!("{kind} node"),
-        cmd,
-        &dir.join(format!("{kind}{tag}.log")),
-    )
 }
 
 fn replay(seq: &Path, dir: &Path, extra: &[&str]) -> Proc {
@@ -47,34 +36,11 @@ fn replay(seq: &Path, dir: &Path, extra: &[&str]) -> Proc {
     Proc::spawn("replay", cmd, &dir.join("replay.log"))
 }
 
-fn wait_exit(p: &mut Proc, timeout_s: f64) -> i32 {
-    let deadline = std::time::Instant::now() + Duration::from_secs_f64(timeout_s);
-    loop {
-        if let Ok(Some(s)) = p.child.try_wait() {
-            return s.code().unwrap_or(-1);
-        }
-        assert!(
-            std::time::Instant::now() < deadline,
-            "{} did not finish:\n{}",
-            p.name,
-            p.log_text()
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
-}
-
-/// `key=value` from a node's final summary line (`tracker: stopped (a=1, b=2, ...)`).
+/// A counter from a node's final summary line. Strict: the nodes declare their counters, so
+/// a missing one is a typo or a counter that no longer exists, not a zero.
 fn counter(log: &str, key: &str) -> u64 {
-    log.lines()
-        .rev()
-        .find(|l| l.contains(": stopped ("))
-        .and_then(|l| {
-            l.split(['(', ',', ')']).map(str::trim).find_map(|kv| {
-                kv.strip_prefix(&format!("{key}="))
-                    .and_then(|v| v.parse().ok())
-            })
-        })
-        .unwrap_or(0)
+    kit::summary_counter(log, key)
+        .unwrap_or_else(|| panic!("no counter {key} in the node's summary:\n{log}"))
 }
 
 fn eval_json(args: &[&str]) -> serde_json::Value {
@@ -83,21 +49,9 @@ fn eval_json(args: &[&str]) -> serde_json::Value {
     serde_json::from_slice(&out.stdout).unwrap()
 }
 
-fn ate_mm(seq: &Path, traj: &Path) -> f64 {
-    let gt = seq.join("groundtruth.txt");
-    let v = eval_json(&[
-        "eval",
-        "traj",
-        "--gt",
-        gt.to_str().unwrap(),
-        "--est",
-        traj.to_str().unwrap(),
-        "--json",
-    ]);
-    v["ate_rmse_mm"].as_f64().unwrap()
-}
-
-fn mesh_metrics(seq: &Path, mesh: &Path) -> (f64, f64) {
+/// Mesh accuracy and completeness, the mesh anchored by the trajectory it was built with (the
+/// tracker's world starts at its first keyframe, which under load is not always frame 0).
+fn mesh_metrics(seq: &Path, mesh: &Path, trajectory: &Path) -> (f64, f64) {
     let gt = seq.join("mesh_gt.ply");
     let v = eval_json(&[
         "eval",
@@ -106,6 +60,10 @@ fn mesh_metrics(seq: &Path, mesh: &Path) -> (f64, f64) {
         gt.to_str().unwrap(),
         "--est",
         mesh.to_str().unwrap(),
+        "--gt-trajectory",
+        seq.join("groundtruth.txt").to_str().unwrap(),
+        "--est-trajectory",
+        trajectory.to_str().unwrap(),
         "--json",
     ]);
     (
@@ -143,8 +101,18 @@ fn pipeline_tracks_and_maps_a_synthetic_sequence_over_dds() {
     eprintln!("{r:#}");
     let images = r["images"].as_f64().unwrap();
     assert_eq!(images, 90.0);
-    // Every image but the first (which has no keyframe yet) gets a pose over DDS.
-    assert!(r["poses"].as_f64().unwrap() >= images - 3.0, "{r}");
+    // Every image gets a pose over DDS but those the tracker counts as before its first
+    // keyframe or skipped for overload (a loaded machine), and at most one in flight.
+    let tracker = |key: &str| -> f64 {
+        r["status"]["edam/tracker"][key]
+            .as_str()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or_else(|| panic!("the tracker's status has no {key}: {r}"))
+    };
+    let accounted =
+        r["poses"].as_f64().unwrap() + tracker("initialising") + tracker("images_skipped_overload");
+    assert!(accounted + 1.0 >= images, "{r}");
+    assert!(r["poses"].as_f64().unwrap() >= 0.75 * images, "{r}");
     let ate = r["trajectory_metrics"]["ate_rmse_mm"].as_f64().unwrap();
     assert!(ate < 0.5, "ATE {ate} mm");
     let acc = r["mesh_metrics"]["accuracy_mean_mm"].as_f64().unwrap();
@@ -161,11 +129,13 @@ fn pipeline_tracks_and_maps_a_synthetic_sequence_over_dds() {
     // Loose bounds: a debug build on two shared cores; the benchmark reports the real figure.
     let p99 = r["image_to_pose_ms_p99"].as_f64().unwrap();
     assert!(p99 > 0.0 && p99 < 500.0, "image-to-pose p99 {p99} ms");
+    // Strict: every node declares its counters, so a missing key is a typo or a counter
+    // that no longer exists, not a zero.
     let count = |node: &str, key: &str| -> u64 {
         r["status"][node][key]
             .as_str()
             .and_then(|v| v.parse().ok())
-            .unwrap_or(0)
+            .unwrap_or_else(|| panic!("the status of {node} has no {key}: {r}"))
     };
     let keyframes = count("edam/tracker", "keyframes");
     assert!(keyframes >= 5, "{r}");
@@ -295,7 +265,7 @@ fn fusion_killed_mid_stream_resumes_from_its_snapshot() {
     let log = fusion2.log_text();
     assert!(counter(&log, "keyframes_fused") > 3, "{log}");
     // The final mesh covers the whole sequence: before and after the crash.
-    let (acc, comp) = mesh_metrics(&seq, &d.join("mesh.ply"));
+    let (acc, comp) = mesh_metrics(&seq, &d.join("mesh.ply"), &d.join("traj.txt"));
     eprintln!("after a fusion crash: accuracy {acc:.4} mm, completeness {comp:.3}");
     assert!(
         acc < 0.2 && comp > 0.85,
@@ -420,10 +390,26 @@ fn lossy_link_and_malformed_messages_are_counted_and_survived() {
     assert!(counter(&t, "malformed_camera_info") >= 5, "{t}");
     assert!(counter(&t, "malformed_depth") >= 10, "{t}");
     assert!(counter(&f, "malformed_keyframes") >= 10, "{f}");
-    // The depth node pairs the newest image with its depth: most bad images are superseded
-    // before it gets to them (skipped), the rest are refused; the bad camera infos counted.
+    // The depth node pairs the newest image with its depth: on a loaded machine most bad
+    // images are superseded before it gets to them (skipped busy; CI once saw 2 refused and 36
+    // skipped of 131), the rest are refused; every image is accounted for (up to the pairing
+    // window, 8, may still wait for their depth at the stop) and the bad camera infos counted.
+    let outcomes = [
+        "published",
+        "refused",
+        "skipped_busy",
+        "skipped_not_requested",
+        "skipped_no_subscriber",
+    ]
+        .iter()
+        .map(|k| counter(&dl, k))
+        .sum::<u64>();
+    let images = counter(&dl, "images");
     assert!(
-        counter(&dl, "refused") >= 3 && counter(&dl, "malformed_camera_info") >= 10,
+        counter(&dl, "refused") >= 1
+            && outcomes <= images
+            && outcomes + 8 >= images
+            && counter(&dl, "malformed_camera_info") >= 10,
         "{dl}"
     );
     assert!(
@@ -431,10 +417,15 @@ fn lossy_link_and_malformed_messages_are_counted_and_survived() {
         "the tracker says what it dropped"
     );
     // And it kept tracking: a pose for most images that arrived.
-    assert!(counter(&t, "ok") + counter(&t, "degraded") > 70, "{t}");
+    // (Images skipped for overload are the tracker's choice on a loaded machine, not losses.)
+    let tracked = counter(&t, "ok") + counter(&t, "degraded");
+    assert!(
+        tracked + counter(&t, "images_skipped_overload") > 70 && tracked > 50,
+        "{t}"
+    );
     let ate = ate_mm(&seq, &d.join("traj.txt"));
     assert!(ate < 0.5, "ATE with 20 % loss and faults: {ate} mm");
-    let (acc, comp) = mesh_metrics(&seq, &d.join("mesh.ply"));
+    let (acc, comp) = mesh_metrics(&seq, &d.join("mesh.ply"), &d.join("traj.txt"));
     assert!(acc < 0.2 && comp > 0.8, "mesh {acc} mm {comp}");
 }
 
@@ -555,7 +546,14 @@ fn record_then_replay_a_bag_through_the_tracker() {
     let poses: serde_json::Value =
         serde_json::from_str(rec2.log_text().lines().last().unwrap()).unwrap();
     let n = poses["counts"]["/edam/pose"].as_u64().unwrap_or(0);
-    assert!(n + 3 >= images, "{n} poses for {images} images");
+    // Every image but those the tracker counted as before its first keyframe or skipped for
+    // overload (a loaded machine), and the last few in flight.
+    let log = tracker.log_text();
+    let accounted = n + counter(&log, "initialising") + counter(&log, "images_skipped_overload");
+    assert!(
+        accounted + 3 >= images && 2 * n >= images,
+        "{n} poses for {images} images\n{log}"
+    );
     // The recorded trajectory is the right one.
     assert!(ate_mm(&seq, &d.join("traj.txt")) < 0.5);
     // And an independent reader (rosbags) reads the bag we wrote.
@@ -702,11 +700,13 @@ fn overloaded_tracker_skips_to_the_newest_image_and_keeps_tracking() {
     assert!(out.status.success(), "{}", text(&out));
     let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     eprintln!("{r:#}");
+    // Strict: every node declares its counters, so a missing key is a typo or a counter
+    // that no longer exists, not a zero.
     let count = |node: &str, key: &str| -> u64 {
         r["status"][node][key]
             .as_str()
             .and_then(|v| v.parse().ok())
-            .unwrap_or(0)
+            .unwrap_or_else(|| panic!("the status of {node} has no {key}: {r}"))
     };
     let images = r["images"].as_u64().unwrap();
     let skipped = count("edam/tracker", "images_skipped_overload");
@@ -736,8 +736,14 @@ fn overloaded_tracker_skips_to_the_newest_image_and_keeps_tracking() {
         keyframes,
         "{r}"
     );
-    // Every image not skipped got a pose but the few before the first keyframe.
-    assert!(r["poses"].as_u64().unwrap() + skipped + 10 >= images, "{r}");
+    // Every image not skipped got a pose but those before the first keyframe, which the
+    // tracker counts (`initialising`: how many depends on when the niced depth node gets the
+    // core, 2-13 seen), and the last few in flight at the stop.
+    let initialising = count("edam/tracker", "initialising");
+    assert!(
+        r["poses"].as_u64().unwrap() + skipped + initialising + 3 >= images,
+        "{r}"
+    );
 }
 
 /// Keyframes of a wall 40 mm away, keyframe 2 at a pose 3 mm too far forward (its wall lands

@@ -12,6 +12,7 @@ the Monodepth2 layout (``encoder.pth`` with height/width/use_stereo, ``depth.pth
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import math
 import os
@@ -124,7 +125,38 @@ def validate(model: Model, val: StereoDataset, data_root: str, metres_per_unit: 
     return out
 
 
-def save(out: str, name: str, model: Model, opt, args, state: dict) -> None:
+class WeightAverage:
+    """An exponential moving average of the depth network's weights (Polyak averaging), the
+    copy that is validated and saved for export when ``--ema`` is on.
+
+    Why: with a constant learning rate the metric scale, which the network learns from the
+    stereo baseline per image, moved 10-40 % from one 50-step checkpoint to the next (split A:
+    unscaled abs_rel 0.107, 0.149, 0.148, 0.130 at steps 200-350, once 0.42), so the checkpoint
+    chosen was partly luck. The average of the last ~1/(1-decay) steps' weights moves less.
+    The decay ramps up as (1 + t) / (4 + t) (0.988 at step 250) so the random initial weights
+    fade out quickly while a 250-step run still averages over its last ~80 steps.
+    BatchNorm's running statistics are copied, not averaged: they already are averages."""
+
+    def __init__(self, model: torch.nn.Module, decay: float):
+        self.decay = decay
+        self.model = copy.deepcopy(model)
+        self.model.eval()
+        for p in self.model.parameters():
+            p.requires_grad_(False)
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module, step: int) -> None:
+        d = min(self.decay, (1.0 + step) / (4.0 + step))
+        for a, p in zip(self.model.parameters(), model.parameters()):
+            a.mul_(d).add_(p.detach(), alpha=1.0 - d)
+        for a, b in zip(self.model.buffers(), model.buffers()):
+            a.copy_(b)
+
+
+def save(out: str, name: str, model: Model, opt, args, state: dict, ema: WeightAverage | None = None) -> None:
+    """Writes a checkpoint folder: the depth weights to export (the average with ``--ema``) in
+    the Monodepth2 layout, and what resuming needs (the raw training weights as
+    ``train_encoder.pth`` / ``train_depth.pth`` when they differ, ``adam.pth``)."""
     folder = os.path.join(out, name)
     info = {
         "loss": args.loss, "encoder_width": args.encoder_width, "step": state["step"],
@@ -134,24 +166,40 @@ def save(out: str, name: str, model: Model, opt, args, state: dict) -> None:
         "train_seconds": state["train_seconds"], "batch": args.batch, "lr": args.lr,
         "height": args.height, "width": args.width, "crop_zoom": args.crop_zoom,
         "colour": args.colour, "smoothness": args.smoothness, "extra_data": args.extra_data,
+        "ema": args.ema, "lr_drop_at": args.lr_drop_at,
     }
-    save_depth(folder, model.encoder, model.decoder, args.height, args.width,
+    exported = ema.model if ema else model
+    save_depth(folder, exported.encoder, exported.decoder, args.height, args.width,
                "stereo" in args.loss, info)
+    if ema:
+        torch.save(model.encoder.state_dict(), os.path.join(folder, "train_encoder.pth"))
+        torch.save(model.decoder.state_dict(), os.path.join(folder, "train_depth.pth"))
     torch.save(opt.state_dict(), os.path.join(folder, "adam.pth"))
     if model.use_pose:
         torch.save(model.pose_encoder.state_dict(), os.path.join(folder, "pose_encoder.pth"))
         torch.save(model.pose_decoder.state_dict(), os.path.join(folder, "pose.pth"))
 
 
-def load_latest(out: str, model: Model, opt) -> dict | None:
+def load_latest(out: str, model: Model, opt, ema: WeightAverage | None = None) -> dict | None:
     folder = os.path.join(out, "latest")
     info_path = os.path.join(folder, "edam.json")
     if not os.path.isfile(info_path):
         return None
     info = json.load(open(info_path))
     enc = torch.load(os.path.join(folder, "encoder.pth"), weights_only=False)
-    model.encoder.load_state_dict({k: v for k, v in enc.items() if k not in ("height", "width", "use_stereo")})
-    model.decoder.load_state_dict(torch.load(os.path.join(folder, "depth.pth"), weights_only=False))
+    enc = {k: v for k, v in enc.items() if k not in ("height", "width", "use_stereo")}
+    dec = torch.load(os.path.join(folder, "depth.pth"), weights_only=False)
+    raw_enc, raw_dec = os.path.join(folder, "train_encoder.pth"), os.path.join(folder, "train_depth.pth")
+    if ema:
+        # The folder's export weights are the average; without raw weights (a checkpoint from
+        # a run without --ema) the average starts from them.
+        ema.model.encoder.load_state_dict(enc)
+        ema.model.decoder.load_state_dict(dec)
+    if os.path.isfile(raw_enc) and os.path.isfile(raw_dec):
+        enc = torch.load(raw_enc, weights_only=False)
+        dec = torch.load(raw_dec, weights_only=False)
+    model.encoder.load_state_dict(enc)
+    model.decoder.load_state_dict(dec)
     opt.load_state_dict(torch.load(os.path.join(folder, "adam.pth"), weights_only=False))
     if model.use_pose:
         model.pose_encoder.load_state_dict(torch.load(os.path.join(folder, "pose_encoder.pth"), weights_only=False))
@@ -188,7 +236,11 @@ def main(argv=None) -> None:
                     help="colour augmentation: brightness/contrast/saturation, or also gamma and tint")
     ap.add_argument("--extra-data", action="append", default=[],
                     help="another stereo sequence (e.g. edam synth --stereo-baseline-mm) mixed into training, all its frames")
+    ap.add_argument("--ema", type=float, default=0.0,
+                    help="validate and save an exponential moving average of the weights with this decay (0 = off; e.g. 0.99)")
     args = ap.parse_args(argv)
+    if not (0.0 <= args.ema < 1.0):
+        ap.error(f"--ema {args.ema}: expected a decay in [0, 1)")
 
     torch.manual_seed(args.seed)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -212,7 +264,8 @@ def main(argv=None) -> None:
     model = Model(args.loss, args.encoder_width).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=args.lr)
     state = {"step": 0, "epoch": 0, "history": [], "train_seconds": 0.0, "metres_per_unit": metres_per_unit}
-    info = load_latest(args.out, model, opt)
+    ema = WeightAverage(model, args.ema) if args.ema > 0 else None
+    info = load_latest(args.out, model, opt, ema)
     if info:
         state.update({k: info[k] for k in ("step", "epoch", "history", "train_seconds")})
         print(f"resuming {args.out} at step {state['step']}", file=sys.stderr)
@@ -239,6 +292,8 @@ def main(argv=None) -> None:
             loss.backward()
             opt.step()
             state["step"] += 1
+            if ema:
+                ema.update(model, state["step"])
             if bar:
                 bar.update(1)
                 bar.set_postfix(loss=f"{loss.item():.4f}")
@@ -248,16 +303,16 @@ def main(argv=None) -> None:
             step = state["step"]
             last = step >= args.steps or (args.max_minutes and (now - session_start) > 60 * args.max_minutes)
             if step % args.val_every == 0 or last:
-                metrics = validate(model, val, args.data, metres_per_unit, device)
+                metrics = validate(ema.model if ema else model, val, args.data, metres_per_unit, device)
                 metrics.update({"step": step, "loss": float(loss.item()), "train_seconds": state["train_seconds"]})
                 state["history"].append(metrics)
                 print(json.dumps(metrics), file=sys.stderr)
                 if metrics.get("abs_rel_median", 1e9) < best:
                     best = metrics["abs_rel_median"]
-                    save(args.out, "best", model, opt, args, state)
+                    save(args.out, "best", model, opt, args, state, ema)
                 start = time.time()
             if step % args.save_every == 0 or last:
-                save(args.out, "latest", model, opt, args, state)
+                save(args.out, "latest", model, opt, args, state, ema)
                 start = time.time()
             if last:
                 done = True

@@ -238,3 +238,44 @@ def test_fold_leaves_a_float_model_unchanged_in_output(tmp_path):
     # fold_file raises unless the outputs are identical; with no Q/DQ nothing is folded.
     counts = qdq_fold.fold_file(str(out), str(tmp_path / "g.onnx"))
     assert counts["pads"] == 0 and counts["resizes_quantized"] == 0
+
+
+def test_weight_average_blends_parameters_copies_buffers_and_resumes(tmp_path):
+    import argparse
+
+    from edam_training import train as tr
+
+    torch.manual_seed(0)
+    model = tr.Model("stereo", 0.25)
+    ema = tr.WeightAverage(model, decay=0.9)
+    p0 = next(model.parameters()).detach().clone()
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(1.0)
+        for b in model.buffers():
+            b.fill_(3)
+    # At step 1000 the ramp (1 + t) / (4 + t) is above 0.9: the decay itself applies.
+    ema.update(model, 1000)
+    a = next(ema.model.parameters())
+    assert torch.allclose(a, 0.9 * p0 + 0.1 * (p0 + 1.0), atol=1e-6)
+    assert all(torch.all(b == 3) for b in ema.model.buffers())
+    # Early on the ramp keeps little of the initial weights: d = 2 / 5 at step 1.
+    early = tr.WeightAverage(tr.Model("stereo", 0.25), decay=0.99)
+    q0 = next(early.model.parameters()).detach().clone()
+    early.update(model, 1)
+    d = 2.0 / 5.0
+    assert torch.allclose(next(early.model.parameters()), d * q0 + (1 - d) * next(model.parameters()), atol=1e-6)
+    # A checkpoint holds the average for export and the raw weights for resuming.
+    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+    args = argparse.Namespace(loss="stereo", encoder_width=0.25, train_frames="0:1", val_frames="1:2",
+                              data=str(tmp_path), batch=1, lr=1e-4, height=64, width=96, crop_zoom=1.0,
+                              colour="basic", smoothness=1e-3, extra_data=[], ema=0.9, lr_drop_at=1.0)
+    state = {"step": 1000, "epoch": 0, "metres_per_unit": 0.05, "history": [], "train_seconds": 0.0}
+    tr.save(str(tmp_path), "latest", model, opt, args, state, ema)
+    exported = load_depth(str(tmp_path / "latest"))
+    assert torch.allclose(next(exported.encoder.parameters()), a)
+    model2 = tr.Model("stereo", 0.25)
+    ema2 = tr.WeightAverage(model2, decay=0.9)
+    tr.load_latest(str(tmp_path), model2, torch.optim.Adam(model2.parameters(), lr=1e-4), ema2)
+    assert torch.allclose(next(model2.parameters()), next(model.parameters()))
+    assert torch.allclose(next(ema2.model.parameters()), a)
