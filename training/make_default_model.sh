@@ -21,7 +21,7 @@ py="$root/.venv/bin/python"
 "$root/tools/setup.sh"
 cd "$root/training"
 common=(--data "$data" --loss stereo --height 192 --width 256 --batch 8 --lr 2e-4 --lr-drop-at 1.0
-  --val-every 50 --save-every 50 --threads "${THREADS:-2}")
+  --val-every 50 --save-every 50 --threads "${THREADS:-2}" --ema 0.99)
 if [ "${SPLIT:-A}" = B ]; then
   "$py" -m edam_training.train "${common[@]}" --out "$run/B" --steps 250 --train-frames 250:600 --val-frames 0:200
   exit 0
