@@ -401,9 +401,9 @@ fn lossy_link_and_malformed_messages_are_counted_and_survived() {
         "skipped_not_requested",
         "skipped_no_subscriber",
     ]
-        .iter()
-        .map(|k| counter(&dl, k))
-        .sum::<u64>();
+    .iter()
+    .map(|k| counter(&dl, k))
+    .sum::<u64>();
     let images = counter(&dl, "images");
     assert!(
         counter(&dl, "refused") >= 1
