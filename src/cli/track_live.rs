@@ -38,6 +38,14 @@ pub struct TrackLiveArgs {
     /// Turn the keyframe graph on or off (overrides the parameters).
     #[arg(long)]
     pub graph: Option<bool>,
+    /// Move late depth into the newest tracked frame and make that the keyframe (overrides
+    /// the parameters' `transfer_late_depth`).
+    #[arg(long)]
+    pub transfer_late_depth: Option<bool>,
+    /// The smallest age of late depth that is transferred, seconds (overrides the
+    /// parameters' `transfer_late_depth_min_age_s`).
+    #[arg(long)]
+    pub transfer_min_age_s: Option<f64>,
     /// Track one image in this many (the others are skipped, as an overloaded tracker node
     /// sheds them).
     #[arg(long, default_value_t = 1)]
@@ -59,7 +67,8 @@ pub struct TrackLiveArgs {
     /// Last frame index, inclusive (default: the last frame).
     #[arg(long)]
     pub last: Option<usize>,
-    /// Output trajectory (TUM, the poses the node would publish, as published).
+    /// Output trajectory (TUM, the poses the node would publish, as published, stamped with
+    /// the dataset's frame times).
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Print the summary as JSON.
@@ -115,6 +124,12 @@ pub fn run(args: TrackLiveArgs) -> anyhow::Result<()> {
     if let Some(g) = args.graph {
         node.tracker.graph.enabled = g;
     }
+    if let Some(on) = args.transfer_late_depth {
+        node.transfer_late_depth = on;
+    }
+    if let Some(s) = args.transfer_min_age_s {
+        node.transfer_late_depth_min_age_s = s;
+    }
     node.validate()?;
     let config = node.tracker.clone();
     let seq = open_dataset(
@@ -144,7 +159,11 @@ pub fn run(args: TrackLiveArgs) -> anyhow::Result<()> {
         );
     }
     let stamp_ns = |i: usize| ((i - args.first) as f64 / args.fps * 1e9).round() as i64;
-    let mut core = TrackerCore::new(config.clone(), node.history_frames, 1);
+    let mut core = TrackerCore::new(config.clone(), node.history_frames, 1)
+        .with_late_depth_transfer(
+            node.transfer_late_depth
+                .then_some(node.transfer_late_depth_min_age_s),
+        );
     core.set_camera(seq.camera)?;
     let graph_on = config.graph.enabled && config.graph.on_worker;
     let mut optimiser = graph_on.then(|| GraphOptimiser::new(seq.camera, config.clone()));
@@ -213,7 +232,9 @@ pub fn run(args: TrackLiveArgs) -> anyhow::Result<()> {
                 }
                 summary.poses += 1;
                 poses.push(TimedPose {
-                    timestamp_s: stamp_ns(i) as f64 * 1e-9,
+                    // The dataset's own time, so that the file can be scored against it
+                    // (the tracker runs on the simulated camera clock, `--fps`).
+                    timestamp_s: seq.frames[i].timestamp_s,
                     world_from_camera: t.result.world_from_camera,
                 });
             }

@@ -12,6 +12,7 @@ pub mod onnx;
 pub mod post;
 pub mod refine;
 pub mod stereo;
+pub mod transfer;
 
 use crate::image::{DepthImage, ImageError, Rgb8Image};
 use std::path::PathBuf;

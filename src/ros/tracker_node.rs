@@ -20,6 +20,7 @@ use super::runtime::{
     NodeRuntime, interval, shutdown_signal, time_from_ns, tokio_runtime, wall_ms_since,
 };
 use super::topics::{self, publish};
+use crate::depth::transfer::transfer_depth;
 use crate::geometry::{PinholeCamera, Pose};
 use crate::image::{DepthImage, Rgb8Image};
 use crate::io::trajectory::{TimedPose, TumAppender};
@@ -71,6 +72,15 @@ pub struct TrackerNodeConfig {
     /// `raw`: `sensor_msgs/Image` on `/endoscope/image_raw`; `compressed`: JPEG or PNG
     /// `sensor_msgs/CompressedImage` on `/endoscope/image_raw/compressed` (image_transport).
     pub image_transport: ImageTransport,
+    /// Depth that arrives after its image (the network's latency) is moved into the newest
+    /// tracked frame, which becomes the keyframe (`keyframes_transferred`); off: the late
+    /// frame itself is the keyframe. See [`TrackerCore::with_late_depth_transfer`].
+    pub transfer_late_depth: bool,
+    /// ... only when the depth's frame is at least this much older than the newest tracked
+    /// frame (seconds): across a short latency the late frame's own image is the better
+    /// reference (its depth and image agree exactly; a transferred depth carries the
+    /// relative pose's error into the keyframe).
+    pub transfer_late_depth_min_age_s: f64,
     /// The tracker itself.
     pub tracker: TrackerConfig,
 }
@@ -91,6 +101,9 @@ impl Default for TrackerNodeConfig {
             graph_worker_nice: 10,
             graph_reduce_above_depth_wait_ms: 250.0,
             image_transport: ImageTransport::Raw,
+            // Chosen on Hamlyn frames 0-249 (ARCHITECTURE.md, "Load").
+            transfer_late_depth: true,
+            transfer_late_depth_min_age_s: 0.4,
             // See node_graph_settings.
             tracker: TrackerConfig {
                 graph: node_graph_settings(),
@@ -129,6 +142,14 @@ impl TrackerNodeConfig {
             return Err(bad(
                 "graph_reduce_above_depth_wait_ms",
                 "must be a finite number of milliseconds, at least 0",
+            ));
+        }
+        if !(self.transfer_late_depth_min_age_s.is_finite()
+            && self.transfer_late_depth_min_age_s >= 0.0)
+        {
+            return Err(bad(
+                "transfer_late_depth_min_age_s",
+                "must be a finite number of seconds, at least 0",
             ));
         }
         if !(0..=19).contains(&self.graph_worker_nice) {
@@ -187,6 +208,12 @@ pub enum Outcome {
         /// The frame itself was skipped (overload): its pose is interpolated between the
         /// tracked frames on either side.
         interpolated: bool,
+        /// With late-depth transfer: the stamp (ns) of the newest tracked frame, which the
+        /// depth was moved into and which is the tracker's keyframe. The keyframe sent for
+        /// fusion is still the late frame (`stamp_ns`, its own image and depth, at its own
+        /// pose): its pose updates follow the tracker's keyframe at the fixed offset between
+        /// the two frames. `None`: the late frame itself is the keyframe.
+        transferred_to_ns: Option<i64>,
     },
     /// Not used, and why.
     Dropped(DropReason),
@@ -242,7 +269,16 @@ pub struct TrackerCore {
     next_keyframe_id: u32,
     /// Keyframe id of each keyframe serial of the tracker (bounded by the graph's store), and
     /// the pose of that keyframe last sent (in its `Keyframe` or a `KeyframePoses`).
-    keyframe_ids: std::collections::BTreeMap<u64, (u32, Pose)>,
+    /// With late-depth transfer the frame sent is not the keyframe: the third element is
+    /// `keyframe_from_sent` (else the identity).
+    keyframe_ids: std::collections::BTreeMap<u64, (u32, Pose, Pose)>,
+    /// Late depth is moved into the newest tracked frame, which becomes the keyframe
+    /// ([`TrackerCore::with_late_depth_transfer`]).
+    transfer_late_depth: bool,
+    /// ... when the late frame is at least this much older than the newest (ns).
+    transfer_min_age_ns: i64,
+    /// The newest tracked frame's colour (kept only with `transfer_late_depth`).
+    newest_color: Option<(i64, Rgb8Image)>,
 }
 
 /// A keyframe moved less than this since its last sent pose is not sent again (metres; and
@@ -304,7 +340,24 @@ impl TrackerCore {
             map_epoch,
             next_keyframe_id: 0,
             keyframe_ids: Default::default(),
+            transfer_late_depth: false,
+            transfer_min_age_ns: 0,
+            newest_color: None,
         }
+    }
+
+    /// With `Some(min_age_s)`, depth that arrives for an already tracked frame at least
+    /// `min_age_s` older than the newest tracked frame (the network's latency) is
+    /// moved by the tracked relative pose into the newest tracked frame, and that frame, the
+    /// image the tracker saw last, becomes the keyframe: the frames that follow are aligned
+    /// to a reference as old as the time since the depth arrived, not that plus the
+    /// latency. Off, the late frame itself becomes the keyframe. The transfer is skipped (the
+    /// late frame promoted as before) when either frame was not tracked `Ok` or less than
+    /// half of the depth lands in the newest view.
+    pub fn with_late_depth_transfer(mut self, min_age_s: Option<f64>) -> Self {
+        self.transfer_late_depth = min_age_s.is_some();
+        self.transfer_min_age_ns = min_age_s.map_or(0, |s| (s * 1e9).round() as i64);
+        self
     }
 
     /// The newest keyframe's graph job (keyframe graph on a worker), to send to the worker.
@@ -335,17 +388,19 @@ impl TrackerCore {
         }
         let mut poses = Vec::new();
         for k in &result.correction.keyframe_poses {
-            let Some((id, sent)) = self.keyframe_ids.get_mut(&k.serial) else {
+            let Some((id, sent, keyframe_from_sent)) = self.keyframe_ids.get_mut(&k.serial) else {
                 continue;
             };
-            let d = crate::geometry::lie::se3_log(&(k.world_from_keyframe * sent.inverse()));
+            let now =
+                crate::geometry::lie::renormalised(k.world_from_keyframe * *keyframe_from_sent);
+            let d = crate::geometry::lie::se3_log(&(now * sent.inverse()));
             let (rad, m) = (
                 nalgebra::Vector3::new(d[0], d[1], d[2]).norm(),
-                (k.world_from_keyframe.translation.vector - sent.translation.vector).norm(),
+                (now.translation.vector - sent.translation.vector).norm(),
             );
             if rad > POSE_UPDATE_EPSILON || m > POSE_UPDATE_EPSILON {
-                *sent = k.world_from_keyframe;
-                poses.push((*id, k.world_from_keyframe));
+                *sent = now;
+                poses.push((*id, now));
             }
         }
         // Keyframes that left the graph's store can no longer move.
@@ -358,16 +413,24 @@ impl TrackerCore {
         })
     }
 
-    /// Remembers keyframe `id` (just made, at `pose`) for pose updates.
-    fn note_keyframe(&mut self, id: u32, pose: Pose) {
+    /// Remembers keyframe `id` for pose updates: sent at `pose`, which is the tracker's
+    /// keyframe pose times `keyframe_from_sent` (the identity unless late depth was
+    /// transferred: then the frame sent is the late one, the keyframe the newest).
+    fn note_keyframe(&mut self, id: u32, pose: Pose, keyframe_from_sent: Pose) {
         if let Some(serial) = self.tracker.as_ref().and_then(|t| t.keyframe_serial()) {
-            self.keyframe_ids.insert(serial, (id, pose));
+            self.keyframe_ids
+                .insert(serial, (id, pose, keyframe_from_sent));
         }
     }
 
     /// The current map epoch (keyframes of different epochs are in different map frames).
     pub fn map_epoch(&self) -> u32 {
         self.map_epoch
+    }
+
+    /// The newest tracked frame's stamp and colour, kept with late-depth transfer.
+    pub fn newest_color(&self) -> Option<(i64, &Rgb8Image)> {
+        self.newest_color.as_ref().map(|(s, c)| (*s, c))
     }
 
     /// Whether a map has been anchored in this epoch.
@@ -480,21 +543,58 @@ impl TrackerCore {
             // fusion does not fuse a guess).
             let reanchored = status == TrackingStatus::Lost && !anchoring;
             let pose = if anchoring { Pose::identity() } else { pose };
-            let input = FrameInput {
-                depth_m: Some(depth),
-                ..input
+            // Late-depth transfer: the newest tracked frame, tracked Ok, as is the late one.
+            let transfer = if self.transfer_late_depth && !anchoring && status == TrackingStatus::Ok
+            {
+                match (self.history.back(), self.newest_color.as_ref()) {
+                    (Some(&(s, newest_pose, TrackingStatus::Ok)), Some((cs, newest_color)))
+                        if s == *cs && s > stamp_ns && s - stamp_ns >= self.transfer_min_age_ns =>
+                    {
+                        let newest_from_late = newest_pose.inverse() * pose;
+                        transfer_depth(&camera, depth, &newest_from_late, f64::INFINITY)
+                            .filter(|(_, r)| 2 * r.target_valid >= r.source_valid)
+                            .map(|(d, _)| (s, newest_pose, newest_color, d))
+                    }
+                    _ => None,
+                }
+            } else {
+                None
             };
-            if tracker.promote_keyframe(&input, pose)? {
+            let promoted = match &transfer {
+                Some((s, newest_pose, newest_color, moved)) => {
+                    let input = FrameInput {
+                        // The newest tracked frame's own index.
+                        frame_index: self.frames.saturating_sub(1),
+                        timestamp_s: *s as f64 * 1e-9,
+                        color: newest_color,
+                        depth_m: Some(moved),
+                    };
+                    tracker
+                        .promote_keyframe(&input, *newest_pose)?
+                        .then_some((*s, *newest_pose))
+                }
+                None => {
+                    let input = FrameInput {
+                        depth_m: Some(depth),
+                        ..input
+                    };
+                    tracker
+                        .promote_keyframe(&input, pose)?
+                        .then_some((stamp_ns, pose))
+                }
+            };
+            if let Some((keyframe_stamp_ns, world_from_keyframe)) = promoted {
                 self.anchored = true;
                 let id = self.next_keyframe_id;
                 self.next_keyframe_id += 1;
-                self.note_keyframe(id, pose);
+                self.note_keyframe(id, pose, world_from_keyframe.inverse() * pose);
                 return Ok(Outcome::Promoted {
                     stamp_ns,
                     world_from_camera: pose,
                     keyframe_id: id,
                     reanchored,
                     interpolated,
+                    transferred_to_ns: (keyframe_stamp_ns != stamp_ns).then_some(keyframe_stamp_ns),
                 });
             }
             return Ok(Outcome::Dropped(DropReason::Stale));
@@ -506,7 +606,7 @@ impl TrackerCore {
             self.anchored = true;
             let id = self.next_keyframe_id;
             self.next_keyframe_id += 1;
-            self.note_keyframe(id, result.world_from_camera);
+            self.note_keyframe(id, result.world_from_camera, Pose::identity());
             Some(id)
         } else {
             None
@@ -516,6 +616,15 @@ impl TrackerCore {
         }
         self.history
             .push_back((stamp_ns, result.world_from_camera, result.status));
+        if self.transfer_late_depth {
+            match &mut self.newest_color {
+                Some((s, c)) => {
+                    *s = stamp_ns;
+                    c.clone_from(color);
+                }
+                None => self.newest_color = Some((stamp_ns, color.clone())),
+            }
+        }
         Ok(Outcome::Tracked(Tracked {
             stamp_ns,
             result,
@@ -795,6 +904,7 @@ pub const COUNTERS: &[&str] = &[
     "keyframes",
     "keyframes_from_late_depth",
     "keyframes_interpolated",
+    "keyframes_transferred",
     "keyframes_unsent_no_subscriber",
     "keyframe_pose_updates",
     "keyframe_pose_updates_unsent_no_subscriber",
@@ -845,7 +955,12 @@ async fn run_async(
     // A new process is a new map: the epoch comes from the wall clock so that a restarted
     // tracker never reuses its predecessor's epoch (the fusion node starts a new map on it).
     let epoch0 = (super::runtime::wall_now_ns() / 1_000_000_000) as u32;
-    let mut core = TrackerCore::new(config.tracker.clone(), config.history_frames, epoch0);
+    let mut core = TrackerCore::new(config.tracker.clone(), config.history_frames, epoch0)
+        .with_late_depth_transfer(
+            config
+                .transfer_late_depth
+                .then_some(config.transfer_late_depth_min_age_s),
+        );
     let mut stats = NodeStats::new("tracker");
     stats.declare(COUNTERS);
     stats.set("map_epoch", core.map_epoch());
@@ -1149,11 +1264,15 @@ async fn run_async(
                 keyframe_id,
                 reanchored,
                 interpolated,
+                transferred_to_ns,
             } => {
                 stats.add("keyframes", 1);
                 stats.add("keyframes_from_late_depth", 1);
                 if interpolated {
                     stats.add("keyframes_interpolated", 1);
+                }
+                if transferred_to_ns.is_some() {
+                    stats.add("keyframes_transferred", 1);
                 }
                 if reanchored {
                     stats.add("reanchors", 1);
@@ -1418,6 +1537,85 @@ mod tests {
         core.reset();
         assert_eq!(core.map_epoch(), 6);
         assert!(!core.anchored());
+    }
+
+    #[test]
+    fn late_depth_is_transferred_into_the_newest_frame_when_old_enough() {
+        let cam = camera(160, 128);
+        let plane = TexturedPlane::default();
+        let mut cfg = TrackerConfig {
+            parallel: false,
+            ..TrackerConfig::default()
+        };
+        cfg.keyframe = KeyframePolicy::FixedInterval { every: 3 };
+        let frame = |i: usize| {
+            let p = Pose::from_parts(
+                Translation3::new(0.0004 * i as f64, 0.0, 0.0),
+                UnitQuaternion::identity(),
+            );
+            render(&plane, &cam, &p, 1.0, 0.0)
+        };
+        // Stamps 100 ms apart; transfer when the depth is at least 250 ms old.
+        let stamp = |i: usize| i as i64 * 100_000_000;
+        let mut core = TrackerCore::new(cfg, 10, 1).with_late_depth_transfer(Some(0.25));
+        core.set_camera(cam).unwrap();
+        let (c0, d0) = frame(0);
+        core.rgbd(stamp(0), &c0, &d0).unwrap();
+        for i in 1..=5 {
+            let (c, _) = frame(i);
+            let Outcome::Tracked(t) = core.image(stamp(i), &c).unwrap() else {
+                panic!()
+            };
+            assert_eq!(t.result.status, TrackingStatus::Ok, "{t:?}");
+        }
+        // Depth of frame 4 is 100 ms old: promoted as it is.
+        let (c4, d4) = frame(4);
+        let Outcome::Promoted {
+            stamp_ns,
+            transferred_to_ns,
+            ..
+        } = core.rgbd(stamp(4), &c4, &d4).unwrap()
+        else {
+            panic!()
+        };
+        assert_eq!((stamp_ns, transferred_to_ns), (stamp(4), None));
+        for i in 6..=9 {
+            let (c, _) = frame(i);
+            assert!(matches!(
+                core.image(stamp(i), &c).unwrap(),
+                Outcome::Tracked(_)
+            ));
+        }
+        // Depth of frame 6 is 300 ms old: moved into frame 9, which becomes the tracker's
+        // keyframe; the keyframe sent is still frame 6, at frame 6's pose.
+        let (c6, d6) = frame(6);
+        let Outcome::Promoted {
+            stamp_ns,
+            world_from_camera,
+            transferred_to_ns,
+            ..
+        } = core.rgbd(stamp(6), &c6, &d6).unwrap()
+        else {
+            panic!("not promoted")
+        };
+        assert_eq!((stamp_ns, transferred_to_ns), (stamp(6), Some(stamp(9))));
+        assert!(
+            (world_from_camera.translation.x - 0.0024).abs() < 2e-4,
+            "{world_from_camera:?}"
+        );
+        let (_, &(_, _, keyframe_from_sent)) = core.keyframe_ids.last_key_value().unwrap();
+        assert!(
+            (keyframe_from_sent.translation.x + 0.0012).abs() < 2e-4,
+            "{keyframe_from_sent:?}"
+        );
+        // The next frame is tracked against frame 9.
+        let (c10, _) = frame(10);
+        let Outcome::Tracked(t) = core.image(stamp(10), &c10).unwrap() else {
+            panic!()
+        };
+        assert_eq!(t.result.status, TrackingStatus::Ok);
+        assert_eq!(t.result.keyframe_index, Some(9));
+        assert!((t.result.world_from_camera.translation.x - 0.004).abs() < 2e-4);
     }
 
     #[test]
