@@ -1,9 +1,13 @@
 //! Pre- and post-processing of the depth network on a 640x480 frame (issue 5 target: both
 //! together at most 5 ms): black-border mask, resize to the 320x256 input tensor, and the
-//! disparity-to-metric-depth upsampling. `cargo bench --bench depth_pre`.
+//! disparity-to-metric-depth upsampling; and the late-depth transfer into the newest frame
+//! that the tracker node runs on its own thread (`depth::transfer`). `cargo bench --bench
+//! depth_pre`.
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use edam::depth::post::{DepthPostParams, depth_from_disparity};
+use edam::depth::transfer::transfer_depth;
+use edam::geometry::{PinholeCamera, Pose};
 use edam::image::{BlackBorderParams, Image, Rgb8Image, black_border_mask, resize_bilinear_rgb};
 
 /// A textured 640x480 frame with a 35-pixel black border on the left and rounded dark
@@ -50,6 +54,26 @@ fn bench(c: &mut Criterion) {
     black_border_mask(&f, &params, &mut mask);
     c.bench_function("depth_from_disparity 320x256 -> 640x480", |b| {
         b.iter(|| depth_from_disparity(&disp, 320, 256, &post, Some(&mask), &mut depth))
+    });
+    // A slanted surface 30-60 mm away, moved into a camera 2 mm and 2 degrees away (about
+    // what 0.5 s of Hamlyn's motion is).
+    let camera = PinholeCamera::new(383.0, 383.0, 320.0, 240.0, 640, 480).expect("camera");
+    let mut slanted = Image::new(640, 480, 0.0f32);
+    for y in 0..480 {
+        for x in 0..640 {
+            slanted.set(
+                x,
+                y,
+                0.03 + 0.03 * x as f32 / 640.0 + 0.005 * y as f32 / 480.0,
+            );
+        }
+    }
+    let moved = Pose::new(
+        nalgebra::Vector3::new(0.002, -0.001, 0.001),
+        nalgebra::Vector3::new(0.02, -0.03, 0.01),
+    );
+    c.bench_function("transfer_depth 640x480", |b| {
+        b.iter(|| transfer_depth(&camera, &slanted, &moved, f64::INFINITY))
     });
 }
 

@@ -9,18 +9,20 @@
 //! the network's.
 //!
 //! Forward warping with a z-buffer: every valid source pixel is moved to 3D, into the target
-//! camera, projected, and written to the pixels around its projection (the bilinear
-//! footprint, so that moving closer, which spreads the pixels apart by up to 2x, leaves no
-//! cracks); the nearest surface wins. Pixels nothing lands on (disocclusions and the part of
+//! camera, projected, and written to its nearest pixel; the nearest surface wins, and among
+//! splats of one surface the one projected closest to the pixel centre. The one-pixel cracks
+//! that moving closer leaves (the pixels spread apart) are then filled from their neighbours.
+//! (Writing each splat to the four pixels around it instead, the bilinear footprint, needs no
+//! filling but took 13 ms per 640x480 frame against this one's; `cargo bench --bench
+//! depth_pre`.) Pixels nothing lands on (disocclusions and the part of
 //! the target view the source did not see) are NaN, invalid as everywhere in edam.
 
 use crate::geometry::{PinholeCamera, Pose};
 use crate::image::DepthImage;
-use nalgebra::Point3;
 
 /// Depths within this fraction of each other are one surface for the z-buffer; a splat
 /// nearer than that hides what is behind it.
-const SAME_SURFACE: f64 = 0.01;
+const SAME_SURFACE: f32 = 0.01;
 
 /// What [`transfer_depth`] did.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -44,48 +46,23 @@ pub fn transfer_depth(
     if source_depth_m.size() != (camera.width, camera.height) {
         return None;
     }
-    let (w, h) = (camera.width, camera.height);
-    let mut out = DepthImage::new(w, h, f32::INFINITY);
-    // Squared distance of the written value's projection to the pixel centre: among splats of
-    // one surface (depths within SAME_SURFACE) the closest projection wins, so that a slanted
-    // surface keeps its own depth at each pixel instead of its nearest neighbour's.
-    let mut dist2 = vec![f64::INFINITY; (w * h) as usize];
-    let mut source_valid = 0usize;
-    for y in 0..h {
-        for x in 0..w {
-            let z = source_depth_m.get(x, y) as f64;
-            if !(z.is_finite() && z > 0.0 && z < max_depth_m) {
-                continue;
-            }
-            source_valid += 1;
-            let p = target_from_source * Point3::from(camera.unproject(x as f64, y as f64, z));
-            let z_t = p.z;
-            if !(z_t > 0.0 && z_t < max_depth_m) {
-                continue;
-            }
-            let Some(uv) = camera.project(&p.coords) else {
-                continue;
-            };
-            // The four pixels around the projection (pixel centres at integers).
-            let (u0, v0) = (uv.x.floor(), uv.y.floor());
-            for (du, dv) in [(0.0, 0.0), (1.0, 0.0), (0.0, 1.0), (1.0, 1.0)] {
-                let (u, v) = (u0 + du, v0 + dv);
-                if u < 0.0 || v < 0.0 || u >= w as f64 || v >= h as f64 {
-                    continue;
-                }
-                let d2 = (uv.x - u).powi(2) + (uv.y - v).powi(2);
-                let (u, v) = (u as u32, v as u32);
-                let i = (v * w + u) as usize;
-                let current = out.get(u, v) as f64;
-                let in_front = z_t < current * (1.0 - SAME_SURFACE);
-                let same_surface = (z_t - current).abs() <= current * SAME_SURFACE;
-                if in_front || (same_surface && d2 < dist2[i]) {
-                    out.set(u, v, z_t as f32);
-                    dist2[i] = d2;
-                }
-            }
+    let h = camera.height;
+    let warp = Warp::new(camera, target_from_source, max_depth_m);
+    // Two bands of source rows on two threads, each with its own z-buffer, then merged by
+    // the same rule (10 -> ms per 640x480 frame on one thread; `cargo bench --bench
+    // depth_pre`): the tracker node runs this between two images.
+    let mid = h / 2;
+    let ((mut out, dist2, valid_a), (out_b, dist2_b, valid_b)) = rayon::join(
+        || warp.splat(source_depth_m, 0..mid),
+        || warp.splat(source_depth_m, mid..h),
+    );
+    for (i, (&z, &d2)) in out_b.data().iter().zip(&dist2_b).enumerate() {
+        if z.is_finite() && wins(z, d2, out.data()[i], dist2[i]) {
+            out.data_mut()[i] = z;
         }
     }
+    let source_valid = valid_a + valid_b;
+    fill_cracks(&mut out);
     let mut target_valid = 0usize;
     for z in out.data_mut() {
         if z.is_finite() {
@@ -101,6 +78,143 @@ pub fn transfer_depth(
             target_valid,
         },
     ))
+}
+
+/// Whether a splat at depth `z`, projected `d2` (squared pixels) from the pixel centre,
+/// replaces the value `current` written from `current_d2`: nearer surfaces hide farther ones;
+/// within one surface the closer projection wins.
+#[inline]
+fn wins(z: f32, d2: f32, current: f32, current_d2: f32) -> bool {
+    let in_front = z < current * (1.0 - SAME_SURFACE);
+    let same_surface = (z - current).abs() <= current * SAME_SURFACE;
+    in_front || (same_surface && d2 < current_d2)
+}
+
+/// The per-frame constants of the warp.
+struct Warp {
+    /// Rotation target_from_source.
+    r: nalgebra::Matrix3<f64>,
+    /// Its first column.
+    r0: nalgebra::Vector3<f64>,
+    /// Translation target_from_source.
+    t: nalgebra::Vector3<f64>,
+    camera: PinholeCamera,
+    max_depth_m: f64,
+}
+
+impl Warp {
+    fn new(camera: &PinholeCamera, target_from_source: &Pose, max_depth_m: f64) -> Self {
+        let r = target_from_source
+            .rotation
+            .to_rotation_matrix()
+            .into_inner();
+        Self {
+            r,
+            r0: r.column(0).into_owned(),
+            t: target_from_source.translation.vector,
+            camera: *camera,
+            max_depth_m,
+        }
+    }
+
+    /// Splats the source rows `rows` into a fresh z-buffer (infinity: empty) with each
+    /// value's squared distance to its pixel centre; also returns the valid source pixels.
+    ///
+    /// The moved point of pixel (x, y) at depth z is z * (ray_y + a_x * r0) + t, with
+    /// a_x = (x - cx) / fx and ray_y = R (0, (y - cy) / fy, 1): a few multiply-adds and one
+    /// division per pixel.
+    fn splat(
+        &self,
+        source: &DepthImage,
+        rows: std::ops::Range<u32>,
+    ) -> (DepthImage, Vec<f32>, usize) {
+        let c = &self.camera;
+        let (w, h) = (c.width, c.height);
+        let (wu, hu) = (w as usize, h as usize);
+        let mut out = DepthImage::new(w, h, f32::INFINITY);
+        let mut dist2 = vec![f32::INFINITY; wu * hu];
+        let (wf, hf) = (w as f64 - 0.5, h as f64 - 0.5);
+        let mut valid = 0usize;
+        for y in rows {
+            let ray_y = self.r * nalgebra::Vector3::new(0.0, (y as f64 - c.cy) / c.fy, 1.0);
+            for (x, &zs) in source.row(y).iter().enumerate() {
+                let z = zs as f64;
+                if !(z.is_finite() && z > 0.0 && z < self.max_depth_m) {
+                    continue;
+                }
+                valid += 1;
+                let a = (x as f64 - c.cx) / c.fx;
+                let p = (ray_y + self.r0 * a) * z + self.t;
+                if !(p.z > 0.0 && p.z < self.max_depth_m) {
+                    continue;
+                }
+                let inv_z = 1.0 / p.z;
+                let (u, v) = (c.fx * p.x * inv_z + c.cx, c.fy * p.y * inv_z + c.cy);
+                // The nearest pixel (centres at integers; `as` truncates, u + 0.5 >= 0 here).
+                if !(u >= -0.5 && v >= -0.5 && u < wf && v < hf) {
+                    continue;
+                }
+                let (pu, pv) = ((u + 0.5) as usize, (v + 0.5) as usize);
+                let d2 = ((u - pu as f64).powi(2) + (v - pv as f64).powi(2)) as f32;
+                let i = pv * wu + pu;
+                let z_t = p.z as f32;
+                if wins(z_t, d2, out.data()[i], dist2[i]) {
+                    out.data_mut()[i] = z_t;
+                    dist2[i] = d2;
+                }
+            }
+        }
+        (out, dist2, valid)
+    }
+}
+
+/// Fills the one-pixel cracks that nearest-pixel splatting leaves where the view is
+/// magnified (moving closer spreads the source pixels apart): a pixel nothing landed on that
+/// has at least 4 of its 8 neighbours valid gets their mean when they are one surface, else
+/// the farthest of them (what a disocclusion uncovers is the background). Reads the splatted
+/// image only, so a filled pixel does not spread.
+fn fill_cracks(depth: &mut DepthImage) {
+    let (w, h) = (depth.width() as usize, depth.height() as usize);
+    let mut fills = Vec::new();
+    let d = depth.data();
+    for y in 1..h.saturating_sub(1) {
+        for x in 1..w.saturating_sub(1) {
+            if d[y * w + x].is_finite() {
+                continue;
+            }
+            let (mut n, mut sum, mut lo, mut hi) = (0u32, 0.0f32, f32::INFINITY, 0.0f32);
+            for (dx, dy) in [
+                (-1i64, -1i64),
+                (0, -1),
+                (1, -1),
+                (-1, 0),
+                (1, 0),
+                (-1, 1),
+                (0, 1),
+                (1, 1),
+            ] {
+                let z = d[(y as i64 + dy) as usize * w + (x as i64 + dx) as usize];
+                if z.is_finite() {
+                    n += 1;
+                    sum += z;
+                    lo = lo.min(z);
+                    hi = hi.max(z);
+                }
+            }
+            if n >= 4 {
+                let z = if hi - lo <= lo * SAME_SURFACE {
+                    sum / n as f32
+                } else {
+                    hi
+                };
+                fills.push((y * w + x, z));
+            }
+        }
+    }
+    let d = depth.data_mut();
+    for (i, z) in fills {
+        d[i] = z;
+    }
 }
 
 #[cfg(test)]
