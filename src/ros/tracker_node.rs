@@ -1765,6 +1765,83 @@ mod tests {
         assert!(core.adopt(stale).is_none());
     }
 
+    #[test]
+    fn pose_updates_of_a_transferred_keyframe_are_the_late_frames_pose() {
+        let cam = camera(128, 96);
+        let plane = TexturedPlane::default();
+        let mut cfg = TrackerConfig {
+            parallel: false,
+            ..TrackerConfig::default()
+        };
+        cfg.graph.enabled = true;
+        cfg.graph.on_worker = true;
+        cfg.keyframe = KeyframePolicy::FixedInterval { every: 3 };
+        let truth = |i: usize| {
+            Pose::from_parts(
+                Translation3::new(0.0003 * i as f64, 0.0001 * i as f64, 0.0),
+                UnitQuaternion::identity(),
+            )
+        };
+        let stamp = |i: usize| i as i64 * 100_000_000;
+        let mut core = TrackerCore::new(cfg.clone(), 30, 1).with_late_depth_transfer(Some(0.25));
+        core.set_camera(cam).unwrap();
+        let mut optimiser = crate::tracking::GraphOptimiser::new(cam, cfg);
+        let mut late: Vec<(u32, usize)> = Vec::new();
+        let mut updates: Vec<(u32, Pose)> = Vec::new();
+        for i in 0..24usize {
+            let (c, d) = render(&plane, &cam, &truth(i), 1.0, 0.0);
+            if i == 0 {
+                core.rgbd(stamp(0), &c, &d).unwrap();
+            } else {
+                core.image(stamp(i), &c).unwrap();
+            }
+            // Depth of the frame 4 back arrives after every fourth image: 400 ms late.
+            if i >= 4 && i % 4 == 0 {
+                let (cl, dl) = render(&plane, &cam, &truth(i - 4), 1.0, 0.0);
+                if let Outcome::Promoted {
+                    keyframe_id,
+                    transferred_to_ns: Some(to),
+                    ..
+                } = core.rgbd(stamp(i - 4), &cl, &dl).unwrap()
+                {
+                    assert_eq!(to, stamp(i));
+                    late.push((keyframe_id, i - 4));
+                }
+            }
+            if let Some(job) = core.take_graph_job() {
+                let (correction, pyramid) = optimiser.run(job.job, usize::MAX);
+                let r = WorkerResult {
+                    map_epoch: job.map_epoch,
+                    correction,
+                    pyramid,
+                    job_ms: 0.0,
+                    reduced: false,
+                    backlog: 1,
+                };
+                updates.extend(core.adopt(r).expect("same map").poses);
+            }
+        }
+        assert!(late.len() >= 3, "{late:?}");
+        // Every update of a transferred keyframe puts it where its late frame was, not where
+        // the tracker's keyframe (the newest frame, 1.3 mm further) is. (Without the offset
+        // the first one was 1.24 mm away.)
+        let mut checked = 0;
+        for (id, pose) in &updates {
+            if let Some(&(_, frame)) = late.iter().find(|(k, _)| k == id) {
+                let err = (pose.translation.vector - truth(frame).translation.vector).norm();
+                assert!(
+                    err < 2e-4,
+                    "keyframe {id} (frame {frame}) updated {err} m away"
+                );
+                checked += 1;
+            }
+        }
+        assert!(
+            checked >= 1,
+            "no update of a transferred keyframe: {updates:?}"
+        );
+    }
+
     /// As in the live pipeline: images tracked, depth for an older frame promoted, graph
     /// corrections adopted a few frames late. Poses stay valid and tracking is not lost.
     #[test]
