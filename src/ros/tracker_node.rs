@@ -428,6 +428,11 @@ impl TrackerCore {
         self.map_epoch
     }
 
+    /// The newest tracked frame's stamp.
+    pub fn newest_stamp_ns(&self) -> Option<i64> {
+        self.last_stamp_ns
+    }
+
     /// The newest tracked frame's stamp and colour, kept with late-depth transfer.
     pub fn newest_color(&self) -> Option<(i64, &Rgb8Image)> {
         self.newest_color.as_ref().map(|(s, c)| (*s, c))
@@ -1273,6 +1278,12 @@ async fn run_async(
                 }
                 if transferred_to_ns.is_some() {
                     stats.add("keyframes_transferred", 1);
+                }
+                // How far behind the newest tracked image the depth's own frame is (what
+                // `transfer_late_depth_min_age_s` is compared with): the baseline a late
+                // keyframe would leave, which the depth node's wait alone does not show.
+                if let Some(newest) = core.newest_stamp_ns() {
+                    stats.latency("late_depth_age", (newest - s) as f64 * 1e-6);
                 }
                 if reanchored {
                     stats.add("reanchors", 1);

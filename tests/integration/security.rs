@@ -521,14 +521,47 @@ mod secure {
             .unwrap_or_else(|| panic!("no record report\n{context}"));
         let poses = report["counts"]["/edam/pose"].as_u64().unwrap_or(0);
         eprintln!("secure recorder: {report}");
-        // Every image the tracker tracked gave a pose that reached the recorder (the first
-        // few initialise, and a busy CPU makes it skip some: it counts them).
+        // Every pose the tracker published once the recorder's secure handshake was done
+        // reached it: the poses in the bag are the tracker's trajectory from the first one
+        // recorded on, none missing. (The handshake can finish after the first poses: CI once
+        // recorded 54 of 58, the 4 missing ones being, by this check's design, the first.)
         let images = counter(&launch_log, "tracker", "images").unwrap_or(0);
-        let not_tracked = counter(&launch_log, "tracker", "images_skipped_overload").unwrap_or(0)
-            + counter(&launch_log, "tracker", "initialising").unwrap_or(0);
+        let recorded_s: Vec<f64> = {
+            let mut reader = edam::io::bag::BagReader::open(dir.path().join("bag"))
+                .unwrap_or_else(|e| panic!("the secure bag: {e}\n{context}"));
+            let topics = ["/edam/pose".to_string()];
+            reader
+                .messages(Some(&topics))
+                .expect("bag messages")
+                .map(|m| {
+                    let m = m.expect("bag message");
+                    let pose: edam::msgs::PoseStamped =
+                        edam::msgs::cdr::decode(&m.data, "/edam/pose").expect("a pose");
+                    pose.header.stamp.sec as f64 + pose.header.stamp.nanosec as f64 * 1e-9
+                })
+                .collect()
+        };
+        let published_s: Vec<f64> = std::fs::read_to_string(dir.path().join("traj.txt"))
+            .expect("the tracker's trajectory")
+            .lines()
+            .filter(|l| !l.starts_with('#') && !l.trim().is_empty())
+            .map(|l| l.split_whitespace().next().unwrap().parse().unwrap())
+            .collect();
+        let first = recorded_s.iter().copied().fold(f64::INFINITY, f64::min);
+        let late_match = published_s.iter().filter(|&&t| t < first - 1e-4).count();
+        let missing: Vec<f64> = published_s
+            .iter()
+            .copied()
+            .filter(|&t| t >= first - 1e-4 && !recorded_s.iter().any(|&r| (r - t).abs() < 1e-4))
+            .collect();
         assert!(
-            poses >= 10 && (poses + not_tracked) as usize >= FRAMES - 3,
-            "{poses} poses recorded, {not_tracked} images not tracked\n{context}"
+            poses >= 10
+                && poses as usize == recorded_s.len()
+                && missing.is_empty()
+                && late_match <= 10,
+            "{poses} poses recorded of {} published; {late_match} before the recorder matched; \
+             missing after that: {missing:?}\n{context}",
+            published_s.len()
         );
         // The tracker saw the camera's images only, none of the intruder's.
         assert!(injected > 10, "the intruder wrote {injected}");
