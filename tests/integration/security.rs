@@ -527,7 +527,7 @@ mod secure {
         // recorded 54 of 58, the 4 missing ones being, by this check's design, the first.)
         let images = counter(&launch_log, "tracker", "images").unwrap_or(0);
         let recorded_s: Vec<f64> = {
-            let mut reader = edam::io::bag::BagReader::open(dir.path().join("bag"))
+            let mut reader = edam::io::bag::BagReader::open(&dir.path().join("bag"))
                 .unwrap_or_else(|e| panic!("the secure bag: {e}\n{context}"));
             let topics = ["/edam/pose".to_string()];
             reader
