@@ -11,7 +11,8 @@
 #
 #   training/make_default_model.sh [RUN_DIR]
 #
-# Environment: THREADS (2), HAMLYN (the data folder), SPLIT (A, default, or B). Rerunning
+# Environment: THREADS (2), HAMLYN (the data folder), SPLIT (A, default, or B), EMA (0: off,
+# the shipped model's recipe; 0.99: the moving average of models/README.md, not shipped). Rerunning
 # continues the runs in RUN_DIR (resumable per stage).
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
@@ -21,7 +22,7 @@ py="$root/.venv/bin/python"
 "$root/tools/setup.sh"
 cd "$root/training"
 common=(--data "$data" --loss stereo --height 192 --width 256 --batch 8 --lr 2e-4 --lr-drop-at 1.0
-  --val-every 50 --save-every 50 --threads "${THREADS:-2}" --ema 0.99)
+  --val-every 50 --save-every 50 --threads "${THREADS:-2}" --ema "${EMA:-0}")
 if [ "${SPLIT:-A}" = B ]; then
   "$py" -m edam_training.train "${common[@]}" --out "$run/B" --steps 250 --train-frames 250:600 --val-frames 0:200
   exit 0
