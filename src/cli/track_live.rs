@@ -159,11 +159,7 @@ pub fn run(args: TrackLiveArgs) -> anyhow::Result<()> {
         );
     }
     let stamp_ns = |i: usize| ((i - args.first) as f64 / args.fps * 1e9).round() as i64;
-    let mut core = TrackerCore::new(config.clone(), node.history_frames, 1)
-        .with_late_depth_transfer(
-            node.transfer_late_depth
-                .then_some(node.transfer_late_depth_min_age_s),
-        );
+    let mut core = TrackerCore::for_node(&node, 1);
     core.set_camera(seq.camera)?;
     let graph_on = config.graph.enabled && config.graph.on_worker;
     let mut optimiser = graph_on.then(|| GraphOptimiser::new(seq.camera, config.clone()));
@@ -246,18 +242,7 @@ pub fn run(args: TrackLiveArgs) -> anyhow::Result<()> {
             in_flight = Some((i + 1, i + 1 + args.depth_latency_frames));
         }
         if let (Some(opt), Some(job)) = (optimiser.as_mut(), core.take_graph_job()) {
-            let (correction, pyramid) = opt.run(job.job, usize::MAX);
-            corrections.push_back((
-                i + args.graph_latency_frames,
-                WorkerResult {
-                    map_epoch: job.map_epoch,
-                    correction,
-                    pyramid,
-                    job_ms: 0.0,
-                    reduced: false,
-                    backlog: 1,
-                },
-            ));
+            corrections.push_back((i + args.graph_latency_frames, job.run_inline(opt)));
         }
     }
     bar.finish_and_clear();

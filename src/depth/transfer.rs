@@ -13,8 +13,8 @@
 //! splats of one surface the one projected closest to the pixel centre. The one-pixel cracks
 //! that moving closer leaves (the pixels spread apart) are then filled from their neighbours.
 //! (Writing each splat to the four pixels around it instead, the bilinear footprint, needs no
-//! filling but took 13 ms per 640x480 frame against this one's; `cargo bench --bench
-//! depth_pre`.) Pixels nothing lands on (disocclusions and the part of
+//! filling but took 13 ms per 640x480 frame on one thread, against 10 ms for this; `cargo
+//! bench --bench depth_pre`, session 10.) Pixels nothing lands on (disocclusions and the part of
 //! the target view the source did not see) are NaN, invalid as everywhere in edam.
 
 use crate::geometry::{PinholeCamera, Pose};
@@ -49,8 +49,8 @@ pub fn transfer_depth(
     let h = camera.height;
     let warp = Warp::new(camera, target_from_source, max_depth_m);
     // Two bands of source rows on two threads, each with its own z-buffer, then merged by
-    // the same rule (10 -> ms per 640x480 frame on one thread; `cargo bench --bench
-    // depth_pre`): the tracker node runs this between two images.
+    // the same rule (10 ms per 640x480 frame on one thread, 4.8 ms on two; `cargo bench
+    // --bench depth_pre`): the tracker node runs this between two images.
     let mid = h / 2;
     let ((mut out, dist2, valid_a), (out_b, dist2_b, valid_b)) = rayon::join(
         || warp.splat(source_depth_m, 0..mid),

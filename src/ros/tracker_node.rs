@@ -272,13 +272,13 @@ pub struct TrackerCore {
     /// With late-depth transfer the frame sent is not the keyframe: the third element is
     /// `keyframe_from_sent` (else the identity).
     keyframe_ids: std::collections::BTreeMap<u64, (u32, Pose, Pose)>,
-    /// Late depth is moved into the newest tracked frame, which becomes the keyframe
-    /// ([`TrackerCore::with_late_depth_transfer`]).
-    transfer_late_depth: bool,
-    /// ... when the late frame is at least this much older than the newest (ns).
-    transfer_min_age_ns: i64,
-    /// The newest tracked frame's colour (kept only with `transfer_late_depth`).
-    newest_color: Option<(i64, Rgb8Image)>,
+    /// Late depth at least this much older than the newest tracked frame (ns) is moved into
+    /// that frame, which becomes the keyframe ([`TrackerCore::with_late_depth_transfer`]);
+    /// `None`: never.
+    transfer_min_age_ns: Option<i64>,
+    /// The newest tracked frame's colour, whose stamp is `last_stamp_ns` (kept only with the
+    /// transfer on).
+    newest_color: Option<Rgb8Image>,
 }
 
 /// A keyframe moved less than this since its last sent pose is not sent again (metres; and
@@ -297,6 +297,22 @@ pub struct WorkerJob {
     pub job: crate::tracking::GraphJob,
     /// Run it with the previous-keyframe alignment only (the CPU is short).
     pub reduced: bool,
+}
+
+impl WorkerJob {
+    /// Runs the whole job here and now, on the caller's thread, with `optimiser` (the graph
+    /// without a worker: `edam track-live` and tests). `job_ms` is 0 and the backlog 1.
+    pub fn run_inline(self, optimiser: &mut crate::tracking::GraphOptimiser) -> WorkerResult {
+        let (correction, pyramid) = optimiser.run(self.job, usize::MAX);
+        WorkerResult {
+            map_epoch: self.map_epoch,
+            correction,
+            pyramid,
+            job_ms: 0.0,
+            reduced: false,
+            backlog: 1,
+        }
+    }
 }
 
 /// What the worker hands back.
@@ -340,10 +356,18 @@ impl TrackerCore {
             map_epoch,
             next_keyframe_id: 0,
             keyframe_ids: Default::default(),
-            transfer_late_depth: false,
-            transfer_min_age_ns: 0,
+            transfer_min_age_ns: None,
             newest_color: None,
         }
+    }
+
+    /// The core the tracker node runs with `node`'s parameters (the tracker, the history,
+    /// the late-depth transfer), starting in map epoch `map_epoch`.
+    pub fn for_node(node: &TrackerNodeConfig, map_epoch: u32) -> Self {
+        Self::new(node.tracker.clone(), node.history_frames, map_epoch).with_late_depth_transfer(
+            node.transfer_late_depth
+                .then_some(node.transfer_late_depth_min_age_s),
+        )
     }
 
     /// With `Some(min_age_s)`, depth that arrives for an already tracked frame at least
@@ -355,8 +379,7 @@ impl TrackerCore {
     /// late frame promoted as before) when either frame was not tracked `Ok` or less than
     /// half of the depth lands in the newest view.
     pub fn with_late_depth_transfer(mut self, min_age_s: Option<f64>) -> Self {
-        self.transfer_late_depth = min_age_s.is_some();
-        self.transfer_min_age_ns = min_age_s.map_or(0, |s| (s * 1e9).round() as i64);
+        self.transfer_min_age_ns = min_age_s.map(|s| (s * 1e9).round() as i64);
         self
     }
 
@@ -435,7 +458,7 @@ impl TrackerCore {
 
     /// The newest tracked frame's stamp and colour, kept with late-depth transfer.
     pub fn newest_color(&self) -> Option<(i64, &Rgb8Image)> {
-        self.newest_color.as_ref().map(|(s, c)| (*s, c))
+        self.last_stamp_ns.zip(self.newest_color.as_ref())
     }
 
     /// Whether a map has been anchored in this epoch.
@@ -549,12 +572,17 @@ impl TrackerCore {
             let reanchored = status == TrackingStatus::Lost && !anchoring;
             let pose = if anchoring { Pose::identity() } else { pose };
             // Late-depth transfer: the newest tracked frame, tracked Ok, as is the late one.
-            let transfer = if self.transfer_late_depth && !anchoring && status == TrackingStatus::Ok
-            {
-                match (self.history.back(), self.newest_color.as_ref()) {
-                    (Some(&(s, newest_pose, TrackingStatus::Ok)), Some((cs, newest_color)))
-                        if s == *cs && s > stamp_ns && s - stamp_ns >= self.transfer_min_age_ns =>
-                    {
+            let transfer = if !anchoring && status == TrackingStatus::Ok {
+                match (
+                    self.history.back(),
+                    self.newest_color.as_ref(),
+                    self.transfer_min_age_ns,
+                ) {
+                    (
+                        Some(&(s, newest_pose, TrackingStatus::Ok)),
+                        Some(newest_color),
+                        Some(min_age),
+                    ) if s > stamp_ns && s - stamp_ns >= min_age => {
                         let newest_from_late = newest_pose.inverse() * pose;
                         transfer_depth(&camera, depth, &newest_from_late, f64::INFINITY)
                             .filter(|(_, r)| 2 * r.target_valid >= r.source_valid)
@@ -621,13 +649,10 @@ impl TrackerCore {
         }
         self.history
             .push_back((stamp_ns, result.world_from_camera, result.status));
-        if self.transfer_late_depth {
+        if self.transfer_min_age_ns.is_some() {
             match &mut self.newest_color {
-                Some((s, c)) => {
-                    *s = stamp_ns;
-                    c.clone_from(color);
-                }
-                None => self.newest_color = Some((stamp_ns, color.clone())),
+                Some(c) => c.clone_from(color),
+                None => self.newest_color = Some(color.clone()),
             }
         }
         Ok(Outcome::Tracked(Tracked {
@@ -960,12 +985,7 @@ async fn run_async(
     // A new process is a new map: the epoch comes from the wall clock so that a restarted
     // tracker never reuses its predecessor's epoch (the fusion node starts a new map on it).
     let epoch0 = (super::runtime::wall_now_ns() / 1_000_000_000) as u32;
-    let mut core = TrackerCore::new(config.tracker.clone(), config.history_frames, epoch0)
-        .with_late_depth_transfer(
-            config
-                .transfer_late_depth
-                .then_some(config.transfer_late_depth_min_age_s),
-        );
+    let mut core = TrackerCore::for_node(&config, epoch0);
     let mut stats = NodeStats::new("tracker");
     stats.declare(COUNTERS);
     stats.set("map_epoch", core.map_epoch());
@@ -1748,15 +1768,7 @@ mod tests {
             ids.extend(t.keyframe_id);
             if let Some(job) = core.take_graph_job() {
                 assert_eq!(job.map_epoch, 7);
-                let (correction, pyramid) = optimiser.run(job.job, usize::MAX);
-                results.push(WorkerResult {
-                    map_epoch: job.map_epoch,
-                    correction,
-                    pyramid,
-                    job_ms: 0.0,
-                    reduced: false,
-                    backlog: 1,
-                });
+                results.push(job.run_inline(&mut optimiser));
             }
             // Adopted one frame late, as from a worker.
             if results.len() > 1 {
@@ -1820,15 +1832,7 @@ mod tests {
                 }
             }
             if let Some(job) = core.take_graph_job() {
-                let (correction, pyramid) = optimiser.run(job.job, usize::MAX);
-                let r = WorkerResult {
-                    map_epoch: job.map_epoch,
-                    correction,
-                    pyramid,
-                    job_ms: 0.0,
-                    reduced: false,
-                    backlog: 1,
-                };
+                let r = job.run_inline(&mut optimiser);
                 updates.extend(core.adopt(r).expect("same map").poses);
             }
         }
@@ -1902,18 +1906,7 @@ mod tests {
                 }
             }
             if let Some(job) = core.take_graph_job() {
-                let (correction, pyramid) = optimiser.run(job.job, usize::MAX);
-                results.push((
-                    i + 4,
-                    WorkerResult {
-                        map_epoch: job.map_epoch,
-                        correction,
-                        pyramid,
-                        job_ms: 0.0,
-                        reduced: false,
-                        backlog: 1,
-                    },
-                ));
+                results.push((i + 4, job.run_inline(&mut optimiser)));
             }
             while results.first().is_some_and(|(due, _)| *due <= i) {
                 let (_, r) = results.remove(0);
