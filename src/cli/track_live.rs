@@ -46,6 +46,15 @@ pub struct TrackLiveArgs {
     /// parameters' `transfer_late_depth_min_age_s`).
     #[arg(long)]
     pub transfer_min_age_s: Option<f64>,
+    /// Make a keyframe of the newest frame tracked `Ok`, with the keyframe's depth carried
+    /// into it, when no depth came for a while (overrides the parameters'
+    /// `carry_keyframe_depth`).
+    #[arg(long)]
+    pub carry_keyframe_depth: Option<bool>,
+    /// ... after this many seconds without depth (overrides the parameters'
+    /// `carry_keyframe_depth_after_s`).
+    #[arg(long)]
+    pub carry_after_s: Option<f64>,
     /// Track one image in this many (the others are skipped, as an overloaded tracker node
     /// sheds them).
     #[arg(long, default_value_t = 1)]
@@ -101,6 +110,9 @@ pub struct LiveSummary {
     pub keyframes: usize,
     /// Of those, re-anchors (the frame had been lost).
     pub reanchors: usize,
+    /// Tracker keyframes with the previous keyframe's depth carried into them (no depth
+    /// came for `carry_keyframe_depth_after_s`).
+    pub carried: usize,
     /// Graph corrections adopted.
     pub corrections: usize,
     /// Poses published.
@@ -129,6 +141,12 @@ pub fn run(args: TrackLiveArgs) -> anyhow::Result<()> {
     }
     if let Some(s) = args.transfer_min_age_s {
         node.transfer_late_depth_min_age_s = s;
+    }
+    if let Some(on) = args.carry_keyframe_depth {
+        node.carry_keyframe_depth = on;
+    }
+    if let Some(s) = args.carry_after_s {
+        node.carry_keyframe_depth_after_s = s;
     }
     node.validate()?;
     let config = node.tracker.clone();
@@ -208,6 +226,7 @@ pub fn run(args: TrackLiveArgs) -> anyhow::Result<()> {
                 && t.anchored
             {
                 let r = &t.result;
+                summary.carried += usize::from(t.carried_keyframe);
                 csv.push_str(&format!(
                     "{i},{},{:?},{:.3},{:.2},{:.3},{:.1},{},{},{:.3},{:.3e}\n",
                     r.keyframe_index.map_or(-1, |k| k as i64),
@@ -256,7 +275,7 @@ pub fn run(args: TrackLiveArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {
         println!(
-            "{} images, {} tracked ({} skipped), after anchoring {} ok / {} degraded / {} lost; {} depth frames, {} keyframes ({} re-anchors), {} corrections",
+            "{} images, {} tracked ({} skipped), after anchoring {} ok / {} degraded / {} lost; {} depth frames, {} keyframes ({} re-anchors), {} carried keyframes, {} corrections",
             summary.images,
             summary.tracked,
             summary.skipped,
@@ -266,6 +285,7 @@ pub fn run(args: TrackLiveArgs) -> anyhow::Result<()> {
             summary.depth_frames,
             summary.keyframes,
             summary.reanchors,
+            summary.carried,
             summary.corrections
         );
     }

@@ -81,6 +81,13 @@ pub struct TrackerNodeConfig {
     /// reference (its depth and image agree exactly; a transferred depth carries the
     /// relative pose's error into the keyframe).
     pub transfer_late_depth_min_age_s: f64,
+    /// When a keyframe has been wanted for `carry_keyframe_depth_after_s` and no depth came
+    /// (the depth network is starved), the newest frame tracked `Ok` becomes the tracker's
+    /// keyframe with the old keyframe's depth carried into it (`keyframes_carried`; not a
+    /// map keyframe). See [`TrackerCore::with_keyframe_depth_carry`].
+    pub carry_keyframe_depth: bool,
+    /// ... after this many seconds (of image stamps) without depth.
+    pub carry_keyframe_depth_after_s: f64,
     /// The tracker itself.
     pub tracker: TrackerConfig,
 }
@@ -104,6 +111,8 @@ impl Default for TrackerNodeConfig {
             // Chosen on Hamlyn frames 0-249 (ARCHITECTURE.md, "Load").
             transfer_late_depth: true,
             transfer_late_depth_min_age_s: 0.4,
+            carry_keyframe_depth: true,
+            carry_keyframe_depth_after_s: 0.3,
             // See node_graph_settings.
             tracker: TrackerConfig {
                 graph: node_graph_settings(),
@@ -149,6 +158,14 @@ impl TrackerNodeConfig {
         {
             return Err(bad(
                 "transfer_late_depth_min_age_s",
+                "must be a finite number of seconds, at least 0",
+            ));
+        }
+        if !(self.carry_keyframe_depth_after_s.is_finite()
+            && self.carry_keyframe_depth_after_s >= 0.0)
+        {
+            return Err(bad(
+                "carry_keyframe_depth_after_s",
                 "must be a finite number of seconds, at least 0",
             ));
         }
@@ -252,6 +269,10 @@ pub struct Tracked {
     pub anchored: bool,
     /// Set when this frame became keyframe `id`.
     pub keyframe_id: Option<u32>,
+    /// This frame became the tracker's keyframe with the previous keyframe's depth carried
+    /// into it ([`TrackerCore::with_keyframe_depth_carry`]): not a map keyframe (no id, not
+    /// sent to the fusion), and measured depth is still wanted.
+    pub carried_keyframe: bool,
 }
 
 /// The node's logic without DDS: ordering, late depth, epochs, keyframe ids.
@@ -279,6 +300,16 @@ pub struct TrackerCore {
     /// The newest tracked frame's colour, whose stamp is `last_stamp_ns` (kept only with the
     /// transfer on).
     newest_color: Option<Rgb8Image>,
+    /// A keyframe wanted this long (ns) without depth arriving is made from the newest frame
+    /// tracked `Ok`, with the keyframe's depth carried into it
+    /// ([`TrackerCore::with_keyframe_depth_carry`]); `None`: never.
+    carry_after_ns: Option<i64>,
+    /// Stamp of the first tracked frame since which a keyframe has been wanted (or of the
+    /// last carried keyframe).
+    wanted_since_ns: Option<i64>,
+    /// The tracker keyframe's frame index and depth (kept only with the carry on: the
+    /// tracker hands the keyframe's images to the graph worker).
+    keyframe_depth: Option<(usize, DepthImage)>,
 }
 
 /// A keyframe moved less than this since its last sent pose is not sent again (metres; and
@@ -358,16 +389,37 @@ impl TrackerCore {
             keyframe_ids: Default::default(),
             transfer_min_age_ns: None,
             newest_color: None,
+            carry_after_ns: None,
+            wanted_since_ns: None,
+            keyframe_depth: None,
         }
     }
 
     /// The core the tracker node runs with `node`'s parameters (the tracker, the history,
     /// the late-depth transfer), starting in map epoch `map_epoch`.
     pub fn for_node(node: &TrackerNodeConfig, map_epoch: u32) -> Self {
-        Self::new(node.tracker.clone(), node.history_frames, map_epoch).with_late_depth_transfer(
-            node.transfer_late_depth
-                .then_some(node.transfer_late_depth_min_age_s),
-        )
+        Self::new(node.tracker.clone(), node.history_frames, map_epoch)
+            .with_late_depth_transfer(
+                node.transfer_late_depth
+                    .then_some(node.transfer_late_depth_min_age_s),
+            )
+            .with_keyframe_depth_carry(
+                node.carry_keyframe_depth
+                    .then_some(node.carry_keyframe_depth_after_s),
+            )
+    }
+
+    /// With `Some(after_s)`, when the tracker has wanted a keyframe for `after_s` seconds of
+    /// stamps and no depth came (the depth network is starved: a slow or busy CPU), the
+    /// newest frame tracked `Ok` against the keyframe becomes the tracker's keyframe with the
+    /// keyframe's depth moved into it by the tracked pose (`keyframes_carried`), and the
+    /// timer starts again. The frames that follow are aligned to a reference image at most
+    /// `after_s` old instead of one the camera keeps moving away from; the map gets nothing
+    /// from it (its depth measured nothing new), and measured depth is still requested and
+    /// made a keyframe when it comes. Skipped when less than half of the depth lands in view.
+    pub fn with_keyframe_depth_carry(mut self, after_s: Option<f64>) -> Self {
+        self.carry_after_ns = after_s.map(|s| (s * 1e9).round() as i64);
+        self
     }
 
     /// With `Some(min_age_s)`, depth that arrives for an already tracked frame at least
@@ -618,6 +670,12 @@ impl TrackerCore {
             };
             if let Some((keyframe_stamp_ns, world_from_keyframe)) = promoted {
                 self.anchored = true;
+                self.wanted_since_ns = None;
+                if self.carry_after_ns.is_some() {
+                    let index = tracker.keyframe().map_or(0, |k| k.frame_index);
+                    let kept = transfer.as_ref().map_or(depth, |t| &t.3);
+                    keep_keyframe_depth(&mut self.keyframe_depth, index, kept);
+                }
                 let id = self.next_keyframe_id;
                 self.next_keyframe_id += 1;
                 self.note_keyframe(id, pose, world_from_keyframe.inverse() * pose);
@@ -633,6 +691,51 @@ impl TrackerCore {
             return Ok(Outcome::Dropped(DropReason::Stale));
         }
         let result = tracker.track(&input)?;
+        let mut carried_keyframe = false;
+        if let Some(after) = self.carry_after_ns {
+            if result.is_keyframe || !tracker.wants_keyframe_now() {
+                self.wanted_since_ns = None;
+            } else {
+                let since = *self.wanted_since_ns.get_or_insert(stamp_ns);
+                let keyframe = tracker.keyframe().filter(|k| {
+                    // Not a degraded frame: its pose error would go into the depth (tried
+                    // on Hamlyn frames 0-249: more runs worse than better).
+                    result.status == TrackingStatus::Ok
+                        && stamp_ns - since >= after
+                        // Tracked against this keyframe, not the fallback.
+                        && result.keyframe_index == Some(k.frame_index)
+                });
+                let moved = keyframe.and_then(|k| {
+                    // The keyframe's own pyramid is the graph worker's by now: its depth is
+                    // the core's copy.
+                    let (_, depth) = self
+                        .keyframe_depth
+                        .as_ref()
+                        .filter(|(index, _)| *index == k.frame_index)?;
+                    let camera_from_keyframe =
+                        result.world_from_camera.inverse() * k.world_from_keyframe;
+                    transfer_depth(&camera, depth, &camera_from_keyframe, f64::INFINITY)
+                        .filter(|(_, r)| 2 * r.target_valid >= r.source_valid)
+                });
+                if let Some((moved, _)) = moved {
+                    let input = FrameInput {
+                        depth_m: Some(&moved),
+                        ..input
+                    };
+                    if tracker.promote_keyframe(&input, result.world_from_camera)? {
+                        tracker.want_keyframe();
+                        carried_keyframe = true;
+                        self.wanted_since_ns = Some(stamp_ns);
+                        self.keyframe_depth = Some((input.frame_index, moved));
+                    }
+                }
+            }
+            if result.is_keyframe
+                && let Some(d) = depth_m
+            {
+                keep_keyframe_depth(&mut self.keyframe_depth, input.frame_index, d);
+            }
+        }
         self.frames += 1;
         self.last_stamp_ns = Some(stamp_ns);
         let keyframe_id = if result.is_keyframe {
@@ -660,7 +763,23 @@ impl TrackerCore {
             result,
             anchored: self.anchored,
             keyframe_id,
+            carried_keyframe,
         }))
+    }
+}
+
+/// Keeps a copy of the new keyframe's depth in `kept`, reusing its buffer.
+fn keep_keyframe_depth(
+    kept: &mut Option<(usize, DepthImage)>,
+    frame_index: usize,
+    depth_m: &DepthImage,
+) {
+    match kept {
+        Some((index, d)) => {
+            *index = frame_index;
+            d.clone_from(depth_m);
+        }
+        None => *kept = Some((frame_index, depth_m.clone())),
     }
 }
 
@@ -935,6 +1054,7 @@ pub const COUNTERS: &[&str] = &[
     "keyframes_from_late_depth",
     "keyframes_interpolated",
     "keyframes_transferred",
+    "keyframes_carried",
     "keyframes_unsent_no_subscriber",
     "keyframe_pose_updates",
     "keyframe_pose_updates_unsent_no_subscriber",
@@ -1339,6 +1459,9 @@ async fn run_async(
                     (true, TrackingStatus::Lost) => "lost",
                 };
                 stats.add(status_counter, 1);
+                if t.carried_keyframe {
+                    stats.add("keyframes_carried", 1);
+                }
                 if r.reanchored {
                     tracing::warn!(
                         "tracking lost at {:.3} s: re-anchored the keyframe there",
@@ -1568,6 +1691,64 @@ mod tests {
         core.reset();
         assert_eq!(core.map_epoch(), 6);
         assert!(!core.anchored());
+    }
+
+    #[test]
+    fn starved_of_depth_the_keyframe_depth_is_carried_into_the_newest_frame() {
+        let cam = camera(160, 128);
+        let plane = TexturedPlane::default();
+        let mut cfg = TrackerConfig {
+            parallel: false,
+            ..TrackerConfig::default()
+        };
+        cfg.keyframe = KeyframePolicy::FixedInterval { every: 3 };
+        let frame = |i: usize| {
+            let p = Pose::from_parts(
+                Translation3::new(0.0004 * i as f64, 0.0, 0.0),
+                UnitQuaternion::identity(),
+            );
+            render(&plane, &cam, &p, 1.0, 0.0)
+        };
+        // Stamps 100 ms apart; carry after 250 ms without depth.
+        let stamp = |i: usize| i as i64 * 100_000_000;
+        let mut core = TrackerCore::new(cfg, 10, 1).with_keyframe_depth_carry(Some(0.25));
+        core.set_camera(cam).unwrap();
+        let (c0, d0) = frame(0);
+        core.rgbd(stamp(0), &c0, &d0).unwrap();
+        let mut carried = Vec::new();
+        for i in 1..=9 {
+            let (c, _) = frame(i);
+            let Outcome::Tracked(t) = core.image(stamp(i), &c).unwrap() else {
+                panic!()
+            };
+            assert_eq!(t.result.status, TrackingStatus::Ok, "{t:?}");
+            assert!(
+                (t.result.world_from_camera.translation.x - 0.0004 * i as f64).abs() < 2e-4,
+                "frame {i}: {t:?}"
+            );
+            // A carried keyframe is the tracker's only: no map keyframe id.
+            assert_eq!(t.keyframe_id, None);
+            if t.carried_keyframe {
+                carried.push(i);
+            }
+            // Measured depth is still wanted.
+            assert!(core.wants_depth() || i < 3, "frame {i}");
+        }
+        // Frame 3 wanted a keyframe (every 3rd); 300 ms later, frame 6 got the carried
+        // depth, and 300 ms after that frame 9.
+        assert_eq!(carried, vec![6, 9]);
+        let (c10, _) = frame(10);
+        let Outcome::Tracked(t) = core.image(stamp(10), &c10).unwrap() else {
+            panic!()
+        };
+        assert_eq!(t.result.keyframe_index, Some(9));
+        // Depth that comes then is still a map keyframe.
+        let (c8, d8) = frame(8);
+        let Outcome::Promoted { keyframe_id, .. } = core.rgbd(stamp(8), &c8, &d8).unwrap() else {
+            panic!("not promoted")
+        };
+        assert_eq!(keyframe_id, 1);
+        assert!(!core.wants_depth());
     }
 
     #[test]

@@ -235,6 +235,13 @@ impl Tracker {
         self.keyframe_wanted || !self.has_keyframe
     }
 
+    /// Keeps wanting a keyframe with measured depth although the current one was just made
+    /// (one whose depth was carried over from the keyframe before it: it refreshes the
+    /// reference image but measured nothing new).
+    pub fn want_keyframe(&mut self) {
+        self.keyframe_wanted = true;
+    }
+
     /// Makes an already tracked frame the keyframe, at the pose it was tracked at: for depth
     /// that arrives after its image was tracked. The motion model is not touched. Returns
     /// false (and keeps the old keyframe) when the frame has no depth or too few usable

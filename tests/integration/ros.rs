@@ -721,8 +721,19 @@ fn overloaded_tracker_skips_to_the_newest_image_and_keeps_tracking() {
     // a queue's. (Loose: one shared core, 37-41 ms when measured.)
     let p99 = r["image_to_pose_ms_p99"].as_f64().unwrap();
     assert!(p99 > 0.0 && p99 < 150.0, "image-to-pose p99 {p99} ms\n{r}");
-    // Load did not lose tracking, and every keyframe reached the map.
-    assert_eq!(count("edam/tracker", "lost"), 0, "{r}");
+    // Load did not collapse tracking. Not "never lost": the depth node is niced below the
+    // tracker, and where other work shares its core (CI runs other tests beside this one)
+    // its depth can come seconds late, and a keyframe that old leaves the camera's view:
+    // 0 lost on a quiet machine; CI once saw 46 of 341 frames lost with depth 1.9 s late
+    // (p99). A collapse loses nearly every frame after some point.
+    let lost = count("edam/tracker", "lost");
+    let anchored_frames = count("edam/tracker", "ok") + count("edam/tracker", "degraded") + lost;
+    assert!(
+        anchored_frames > 0 && lost * 4 <= anchored_frames,
+        "lost {lost} of {anchored_frames} frames tracked after anchoring\n{r}"
+    );
+    assert_eq!(count("edam/tracker", "resets"), 0, "{r}");
+    // Every keyframe reached the map.
     // At least the anchor: how many more depth frames the niced depth node gets done on the
     // one core depends on what else runs there (47-52 keyframes on a quiet machine, 1 with
     // two compilers running beside it).
