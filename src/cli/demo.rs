@@ -184,6 +184,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let gt_mesh = p(&seq.join("mesh_gt.ply"));
     let out_s = p(out);
     let pred = p(&out.join("depth_pred"));
+    let middle = (args.frames / 2).to_string();
     let (frames, width, height, seed) = (
         args.frames.to_string(),
         args.width.to_string(),
@@ -243,9 +244,24 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
                 "--json",
             ],
         ),
+        // The four panels: the middle frame, the depth the pipeline had for it (the
+        // sequence's own), the map from its estimated pose, the overview.
         (
             "render",
-            vec!["render", &mesh_s, "--trajectory", &traj_s, "--out", &view_s],
+            vec![
+                "render",
+                &mesh_s,
+                "--trajectory",
+                &traj_s,
+                "--out",
+                &view_s,
+                "--dataset",
+                &seq_s,
+                "--frame",
+                &middle,
+                "--depth",
+                "gt",
+            ],
         ),
         // The shipped depth network on the same frames (it was trained on Hamlyn: the tube is
         // out of its domain, so this shows the stage running, not its accuracy).
@@ -393,10 +409,6 @@ fn run_hamlyn(hamlyn: &Path, out: &Path) -> anyhow::Result<()> {
             ],
         ),
         (
-            "render",
-            vec!["render", &mesh_s, "--trajectory", &traj_s, "--out", &view_s],
-        ),
-        (
             "depth",
             vec![
                 "depth",
@@ -408,6 +420,25 @@ fn run_hamlyn(hamlyn: &Path, out: &Path) -> anyhow::Result<()> {
                 "png-mm",
                 "--step",
                 "10",
+            ],
+        ),
+        // The four panels: frame 300 (or the nearest with a pose and a depth of the step
+        // above), the network's depth for it, the map from its estimated pose, the overview.
+        (
+            "render",
+            vec![
+                "render",
+                &mesh_s,
+                "--trajectory",
+                &traj_s,
+                "--out",
+                &view_s,
+                "--dataset",
+                &h,
+                "--frame",
+                "300",
+                "--depth",
+                &pred_s,
             ],
         ),
         (

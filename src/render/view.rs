@@ -379,12 +379,28 @@ pub fn render_overview(
     path: &[Pose],
     options: &ViewOptions,
 ) -> Result<Rgb8Image, RenderError> {
+    let view = view_camera(mesh, path, options.width, options.height)?;
+    render_view(mesh, path, &view, options)
+}
+
+/// Renders `mesh` with the camera `path` as [`render_overview`] does, but seen by `view`
+/// (at `view.camera`'s size; `options.width` and `height` are not used): e.g. from one of the
+/// endoscope's own poses, with its intrinsics.
+pub fn render_view(
+    mesh: &TriangleMesh,
+    path: &[Pose],
+    view: &ViewCamera,
+    options: &ViewOptions,
+) -> Result<Rgb8Image, RenderError> {
     mesh.validate()
         .map_err(|reason| RenderError::InvalidMesh { reason })?;
     let ss = options.supersample.clamp(1, 4);
-    let view = view_camera(mesh, path, options.width, options.height)?;
-    let (w, h) = (options.width as usize, options.height as usize);
-    let big = view.camera.resized(options.width * ss, options.height * ss);
+    let (width, height) = (view.camera.width, view.camera.height);
+    if width == 0 || height == 0 || width > 16384 || height > 16384 {
+        return Err(RenderError::InvalidSize { width, height });
+    }
+    let (w, h) = (width as usize, height as usize);
+    let big = view.camera.resized(width * ss, height * ss);
     let radius = {
         let c = view.world_from_camera.translation.vector;
         mesh.vertices
@@ -612,7 +628,7 @@ pub fn render_overview(
         .iter()
         .map(|c| c.map(|v| (255.0 * v.clamp(0.0, 1.0).powf(1.0 / 2.2) + 0.5) as u8))
         .collect();
-    Image::from_vec(options.width, options.height, data).map_err(|e| RenderError::InvalidMesh {
+    Image::from_vec(width, height, data).map_err(|e| RenderError::InvalidMesh {
         reason: e.to_string(),
     })
 }

@@ -88,3 +88,62 @@ fn track_live_refuses_bad_arguments() {
         kit::text(&out)
     );
 }
+
+/// `edam render --dataset --frame` draws the four panels at the asked size, falls back to the
+/// nearest frame with a pose, and names what is missing.
+#[test]
+fn render_draws_the_four_panels_of_a_tracked_frame() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let seq = kit::synth_sequence(dir.path(), 6);
+    // The ground truth as the "estimate", without frame 3's pose.
+    let gt = std::fs::read_to_string(seq.join("groundtruth.txt")).expect("groundtruth");
+    let poses: Vec<&str> = gt.lines().filter(|l| !l.starts_with('#')).collect();
+    assert_eq!(poses.len(), 6);
+    let traj = dir.path().join("traj.txt");
+    let kept: Vec<&str> = poses
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| *i != 3)
+        .map(|(_, l)| *l)
+        .collect();
+    std::fs::write(&traj, kept.join("\n") + "\n").expect("write trajectory");
+    let png = dir.path().join("panels.png");
+    let render = |frame: &str, depth: &str| {
+        kit::run(
+            kit::edam()
+                .arg("render")
+                .arg(seq.join("mesh_gt.ply"))
+                .arg("--trajectory")
+                .arg(&traj)
+                .args([
+                    "--width",
+                    "320",
+                    "--frame",
+                    frame,
+                    "--depth",
+                    depth,
+                    "--dataset",
+                ])
+                .arg(&seq)
+                .arg("--out")
+                .arg(&png),
+        )
+    };
+    let out = render("3", "gt");
+    assert!(out.status.success(), "{}", kit::text(&out));
+    assert!(
+        kit::text(&out).contains("frame 2 drawn"),
+        "{}",
+        kit::text(&out)
+    );
+    let img = image::open(&png).expect("a PNG").to_rgb8();
+    // Panels 160 wide, as high as the 320x256 frames' aspect: 128; a 4-pixel gap.
+    assert_eq!(img.dimensions(), (2 * 160 + 4, 2 * 128 + 4));
+    let out = render("3", "/nonexistent/depth");
+    assert_eq!(out.status.code(), Some(1), "{}", kit::text(&out));
+    assert!(
+        kit::text(&out).contains("--depth /nonexistent/depth: expected gt or a folder"),
+        "{}",
+        kit::text(&out)
+    );
+}

@@ -749,10 +749,11 @@ fn overloaded_tracker_skips_to_the_newest_image_and_keeps_tracking() {
     );
     // Every image not skipped got a pose but those before the first keyframe, which the
     // tracker counts (`initialising`: how many depends on when the niced depth node gets the
-    // core, 2-13 seen), and the last few in flight at the stop.
+    // core, 2-13 seen), the lost ones (no pose is published for a lost frame), and the last
+    // few in flight at the stop.
     let initialising = count("edam/tracker", "initialising");
     assert!(
-        r["poses"].as_u64().unwrap() + skipped + initialising + 3 >= images,
+        r["poses"].as_u64().unwrap() + skipped + initialising + lost + 3 >= images,
         "{r}"
     );
 }
