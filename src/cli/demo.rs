@@ -246,23 +246,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         ),
         // The four panels: the middle frame, the depth the pipeline had for it (the
         // sequence's own), the map from its estimated pose, the overview.
-        (
-            "render",
-            vec![
-                "render",
-                &mesh_s,
-                "--trajectory",
-                &traj_s,
-                "--out",
-                &view_s,
-                "--dataset",
-                &seq_s,
-                "--frame",
-                &middle,
-                "--depth",
-                "gt",
-            ],
-        ),
+        panels_step(&mesh_s, &traj_s, &view_s, &seq_s, &middle, "gt"),
         // The shipped depth network on the same frames (it was trained on Hamlyn: the tube is
         // out of its domain, so this shows the stage running, not its accuracy).
         (
@@ -369,6 +353,34 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     write_summary(out, &summary, &md)
 }
 
+/// The `edam render` step that draws the four panels (`render --dataset --frame --depth`).
+fn panels_step<'a>(
+    mesh: &'a str,
+    trajectory: &'a str,
+    out: &'a str,
+    dataset: &'a str,
+    frame: &'a str,
+    depth: &'a str,
+) -> (&'static str, Vec<&'a str>) {
+    (
+        "render",
+        vec![
+            "render",
+            mesh,
+            "--trajectory",
+            trajectory,
+            "--out",
+            out,
+            "--dataset",
+            dataset,
+            "--frame",
+            frame,
+            "--depth",
+            depth,
+        ],
+    )
+}
+
 /// The monocular demo on real endoscopy: the Hamlyn frames played as a 30 Hz camera into the
 /// three nodes, the depth node running the shipped network (no stereo, no ground truth in the
 /// loop); then what can be scored without ground-truth poses.
@@ -424,23 +436,7 @@ fn run_hamlyn(hamlyn: &Path, out: &Path) -> anyhow::Result<()> {
         ),
         // The four panels: frame 300 (or the nearest with a pose and a depth of the step
         // above), the network's depth for it, the map from its estimated pose, the overview.
-        (
-            "render",
-            vec![
-                "render",
-                &mesh_s,
-                "--trajectory",
-                &traj_s,
-                "--out",
-                &view_s,
-                "--dataset",
-                &h,
-                "--frame",
-                "300",
-                "--depth",
-                &pred_s,
-            ],
-        ),
+        panels_step(&mesh_s, &traj_s, &view_s, &h, "300", &pred_s),
         (
             "eval depth",
             vec![

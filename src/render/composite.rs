@@ -19,7 +19,7 @@
 use super::raster::{CullMode, RenderError};
 use super::view::{ViewCamera, ViewOptions, render_overview, render_view};
 use crate::geometry::{PinholeCamera, Pose, TriangleMesh};
-use crate::image::{DepthImage, Image, Rgb8Image};
+use crate::image::{DepthImage, Image, Rgb8Image, resize_bilinear_rgb};
 
 /// What [`render_composite`] draws.
 #[derive(Debug, Clone, Copy)]
@@ -59,7 +59,7 @@ pub fn render_composite(
     }
     let panel_height = ((panel_width as u64 * cam.height as u64) / cam.width as u64).max(1) as u32;
     let (pw, ph) = (panel_width, panel_height);
-    let frame = resize_rgb(inputs.color, pw, ph);
+    let frame = resize_rgb(inputs.color, pw, ph)?;
     let depth = colour_depth(&resize_depth(inputs.depth_m, pw, ph));
     let from_pose = render_view(
         inputs.mesh,
@@ -99,37 +99,27 @@ pub fn render_composite(
     Ok(out)
 }
 
-/// Bilinear resize of an RGB image (pixel centres aligned).
-fn resize_rgb(src: &Rgb8Image, width: u32, height: u32) -> Rgb8Image {
-    let (sw, sh) = (src.width(), src.height());
-    let mut out = Image::new(width, height, [0u8; 3]);
-    if sw == 0 || sh == 0 {
-        return out;
-    }
-    for y in 0..height {
-        let fy = ((y as f64 + 0.5) * sh as f64 / height as f64 - 0.5).clamp(0.0, (sh - 1) as f64);
-        let (y0, ty) = (fy.floor() as u32, fy - fy.floor());
-        let y1 = (y0 + 1).min(sh - 1);
-        for x in 0..width {
-            let fx =
-                ((x as f64 + 0.5) * sw as f64 / width as f64 - 0.5).clamp(0.0, (sw - 1) as f64);
-            let (x0, tx) = (fx.floor() as u32, fx - fx.floor());
-            let x1 = (x0 + 1).min(sw - 1);
-            let (a, b, c, d) = (
-                src.get(x0, y0),
-                src.get(x1, y0),
-                src.get(x0, y1),
-                src.get(x1, y1),
-            );
-            let px = std::array::from_fn(|k| {
-                let top = a[k] as f64 * (1.0 - tx) + b[k] as f64 * tx;
-                let bottom = c[k] as f64 * (1.0 - tx) + d[k] as f64 * tx;
-                (top * (1.0 - ty) + bottom * ty).round().clamp(0.0, 255.0) as u8
-            });
-            out.set(x, y, px);
-        }
-    }
-    out
+/// Bilinear resize of an RGB image (the depth network's resize, back to bytes).
+fn resize_rgb(src: &Rgb8Image, width: u32, height: u32) -> Result<Rgb8Image, RenderError> {
+    let n = width as usize * height as usize;
+    let mut planar = vec![0.0f32; 3 * n];
+    resize_bilinear_rgb(src, width, height, &mut planar).map_err(|_| RenderError::InvalidSize {
+        width: src.width(),
+        height: src.height(),
+    })?;
+    let byte = |v: f32| (255.0 * v).round().clamp(0.0, 255.0) as u8;
+    let data = (0..n)
+        .map(|i| {
+            [
+                byte(planar[i]),
+                byte(planar[n + i]),
+                byte(planar[2 * n + i]),
+            ]
+        })
+        .collect();
+    Image::from_vec(width, height, data).map_err(|e| RenderError::InvalidMesh {
+        reason: e.to_string(),
+    })
 }
 
 /// Nearest-neighbour resize of depth (no blending across edges or into invalid pixels).

@@ -111,8 +111,9 @@ impl Default for TrackerNodeConfig {
             // Chosen on Hamlyn frames 0-249 (ARCHITECTURE.md, "Load").
             transfer_late_depth: true,
             transfer_late_depth_min_age_s: 0.4,
+            // Chosen on Hamlyn frames 0-249 (ARCHITECTURE.md, "No depth yet").
             carry_keyframe_depth: true,
-            carry_keyframe_depth_after_s: 0.3,
+            carry_keyframe_depth_after_s: 0.05,
             // See node_graph_settings.
             tracker: TrackerConfig {
                 graph: node_graph_settings(),
@@ -554,6 +555,8 @@ impl TrackerCore {
         self.anchored = false;
         self.history.clear();
         self.frames = 0;
+        self.wanted_since_ns = None;
+        self.keyframe_depth = None;
     }
 
     /// A frame without depth.
@@ -1693,22 +1696,30 @@ mod tests {
         assert!(!core.anchored());
     }
 
+    /// A 160x128 camera sliding 0.4 mm per frame along x over a textured plane 1 m away:
+    /// frame `i`'s image and depth. With [`every_third_keyframe`].
+    fn sliding_frame(i: usize) -> (Rgb8Image, DepthImage) {
+        let p = Pose::from_parts(
+            Translation3::new(0.0004 * i as f64, 0.0, 0.0),
+            UnitQuaternion::identity(),
+        );
+        render(&TexturedPlane::default(), &camera(160, 128), &p, 1.0, 0.0)
+    }
+
+    /// A single-threaded tracker that wants a keyframe every third frame.
+    fn every_third_keyframe() -> TrackerConfig {
+        TrackerConfig {
+            parallel: false,
+            keyframe: KeyframePolicy::FixedInterval { every: 3 },
+            ..TrackerConfig::default()
+        }
+    }
+
     #[test]
     fn starved_of_depth_the_keyframe_depth_is_carried_into_the_newest_frame() {
         let cam = camera(160, 128);
-        let plane = TexturedPlane::default();
-        let mut cfg = TrackerConfig {
-            parallel: false,
-            ..TrackerConfig::default()
-        };
-        cfg.keyframe = KeyframePolicy::FixedInterval { every: 3 };
-        let frame = |i: usize| {
-            let p = Pose::from_parts(
-                Translation3::new(0.0004 * i as f64, 0.0, 0.0),
-                UnitQuaternion::identity(),
-            );
-            render(&plane, &cam, &p, 1.0, 0.0)
-        };
+        let cfg = every_third_keyframe();
+        let frame = sliding_frame;
         // Stamps 100 ms apart; carry after 250 ms without depth.
         let stamp = |i: usize| i as i64 * 100_000_000;
         let mut core = TrackerCore::new(cfg, 10, 1).with_keyframe_depth_carry(Some(0.25));
@@ -1754,19 +1765,8 @@ mod tests {
     #[test]
     fn late_depth_is_transferred_into_the_newest_frame_when_old_enough() {
         let cam = camera(160, 128);
-        let plane = TexturedPlane::default();
-        let mut cfg = TrackerConfig {
-            parallel: false,
-            ..TrackerConfig::default()
-        };
-        cfg.keyframe = KeyframePolicy::FixedInterval { every: 3 };
-        let frame = |i: usize| {
-            let p = Pose::from_parts(
-                Translation3::new(0.0004 * i as f64, 0.0, 0.0),
-                UnitQuaternion::identity(),
-            );
-            render(&plane, &cam, &p, 1.0, 0.0)
-        };
+        let cfg = every_third_keyframe();
+        let frame = sliding_frame;
         // Stamps 100 ms apart; transfer when the depth is at least 250 ms old.
         let stamp = |i: usize| i as i64 * 100_000_000;
         let mut core = TrackerCore::new(cfg, 10, 1).with_late_depth_transfer(Some(0.25));

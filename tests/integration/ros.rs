@@ -424,6 +424,11 @@ fn lossy_link_and_malformed_messages_are_counted_and_survived() {
         "{t}"
     );
     let ate = ate_mm(&seq, &d.join("traj.txt"));
+    eprintln!(
+        "ATE {ate} mm; keyframes {}, carried {}",
+        counter(&t, "keyframes"),
+        counter(&t, "keyframes_carried")
+    );
     assert!(ate < 0.5, "ATE with 20 % loss and faults: {ate} mm");
     let (acc, comp) = mesh_metrics(&seq, &d.join("mesh.ply"), &d.join("traj.txt"));
     assert!(acc < 0.2 && comp > 0.8, "mesh {acc} mm {comp}");
