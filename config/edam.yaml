@@ -49,7 +49,7 @@ tracker:
     graph_reduce_above_depth_wait_ms: 250.0  # depth this late after its request: graph jobs run reduced (the CPU is short)
     transfer_late_depth: true         # late depth is moved into the newest tracked frame, the tracker's new keyframe
     transfer_late_depth_min_age_s: 0.4  # ... when it is at least this much older than that frame (a slow CPU)
-    carry_keyframe_depth: true        # no depth for a while (a starved depth node): the keyframe's depth is carried into the newest frame tracked ok
+    carry_keyframe_depth: true        # a keyframe is wanted and no depth has come yet: the keyframe's depth is carried into the newest frame tracked ok
     carry_keyframe_depth_after_s: 0.05 # ... after this long without it (the tracker's keyframe only; the map waits for measured depth)
     tracker:
       levels: 3

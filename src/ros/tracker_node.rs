@@ -82,9 +82,11 @@ pub struct TrackerNodeConfig {
     /// relative pose's error into the keyframe).
     pub transfer_late_depth_min_age_s: f64,
     /// When a keyframe has been wanted for `carry_keyframe_depth_after_s` and no depth came
-    /// (the depth network is starved), the newest frame tracked `Ok` becomes the tracker's
-    /// keyframe with the old keyframe's depth carried into it (`keyframes_carried`; not a
-    /// map keyframe). See [`TrackerCore::with_keyframe_depth_carry`].
+    /// (the network's latency; seconds when its CPU is starved), the newest frame tracked
+    /// `Ok` becomes the tracker's keyframe with the old keyframe's depth carried into it
+    /// (`keyframes_carried`; not a map keyframe). At 0.05 s this happens for most keyframe
+    /// wishes, before the measured depth comes. See
+    /// [`TrackerCore::with_keyframe_depth_carry`].
     pub carry_keyframe_depth: bool,
     /// ... after this many seconds (of image stamps) without depth.
     pub carry_keyframe_depth_after_s: f64,
@@ -411,7 +413,7 @@ impl TrackerCore {
     }
 
     /// With `Some(after_s)`, when the tracker has wanted a keyframe for `after_s` seconds of
-    /// stamps and no depth came (the depth network is starved: a slow or busy CPU), the
+    /// stamps and no depth came (the depth network's latency, seconds on a busy CPU), the
     /// newest frame tracked `Ok` against the keyframe becomes the tracker's keyframe with the
     /// keyframe's depth moved into it by the tracked pose (`keyframes_carried`), and the
     /// timer starts again. The frames that follow are aligned to a reference image at most
