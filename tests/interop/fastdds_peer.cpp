@@ -564,8 +564,9 @@ int main(int argc, char** argv) {
     return 1;
   }
   // Matching is seen from our side first; give the remote side a moment to see us too before
-  // best-effort frames go out.
-  std::this_thread::sleep_for(std::chrono::milliseconds(500));
+  // best-effort frames go out (500 ms was not enough on a fresh CI machine: edam's depth node
+  // missed the first 5 images and the first camera info).
+  std::this_thread::sleep_for(std::chrono::milliseconds(1500));
 
   CameraInfo info;
   info.header.stamp = Time::of_ns(in.frames[0].stamp_ns);
@@ -625,7 +626,12 @@ int main(int argc, char** argv) {
       std::this_thread::sleep_for(std::chrono::duration<double>(std::min(0.005, due - now)));
     }
     if (now - due > period) ++late;
-    if (i % 30 == 0 && i > 0) infos_sent += w_info->write(&info) ? 1 : 0;
+    // With every image, as camera drivers publish it: a reader that matched late has it at
+    // once (every 30th image, a missed first one held the map back by a second).
+    if (i > 0) {
+      info.header.stamp = Time::of_ns(fr.stamp_ns);
+      infos_sent += w_info->write(&info) ? 1 : 0;
+    }
     if (w_clock) {
       Clock c;
       c.clock = Time::of_ns(fr.stamp_ns);
