@@ -5,7 +5,8 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use edam::io::dataset::{DatasetOptions, open_dataset};
+use edam::fusion::poses::match_poses_to_frames;
+use edam::io::dataset::{ASSOCIATION_TOLERANCE_S, DatasetOptions, open_dataset};
 use edam::io::ply::read_ply;
 use edam::io::png::write_rgb_png;
 use edam::io::trajectory::read_tum;
@@ -48,9 +49,6 @@ pub struct RenderArgs {
     pub depth_scale: Option<f64>,
 }
 
-/// A trajectory pose this close in time (seconds) to the frame's stamp is the frame's.
-const MAX_POSE_DT_S: f64 = 0.02;
-
 /// Frames tried around `--frame` for one with a pose and depth.
 const MAX_FRAMES_TRIED: usize = 200;
 
@@ -70,33 +68,20 @@ fn posed_frame(
     if depth != "gt" && !std::path::Path::new(depth).is_dir() {
         anyhow::bail!("--depth {depth}: expected gt or a folder of depth PNGs");
     }
-    let mut timed = timed.to_vec();
-    timed.sort_by(|a, b| a.timestamp_s.total_cmp(&b.timestamp_s));
+    let frame_times: Vec<f64> = seq.frames.iter().map(|f| f.timestamp_s).collect();
+    let pose_times: Vec<f64> = timed.iter().map(|p| p.timestamp_s).collect();
+    let pose_of = match_poses_to_frames(&frame_times, &pose_times, ASSOCIATION_TOLERANCE_S);
     let mut order: Vec<usize> = (0..seq.len()).collect();
     order.sort_by_key(|&j| j.abs_diff(wanted));
-    let pose_at = |t: f64| {
-        let k = timed.partition_point(|p| p.timestamp_s < t);
-        [k.checked_sub(1), Some(k)]
-            .into_iter()
-            .flatten()
-            .filter_map(|k| timed.get(k))
-            .filter(|p| (p.timestamp_s - t).abs() <= MAX_POSE_DT_S)
-            .min_by(|a, b| {
-                (a.timestamp_s - t)
-                    .abs()
-                    .total_cmp(&(b.timestamp_s - t).abs())
-            })
-            .map(|p| p.world_from_camera)
-    };
     for &j in order.iter().take(MAX_FRAMES_TRIED) {
-        let Some(pose) = pose_at(seq.frames[j].timestamp_s) else {
+        let Some(pose) = pose_of[j].map(|k| timed[k].world_from_camera) else {
             continue;
         };
-        let frame = seq
+        let mut frame = seq
             .load(j)
             .with_context(|| format!("frame {j} of {}", seq.root.display()))?;
         let d = match depth {
-            "gt" => frame.depth_m.clone(),
+            "gt" => frame.depth_m.take(),
             dir => super::track::load_depth_for(
                 std::path::Path::new(dir),
                 &seq.frames[j].color_path,
@@ -109,7 +94,7 @@ fn posed_frame(
         }
     }
     anyhow::bail!(
-        "{}: none of the {MAX_FRAMES_TRIED} frames nearest --frame {wanted} has both a trajectory pose (within {MAX_POSE_DT_S} s) and depth ({depth})",
+        "{}: none of the {MAX_FRAMES_TRIED} frames nearest --frame {wanted} has both a trajectory pose (within {ASSOCIATION_TOLERANCE_S} s) and depth ({depth})",
         seq.root.display()
     )
 }

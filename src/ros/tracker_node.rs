@@ -641,9 +641,8 @@ impl TrackerCore {
                         Some(min_age),
                     ) if s > stamp_ns && s - stamp_ns >= min_age => {
                         let newest_from_late = newest_pose.inverse() * pose;
-                        transfer_depth(&camera, depth, &newest_from_late, f64::INFINITY)
-                            .filter(|(_, r)| 2 * r.target_valid >= r.source_valid)
-                            .map(|(d, _)| (s, newest_pose, newest_color, d))
+                        transfer_mostly_in_view(&camera, depth, &newest_from_late)
+                            .map(|d| (s, newest_pose, newest_color, d))
                     }
                     _ => None,
                 }
@@ -719,10 +718,9 @@ impl TrackerCore {
                         .filter(|(index, _)| *index == k.frame_index)?;
                     let camera_from_keyframe =
                         result.world_from_camera.inverse() * k.world_from_keyframe;
-                    transfer_depth(&camera, depth, &camera_from_keyframe, f64::INFINITY)
-                        .filter(|(_, r)| 2 * r.target_valid >= r.source_valid)
+                    transfer_mostly_in_view(&camera, depth, &camera_from_keyframe)
                 });
-                if let Some((moved, _)) = moved {
+                if let Some(moved) = moved {
                     let input = FrameInput {
                         depth_m: Some(&moved),
                         ..input
@@ -771,6 +769,18 @@ impl TrackerCore {
             carried_keyframe,
         }))
     }
+}
+
+/// `depth_m` moved into the camera at `target_from_source` ([`transfer_depth`]), or `None`
+/// when less than half of it lands in that view (a keyframe made from it would track little).
+fn transfer_mostly_in_view(
+    camera: &PinholeCamera,
+    depth_m: &DepthImage,
+    target_from_source: &Pose,
+) -> Option<DepthImage> {
+    transfer_depth(camera, depth_m, target_from_source, f64::INFINITY)
+        .filter(|(_, r)| 2 * r.target_valid >= r.source_valid)
+        .map(|(d, _)| d)
 }
 
 /// Keeps a copy of the new keyframe's depth in `kept`, reusing its buffer.
