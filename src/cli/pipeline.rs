@@ -331,7 +331,8 @@ pub struct PipelineReport {
     pub mesh_metrics: Option<serde_json::Value>,
 }
 
-fn quantile(v: &mut [f64], q: f64) -> f64 {
+/// The `q` quantile of `v` (nearest rank; NaN, which JSON writes as null, for none).
+pub(super) fn quantile(v: &mut [f64], q: f64) -> f64 {
     if v.is_empty() {
         return f64::NAN;
     }

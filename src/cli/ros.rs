@@ -4,24 +4,11 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use edam::ros::context::NetworkSettings;
-use edam::ros::depth_node::DepthNodeConfig;
-use edam::ros::fusion_node::FusionNodeConfig;
+use edam::ros::nodes;
 use edam::ros::params::ParamsFile;
-use edam::ros::tracker_node::TrackerNodeConfig;
 
 /// The default params file, relative to the working directory.
 pub const DEFAULT_PARAMS: &str = "config/edam.yaml";
-
-/// Which node.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum NodeKind {
-    /// Depth network to pseudo-RGBD.
-    Depth,
-    /// Photometric tracker.
-    Tracker,
-    /// TSDF fusion and map chunks.
-    Fusion,
-}
 
 /// Networking flags shared by every DDS command.
 #[derive(Debug, Clone, clap::Args)]
@@ -52,9 +39,9 @@ impl NetArgs {
 /// `edam node`.
 #[derive(Debug, clap::Args)]
 pub struct NodeArgs {
-    /// The node to run.
-    #[arg(value_enum)]
-    pub kind: NodeKind,
+    /// The node to run (`edam::ros::nodes::NODES`).
+    #[arg(value_parser = clap::builder::PossibleValuesParser::new(nodes::names()))]
+    pub node: String,
     /// ROS 2 params file (`depth:` / `tracker:` / `fusion:` -> `ros__parameters:`).
     #[arg(long, default_value = DEFAULT_PARAMS)]
     pub params: PathBuf,
@@ -71,10 +58,6 @@ pub struct NodeArgs {
     pub nice: i32,
     #[command(flatten)]
     pub net: NetArgs,
-}
-
-fn use_sim_time(file: &ParamsFile, node: &str) -> bool {
-    file.use_sim_time(node)
 }
 
 /// Runs one node.
@@ -103,46 +86,15 @@ pub fn run_node(args: NodeArgs) -> anyhow::Result<()> {
             );
             ParamsFile::default()
         };
+    let node = nodes::node(&args.node)?;
+    if args.print_params {
+        println!("{}", serde_json::to_string_pretty(&(node.check)(&file)?)?);
+        return Ok(());
+    }
     let net = args.net.settings()?;
-    let sim = args.use_sim_time || use_sim_time(&file, node_name(args.kind));
-    match args.kind {
-        NodeKind::Depth => {
-            let c: DepthNodeConfig = file.config_for("depth")?;
-            c.validate()?;
-            if args.print_params {
-                println!("{}", serde_json::to_string_pretty(&c)?);
-                return Ok(());
-            }
-            edam::ros::depth_node::run(c, net, sim).context("depth node")?;
-        }
-        NodeKind::Tracker => {
-            let c: TrackerNodeConfig = file.config_for("tracker")?;
-            c.validate()?;
-            if args.print_params {
-                println!("{}", serde_json::to_string_pretty(&c)?);
-                return Ok(());
-            }
-            edam::ros::tracker_node::run(c, net, sim).context("tracker node")?;
-        }
-        NodeKind::Fusion => {
-            let c: FusionNodeConfig = file.config_for("fusion")?;
-            c.validate()?;
-            if args.print_params {
-                println!("{}", serde_json::to_string_pretty(&c)?);
-                return Ok(());
-            }
-            edam::ros::fusion_node::run(c, net, sim).context("fusion node")?;
-        }
-    }
+    let sim = args.use_sim_time || file.use_sim_time(node.name);
+    (node.run)(&file, net, sim).with_context(|| format!("{} node", node.name))?;
     Ok(())
-}
-
-fn node_name(k: NodeKind) -> &'static str {
-    match k {
-        NodeKind::Depth => "depth",
-        NodeKind::Tracker => "tracker",
-        NodeKind::Fusion => "fusion",
-    }
 }
 
 /// `edam launch`.
@@ -151,8 +103,8 @@ pub struct LaunchArgs {
     /// ROS 2 params file for all nodes.
     #[arg(long, default_value = DEFAULT_PARAMS)]
     pub params: PathBuf,
-    /// Nodes to start.
-    #[arg(long, value_delimiter = ',', default_value = "depth,tracker,fusion")]
+    /// Nodes to start (default: all of `edam::ros::nodes::NODES`).
+    #[arg(long, value_delimiter = ',', value_parser = clap::builder::PossibleValuesParser::new(nodes::names()))]
     pub nodes: Vec<String>,
     /// Restarts allowed per node (a node that ran for a minute earns them back).
     #[arg(long, default_value_t = 5)]
@@ -160,13 +112,10 @@ pub struct LaunchArgs {
     /// Take time from `/clock`.
     #[arg(long)]
     pub use_sim_time: bool,
-    /// Niceness per node, `node=N`: the tracker is the latency-critical stage, depth and
-    /// fusion are throughput stages that may wait.
-    #[arg(
-        long,
-        value_delimiter = ',',
-        default_value = "depth=10,tracker=0,fusion=10"
-    )]
+    /// Niceness per node, `node=N`, over each node's default (depth 10, tracker 0, fusion
+    /// 10: the tracker is the latency-critical stage, depth and fusion are throughput
+    /// stages that may wait).
+    #[arg(long, value_delimiter = ',')]
     pub nice: Vec<String>,
     #[command(flatten)]
     pub net: NetArgs,
@@ -176,31 +125,39 @@ pub struct LaunchArgs {
 pub fn run_launch(args: LaunchArgs) -> anyhow::Result<()> {
     // Parse once here so that a bad file fails before any process starts.
     let file = ParamsFile::read(&args.params)?;
-    file.config_for::<DepthNodeConfig>("depth")?.validate()?;
-    file.config_for::<TrackerNodeConfig>("tracker")?
-        .validate()?;
-    file.config_for::<FusionNodeConfig>("fusion")?.validate()?;
+    let names = if args.nodes.is_empty() {
+        nodes::names().iter().map(|n| n.to_string()).collect()
+    } else {
+        args.nodes
+    };
+    for name in &names {
+        (nodes::node(name)?.check)(&file)?;
+    }
+    let mut nice: std::collections::BTreeMap<String, i32> = nodes::NODES
+        .iter()
+        .map(|n| (n.name.to_string(), n.launch_nice))
+        .collect();
+    for kv in &args.nice {
+        let (k, v) = kv
+            .split_once('=')
+            .ok_or_else(|| anyhow::anyhow!("--nice {kv}: expected node=N"))?;
+        nodes::node(k).with_context(|| format!("--nice {kv}"))?;
+        let n: i32 = v
+            .parse()
+            .ok()
+            .filter(|n| (0..=19).contains(n))
+            .ok_or_else(|| anyhow::anyhow!("--nice {kv}: N must be 0 to 19"))?;
+        nice.insert(k.to_string(), n);
+    }
     let opts = edam::ros::launch::LaunchOptions {
         exe: std::env::current_exe().context("cannot find the edam executable")?,
         params: args.params,
-        nodes: args.nodes,
+        nodes: names,
         max_restarts: args.max_restarts,
         grace_s: 10.0,
         net: args.net.settings()?,
         use_sim_time: args.use_sim_time,
-        nice: args
-            .nice
-            .iter()
-            .map(|kv| {
-                let (k, v) = kv
-                    .split_once('=')
-                    .ok_or_else(|| anyhow::anyhow!("--nice {kv}: expected node=N"))?;
-                let n: i32 = v
-                    .parse()
-                    .with_context(|| format!("--nice {kv}: N must be 0 to 19"))?;
-                Ok((k.to_string(), n))
-            })
-            .collect::<anyhow::Result<_>>()?,
+        nice,
     };
     edam::ros::launch::launch(&opts)?;
     Ok(())

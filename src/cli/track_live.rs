@@ -10,6 +10,7 @@
 
 use std::collections::VecDeque;
 use std::path::PathBuf;
+use std::time::Instant;
 
 use anyhow::{Context, bail};
 use edam::image::DepthImage;
@@ -117,6 +118,21 @@ pub struct LiveSummary {
     pub corrections: usize,
     /// Poses published.
     pub poses: usize,
+    /// Wall time of the tracking thread per tracked image (`TrackerCore::image`: tracking,
+    /// and a carried keyframe's depth transfer and keyframe build when one is made), ms:
+    /// median, 99th percentile, and the median over the images that carried. Wall time on a
+    /// shared machine: compare runs made in the same batch.
+    pub track_ms_p50: f64,
+    /// See `track_ms_p50`.
+    pub track_ms_p99: f64,
+    /// See `track_ms_p50` (null when none carried).
+    pub carried_track_ms_p50: f64,
+    /// Wall time of the depth frames' keyframe promotion (`TrackerCore::rgbd`), ms, total.
+    pub promote_ms_total: f64,
+    /// Graph jobs run (the worker's, inline here) and their total wall time, ms.
+    pub graph_jobs: usize,
+    /// See `graph_jobs`.
+    pub graph_job_ms_total: f64,
 }
 
 /// Runs `edam track-live`.
@@ -189,6 +205,7 @@ pub fn run(args: TrackLiveArgs) -> anyhow::Result<()> {
     let mut csv = String::from(
         "frame,keyframe,status,inlier_ratio,rms_residual,overlap,mean_flow_px,valid,iterations,log_gain,condition\n",
     );
+    let (mut track_ms, mut carried_ms) = (Vec::new(), Vec::new());
     let bar = super::progress_bar((end - args.first) as u64, "tracking");
     for i in args.first..end {
         bar.inc(1);
@@ -203,9 +220,10 @@ pub fn run(args: TrackLiveArgs) -> anyhow::Result<()> {
                 .with_context(|| format!("frame {for_frame} of {}", seq.root.display()))?;
             let depth = depth_for(&depth_dir, &seq, for_frame, frame.depth_m)?;
             summary.depth_frames += 1;
-            if let Outcome::Promoted { reanchored, .. } =
-                core.rgbd(stamp_ns(for_frame), &frame.color, &depth)?
-            {
+            let started = Instant::now();
+            let outcome = core.rgbd(stamp_ns(for_frame), &frame.color, &depth)?;
+            summary.promote_ms_total += started.elapsed().as_secs_f64() * 1e3;
+            if let Outcome::Promoted { reanchored, .. } = outcome {
                 summary.keyframes += 1;
                 summary.reanchors += usize::from(reanchored);
             }
@@ -222,11 +240,18 @@ pub fn run(args: TrackLiveArgs) -> anyhow::Result<()> {
                 .load(i)
                 .with_context(|| format!("frame {i} of {}", seq.root.display()))?;
             summary.tracked += 1;
-            if let Outcome::Tracked(t) = core.image(stamp_ns(i), &frame.color)?
+            let started = Instant::now();
+            let outcome = core.image(stamp_ns(i), &frame.color)?;
+            let ms = started.elapsed().as_secs_f64() * 1e3;
+            track_ms.push(ms);
+            if let Outcome::Tracked(t) = outcome
                 && t.anchored
             {
                 let r = &t.result;
                 summary.carried += usize::from(t.carried_keyframe);
+                if t.carried_keyframe {
+                    carried_ms.push(ms);
+                }
                 csv.push_str(&format!(
                     "{i},{},{:?},{:.3},{:.2},{:.3},{:.1},{},{},{:.3},{:.3e}\n",
                     r.keyframe_index.map_or(-1, |k| k as i64),
@@ -261,9 +286,16 @@ pub fn run(args: TrackLiveArgs) -> anyhow::Result<()> {
             in_flight = Some((i + 1, i + 1 + args.depth_latency_frames));
         }
         if let (Some(opt), Some(job)) = (optimiser.as_mut(), core.take_graph_job()) {
-            corrections.push_back((i + args.graph_latency_frames, job.run_inline(opt)));
+            let started = Instant::now();
+            let result = job.run_inline(opt);
+            summary.graph_jobs += 1;
+            summary.graph_job_ms_total += started.elapsed().as_secs_f64() * 1e3;
+            corrections.push_back((i + args.graph_latency_frames, result));
         }
     }
+    summary.track_ms_p50 = super::pipeline::quantile(&mut track_ms, 0.5);
+    summary.track_ms_p99 = super::pipeline::quantile(&mut track_ms, 0.99);
+    summary.carried_track_ms_p50 = super::pipeline::quantile(&mut carried_ms, 0.5);
     bar.finish_and_clear();
     if let Some(out) = &args.out {
         write_tum(out, &poses)?;
@@ -275,7 +307,7 @@ pub fn run(args: TrackLiveArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {
         println!(
-            "{} images, {} tracked ({} skipped), after anchoring {} ok / {} degraded / {} lost; {} depth frames, {} keyframes ({} re-anchors), {} carried keyframes, {} corrections",
+            "{} images, {} tracked ({} skipped), after anchoring {} ok / {} degraded / {} lost; {} depth frames, {} keyframes ({} re-anchors), {} carried keyframes, {} corrections; tracking {:.1} / {:.1} ms (p50 / p99), {} graph jobs ({:.0} ms)",
             summary.images,
             summary.tracked,
             summary.skipped,
@@ -286,7 +318,11 @@ pub fn run(args: TrackLiveArgs) -> anyhow::Result<()> {
             summary.keyframes,
             summary.reanchors,
             summary.carried,
-            summary.corrections
+            summary.corrections,
+            summary.track_ms_p50,
+            summary.track_ms_p99,
+            summary.graph_jobs,
+            summary.graph_job_ms_total
         );
     }
     Ok(())

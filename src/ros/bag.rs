@@ -276,15 +276,14 @@ pub fn replay_bag(
         }
     }
     let has_clock = sinks.contains_key(topics::CLOCK.name);
-    let clock = topics::publisher::<msgs::Clock>(&mut rt.node, &topics::CLOCK)?;
+    let clock = topics::publisher(&mut rt.node, &topics::CLOCK)?;
     if wait_for_subscribers > 0 {
         // Count the subscribers of the camera topic the bag holds: raw, or (a bag of only
         // compressed images) image_transport's compressed one.
         let compressed_only = sinks.contains_key(topics::IMAGE_COMPRESSED.name)
             && !sinks.contains_key(topics::IMAGE.name);
-        let raw_probe = topics::publisher::<msgs::Image>(&mut rt.node, &topics::IMAGE)?;
-        let compressed_probe =
-            topics::publisher::<msgs::CompressedImage>(&mut rt.node, &topics::IMAGE_COMPRESSED)?;
+        let raw_probe = topics::publisher(&mut rt.node, &topics::IMAGE)?;
+        let compressed_probe = topics::publisher(&mut rt.node, &topics::IMAGE_COMPRESSED)?;
         let matched = |rt: &NodeRuntime| {
             if compressed_only {
                 compressed_probe.get_subscription_count(&rt.node)

@@ -24,7 +24,6 @@ use super::topics::{self, publish};
 use crate::depth::DepthEstimator;
 use crate::depth::onnx::{OnnxConfig, OnnxDepthEstimator};
 use crate::depth::stereo::StereoConfig;
-use crate::msgs;
 
 /// Where the depth comes from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -169,7 +168,7 @@ async fn run_async(
     let mut rt = NodeRuntime::start("depth", options, &net, use_sim_time)?;
     let node = &mut rt.node;
     let image_sub = image_input::subscribe(node, config.image_transport)?;
-    let info_sub = topics::subscription::<msgs::CameraInfo>(node, &topics::CAMERA_INFO)?;
+    let info_sub = topics::subscription(node, &topics::CAMERA_INFO)?;
     // The partner of each image: the sensor depth, or the right view of a stereo scope.
     let stereo = config.source == DepthSource::Stereo;
     let partner_topic = if stereo {
@@ -177,14 +176,14 @@ async fn run_async(
     } else {
         &topics::SENSOR_DEPTH
     };
-    let sensor_sub = topics::subscription::<msgs::Image>(node, partner_topic)?;
+    let sensor_sub = topics::subscription(node, partner_topic)?;
     let right_info_sub = stereo
-        .then(|| topics::subscription::<msgs::CameraInfo>(node, &topics::CAMERA_INFO_RIGHT))
+        .then(|| topics::subscription(node, &topics::CAMERA_INFO_RIGHT))
         .transpose()?;
-    let want_sub = topics::subscription::<msgs::Header>(node, &topics::DEPTH_WANTED)?;
-    let depth_pub = topics::publisher::<msgs::PseudoRgbd>(node, &topics::DEPTH)?;
-    let depth_image_pub = topics::publisher::<msgs::Image>(node, &topics::DEPTH_IMAGE)?;
-    let status_pub = topics::publisher::<msgs::DiagnosticArray>(node, &topics::STATUS)?;
+    let want_sub = topics::subscription(node, &topics::DEPTH_WANTED)?;
+    let depth_pub = topics::publisher(node, &topics::DEPTH)?;
+    let depth_image_pub = topics::publisher(node, &topics::DEPTH_IMAGE)?;
+    let status_pub = topics::publisher(node, &topics::STATUS)?;
 
     let mut core = DepthCore::new(&config)?;
     core.stats.status(LEVEL_WARN, "waiting for camera_info");

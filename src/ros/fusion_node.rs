@@ -660,11 +660,11 @@ async fn run_async(
     let options = super::params::node_options(&config, use_sim_time);
     let mut rt = NodeRuntime::start("fusion", options, &net, use_sim_time)?;
     let node = &mut rt.node;
-    let keyframe_sub = topics::subscription::<msgs::Keyframe>(node, &topics::KEYFRAME)?;
-    let poses_sub = topics::subscription::<msgs::KeyframePoses>(node, &topics::KEYFRAME_POSES)?;
-    let chunk_pub = topics::publisher::<msgs::MeshChunk>(node, &topics::MAP_CHUNK)?;
-    let marker_pub = topics::publisher::<msgs::Marker>(node, &topics::MESH_MARKER)?;
-    let status_pub = topics::publisher::<msgs::DiagnosticArray>(node, &topics::STATUS)?;
+    let keyframe_sub = topics::subscription(node, &topics::KEYFRAME)?;
+    let poses_sub = topics::subscription(node, &topics::KEYFRAME_POSES)?;
+    let chunk_pub = topics::publisher(node, &topics::MAP_CHUNK)?;
+    let marker_pub = topics::publisher(node, &topics::MESH_MARKER)?;
+    let status_pub = topics::publisher(node, &topics::STATUS)?;
     let save_server =
         topics::server::<msgs::SaveMapRequest, msgs::SaveMapResponse>(node, "save_map", "SaveMap")?;
 

@@ -20,7 +20,7 @@ pub struct LaunchOptions {
     pub exe: PathBuf,
     /// The params file every node reads.
     pub params: PathBuf,
-    /// Which nodes (`depth`, `tracker`, `fusion`).
+    /// Which nodes (names of [`super::nodes::NODES`]).
     pub nodes: Vec<String>,
     /// Restarts allowed per node before the launch gives up.
     pub max_restarts: u32,
@@ -71,11 +71,7 @@ pub fn terminate(child: &Child) {
 /// Runs the nodes until a signal (returns `Ok`) or until a node exhausts its restarts.
 pub fn launch(opts: &LaunchOptions) -> Result<(), RosError> {
     for n in &opts.nodes {
-        if !["depth", "tracker", "fusion"].contains(&n.as_str()) {
-            return Err(RosError::Runtime(format!(
-                "unknown node {n:?}: expected depth, tracker or fusion"
-            )));
-        }
+        super::nodes::node(n)?;
     }
     let mut nodes = Vec::new();
     for n in &opts.nodes {

@@ -13,6 +13,7 @@ pub mod diag;
 pub mod fusion_node;
 pub mod image_input;
 pub mod launch;
+pub mod nodes;
 pub mod param_client;
 pub mod params;
 pub mod probe;

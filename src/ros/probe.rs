@@ -99,9 +99,9 @@ async fn run(
 ) -> Result<ProbeReport, RosError> {
     let mut rt = NodeRuntime::start("probe", ros2_client::NodeOptions::new(), &net, false)?;
     let node = &mut rt.node;
-    let pose_sub = topics::subscription::<msgs::PoseStamped>(node, &topics::POSE)?;
-    let chunk_sub = topics::subscription::<msgs::MeshChunk>(node, &topics::MAP_CHUNK)?;
-    let status_sub = topics::subscription::<msgs::DiagnosticArray>(node, &topics::STATUS)?;
+    let pose_sub = topics::subscription(node, &topics::POSE)?;
+    let chunk_sub = topics::subscription(node, &topics::MAP_CHUNK)?;
+    let status_sub = topics::subscription(node, &topics::STATUS)?;
     let _ = ready.send(());
     let mut poses = std::pin::pin!(pose_sub.async_stream());
     let mut chunks = std::pin::pin!(chunk_sub.async_stream());
@@ -203,15 +203,15 @@ async fn stall(
     let node = &mut rt.node;
     // Held, never read.
     let _subs = (
-        topics::subscription::<msgs::PoseStamped>(node, &topics::POSE)?,
-        topics::subscription::<msgs::Path>(node, &topics::PATH)?,
-        topics::subscription::<msgs::TfMessage>(node, &topics::TF)?,
-        topics::subscription::<msgs::PseudoRgbd>(node, &topics::DEPTH)?,
-        topics::subscription::<msgs::Keyframe>(node, &topics::KEYFRAME)?,
-        topics::subscription::<msgs::KeyframePoses>(node, &topics::KEYFRAME_POSES)?,
-        topics::subscription::<msgs::MeshChunk>(node, &topics::MAP_CHUNK)?,
-        topics::subscription::<msgs::Marker>(node, &topics::MESH_MARKER)?,
-        topics::subscription::<msgs::DiagnosticArray>(node, &topics::STATUS)?,
+        topics::subscription(node, &topics::POSE)?,
+        topics::subscription(node, &topics::PATH)?,
+        topics::subscription(node, &topics::TF)?,
+        topics::subscription(node, &topics::DEPTH)?,
+        topics::subscription(node, &topics::KEYFRAME)?,
+        topics::subscription(node, &topics::KEYFRAME_POSES)?,
+        topics::subscription(node, &topics::MAP_CHUNK)?,
+        topics::subscription(node, &topics::MESH_MARKER)?,
+        topics::subscription(node, &topics::STATUS)?,
     );
     let _ = ready.send(());
     let mut tick = interval(0.1);

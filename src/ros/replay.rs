@@ -388,7 +388,7 @@ fn make_publishers(
 fn wait_for_subscribers<M: serde::Serialize>(
     rt: &NodeRuntime,
     image: &Publisher<M>,
-    spec: &topics::TopicSpec,
+    spec: &topics::Topic<M>,
     options: &ReplayOptions,
 ) -> Result<(), RosError> {
     if options.wait_for_subscribers == 0 {

@@ -55,10 +55,7 @@ impl NodeRuntime {
             .map_err(|e| RosError::Runtime(format!("cannot start the spinner thread: {e}")))?;
         let sim_clock = if use_sim_time {
             let clock = Arc::new(Mutex::new(None));
-            let sub = super::topics::subscription::<crate::msgs::Clock>(
-                &mut node,
-                &super::topics::CLOCK,
-            )?;
+            let sub = super::topics::subscription(&mut node, &super::topics::CLOCK)?;
             let latest = clock.clone();
             std::thread::Builder::new()
                 .name(format!("{name}-clock"))

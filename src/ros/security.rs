@@ -442,58 +442,63 @@ impl TopicPolicy {
         let p = match node {
             "depth" => p
                 .subscribes(&[
-                    IMAGE,
-                    IMAGE_COMPRESSED,
-                    CAMERA_INFO,
-                    IMAGE_RIGHT,
-                    CAMERA_INFO_RIGHT,
-                    SENSOR_DEPTH,
-                    DEPTH_WANTED,
+                    IMAGE.spec,
+                    IMAGE_COMPRESSED.spec,
+                    CAMERA_INFO.spec,
+                    IMAGE_RIGHT.spec,
+                    CAMERA_INFO_RIGHT.spec,
+                    SENSOR_DEPTH.spec,
+                    DEPTH_WANTED.spec,
                 ])
-                .publishes(&[DEPTH, DEPTH_IMAGE, STATUS]),
+                .publishes(&[DEPTH.spec, DEPTH_IMAGE.spec, STATUS.spec]),
             "tracker" => p
-                .subscribes(&[IMAGE, IMAGE_COMPRESSED, CAMERA_INFO, DEPTH])
+                .subscribes(&[
+                    IMAGE.spec,
+                    IMAGE_COMPRESSED.spec,
+                    CAMERA_INFO.spec,
+                    DEPTH.spec,
+                ])
                 .publishes(&[
-                    POSE,
-                    PATH,
-                    TF,
-                    KEYFRAME,
-                    KEYFRAME_POSES,
-                    STATUS,
-                    DEPTH_WANTED,
+                    POSE.spec,
+                    PATH.spec,
+                    TF.spec,
+                    KEYFRAME.spec,
+                    KEYFRAME_POSES.spec,
+                    STATUS.spec,
+                    DEPTH_WANTED.spec,
                 ])
                 .serves("/edam/reset_tracker"),
             "fusion" => p
-                .subscribes(&[KEYFRAME, KEYFRAME_POSES])
-                .publishes(&[MAP_CHUNK, MESH_MARKER, STATUS])
+                .subscribes(&[KEYFRAME.spec, KEYFRAME_POSES.spec])
+                .publishes(&[MAP_CHUNK.spec, MESH_MARKER.spec, STATUS.spec])
                 .serves("/edam/save_map"),
             // The camera: `edam replay` of a dataset or of a bag. A bag player may publish
             // only what a camera publishes, not poses or maps in another node's name.
             "replay" => p.publishes(&[
-                IMAGE,
-                IMAGE_COMPRESSED,
-                CAMERA_INFO,
-                IMAGE_RIGHT,
-                CAMERA_INFO_RIGHT,
-                SENSOR_DEPTH,
-                CLOCK,
+                IMAGE.spec,
+                IMAGE_COMPRESSED.spec,
+                CAMERA_INFO.spec,
+                IMAGE_RIGHT.spec,
+                CAMERA_INFO_RIGHT.spec,
+                SENSOR_DEPTH.spec,
+                CLOCK.spec,
             ]),
             "record" => p.subscribes(&topics::ALL),
-            "probe" => p.subscribes(&[POSE, MAP_CHUNK, STATUS]),
+            "probe" => p.subscribes(&[POSE.spec, MAP_CHUNK.spec, STATUS.spec]),
             "stalled_viewer" => p.subscribes(&[
-                POSE,
-                PATH,
-                TF,
-                DEPTH,
-                KEYFRAME,
-                KEYFRAME_POSES,
-                MAP_CHUNK,
-                MESH_MARKER,
-                STATUS,
+                POSE.spec,
+                PATH.spec,
+                TF.spec,
+                DEPTH.spec,
+                KEYFRAME.spec,
+                KEYFRAME_POSES.spec,
+                MAP_CHUNK.spec,
+                MESH_MARKER.spec,
+                STATUS.spec,
             ]),
             "param_client" => {
                 let mut p = p;
-                for n in ["depth", "tracker", "fusion"] {
+                for n in super::nodes::names() {
                     for s in PARAMETER_SERVICES {
                         p = p.calls(&format!("/edam/{n}/{s}"));
                     }

@@ -1,6 +1,8 @@
 //! The node graph: topic names, their ROS types, their QoS (DESIGN.md's table), and the
 //! `Message` impls of the wire types.
 
+use std::marker::PhantomData;
+
 use ros2_client::qos::{Durability, History, Reliability, WhenFull};
 use ros2_client::{MessageTypeName, Name, Node, Publisher, QosProfile, Subscription};
 use serde::Serialize;
@@ -51,6 +53,48 @@ impl TopicSpec {
     /// `pkg/msg/Type`, as rosbag2 writes it.
     pub fn full_type(&self) -> String {
         format!("{}/msg/{}", self.package, self.type_name)
+    }
+}
+
+/// A topic of the graph tied to the Rust type of its messages: [`publisher`],
+/// [`subscription`] and [`publish`] take a `Topic<M>` and infer `M` from it, so a node cannot
+/// publish or subscribe with another message type than the topic's ROS type (a mismatch
+/// compiled before, and failed only at run time, as undecodable samples on the other side).
+/// It dereferences to its untyped [`TopicSpec`] (name, ROS type, QoS).
+pub struct Topic<M> {
+    /// The name, ROS type and QoS.
+    pub spec: TopicSpec,
+    _message: PhantomData<fn() -> M>,
+}
+
+impl<M> Topic<M> {
+    const fn new(spec: TopicSpec) -> Self {
+        Self {
+            spec,
+            _message: PhantomData,
+        }
+    }
+}
+
+// By hand: derived impls would require `M: Clone` / `M: Debug`.
+impl<M> Clone for Topic<M> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+
+impl<M> Copy for Topic<M> {}
+
+impl<M> std::fmt::Debug for Topic<M> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Topic({} {})", self.spec.name, self.spec.full_type())
+    }
+}
+
+impl<M> std::ops::Deref for Topic<M> {
+    type Target = TopicSpec;
+    fn deref(&self) -> &TopicSpec {
+        &self.spec
     }
 }
 
@@ -109,18 +153,19 @@ impl QosKind {
 }
 
 macro_rules! topic {
-    ($id:ident, $name:expr, $pkg:expr, $ty:expr, $qos:ident, $doc:expr) => {
+    ($id:ident, $msg:ty, $name:expr, $pkg:expr, $ty:expr, $qos:ident, $doc:expr) => {
         #[doc = $doc]
-        pub const $id: TopicSpec = TopicSpec {
+        pub const $id: Topic<$msg> = Topic::new(TopicSpec {
             name: $name,
             package: $pkg,
             type_name: $ty,
             qos: QosKind::$qos,
-        };
+        });
     };
 }
 topic!(
     IMAGE,
+    msgs::Image,
     "/endoscope/image_raw",
     "sensor_msgs",
     "Image",
@@ -129,6 +174,7 @@ topic!(
 );
 topic!(
     IMAGE_COMPRESSED,
+    msgs::CompressedImage,
     "/endoscope/image_raw/compressed",
     "sensor_msgs",
     "CompressedImage",
@@ -137,6 +183,7 @@ topic!(
 );
 topic!(
     CAMERA_INFO,
+    msgs::CameraInfo,
     "/endoscope/camera_info",
     "sensor_msgs",
     "CameraInfo",
@@ -145,6 +192,7 @@ topic!(
 );
 topic!(
     IMAGE_RIGHT,
+    msgs::Image,
     "/endoscope/right/image_raw",
     "sensor_msgs",
     "Image",
@@ -153,6 +201,7 @@ topic!(
 );
 topic!(
     CAMERA_INFO_RIGHT,
+    msgs::CameraInfo,
     "/endoscope/right/camera_info",
     "sensor_msgs",
     "CameraInfo",
@@ -161,6 +210,7 @@ topic!(
 );
 topic!(
     SENSOR_DEPTH,
+    msgs::Image,
     "/endoscope/depth",
     "sensor_msgs",
     "Image",
@@ -169,6 +219,7 @@ topic!(
 );
 topic!(
     DEPTH,
+    msgs::PseudoRgbd,
     "/edam/depth",
     "edam_msgs",
     "PseudoRgbd",
@@ -177,6 +228,7 @@ topic!(
 );
 topic!(
     DEPTH_IMAGE,
+    msgs::Image,
     "/edam/depth_image",
     "sensor_msgs",
     "Image",
@@ -185,6 +237,7 @@ topic!(
 );
 topic!(
     DEPTH_WANTED,
+    msgs::Header,
     "/edam/depth_wanted",
     "std_msgs",
     "Header",
@@ -193,6 +246,7 @@ topic!(
 );
 topic!(
     POSE,
+    msgs::PoseStamped,
     "/edam/pose",
     "geometry_msgs",
     "PoseStamped",
@@ -201,6 +255,7 @@ topic!(
 );
 topic!(
     PATH,
+    msgs::Path,
     "/edam/path",
     "nav_msgs",
     "Path",
@@ -209,6 +264,7 @@ topic!(
 );
 topic!(
     TF,
+    msgs::TfMessage,
     "/tf",
     "tf2_msgs",
     "TFMessage",
@@ -217,6 +273,7 @@ topic!(
 );
 topic!(
     KEYFRAME,
+    msgs::Keyframe,
     "/edam/keyframe",
     "edam_msgs",
     "Keyframe",
@@ -225,6 +282,7 @@ topic!(
 );
 topic!(
     KEYFRAME_POSES,
+    msgs::KeyframePoses,
     "/edam/keyframe_poses",
     "edam_msgs",
     "KeyframePoses",
@@ -233,6 +291,7 @@ topic!(
 );
 topic!(
     MAP_CHUNK,
+    msgs::MeshChunk,
     "/edam/map_chunk",
     "edam_msgs",
     "MeshChunk",
@@ -241,6 +300,7 @@ topic!(
 );
 topic!(
     MESH_MARKER,
+    msgs::Marker,
     "/edam/mesh_marker",
     "visualization_msgs",
     "Marker",
@@ -249,6 +309,7 @@ topic!(
 );
 topic!(
     STATUS,
+    msgs::DiagnosticArray,
     "/edam/status",
     "diagnostic_msgs",
     "DiagnosticArray",
@@ -257,6 +318,7 @@ topic!(
 );
 topic!(
     CLOCK,
+    msgs::Clock,
     "/clock",
     "rosgraph_msgs",
     "Clock",
@@ -266,24 +328,24 @@ topic!(
 
 /// Every topic above.
 pub const ALL: [TopicSpec; 18] = [
-    IMAGE,
-    IMAGE_COMPRESSED,
-    CAMERA_INFO,
-    IMAGE_RIGHT,
-    CAMERA_INFO_RIGHT,
-    SENSOR_DEPTH,
-    DEPTH,
-    DEPTH_IMAGE,
-    DEPTH_WANTED,
-    POSE,
-    PATH,
-    TF,
-    KEYFRAME,
-    KEYFRAME_POSES,
-    MAP_CHUNK,
-    MESH_MARKER,
-    STATUS,
-    CLOCK,
+    IMAGE.spec,
+    IMAGE_COMPRESSED.spec,
+    CAMERA_INFO.spec,
+    IMAGE_RIGHT.spec,
+    CAMERA_INFO_RIGHT.spec,
+    SENSOR_DEPTH.spec,
+    DEPTH.spec,
+    DEPTH_IMAGE.spec,
+    DEPTH_WANTED.spec,
+    POSE.spec,
+    PATH.spec,
+    TF.spec,
+    KEYFRAME.spec,
+    KEYFRAME_POSES.spec,
+    MAP_CHUNK.spec,
+    MESH_MARKER.spec,
+    STATUS.spec,
+    CLOCK.spec,
 ];
 
 fn topic_of(node: &mut Node, spec: &TopicSpec) -> Result<rustdds::Topic, RosError> {
@@ -303,10 +365,7 @@ fn topic_of(node: &mut Node, spec: &TopicSpec) -> Result<rustdds::Topic, RosErro
 }
 
 /// A publisher on `spec` with its QoS.
-pub fn publisher<M: Serialize>(
-    node: &mut Node,
-    spec: &TopicSpec,
-) -> Result<Publisher<M>, RosError> {
+pub fn publisher<M: Serialize>(node: &mut Node, spec: &Topic<M>) -> Result<Publisher<M>, RosError> {
     let topic = topic_of(node, spec)?;
     node.create_publisher(&topic, Some(spec.qos.profile()))
         .map_err(|e| RosError::create(format!("publisher on {}", spec.name), e))
@@ -315,7 +374,7 @@ pub fn publisher<M: Serialize>(
 /// A subscription on `spec` with its QoS.
 pub fn subscription<M: DeserializeOwned + 'static>(
     node: &mut Node,
-    spec: &TopicSpec,
+    spec: &Topic<M>,
 ) -> Result<Subscription<M>, RosError> {
     let topic = topic_of(node, spec)?;
     node.create_subscription(&topic, Some(spec.qos.profile()))
@@ -359,9 +418,55 @@ pub fn has_subscribers<M: Serialize>(p: &Publisher<M>, node: &Node) -> bool {
 }
 
 /// Publishes, mapping the error to one that names the topic.
-pub fn publish<M: Serialize>(p: &Publisher<M>, spec: &TopicSpec, msg: M) -> Result<(), RosError> {
+pub fn publish<M: Serialize>(p: &Publisher<M>, spec: &Topic<M>, msg: M) -> Result<(), RosError> {
     p.publish(msg).map_err(|e| RosError::Publish {
         topic: spec.name.to_string(),
         message: e.to_string(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The Rust type a topic is tied to is the struct of its ROS type (`sensor_msgs/Image` is
+    /// `msgs::Image`): the table's names and the types cannot drift apart.
+    #[test]
+    fn every_topic_is_typed_with_the_struct_of_its_ros_type() {
+        fn rust_name<M>(_: &Topic<M>) -> &'static str {
+            let full = std::any::type_name::<M>();
+            full.rsplit("::").next().unwrap_or(full)
+        }
+        let typed = [
+            (IMAGE.spec, rust_name(&IMAGE)),
+            (IMAGE_COMPRESSED.spec, rust_name(&IMAGE_COMPRESSED)),
+            (CAMERA_INFO.spec, rust_name(&CAMERA_INFO)),
+            (IMAGE_RIGHT.spec, rust_name(&IMAGE_RIGHT)),
+            (CAMERA_INFO_RIGHT.spec, rust_name(&CAMERA_INFO_RIGHT)),
+            (SENSOR_DEPTH.spec, rust_name(&SENSOR_DEPTH)),
+            (DEPTH.spec, rust_name(&DEPTH)),
+            (DEPTH_IMAGE.spec, rust_name(&DEPTH_IMAGE)),
+            (DEPTH_WANTED.spec, rust_name(&DEPTH_WANTED)),
+            (POSE.spec, rust_name(&POSE)),
+            (PATH.spec, rust_name(&PATH)),
+            (TF.spec, rust_name(&TF)),
+            (KEYFRAME.spec, rust_name(&KEYFRAME)),
+            (KEYFRAME_POSES.spec, rust_name(&KEYFRAME_POSES)),
+            (MAP_CHUNK.spec, rust_name(&MAP_CHUNK)),
+            (MESH_MARKER.spec, rust_name(&MESH_MARKER)),
+            (STATUS.spec, rust_name(&STATUS)),
+            (CLOCK.spec, rust_name(&CLOCK)),
+        ];
+        assert_eq!(typed.len(), ALL.len());
+        for ((spec, rust), listed) in typed.iter().zip(ALL.iter()) {
+            assert_eq!(spec, listed, "ALL lists the topics in this order");
+            // tf2's `TFMessage` is `TfMessage` in Rust's naming.
+            assert!(
+                spec.type_name.eq_ignore_ascii_case(rust),
+                "{}: ROS type {} but Rust type {rust}",
+                spec.name,
+                spec.full_type()
+            );
+        }
+    }
 }

@@ -725,7 +725,7 @@ impl TrackerCore {
                         depth_m: Some(&moved),
                         ..input
                     };
-                    if tracker.promote_keyframe(&input, result.world_from_camera)? {
+                    if tracker.promote_carried_keyframe(&input, result.world_from_camera)? {
                         tracker.want_keyframe();
                         carried_keyframe = true;
                         self.wanted_since_ns = Some(stamp_ns);
@@ -1102,15 +1102,15 @@ async fn run_async(
     let mut rt = NodeRuntime::start("tracker", options, &net, use_sim_time)?;
     let node = &mut rt.node;
     let image_sub = image_input::subscribe(node, config.image_transport)?;
-    let info_sub = topics::subscription::<msgs::CameraInfo>(node, &topics::CAMERA_INFO)?;
-    let depth_sub = topics::subscription::<msgs::PseudoRgbd>(node, &topics::DEPTH)?;
-    let pose_pub = topics::publisher::<msgs::PoseStamped>(node, &topics::POSE)?;
-    let path_pub = topics::publisher::<msgs::Path>(node, &topics::PATH)?;
-    let tf_pub = topics::publisher::<msgs::TfMessage>(node, &topics::TF)?;
-    let keyframe_pub = topics::publisher::<msgs::Keyframe>(node, &topics::KEYFRAME)?;
-    let poses_pub = topics::publisher::<msgs::KeyframePoses>(node, &topics::KEYFRAME_POSES)?;
-    let status_pub = topics::publisher::<msgs::DiagnosticArray>(node, &topics::STATUS)?;
-    let request_pub = topics::publisher::<msgs::Header>(node, &topics::DEPTH_WANTED)?;
+    let info_sub = topics::subscription(node, &topics::CAMERA_INFO)?;
+    let depth_sub = topics::subscription(node, &topics::DEPTH)?;
+    let pose_pub = topics::publisher(node, &topics::POSE)?;
+    let path_pub = topics::publisher(node, &topics::PATH)?;
+    let tf_pub = topics::publisher(node, &topics::TF)?;
+    let keyframe_pub = topics::publisher(node, &topics::KEYFRAME)?;
+    let poses_pub = topics::publisher(node, &topics::KEYFRAME_POSES)?;
+    let status_pub = topics::publisher(node, &topics::STATUS)?;
+    let request_pub = topics::publisher(node, &topics::DEPTH_WANTED)?;
     let reset_server = topics::server::<msgs::ResetTrackerRequest, msgs::ResetTrackerResponse>(
         node,
         "reset_tracker",
@@ -1772,6 +1772,54 @@ mod tests {
         };
         assert_eq!(keyframe_id, 1);
         assert!(!core.wants_depth());
+    }
+
+    #[test]
+    fn carried_keyframes_send_no_graph_job_and_the_next_measured_one_hangs_off_the_last() {
+        let cam = camera(160, 128);
+        let mut cfg = every_third_keyframe();
+        cfg.graph.enabled = true;
+        cfg.graph.on_worker = true;
+        let frame = sliding_frame;
+        let stamp = |i: usize| i as i64 * 100_000_000;
+        let mut core = TrackerCore::new(cfg, 10, 1).with_keyframe_depth_carry(Some(0.25));
+        core.set_camera(cam).unwrap();
+        let (c0, d0) = frame(0);
+        core.rgbd(stamp(0), &c0, &d0).unwrap();
+        let first = core.take_graph_job().expect("the anchor's job").job;
+        assert_eq!((first.serial, first.parent.is_none()), (0, true));
+        let mut carried = 0;
+        for i in 1..=9 {
+            let (c, _) = frame(i);
+            let Outcome::Tracked(t) = core.image(stamp(i), &c).unwrap() else {
+                panic!()
+            };
+            carried += usize::from(t.carried_keyframe);
+            // A carried keyframe is no keyframe of the graph: its depth is the old one's.
+            assert!(core.take_graph_job().is_none(), "frame {i}");
+        }
+        assert_eq!(carried, 2);
+        // Measured depth for frame 8: its job is the graph's second keyframe, placed relative
+        // to the anchor (the last keyframe the graph has), at the pose frame 8 was tracked at.
+        let (c8, d8) = frame(8);
+        let Outcome::Promoted { keyframe_id, .. } = core.rgbd(stamp(8), &c8, &d8).unwrap() else {
+            panic!("not promoted")
+        };
+        assert_eq!(keyframe_id, 1);
+        let job = core.take_graph_job().expect("a job for measured depth").job;
+        assert_eq!(job.serial, 1);
+        let (parent, world_from_parent) = job.parent.expect("a parent");
+        assert_eq!(parent, 0);
+        assert!(
+            (world_from_parent.translation.vector - first.world_from_keyframe.translation.vector)
+                .norm()
+                < 1e-12
+        );
+        assert!(
+            (job.world_from_keyframe.translation.x - 0.0032).abs() < 2e-4,
+            "{:?}",
+            job.world_from_keyframe
+        );
     }
 
     #[test]

@@ -251,6 +251,31 @@ impl Tracker {
         frame: &FrameInput<'_>,
         world_from_camera: Pose,
     ) -> Result<bool, TrackingError> {
+        self.promote(frame, world_from_camera, true)
+    }
+
+    /// Makes an already tracked frame the tracker's keyframe with depth that was not measured
+    /// for it but moved into it from the current keyframe (a live tracker starved of depth).
+    /// Unlike [`Tracker::promote_keyframe`] it is no keyframe of the map: it gets no graph
+    /// serial and no graph job. Its depth is the old keyframe's, so an alignment to that
+    /// keyframe would agree with itself by construction and pass as a strong edge, and a
+    /// worker's job for it is time the depth network needs; the next measured keyframe enters
+    /// the graph relative to the last graph keyframe, through the tracked poses. Returns
+    /// false (and drops the old keyframe) as [`Tracker::promote_keyframe`] does.
+    pub fn promote_carried_keyframe(
+        &mut self,
+        frame: &FrameInput<'_>,
+        world_from_camera: Pose,
+    ) -> Result<bool, TrackingError> {
+        self.promote(frame, world_from_camera, false)
+    }
+
+    fn promote(
+        &mut self,
+        frame: &FrameInput<'_>,
+        world_from_camera: Pose,
+        in_graph: bool,
+    ) -> Result<bool, TrackingError> {
         let Some(depth) = frame.depth_m else {
             return Ok(false);
         };
@@ -269,7 +294,7 @@ impl Tracker {
         let had_keyframe = self.has_keyframe;
         self.current
             .build(&self.camera, frame.color, Some(depth), self.config.levels)?;
-        let ok = self.make_keyframe(frame, world_from_camera)?;
+        let ok = self.make_keyframe_in(frame, world_from_camera, in_graph)?;
         // On failure make_keyframe has already dropped the old keyframe (its pyramid was
         // swapped out), so the tracker waits for the next frame with depth.
         if ok {
@@ -699,6 +724,17 @@ impl Tracker {
         frame: &FrameInput<'_>,
         world_from_camera: Pose,
     ) -> Result<bool, TrackingError> {
+        self.make_keyframe_in(frame, world_from_camera, true)
+    }
+
+    /// [`Tracker::make_keyframe`]; with `in_graph` false the keyframe is the tracker's only
+    /// (no serial, no graph job: [`Tracker::promote_carried_keyframe`]).
+    fn make_keyframe_in(
+        &mut self,
+        frame: &FrameInput<'_>,
+        world_from_camera: Pose,
+        in_graph: bool,
+    ) -> Result<bool, TrackingError> {
         let Some(depth) = frame.depth_m else {
             return Ok(false);
         };
@@ -732,8 +768,8 @@ impl Tracker {
         self.keyframe_first_cost = None;
         self.affine = AffineBrightness::default();
         self.keyframe_serial = None;
-        if !ok {
-            return Ok(false);
+        if !ok || !in_graph {
+            return Ok(ok);
         }
         let serial = self.next_serial;
         self.next_serial += 1;

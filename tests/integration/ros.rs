@@ -795,9 +795,8 @@ fn a_keyframe_pose_update_moves_the_map_and_resends_its_chunks() {
         false,
     )
     .unwrap();
-    let kf_pub = topics::publisher::<msgs::Keyframe>(&mut rt.node, &topics::KEYFRAME).unwrap();
-    let poses_pub =
-        topics::publisher::<msgs::KeyframePoses>(&mut rt.node, &topics::KEYFRAME_POSES).unwrap();
+    let kf_pub = topics::publisher(&mut rt.node, &topics::KEYFRAME).unwrap();
+    let poses_pub = topics::publisher(&mut rt.node, &topics::KEYFRAME_POSES).unwrap();
     let probe = edam::ros::probe::Probe::start(net).unwrap();
     let deadline = std::time::Instant::now() + Duration::from_secs(30);
     while !(topics::has_subscribers(&kf_pub, &rt.node)
@@ -944,11 +943,7 @@ fn announced_pose_reader_locators(
         false,
     )
     .unwrap();
-    let _sub = edam::ros::topics::subscription::<edam::msgs::PoseStamped>(
-        &mut rt.node,
-        &edam::ros::topics::POSE,
-    )
-    .unwrap();
+    let _sub = edam::ros::topics::subscription(&mut rt.node, &edam::ros::topics::POSE).unwrap();
     let deadline = std::time::Instant::now() + Duration::from_secs(20);
     loop {
         if let Some(r) = observer
