@@ -56,6 +56,10 @@ pub struct TrackLiveArgs {
     /// `carry_keyframe_depth_after_s`).
     #[arg(long)]
     pub carry_after_s: Option<f64>,
+    /// Carried keyframes go to the keyframe graph (overrides the parameters'
+    /// `carried_keyframes_in_graph`).
+    #[arg(long)]
+    pub carried_in_graph: Option<bool>,
     /// Track one image in this many (the others are skipped, as an overloaded tracker node
     /// sheds them).
     #[arg(long, default_value_t = 1)]
@@ -118,15 +122,18 @@ pub struct LiveSummary {
     pub corrections: usize,
     /// Poses published.
     pub poses: usize,
-    /// Wall time of the tracking thread per tracked image (`TrackerCore::image`: tracking,
-    /// and a carried keyframe's depth transfer and keyframe build when one is made), ms:
-    /// median, 99th percentile, and the median over the images that carried. Wall time on a
-    /// shared machine: compare runs made in the same batch.
+    /// Wall time of tracking per tracked image (`TrackerCore::image`, what a pose waits
+    /// for), ms: median and 99th percentile. Wall time on a shared machine: compare runs made
+    /// in the same batch.
     pub track_ms_p50: f64,
     /// See `track_ms_p50`.
     pub track_ms_p99: f64,
-    /// See `track_ms_p50` (null when none carried).
-    pub carried_track_ms_p50: f64,
+    /// Wall time of each carried keyframe (`TrackerCore::carry_keyframe_depth`: the depth
+    /// transfer and the keyframe build, after the pose), ms: median and 99th percentile
+    /// (null when none carried).
+    pub carry_ms_p50: f64,
+    /// See `carry_ms_p50`.
+    pub carry_ms_p99: f64,
     /// Wall time of the depth frames' keyframe promotion (`TrackerCore::rgbd`), ms, total.
     pub promote_ms_total: f64,
     /// Graph jobs run (the worker's, inline here) and their total wall time, ms.
@@ -163,6 +170,9 @@ pub fn run(args: TrackLiveArgs) -> anyhow::Result<()> {
     }
     if let Some(s) = args.carry_after_s {
         node.carry_keyframe_depth_after_s = s;
+    }
+    if let Some(on) = args.carried_in_graph {
+        node.carried_keyframes_in_graph = on;
     }
     node.validate()?;
     let config = node.tracker.clone();
@@ -205,7 +215,7 @@ pub fn run(args: TrackLiveArgs) -> anyhow::Result<()> {
     let mut csv = String::from(
         "frame,keyframe,status,inlier_ratio,rms_residual,overlap,mean_flow_px,valid,iterations,log_gain,condition\n",
     );
-    let (mut track_ms, mut carried_ms) = (Vec::new(), Vec::new());
+    let (mut track_ms, mut carry_ms) = (Vec::new(), Vec::new());
     let bar = super::progress_bar((end - args.first) as u64, "tracking");
     for i in args.first..end {
         bar.inc(1);
@@ -242,16 +252,17 @@ pub fn run(args: TrackLiveArgs) -> anyhow::Result<()> {
             summary.tracked += 1;
             let started = Instant::now();
             let outcome = core.image(stamp_ns(i), &frame.color)?;
-            let ms = started.elapsed().as_secs_f64() * 1e3;
-            track_ms.push(ms);
+            track_ms.push(started.elapsed().as_secs_f64() * 1e3);
+            // After the pose, as the node does.
+            let started = Instant::now();
+            if core.carry_keyframe_depth()? {
+                carry_ms.push(started.elapsed().as_secs_f64() * 1e3);
+                summary.carried += 1;
+            }
             if let Outcome::Tracked(t) = outcome
                 && t.anchored
             {
                 let r = &t.result;
-                summary.carried += usize::from(t.carried_keyframe);
-                if t.carried_keyframe {
-                    carried_ms.push(ms);
-                }
                 csv.push_str(&format!(
                     "{i},{},{:?},{:.3},{:.2},{:.3},{:.1},{},{},{:.3},{:.3e}\n",
                     r.keyframe_index.map_or(-1, |k| k as i64),
@@ -295,7 +306,8 @@ pub fn run(args: TrackLiveArgs) -> anyhow::Result<()> {
     }
     summary.track_ms_p50 = super::pipeline::quantile(&mut track_ms, 0.5);
     summary.track_ms_p99 = super::pipeline::quantile(&mut track_ms, 0.99);
-    summary.carried_track_ms_p50 = super::pipeline::quantile(&mut carried_ms, 0.5);
+    summary.carry_ms_p50 = super::pipeline::quantile(&mut carry_ms, 0.5);
+    summary.carry_ms_p99 = super::pipeline::quantile(&mut carry_ms, 0.99);
     bar.finish_and_clear();
     if let Some(out) = &args.out {
         write_tum(out, &poses)?;

@@ -90,6 +90,12 @@ pub struct TrackerNodeConfig {
     pub carry_keyframe_depth: bool,
     /// ... after this many seconds (of image stamps) without depth.
     pub carry_keyframe_depth_after_s: f64,
+    /// Carried keyframes go to the keyframe graph like measured ones (a worker job each,
+    /// whose correction moves the live frame). Off, they send none
+    /// ([`Tracker::promote_carried_keyframe`](crate::tracking::Tracker::promote_carried_keyframe)):
+    /// less work for the graph worker, but on Hamlyn frames 350-599 (`edam track-live`,
+    /// network depth 3-15 frames late) k = 120 consistency grew from 2.6-4.7 to 3.0-12.4 mm.
+    pub carried_keyframes_in_graph: bool,
     /// The tracker itself.
     pub tracker: TrackerConfig,
 }
@@ -116,6 +122,7 @@ impl Default for TrackerNodeConfig {
             // Chosen on Hamlyn frames 0-249 (ARCHITECTURE.md, "No depth yet").
             carry_keyframe_depth: true,
             carry_keyframe_depth_after_s: 0.05,
+            carried_keyframes_in_graph: true,
             // See node_graph_settings.
             tracker: TrackerConfig {
                 graph: node_graph_settings(),
@@ -272,10 +279,6 @@ pub struct Tracked {
     pub anchored: bool,
     /// Set when this frame became keyframe `id`.
     pub keyframe_id: Option<u32>,
-    /// This frame became the tracker's keyframe with the previous keyframe's depth carried
-    /// into it ([`TrackerCore::with_keyframe_depth_carry`]): not a map keyframe (no id, not
-    /// sent to the fusion), and measured depth is still wanted.
-    pub carried_keyframe: bool,
 }
 
 /// The node's logic without DDS: ordering, late depth, epochs, keyframe ids.
@@ -301,18 +304,23 @@ pub struct TrackerCore {
     /// `None`: never.
     transfer_min_age_ns: Option<i64>,
     /// The newest tracked frame's colour, whose stamp is `last_stamp_ns` (kept only with the
-    /// transfer on).
+    /// transfer or the carry on).
     newest_color: Option<Rgb8Image>,
     /// A keyframe wanted this long (ns) without depth arriving is made from the newest frame
     /// tracked `Ok`, with the keyframe's depth carried into it
     /// ([`TrackerCore::with_keyframe_depth_carry`]); `None`: never.
     carry_after_ns: Option<i64>,
+    /// Carried keyframes go to the graph ([`TrackerNodeConfig::carried_keyframes_in_graph`]).
+    carried_in_graph: bool,
     /// Stamp of the first tracked frame since which a keyframe has been wanted (or of the
     /// last carried keyframe).
     wanted_since_ns: Option<i64>,
     /// The tracker keyframe's frame index and depth (kept only with the carry on: the
     /// tracker hands the keyframe's images to the graph worker).
     keyframe_depth: Option<(usize, DepthImage)>,
+    /// The newest tracked frame is due to carry the keyframe's depth: its stamp, pose and
+    /// frame index ([`TrackerCore::carry_keyframe_depth`]).
+    carry_due: Option<(i64, Pose, usize)>,
 }
 
 /// A keyframe moved less than this since its last sent pose is not sent again (metres; and
@@ -393,6 +401,8 @@ impl TrackerCore {
             transfer_min_age_ns: None,
             newest_color: None,
             carry_after_ns: None,
+            carried_in_graph: true,
+            carry_due: None,
             wanted_since_ns: None,
             keyframe_depth: None,
         }
@@ -410,6 +420,14 @@ impl TrackerCore {
                 node.carry_keyframe_depth
                     .then_some(node.carry_keyframe_depth_after_s),
             )
+            .with_carried_keyframes_in_graph(node.carried_keyframes_in_graph)
+    }
+
+    /// Whether carried keyframes ([`TrackerCore::with_keyframe_depth_carry`]) go to the
+    /// keyframe graph ([`TrackerNodeConfig::carried_keyframes_in_graph`]).
+    pub fn with_carried_keyframes_in_graph(mut self, on: bool) -> Self {
+        self.carried_in_graph = on;
+        self
     }
 
     /// With `Some(after_s)`, when the tracker has wanted a keyframe for `after_s` seconds of
@@ -695,42 +713,25 @@ impl TrackerCore {
             return Ok(Outcome::Dropped(DropReason::Stale));
         }
         let result = tracker.track(&input)?;
-        let mut carried_keyframe = false;
-        if let Some(after) = self.carry_after_ns {
+        self.carry_due = None;
+        if self.carry_after_ns.is_some() {
             if result.is_keyframe || !tracker.wants_keyframe_now() {
                 self.wanted_since_ns = None;
             } else {
                 let since = *self.wanted_since_ns.get_or_insert(stamp_ns);
+                let due = self
+                    .carry_after_ns
+                    .is_some_and(|after| stamp_ns - since >= after);
                 let keyframe = tracker.keyframe().filter(|k| {
                     // Not a degraded frame: its pose error would go into the depth (tried
                     // on Hamlyn frames 0-249: more runs worse than better).
                     result.status == TrackingStatus::Ok
-                        && stamp_ns - since >= after
+                        && due
                         // Tracked against this keyframe, not the fallback.
                         && result.keyframe_index == Some(k.frame_index)
                 });
-                let moved = keyframe.and_then(|k| {
-                    // The keyframe's own pyramid is the graph worker's by now: its depth is
-                    // the core's copy.
-                    let (_, depth) = self
-                        .keyframe_depth
-                        .as_ref()
-                        .filter(|(index, _)| *index == k.frame_index)?;
-                    let camera_from_keyframe =
-                        result.world_from_camera.inverse() * k.world_from_keyframe;
-                    transfer_mostly_in_view(&camera, depth, &camera_from_keyframe)
-                });
-                if let Some(moved) = moved {
-                    let input = FrameInput {
-                        depth_m: Some(&moved),
-                        ..input
-                    };
-                    if tracker.promote_carried_keyframe(&input, result.world_from_camera)? {
-                        tracker.want_keyframe();
-                        carried_keyframe = true;
-                        self.wanted_since_ns = Some(stamp_ns);
-                        self.keyframe_depth = Some((input.frame_index, moved));
-                    }
+                if keyframe.is_some() {
+                    self.carry_due = Some((stamp_ns, result.world_from_camera, input.frame_index));
                 }
             }
             if result.is_keyframe
@@ -755,7 +756,7 @@ impl TrackerCore {
         }
         self.history
             .push_back((stamp_ns, result.world_from_camera, result.status));
-        if self.transfer_min_age_ns.is_some() {
+        if self.transfer_min_age_ns.is_some() || self.carry_after_ns.is_some() {
             match &mut self.newest_color {
                 Some(c) => c.clone_from(color),
                 None => self.newest_color = Some(color.clone()),
@@ -766,8 +767,58 @@ impl TrackerCore {
             result,
             anchored: self.anchored,
             keyframe_id,
-            carried_keyframe,
         }))
+    }
+
+    /// Makes the newest tracked frame the tracker's keyframe with the keyframe's depth carried
+    /// into it, when [`TrackerCore::image`] found it due
+    /// ([`TrackerCore::with_keyframe_depth_carry`]); true when it did. A step of its own so
+    /// that a node publishes the frame's pose first: the transfer and the keyframe build
+    /// (measured with `edam track-live`: 19-35 ms on 640x480 where tracking takes 5-7) are
+    /// then not in that pose's latency. Nothing must be given to the core in between.
+    pub fn carry_keyframe_depth(&mut self) -> Result<bool, RosError> {
+        let Some((stamp_ns, world_from_camera, frame_index)) = self.carry_due.take() else {
+            return Ok(false);
+        };
+        let (Some(tracker), Some(camera)) = (self.tracker.as_mut(), self.camera) else {
+            return Ok(false);
+        };
+        if self.last_stamp_ns != Some(stamp_ns) {
+            return Ok(false);
+        }
+        let (Some(k), Some(color)) = (tracker.keyframe(), self.newest_color.as_ref()) else {
+            return Ok(false);
+        };
+        // The keyframe's own pyramid is the graph worker's by now: its depth is the core's
+        // copy.
+        let Some((_, depth)) = self
+            .keyframe_depth
+            .as_ref()
+            .filter(|(index, _)| *index == k.frame_index)
+        else {
+            return Ok(false);
+        };
+        let camera_from_keyframe = world_from_camera.inverse() * k.world_from_keyframe;
+        let Some(moved) = transfer_mostly_in_view(&camera, depth, &camera_from_keyframe) else {
+            return Ok(false);
+        };
+        let input = FrameInput {
+            frame_index,
+            timestamp_s: stamp_ns as f64 * 1e-9,
+            color,
+            depth_m: Some(&moved),
+        };
+        let made = if self.carried_in_graph {
+            tracker.promote_keyframe(&input, world_from_camera)?
+        } else {
+            tracker.promote_carried_keyframe(&input, world_from_camera)?
+        };
+        if made {
+            tracker.want_keyframe();
+            self.wanted_since_ns = Some(stamp_ns);
+            self.keyframe_depth = Some((frame_index, moved));
+        }
+        Ok(made)
     }
 }
 
@@ -1474,9 +1525,6 @@ async fn run_async(
                     (true, TrackingStatus::Lost) => "lost",
                 };
                 stats.add(status_counter, 1);
-                if t.carried_keyframe {
-                    stats.add("keyframes_carried", 1);
-                }
                 if r.reanchored {
                     tracing::warn!(
                         "tracking lost at {:.3} s: re-anchored the keyframe there",
@@ -1554,6 +1602,19 @@ async fn run_async(
                     send_keyframe(&keyframe_pub, &rt, &mut stats, kf);
                 }
             }
+        }
+        // After the pose is out, so that a carried keyframe's depth transfer and keyframe
+        // build are not in that pose's latency (the next image waits for them instead).
+        let start = std::time::Instant::now();
+        match core.carry_keyframe_depth() {
+            Ok(true) => {
+                let ms = start.elapsed().as_secs_f64() * 1e3;
+                stats.add("keyframes_carried", 1);
+                stats.latency("carry", ms);
+                load.tracked(ms);
+            }
+            Ok(false) => {}
+            Err(e) => stats.error("errors", "tracking error", &e),
         }
     }
     if let Some(mut t) = trajectory {
@@ -1751,9 +1812,11 @@ mod tests {
             );
             // A carried keyframe is the tracker's only: no map keyframe id.
             assert_eq!(t.keyframe_id, None);
-            if t.carried_keyframe {
+            // The carry is its own step, after the frame's pose is out.
+            if core.carry_keyframe_depth().unwrap() {
                 carried.push(i);
             }
+            assert!(!core.carry_keyframe_depth().unwrap(), "once per frame");
             // Measured depth is still wanted.
             assert!(core.wants_depth() || i < 3, "frame {i}");
         }
@@ -1775,14 +1838,16 @@ mod tests {
     }
 
     #[test]
-    fn carried_keyframes_send_no_graph_job_and_the_next_measured_one_hangs_off_the_last() {
+    fn carried_keyframes_out_of_the_graph_send_no_job_and_the_next_one_hangs_off_the_last() {
         let cam = camera(160, 128);
         let mut cfg = every_third_keyframe();
         cfg.graph.enabled = true;
         cfg.graph.on_worker = true;
         let frame = sliding_frame;
         let stamp = |i: usize| i as i64 * 100_000_000;
-        let mut core = TrackerCore::new(cfg, 10, 1).with_keyframe_depth_carry(Some(0.25));
+        let mut core = TrackerCore::new(cfg, 10, 1)
+            .with_keyframe_depth_carry(Some(0.25))
+            .with_carried_keyframes_in_graph(false);
         core.set_camera(cam).unwrap();
         let (c0, d0) = frame(0);
         core.rgbd(stamp(0), &c0, &d0).unwrap();
@@ -1794,7 +1859,8 @@ mod tests {
             let Outcome::Tracked(t) = core.image(stamp(i), &c).unwrap() else {
                 panic!()
             };
-            carried += usize::from(t.carried_keyframe);
+            assert_eq!(t.result.status, TrackingStatus::Ok);
+            carried += usize::from(core.carry_keyframe_depth().unwrap());
             // A carried keyframe is no keyframe of the graph: its depth is the old one's.
             assert!(core.take_graph_job().is_none(), "frame {i}");
         }

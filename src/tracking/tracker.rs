@@ -117,6 +117,9 @@ pub struct Tracker {
     config: TrackerConfig,
     camera: PinholeCamera,
     current: FramePyramid,
+    /// The frame index whose grey and gradients `current` holds (the frame tracked last),
+    /// `None` once it was swapped into a keyframe or rebuilt.
+    current_frame: Option<usize>,
     keyframe: Keyframe,
     has_keyframe: bool,
     keyframe_age: u32,
@@ -189,6 +192,7 @@ impl Tracker {
         Ok(Self {
             camera,
             current: FramePyramid::new(),
+            current_frame: None,
             keyframe: Keyframe::default(),
             has_keyframe: false,
             keyframe_age: 0,
@@ -292,8 +296,16 @@ impl Tracker {
             return Ok(false);
         }
         let had_keyframe = self.has_keyframe;
-        self.current
-            .build(&self.camera, frame.color, Some(depth), self.config.levels)?;
+        if self.current_frame == Some(frame.frame_index) {
+            // The frame tracked last (depth moved into the newest frame): its grey and
+            // gradient pyramid is built, only the depth is new. Rebuilding it doubled a
+            // carried keyframe's cost on the tracking thread.
+            self.current.add_depth(depth)?;
+        } else {
+            self.current_frame = None;
+            self.current
+                .build(&self.camera, frame.color, Some(depth), self.config.levels)?;
+        }
         let ok = self.make_keyframe_in(frame, world_from_camera, in_graph)?;
         // On failure make_keyframe has already dropped the old keyframe (its pyramid was
         // swapped out), so the tracker waits for the next frame with depth.
@@ -312,6 +324,7 @@ impl Tracker {
 
     /// Forgets all state (the next frame with depth starts a new map at the identity).
     pub fn reset(&mut self) {
+        self.current_frame = None;
         self.keyframe_wanted = false;
         self.has_keyframe = false;
         self.previous = None;
@@ -485,12 +498,14 @@ impl Tracker {
 
     fn track_frame(&mut self, frame: &FrameInput<'_>) -> Result<TrackResult, TrackingError> {
         let use_depth_term = self.config.depth_residual && frame.depth_m.is_some();
+        self.current_frame = None;
         self.current.build(
             &self.camera,
             frame.color,
             if use_depth_term { frame.depth_m } else { None },
             self.config.levels,
         )?;
+        self.current_frame = Some(frame.frame_index);
         if let Some(d) = frame.depth_m
             && d.size() != frame.color.size()
         {
@@ -758,6 +773,7 @@ impl Tracker {
         }
         // Swap buffers so that neither pyramid reallocates.
         std::mem::swap(&mut self.current, &mut self.keyframe.pyramid);
+        self.current_frame = None;
         self.keyframe.frame_index = frame.frame_index;
         self.keyframe.timestamp_s = frame.timestamp_s;
         self.keyframe.world_from_keyframe = world_from_camera;
