@@ -78,6 +78,11 @@ pub struct PipelineArgs {
     /// cgroup (root).
     #[arg(long, default_value_t = 1.0)]
     pub cpu_share: f64,
+    /// Give the depth node alone this share of the CPUs' time (its own CPU cgroup, which it
+    /// joins within a second of starting): a depth network starved on purpose, reproducibly,
+    /// while the tracker and the fusion keep their CPU (root).
+    #[arg(long, default_value_t = 1.0)]
+    pub depth_cpu_share: f64,
     /// Run a viewer beside the nodes that subscribes to every output topic (reliable where
     /// the topic is) and never reads: a slow consumer; the report's memory shows whether it
     /// grows any node.
@@ -105,21 +110,25 @@ struct CpuCgroup {
 impl CpuCgroup {
     const PERIOD_US: u64 = 10_000;
 
-    fn create(share: f64, cpus: usize) -> anyhow::Result<Self> {
+    /// A cgroup `edam-bench-<pid><suffix>` with `share` of `cpus` CPUs; `flag` names the
+    /// option in errors.
+    fn create(share: f64, cpus: usize, flag: &str, suffix: &str) -> anyhow::Result<Self> {
         anyhow::ensure!(
             share.is_finite() && share > 0.0 && share < 1.0,
-            "--cpu-share {share}: expected a fraction in (0, 1)"
+            "{flag} {share}: expected a fraction in (0, 1)"
         );
         // The kernel's smallest quota is 1 ms.
         let quota_us = ((share * cpus.max(1) as f64 * Self::PERIOD_US as f64) as u64).max(1000);
-        let name = format!("edam-bench-{}", std::process::id());
+        let name = format!("edam-bench-{}{suffix}", std::process::id());
         let v1 = Path::new("/sys/fs/cgroup/cpu");
         let v2 = Path::new("/sys/fs/cgroup");
         let write = |path: PathBuf, text: String| {
             std::fs::write(&path, text).with_context(|| format!("cannot write {}", path.display()))
         };
-        let hint = "--cpu-share needs a writable CPU cgroup (root, or a delegated cgroup); \
-                    --cpus and --burn-cpu need none";
+        let hint = format!(
+            "{flag} needs a writable CPU cgroup (root, or a delegated cgroup); \
+             --cpus and --burn-cpu need none"
+        );
         if v1.join("cpu.cfs_quota_us").is_file() {
             let dir = v1.join(name);
             std::fs::create_dir(&dir)
@@ -293,6 +302,8 @@ pub struct PipelineReport {
     pub burn_cpu: usize,
     /// Share of the time the nodes were let run (`--cpu-share`).
     pub cpu_share: f64,
+    /// Share of the time the depth node alone was let run (`--depth-cpu-share`).
+    pub depth_cpu_share: f64,
     /// A viewer that never reads was subscribed to every output topic (`--stalled-viewer`).
     pub stalled_viewer: bool,
     /// Poses received by the probe.
@@ -476,14 +487,25 @@ pub fn run_pipeline(args: &PipelineArgs) -> anyhow::Result<PipelineReport> {
         localhost_only: true,
         ..NetworkSettings::from_env()?
     };
+    let cpus = rustix::thread::sched_getaffinity(None)
+        .map(|s| s.count() as usize)
+        .unwrap_or(1);
     let cgroup = if args.cpu_share < 1.0 {
-        let cpus = rustix::thread::sched_getaffinity(None)
-            .map(|s| s.count() as usize)
-            .unwrap_or(1);
-        Some(CpuCgroup::create(args.cpu_share, cpus)?)
+        Some(CpuCgroup::create(args.cpu_share, cpus, "--cpu-share", "")?)
     } else {
         None
     };
+    let depth_cgroup = if args.depth_cpu_share < 1.0 {
+        Some(CpuCgroup::create(
+            args.depth_cpu_share,
+            cpus,
+            "--depth-cpu-share",
+            "-depth",
+        )?)
+    } else {
+        None
+    };
+    let depth_procs = depth_cgroup.as_ref().map(CpuCgroup::procs);
     let mut launch_cmd = match &cgroup {
         // The launch joins the cgroup before it starts a node, so every node is in it from
         // its first instruction; the replay and the probe stay outside (real time).
@@ -515,10 +537,24 @@ pub fn run_pipeline(args: &PipelineArgs) -> anyhow::Result<PipelineReport> {
         let flag = stop.clone();
         let sampler = std::thread::spawn(move || {
             let mut samples: BTreeMap<String, Vec<f64>> = BTreeMap::new();
+            let mut starved = None;
             while !flag.load(std::sync::atomic::Ordering::SeqCst) {
                 for (name, pid) in node_children(launch_pid) {
                     if let Some(mb) = rss_mb(pid) {
-                        samples.entry(name).or_default().push(mb);
+                        samples.entry(name.clone()).or_default().push(mb);
+                    }
+                    // The depth node (each one, if the launch restarts it) joins its cgroup;
+                    // its threads move with it.
+                    if let Some(procs) = depth_procs.as_ref().filter(|_| name == "depth")
+                        && starved != Some(pid)
+                    {
+                        match std::fs::write(procs, pid.to_string()) {
+                            Ok(()) => starved = Some(pid),
+                            Err(e) => tracing::warn!(
+                                "cannot move the depth node into {}: {e}",
+                                procs.display()
+                            ),
+                        }
                     }
                 }
                 std::thread::sleep(Duration::from_secs(1));
@@ -632,6 +668,7 @@ pub fn run_pipeline(args: &PipelineArgs) -> anyhow::Result<PipelineReport> {
             burn_cpu: args.burn_cpu,
             stalled_viewer: args.stalled_viewer,
             cpu_share: args.cpu_share,
+            depth_cpu_share: args.depth_cpu_share,
             poses: report.poses.len(),
             pose_ratio: report.poses.len() as f64 / replay.images.max(1) as f64,
             pose_rate_hz: report.poses.len() as f64 / replay.elapsed_s.max(1e-9),
@@ -726,6 +763,10 @@ pub fn table(r: &PipelineReport) -> String {
             t("images_missed"),
             t("overloaded_periods")
         ));
+        s.push_str(&format!(
+            "| tracker: keyframes carried (no depth came) | {} |\n",
+            t("keyframes_carried")
+        ));
     }
     if r.status.contains_key("edam/fusion") {
         let f = |k: &str| get("edam/fusion", k);
@@ -734,6 +775,12 @@ pub fn table(r: &PipelineReport) -> String {
             f("keyframes_fused"),
             f("keyframes_missed"),
             f("overloaded_periods")
+        ));
+    }
+    if r.depth_cpu_share < 1.0 {
+        s.push_str(&format!(
+            "| constrained depth node | runs {:.0} % of the CPUs' time |\n",
+            r.depth_cpu_share * 100.0
         ));
     }
     if r.cpus.is_some() || r.burn_cpu > 0 || r.cpu_share < 1.0 {
