@@ -73,6 +73,10 @@ pub enum StereoPaths {
     Four,
     /// Horizontal, vertical and the two diagonals (8 paths).
     Eight,
+    /// Left-to-right, right-to-left, down, and the two downward diagonals (5 paths, OpenCV
+    /// StereoSGBM's default arrangement): one top-to-bottom pass in which each row is
+    /// aggregated, matched and discarded, so no cost or sum volume is stored.
+    Five,
 }
 
 /// Parameters of [`StereoMatcher`].
@@ -88,19 +92,21 @@ pub struct StereoConfig {
     pub census_width: u32,
     /// Census window height, odd, 3-9. Default 7.
     pub census_height: u32,
-    /// Aggregation paths. Default eight.
+    /// Aggregation paths. Default five (one pass, no volumes: about 3x faster than eight on
+    /// Hamlyn for 0.0005 more abs_rel).
     pub paths: StereoPaths,
     /// Penalty for a 1-pixel disparity change between neighbours (cost units = census bits).
-    /// Default 7.
+    /// Default 30 (tuned on Hamlyn rectified01 and the synthetic surface: 7 / 86 left the
+    /// smooth tissue noisy, so the left-right check threw a third of it away).
     pub p1: u16,
-    /// Penalty for a larger disparity jump; must exceed `p1`. Default 86.
+    /// Penalty for a larger disparity jump; must exceed `p1`. Default 300.
     pub p2: u16,
     /// When > 0, P2 shrinks across intensity edges: `max(p1, p2 / (1 + |dI| / scale))`, so
     /// depth discontinuities, which tend to sit on edges, are cheaper. 0 = constant P2.
     /// Default 0 (on tissue the edges are mostly texture, not depth edges).
     pub p2_gradient_scale: f32,
     /// A match is kept when every disparity more than 1 px from the best costs at least
-    /// `best * (1 + uniqueness)`. 0 disables the test. Default 0.05.
+    /// `best * (1 + uniqueness)`. 0 disables the test. Default 0.02.
     pub uniqueness: f32,
     /// Largest left-right disagreement, pixels; negative disables the check. Default 1.
     pub lr_max_diff: f32,
@@ -110,6 +116,10 @@ pub struct StereoConfig {
     /// Neighbours differing by at most this many pixels of disparity belong to one region.
     /// Default 1.
     pub speckle_range: f32,
+    /// A 3 x 3 median filter over the valid disparities, last (each valid pixel takes the
+    /// median of the valid pixels around it; invalid pixels stay invalid): Hirschmüller's SGM
+    /// post-filter, it removes the pixel-scale noise of the census costs. Default true.
+    pub median: bool,
     /// Mask the black border of rectified frames (both views) so that no depth comes from it.
     /// Default true.
     pub mask_border: bool,
@@ -124,14 +134,15 @@ impl Default for StereoConfig {
             num_disparities: 64,
             census_width: 9,
             census_height: 7,
-            paths: StereoPaths::Eight,
-            p1: 7,
-            p2: 86,
+            paths: StereoPaths::Five,
+            p1: 30,
+            p2: 300,
             p2_gradient_scale: 0.0,
-            uniqueness: 0.05,
+            uniqueness: 0.02,
             lr_max_diff: 1.0,
             speckle_max_size: 150,
             speckle_range: 1.0,
+            median: true,
             mask_border: true,
             border: BlackBorderParams::default(),
         }
@@ -269,6 +280,7 @@ pub struct StereoMatcher {
     sum_bwd: Vec<i16>,
     sweep_fwd: SweepBuffers,
     sweep_bwd: SweepBuffers,
+    bands: Vec<BandBuffers>,
     right_best: Vec<u16>,
     right_cost: Vec<i32>,
     verdict: Vec<Verdict>,
@@ -277,6 +289,7 @@ pub struct StereoMatcher {
     labels: Vec<u32>,
     region: Vec<u32>,
     queue: Vec<u32>,
+    median_buf: Vec<f32>,
 }
 
 /// Row buffers of one sweep: previous and current rows of each direction, padded per pixel.
@@ -308,6 +321,7 @@ impl StereoMatcher {
             sum_bwd: Vec::new(),
             sweep_fwd: SweepBuffers::default(),
             sweep_bwd: SweepBuffers::default(),
+            bands: Vec::new(),
             right_best: Vec::new(),
             right_cost: Vec::new(),
             verdict: Vec::new(),
@@ -316,6 +330,7 @@ impl StereoMatcher {
             labels: Vec::new(),
             region: Vec::new(),
             queue: Vec::new(),
+            median_buf: Vec::new(),
         })
     }
 
@@ -399,9 +414,11 @@ impl StereoMatcher {
         // resize() keeps the allocation when the size repeats; contents are overwritten.
         self.census_l.resize(n, 0);
         self.census_r.resize(n, 0);
-        self.cost.resize(n * d, 0);
-        self.sum_fwd.resize(n * d, 0);
-        self.sum_bwd.resize(n * d, 0);
+        if c.paths != StereoPaths::Five {
+            self.cost.resize(n * d, 0);
+            self.sum_fwd.resize(n * d, 0);
+            self.sum_bwd.resize(n * d, 0);
+        }
         self.right_best.resize(n, 0);
         self.right_cost.resize(n, 0);
         self.verdict.resize(n, Verdict::Valid);
@@ -409,6 +426,8 @@ impl StereoMatcher {
         let dirs = match c.paths {
             StereoPaths::Four => 1,
             StereoPaths::Eight => 3,
+            // Five keeps its row buffers per band (`BandBuffers`).
+            StereoPaths::Five => 0,
         };
         for s in [&mut self.sweep_fwd, &mut self.sweep_bwd] {
             for rows in [&mut s.prev, &mut s.cur] {
@@ -445,6 +464,7 @@ impl StereoMatcher {
             h,
             cw,
             ch,
+            false,
             &mut self.padded,
             &mut self.census_l,
         );
@@ -454,18 +474,9 @@ impl StereoMatcher {
             h,
             cw,
             ch,
+            true,
             &mut self.padded,
             &mut self.census_r,
-        );
-        let bits = (cw * ch - 1) as u8;
-        matching_cost(
-            &self.census_l,
-            &self.census_r,
-            w,
-            c.min_disparity as usize,
-            nd,
-            bits,
-            &mut self.cost,
         );
         let params = SweepParams {
             width: w,
@@ -476,17 +487,31 @@ impl StereoMatcher {
             p2: c.p2 as i16,
             p2_scale: c.p2_gradient_scale,
         };
-        let (cost, grey) = (&self.cost, &self.grey_l);
-        let (sf, sb) = (&mut self.sum_fwd, &mut self.sum_bwd);
-        let (bf, bb) = (&mut self.sweep_fwd, &mut self.sweep_bwd);
-        rayon::join(
-            || sweep::<false>(cost, grey, &params, bf, sf),
-            || sweep::<true>(cost, grey, &params, bb, sb),
-        );
         out.depth.reset(w as u32, h as u32, f32::NAN);
         out.disparity.reset(w as u32, h as u32, f32::NAN);
         out.confidence.reset(w as u32, h as u32, 0.0);
-        self.winner_take_all(out);
+        if c.paths == StereoPaths::Five {
+            self.run_five(&params, out);
+        } else {
+            let bits = (cw * ch - 1) as u8;
+            matching_cost(
+                &self.census_l,
+                &self.census_r,
+                w,
+                c.min_disparity as usize,
+                nd,
+                bits,
+                &mut self.cost,
+            );
+            let (cost, grey) = (&self.cost, &self.grey_l);
+            let (sf, sb) = (&mut self.sum_fwd, &mut self.sum_bwd);
+            let (bf, bb) = (&mut self.sweep_fwd, &mut self.sweep_bwd);
+            rayon::join(
+                || sweep::<false>(cost, grey, &params, bf, sf),
+                || sweep::<true>(cost, grey, &params, bb, sb),
+            );
+            self.winner_take_all(out);
+        }
         let mut stats = StereoStats::default();
         self.lr_check(out, &mut stats);
         if c.speckle_max_size > 0 {
@@ -500,6 +525,9 @@ impl StereoMatcher {
                 &mut self.region,
                 &mut self.queue,
             );
+        }
+        if c.median {
+            median3_filter(out.disparity.data_mut(), w, &mut self.median_buf);
         }
         let fb = (fx * baseline_m) as f32;
         for ((z, &disp), conf) in out
@@ -520,12 +548,11 @@ impl StereoMatcher {
         stats
     }
 
-    /// Best disparity per left pixel (sub-pixel, with the uniqueness test) and best integer
-    /// disparity per right pixel from the same volume, row-parallel.
+    /// Best disparity per left pixel (sub-pixel, with the uniqueness test) and, per right
+    /// pixel, the disparity of its cheapest unique claimant, row-parallel.
     fn winner_take_all(&mut self, out: &mut StereoOutput) {
         let (w, nd) = (self.width, self.config.num_disparities as usize);
-        let min_d = self.config.min_disparity as usize;
-        let uniq = 1.0 + self.config.uniqueness;
+        let sel = Selector::new(&self.config);
         let (sf, sb) = (&self.sum_fwd, &self.sum_bwd);
         let (bl, br) = (self.border_l.data(), self.border_r.data());
         out.disparity
@@ -538,11 +565,8 @@ impl StereoMatcher {
             .enumerate()
             .for_each(|(y, ((((disp, conf), rbest), rkey), verdict))| {
                 let mut total = [0i16; 256];
-                let mut keys = [0i32; 256];
-                // Best (cost << 8 | disparity index) seen per right pixel, for the
-                // left-right check: one i32 minimum keeps cost and index together, and
-                // vectorises where a compare-and-branch would not.
                 rkey.fill(i32::MAX);
+                let (bl, br) = (&bl[y * w..][..w], &br[y * w..][..w]);
                 for x in 0..w {
                     let base = (y * w + x) * nd;
                     let t = &mut total[..nd];
@@ -553,76 +577,49 @@ impl StereoMatcher {
                     {
                         *t = a + b;
                     }
-                    // Disparities whose right pixel is inside the image.
-                    let valid_nd = (x + 1).saturating_sub(min_d).min(nd);
-                    if valid_nd > 0 {
-                        let keys = &mut keys[..valid_nd];
-                        for (k, (key, &v)) in keys.iter_mut().zip(t.iter()).enumerate() {
-                            *key = (i32::from(v) << 8) | k as i32;
-                        }
-                        // Right pixel x - min_d - k for k = valid_nd - 1 down to 0.
-                        let lo = x + 1 - min_d - valid_nd;
-                        for (r, &key) in rkey[lo..lo + valid_nd].iter_mut().zip(keys.iter().rev()) {
-                            *r = (*r).min(key);
-                        }
-                    }
-                    if bl[y * w + x] {
-                        verdict[x] = Verdict::Border;
-                        continue;
-                    }
-                    if valid_nd < 3 {
-                        verdict[x] = Verdict::OutOfRange;
-                        continue;
-                    }
-                    let tv = &t[..valid_nd];
-                    let best_c = tv.iter().copied().fold(i16::MAX, i16::min);
-                    let best = tv.iter().position(|&v| v == best_c).unwrap_or(0);
-                    // Two separate reductions (a chained iterator would not vectorise).
-                    let below = tv[..best.saturating_sub(1)]
-                        .iter()
-                        .copied()
-                        .fold(i16::MAX, i16::min);
-                    let above = tv
-                        .get(best + 2..)
-                        .unwrap_or(&[])
-                        .iter()
-                        .copied()
-                        .fold(i16::MAX, i16::min);
-                    let second = below.min(above);
-                    if br[y * w + x - min_d - best] {
-                        verdict[x] = Verdict::Border;
-                        continue;
-                    }
-                    if (second as f32) < best_c as f32 * uniq {
-                        verdict[x] = Verdict::Ambiguous;
-                        continue;
-                    }
-                    if best == 0 || best + 1 >= valid_nd {
-                        verdict[x] = Verdict::OutOfRange;
-                        continue;
-                    }
-                    let (cm, c0, cp) = (t[best - 1] as f32, best_c as f32, t[best + 1] as f32);
-                    let denom = cm + cp - 2.0 * c0;
-                    let offset = if denom > 0.0 {
-                        ((cm - cp) / (2.0 * denom)).clamp(-0.5, 0.5)
-                    } else {
-                        0.0
-                    };
-                    disp[x] = (min_d + best) as f32 + offset;
-                    conf[x] = if second > 0 {
-                        (second - best_c) as f32 / second as f32
-                    } else {
-                        0.0
-                    };
-                    verdict[x] = Verdict::Valid;
+                    let (v, d, c) = sel.select(t, x, bl[x], br, rkey);
+                    verdict[x] = v;
+                    disp[x] = d;
+                    conf[x] = c;
                 }
-                for (b, &key) in rbest.iter_mut().zip(rkey.iter()) {
-                    *b = if key == i32::MAX {
-                        u16::MAX
-                    } else {
-                        (key & 0xFF) as u16
-                    };
-                }
+                finish_claims(rkey, rbest);
+            });
+    }
+
+    /// [`StereoPaths::Five`]: census, then one top-to-bottom pass per row band that computes a
+    /// row's costs, its four forward paths (left-to-right and the three from the row above),
+    /// then runs the right-to-left path with the winner-take-all fused in. Bands after the
+    /// first start `BAND_WARMUP` rows early so that their downward paths have history.
+    fn run_five(&mut self, params: &SweepParams, out: &mut StereoOutput) {
+        let (w, h) = (self.width, self.height);
+        let c = &self.config;
+        let bands = rayon::current_num_threads().clamp(1, (h / (4 * BAND_WARMUP)).max(1));
+        let rows = h.div_ceil(bands);
+        self.bands.resize_with(bands, BandBuffers::default);
+        let sel = Selector::new(c);
+        let ctx = FiveContext {
+            cl: &self.census_l,
+            cr: &self.census_r,
+            grey: &self.grey_l,
+            bl: self.border_l.data(),
+            br: self.border_r.data(),
+            p: params,
+            min_d: c.min_disparity as usize,
+            bits: (c.census_width * c.census_height - 1) as u8,
+            sel,
+        };
+        out.disparity
+            .data_mut()
+            .par_chunks_mut(rows * w)
+            .zip(out.confidence.data_mut().par_chunks_mut(rows * w))
+            .zip(self.right_best.par_chunks_mut(rows * w))
+            .zip(self.verdict.par_chunks_mut(rows * w))
+            .zip(self.bands.par_iter_mut())
+            .enumerate()
+            .for_each(|(b, ((((disp, conf), rbest), verdict), buf))| {
+                let y0 = b * rows;
+                let y1 = (y0 + rows).min(h);
+                five_band(&ctx, y0, y1, buf, disp, conf, rbest, verdict);
             });
     }
 
@@ -643,11 +640,17 @@ impl StereoMatcher {
                             continue;
                         }
                         let d = disp[i];
-                        let xr = (x as f32 - d).round();
-                        let ok = xr >= 0.0 && {
+                        // Both integer neighbours of the sub-pixel disparity must disagree
+                        // with the right pixel's claimant; unclaimed right pixels pass.
+                        let agrees = |di: f32| {
+                            let xr = x as f32 - di;
+                            if xr < 0.0 || xr >= w as f32 {
+                                return true;
+                            }
                             let rb = self.right_best[y * w + xr as usize];
-                            rb != u16::MAX && (rb as f32 + min_d - d).abs() <= max_diff
+                            rb == u16::MAX || (rb as f32 + min_d - di).abs() <= max_diff
                         };
+                        let ok = agrees(d.floor()) || agrees(d.ceil());
                         if !ok {
                             disp[i] = f32::NAN;
                             stats.lr_inconsistent += 1;
@@ -680,16 +683,22 @@ fn to_grey(src: &Rgb8Image, dst: &mut Vec<u8>) {
 }
 
 /// Census transform with edge replication: bit set where the neighbour is darker than the
-/// centre, window offsets in raster order (centre skipped).
+/// centre (centre skipped). The bits are built a byte at a time over runs of `CENSUS_RUN`
+/// pixels (neighbours `8b..8b+8` in raster order make byte `b`), so the comparisons run on
+/// 16 `u8` lanes; the bytes are then packed into one `u64` per pixel. With `reverse` each
+/// output row is stored right to left (what [`cost_row`] reads for the right view).
+#[allow(clippy::too_many_arguments)]
 fn census(
     src: &[u8],
     w: usize,
     h: usize,
     cw: usize,
     ch: usize,
+    reverse: bool,
     padded: &mut Vec<u8>,
     dst: &mut [u64],
 ) {
+    const CENSUS_RUN: usize = 64;
     let (rx, ry) = (cw / 2, ch / 2);
     let pw = w + 2 * rx;
     padded.clear();
@@ -700,19 +709,38 @@ fn census(
         padded.extend(std::iter::repeat_n(row[w - 1], rx));
     }
     let padded = &padded[..];
+    let mut offsets = [(0usize, 0usize); 64];
+    let mut n_off = 0;
+    for dy in 0..ch {
+        for dx in 0..cw {
+            if (dy, dx) != (ry, rx) {
+                offsets[n_off] = (dy, dx);
+                n_off += 1;
+            }
+        }
+    }
+    let offsets = &offsets[..n_off];
     dst.par_chunks_mut(w).enumerate().for_each(|(y, out)| {
-        out.fill(0);
-        let centre = &padded[(y + ry) * pw + rx..][..w];
-        for dy in 0..ch {
-            for dx in 0..cw {
-                if dy == ry && dx == rx {
-                    continue;
-                }
-                let nb = &padded[(y + dy) * pw + dx..][..w];
-                for ((o, &n), &c) in out.iter_mut().zip(nb).zip(centre) {
-                    *o = (*o << 1) | u64::from(n < c);
+        for (x0, o) in (0..w).step_by(CENSUS_RUN).zip(out.chunks_mut(CENSUS_RUN)) {
+            let n = o.len();
+            let centre = &padded[(y + ry) * pw + rx + x0..][..n];
+            let mut planes = [[0u8; CENSUS_RUN]; 8];
+            for (plane, offs) in planes.iter_mut().zip(offsets.chunks(8)) {
+                let plane = &mut plane[..n];
+                for (bit, &(dy, dx)) in offs.iter().enumerate() {
+                    let nb = &padded[(y + dy) * pw + dx + x0..][..n];
+                    let b = 1u8 << bit;
+                    for ((p, &v), &c) in plane.iter_mut().zip(nb).zip(centre) {
+                        *p |= b & 0u8.wrapping_sub(u8::from(v < c));
+                    }
                 }
             }
+            for (l, o) in o.iter_mut().enumerate() {
+                *o = u64::from_le_bytes(std::array::from_fn(|b| planes[b][l]));
+            }
+        }
+        if reverse {
+            out.reverse();
         }
     });
 }
@@ -731,17 +759,357 @@ fn matching_cost(
     cost.par_chunks_mut(w * nd)
         .enumerate()
         .for_each(|(y, row)| {
-            let (l, r) = (&cl[y * w..][..w], &cr[y * w..][..w]);
-            for x in 0..w {
-                let c = &mut row[x * nd..][..nd];
-                let valid = (x + 1).saturating_sub(min_d).min(nd);
-                let lx = l[x];
-                for k in 0..valid {
-                    c[k] = (lx ^ r[x - min_d - k]).count_ones() as u8;
-                }
-                c[valid..].fill(bits);
-            }
+            cost_row(&cl[y * w..][..w], &cr[y * w..][..w], min_d, nd, bits, row);
         });
+}
+
+/// [`matching_cost`] of one row: `l` is the left row's census codes, `r_rev` the right row's
+/// stored right to left, so that disparities `0, 1, ..` of left pixel `x` read `r_rev`
+/// forwards from `w - 1 - x + min_d` (contiguous: the popcounts vectorise).
+fn cost_row(l: &[u64], r_rev: &[u64], min_d: usize, nd: usize, bits: u8, row: &mut [u8]) {
+    let w = l.len();
+    for (x, (c, &lx)) in row.chunks_exact_mut(nd).zip(l).enumerate() {
+        let valid = (x + 1).saturating_sub(min_d).min(nd);
+        if valid > 0 {
+            let r = &r_rev[w - 1 - x + min_d..][..valid];
+            for (c, &rv) in c[..valid].iter_mut().zip(r) {
+                *c = (lx ^ rv).count_ones() as u8;
+            }
+        }
+        c[valid..].fill(bits);
+    }
+}
+
+/// Rows per band are at least `4 * BAND_WARMUP`; each band after the first aggregates this
+/// many rows above its own before matching, so that its downward paths start with history.
+const BAND_WARMUP: usize = 32;
+
+/// Winner-take-all of one pixel's aggregated costs.
+#[derive(Debug, Clone, Copy)]
+struct Selector {
+    min_d: usize,
+    nd: usize,
+    uniq: f32,
+}
+
+impl Selector {
+    fn new(c: &StereoConfig) -> Self {
+        Self {
+            min_d: c.min_disparity as usize,
+            nd: c.num_disparities as usize,
+            uniq: 1.0 + c.uniqueness,
+        }
+    }
+
+    /// Verdict, sub-pixel disparity (NaN unless valid) and confidence of left pixel `x` with
+    /// costs `t`; `border` is the left pixel's border flag, `br` the right row's. A unique
+    /// match claims its right pixel in `rkey` (`cost << 8 | index`, the cheapest claim wins).
+    #[inline]
+    fn select(
+        &self,
+        t: &mut [i16],
+        x: usize,
+        border: bool,
+        br: &[bool],
+        rkey: &mut [i32],
+    ) -> (Verdict, f32, f32) {
+        let (min_d, nd) = (self.min_d, self.nd);
+        if border {
+            return (Verdict::Border, f32::NAN, 0.0);
+        }
+        // The whole range must lie inside the right image: with a truncated range a pixel
+        // whose true disparity is cut off matches a wrong, smaller one (far too deep).
+        let valid_nd = (x + 1).saturating_sub(min_d).min(nd);
+        if valid_nd < nd {
+            return (Verdict::OutOfRange, f32::NAN, 0.0);
+        }
+        let t = &mut t[..nd];
+        let best_c = t.iter().copied().fold(i16::MAX, i16::min);
+        let best = t.iter().position(|&v| v == best_c).unwrap_or(0);
+        // The sub-pixel neighbours, then the second best over disparities more than 1 px
+        // from the best: the neighbours are masked in place (`t` is scratch) so that the
+        // minimum is one fixed-length reduction.
+        let cm = if best > 0 { t[best - 1] } else { i16::MAX };
+        let cp = t.get(best + 1).copied().unwrap_or(i16::MAX);
+        for v in &mut t[best.saturating_sub(1)..(best + 2).min(nd)] {
+            *v = i16::MAX;
+        }
+        let second = t.iter().copied().fold(i16::MAX, i16::min);
+        let xr = x - min_d - best;
+        if br[xr] {
+            return (Verdict::Border, f32::NAN, 0.0);
+        }
+        if (second as f32) < best_c as f32 * self.uniq {
+            return (Verdict::Ambiguous, f32::NAN, 0.0);
+        }
+        let key = (i32::from(best_c) << 8) | best as i32;
+        rkey[xr] = rkey[xr].min(key);
+        if best == 0 || best + 1 >= nd {
+            return (Verdict::OutOfRange, f32::NAN, 0.0);
+        }
+        let (cm, c0, cp) = (cm as f32, best_c as f32, cp as f32);
+        let denom = cm + cp - 2.0 * c0;
+        let offset = if denom > 0.0 {
+            ((cm - cp) / (2.0 * denom)).clamp(-0.5, 0.5)
+        } else {
+            0.0
+        };
+        let conf = if second > 0 {
+            (second - best_c) as f32 / second as f32
+        } else {
+            0.0
+        };
+        (Verdict::Valid, (min_d + best) as f32 + offset, conf)
+    }
+}
+
+/// Right-pixel claims (`cost << 8 | index`) to disparity indices, `u16::MAX` where unclaimed.
+fn finish_claims(rkey: &[i32], rbest: &mut [u16]) {
+    for (b, &key) in rbest.iter_mut().zip(rkey) {
+        *b = if key == i32::MAX {
+            u16::MAX
+        } else {
+            (key & 0xFF) as u16
+        };
+    }
+}
+
+/// What every band of [`StereoMatcher::run_five`] reads.
+struct FiveContext<'a> {
+    cl: &'a [u64],
+    cr: &'a [u64],
+    grey: &'a [u8],
+    bl: &'a [bool],
+    br: &'a [bool],
+    p: &'a SweepParams,
+    min_d: usize,
+    bits: u8,
+    sel: Selector,
+}
+
+/// Row buffers of one band of the five-path matcher.
+#[derive(Debug, Clone, Default)]
+struct BandBuffers {
+    sweep: SweepBuffers,
+    cost: Vec<u8>,
+    sum: Vec<i16>,
+    total: Vec<i16>,
+    rkey: Vec<i32>,
+}
+
+/// One band (output rows `y0..y1`) of the five-path matcher; the output slices hold those rows.
+#[allow(clippy::too_many_arguments)]
+#[inline(never)]
+fn five_band(
+    ctx: &FiveContext<'_>,
+    y0: usize,
+    y1: usize,
+    buf: &mut BandBuffers,
+    disp: &mut [f32],
+    conf: &mut [f32],
+    rbest: &mut [u16],
+    verdict: &mut [Verdict],
+) {
+    let p = ctx.p;
+    let (w, nd) = (p.width, p.nd);
+    let dp = nd + 2;
+    let BandBuffers {
+        sweep,
+        cost,
+        sum,
+        total,
+        rkey,
+    } = buf;
+    cost.resize(w * nd, 0);
+    sum.resize(w * nd, 0);
+    total.resize(nd, 0);
+    rkey.resize(w, 0);
+    for rows in [&mut sweep.prev, &mut sweep.cur] {
+        rows.resize(3, Vec::new());
+        for r in rows.iter_mut() {
+            r.resize(w * dp, 0);
+            for v in r.chunks_exact_mut(dp) {
+                v[0] = PAD;
+                v[dp - 1] = PAD;
+            }
+        }
+    }
+    for mins in [&mut sweep.prev_min, &mut sweep.cur_min] {
+        mins.resize(3, Vec::new());
+        for r in mins.iter_mut() {
+            r.resize(w, 0);
+        }
+    }
+    for hb in &mut sweep.horiz {
+        hb.resize(dp, 0);
+    }
+    sweep.init.clear();
+    sweep.init.resize(dp, 0);
+    sweep.init[0] = PAD;
+    sweep.init[dp - 1] = PAD;
+    let SweepBuffers {
+        prev,
+        cur,
+        prev_min,
+        cur_min,
+        horiz,
+        init,
+    } = sweep;
+    let init = &init[..];
+    let grey = ctx.grey;
+    let p2_for = |a: u8, b: u8| -> i16 {
+        if p.p2_scale > 0.0 {
+            let g = (a as f32 - b as f32).abs();
+            ((p.p2 as f32 / (1.0 + g / p.p2_scale)) as i16).max(p.p1)
+        } else {
+            p.p2
+        }
+    };
+    let start = if y0 == 0 {
+        0
+    } else {
+        y0.saturating_sub(BAND_WARMUP)
+    };
+    for y in start..y1 {
+        let first_row = y == start;
+        cost_row(
+            &ctx.cl[y * w..][..w],
+            &ctx.cr[y * w..][..w],
+            ctx.min_d,
+            nd,
+            ctx.bits,
+            cost,
+        );
+        // Forward: left-to-right and the three paths from the row above, summed into `sum`.
+        let [h0, h1] = horiz;
+        h0.copy_from_slice(init);
+        h1[0] = PAD;
+        h1[dp - 1] = PAD;
+        let mut h_min = 0i16;
+        for x in 0..w {
+            let i = y * w + x;
+            let c = &cost[x * nd..][..nd];
+            let s = &mut sum[x * nd..][..nd];
+            let g = grey[i];
+            let (hp, hc) = if x % 2 == 0 {
+                (&h0[..], &mut h1[..])
+            } else {
+                (&h1[..], &mut h0[..])
+            };
+            let mut prevs: [&[i16]; 4] = [init; 4];
+            let mut mins = [0i16; 4];
+            let mut p2s = [p.p2; 4];
+            prevs[0] = hp;
+            mins[0] = h_min;
+            if x > 0 {
+                p2s[0] = p2_for(g, grey[i - 1]);
+            }
+            if !first_row {
+                for (dir, src) in [Some(x), x.checked_sub(1), (x + 1 < w).then_some(x + 1)]
+                    .into_iter()
+                    .enumerate()
+                {
+                    if let Some(sx) = src {
+                        prevs[dir + 1] = &prev[dir][sx * dp..][..dp];
+                        mins[dir + 1] = prev_min[dir][sx];
+                        p2s[dir + 1] = p2_for(g, grey[i - w + sx - x]);
+                    }
+                }
+            }
+            let [c0, c1, c2] = &mut cur[..] else {
+                unreachable!("three downward paths")
+            };
+            let curs: [&mut [i16]; 4] = [
+                hc,
+                &mut c0[x * dp..][..dp],
+                &mut c1[x * dp..][..dp],
+                &mut c2[x * dp..][..dp],
+            ];
+            let m = step::<4>(c, prevs, mins, p.p1, p2s, curs, s);
+            h_min = m[0];
+            for dir in 0..3 {
+                cur_min[dir][x] = m[dir + 1];
+            }
+        }
+        std::mem::swap(prev, cur);
+        std::mem::swap(prev_min, cur_min);
+        if y < y0 {
+            continue;
+        }
+        // Backward: right-to-left, added to the forward sum, then the winner.
+        let r = y - y0;
+        let (disp, conf, verdict) = (
+            &mut disp[r * w..][..w],
+            &mut conf[r * w..][..w],
+            &mut verdict[r * w..][..w],
+        );
+        let (bl, br) = (&ctx.bl[y * w..][..w], &ctx.br[y * w..][..w]);
+        rkey.fill(i32::MAX);
+        let [h0, h1] = horiz;
+        h0.copy_from_slice(init);
+        h1[0] = PAD;
+        h1[dp - 1] = PAD;
+        let mut h_min = 0i16;
+        for ix in 0..w {
+            let x = w - 1 - ix;
+            let i = y * w + x;
+            let (hp, hc) = if ix % 2 == 0 {
+                (&h0[..], &mut h1[..])
+            } else {
+                (&h1[..], &mut h0[..])
+            };
+            let p2 = if ix > 0 {
+                p2_for(grey[i], grey[i + 1])
+            } else {
+                p.p2
+            };
+            h_min = step_total(
+                &cost[x * nd..][..nd],
+                hp,
+                h_min,
+                p.p1,
+                p2,
+                hc,
+                &sum[x * nd..][..nd],
+                total,
+            );
+            let (v, d, cf) = ctx.sel.select(total, x, bl[x], br, rkey);
+            verdict[x] = v;
+            disp[x] = d;
+            conf[x] = cf;
+        }
+        finish_claims(rkey, &mut rbest[r * w..][..w]);
+    }
+}
+
+/// One step of a single path whose result is added to `sum` into `total`; returns the
+/// minimum of `cur`. Same recurrence and padding as [`step`].
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn step_total(
+    c: &[u8],
+    prev: &[i16],
+    prev_min: i16,
+    p1: i16,
+    p2: i16,
+    cur: &mut [i16],
+    sum: &[i16],
+    total: &mut [i16],
+) -> i16 {
+    let n = c.len();
+    let (lo, mid, hi) = (&prev[..n], &prev[1..][..n], &prev[2..][..n]);
+    let cur = &mut cur[1..][..n];
+    let (sum, total) = (&sum[..n], &mut total[..n]);
+    let cap = prev_min + p2;
+    let mut m = i16::MAX;
+    for d in 0..n {
+        let v = mid[d].min(lo[d].min(hi[d]) + p1).min(cap);
+        let l = c[d] as i16 + v - prev_min;
+        cur[d] = l;
+        total[d] = sum[d] + l;
+        m = m.min(l);
+    }
+    m
 }
 
 struct SweepParams {
@@ -770,23 +1138,36 @@ fn step<const N: usize>(
     sum: &mut [i16],
 ) -> [i16; N] {
     let n = c.len();
-    let prev = prev.map(|p| &p[..n + 2]);
-    let cur = cur.map(|c| &mut c[1..n + 1]);
     let sum = &mut sum[..n];
-    let cap: [i16; N] = std::array::from_fn(|j| prev_min[j] + p2[j]);
     let mut m = [i16::MAX; N];
-    for d in 0..n {
-        let cd = c[d] as i16;
-        let mut s = 0i16;
-        for j in 0..N {
-            let p = prev[j];
-            let v = p[d + 1].min(p[d].min(p[d + 2]) + p1).min(cap[j]);
-            let l = cd + v - prev_min[j];
-            cur[j][d] = l;
-            s += l;
-            m[j] = m[j].min(l);
+    // One simple loop per path (each vectorises on its own; a fused loop over the paths did
+    // not), accumulating into `sum`.
+    for (j, cur) in cur.into_iter().enumerate() {
+        let p = prev[j];
+        // Three views of the padded row (d - 1, d, d + 1), each exactly `n` long, so that
+        // the loop has no bounds checks.
+        let (lo, mid, hi) = (&p[..n], &p[1..][..n], &p[2..][..n]);
+        let cur = &mut cur[1..][..n];
+        let (pm, cap) = (prev_min[j], prev_min[j] + p2[j]);
+        let mut mj = i16::MAX;
+        if j == 0 {
+            for d in 0..n {
+                let v = mid[d].min(lo[d].min(hi[d]) + p1).min(cap);
+                let l = c[d] as i16 + v - pm;
+                cur[d] = l;
+                sum[d] = l;
+                mj = mj.min(l);
+            }
+        } else {
+            for d in 0..n {
+                let v = mid[d].min(lo[d].min(hi[d]) + p1).min(cap);
+                let l = c[d] as i16 + v - pm;
+                cur[d] = l;
+                sum[d] += l;
+                mj = mj.min(l);
+            }
         }
-        sum[d] = s;
+        m[j] = mj;
     }
     m
 }
@@ -914,6 +1295,80 @@ fn sweep_n<const REV: bool, const N: usize>(
     }
 }
 
+/// Replaces each finite value of `disp` (rows of `w`) by the median of the finite values in
+/// its 3 x 3 window (clipped at the image edges); NaN stays NaN. `buf` is scratch. Windows
+/// with nine finite values (most) take a min/max network over sorted columns; the others
+/// sort what they have.
+fn median3_filter(disp: &mut [f32], w: usize, buf: &mut Vec<f32>) {
+    let h = disp.len() / w;
+    buf.clear();
+    buf.extend_from_slice(disp);
+    let src = &buf[..];
+    // Sorted (low, middle, high) of three values, all finite.
+    let sort3 = |a: f32, b: f32, c: f32| {
+        let (lo, hi) = (a.min(b), a.max(b));
+        (lo.min(c), lo.max(hi.min(c)), hi.max(c))
+    };
+    let med3 = |a: f32, b: f32, c: f32| a.min(b).max(a.max(b).min(c));
+    disp.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+        let (y0, y1) = (y.saturating_sub(1), (y + 2).min(h));
+        let slow = |x: usize| {
+            let (x0, x1) = (x.saturating_sub(1), (x + 2).min(w));
+            let mut win = [0f32; 9];
+            let mut n = 0;
+            for yy in y0..y1 {
+                for &v in &src[yy * w + x0..yy * w + x1] {
+                    if v.is_finite() {
+                        win[n] = v;
+                        n += 1;
+                    }
+                }
+            }
+            // `n >= 1` (the centre is finite); the lower median for even counts.
+            let win = &mut win[..n];
+            win.sort_unstable_by(f32::total_cmp);
+            win[(n - 1) / 2]
+        };
+        if y == 0 || y + 1 == h {
+            for (x, out) in row.iter_mut().enumerate() {
+                if out.is_finite() {
+                    *out = slow(x);
+                }
+            }
+            return;
+        }
+        let (a, b, c) = (
+            &src[(y - 1) * w..][..w],
+            &src[y * w..][..w],
+            &src[(y + 1) * w..][..w],
+        );
+        let col = |x: usize| {
+            let ok = a[x].is_finite() && b[x].is_finite() && c[x].is_finite();
+            (ok, sort3(a[x], b[x], c[x]))
+        };
+        let (mut left, mut mid) = (col(0), col(1));
+        for x in 1..w - 1 {
+            let right = col(x + 1);
+            if row[x].is_finite() {
+                row[x] = if left.0 && mid.0 && right.0 {
+                    let lo = left.1.0.max(mid.1.0).max(right.1.0);
+                    let md = med3(left.1.1, mid.1.1, right.1.1);
+                    let hi = left.1.2.min(mid.1.2).min(right.1.2);
+                    med3(lo, md, hi)
+                } else {
+                    slow(x)
+                };
+            }
+            (left, mid) = (mid, right);
+        }
+        for x in [0, w - 1] {
+            if row[x].is_finite() {
+                row[x] = slow(x);
+            }
+        }
+    });
+}
+
 /// Removes connected regions (4-neighbours within `range` disparity) of at most `max_size`
 /// pixels; returns how many pixels were removed.
 fn speckle_filter(
@@ -1039,7 +1494,7 @@ mod tests {
         let tex = Texture::new(W + 64, H, 7);
         let left = image(|x, y| tex.at(x as f32, y as f32));
         let right = image(|xr, y| tex.at((xr as f32 + a + c * y as f32) / (1.0 - b), y as f32));
-        for paths in [StereoPaths::Four, StereoPaths::Eight] {
+        for paths in [StereoPaths::Four, StereoPaths::Eight, StereoPaths::Five] {
             let mut m = StereoMatcher::new(StereoConfig {
                 paths,
                 ..small_config()
@@ -1148,6 +1603,110 @@ mod tests {
         );
         assert!(bg > 0.9, "background kept: {bg}");
         assert!(stats.lr_inconsistent > 0);
+    }
+
+    /// A textured plane shifted by `shift` pixels (no occlusion): every pixel whose whole
+    /// disparity range lies in the image gets a disparity.
+    fn shifted_pair(w: usize, h: usize, shift: f32, seed: u64) -> (Image<u8>, Image<u8>) {
+        let tex = Texture::new(w + 64, h, seed);
+        let mk = |f: &dyn Fn(usize, usize) -> u8| {
+            let data = (0..w * h).map(|i| f(i % w, i / w)).collect();
+            Image::from_vec(w as u32, h as u32, data).expect("size")
+        };
+        (
+            mk(&|x, y| tex.at(x as f32, y as f32)),
+            mk(&|x, y| tex.at(x as f32 + shift, y as f32)),
+        )
+    }
+
+    #[test]
+    fn lr_check_keeps_an_unoccluded_shifted_pair() {
+        for shift in [8.0f32, 8.5, 13.25] {
+            let (left, right) = shifted_pair(W, H, shift, 5);
+            for paths in [StereoPaths::Eight, StereoPaths::Five] {
+                let mut m = StereoMatcher::new(StereoConfig {
+                    paths,
+                    ..small_config()
+                })
+                .expect("config");
+                let mut out = StereoOutput::default();
+                let stats = m
+                    .compute_grey(&left, &right, 500.0, 0.005, &mut out)
+                    .expect("match");
+                // Columns 31.. have the whole 32-disparity range; skip the census margin.
+                let (mut n, mut ok) = (0, 0);
+                for y in 4..H - 4 {
+                    for x in 31..W - 4 {
+                        n += 1;
+                        let d = out.disparity.get(x as u32, y as u32);
+                        ok += usize::from((d - shift).abs() < 0.5);
+                    }
+                }
+                assert!(
+                    ok * 100 >= n * 99,
+                    "{paths:?} shift {shift}: {ok} of {n} ({stats:?})"
+                );
+                assert!(stats.lr_inconsistent * 200 < n, "{paths:?}: {stats:?}");
+                // Left of that the range is cut off: no depth rather than a wrong one.
+                for y in 0..H as u32 {
+                    for x in 0..31 {
+                        assert!(out.disparity.get(x, y).is_nan(), "({x}, {y})");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn five_path_bands_agree_with_one_band() {
+        // 288 rows: two bands on two threads, one on one.
+        let (w, h) = (160, 288);
+        let (left, right) = shifted_pair(w, h, 9.3, 9);
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .expect("pool");
+            pool.install(|| {
+                let mut m = StereoMatcher::new(small_config()).expect("config");
+                let mut out = StereoOutput::default();
+                m.compute_grey(&left, &right, 500.0, 0.005, &mut out)
+                    .expect("match");
+                out.disparity
+            })
+        };
+        let (one, two) = (run(1), run(2));
+        let (mut n, mut same) = (0, 0);
+        for (a, b) in one.data().iter().zip(two.data()) {
+            if a.is_finite() || b.is_finite() {
+                n += 1;
+                same += usize::from((a - b).abs() < 0.05);
+            }
+        }
+        assert!(n > w * h / 2 && same * 1000 >= n * 995, "{same} of {n}");
+    }
+
+    #[test]
+    fn median_filter_removes_an_outlier_and_keeps_holes() {
+        let (w, h) = (8, 6);
+        let mut disp: Vec<f32> = (0..w * h).map(|i| 10.0 + 0.01 * (i % w) as f32).collect();
+        disp[2 * w + 3] = 30.0;
+        disp[4 * w + 5] = f32::NAN;
+        let mut buf = Vec::new();
+        median3_filter(&mut disp, w, &mut buf);
+        assert!(
+            (disp[2 * w + 3] - 10.03).abs() < 0.011,
+            "{}",
+            disp[2 * w + 3]
+        );
+        assert!(disp[4 * w + 5].is_nan());
+        // Next to the hole the median is over the eight finite neighbours.
+        assert!(
+            (disp[4 * w + 4] - 10.04).abs() < 0.011,
+            "{}",
+            disp[4 * w + 4]
+        );
+        assert!((disp[0] - 10.0).abs() < 0.011);
     }
 
     #[test]
