@@ -24,10 +24,10 @@ depth:
     mask_black_border: true
     stereo:                   # source: stereo (census + semi-global matching)
       num_disparities: 64     # Hamlyn 640x480, 5.4 mm baseline: 64 px is about 32 mm depth
-      paths: eight
-      lr_max_diff: 1.0        # 2.0: 85 % of Hamlyn's pixels with depth instead of 67 %, abs_rel 0.038 vs 0.034 (bench/peers/README.md, Stereo)
-      uniqueness: 0.05
-      speckle_max_size: 150
+      paths: five             # one pass, no volumes (OpenCV SGBM's default arrangement); eight: about 3x the time, abs_rel 0.0274 vs 0.0277 on Hamlyn
+      lr_max_diff: 1.0
+      uniqueness: 0.02
+      speckle_max_size: 150   # defaults of the rest (census 9x7 sparse + gradient, p1 20, p2 200, median): bench/peers/README.md, Stereo
     on_demand: true           # once the tracker asks on /edam/depth_wanted, run only when asked
     max_rate_hz: 8.0          # keyframes need depth at most ~6 Hz; 0: as fast as the node can, always on the newest image
     status_period_s: 1.0

@@ -1,18 +1,25 @@
 //! Semi-global stereo matching on rectified pairs (pure: buffers in, depth out).
 //!
-//! Pipeline: census transform of both grey views, Hamming matching cost per (pixel,
-//! disparity), semi-global aggregation along 4 or 8 paths, winner-take-all with a parabola
-//! sub-pixel fit, a uniqueness (cost-margin) test, a left-right consistency check computed from
-//! the same aggregated volume, a speckle filter and finally `depth = fx * baseline / disparity`.
+//! Pipeline: census transform of both grey views (by default the sparse, checkerboard half of
+//! a 9x7 window: 32 bits), matching cost per (pixel, disparity) = census Hamming distance plus
+//! a weighted, capped difference of the horizontal Sobel responses, semi-global aggregation
+//! along 4, 5 or 8 paths, winner-take-all with a parabola sub-pixel fit, a uniqueness
+//! (cost-margin) test, a left-right check against each right pixel's cheapest claimant, a
+//! speckle filter, a 3x3 median and finally `depth = fx * baseline / disparity`.
 //!
-//! Layout and speed: volumes are `(y, x, d)` with the disparity innermost so that every path
-//! step is a contiguous run of `num_disparities` lanes the compiler vectorises. Aggregated costs
-//! are `i16`, not `u16`: the baseline x86-64 target (SSE2) has a signed 16-bit minimum
-//! (`pminsw`) but no unsigned one, and the values never exceed a few thousand (the config check
-//! bounds them). The 8 paths run as two sweeps, one top-left to bottom-right (left, up,
-//! up-left, up-right neighbours) and one in reverse; each sweep owns its sum volume, so the
-//! two run on two threads with no synchronisation. All buffers live in [`StereoMatcher`] and
-//! are reused, so a stream of same-sized frames allocates nothing after the first.
+//! Layout and speed: costs are `(x, d)` with the disparity innermost so that every path step
+//! is a contiguous run of `num_disparities` lanes the compiler vectorises; the right view's
+//! codes are stored right to left per row so that one left pixel's costs read them forwards.
+//! Aggregated costs are `i16`, not `u16`: the baseline x86-64 target (SSE2) has a signed
+//! 16-bit minimum (`pminsw`) but no unsigned one, and the values never exceed a few thousand
+//! (the config check bounds them). The default five paths ([`StereoPaths::Five`], OpenCV
+//! StereoSGBM's default arrangement) run in one top-to-bottom pass per row band: each row's
+//! costs, its four forward paths, then the right-to-left path with the winner-take-all fused
+//! in, so no volume is stored and the working set is a few rows; bands run on rayon threads.
+//! Four and eight paths run as two sweeps over stored volumes, one top-left to bottom-right
+//! (left, up, up-left, up-right neighbours) and one in reverse, on two threads. All buffers
+//! live in [`StereoMatcher`] and are reused, so a stream of same-sized frames allocates
+//! nothing after the first.
 
 use crate::image::{BlackBorderParams, DepthImage, Image, Mask, Rgb8Image, black_border_mask};
 use rayon::prelude::*;
@@ -88,10 +95,21 @@ pub struct StereoConfig {
     /// Number of disparities searched (2-256). Default 64 (Hamlyn 640x480 at 5.4 mm baseline
     /// reaches 64 px at about 32 mm depth).
     pub num_disparities: u32,
-    /// Census window width, odd, 3-9 (width x height - 1 <= 64 bits). Default 9.
+    /// Census window width, odd, 3-9 (width x height - 1 <= 64 bits, or with `census_sparse`
+    /// the checkerboard half <= 32 bits). Default 9.
     pub census_width: u32,
     /// Census window height, odd, 3-9. Default 7.
     pub census_height: u32,
+    /// Compare the centre with the checkerboard half of the window only (the neighbours an odd
+    /// number of steps away, the four nearest included): 32 bits for 9x7, so the codes are
+    /// `u32` and the Hamming costs twice as fast, for the same accuracy on Hamlyn (0.0303 vs
+    /// 0.0299 abs_rel) and the synthetic surface (0.0131 vs 0.0129). Default true.
+    pub census_sparse: bool,
+    /// Weight of the gradient term of the matching cost: `cost = census Hamming distance +
+    /// gradient_weight * min(|gx_left - gx_right|, 16)` with `gx` the horizontal Sobel
+    /// response / 4 (OpenCV's StereoSGBM matches the same prefiltered image). 0-3; 0 = census
+    /// only. Default 2: on Hamlyn abs_rel 0.0277 against 0.0303 for the census alone.
+    pub gradient_weight: u8,
     /// Aggregation paths. Default five (one pass, no volumes: about 3x faster than eight on
     /// Hamlyn for 0.0005 more abs_rel).
     pub paths: StereoPaths,
@@ -134,9 +152,11 @@ impl Default for StereoConfig {
             num_disparities: 64,
             census_width: 9,
             census_height: 7,
+            census_sparse: true,
+            gradient_weight: 2,
             paths: StereoPaths::Five,
-            p1: 30,
-            p2: 300,
+            p1: 20,
+            p2: 200,
             p2_gradient_scale: 0.0,
             uniqueness: 0.02,
             lr_max_diff: 1.0,
@@ -154,6 +174,27 @@ impl Default for StereoConfig {
 const PAD: i16 = 8192;
 
 impl StereoConfig {
+    /// Census bits per pixel: the window less its centre, or with `census_sparse` its
+    /// checkerboard half (the offsets `(dx, dy)` with `dx + dy` odd).
+    pub fn census_bits(&self) -> u32 {
+        let n = self.census_width * self.census_height;
+        if self.census_sparse {
+            // The corners are `rx + ry` steps from the centre: odd, the larger half is odd.
+            if (self.census_width / 2 + self.census_height / 2) % 2 == 1 {
+                n.div_ceil(2)
+            } else {
+                n / 2
+            }
+        } else {
+            n - 1
+        }
+    }
+
+    /// The largest matching cost: census bits plus the gradient term's.
+    pub fn max_cost(&self) -> u32 {
+        self.census_bits() + 16 * u32::from(self.gradient_weight)
+    }
+
     /// Checks every field; the error names the first bad one.
     pub fn validate(&self) -> Result<(), StereoError> {
         fn bad<T: std::fmt::Display>(
@@ -181,6 +222,13 @@ impl StereoConfig {
                 return bad(field, v, "an odd number from 3 to 9");
             }
         }
+        if self.census_sparse && self.census_bits() > 32 {
+            return bad(
+                "census_height",
+                self.census_height,
+                "a sparse census of at most 32 bits (9x7, 7x9 or smaller)",
+            );
+        }
         if self.census_width * self.census_height > 65 {
             return bad(
                 "census_height",
@@ -188,10 +236,13 @@ impl StereoConfig {
                 "census_width x census_height - 1 <= 64 bits",
             );
         }
+        if self.gradient_weight > 3 {
+            return bad("gradient_weight", self.gradient_weight, "0 to 3");
+        }
         if self.p1 == 0 || self.p1 > 1000 {
             return bad("p1", self.p1, "1 to 1000");
         }
-        // 8 paths x (max census cost 64 + p2) must stay below PAD and i16::MAX.
+        // 8 paths x (max cost 64 + 3 x 16 + p2) must stay below PAD and i16::MAX.
         if self.p2 <= self.p1 || self.p2 > 900 {
             return bad("p2", self.p2, "greater than p1 and at most 900");
         }
@@ -275,6 +326,10 @@ pub struct StereoMatcher {
     padded: Vec<u8>,
     census_l: Vec<u64>,
     census_r: Vec<u64>,
+    codes32_l: Vec<u32>,
+    codes32_r: Vec<u32>,
+    grad_l: Vec<u8>,
+    grad_r: Vec<u8>,
     cost: Vec<u8>,
     sum_fwd: Vec<i16>,
     sum_bwd: Vec<i16>,
@@ -316,6 +371,10 @@ impl StereoMatcher {
             padded: Vec::new(),
             census_l: Vec::new(),
             census_r: Vec::new(),
+            codes32_l: Vec::new(),
+            codes32_r: Vec::new(),
+            grad_l: Vec::new(),
+            grad_r: Vec::new(),
             cost: Vec::new(),
             sum_fwd: Vec::new(),
             sum_bwd: Vec::new(),
@@ -412,8 +471,6 @@ impl StereoMatcher {
         self.height = h;
         let n = w * h;
         // resize() keeps the allocation when the size repeats; contents are overwritten.
-        self.census_l.resize(n, 0);
-        self.census_r.resize(n, 0);
         if c.paths != StereoPaths::Five {
             self.cost.resize(n * d, 0);
             self.sum_fwd.resize(n * d, 0);
@@ -457,27 +514,6 @@ impl StereoMatcher {
         let (w, h) = (self.width, self.height);
         let c = self.config.clone();
         let nd = c.num_disparities as usize;
-        let (cw, ch) = (c.census_width as usize, c.census_height as usize);
-        census(
-            &self.grey_l,
-            w,
-            h,
-            cw,
-            ch,
-            false,
-            &mut self.padded,
-            &mut self.census_l,
-        );
-        census(
-            &self.grey_r,
-            w,
-            h,
-            cw,
-            ch,
-            true,
-            &mut self.padded,
-            &mut self.census_r,
-        );
         let params = SweepParams {
             width: w,
             height: h,
@@ -490,27 +526,22 @@ impl StereoMatcher {
         out.depth.reset(w as u32, h as u32, f32::NAN);
         out.disparity.reset(w as u32, h as u32, f32::NAN);
         out.confidence.reset(w as u32, h as u32, 0.0);
-        if c.paths == StereoPaths::Five {
-            self.run_five(&params, out);
+        // The code buffers are taken out and put back so that `match_codes` can borrow the
+        // rest of the matcher (no allocation: the vectors move).
+        if c.census_sparse {
+            let (mut cl, mut cr) = (
+                std::mem::take(&mut self.codes32_l),
+                std::mem::take(&mut self.codes32_r),
+            );
+            self.match_codes(&mut cl, &mut cr, &params, out);
+            (self.codes32_l, self.codes32_r) = (cl, cr);
         } else {
-            let bits = (cw * ch - 1) as u8;
-            matching_cost(
-                &self.census_l,
-                &self.census_r,
-                w,
-                c.min_disparity as usize,
-                nd,
-                bits,
-                &mut self.cost,
+            let (mut cl, mut cr) = (
+                std::mem::take(&mut self.census_l),
+                std::mem::take(&mut self.census_r),
             );
-            let (cost, grey) = (&self.cost, &self.grey_l);
-            let (sf, sb) = (&mut self.sum_fwd, &mut self.sum_bwd);
-            let (bf, bb) = (&mut self.sweep_fwd, &mut self.sweep_bwd);
-            rayon::join(
-                || sweep::<false>(cost, grey, &params, bf, sf),
-                || sweep::<true>(cost, grey, &params, bb, sb),
-            );
-            self.winner_take_all(out);
+            self.match_codes(&mut cl, &mut cr, &params, out);
+            (self.census_l, self.census_r) = (cl, cr);
         }
         let mut stats = StereoStats::default();
         self.lr_check(out, &mut stats);
@@ -546,6 +577,70 @@ impl StereoMatcher {
             }
         }
         stats
+    }
+
+    /// Census of both views into `cl` and `cr` (the right one stored right to left per row),
+    /// then aggregation and winner-take-all into `out` and the per-pixel verdicts.
+    fn match_codes<T: Code>(
+        &mut self,
+        cl: &mut Vec<T>,
+        cr: &mut Vec<T>,
+        params: &SweepParams,
+        out: &mut StereoOutput,
+    ) {
+        let (w, h, nd) = (self.width, self.height, params.nd);
+        let c = &self.config;
+        let window = (
+            c.census_width as usize,
+            c.census_height as usize,
+            c.census_sparse,
+        );
+        cl.resize(w * h, T::default());
+        cr.resize(w * h, T::default());
+        census(&self.grey_l, w, h, window, false, &mut self.padded, cl);
+        census(&self.grey_r, w, h, window, true, &mut self.padded, cr);
+        let (mut gl, mut gr) = (
+            std::mem::take(&mut self.grad_l),
+            std::mem::take(&mut self.grad_r),
+        );
+        sobel_x(&self.grey_l, w, h, false, &mut gl);
+        sobel_x(&self.grey_r, w, h, true, &mut gr);
+        let (codes_l, codes_r) = (
+            Codes {
+                census: &cl[..],
+                grad: &gl,
+            },
+            Codes {
+                census: &cr[..],
+                grad: &gr,
+            },
+        );
+        let cost = CostParams {
+            min_d: c.min_disparity as usize,
+            nd,
+            weight: c.gradient_weight,
+            max_cost: c.max_cost() as u8,
+        };
+        if c.paths == StereoPaths::Five {
+            self.run_five(codes_l, codes_r, &cost, params, out);
+        } else {
+            matching_cost(codes_l, codes_r, w, &cost, &mut self.cost);
+            self.aggregate_two_sweeps(params, out);
+        }
+        (self.grad_l, self.grad_r) = (gl, gr);
+    }
+
+    /// [`StereoPaths::Four`] and [`StereoPaths::Eight`]: the two sweeps over the stored cost
+    /// volume, then the winner-take-all over their sums.
+    fn aggregate_two_sweeps(&mut self, params: &SweepParams, out: &mut StereoOutput) {
+        let (cost, grey) = (&self.cost, &self.grey_l);
+        let (sf, sb) = (&mut self.sum_fwd, &mut self.sum_bwd);
+        let (bf, bb) = (&mut self.sweep_fwd, &mut self.sweep_bwd);
+        rayon::join(
+            || sweep::<false>(cost, grey, params, bf, sf),
+            || sweep::<true>(cost, grey, params, bb, sb),
+        );
+        self.winner_take_all(out);
     }
 
     /// Best disparity per left pixel (sub-pixel, with the uniqueness test) and, per right
@@ -590,7 +685,14 @@ impl StereoMatcher {
     /// row's costs, its four forward paths (left-to-right and the three from the row above),
     /// then runs the right-to-left path with the winner-take-all fused in. Bands after the
     /// first start `BAND_WARMUP` rows early so that their downward paths have history.
-    fn run_five(&mut self, params: &SweepParams, out: &mut StereoOutput) {
+    fn run_five<T: Code>(
+        &mut self,
+        cl: Codes<'_, T>,
+        cr: Codes<'_, T>,
+        cost: &CostParams,
+        params: &SweepParams,
+        out: &mut StereoOutput,
+    ) {
         let (w, h) = (self.width, self.height);
         let c = &self.config;
         let bands = rayon::current_num_threads().clamp(1, (h / (4 * BAND_WARMUP)).max(1));
@@ -598,14 +700,13 @@ impl StereoMatcher {
         self.bands.resize_with(bands, BandBuffers::default);
         let sel = Selector::new(c);
         let ctx = FiveContext {
-            cl: &self.census_l,
-            cr: &self.census_r,
+            cl,
+            cr,
+            cost,
             grey: &self.grey_l,
             bl: self.border_l.data(),
             br: self.border_r.data(),
             p: params,
-            min_d: c.min_disparity as usize,
-            bits: (c.census_width * c.census_height - 1) as u8,
             sel,
         };
         out.disparity
@@ -688,15 +789,14 @@ fn to_grey(src: &Rgb8Image, dst: &mut Vec<u8>) {
 /// 16 `u8` lanes; the bytes are then packed into one `u64` per pixel. With `reverse` each
 /// output row is stored right to left (what [`cost_row`] reads for the right view).
 #[allow(clippy::too_many_arguments)]
-fn census(
+fn census<T: Code>(
     src: &[u8],
     w: usize,
     h: usize,
-    cw: usize,
-    ch: usize,
+    (cw, ch, sparse): (usize, usize, bool),
     reverse: bool,
     padded: &mut Vec<u8>,
-    dst: &mut [u64],
+    dst: &mut [T],
 ) {
     const CENSUS_RUN: usize = 64;
     let (rx, ry) = (cw / 2, ch / 2);
@@ -713,7 +813,7 @@ fn census(
     let mut n_off = 0;
     for dy in 0..ch {
         for dx in 0..cw {
-            if (dy, dx) != (ry, rx) {
+            if (dy, dx) != (ry, rx) && (!sparse || (dx + dy + rx + ry) % 2 == 1) {
                 offsets[n_off] = (dy, dx);
                 n_off += 1;
             }
@@ -736,7 +836,7 @@ fn census(
                 }
             }
             for (l, o) in o.iter_mut().enumerate() {
-                *o = u64::from_le_bytes(std::array::from_fn(|b| planes[b][l]));
+                *o = T::from_bytes(std::array::from_fn(|b| planes[b][l]));
             }
         }
         if reverse {
@@ -745,38 +845,141 @@ fn census(
     });
 }
 
-/// Hamming cost per (pixel, disparity index); disparities whose right pixel falls off the
-/// image get the largest cost.
-fn matching_cost(
-    cl: &[u64],
-    cr: &[u64],
-    w: usize,
-    min_d: usize,
-    nd: usize,
-    bits: u8,
-    cost: &mut [u8],
-) {
-    cost.par_chunks_mut(w * nd)
-        .enumerate()
-        .for_each(|(y, row)| {
-            cost_row(&cl[y * w..][..w], &cr[y * w..][..w], min_d, nd, bits, row);
-        });
+/// One view's census codes and horizontal gradients (rows of the image width).
+#[derive(Debug, Clone, Copy)]
+struct Codes<'a, T> {
+    census: &'a [T],
+    grad: &'a [u8],
 }
 
-/// [`matching_cost`] of one row: `l` is the left row's census codes, `r_rev` the right row's
-/// stored right to left, so that disparities `0, 1, ..` of left pixel `x` read `r_rev`
-/// forwards from `w - 1 - x + min_d` (contiguous: the popcounts vectorise).
-fn cost_row(l: &[u64], r_rev: &[u64], min_d: usize, nd: usize, bits: u8, row: &mut [u8]) {
-    let w = l.len();
-    for (x, (c, &lx)) in row.chunks_exact_mut(nd).zip(l).enumerate() {
+impl<'a, T> Codes<'a, T> {
+    fn row(&self, y: usize, w: usize) -> Codes<'a, T> {
+        Codes {
+            census: &self.census[y * w..][..w],
+            grad: &self.grad[y * w..][..w],
+        }
+    }
+}
+
+/// What the matching cost needs besides the codes.
+#[derive(Debug, Clone, Copy)]
+struct CostParams {
+    min_d: usize,
+    nd: usize,
+    weight: u8,
+    /// Cost of disparities whose right pixel falls off the image.
+    max_cost: u8,
+}
+
+/// Matching cost per (pixel, disparity index): census Hamming distance plus the weighted,
+/// capped gradient difference; disparities whose right pixel falls off the image get the
+/// largest cost.
+fn matching_cost<T: Code>(
+    cl: Codes<'_, T>,
+    cr: Codes<'_, T>,
+    w: usize,
+    p: &CostParams,
+    cost: &mut [u8],
+) {
+    cost.par_chunks_mut(w * p.nd)
+        .enumerate()
+        .for_each(|(y, row)| cost_row(cl.row(y, w), cr.row(y, w), p, row));
+}
+
+/// [`matching_cost`] of one row: `l` is the left row, `r_rev` the right row stored right to
+/// left, so that disparities `0, 1, ..` of left pixel `x` read `r_rev` forwards from
+/// `w - 1 - x + min_d` (contiguous: the popcounts and differences vectorise).
+fn cost_row<T: Code, K: Copy + From<u8> + std::ops::Add<Output = K>>(
+    l: Codes<'_, T>,
+    r_rev: Codes<'_, T>,
+    p: &CostParams,
+    row: &mut [K],
+) {
+    // The weight as a constant, so that the multiply is adds on `u8` lanes (SSE2 has no
+    // byte multiply).
+    match p.weight {
+        0 => cost_row_w::<0, T, K>(l, r_rev, p, row),
+        1 => cost_row_w::<1, T, K>(l, r_rev, p, row),
+        2 => cost_row_w::<2, T, K>(l, r_rev, p, row),
+        _ => cost_row_w::<3, T, K>(l, r_rev, p, row),
+    }
+}
+
+/// [`cost_row`] with gradient weight `W`: the Hamming distances, then the gradient term in a
+/// second loop (one loop mixing `u32` popcounts and `u8` differences vectorised poorly).
+#[inline(always)]
+fn cost_row_w<const W: u8, T: Code, K: Copy + From<u8> + std::ops::Add<Output = K>>(
+    l: Codes<'_, T>,
+    r_rev: Codes<'_, T>,
+    p: &CostParams,
+    row: &mut [K],
+) {
+    let (w, min_d, nd) = (l.census.len(), p.min_d, p.nd);
+    for (x, c) in row.chunks_exact_mut(nd).enumerate() {
         let valid = (x + 1).saturating_sub(min_d).min(nd);
         if valid > 0 {
-            let r = &r_rev[w - 1 - x + min_d..][..valid];
-            for (c, &rv) in c[..valid].iter_mut().zip(r) {
-                *c = (lx ^ rv).count_ones() as u8;
+            let start = w - 1 - x + min_d;
+            let lc = l.census[x];
+            let c = &mut c[..valid];
+            for (c, &rc) in c.iter_mut().zip(&r_rev.census[start..][..valid]) {
+                *c = K::from(lc.hamming(rc));
+            }
+            if W > 0 {
+                let lg = l.grad[x];
+                for (c, &rg) in c.iter_mut().zip(&r_rev.grad[start..][..valid]) {
+                    *c = *c + K::from(W * lg.abs_diff(rg).min(16));
+                }
             }
         }
-        c[valid..].fill(bits);
+        c[valid..].fill(K::from(p.max_cost));
+    }
+}
+
+/// Horizontal Sobel response / 4 + 128 of a grey image (edges replicated), as `u8`; with
+/// `reverse` each row is stored right to left.
+fn sobel_x(src: &[u8], w: usize, h: usize, reverse: bool, dst: &mut Vec<u8>) {
+    dst.resize(w * h, 0);
+    dst.par_chunks_mut(w).enumerate().for_each(|(y, out)| {
+        let row = |yy: usize| &src[yy * w..][..w];
+        let (a, b, c) = (row(y.saturating_sub(1)), row(y), row((y + 1).min(h - 1)));
+        let diff = |r: &[u8], x: usize| {
+            i32::from(r[(x + 1).min(w - 1)]) - i32::from(r[x.saturating_sub(1)])
+        };
+        for (x, o) in out.iter_mut().enumerate() {
+            let g = diff(a, x) + 2 * diff(b, x) + diff(c, x);
+            *o = (g / 4 + 128).clamp(0, 255) as u8;
+        }
+        if reverse {
+            out.reverse();
+        }
+    });
+}
+
+/// A census code: `u32` (sparse census) or `u64`.
+trait Code: Copy + Default + Send + Sync {
+    /// The code whose little-endian bytes are `b` (bytes past the code's width are zero).
+    fn from_bytes(b: [u8; 8]) -> Self;
+    /// Hamming distance.
+    fn hamming(self, other: Self) -> u8;
+}
+
+impl Code for u32 {
+    fn from_bytes(b: [u8; 8]) -> Self {
+        u32::from_le_bytes([b[0], b[1], b[2], b[3]])
+    }
+    #[inline(always)]
+    fn hamming(self, other: Self) -> u8 {
+        (self ^ other).count_ones() as u8
+    }
+}
+
+impl Code for u64 {
+    fn from_bytes(b: [u8; 8]) -> Self {
+        u64::from_le_bytes(b)
+    }
+    #[inline(always)]
+    fn hamming(self, other: Self) -> u8 {
+        (self ^ other).count_ones() as u8
     }
 }
 
@@ -825,7 +1028,17 @@ impl Selector {
         }
         let t = &mut t[..nd];
         let best_c = t.iter().copied().fold(i16::MAX, i16::min);
-        let best = t.iter().position(|&v| v == best_c).unwrap_or(0);
+        // The first index of the minimum: first the 8-lane block that holds it (one vector
+        // compare per block), then the lane.
+        let block = t
+            .chunks(8)
+            .position(|b| b.iter().fold(false, |a, &v| a | (v == best_c)))
+            .unwrap_or(0);
+        let best = 8 * block
+            + t[8 * block..]
+                .iter()
+                .position(|&v| v == best_c)
+                .unwrap_or(0);
         // The sub-pixel neighbours, then the second best over disparities more than 1 px
         // from the best: the neighbours are masked in place (`t` is scratch) so that the
         // minimum is one fixed-length reduction.
@@ -875,15 +1088,14 @@ fn finish_claims(rkey: &[i32], rbest: &mut [u16]) {
 }
 
 /// What every band of [`StereoMatcher::run_five`] reads.
-struct FiveContext<'a> {
-    cl: &'a [u64],
-    cr: &'a [u64],
+struct FiveContext<'a, T> {
+    cl: Codes<'a, T>,
+    cr: Codes<'a, T>,
+    cost: &'a CostParams,
     grey: &'a [u8],
     bl: &'a [bool],
     br: &'a [bool],
     p: &'a SweepParams,
-    min_d: usize,
-    bits: u8,
     sel: Selector,
 }
 
@@ -891,7 +1103,8 @@ struct FiveContext<'a> {
 #[derive(Debug, Clone, Default)]
 struct BandBuffers {
     sweep: SweepBuffers,
-    cost: Vec<u8>,
+    /// One row's costs, widened once here rather than in each of the five paths.
+    cost: Vec<i16>,
     sum: Vec<i16>,
     total: Vec<i16>,
     rkey: Vec<i32>,
@@ -900,8 +1113,8 @@ struct BandBuffers {
 /// One band (output rows `y0..y1`) of the five-path matcher; the output slices hold those rows.
 #[allow(clippy::too_many_arguments)]
 #[inline(never)]
-fn five_band(
-    ctx: &FiveContext<'_>,
+fn five_band<T: Code>(
+    ctx: &FiveContext<'_, T>,
     y0: usize,
     y1: usize,
     buf: &mut BandBuffers,
@@ -972,14 +1185,7 @@ fn five_band(
     };
     for y in start..y1 {
         let first_row = y == start;
-        cost_row(
-            &ctx.cl[y * w..][..w],
-            &ctx.cr[y * w..][..w],
-            ctx.min_d,
-            nd,
-            ctx.bits,
-            cost,
-        );
+        cost_row(ctx.cl.row(y, w), ctx.cr.row(y, w), ctx.cost, cost);
         // Forward: left-to-right and the three paths from the row above, summed into `sum`.
         let [h0, h1] = horiz;
         h0.copy_from_slice(init);
@@ -1016,19 +1222,19 @@ fn five_band(
                     }
                 }
             }
-            let [c0, c1, c2] = &mut cur[..] else {
-                unreachable!("three downward paths")
-            };
-            let curs: [&mut [i16]; 4] = [
-                hc,
-                &mut c0[x * dp..][..dp],
-                &mut c1[x * dp..][..dp],
-                &mut c2[x * dp..][..dp],
-            ];
-            let m = step::<4>(c, prevs, mins, p.p1, p2s, curs, s);
-            h_min = m[0];
-            for dir in 0..3 {
-                cur_min[dir][x] = m[dir + 1];
+            // One call per path, each returning its minimum in a register (an array of
+            // minima written lane by lane and read whole stalled on store forwarding).
+            h_min = path_step::<true, _>(c, prevs[0], mins[0], p.p1, p2s[0], hc, s);
+            for (dir, (cur, cur_min)) in cur.iter_mut().zip(cur_min.iter_mut()).enumerate() {
+                cur_min[x] = path_step::<false, _>(
+                    c,
+                    prevs[dir + 1],
+                    mins[dir + 1],
+                    p.p1,
+                    p2s[dir + 1],
+                    &mut cur[x * dp..][..dp],
+                    s,
+                );
             }
         }
         std::mem::swap(prev, cur);
@@ -1087,7 +1293,7 @@ fn five_band(
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn step_total(
-    c: &[u8],
+    c: &[i16],
     prev: &[i16],
     prev_min: i16,
     p1: i16,
@@ -1104,7 +1310,7 @@ fn step_total(
     let mut m = i16::MAX;
     for d in 0..n {
         let v = mid[d].min(lo[d].min(hi[d]) + p1).min(cap);
-        let l = c[d] as i16 + v - prev_min;
+        let l = c[d] + v - prev_min;
         cur[d] = l;
         total[d] = sum[d] + l;
         m = m.min(l);
@@ -1137,37 +1343,50 @@ fn step<const N: usize>(
     cur: [&mut [i16]; N],
     sum: &mut [i16],
 ) -> [i16; N] {
-    let n = c.len();
-    let sum = &mut sum[..n];
     let mut m = [i16::MAX; N];
-    // One simple loop per path (each vectorises on its own; a fused loop over the paths did
-    // not), accumulating into `sum`.
     for (j, cur) in cur.into_iter().enumerate() {
-        let p = prev[j];
-        // Three views of the padded row (d - 1, d, d + 1), each exactly `n` long, so that
-        // the loop has no bounds checks.
-        let (lo, mid, hi) = (&p[..n], &p[1..][..n], &p[2..][..n]);
-        let cur = &mut cur[1..][..n];
-        let (pm, cap) = (prev_min[j], prev_min[j] + p2[j]);
-        let mut mj = i16::MAX;
-        if j == 0 {
-            for d in 0..n {
-                let v = mid[d].min(lo[d].min(hi[d]) + p1).min(cap);
-                let l = c[d] as i16 + v - pm;
-                cur[d] = l;
-                sum[d] = l;
-                mj = mj.min(l);
-            }
+        m[j] = if j == 0 {
+            path_step::<true, _>(c, prev[j], prev_min[j], p1, p2[j], cur, sum)
         } else {
-            for d in 0..n {
-                let v = mid[d].min(lo[d].min(hi[d]) + p1).min(cap);
-                let l = c[d] as i16 + v - pm;
-                cur[d] = l;
-                sum[d] += l;
-                mj = mj.min(l);
-            }
+            path_step::<false, _>(c, prev[j], prev_min[j], p1, p2[j], cur, sum)
+        };
+    }
+    m
+}
+
+/// One path of [`step`]: `cur = C + min(prev, prev(d±1) + P1, min(prev) + P2) - min(prev)`
+/// written to `cur` and to `sum` (`FIRST`) or added to it; returns the minimum of `cur`. One
+/// simple loop over exact-length slices (the d - 1, d, d + 1 views of the padded row), which
+/// vectorises; a loop fused over the paths did not.
+#[inline(always)]
+fn path_step<const FIRST: bool, K: Copy>(
+    c: &[K],
+    prev: &[i16],
+    prev_min: i16,
+    p1: i16,
+    p2: i16,
+    cur: &mut [i16],
+    sum: &mut [i16],
+) -> i16
+where
+    i16: From<K>,
+{
+    let n = c.len();
+    let (lo, mid, hi) = (&prev[..n], &prev[1..][..n], &prev[2..][..n]);
+    let cur = &mut cur[1..][..n];
+    let sum = &mut sum[..n];
+    let cap = prev_min + p2;
+    let mut m = i16::MAX;
+    for d in 0..n {
+        let v = mid[d].min(lo[d].min(hi[d]) + p1).min(cap);
+        let l = i16::from(c[d]) + v - prev_min;
+        cur[d] = l;
+        if FIRST {
+            sum[d] = l;
+        } else {
+            sum[d] += l;
         }
-        m[j] = mj;
+        m = m.min(l);
     }
     m
 }
@@ -1779,6 +1998,33 @@ mod tests {
             },
             "uniqueness",
         );
+        bad(
+            StereoConfig {
+                gradient_weight: 4,
+                ..Default::default()
+            },
+            "gradient_weight",
+        );
+        // The checkerboard half of 9x9 is 40 bits: too many for the sparse `u32` codes.
+        bad(
+            StereoConfig {
+                census_height: 9,
+                ..Default::default()
+            },
+            "census_height",
+        );
+        let bits = |census_width, census_height, census_sparse| {
+            StereoConfig {
+                census_width,
+                census_height,
+                census_sparse,
+                ..Default::default()
+            }
+            .census_bits()
+        };
+        assert_eq!(bits(9, 7, true), 32);
+        assert_eq!(bits(7, 7, true), 24);
+        assert_eq!(bits(9, 7, false), 62);
         let json = r#"{"num_disparities": 48, "p3": 1}"#;
         assert!(serde_json::from_str::<StereoConfig>(json).is_err());
         let c: StereoConfig = serde_json::from_str(r#"{"paths": "four"}"#).expect("json");
