@@ -138,6 +138,12 @@ pub struct StereoConfig {
     /// median of the valid pixels around it; invalid pixels stay invalid): Hirschmüller's SGM
     /// post-filter, it removes the pixel-scale noise of the census costs. Default true.
     pub median: bool,
+    /// With five paths, first match a 4x-reduced pair over the whole range, then search only the
+    /// disparities its valid matches span (1st to 99th percentile, widened by
+    /// `AUTO_RANGE_MARGIN` px, rounded up to 8 disparities): on Hamlyn 64 become about 32,
+    /// and the matcher about twice as fast. Falls back to the whole range when the reduced
+    /// pair gives too few matches. Default true.
+    pub auto_range: bool,
     /// Mask the black border of rectified frames (both views) so that no depth comes from it.
     /// Default true.
     pub mask_border: bool,
@@ -163,6 +169,7 @@ impl Default for StereoConfig {
             speckle_max_size: 150,
             speckle_range: 1.0,
             median: true,
+            auto_range: true,
             mask_border: true,
             border: BlackBorderParams::default(),
         }
@@ -345,6 +352,17 @@ pub struct StereoMatcher {
     region: Vec<u32>,
     queue: Vec<u32>,
     median_buf: Vec<f32>,
+    coarse: Option<Box<Coarse>>,
+}
+
+/// The reduced pair and matcher of [`StereoConfig::auto_range`].
+#[derive(Debug, Clone)]
+struct Coarse {
+    matcher: StereoMatcher,
+    left: Image<u8>,
+    right: Image<u8>,
+    out: StereoOutput,
+    hist: Vec<u32>,
 }
 
 /// Row buffers of one sweep: previous and current rows of each direction, padded per pixel.
@@ -390,6 +408,7 @@ impl StereoMatcher {
             region: Vec::new(),
             queue: Vec::new(),
             median_buf: Vec::new(),
+            coarse: None,
         })
     }
 
@@ -511,6 +530,98 @@ impl StereoMatcher {
     }
 
     fn run(&mut self, fx: f64, baseline_m: f64, out: &mut StereoOutput) -> StereoStats {
+        if self.config.auto_range
+            && self.config.paths == StereoPaths::Five
+            && let Some((min_d, nd)) = self.coarse_range()
+        {
+            let whole = (self.config.min_disparity, self.config.num_disparities);
+            (self.config.min_disparity, self.config.num_disparities) = (min_d, nd);
+            let stats = self.run_range(fx, baseline_m, out);
+            (self.config.min_disparity, self.config.num_disparities) = whole;
+            return stats;
+        }
+        self.run_range(fx, baseline_m, out)
+    }
+
+    /// The disparity range `(min_disparity, num_disparities)` that the valid matches of the
+    /// 4x-reduced pair span (see [`StereoConfig::auto_range`]), or `None` (whole range).
+    fn coarse_range(&mut self) -> Option<(u32, u32)> {
+        const F: usize = 4;
+        let c = &self.config;
+        let (w, h) = (self.width, self.height);
+        let (cw, chh) = (w / F, h / F);
+        let (min_d, nd) = (c.min_disparity, c.num_disparities);
+        let cfg = StereoConfig {
+            min_disparity: min_d / F as u32,
+            num_disparities: nd.div_ceil(F as u32).max(4),
+            auto_range: false,
+            median: false,
+            speckle_max_size: 10,
+            mask_border: false,
+            ..c.clone()
+        };
+        if (cw as u32) < cfg.min_disparity + cfg.num_disparities + cfg.census_width + 8
+            || (chh as u32) < 2 * cfg.census_height
+            || nd <= 16
+        {
+            return None;
+        }
+        let coarse = match &mut self.coarse {
+            Some(k) if k.matcher.config == cfg => k,
+            slot => {
+                let matcher = StereoMatcher::new(cfg).ok()?;
+                slot.insert(Box::new(Coarse {
+                    matcher,
+                    left: Image::new(0, 0, 0),
+                    right: Image::new(0, 0, 0),
+                    out: StereoOutput::default(),
+                    hist: Vec::new(),
+                }))
+            }
+        };
+        for (src, dst) in [
+            (&self.grey_l, &mut coarse.left),
+            (&self.grey_r, &mut coarse.right),
+        ] {
+            dst.reset(cw as u32, chh as u32, 0);
+            box_reduce(src, w, F, cw, chh, dst.data_mut());
+        }
+        coarse
+            .matcher
+            .compute_grey(&coarse.left, &coarse.right, 1.0, 1.0, &mut coarse.out)
+            .ok()?;
+        // Histogram of the valid disparities in full-resolution pixels, outside the border.
+        let top = (min_d + nd) as usize;
+        coarse.hist.clear();
+        coarse.hist.resize(top + 1, 0);
+        let bl = self.border_l.data();
+        let mut n = 0u32;
+        for (i, &d) in coarse.out.disparity.data().iter().enumerate() {
+            let (x, y) = (i % cw, i / cw);
+            if d.is_finite() && !bl[(y * F + F / 2) * w + x * F + F / 2] {
+                coarse.hist[((d * F as f32).round() as usize).min(top)] += 1;
+                n += 1;
+            }
+        }
+        if (n as usize) * 50 < cw * chh {
+            return None;
+        }
+        let percentile = |q: u32| {
+            let mut acc = 0;
+            coarse.hist.iter().position(|&k| {
+                acc += k;
+                acc * 100 >= q * n
+            })
+        };
+        let (lo, hi) = (percentile(1)? as u32, percentile(99)? as u32);
+        let lo = lo.saturating_sub(AUTO_RANGE_MARGIN).max(min_d);
+        let hi = (hi + AUTO_RANGE_MARGIN).min(min_d + nd);
+        let span = (hi.saturating_sub(lo)).next_multiple_of(8).clamp(16, nd);
+        let lo = lo.min(min_d + nd - span);
+        Some((lo, span))
+    }
+
+    fn run_range(&mut self, fx: f64, baseline_m: f64, out: &mut StereoOutput) -> StereoStats {
         let (w, h) = (self.width, self.height);
         let c = self.config.clone();
         let nd = c.num_disparities as usize;
@@ -672,7 +783,8 @@ impl StereoMatcher {
                     {
                         *t = a + b;
                     }
-                    let (v, d, c) = sel.select(t, x, bl[x], br, rkey);
+                    let best_c = t.iter().copied().fold(i16::MAX, i16::min);
+                    let (v, d, c) = sel.select(t, best_c, x, bl[x], br, rkey);
                     verdict[x] = v;
                     disp[x] = d;
                     conf[x] = c;
@@ -845,6 +957,25 @@ fn census<T: Code>(
     });
 }
 
+/// Widening of the reduced pair's disparity span on each side, full-resolution pixels.
+const AUTO_RANGE_MARGIN: u32 = 6;
+
+/// `f` x `f` box means of `src` (rows of `w`) into `dst` (`cw` x `ch`).
+fn box_reduce(src: &[u8], w: usize, f: usize, cw: usize, ch: usize, dst: &mut [u8]) {
+    let area = (f * f) as u32;
+    for (y, row) in dst.chunks_exact_mut(cw).enumerate().take(ch) {
+        for (x, o) in row.iter_mut().enumerate() {
+            let mut sum = 0u32;
+            for yy in y * f..(y + 1) * f {
+                for &v in &src[yy * w + x * f..][..f] {
+                    sum += u32::from(v);
+                }
+            }
+            *o = ((sum + area / 2) / area) as u8;
+        }
+    }
+}
+
 /// One view's census codes and horizontal gradients (rows of the image width).
 #[derive(Debug, Clone, Copy)]
 struct Codes<'a, T> {
@@ -1005,12 +1136,14 @@ impl Selector {
     }
 
     /// Verdict, sub-pixel disparity (NaN unless valid) and confidence of left pixel `x` with
-    /// costs `t`; `border` is the left pixel's border flag, `br` the right row's. A unique
+    /// costs `t` (scratch: overwritten) whose minimum is `best_c`; `border` is the left pixel's
+    /// border flag, `br` the right row's. A unique
     /// match claims its right pixel in `rkey` (`cost << 8 | index`, the cheapest claim wins).
     #[inline]
     fn select(
         &self,
         t: &mut [i16],
+        best_c: i16,
         x: usize,
         border: bool,
         br: &[bool],
@@ -1027,7 +1160,6 @@ impl Selector {
             return (Verdict::OutOfRange, f32::NAN, 0.0);
         }
         let t = &mut t[..nd];
-        let best_c = t.iter().copied().fold(i16::MAX, i16::min);
         // The first index of the minimum: first the 8-lane block that holds it (one vector
         // compare per block), then the lane.
         let block = t
@@ -1102,7 +1234,16 @@ struct FiveContext<'a, T> {
 /// Row buffers of one band of the five-path matcher.
 #[derive(Debug, Clone, Default)]
 struct BandBuffers {
-    sweep: SweepBuffers,
+    /// The downward paths' rows of padded `nd + 2` runs: straight (previous, current), from
+    /// up-left (previous, current), from up-right (one row updated in place: the run at `x`
+    /// is overwritten after `x - 1` read it, and `x` reads the previous row's `x + 1`).
+    rows: [Vec<i16>; 5],
+    /// Their per-pixel minima, laid out likewise.
+    mins: [Vec<i16>; 5],
+    /// The horizontal path's previous and current runs.
+    horiz: [Vec<i16>; 2],
+    /// A path start: zeros, padded.
+    init: Vec<i16>,
     /// One row's costs, widened once here rather than in each of the five paths.
     cost: Vec<i16>,
     sum: Vec<i16>,
@@ -1127,7 +1268,10 @@ fn five_band<T: Code>(
     let (w, nd) = (p.width, p.nd);
     let dp = nd + 2;
     let BandBuffers {
-        sweep,
+        rows,
+        mins,
+        horiz,
+        init,
         cost,
         sum,
         total,
@@ -1137,37 +1281,24 @@ fn five_band<T: Code>(
     sum.resize(w * nd, 0);
     total.resize(nd, 0);
     rkey.resize(w, 0);
-    for rows in [&mut sweep.prev, &mut sweep.cur] {
-        rows.resize(3, Vec::new());
-        for r in rows.iter_mut() {
-            r.resize(w * dp, 0);
-            for v in r.chunks_exact_mut(dp) {
-                v[0] = PAD;
-                v[dp - 1] = PAD;
-            }
+    for r in rows.iter_mut() {
+        r.resize(w * dp, 0);
+        for v in r.chunks_exact_mut(dp) {
+            v[0] = PAD;
+            v[dp - 1] = PAD;
         }
     }
-    for mins in [&mut sweep.prev_min, &mut sweep.cur_min] {
-        mins.resize(3, Vec::new());
-        for r in mins.iter_mut() {
-            r.resize(w, 0);
-        }
+    for m in mins.iter_mut() {
+        m.resize(w, 0);
     }
-    for hb in &mut sweep.horiz {
-        hb.resize(dp, 0);
+    init.clear();
+    init.resize(dp, 0);
+    init[0] = PAD;
+    init[dp - 1] = PAD;
+    for t in horiz.iter_mut() {
+        t.clear();
+        t.extend_from_slice(init);
     }
-    sweep.init.clear();
-    sweep.init.resize(dp, 0);
-    sweep.init[0] = PAD;
-    sweep.init[dp - 1] = PAD;
-    let SweepBuffers {
-        prev,
-        cur,
-        prev_min,
-        cur_min,
-        horiz,
-        init,
-    } = sweep;
     let init = &init[..];
     let grey = ctx.grey;
     let p2_for = |a: u8, b: u8| -> i16 {
@@ -1183,14 +1314,14 @@ fn five_band<T: Code>(
     } else {
         y0.saturating_sub(BAND_WARMUP)
     };
+    let [up_prev, up_cur, ul_prev, ul_cur, r_ur] = rows;
+    let [m_up_prev, m_up_cur, m_ul_prev, m_ul_cur, m_ur] = mins;
     for y in start..y1 {
         let first_row = y == start;
         cost_row(ctx.cl.row(y, w), ctx.cr.row(y, w), ctx.cost, cost);
         // Forward: left-to-right and the three paths from the row above, summed into `sum`.
         let [h0, h1] = horiz;
         h0.copy_from_slice(init);
-        h1[0] = PAD;
-        h1[dp - 1] = PAD;
         let mut h_min = 0i16;
         for x in 0..w {
             let i = y * w + x;
@@ -1202,43 +1333,52 @@ fn five_band<T: Code>(
             } else {
                 (&h1[..], &mut h0[..])
             };
-            let mut prevs: [&[i16]; 4] = [init; 4];
-            let mut mins = [0i16; 4];
-            let mut p2s = [p.p2; 4];
-            prevs[0] = hp;
-            mins[0] = h_min;
-            if x > 0 {
-                p2s[0] = p2_for(g, grey[i - 1]);
-            }
-            if !first_row {
-                for (dir, src) in [Some(x), x.checked_sub(1), (x + 1 < w).then_some(x + 1)]
-                    .into_iter()
-                    .enumerate()
-                {
-                    if let Some(sx) = src {
-                        prevs[dir + 1] = &prev[dir][sx * dp..][..dp];
-                        mins[dir + 1] = prev_min[dir][sx];
-                        p2s[dir + 1] = p2_for(g, grey[i - w + sx - x]);
-                    }
+            let p2h = if x > 0 { p2_for(g, grey[i - 1]) } else { p.p2 };
+            h_min = path_step::<true, _>(c, hp, h_min, p.p1, p2h, hc, s);
+            let run = x * dp..(x + 1) * dp;
+            if first_row {
+                for (r, m) in [
+                    (&mut *up_cur, &mut *m_up_cur),
+                    (&mut *ul_cur, &mut *m_ul_cur),
+                    (&mut *r_ur, &mut *m_ur),
+                ] {
+                    m[x] = path_step::<false, _>(c, init, 0, p.p1, p.p2, &mut r[run.clone()], s);
                 }
+                continue;
             }
-            // One call per path, each returning its minimum in a register (an array of
-            // minima written lane by lane and read whole stalled on store forwarding).
-            h_min = path_step::<true, _>(c, prevs[0], mins[0], p.p1, p2s[0], hc, s);
-            for (dir, (cur, cur_min)) in cur.iter_mut().zip(cur_min.iter_mut()).enumerate() {
-                cur_min[x] = path_step::<false, _>(
-                    c,
-                    prevs[dir + 1],
-                    mins[dir + 1],
-                    p.p1,
-                    p2s[dir + 1],
-                    &mut cur[x * dp..][..dp],
-                    s,
-                );
-            }
+            let above = i - w;
+            m_up_cur[x] = path_step::<false, _>(
+                c,
+                &up_prev[run.clone()],
+                m_up_prev[x],
+                p.p1,
+                p2_for(g, grey[above]),
+                &mut up_cur[run.clone()],
+                s,
+            );
+            let (src, src_min, p2) = if x > 0 {
+                (
+                    &ul_prev[run.start - dp..run.start],
+                    m_ul_prev[x - 1],
+                    p2_for(g, grey[above - 1]),
+                )
+            } else {
+                (init, 0, p.p2)
+            };
+            m_ul_cur[x] =
+                path_step::<false, _>(c, src, src_min, p.p1, p2, &mut ul_cur[run.clone()], s);
+            let (head, tail) = r_ur.split_at_mut((x + 1) * dp);
+            let (src, src_min, p2) = if x + 1 < w {
+                (&tail[..dp], m_ur[x + 1], p2_for(g, grey[above + 1]))
+            } else {
+                (init, 0, p.p2)
+            };
+            m_ur[x] = path_step::<false, _>(c, src, src_min, p.p1, p2, &mut head[x * dp..], s);
         }
-        std::mem::swap(prev, cur);
-        std::mem::swap(prev_min, cur_min);
+        std::mem::swap(up_prev, up_cur);
+        std::mem::swap(ul_prev, ul_cur);
+        std::mem::swap(m_up_prev, m_up_cur);
+        std::mem::swap(m_ul_prev, m_ul_cur);
         if y < y0 {
             continue;
         }
@@ -1269,7 +1409,8 @@ fn five_band<T: Code>(
             } else {
                 p.p2
             };
-            h_min = step_total(
+            let best_c;
+            (h_min, best_c) = step_total(
                 &cost[x * nd..][..nd],
                 hp,
                 h_min,
@@ -1279,7 +1420,7 @@ fn five_band<T: Code>(
                 &sum[x * nd..][..nd],
                 total,
             );
-            let (v, d, cf) = ctx.sel.select(total, x, bl[x], br, rkey);
+            let (v, d, cf) = ctx.sel.select(total, best_c, x, bl[x], br, rkey);
             verdict[x] = v;
             disp[x] = d;
             conf[x] = cf;
@@ -1289,7 +1430,7 @@ fn five_band<T: Code>(
 }
 
 /// One step of a single path whose result is added to `sum` into `total`; returns the
-/// minimum of `cur`. Same recurrence and padding as [`step`].
+/// minima of `cur` and of `total`. Same recurrence and padding as [`path_step`].
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn step_total(
@@ -1301,21 +1442,23 @@ fn step_total(
     cur: &mut [i16],
     sum: &[i16],
     total: &mut [i16],
-) -> i16 {
+) -> (i16, i16) {
     let n = c.len();
     let (lo, mid, hi) = (&prev[..n], &prev[1..][..n], &prev[2..][..n]);
     let cur = &mut cur[1..][..n];
     let (sum, total) = (&sum[..n], &mut total[..n]);
     let cap = prev_min + p2;
-    let mut m = i16::MAX;
+    let (mut m, mut mt) = (i16::MAX, i16::MAX);
     for d in 0..n {
         let v = mid[d].min(lo[d].min(hi[d]) + p1).min(cap);
         let l = c[d] + v - prev_min;
         cur[d] = l;
-        total[d] = sum[d] + l;
+        let t = sum[d] + l;
+        total[d] = t;
         m = m.min(l);
+        mt = mt.min(t);
     }
-    m
+    (m, mt)
 }
 
 struct SweepParams {
@@ -1843,8 +1986,10 @@ mod tests {
         for shift in [8.0f32, 8.5, 13.25] {
             let (left, right) = shifted_pair(W, H, shift, 5);
             for paths in [StereoPaths::Eight, StereoPaths::Five] {
+                // The whole range (auto_range would move the cut-off checked below).
                 let mut m = StereoMatcher::new(StereoConfig {
                     paths,
+                    auto_range: false,
                     ..small_config()
                 })
                 .expect("config");
@@ -1874,6 +2019,49 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn auto_range_narrows_the_search_and_keeps_the_matches() {
+        // 320 x 160 so that the 4x-reduced pair (80 x 40) can hold a 16-disparity search.
+        let (w, h) = (320, 160);
+        let (left, right) = shifted_pair(w, h, 21.4, 13);
+        let run = |auto_range: bool| {
+            let mut m = StereoMatcher::new(StereoConfig {
+                num_disparities: 64,
+                auto_range,
+                ..Default::default()
+            })
+            .expect("config");
+            let mut out = StereoOutput::default();
+            let stats = m
+                .compute_grey(&left, &right, 500.0, 0.005, &mut out)
+                .expect("match");
+            let range = m.coarse_range();
+            (out.disparity, stats, range)
+        };
+        let (narrow, stats, range) = run(true);
+        let (whole, _, _) = run(false);
+        let (lo, nd) = range.expect("a narrowed range");
+        assert!(nd < 64 && lo <= 21 && lo + nd >= 23, "range {lo} + {nd}");
+        // Every pixel the whole range matches (columns 63..) matches the same way.
+        let (mut n, mut same, mut right) = (0, 0, 0);
+        for y in 4..h - 4 {
+            for x in 63..w - 4 {
+                let (a, b) = (
+                    whole.get(x as u32, y as u32),
+                    narrow.get(x as u32, y as u32),
+                );
+                if a.is_finite() {
+                    n += 1;
+                    same += usize::from((a - b).abs() < 0.05);
+                    right += usize::from((b - 21.4).abs() < 0.5);
+                }
+            }
+        }
+        assert!(n * 10 > (h - 8) * (w - 67) * 9, "{n} ({stats:?})");
+        assert!(same * 100 >= n * 99, "{same} of {n} ({stats:?})");
+        assert!(right * 100 >= n * 99, "{right} of {n} ({stats:?})");
     }
 
     #[test]
