@@ -1,11 +1,13 @@
 //! Pre- and post-processing of the depth network on a 640x480 frame (issue 5 target: both
 //! together at most 5 ms): black-border mask, resize to the 320x256 input tensor, and the
 //! disparity-to-metric-depth upsampling; and the late-depth transfer into the newest frame
-//! that the tracker node runs on its own thread (`depth::transfer`). `cargo bench --bench
-//! depth_pre`.
+//! that the tracker node runs on its own thread (`depth::transfer`); and the stereo source's
+//! semi-global matcher on a 640x480 pair, one and two threads (the headline figures against
+//! OpenCV come from `bench/peers/stereo.py`). `cargo bench --bench depth_pre`.
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use edam::depth::post::{DepthPostParams, depth_from_disparity};
+use edam::depth::stereo::{StereoConfig, StereoMatcher, StereoOutput};
 use edam::depth::transfer::transfer_depth;
 use edam::geometry::{PinholeCamera, Pose};
 use edam::image::{BlackBorderParams, Image, Rgb8Image, black_border_mask, resize_bilinear_rgb};
@@ -28,7 +30,57 @@ fn frame() -> Rgb8Image {
     img
 }
 
+/// A rectified 640x480 pair: random blobs on a plane slanting from 20 to 30 px of disparity
+/// left to right, with the same black border in both views.
+fn stereo_pair() -> (Rgb8Image, Rgb8Image) {
+    let (w, h) = (640u32, 480u32);
+    // Value noise on a 3-px grid, bilinear, so that a fractional shift is well defined.
+    let grid = |i: i64, j: i64| {
+        let mut z = (i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
+            ^ (j as u64).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 31)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        30.0 + 190.0 * ((z >> 40) as f32 / (1u64 << 24) as f32)
+    };
+    let tex = |x: f32, y: f32| {
+        let (u, v) = (x / 3.0, y / 3.0);
+        let (i, j) = (u.floor(), v.floor());
+        let (a, b) = (u - i, v - j);
+        let (i, j) = (i as i64, j as i64);
+        let top = grid(i, j) * (1.0 - a) + grid(i + 1, j) * a;
+        let bot = grid(i, j + 1) * (1.0 - a) + grid(i + 1, j + 1) * a;
+        (top * (1.0 - b) + bot * b) as u8
+    };
+    let view = |shift: &dyn Fn(f32) -> f32| {
+        let mut img = Image::new(w, h, [0u8; 3]);
+        for y in 0..h {
+            for x in 35..w {
+                let v = tex(x as f32 + shift(x as f32), y as f32);
+                img.set(x, y, [v, v, v]);
+            }
+        }
+        img
+    };
+    // Right pixel xr sees the left point at x with d(x) = 20 + x / 64: x = (xr + 20) / (1 - 1/64).
+    let left = view(&|_| 0.0);
+    let right = view(&|xr| (xr + 20.0) / (1.0 - 1.0 / 64.0) - xr);
+    (left, right)
+}
+
 fn bench(c: &mut Criterion) {
+    let (left, right) = stereo_pair();
+    for threads in [1, 2] {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .expect("pool");
+        let mut m = StereoMatcher::new(StereoConfig::default()).expect("config");
+        let mut out = StereoOutput::default();
+        c.bench_function(
+            &format!("stereo 640x480, 64 disparities, {threads} thread(s)"),
+            |b| b.iter(|| pool.install(|| m.compute(&left, &right, 383.0, 0.0054, &mut out))),
+        );
+    }
+
     let f = frame();
     let mut mask = Image::new(1, 1, false);
     let params = BlackBorderParams::default();
