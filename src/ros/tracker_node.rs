@@ -677,7 +677,7 @@ impl TrackerCore {
                         depth_m: Some(moved),
                     };
                     tracker
-                        .promote_keyframe(&input, *newest_pose)?
+                        .promote_tracked_frame(&input, *newest_pose)?
                         .then_some((*s, *newest_pose))
                 }
                 None => {
@@ -809,7 +809,7 @@ impl TrackerCore {
             depth_m: Some(&moved),
         };
         let made = if self.carried_in_graph {
-            tracker.promote_keyframe(&input, world_from_camera)?
+            tracker.promote_tracked_frame(&input, world_from_camera)?
         } else {
             tracker.promote_carried_keyframe(&input, world_from_camera)?
         };

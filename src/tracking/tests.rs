@@ -714,3 +714,49 @@ fn a_frame_lost_against_a_bad_new_keyframe_tracks_against_the_previous_one() {
         "without the fallback: {r:?}"
     );
 }
+
+/// Promoting the frame just tracked reuses its pyramid: the keyframe is the one a rebuild
+/// gives (same points, same depth), and a different colour under another index is built.
+#[test]
+fn promoting_the_frame_just_tracked_reuses_its_pyramid_and_gives_the_same_keyframe() {
+    let cam = camera(160, 128);
+    let plane = TexturedPlane::default();
+    let poses: Vec<Pose> = (0..2)
+        .map(|i| motion([0.2 * i as f64, 0.0, 0.0], [0.001 * i as f64, 0.0, 0.0]))
+        .collect();
+    let frames: Vec<_> = poses
+        .iter()
+        .map(|p| render(&plane, &cam, p, 1.0, 0.0))
+        .collect();
+    let keyframe_after = |reuse: bool| {
+        let mut config = sequential(TrackerConfig::default());
+        config.graph.enabled = false;
+        config.keyframe = KeyframePolicy::FixedInterval { every: 1000 };
+        let mut tracker = Tracker::new(cam, config).unwrap();
+        let input = |i: usize, depth: bool| FrameInput {
+            frame_index: i,
+            timestamp_s: i as f64 * 0.033,
+            color: &frames[i].0,
+            depth_m: depth.then_some(&frames[i].1),
+        };
+        assert!(tracker.track(&input(0, true)).unwrap().is_keyframe);
+        let r = tracker.track(&input(1, false)).unwrap();
+        assert_eq!(r.status, TrackingStatus::Ok);
+        let made = if reuse {
+            tracker.promote_tracked_frame(&input(1, true), r.world_from_camera)
+        } else {
+            tracker.promote_keyframe(&input(1, true), r.world_from_camera)
+        };
+        assert!(made.unwrap());
+        let k = tracker.keyframe().unwrap();
+        (k.frame_index, k.points.clone(), k.reference_points)
+    };
+    let (rebuilt, reused) = (keyframe_after(false), keyframe_after(true));
+    assert_eq!(rebuilt.0, 1);
+    assert_eq!((rebuilt.0, rebuilt.2), (reused.0, reused.2));
+    assert_eq!(rebuilt.1.len(), reused.1.len());
+    for (a, b) in rebuilt.1.iter().zip(&reused.1) {
+        assert!(!a.is_empty());
+        assert_eq!(a, b);
+    }
+}

@@ -255,13 +255,26 @@ impl Tracker {
         frame: &FrameInput<'_>,
         world_from_camera: Pose,
     ) -> Result<bool, TrackingError> {
-        self.promote(frame, world_from_camera, true)
+        self.promote(frame, world_from_camera, true, false)
     }
 
-    /// Makes an already tracked frame the tracker's keyframe with depth that was not measured
-    /// for it but moved into it from the current keyframe (a live tracker starved of depth).
-    /// Unlike [`Tracker::promote_keyframe`] it is no keyframe of the map: it gets no graph
-    /// serial and no graph job. Its depth is the old keyframe's, so an alignment to that
+    /// [`Tracker::promote_keyframe`] for the frame given to the last [`Tracker::track`] call
+    /// (the same index and colour, as when late depth is moved into the newest frame): its
+    /// grey and gradient pyramid is reused and only the depth is added (a rebuild doubled the
+    /// cost of such a keyframe on the tracking thread). Another frame is built as usual.
+    pub fn promote_tracked_frame(
+        &mut self,
+        frame: &FrameInput<'_>,
+        world_from_camera: Pose,
+    ) -> Result<bool, TrackingError> {
+        self.promote(frame, world_from_camera, true, true)
+    }
+
+    /// Makes the frame given to the last [`Tracker::track`] call (as
+    /// [`Tracker::promote_tracked_frame`]) the tracker's keyframe with depth that was not
+    /// measured for it but moved into it from the current keyframe (a live tracker starved of
+    /// depth). Unlike [`Tracker::promote_keyframe`] it is no keyframe of the map: it gets no
+    /// graph serial and no graph job. Its depth is the old keyframe's, so an alignment to that
     /// keyframe would agree with itself by construction and pass as a strong edge, and a
     /// worker's job for it is time the depth network needs; the next measured keyframe enters
     /// the graph relative to the last graph keyframe, through the tracked poses. Returns
@@ -271,14 +284,17 @@ impl Tracker {
         frame: &FrameInput<'_>,
         world_from_camera: Pose,
     ) -> Result<bool, TrackingError> {
-        self.promote(frame, world_from_camera, false)
+        self.promote(frame, world_from_camera, false, true)
     }
 
+    /// `last_tracked`: the caller says `frame` is the one the last `track` call had (same
+    /// colour); the index must match as well for the pyramid to be reused.
     fn promote(
         &mut self,
         frame: &FrameInput<'_>,
         world_from_camera: Pose,
         in_graph: bool,
+        last_tracked: bool,
     ) -> Result<bool, TrackingError> {
         let Some(depth) = frame.depth_m else {
             return Ok(false);
@@ -296,10 +312,9 @@ impl Tracker {
             return Ok(false);
         }
         let had_keyframe = self.has_keyframe;
-        if self.current_frame == Some(frame.frame_index) {
-            // The frame tracked last (depth moved into the newest frame): its grey and
-            // gradient pyramid is built, only the depth is new. Rebuilding it doubled a
-            // carried keyframe's cost on the tracking thread.
+        if last_tracked && self.current_frame == Some(frame.frame_index) {
+            // The frame tracked last: its grey and gradient pyramid is built, only the depth
+            // is new.
             self.current.add_depth(depth)?;
         } else {
             self.current_frame = None;
