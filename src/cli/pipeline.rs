@@ -79,8 +79,9 @@ pub struct PipelineArgs {
     #[arg(long, default_value_t = 1.0)]
     pub cpu_share: f64,
     /// Give the depth node alone this share of the CPUs' time (its own CPU cgroup, which it
-    /// joins within a second of starting): a depth network starved on purpose, reproducibly,
-    /// while the tracker and the fusion keep their CPU (root).
+    /// joins within a second of the first pose, so that its start-up, the model loading,
+    /// and the map's anchoring are the same as without): a depth network starved on
+    /// purpose, reproducibly, while the tracker and the fusion keep their CPU (root).
     #[arg(long, default_value_t = 1.0)]
     pub depth_cpu_share: f64,
     /// Run a viewer beside the nodes that subscribes to every output topic (reliable where
@@ -535,6 +536,7 @@ pub fn run_pipeline(args: &PipelineArgs) -> anyhow::Result<PipelineReport> {
         let launch_pid = launch.id();
         let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
         let flag = stop.clone();
+        let poses_seen = probe.poses_seen();
         let sampler = std::thread::spawn(move || {
             let mut samples: BTreeMap<String, Vec<f64>> = BTreeMap::new();
             let mut starved = None;
@@ -547,6 +549,7 @@ pub fn run_pipeline(args: &PipelineArgs) -> anyhow::Result<PipelineReport> {
                     // its threads move with it.
                     if let Some(procs) = depth_procs.as_ref().filter(|_| name == "depth")
                         && starved != Some(pid)
+                        && poses_seen.load(std::sync::atomic::Ordering::Relaxed) > 0
                     {
                         match std::fs::write(procs, pid.to_string()) {
                             Ok(()) => starved = Some(pid),

@@ -3,7 +3,7 @@
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::thread::JoinHandle;
 
 use futures::StreamExt;
@@ -65,6 +65,7 @@ fn chunk_is_valid(c: &msgs::MeshChunk) -> bool {
 /// A running probe.
 pub struct Probe {
     stop: Arc<AtomicBool>,
+    poses_seen: Arc<AtomicUsize>,
     handle: JoinHandle<Result<ProbeReport, RosError>>,
 }
 
@@ -72,15 +73,25 @@ impl Probe {
     /// Starts the probe on its own thread and participant.
     pub fn start(net: NetworkSettings) -> Result<Self, RosError> {
         let stop = Arc::new(AtomicBool::new(false));
-        let flag = stop.clone();
+        let poses_seen = Arc::new(AtomicUsize::new(0));
+        let (flag, seen) = (stop.clone(), poses_seen.clone());
         let (ready_tx, ready_rx) = std::sync::mpsc::channel();
         let handle = std::thread::Builder::new()
             .name("probe".into())
-            .spawn(move || tokio_runtime()?.block_on(run(net, flag, ready_tx)))
+            .spawn(move || tokio_runtime()?.block_on(run(net, flag, seen, ready_tx)))
             .map_err(|e| RosError::Runtime(format!("cannot start the probe thread: {e}")))?;
         // Wait until the subscriptions exist, so nothing published after `start` is missed.
         let _ = ready_rx.recv();
-        Ok(Self { stop, handle })
+        Ok(Self {
+            stop,
+            poses_seen,
+            handle,
+        })
+    }
+
+    /// A live count of the poses received so far (for a caller that waits for the first).
+    pub fn poses_seen(&self) -> Arc<AtomicUsize> {
+        self.poses_seen.clone()
     }
 
     /// Stops the probe and returns what it saw.
@@ -95,6 +106,7 @@ impl Probe {
 async fn run(
     net: NetworkSettings,
     stop: Arc<AtomicBool>,
+    poses_seen: Arc<AtomicUsize>,
     ready: std::sync::mpsc::Sender<()>,
 ) -> Result<ProbeReport, RosError> {
     let mut rt = NodeRuntime::start("probe", ros2_client::NodeOptions::new(), &net, false)?;
@@ -112,7 +124,10 @@ async fn run(
     loop {
         tokio::select! {
             Some(r) = poses.next() => match r {
-                Ok((p, _)) => report.poses.push((p.header.stamp, wall_now_ns(), p.pose)),
+                Ok((p, _)) => {
+                    report.poses.push((p.header.stamp, wall_now_ns(), p.pose));
+                    poses_seen.fetch_add(1, Ordering::Relaxed);
+                }
                 Err(_) => report.errors += 1,
             },
             Some(r) = chunks.next() => match r {
