@@ -401,7 +401,7 @@ pub fn map_snapshot(data: &[u8]) -> Outcome {
         return Err("empty input".into());
     };
     let snapshot = mode & 4 != 0;
-    // The snapshot header that precedes the volume (see `ros::fusion_node::parse_snapshot`).
+    // The snapshot header that precedes the volume (see `fusion::snapshot`).
     const SNAP_HEAD: usize = 8 + 4 + 1 + 4 + 8 + 1 + 4;
     let (head, volume) = if snapshot {
         rest.split_at(rest.len().min(SNAP_HEAD))
@@ -429,7 +429,7 @@ pub fn map_snapshot(data: &[u8]) -> Outcome {
     }
     if snapshot {
         let bytes = [head, &volume].concat();
-        crate::ros::fusion_node::parse_snapshot(&bytes, Path::new("fuzz.snap"), false)
+        crate::fusion::snapshot::parse_snapshot(&bytes, false)
             .map(drop)
             .map_err(|e| e.to_string())
     } else {

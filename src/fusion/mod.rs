@@ -98,6 +98,7 @@ pub mod poses;
 pub mod raycast;
 pub mod reintegrate;
 pub mod serialize;
+pub mod snapshot;
 pub mod volume;
 
 #[cfg(test)]

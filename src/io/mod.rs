@@ -18,6 +18,32 @@ use thiserror::Error;
 
 use crate::geometry::CameraError;
 
+/// Creates the folder `path` is in (and its parents) if it does not exist.
+pub fn create_parent_folder(path: &Path) -> Result<(), IoError> {
+    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent).map_err(|e| IoError::Os {
+            path: parent.to_path_buf(),
+            action: "cannot create folder",
+            source: e,
+        })?;
+    }
+    Ok(())
+}
+
+/// Writes `bytes` to `path` through a temporary file beside it and a rename, so that a
+/// process killed mid-write leaves the previous file intact; creates the folder.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), IoError> {
+    let os = |action: &'static str, e: std::io::Error| IoError::Os {
+        path: path.to_path_buf(),
+        action,
+        source: e,
+    };
+    create_parent_folder(path)?;
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, bytes).map_err(|e| os("cannot write", e))?;
+    std::fs::rename(&tmp, path).map_err(|e| os("cannot rename into place", e))
+}
+
 /// Errors from reading or writing files.
 #[derive(Debug, Error)]
 pub enum IoError {

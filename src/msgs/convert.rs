@@ -374,6 +374,82 @@ impl TryFrom<&PseudoRgbd> for RgbdFrame {
     }
 }
 
+/// The chunk as a wire message.
+pub fn chunk_message(
+    chunk: &crate::fusion::MeshChunk,
+    header: Header,
+    chunk_size_m: f32,
+) -> super::MeshChunk {
+    let m = &chunk.mesh;
+    super::MeshChunk {
+        header,
+        chunk_x: chunk.id.x,
+        chunk_y: chunk.id.y,
+        chunk_z: chunk.id.z,
+        chunk_size_m,
+        version: chunk.version.min(u32::MAX as u64) as u32,
+        vertices_m: m.vertices.iter().flatten().copied().collect(),
+        normals: m.normals.iter().flatten().copied().collect(),
+        colors: m.colors.iter().flatten().copied().collect(),
+        triangles: m.triangles.iter().flatten().copied().collect(),
+    }
+}
+
+/// The whole mesh as an rviz2 `TRIANGLE_LIST` marker, thinned to at most `max_triangles`.
+pub fn marker_message(
+    mesh: &crate::geometry::TriangleMesh,
+    header: Header,
+    max_triangles: usize,
+) -> super::Marker {
+    let n = mesh.triangles.len();
+    let stride = n.div_ceil(max_triangles.max(1)).max(1);
+    let mut points = Vec::new();
+    let mut colors = Vec::new();
+    for tri in mesh.triangles.iter().step_by(stride) {
+        for &i in tri {
+            let v = mesh.vertices[i as usize];
+            points.push(super::Point {
+                x: v[0] as f64,
+                y: v[1] as f64,
+                z: v[2] as f64,
+            });
+            let c = mesh
+                .colors
+                .get(i as usize)
+                .copied()
+                .unwrap_or([200, 120, 110]);
+            colors.push(super::ColorRgba {
+                r: c[0] as f32 / 255.0,
+                g: c[1] as f32 / 255.0,
+                b: c[2] as f32 / 255.0,
+                a: 1.0,
+            });
+        }
+    }
+    super::Marker {
+        header,
+        ns: "edam_map".into(),
+        id: 0,
+        kind: super::MARKER_TRIANGLE_LIST,
+        action: 0,
+        pose: super::PoseMsg::default(),
+        scale: super::Vector3 {
+            x: 1.0,
+            y: 1.0,
+            z: 1.0,
+        },
+        color: super::ColorRgba {
+            r: 1.0,
+            g: 1.0,
+            b: 1.0,
+            a: 1.0,
+        },
+        points,
+        colors,
+        ..super::Marker::default()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -16,6 +16,7 @@ use super::context::NetworkSettings;
 use super::diag::{LEVEL_OK, LEVEL_WARN, NodeStats};
 use super::runtime::{NodeRuntime, interval, shutdown_signal, tokio_runtime, wall_ms_since};
 use super::topics::{self, publish};
+use crate::fusion::snapshot::{Snapshot, parse_snapshot, snapshot_header};
 use crate::fusion::{
     ChunkMesher, KeyframeStore, MeshChunk, ReintegrationConfig, ReintegrationStats, TsdfConfig,
     TsdfVolume, merge_chunks,
@@ -160,144 +161,13 @@ const REMESH_OVERDUE: std::time::Duration = std::time::Duration::from_secs(5);
 /// `/edam/status` says "overloaded" when a keyframe waited longer than this for integration.
 const KEYFRAME_WAIT_OVERLOAD_MS: f64 = 1000.0;
 
-/// Snapshot file: magic, version, map epoch, keyframes fused, then the volume's own format
-/// (which has its own magic, version and checksum).
-const SNAPSHOT_MAGIC: &[u8; 8] = b"EDAMSNAP";
-const SNAPSHOT_VERSION: u32 = 1;
-
-/// The map state a snapshot restores.
-#[derive(Debug)]
-pub struct Snapshot {
-    /// The tracker's map epoch the volume belongs to.
-    pub map_epoch: Option<u32>,
-    /// Keyframes fused into it.
-    pub keyframes: u64,
-    /// The last keyframe id fused.
-    pub last_keyframe_id: Option<u32>,
-    /// The volume.
-    pub volume: TsdfVolume,
-}
-
-/// Parses a snapshot; `path` names the file in errors. Refused whole when anything is wrong.
-pub fn parse_snapshot(bytes: &[u8], path: &Path, parallel: bool) -> Result<Snapshot, RosError> {
-    let bad = |message: String| RosError::Param {
+/// Reads a snapshot's bytes (`parse_snapshot`), naming the file and the parameter in errors.
+fn load_snapshot(bytes: &[u8], path: &Path, parallel: bool) -> Result<Snapshot, RosError> {
+    parse_snapshot(bytes, parallel).map_err(|e| RosError::Param {
         node: "fusion".into(),
         name: "snapshot_path".into(),
-        message: format!("{}: {message}", path.display()),
-    };
-    const HEAD: usize = 8 + 4 + 1 + 4 + 8 + 1 + 4;
-    if bytes.len() < HEAD || &bytes[..8] != SNAPSHOT_MAGIC {
-        return Err(bad(
-            "not an edam map snapshot (expected the magic bytes \"EDAMSNAP\")".into(),
-        ));
-    }
-    let u32_at =
-        |i: usize| u32::from_le_bytes([bytes[i], bytes[i + 1], bytes[i + 2], bytes[i + 3]]);
-    let version = u32_at(8);
-    if version != SNAPSHOT_VERSION {
-        return Err(bad(format!(
-            "snapshot format version {version}, this build reads version {SNAPSHOT_VERSION}"
-        )));
-    }
-    let map_epoch = (bytes[12] == 1).then(|| u32_at(13));
-    let mut k = [0u8; 8];
-    k.copy_from_slice(&bytes[17..25]);
-    let keyframes = u64::from_le_bytes(k);
-    let last_keyframe_id = (bytes[25] == 1).then(|| u32_at(26));
-    let volume =
-        TsdfVolume::from_bytes(&bytes[HEAD..], parallel).map_err(|e| bad(e.to_string()))?;
-    Ok(Snapshot {
-        map_epoch,
-        keyframes,
-        last_keyframe_id,
-        volume,
+        message: format!("{}: {e}", path.display()),
     })
-}
-
-/// Writes `bytes` to `path` through a temporary file and a rename, so that a process killed
-/// mid-write leaves the previous file intact.
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), RosError> {
-    let io = |action: &'static str, e: std::io::Error| {
-        RosError::Io(crate::io::IoError::Os {
-            path: path.to_path_buf(),
-            action,
-            source: e,
-        })
-    };
-    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(parent).map_err(|e| io("cannot create folder", e))?;
-    }
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes).map_err(|e| io("cannot write", e))?;
-    std::fs::rename(&tmp, path).map_err(|e| io("cannot rename into place", e))
-}
-
-/// The chunk as a wire message.
-pub fn chunk_message(chunk: &MeshChunk, header: Header, chunk_size_m: f32) -> msgs::MeshChunk {
-    let m = &chunk.mesh;
-    msgs::MeshChunk {
-        header,
-        chunk_x: chunk.id.x,
-        chunk_y: chunk.id.y,
-        chunk_z: chunk.id.z,
-        chunk_size_m,
-        version: chunk.version.min(u32::MAX as u64) as u32,
-        vertices_m: m.vertices.iter().flatten().copied().collect(),
-        normals: m.normals.iter().flatten().copied().collect(),
-        colors: m.colors.iter().flatten().copied().collect(),
-        triangles: m.triangles.iter().flatten().copied().collect(),
-    }
-}
-
-/// The whole mesh as an rviz2 `TRIANGLE_LIST` marker, thinned to at most `max_triangles`.
-pub fn marker_message(mesh: &TriangleMesh, header: Header, max_triangles: usize) -> msgs::Marker {
-    let n = mesh.triangles.len();
-    let stride = n.div_ceil(max_triangles.max(1)).max(1);
-    let mut points = Vec::new();
-    let mut colors = Vec::new();
-    for tri in mesh.triangles.iter().step_by(stride) {
-        for &i in tri {
-            let v = mesh.vertices[i as usize];
-            points.push(msgs::Point {
-                x: v[0] as f64,
-                y: v[1] as f64,
-                z: v[2] as f64,
-            });
-            let c = mesh
-                .colors
-                .get(i as usize)
-                .copied()
-                .unwrap_or([200, 120, 110]);
-            colors.push(msgs::ColorRgba {
-                r: c[0] as f32 / 255.0,
-                g: c[1] as f32 / 255.0,
-                b: c[2] as f32 / 255.0,
-                a: 1.0,
-            });
-        }
-    }
-    msgs::Marker {
-        header,
-        ns: "edam_map".into(),
-        id: 0,
-        kind: msgs::MARKER_TRIANGLE_LIST,
-        action: 0,
-        pose: msgs::PoseMsg::default(),
-        scale: msgs::Vector3 {
-            x: 1.0,
-            y: 1.0,
-            z: 1.0,
-        },
-        color: msgs::ColorRgba {
-            r: 1.0,
-            g: 1.0,
-            b: 1.0,
-            a: 1.0,
-        },
-        points,
-        colors,
-        ..msgs::Marker::default()
-    }
 }
 
 /// A snapshot taken but not yet serialised: the node's header and the frozen map.
@@ -392,14 +262,7 @@ impl FusionCore {
     /// The current map, frozen for a snapshot: [`PendingSnapshot::seal`] gives its bytes,
     /// off the fusion loop (freezing copies nothing; see [`TsdfVolume::freeze`]).
     pub fn snapshot(&self) -> PendingSnapshot {
-        let mut out = Vec::new();
-        out.extend_from_slice(SNAPSHOT_MAGIC);
-        out.extend_from_slice(&SNAPSHOT_VERSION.to_le_bytes());
-        out.push(u8::from(self.map_epoch.is_some()));
-        out.extend_from_slice(&self.map_epoch.unwrap_or(0).to_le_bytes());
-        out.extend_from_slice(&self.keyframes.to_le_bytes());
-        out.push(u8::from(self.last_keyframe_id.is_some()));
-        out.extend_from_slice(&self.last_keyframe_id.unwrap_or(0).to_le_bytes());
+        let out = snapshot_header(self.map_epoch, self.keyframes, self.last_keyframe_id);
         let mut volume = self.volume.freeze();
         // The writer runs beside the tracking: one thread, not rayon's pool.
         volume.set_parallel(false);
@@ -580,15 +443,7 @@ impl FusionCore {
 }
 
 fn save_mesh(mesh: &TriangleMesh, path: &Path) -> Result<(), RosError> {
-    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(parent).map_err(|e| {
-            RosError::Io(crate::io::IoError::Os {
-                path: parent.to_path_buf(),
-                action: "cannot create folder",
-                source: e,
-            })
-        })?;
-    }
+    crate::io::create_parent_folder(path)?;
     crate::io::ply::write_ply(path, mesh)?;
     Ok(())
 }
@@ -647,7 +502,7 @@ async fn run_async(
                 source: e,
             })
         })?;
-        let s = parse_snapshot(&bytes, p, config.tsdf.parallel)?;
+        let s = load_snapshot(&bytes, p, config.tsdf.parallel)?;
         tracing::info!(
             "resuming from snapshot {}: {} blocks, {} keyframes, map epoch {:?}",
             p.display(),
@@ -885,7 +740,7 @@ async fn run_async(
                 // so a viewer that starts later gets the mesh at the next tick.
                 if core.changed_since_marker && topics::has_subscribers(&marker_pub, &rt.node) {
                     core.changed_since_marker = false;
-                    let m = marker_message(&core.mesh(), rt.header(&config.map_frame), config.marker_max_triangles);
+                    let m = msgs::convert::marker_message(&core.mesh(), rt.header(&config.map_frame), config.marker_max_triangles);
                     match publish(&marker_pub, &topics::MESH_MARKER, m) {
                         Ok(()) => stats.add("markers_published", 1),
                         Err(e) => tracing::warn!("{e}"),
@@ -916,7 +771,7 @@ async fn run_async(
                     let path = p.clone();
                     snapshot_writer = Some(std::thread::spawn(move || {
                         let start = std::time::Instant::now();
-                        write_atomic(&path, &bytes.seal()).map(|()| start.elapsed().as_secs_f64() * 1e3)
+                        crate::io::write_atomic(&path, &bytes.seal()).map_err(RosError::from).map(|()| start.elapsed().as_secs_f64() * 1e3)
                     }));
                 }
             }
@@ -938,7 +793,7 @@ async fn run_async(
     }
     if core.keyframes > 0 || core.volume().block_count() > 0 {
         if let Some(p) = &snapshot_path {
-            write_atomic(p, &core.snapshot().seal())?;
+            crate::io::write_atomic(p, &core.snapshot().seal())?;
             tracing::info!("snapshot written to {}", p.display());
         }
         if !config.mesh_out.is_empty() {
@@ -1018,7 +873,7 @@ fn publish_chunks<'a>(
         match publish(
             chunk_pub,
             &topics::MAP_CHUNK,
-            chunk_message(c, header.clone(), chunk_size_m),
+            msgs::convert::chunk_message(c, header.clone(), chunk_size_m),
         ) {
             Ok(()) => n += 1,
             Err(e) => tracing::warn!("{e}"),
@@ -1070,7 +925,7 @@ fn save_map(
         files.push(mesh_path.display().to_string());
         if req.include_volume {
             let p = dir.join("map.edamsnap");
-            result = write_atomic(&p, &core.snapshot().seal());
+            result = crate::io::write_atomic(&p, &core.snapshot().seal()).map_err(RosError::from);
             if result.is_ok() {
                 files.push(p.display().to_string());
             }
@@ -1184,7 +1039,7 @@ mod tests {
         core.keyframe(3, 5, &Pose::identity(), &frame()).unwrap();
         let bytes = core.snapshot().seal();
         let p = Path::new("snap.edamsnap");
-        let s = parse_snapshot(&bytes, p, false).unwrap();
+        let s = load_snapshot(&bytes, p, false).unwrap();
         assert_eq!(
             (s.map_epoch, s.keyframes, s.last_keyframe_id),
             (Some(3), 1, Some(5))
@@ -1198,7 +1053,7 @@ mod tests {
             resumed.keyframe(3, 5, &Pose::identity(), &frame()).unwrap(),
             KeyframeOutcome::Duplicate
         );
-        let e = parse_snapshot(&bytes[..bytes.len() - 3], p, false)
+        let e = load_snapshot(&bytes[..bytes.len() - 3], p, false)
             .unwrap_err()
             .to_string();
         assert!(
@@ -1207,8 +1062,8 @@ mod tests {
         );
         let mut other = bytes.clone();
         other[8] = 9;
-        let e = parse_snapshot(&other, p, false).unwrap_err().to_string();
+        let e = load_snapshot(&other, p, false).unwrap_err().to_string();
         assert!(e.contains("version 9"), "{e}");
-        assert!(parse_snapshot(b"hello", p, false).is_err());
+        assert!(load_snapshot(b"hello", p, false).is_err());
     }
 }
