@@ -18,9 +18,10 @@ use super::depth_core::{DepthCore, Readiness};
 use super::diag::{LEVEL_OK, LEVEL_WARN, log_limited};
 use super::image_input::{self, ImageTransport};
 use super::runtime::{
-    NodeRuntime, duration_s, interval, shutdown_signal, tokio_runtime, wall_now_ns,
+    NodeRuntime, Output, StatusOutput, accept, duration_s, interval, shutdown_signal,
+    tokio_runtime, wall_now_ns,
 };
-use super::topics::{self, publish};
+use super::topics;
 use crate::depth::DepthEstimator;
 use crate::depth::onnx::{OnnxConfig, OnnxDepthEstimator};
 use crate::depth::stereo::StereoConfig;
@@ -176,14 +177,19 @@ async fn run_async(
     } else {
         &topics::SENSOR_DEPTH
     };
+    let partner_counter = if stereo {
+        "malformed_right_images"
+    } else {
+        "malformed_depth"
+    };
     let sensor_sub = topics::subscription(node, partner_topic)?;
     let right_info_sub = stereo
         .then(|| topics::subscription(node, &topics::CAMERA_INFO_RIGHT))
         .transpose()?;
     let want_sub = topics::subscription(node, &topics::DEPTH_WANTED)?;
-    let depth_pub = topics::publisher(node, &topics::DEPTH)?;
-    let depth_image_pub = topics::publisher(node, &topics::DEPTH_IMAGE)?;
-    let status_pub = topics::publisher(node, &topics::STATUS)?;
+    let depth_out = Output::create(node, topics::DEPTH)?;
+    let depth_image_out = Output::create(node, topics::DEPTH_IMAGE)?;
+    let status = StatusOutput::create(node, "")?;
 
     let mut core = DepthCore::new(&config)?;
     core.stats.status(LEVEL_WARN, "waiting for camera_info");
@@ -220,46 +226,36 @@ async fn run_async(
                 tracing::info!("{}: stopping the depth node", sig?);
                 break;
             }
-            Some(r) = infos.next() => match r {
-                Ok((info, _)) => match core.camera_info(info) {
+            Some(r) = infos.next() => if let Some((info, _)) = accept(&mut core.stats, "malformed_camera_info", topics::CAMERA_INFO.name, r) {
+                match core.camera_info(info) {
                     Ok(Some(c)) => tracing::info!("camera {}x{}", c.width, c.height),
                     Ok(None) => {}
                     Err(e) => log_limited(core.stats.count("malformed_camera_info"), "malformed /endoscope/camera_info dropped", &e),
-                },
-                Err(e) => core.stats.error("malformed_camera_info", "undecodable /endoscope/camera_info dropped", &format!("{e:?}")),
-            },
-            Some(r) = images.next() => match r {
-                Ok((img, info)) => core.image(img, info.source_timestamp().map(|t| t.to_nanos())),
-                Err(e) => core.stats.error("malformed_images", &format!("undecodable {image_topic} dropped"), &format!("{e:?}")),
-            },
-            Some(r) = wants.next(), if config.on_demand => match r {
-                Ok(_) => {
-                    if core.request() {
-                        tracing::info!("depth on demand: a tracker asks on /edam/depth_wanted");
-                    }
                 }
-                Err(e) => core.stats.error("malformed_requests", "undecodable /edam/depth_wanted dropped", &format!("{e:?}")),
             },
-            Some(r) = sensor.next(), if paired => match r {
-                Ok((d, _)) => core.partner(d),
-                Err(e) if stereo => core.stats.error("malformed_right_images", "undecodable /endoscope/right/image_raw dropped", &format!("{e:?}")),
-                Err(e) => core.stats.error("malformed_depth", "undecodable /endoscope/depth dropped", &format!("{e:?}")),
+            Some(r) = images.next() => if let Some((img, info)) = accept(&mut core.stats, "malformed_images", image_topic, r) {
+                core.image(img, info.source_timestamp().map(|t| t.to_nanos()));
             },
-            Some(r) = right_infos.next(), if stereo => match r {
-                Ok((info, _)) => match core.right_camera_info(&info) {
+            Some(r) = wants.next(), if config.on_demand => if accept(&mut core.stats, "malformed_requests", topics::DEPTH_WANTED.name, r).is_some() && core.request() {
+                tracing::info!("depth on demand: a tracker asks on /edam/depth_wanted");
+            },
+            Some(r) = sensor.next(), if paired => if let Some((d, _)) = accept(&mut core.stats, partner_counter, partner_topic.name, r) {
+                core.partner(d);
+            },
+            Some(r) = right_infos.next(), if stereo => if let Some((info, _)) = accept(&mut core.stats, "malformed_right_camera_info", topics::CAMERA_INFO_RIGHT.name, r) {
+                match core.right_camera_info(&info) {
                     Ok(Some(b)) => tracing::info!("stereo baseline {:.4} mm", b * 1e3),
                     Ok(None) => {}
                     Err(e) => log_limited(core.stats.count("malformed_right_camera_info"), "malformed /endoscope/right/camera_info dropped", &e),
-                },
-                Err(e) => core.stats.error("malformed_right_camera_info", "undecodable /endoscope/right/camera_info dropped", &format!("{e:?}")),
+                }
             },
             _ = status_tick.tick() => {
                 core.stats.update_rates(rt.uptime_s());
-                if let Err(e) = publish(&status_pub, &topics::STATUS, core.stats.to_message(rt.header(""))) { tracing::warn!("{e}"); }
+                status.publish(&rt, &core.stats);
             }
             _ = std::future::ready(()), if readiness == Readiness::Ready => {
-                let to_tracker = topics::has_subscribers(&depth_pub, &rt.node);
-                let to_viewer = topics::has_subscribers(&depth_image_pub, &rt.node);
+                let to_tracker = depth_out.listened(&rt.node);
+                let to_viewer = depth_image_out.listened(&rt.node);
                 if !to_tracker && !to_viewer {
                     // No tracker listens: the network would run for nobody, and the
                     // unacknowledged 2 MB samples would pile up (topics::has_subscribers).
@@ -273,8 +269,8 @@ async fn run_async(
                     Ok(msg) => {
                         core.stats.latency("process", started.elapsed().as_secs_f64() * 1e3);
                         if let Some(t) = job.source_time_ns { core.stats.latency("image_to_depth", (wall_now_ns() - t) as f64 * 1e-6); }
-                        if to_viewer && let Err(e) = publish(&depth_image_pub, &topics::DEPTH_IMAGE, msg.depth.clone()) { tracing::warn!("{e}"); }
-                        if to_tracker && let Err(e) = publish(&depth_pub, &topics::DEPTH, msg) { tracing::warn!("{e}"); }
+                        if to_viewer { depth_image_out.send(msg.depth.clone()); }
+                        if to_tracker { depth_out.send(msg); }
                         core.stats.add("published", 1);
                         core.stats.status(LEVEL_OK, "publishing depth");
                     }
@@ -284,12 +280,6 @@ async fn run_async(
             _ = tokio::time::sleep(wait.unwrap_or_default()), if wait.is_some() => {}
         }
     }
-    core.stats.status(LEVEL_WARN, "stopped");
-    let _ = publish(
-        &status_pub,
-        &topics::STATUS,
-        core.stats.to_message(rt.header("")),
-    );
-    tracing::info!("{}", core.stats.summary());
+    status.stopped(&rt, &mut core.stats);
     Ok(())
 }

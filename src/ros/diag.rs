@@ -254,12 +254,10 @@ mod tests {
     /// [`NodeStats::add`] catches only the paths a test runs, this catches the rest.
     #[test]
     fn every_counter_a_node_adds_to_is_declared() {
-        let nodes: [(&str, &str, &[&str]); 3] = [
-            (
-                "depth_core.rs",
-                include_str!("depth_core.rs"),
-                crate::ros::depth_core::COUNTERS,
-            ),
+        let depth = crate::ros::depth_core::COUNTERS;
+        let nodes: [(&str, &str, &[&str]); 4] = [
+            ("depth_core.rs", include_str!("depth_core.rs"), depth),
+            ("depth_node.rs", include_str!("depth_node.rs"), depth),
             (
                 "tracker_node.rs",
                 include_str!("tracker_node.rs"),
@@ -273,9 +271,22 @@ mod tests {
         ];
         for (file, source, declared) in nodes {
             let mut found = 0;
-            for call in ["stats.add(\"", "stats.error(\""] {
+            // `stats.add("k"`, `stats.error("k"` (also split over lines by rustfmt, hence
+            // from the dot) and `accept(&mut stats, "k"`, where undecodable input is counted.
+            let calls = [".add(\"", ".error(\"", "accept(&mut "];
+            for call in calls {
                 for (at, _) in source.match_indices(call) {
                     let rest = &source[at + call.len()..];
+                    let rest = if call.starts_with("accept") {
+                        // The counter is the second argument; a variable is not checked here.
+                        let second = rest[rest.find(',').expect("arguments") + 1..].trim_start();
+                        match second.strip_prefix('"') {
+                            Some(r) => r,
+                            None => continue,
+                        }
+                    } else {
+                        rest
+                    };
                     let key = &rest[..rest.find('"').expect("closing quote")];
                     assert!(
                         declared.contains(&key),

@@ -7,15 +7,20 @@
 //! saved first.
 
 use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
 
 use futures::StreamExt;
+use ros2_client::{MessageInfo, ReadResult};
 use serde::{Deserialize, Serialize};
 
 use super::RosError;
 use super::context::NetworkSettings;
 use super::diag::{LEVEL_OK, LEVEL_WARN, NodeStats};
-use super::runtime::{NodeRuntime, interval, shutdown_signal, tokio_runtime, wall_ms_since};
-use super::topics::{self, publish};
+use super::runtime::{
+    NodeRuntime, Output, StatusOutput, accept, interval, shutdown_signal, tokio_runtime,
+    wall_ms_since,
+};
+use super::topics;
 use crate::fusion::snapshot::{Snapshot, parse_snapshot, snapshot_header};
 use crate::fusion::{
     ChunkMesher, KeyframeStore, MeshChunk, ReintegrationConfig, ReintegrationStats, TsdfConfig,
@@ -483,113 +488,42 @@ pub fn run(
     tokio_runtime()?.block_on(run_async(config, net, use_sim_time))
 }
 
+/// The node's inputs in the order `select!` polls them, each handed to one [`FusionNode`]
+/// method: the loop is the node's whole schedule.
 async fn run_async(
     config: FusionNodeConfig,
     net: NetworkSettings,
     use_sim_time: bool,
 ) -> Result<(), RosError> {
-    let mut core = FusionCore::new(config.clone())?;
-    let snapshot_path =
-        (!config.snapshot_path.is_empty()).then(|| PathBuf::from(&config.snapshot_path));
-    if let Some(p) = snapshot_path
-        .as_ref()
-        .filter(|p| config.resume && p.exists())
-    {
-        let bytes = std::fs::read(p).map_err(|e| {
-            RosError::Io(crate::io::IoError::Os {
-                path: p.clone(),
-                action: "cannot read",
-                source: e,
-            })
-        })?;
-        let s = load_snapshot(&bytes, p, config.tsdf.parallel)?;
-        tracing::info!(
-            "resuming from snapshot {}: {} blocks, {} keyframes, map epoch {:?}",
-            p.display(),
-            s.volume.block_count(),
-            s.keyframes,
-            s.map_epoch
-        );
-        core.restore(s);
-    }
+    let core = resumed_core(&config)?;
     let options = super::params::node_options(&config, use_sim_time);
     let mut rt = NodeRuntime::start("fusion", options, &net, use_sim_time)?;
     let node = &mut rt.node;
     let keyframe_sub = topics::subscription(node, &topics::KEYFRAME)?;
     let poses_sub = topics::subscription(node, &topics::KEYFRAME_POSES)?;
-    let chunk_pub = topics::publisher(node, &topics::MAP_CHUNK)?;
-    let marker_pub = topics::publisher(node, &topics::MESH_MARKER)?;
-    let status_pub = topics::publisher(node, &topics::STATUS)?;
-    let save_server =
-        topics::server::<msgs::SaveMapRequest, msgs::SaveMapResponse>(node, "save_map", "SaveMap")?;
+    let out = FusionOutputs::create(node, &config)?;
+    let mut n = FusionNode::new(config, rt, out, core);
 
-    let mut stats = NodeStats::new("fusion");
-    stats.declare(COUNTERS);
-    stats.status(LEVEL_OK, "waiting for keyframes");
     let mut keyframes = std::pin::pin!(keyframe_sub.async_stream());
     let mut pose_updates = std::pin::pin!(poses_sub.async_stream());
+    let mut status_tick = interval(n.config.status_period_s);
     // Re-integrations are spent from the budget on this tick, after waiting keyframes.
     let mut reintegrate_tick = interval(0.1);
-    let mut reintegrated_at: Option<std::time::Instant> = None;
-    let mut status_tick = interval(config.status_period_s);
-    let mut marker_tick = interval(if config.marker_period_s > 0.0 {
-        config.marker_period_s
-    } else {
-        3600.0
-    });
-    let mut snapshot_tick = interval(if config.snapshot_period_s > 0.0 {
-        config.snapshot_period_s
-    } else {
-        3600.0
-    });
-    let mut service_tick = interval(0.05);
     // Wakes the loop for a deferred re-mesh when no keyframe arrives to do it.
-    let remesh_period = super::runtime::duration_s(config.remesh_period_s);
-    let mut remesh_tick = interval(config.remesh_period_s.max(0.01));
-    let mut last_remesh: Option<std::time::Instant> = None;
-    let mut chunk_subscribers = 0;
-    let mut snapshot_writer: Option<std::thread::JoinHandle<Result<f64, RosError>>> = None;
-    // A big map costs a second or more per snapshot (copy plus write): snapshots then come at
-    // most every 20 costs, so they never take more than ~5 % of the node's time.
-    let mut snapshot_due: Option<(std::time::Instant, f64)> = None;
+    let mut remesh_tick = interval(n.config.remesh_period_s.max(0.01));
+    let mut service_tick = interval(0.05);
+    let period_or_hour = |s: f64| if s > 0.0 { s } else { 3600.0 };
+    let mut marker_tick = interval(period_or_hour(n.config.marker_period_s));
+    let mut snapshot_tick = interval(period_or_hour(n.config.snapshot_period_s));
     let mut shutdown = std::pin::pin!(shutdown_signal());
-    stats.update_rates(rt.uptime_s());
-    // A restored map is published at once, for viewers that start with the node.
-    let mut remesh_pending = core.volume().block_count() > 0;
-    let mut pending_latency_from: Option<ros2_client::ROSTime> = None;
-
-    // The longest a keyframe waited for integration in this status period (ms): over
-    // KEYFRAME_WAIT_OVERLOAD_MS the node is behind and says so.
-    let mut period_max_wait_ms = 0.0_f64;
-    let mut last_remesh_cost = std::time::Duration::ZERO;
-
+    n.stats.update_rates(n.rt.uptime_s());
     loop {
         // Back to the runtime once per message: while input is always ready (a CPU that
         // does not keep up), the loop would never return Pending, the timer driver would
         // never run, and the status, service and other ticks would stop (seen: 10 status
         // messages in 53 s from an overloaded tracker).
         tokio::task::yield_now().await;
-        // Background work waits for the keyframes: a re-mesh only when none is queued, and at
-        // most one REMESH_COST_FACTOR-th of the time (a re-mesh of a large map on a loaded
-        // core took 330 ms, and every 0.5 s it left integration 1/3 of the node's time: the
-        // keyframe queue, keep last 64, overflowed and keyframes were never fused).
-        // A backlog that never clears (integration alone is more than the CPU gives) would
-        // keep the map unpublished: past REMESH_OVERDUE the re-mesh goes first.
-        // A keyframe's chunks are owed within `chunk_latency_target_s`: once the oldest
-        // keyframe not yet meshed is that old (less what a re-mesh costs), re-meshes may come
-        // one cost apart (half the node's time) instead of REMESH_COST_FACTOR costs apart.
-        let owed = pending_latency_from.is_some_and(|t| {
-            wall_ms_since(t) * 1e-3 + last_remesh_cost.as_secs_f64()
-                >= config.chunk_latency_target_s
-        });
-        let spacing = last_remesh_cost * if owed { 1 } else { REMESH_COST_FACTOR };
-        let since_remesh = last_remesh.map(|t| t.elapsed());
-        let remesh_due =
-            remesh_pending && since_remesh.is_none_or(|d| d >= remesh_period.max(spacing));
-        let remesh_overdue = remesh_due
-            && since_remesh.is_some_and(|d| {
-                d >= REMESH_OVERDUE.max(last_remesh_cost * (4 * REMESH_COST_FACTOR))
-            });
+        let remesh = n.remesh_schedule();
         tokio::select! {
             // In this order: a keyframe that is waiting goes before a re-mesh, the marker and
             // a snapshot; the timers before it are cheap and fire once per period.
@@ -598,288 +532,498 @@ async fn run_async(
                 tracing::info!("{}: stopping the fusion", sig?);
                 break;
             }
-            _ = status_tick.tick() => {
-                stats.update_rates(rt.uptime_s());
-                stats.set("blocks", core.volume().block_count());
-                stats.set("memory_bytes", core.volume().memory_bytes());
-                stats.set("blocks_freed_empty", core.volume().blocks_freed());
-                stats.set("blocks_evicted", core.volume().blocks_evicted());
-                stats.set("keyframes_kept", core.keyframe_store().len());
-                stats.set("keyframes_kept_bytes", core.keyframe_store().memory_bytes());
-                stats.set("reintegration_queue", core.keyframe_store().queued());
-                let t = core.keyframe_store().totals();
-                stats.set("pose_updates_applied", t.pose_updates);
-                stats.set("pose_updates_unknown", t.pose_updates_unknown);
-                stats.set("pose_updates_below_threshold", t.pose_updates_below_threshold);
-                stats.set("map_epoch", core.map_epoch.map_or("none".to_string(), |e| e.to_string()));
-                stats.add("keyframes_missed", core.keyframes_missed.saturating_sub(stats.count("keyframes_missed")));
-                let level = if stats.count("malformed_keyframes") + stats.count("keyframes_refused") > 0 { LEVEL_WARN } else { LEVEL_OK };
-                let mut message = format!("{} keyframes fused, {} blocks", core.keyframes, core.volume().block_count());
-                let overloaded = period_max_wait_ms > KEYFRAME_WAIT_OVERLOAD_MS;
-                stats.set("overloaded", overloaded);
-                if overloaded {
-                    stats.add("overloaded_periods", 1);
-                    message.push_str(&format!("; overloaded: a keyframe waited {period_max_wait_ms:.0} ms for integration (re-meshing every {:.1} s)", remesh_period.max(last_remesh_cost * REMESH_COST_FACTOR).as_secs_f64()));
-                }
-                period_max_wait_ms = 0.0;
-                stats.status(if overloaded { LEVEL_WARN } else { level }, message);
-                if let Err(e) = publish(&status_pub, &topics::STATUS, stats.to_message(rt.header(&config.map_frame))) { tracing::warn!("{e}"); }
-            }
-            _ = std::future::ready(()), if remesh_overdue => {
-                stats.add("remeshes_overdue", 1);
-                remesh_pending = false;
-                last_remesh_cost = remesh_now(&mut core, &rt, &config, &chunk_pub, &mut stats, pending_latency_from.take());
-                last_remesh = Some(std::time::Instant::now());
-            }
-            Some(r) = keyframes.next() => match r {
-                Ok((kf, info)) => {
-                    stats.add("keyframes_received", 1);
-                    if let Some(t) = info.source_timestamp() {
-                        let waited = wall_ms_since(t);
-                        stats.latency("keyframe_wait", waited);
-                        period_max_wait_ms = period_max_wait_ms.max(waited);
-                    }
-                    let decoded = RgbdFrame::try_from(&kf.frame)
-                        .map_err(RosError::from)
-                        .and_then(|f| Pose::try_from(&kf.pose).map(|p| (f, p)).map_err(RosError::from));
-                    match decoded {
-                        Ok(_) if kf.status == msgs::Keyframe::STATUS_REANCHORED => {
-                            // The tracker lost this frame: its pose is a guess that anchors
-                            // tracking, not a measurement to fuse.
-                            stats.add("keyframes_reanchor_not_fused", 1);
-                            core.not_fused(kf.map_epoch, kf.keyframe_id);
-                        }
-                        Ok((frame, pose)) => {
-                            let start = std::time::Instant::now();
-                            match core.keyframe(kf.map_epoch, kf.keyframe_id, &pose, &frame) {
-                                Ok(outcome) => {
-                                    stats.latency("integrate", start.elapsed().as_secs_f64() * 1e3);
-                                    match outcome {
-                                        KeyframeOutcome::Duplicate => stats.add("keyframes_duplicate", 1),
-                                        KeyframeOutcome::NewMap { previous } => {
-                                            stats.add("new_maps", 1);
-                                            tracing::warn!("keyframe of map epoch {} (was {:?}): the tracker was reset or restarted; starting a new map", kf.map_epoch, previous);
-                                        }
-                                        KeyframeOutcome::Fused => {}
-                                    }
-                                    if outcome != KeyframeOutcome::Duplicate {
-                                        stats.add("keyframes_fused", 1);
-                                        if config.depth_refine.mode != crate::depth::refine::RefineMode::Off {
-                                            stats.set("keyframes_depth_refined", core.keyframes_refined);
-                                        }
-                                        remesh_pending = true;
-                                        if pending_latency_from.is_none() {
-                                            pending_latency_from = info.source_timestamp();
-                                        }
-                                    }
-                                }
-                                Err(e) => { stats.error("keyframes_refused", "keyframe refused", &e); }
-                            }
-                        }
-                        Err(e) => { stats.error("malformed_keyframes", "malformed /edam/keyframe dropped", &e); }
-                    }
-                }
-                Err(e) => { stats.error("malformed_keyframes", "undecodable /edam/keyframe dropped", &format!("{e:?}")); }
-            },
-            Some(r) = pose_updates.next() => match r {
-                Ok((m, _)) => {
-                    stats.add("pose_updates_received", 1);
-                    let poses: Result<Vec<(u32, Pose)>, _> = m.poses.iter().map(|p| Pose::try_from(&p.pose).map(|pose| (p.keyframe_id, pose))).collect();
-                    match poses {
-                        Ok(poses) => {
-                            if !core.keyframe_poses(m.map_epoch, &poses) {
-                                stats.add("pose_updates_other_map", 1);
-                            }
-                        }
-                        Err(e) => { stats.error("malformed_pose_updates", "malformed /edam/keyframe_poses dropped", &e); }
-                    }
-                }
-                Err(e) => { stats.error("malformed_pose_updates", "undecodable /edam/keyframe_poses dropped", &format!("{e:?}")); }
-            },
-            _ = std::future::ready(()), if remesh_due => {
-                remesh_pending = false;
-                last_remesh_cost = remesh_now(&mut core, &rt, &config, &chunk_pub, &mut stats, pending_latency_from.take());
-                last_remesh = Some(std::time::Instant::now());
-                if let Some(t) = reintegrated_at.take() {
-                    stats.latency("reintegration_to_chunk", t.elapsed().as_secs_f64() * 1e3);
-                }
-            }
-            _ = reintegrate_tick.tick(), if core.keyframe_store().queued() > 0 => {
-                let start = std::time::Instant::now();
-                let s = core.reintegrate(rt.uptime_s());
-                if s.reintegrated > 0 {
-                    stats.latency("reintegrate", start.elapsed().as_secs_f64() * 1e3 / s.reintegrated as f64);
-                    stats.add("keyframes_reintegrated", s.reintegrated as u64);
-                    remesh_pending = true;
-                    reintegrated_at.get_or_insert(start);
-                }
-                stats.set("reintegration_queue", s.queued);
-            }
-            // Wakes the loop when a deferred re-mesh falls due and no keyframe comes to do it.
-            _ = remesh_tick.tick(), if remesh_pending => {}
-            _ = service_tick.tick() => {
-                // A viewer that joins gets the whole current map, not only the chunk messages
-                // still in the writer's history (keep last 256).
-                let subscribers = chunk_pub.get_subscription_count(&rt.node);
-                if subscribers > chunk_subscribers {
-                    let n = publish_chunks(&chunk_pub, rt.header(&config.map_frame), core.chunk_size_m(), core.chunks());
-                    stats.add("chunks_published", n);
-                    stats.add("chunks_republished_for_new_subscribers", n);
-                }
-                chunk_subscribers = subscribers;
-                while let Ok(Some((id, req))) = save_server.receive_request() {
-                    let resp = save_map(&mut core, &config, &req);
-                    tracing::info!("save_map: {}", resp.message);
-                    if let Err(e) = save_server.send_response(id, resp) {
-                        tracing::warn!("cannot answer /edam/save_map: {e:?}");
-                    }
-                }
-            }
-            _ = marker_tick.tick(), if config.marker_period_s > 0.0 => {
-                // Built only for a listener (see topics::has_subscribers); the flag stays set,
-                // so a viewer that starts later gets the mesh at the next tick.
-                if core.changed_since_marker && topics::has_subscribers(&marker_pub, &rt.node) {
-                    core.changed_since_marker = false;
-                    let m = msgs::convert::marker_message(&core.mesh(), rt.header(&config.map_frame), config.marker_max_triangles);
-                    match publish(&marker_pub, &topics::MESH_MARKER, m) {
-                        Ok(()) => stats.add("markers_published", 1),
-                        Err(e) => tracing::warn!("{e}"),
-                    }
-                }
-            }
-            _ = snapshot_tick.tick(), if config.snapshot_period_s > 0.0 => {
-                // The bytes are taken here (a copy of the volume); the file is written on a
-                // thread, which at 640x480 and 1 mm voxels (140 MB) took over a second of the
-                // loop. One write at a time: a tick that finds the last one running waits
-                // for the next.
-                if snapshot_writer.as_ref().is_some_and(|h| h.is_finished())
-                    && let Some(h) = snapshot_writer.take()
-                    && !snapshot_finished(h, &mut stats)
-                {
-                    core.dirty_since_snapshot = true; // retried now
-                }
-                let due = snapshot_due.is_none_or(|(t, cost_s)| t.elapsed().as_secs_f64() >= (20.0 * cost_s).max(config.snapshot_period_s) - 0.01);
-                if let Some(p) = &snapshot_path && core.dirty_since_snapshot && snapshot_writer.is_none() && due {
-                    let start = std::time::Instant::now();
-                    let bytes = core.snapshot();
-                    core.dirty_since_snapshot = false;
-                    let copy_ms = start.elapsed().as_secs_f64() * 1e3;
-                    stats.latency("snapshot_copy", copy_ms);
-                    // The write's cost is counted as the last one's (it runs on its thread).
-                    let write_ms = stats.latency_quantile("snapshot_write", 0.5).unwrap_or(0.0);
-                    snapshot_due = Some((start, (copy_ms + write_ms) * 1e-3));
-                    let path = p.clone();
-                    snapshot_writer = Some(std::thread::spawn(move || {
-                        let start = std::time::Instant::now();
-                        crate::io::write_atomic(&path, &bytes.seal()).map_err(RosError::from).map(|()| start.elapsed().as_secs_f64() * 1e3)
-                    }));
-                }
-            }
+            _ = status_tick.tick() => n.status_tick(),
+            _ = std::future::ready(()), if remesh == Remesh::Overdue => n.remesh(remesh),
+            Some(r) = keyframes.next() => n.keyframe(r),
+            Some(r) = pose_updates.next() => n.keyframe_poses(r),
+            _ = std::future::ready(()), if remesh == Remesh::Due => n.remesh(remesh),
+            _ = reintegrate_tick.tick(), if n.core.keyframe_store().queued() > 0 => n.reintegrate(),
+            _ = remesh_tick.tick(), if n.remesh_pending => {}
+            _ = service_tick.tick() => n.services(),
+            _ = marker_tick.tick(), if n.config.marker_period_s > 0.0 => n.publish_marker(),
+            _ = snapshot_tick.tick(), if n.config.snapshot_period_s > 0.0 => n.snapshot_tick(),
         }
     }
-    // Keyframes fused since the last re-mesh still reach the viewers before the node exits.
-    if remesh_pending {
-        remesh_and_publish(
-            &mut core,
-            &rt,
-            &config,
-            &chunk_pub,
-            &mut stats,
-            pending_latency_from.take(),
+    n.finish()
+}
+
+/// The core, resumed from the snapshot file when `resume` is set and the file exists.
+fn resumed_core(config: &FusionNodeConfig) -> Result<FusionCore, RosError> {
+    let mut core = FusionCore::new(config.clone())?;
+    let path = Path::new(&config.snapshot_path);
+    if config.snapshot_path.is_empty() || !config.resume || !path.exists() {
+        return Ok(core);
+    }
+    let bytes = std::fs::read(path).map_err(|e| {
+        RosError::Io(crate::io::IoError::Os {
+            path: path.to_path_buf(),
+            action: "cannot read",
+            source: e,
+        })
+    })?;
+    let s = load_snapshot(&bytes, path, config.tsdf.parallel)?;
+    tracing::info!(
+        "resuming from snapshot {}: {} blocks, {} keyframes, map epoch {:?}",
+        path.display(),
+        s.volume.block_count(),
+        s.keyframes,
+        s.map_epoch
+    );
+    core.restore(s);
+    Ok(core)
+}
+
+/// Whether a re-mesh may run now.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Remesh {
+    /// Nothing to re-mesh, or too soon after the last.
+    NotYet,
+    /// When no keyframe waits.
+    Due,
+    /// Before waiting keyframes: a backlog that never clears would otherwise keep the map
+    /// unpublished.
+    Overdue,
+}
+
+/// When the next re-mesh may run. Background work waits for the keyframes: a re-mesh only
+/// when none is queued, and at most one REMESH_COST_FACTOR-th of the time (a re-mesh of a
+/// large map on a loaded core took 330 ms, and every 0.5 s it left integration 1/3 of the
+/// node's time: the keyframe queue, keep last 64, overflowed and keyframes were never
+/// fused). A backlog that never clears (integration alone is more than the CPU gives)
+/// would keep the map unpublished: past REMESH_OVERDUE the re-mesh goes first. A keyframe's
+/// chunks are owed within `chunk_latency_target_s`: once the oldest keyframe not yet meshed
+/// is that old (`owed`), re-meshes may come one cost apart (half the node's time) instead of
+/// REMESH_COST_FACTOR costs apart.
+fn remesh_schedule(
+    pending: bool,
+    since_remesh: Option<Duration>,
+    last_cost: Duration,
+    period: Duration,
+    owed: bool,
+) -> Remesh {
+    let spacing = last_cost * if owed { 1 } else { REMESH_COST_FACTOR };
+    if !pending || since_remesh.is_some_and(|d| d < period.max(spacing)) {
+        return Remesh::NotYet;
+    }
+    let overdue =
+        since_remesh.is_some_and(|d| d >= REMESH_OVERDUE.max(last_cost * (4 * REMESH_COST_FACTOR)));
+    if overdue {
+        Remesh::Overdue
+    } else {
+        Remesh::Due
+    }
+}
+
+/// The fusion node's publishers and its service.
+struct FusionOutputs {
+    chunk: Output<msgs::MeshChunk>,
+    marker: Output<msgs::Marker>,
+    status: StatusOutput,
+    save: ros2_client::Server<msgs::SaveMapRequest, msgs::SaveMapResponse>,
+}
+
+impl FusionOutputs {
+    fn create(node: &mut ros2_client::Node, config: &FusionNodeConfig) -> Result<Self, RosError> {
+        Ok(Self {
+            chunk: Output::create(node, topics::MAP_CHUNK)?,
+            marker: Output::create(node, topics::MESH_MARKER)?,
+            status: StatusOutput::create(node, &config.map_frame)?,
+            save: topics::server(node, "save_map", "SaveMap")?,
+        })
+    }
+}
+
+/// Everything the fusion node keeps between messages: the pure [`FusionCore`], the node's
+/// statistics and outputs, and the scheduling of re-meshes, re-integrations and snapshots.
+/// Each method is one input's handling.
+struct FusionNode {
+    config: FusionNodeConfig,
+    rt: NodeRuntime,
+    out: FusionOutputs,
+    core: FusionCore,
+    stats: NodeStats,
+    snapshot_path: Option<PathBuf>,
+    remesh_period: Duration,
+    /// A restored map is published at once, for viewers that start with the node.
+    remesh_pending: bool,
+    last_remesh: Option<Instant>,
+    last_remesh_cost: Duration,
+    /// The source stamp of the oldest keyframe fused since the last re-mesh.
+    pending_latency_from: Option<ros2_client::ROSTime>,
+    /// When the first re-integration since the last re-mesh started.
+    reintegrated_at: Option<Instant>,
+    /// The longest a keyframe waited for integration in this status period (ms): over
+    /// KEYFRAME_WAIT_OVERLOAD_MS the node is behind and says so.
+    period_max_wait_ms: f64,
+    chunk_subscribers: usize,
+    snapshot_writer: Option<std::thread::JoinHandle<Result<f64, RosError>>>,
+    /// A big map costs a second or more per snapshot (copy plus write): snapshots then come
+    /// at most every 20 costs, so they never take more than ~5 % of the node's time.
+    snapshot_due: Option<(Instant, f64)>,
+}
+
+impl FusionNode {
+    fn new(
+        config: FusionNodeConfig,
+        rt: NodeRuntime,
+        out: FusionOutputs,
+        core: FusionCore,
+    ) -> Self {
+        let mut stats = NodeStats::new("fusion");
+        stats.declare(COUNTERS);
+        stats.status(LEVEL_OK, "waiting for keyframes");
+        let snapshot_path =
+            (!config.snapshot_path.is_empty()).then(|| PathBuf::from(&config.snapshot_path));
+        Self {
+            remesh_period: super::runtime::duration_s(config.remesh_period_s),
+            remesh_pending: core.volume().block_count() > 0,
+            config,
+            rt,
+            out,
+            core,
+            stats,
+            snapshot_path,
+            last_remesh: None,
+            last_remesh_cost: Duration::ZERO,
+            pending_latency_from: None,
+            reintegrated_at: None,
+            period_max_wait_ms: 0.0,
+            chunk_subscribers: 0,
+            snapshot_writer: None,
+            snapshot_due: None,
+        }
+    }
+
+    fn remesh_schedule(&self) -> Remesh {
+        let owed = self.pending_latency_from.is_some_and(|t| {
+            wall_ms_since(t) * 1e-3 + self.last_remesh_cost.as_secs_f64()
+                >= self.config.chunk_latency_target_s
+        });
+        remesh_schedule(
+            self.remesh_pending,
+            self.last_remesh.map(|t| t.elapsed()),
+            self.last_remesh_cost,
+            self.remesh_period,
+            owed,
+        )
+    }
+
+    fn status_tick(&mut self) {
+        let (core, stats) = (&self.core, &mut self.stats);
+        stats.update_rates(self.rt.uptime_s());
+        let volume = core.volume();
+        stats.set("blocks", volume.block_count());
+        stats.set("memory_bytes", volume.memory_bytes());
+        stats.set("blocks_freed_empty", volume.blocks_freed());
+        stats.set("blocks_evicted", volume.blocks_evicted());
+        let store = core.keyframe_store();
+        stats.set("keyframes_kept", store.len());
+        stats.set("keyframes_kept_bytes", store.memory_bytes());
+        stats.set("reintegration_queue", store.queued());
+        let t = store.totals();
+        stats.set("pose_updates_applied", t.pose_updates);
+        stats.set("pose_updates_unknown", t.pose_updates_unknown);
+        stats.set(
+            "pose_updates_below_threshold",
+            t.pose_updates_below_threshold,
         );
-    }
-    if let Some(h) = snapshot_writer.take() {
-        snapshot_finished(h, &mut stats);
-    }
-    if core.keyframes > 0 || core.volume().block_count() > 0 {
-        if let Some(p) = &snapshot_path {
-            crate::io::write_atomic(p, &core.snapshot().seal())?;
-            tracing::info!("snapshot written to {}", p.display());
+        let epoch = core.map_epoch.map_or("none".to_string(), |e| e.to_string());
+        stats.set("map_epoch", epoch);
+        let missed = core.keyframes_missed;
+        stats.add(
+            "keyframes_missed",
+            missed.saturating_sub(stats.count("keyframes_missed")),
+        );
+        let refused = stats.count("malformed_keyframes") + stats.count("keyframes_refused");
+        let mut level = if refused > 0 { LEVEL_WARN } else { LEVEL_OK };
+        let mut message = format!(
+            "{} keyframes fused, {} blocks",
+            core.keyframes,
+            volume.block_count()
+        );
+        let overloaded = self.period_max_wait_ms > KEYFRAME_WAIT_OVERLOAD_MS;
+        stats.set("overloaded", overloaded);
+        if overloaded {
+            stats.add("overloaded_periods", 1);
+            level = LEVEL_WARN;
+            let every_s = (self.remesh_period)
+                .max(self.last_remesh_cost * REMESH_COST_FACTOR)
+                .as_secs_f64();
+            message.push_str(&format!(
+                "; overloaded: a keyframe waited {:.0} ms for integration (re-meshing every {every_s:.1} s)",
+                self.period_max_wait_ms
+            ));
         }
-        if !config.mesh_out.is_empty() {
-            core.remesh();
-            let mesh = core.mesh();
-            save_mesh(&mesh, Path::new(&config.mesh_out))?;
-            tracing::info!(
-                "mesh ({} triangles) written to {}",
-                mesh.triangles.len(),
-                config.mesh_out
+        self.period_max_wait_ms = 0.0;
+        stats.status(level, message);
+        self.out.status.publish(&self.rt, &self.stats);
+    }
+
+    fn remesh(&mut self, why: Remesh) {
+        if why == Remesh::Overdue {
+            self.stats.add("remeshes_overdue", 1);
+        }
+        self.remesh_pending = false;
+        let start = Instant::now();
+        self.remesh_and_publish();
+        self.last_remesh_cost = start.elapsed();
+        self.last_remesh = Some(Instant::now());
+        if why == Remesh::Due
+            && let Some(t) = self.reintegrated_at.take()
+        {
+            self.stats
+                .latency("reintegration_to_chunk", t.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+
+    /// Re-meshes the changed blocks and publishes their chunks.
+    fn remesh_and_publish(&mut self) {
+        let latency_from = self.pending_latency_from.take();
+        let start = Instant::now();
+        let chunks = self.core.remesh();
+        self.stats
+            .latency("remesh", start.elapsed().as_secs_f64() * 1e3);
+        if !self.out.chunk.listened(&self.rt.node) {
+            // Nobody listens: a viewer that joins later gets the whole map then.
+            self.stats
+                .add("chunks_unsent_no_subscriber", chunks.len() as u64);
+            return;
+        }
+        let header = self.rt.header(&self.config.map_frame);
+        let n = publish_chunks(&self.out.chunk, header, self.core.chunk_size_m(), &chunks);
+        self.stats.add("chunks_published", n);
+        if let Some(t) = latency_from {
+            self.stats.latency("keyframe_to_chunk", wall_ms_since(t));
+        }
+    }
+
+    fn keyframe(&mut self, r: ReadResult<(msgs::Keyframe, MessageInfo)>) {
+        let topic = topics::KEYFRAME.name;
+        let Some((kf, info)) = accept(&mut self.stats, "malformed_keyframes", topic, r) else {
+            return;
+        };
+        let stats = &mut self.stats;
+        stats.add("keyframes_received", 1);
+        if let Some(t) = info.source_timestamp() {
+            let waited = wall_ms_since(t);
+            stats.latency("keyframe_wait", waited);
+            self.period_max_wait_ms = self.period_max_wait_ms.max(waited);
+        }
+        let decoded =
+            RgbdFrame::try_from(&kf.frame).and_then(|f| Pose::try_from(&kf.pose).map(|p| (f, p)));
+        let (frame, pose) = match decoded {
+            Ok(d) => d,
+            Err(e) => {
+                let what = "malformed /edam/keyframe dropped";
+                return stats.error("malformed_keyframes", what, &e);
+            }
+        };
+        if kf.status == msgs::Keyframe::STATUS_REANCHORED {
+            // The tracker lost this frame: its pose is a guess that anchors tracking, not a
+            // measurement to fuse.
+            stats.add("keyframes_reanchor_not_fused", 1);
+            self.core.not_fused(kf.map_epoch, kf.keyframe_id);
+            return;
+        }
+        let start = Instant::now();
+        let outcome = match self
+            .core
+            .keyframe(kf.map_epoch, kf.keyframe_id, &pose, &frame)
+        {
+            Ok(o) => o,
+            Err(e) => return stats.error("keyframes_refused", "keyframe refused", &e),
+        };
+        stats.latency("integrate", start.elapsed().as_secs_f64() * 1e3);
+        match outcome {
+            KeyframeOutcome::Duplicate => return stats.add("keyframes_duplicate", 1),
+            KeyframeOutcome::NewMap { previous } => {
+                stats.add("new_maps", 1);
+                tracing::warn!(
+                    "keyframe of map epoch {} (was {previous:?}): the tracker was reset or restarted; starting a new map",
+                    kf.map_epoch
+                );
+            }
+            KeyframeOutcome::Fused => {}
+        }
+        stats.add("keyframes_fused", 1);
+        if self.config.depth_refine.mode != crate::depth::refine::RefineMode::Off {
+            stats.set("keyframes_depth_refined", self.core.keyframes_refined);
+        }
+        self.remesh_pending = true;
+        if self.pending_latency_from.is_none() {
+            self.pending_latency_from = info.source_timestamp();
+        }
+    }
+
+    fn keyframe_poses(&mut self, r: ReadResult<(msgs::KeyframePoses, MessageInfo)>) {
+        let topic = topics::KEYFRAME_POSES.name;
+        let Some((m, _)) = accept(&mut self.stats, "malformed_pose_updates", topic, r) else {
+            return;
+        };
+        self.stats.add("pose_updates_received", 1);
+        let poses: Result<Vec<(u32, Pose)>, _> = m
+            .poses
+            .iter()
+            .map(|p| Pose::try_from(&p.pose).map(|pose| (p.keyframe_id, pose)))
+            .collect();
+        match poses {
+            Ok(poses) => {
+                if !self.core.keyframe_poses(m.map_epoch, &poses) {
+                    self.stats.add("pose_updates_other_map", 1);
+                }
+            }
+            Err(e) => self.stats.error(
+                "malformed_pose_updates",
+                "malformed /edam/keyframe_poses dropped",
+                &e,
+            ),
+        }
+    }
+
+    fn reintegrate(&mut self) {
+        let start = Instant::now();
+        let s = self.core.reintegrate(self.rt.uptime_s());
+        if s.reintegrated > 0 {
+            let ms = start.elapsed().as_secs_f64() * 1e3 / s.reintegrated as f64;
+            self.stats.latency("reintegrate", ms);
+            self.stats
+                .add("keyframes_reintegrated", s.reintegrated as u64);
+            self.remesh_pending = true;
+            self.reintegrated_at.get_or_insert(start);
+        }
+        self.stats.set("reintegration_queue", s.queued);
+    }
+
+    /// A viewer that joins gets the whole current map, not only the chunk messages still in
+    /// the writer's history (keep last 256); `/edam/save_map` requests are answered.
+    fn services(&mut self) {
+        let subscribers = self.out.chunk.subscription_count(&self.rt.node);
+        if subscribers > self.chunk_subscribers {
+            let header = self.rt.header(&self.config.map_frame);
+            let n = publish_chunks(
+                &self.out.chunk,
+                header,
+                self.core.chunk_size_m(),
+                self.core.chunks(),
             );
+            self.stats.add("chunks_published", n);
+            self.stats.add("chunks_republished_for_new_subscribers", n);
+        }
+        self.chunk_subscribers = subscribers;
+        while let Ok(Some((id, req))) = self.out.save.receive_request() {
+            let resp = save_map(&mut self.core, &self.config, &req);
+            tracing::info!("save_map: {}", resp.message);
+            if let Err(e) = self.out.save.send_response(id, resp) {
+                tracing::warn!("cannot answer /edam/save_map: {e:?}");
+            }
         }
     }
-    stats.status(LEVEL_WARN, "stopped");
-    let _ = publish(
-        &status_pub,
-        &topics::STATUS,
-        stats.to_message(rt.header(&config.map_frame)),
-    );
-    tracing::info!("{}", stats.summary());
-    Ok(())
-}
 
-/// Re-meshes the changed blocks and publishes their chunks; `latency_from` is the source
-/// stamp of the oldest keyframe they include.
-fn remesh_and_publish(
-    core: &mut FusionCore,
-    rt: &NodeRuntime,
-    config: &FusionNodeConfig,
-    chunk_pub: &ros2_client::Publisher<msgs::MeshChunk>,
-    stats: &mut NodeStats,
-    latency_from: Option<ros2_client::ROSTime>,
-) {
-    let start = std::time::Instant::now();
-    let chunks = core.remesh();
-    stats.latency("remesh", start.elapsed().as_secs_f64() * 1e3);
-    if !topics::has_subscribers(chunk_pub, &rt.node) {
-        // Nobody listens: a viewer that joins later gets the whole map then.
-        stats.add("chunks_unsent_no_subscriber", chunks.len() as u64);
-        return;
+    fn publish_marker(&mut self) {
+        // Built only for a listener (see topics::has_subscribers); the flag stays set, so a
+        // viewer that starts later gets the mesh at the next tick.
+        if self.core.changed_since_marker && self.out.marker.listened(&self.rt.node) {
+            self.core.changed_since_marker = false;
+            let header = self.rt.header(&self.config.map_frame);
+            let max_triangles = self.config.marker_max_triangles;
+            let m = msgs::convert::marker_message(&self.core.mesh(), header, max_triangles);
+            if self.out.marker.send(m) {
+                self.stats.add("markers_published", 1);
+            }
+        }
     }
-    let n = publish_chunks(
-        chunk_pub,
-        rt.header(&config.map_frame),
-        core.chunk_size_m(),
-        &chunks,
-    );
-    stats.add("chunks_published", n);
-    if let Some(t) = latency_from {
-        stats.latency("keyframe_to_chunk", wall_ms_since(t));
-    }
-}
 
-/// [`remesh_and_publish`], returning what it cost.
-fn remesh_now(
-    core: &mut FusionCore,
-    rt: &NodeRuntime,
-    config: &FusionNodeConfig,
-    chunk_pub: &ros2_client::Publisher<msgs::MeshChunk>,
-    stats: &mut NodeStats,
-    latency_from: Option<ros2_client::ROSTime>,
-) -> std::time::Duration {
-    let start = std::time::Instant::now();
-    remesh_and_publish(core, rt, config, chunk_pub, stats, latency_from);
-    start.elapsed()
+    /// The bytes are taken here (a copy of the volume); the file is written on a thread,
+    /// which at 640x480 and 1 mm voxels (140 MB) took over a second of the loop. One write at
+    /// a time: a tick that finds the last one running waits for the next.
+    fn snapshot_tick(&mut self) {
+        if self
+            .snapshot_writer
+            .as_ref()
+            .is_some_and(|h| h.is_finished())
+            && let Some(h) = self.snapshot_writer.take()
+            && !snapshot_finished(h, &mut self.stats)
+        {
+            self.core.dirty_since_snapshot = true; // retried now
+        }
+        let period_s = self.config.snapshot_period_s;
+        let due = self.snapshot_due.is_none_or(|(t, cost_s)| {
+            t.elapsed().as_secs_f64() >= (20.0 * cost_s).max(period_s) - 0.01
+        });
+        let Some(p) = &self.snapshot_path else {
+            return;
+        };
+        if !self.core.dirty_since_snapshot || self.snapshot_writer.is_some() || !due {
+            return;
+        }
+        let start = Instant::now();
+        let bytes = self.core.snapshot();
+        self.core.dirty_since_snapshot = false;
+        let copy_ms = start.elapsed().as_secs_f64() * 1e3;
+        self.stats.latency("snapshot_copy", copy_ms);
+        // The write's cost is counted as the last one's (it runs on its thread).
+        let write_ms = self
+            .stats
+            .latency_quantile("snapshot_write", 0.5)
+            .unwrap_or(0.0);
+        self.snapshot_due = Some((start, (copy_ms + write_ms) * 1e-3));
+        let path = p.clone();
+        self.snapshot_writer = Some(std::thread::spawn(move || {
+            let start = Instant::now();
+            crate::io::write_atomic(&path, &bytes.seal())
+                .map_err(RosError::from)
+                .map(|()| start.elapsed().as_secs_f64() * 1e3)
+        }));
+    }
+
+    /// Keyframes fused since the last re-mesh still reach the viewers; the snapshot and the
+    /// mesh file are written; the last status is sent.
+    fn finish(mut self) -> Result<(), RosError> {
+        if self.remesh_pending {
+            self.remesh_and_publish();
+        }
+        if let Some(h) = self.snapshot_writer.take() {
+            snapshot_finished(h, &mut self.stats);
+        }
+        let core = &mut self.core;
+        if core.keyframes > 0 || core.volume().block_count() > 0 {
+            if let Some(p) = &self.snapshot_path {
+                crate::io::write_atomic(p, &core.snapshot().seal())?;
+                tracing::info!("snapshot written to {}", p.display());
+            }
+            if !self.config.mesh_out.is_empty() {
+                core.remesh();
+                let mesh = core.mesh();
+                save_mesh(&mesh, Path::new(&self.config.mesh_out))?;
+                tracing::info!(
+                    "mesh ({} triangles) written to {}",
+                    mesh.triangles.len(),
+                    self.config.mesh_out
+                );
+            }
+        }
+        self.out.status.stopped(&self.rt, &mut self.stats);
+        Ok(())
+    }
 }
 
 /// Publishes `chunks` with one header; returns how many went out (failures are logged).
 fn publish_chunks<'a>(
-    chunk_pub: &ros2_client::Publisher<msgs::MeshChunk>,
+    out: &Output<msgs::MeshChunk>,
     header: Header,
     chunk_size_m: f32,
     chunks: impl IntoIterator<Item = &'a MeshChunk>,
 ) -> u64 {
-    let mut n = 0;
-    for c in chunks {
-        match publish(
-            chunk_pub,
-            &topics::MAP_CHUNK,
-            msgs::convert::chunk_message(c, header.clone(), chunk_size_m),
-        ) {
-            Ok(()) => n += 1,
-            Err(e) => tracing::warn!("{e}"),
-        }
-    }
-    n
+    chunks
+        .into_iter()
+        .filter(|c| {
+            out.send(msgs::convert::chunk_message(
+                c,
+                header.clone(),
+                chunk_size_m,
+            ))
+        })
+        .count() as u64
 }
 
 /// Collects a snapshot thread's result into the stats; false when it failed.
@@ -952,6 +1096,56 @@ fn save_map(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn remeshes_wait_for_their_spacing_then_for_keyframes_then_go_first() {
+        let ms = Duration::from_millis;
+        let period = ms(500);
+        // Nothing to re-mesh, or never re-meshed yet.
+        assert_eq!(
+            remesh_schedule(false, None, ms(0), period, false),
+            Remesh::NotYet
+        );
+        assert_eq!(
+            remesh_schedule(true, None, ms(0), period, false),
+            Remesh::Due
+        );
+        // A cheap re-mesh waits for the period; a costly one for REMESH_COST_FACTOR costs.
+        assert_eq!(
+            remesh_schedule(true, Some(ms(400)), ms(10), period, false),
+            Remesh::NotYet
+        );
+        assert_eq!(
+            remesh_schedule(true, Some(ms(600)), ms(10), period, false),
+            Remesh::Due
+        );
+        assert_eq!(
+            remesh_schedule(true, Some(ms(800)), ms(300), period, false),
+            Remesh::NotYet
+        );
+        assert_eq!(
+            remesh_schedule(true, Some(ms(900)), ms(300), period, false),
+            Remesh::Due
+        );
+        // Owed chunks: one cost apart is enough.
+        assert_eq!(
+            remesh_schedule(true, Some(ms(600)), ms(300), period, true),
+            Remesh::Due
+        );
+        // Overdue: ahead of waiting keyframes, after REMESH_OVERDUE or 12 costs.
+        assert_eq!(
+            remesh_schedule(true, Some(ms(5000)), ms(10), period, false),
+            Remesh::Overdue
+        );
+        assert_eq!(
+            remesh_schedule(true, Some(ms(5000)), ms(1000), period, false),
+            Remesh::Due
+        );
+        assert_eq!(
+            remesh_schedule(true, Some(ms(12000)), ms(1000), period, false),
+            Remesh::Overdue
+        );
+    }
     use crate::fusion::test_scene::{plane_depth, test_camera};
     use crate::image::Rgb8Image;
 

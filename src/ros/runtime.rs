@@ -3,11 +3,16 @@
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use ros2_client::{Context, Node, NodeName, NodeOptions, ROSTime};
+use ros2_client::{
+    Context, MessageInfo, Node, NodeName, NodeOptions, Publisher, ROSTime, ReadResult,
+};
+use serde::Serialize;
 
 use super::RosError;
 use super::context::{NetworkSettings, create_context};
-use crate::msgs::{Header, Time};
+use super::diag::{LEVEL_WARN, NodeStats};
+use super::topics::{self, Topic};
+use crate::msgs::{self, Header, Time};
 
 /// A running ROS 2 node with its spinner on a background thread (parameter services, graph
 /// events) and, with `use_sim_time`, its own `/clock` reader.
@@ -108,6 +113,97 @@ impl NodeRuntime {
             stamp: self.now(),
             frame_id: frame_id.to_string(),
         }
+    }
+}
+
+/// A publisher tied to its topic: a failed send is logged naming the topic here, once, and
+/// the node goes on (a full writer cache or a departing participant is not a reason to stop).
+pub struct Output<M: Serialize> {
+    publisher: Publisher<M>,
+    topic: Topic<M>,
+}
+
+impl<M: Serialize> Output<M> {
+    /// A publisher on `topic` with the topic's QoS.
+    pub fn create(node: &mut Node, topic: Topic<M>) -> Result<Self, RosError> {
+        Ok(Self {
+            publisher: topics::publisher(node, &topic)?,
+            topic,
+        })
+    }
+
+    /// Publishes `msg`; false (and a warning naming the topic) when it could not be sent.
+    pub fn send(&self, msg: M) -> bool {
+        match topics::publish(&self.publisher, &self.topic, msg) {
+            Ok(()) => true,
+            Err(e) => {
+                tracing::warn!("{e}");
+                false
+            }
+        }
+    }
+
+    /// Whether any subscription is matched ([`topics::has_subscribers`]: what is built only
+    /// for a listener is built only then).
+    pub fn listened(&self, node: &Node) -> bool {
+        topics::has_subscribers(&self.publisher, node)
+    }
+
+    /// How many subscriptions are matched.
+    pub fn subscription_count(&self, node: &Node) -> usize {
+        self.publisher.get_subscription_count(node)
+    }
+}
+
+/// A sample from a subscription stream, or `None` for one that did not decode as the topic's
+/// type: counted under `counter` and logged, rate-limited, naming `topic` (the one place
+/// where the nodes handle undecodable input; content that decodes but is wrong is the
+/// node's to judge).
+pub fn accept<M>(
+    stats: &mut NodeStats,
+    counter: &'static str,
+    topic: &str,
+    received: ReadResult<(M, MessageInfo)>,
+) -> Option<(M, MessageInfo)> {
+    match received {
+        Ok(sample) => Some(sample),
+        Err(e) => {
+            stats.error(
+                counter,
+                &format!("undecodable {topic} dropped"),
+                &format!("{e:?}"),
+            );
+            None
+        }
+    }
+}
+
+/// A node's `/edam/status`: the stats as a `DiagnosticArray` at each status tick, and a last
+/// one saying "stopped" when the node ends.
+pub struct StatusOutput {
+    out: Output<msgs::DiagnosticArray>,
+    frame_id: String,
+}
+
+impl StatusOutput {
+    /// The status publisher; the messages' header carries `frame_id`.
+    pub fn create(node: &mut Node, frame_id: &str) -> Result<Self, RosError> {
+        Ok(Self {
+            out: Output::create(node, topics::STATUS)?,
+            frame_id: frame_id.to_string(),
+        })
+    }
+
+    /// Publishes `stats` now.
+    pub fn publish(&self, rt: &NodeRuntime, stats: &NodeStats) {
+        self.out.send(stats.to_message(rt.header(&self.frame_id)));
+    }
+
+    /// The last status ("stopped", with the final counters), and the summary in the log.
+    pub fn stopped(&self, rt: &NodeRuntime, stats: &mut NodeStats) {
+        stats.status(LEVEL_WARN, "stopped");
+        self.publish(rt, stats);
+        tracing::info!("{}", stats.summary());
     }
 }
 

@@ -10,6 +10,7 @@
 use std::collections::VecDeque;
 
 use futures::{FutureExt, StreamExt};
+use ros2_client::{MessageInfo, ReadResult};
 use serde::{Deserialize, Serialize};
 
 use super::RosError;
@@ -17,9 +18,10 @@ use super::context::NetworkSettings;
 use super::diag::{LEVEL_ERROR, LEVEL_OK, LEVEL_WARN, NodeStats};
 use super::image_input::{self, CameraImage, ImageTransport};
 use super::runtime::{
-    NodeRuntime, interval, shutdown_signal, time_from_ns, tokio_runtime, wall_ms_since,
+    NodeRuntime, Output, StatusOutput, accept, interval, shutdown_signal, time_from_ns,
+    tokio_runtime, wall_ms_since,
 };
-use super::topics::{self, publish};
+use super::topics;
 use crate::depth::transfer::transfer_depth;
 use crate::geometry::{PinholeCamera, Pose};
 use crate::image::{DepthImage, Rgb8Image};
@@ -1144,6 +1146,8 @@ pub fn run(
     tokio_runtime()?.block_on(run_async(config, net, use_sim_time))
 }
 
+/// The node's inputs in the order `select!` polls them, each handed to one [`TrackerNode`]
+/// method: the loop is the node's whole schedule.
 async fn run_async(
     config: TrackerNodeConfig,
     net: NetworkSettings,
@@ -1155,88 +1159,20 @@ async fn run_async(
     let image_sub = image_input::subscribe(node, config.image_transport)?;
     let info_sub = topics::subscription(node, &topics::CAMERA_INFO)?;
     let depth_sub = topics::subscription(node, &topics::DEPTH)?;
-    let pose_pub = topics::publisher(node, &topics::POSE)?;
-    let path_pub = topics::publisher(node, &topics::PATH)?;
-    let tf_pub = topics::publisher(node, &topics::TF)?;
-    let keyframe_pub = topics::publisher(node, &topics::KEYFRAME)?;
-    let poses_pub = topics::publisher(node, &topics::KEYFRAME_POSES)?;
-    let status_pub = topics::publisher(node, &topics::STATUS)?;
-    let request_pub = topics::publisher(node, &topics::DEPTH_WANTED)?;
-    let reset_server = topics::server::<msgs::ResetTrackerRequest, msgs::ResetTrackerResponse>(
-        node,
-        "reset_tracker",
-        "ResetTracker",
-    )?;
-
-    // A new process is a new map: the epoch comes from the wall clock so that a restarted
-    // tracker never reuses its predecessor's epoch (the fusion node starts a new map on it).
-    let epoch0 = (super::runtime::wall_now_ns() / 1_000_000_000) as u32;
-    let mut core = TrackerCore::for_node(&config, epoch0);
-    let mut stats = NodeStats::new("tracker");
-    stats.declare(COUNTERS);
-    stats.set("map_epoch", core.map_epoch());
-    tracing::info!(
-        "tracker started, map epoch {}: waiting for camera_info and depth",
-        core.map_epoch()
-    );
-    let mut trajectory = if config.trajectory_out.is_empty() {
-        None
-    } else {
-        Some(TumAppender::create(std::path::Path::new(
-            &config.trajectory_out,
-        ))?)
-    };
-    let mut path = msgs::Path {
-        header: Header {
-            stamp: Time::default(),
-            frame_id: config.map_frame.clone(),
-        },
-        poses: Vec::new(),
-    };
-    let mut path_changed = false;
-    let mut image_gaps = super::diag::GapCounter::default();
-    // Depth on demand (the depth node's `on_demand`): one request per keyframe wanted, sent
-    // again when depth arrives and a keyframe is still wanted, or after DEPTH_REQUEST_TIMEOUT
-    // without depth (a lost request, a depth node that started later).
-    let mut request_sent: Option<std::time::Instant> = None;
-    // How long depth took to come after its request, smoothed (ms).
-    let mut depth_wait_ms: Option<f64> = None;
-    let mut newest_stamp = Time::default();
-
-    // Load per status period, and the newest frame's status, combined into the message at
-    // each status tick.
-    let mut load = LoadMonitor::default();
-    let mut load_since_s = rt.uptime_s();
-    let mut frame_status = (LEVEL_WARN, "waiting for camera_info and depth".to_string());
-    let mut last_overloaded = false;
-
+    let outputs = TrackerOutputs::create(node, &config)?;
     // The keyframe graph off the tracking loop: keyframes go to the worker, corrections come
     // back through `corrections` and are adopted between frames.
     let (results_tx, mut corrections) = tokio::sync::mpsc::unbounded_channel::<WorkerResult>();
-    let graph = &config.tracker.graph;
-    let worker = if graph.enabled && graph.on_worker {
-        Some(GraphWorker::start(
-            config.tracker.clone(),
-            config.graph_worker_nice,
-            results_tx,
-        )?)
-    } else {
-        drop(results_tx);
-        None
-    };
-    let mut jobs_in_flight = 0u64;
-    let mut backlog_max = 0usize;
+    let mut n = TrackerNode::new(config, rt, outputs, results_tx)?;
 
     let mut images = std::pin::pin!(image_sub.stream());
     let mut infos = std::pin::pin!(info_sub.async_stream());
     let mut depths = std::pin::pin!(depth_sub.async_stream());
-    let mut status_tick = interval(config.status_period_s);
-    let mut path_tick = interval(config.path_period_s);
+    let mut status_tick = interval(n.config.status_period_s);
+    let mut path_tick = interval(n.config.path_period_s);
     let mut service_tick = interval(0.05);
-    let shutdown = shutdown_signal();
-    let mut shutdown = std::pin::pin!(shutdown);
-    stats.update_rates(rt.uptime_s());
-
+    let mut shutdown = std::pin::pin!(shutdown_signal());
+    n.stats.update_rates(n.rt.uptime_s());
     loop {
         // Back to the runtime once per message: while input is always ready (a CPU that
         // does not keep up), the loop would never return Pending, the timer driver would
@@ -1245,238 +1181,492 @@ async fn run_async(
         tokio::task::yield_now().await;
         // Each arm finishes its message before the next select: a signal is handled between
         // frames, never in the middle of one.
-        let mut tracked: Option<(Outcome, Header, f64, Option<msgs::PseudoRgbd>)> = None;
-        tokio::select! {
+        let tracked = tokio::select! {
             sig = &mut shutdown => {
-                let sig = sig?;
-                tracing::info!("{sig}: stopping the tracker");
+                tracing::info!("{}: stopping the tracker", sig?);
                 break;
             }
-            Some(r) = infos.next() => match r {
-                Ok((info, _)) => match camera_from_info(&info) {
-                    Ok(camera) => match core.set_camera(camera) {
-                        Ok(true) => {
-                            stats.set("map_epoch", core.map_epoch());
-                            tracing::info!("camera {}x{} fx {:.1}: tracking (map epoch {})", camera.width, camera.height, camera.fx, core.map_epoch());
-                        }
-                        Ok(false) => {}
-                        Err(e) => { stats.error("malformed_camera_info", "camera_info refused", &e); }
-                    },
-                    Err(e) => { stats.error("malformed_camera_info", "malformed /endoscope/camera_info", &e); }
-                },
-                Err(e) => { stats.error("malformed_camera_info", "undecodable /endoscope/camera_info", &format!("{e:?}")); }
-            },
-            Some(r) = images.next() => {
-                // The newest image only: whatever else is already queued (the CPU did not keep
-                // up) is skipped and counted, so the pose latency is one frame's tracking, not
-                // a queue's. Taking them from the stream is cheap (no decoding), and they
-                // still count for the gap counter, so skipped is not reported as missed.
-                let mut newest: Option<(CameraImage, ros2_client::MessageInfo)> = None;
-                let mut next = Some(r);
-                while let Some(r) = next.take() {
-                    match r {
-                        Ok((img, info)) => {
-                            stats.add("images", 1);
-                            newest_stamp = img.header().stamp;
-                            image_gaps.observe(info.publisher_gid().to_bytes16(), info.sequence_number());
-                            // A bad image is counted as bad, skipped or not; only a good one
-                            // can be the newest to track.
-                            if let Err(e) = img.check() {
-                                stats.error("malformed_images", "malformed image dropped", &e);
-                            } else if newest.replace((img, info)).is_some() {
-                                stats.add("images_skipped_overload", 1);
-                            }
-                        }
-                        Err(e) => { stats.error("malformed_images", "undecodable image dropped", &format!("{e:?}")); }
-                    }
-                    next = images.next().now_or_never().flatten();
-                }
-                if let Some((img, info)) = newest {
-                    match img.decode() {
-                        Ok(color) => {
-                            // How old the image is when tracking starts: with the newest taken,
-                            // at most about a frame period plus what the last frame took.
-                            if let Some(t) = info.source_timestamp() {
-                                stats.latency("image_age", wall_ms_since(t));
-                            }
-                            let start = std::time::Instant::now();
-                            match core.image(stamp_ns(&img.header().stamp), &color) {
-                                Ok(o) => {
-                                    let ms = start.elapsed().as_secs_f64() * 1e3;
-                                    stats.latency("track", ms);
-                                    load.tracked(ms);
-                                    let lat = info.source_timestamp().map_or(f64::NAN, wall_ms_since);
-                                    tracked = Some((o, img.header().clone(), lat, None));
-                                }
-                                Err(e) => { stats.error("errors", "tracking error", &e); }
-                            }
-                        }
-                        Err(e) => { stats.error("malformed_images", "malformed image dropped", &e); }
-                    }
-                }
-            },
-            Some(r) = depths.next() => match r {
-                Ok((m, info)) => {
-                    stats.add("depth_frames", 1);
-                    if let Some(t) = request_sent.take() {
-                        // Smoothed over a few requests: one slow frame is not a slow CPU.
-                        let ms = t.elapsed().as_secs_f64() * 1e3;
-                        stats.latency("depth_wait", ms);
-                        depth_wait_ms = Some(depth_wait_ms.map_or(ms, |m| 0.7 * m + 0.3 * ms));
-                    }
-                    let decoded = rgb_from_image(&m.color, "/edam/depth color")
-                        .and_then(|c| depth_from_image(&m.depth, "/edam/depth depth").map(|d| (c, d)));
-                    match decoded {
-                        Ok((color, depth)) => {
-                            if core.anchored() || camera_from_info(&m.camera_info).is_err() {
-                                // keep the camera from /endoscope/camera_info
-                            } else if let Ok(camera) = camera_from_info(&m.camera_info)
-                                && core.set_camera(camera).unwrap_or(false) {
-                                stats.set("map_epoch", core.map_epoch());
-                                tracing::info!("camera {}x{} fx {:.1} (from /edam/depth): tracking (map epoch {})", camera.width, camera.height, camera.fx, core.map_epoch());
-                            }
-                            let start = std::time::Instant::now();
-                            match core.rgbd(stamp_ns(&m.header.stamp), &color, &depth) {
-                                Ok(o) => {
-                                    let ms = start.elapsed().as_secs_f64() * 1e3;
-                                    stats.latency("track", ms);
-                                    // Apart too: a frame with depth (tracked with it, or made a
-                                    // keyframe) costs more, and delays the next image by as much.
-                                    stats.latency("depth_frame", ms);
-                                    load.tracked(ms);
-                                    let lat = info.source_timestamp().map_or(f64::NAN, wall_ms_since);
-                                    let header = m.header.clone();
-                                    tracked = Some((o, header, lat, Some(m)));
-                                }
-                                Err(e) => { stats.error("errors", "tracking error", &e); }
-                            }
-                        }
-                        Err(e) => { stats.error("malformed_depth", "malformed /edam/depth dropped", &e); }
-                    }
-                }
-                Err(e) => { stats.error("malformed_depth", "undecodable /edam/depth dropped", &format!("{e:?}")); }
-            },
+            Some(r) = infos.next() => {
+                n.camera_info(r);
+                None
+            }
+            Some(r) = images.next() => n.images(r, || images.next().now_or_never().flatten()),
+            Some(r) = depths.next() => n.depth(r),
             Some(result) = corrections.recv() => {
-                jobs_in_flight = jobs_in_flight.saturating_sub(1);
-                stats.add("graph_jobs_done", 1);
-                stats.latency("graph_job", result.job_ms);
-                if result.reduced {
-                    stats.add("graph_jobs_reduced", 1);
-                }
-                backlog_max = backlog_max.max(result.backlog);
-                stats.set("graph_backlog_max", backlog_max);
-                let update = result.correction.update;
-                let totals = result.correction.totals;
-                let start = std::time::Instant::now();
-                if let Some(u) = core.adopt(result) {
-                    stats.latency("graph_adopt", start.elapsed().as_secs_f64() * 1e3);
-                    stats.set("graph_window_edges", totals.window_edges);
-                    stats.set("graph_loop_edges", totals.loop_edges);
-                    stats.set("graph_fallback_edges", totals.fallback_edges);
-                    stats.latency("graph_correction_mm", update.correction_m * 1e3);
-                    if !u.poses.is_empty() {
-                        stats.add("keyframe_pose_updates", 1);
-                        stats.add("keyframe_poses_sent", u.poses.len() as u64);
-                        if topics::has_subscribers(&poses_pub, &rt.node) {
-                            let m = keyframe_poses_msg(&config, newest_stamp, &u);
-                            if let Err(e) = publish(&poses_pub, &topics::KEYFRAME_POSES, m) { tracing::warn!("{e}"); }
-                        } else {
-                            stats.add("keyframe_pose_updates_unsent_no_subscriber", 1);
-                        }
-                    }
-                } else {
-                    stats.add("graph_corrections_stale", 1);
-                }
+                n.correction(result);
+                None
             }
             _ = service_tick.tick() => {
-                while let Ok(Some((id, _req))) = reset_server.receive_request() {
-                    core.reset();
-                    stats.add("resets", 1);
-                    stats.set("map_epoch", core.map_epoch());
-                    path.poses.clear();
-                    path_changed = true;
-                    tracing::warn!("reset requested: new map epoch {}", core.map_epoch());
-                    let resp = msgs::ResetTrackerResponse { success: true, message: format!("tracker reset; map epoch {}", core.map_epoch()), map_epoch: core.map_epoch() };
-                    if let Err(e) = reset_server.send_response(id, resp) {
-                        tracing::warn!("cannot answer /edam/reset_tracker: {e:?}");
-                    }
-                }
+                n.services();
+                None
             }
             _ = path_tick.tick() => {
-                // Only for a listener (topics::has_subscribers): a 2000-pose path twice a
-                // second to nobody grew the tracker by 300 MB in 10 minutes. The flag stays
-                // set, so a viewer that joins gets the path at the next tick.
-                if path_changed && topics::has_subscribers(&path_pub, &rt.node) {
-                    path.header.stamp = path.poses.last().map(|p| p.header.stamp).unwrap_or_default();
-                    if let Err(e) = publish(&path_pub, &topics::PATH, path.clone()) { tracing::warn!("{e}"); }
-                    path_changed = false;
-                }
+                n.publish_path();
+                None
             }
             _ = status_tick.tick() => {
-                let now_s = rt.uptime_s();
-                stats.update_rates(now_s);
-                stats.add("images_missed", image_gaps.missing.saturating_sub(stats.count("images_missed")));
-                let report = load.close(now_s - load_since_s, stats.count("images"), stats.count("images_skipped_overload"), &config);
-                load_since_s = now_s;
-                stats.set("busy_fraction", format!("{:.2}", report.busy_fraction));
-                stats.set("overloaded", report.overloaded);
-                match report.reason() {
-                    Some(why) => {
-                        stats.add("overloaded_periods", 1);
-                        if !last_overloaded {
-                            // Each onset, rate-limited: load can come and go every period.
-                            stats.error("overload_onsets", "tracker", &why);
-                        }
-                        stats.status(frame_status.0.max(LEVEL_WARN), format!("{}; {why}", frame_status.1));
-                    }
-                    None => stats.status(frame_status.0, frame_status.1.clone()),
-                }
-                last_overloaded = report.overloaded;
-                if let Some(t) = trajectory.as_mut() && let Err(e) = t.flush() { tracing::warn!("{e}"); }
-                let header = rt.header(&config.map_frame);
-                if let Err(e) = publish(&status_pub, &topics::STATUS, stats.to_message(header)) { tracing::warn!("{e}"); }
-                tracing::debug!("{}", stats.summary());
+                n.status_tick();
+                None
             }
-        }
-        if let Some(w) = worker.as_ref()
-            && let Some(mut job) = core.take_graph_job()
-        {
-            job.reduced = config.graph_reduce_above_depth_wait_ms > 0.0
-                && depth_wait_ms.is_some_and(|ms| ms > config.graph_reduce_above_depth_wait_ms);
-            if w.send(job) {
-                jobs_in_flight += 1;
-                stats.add("graph_jobs", 1);
-                stats.set("graph_jobs_in_flight", jobs_in_flight);
-            } else {
-                stats.add("graph_worker_gone", 1);
-            }
-        }
-        if !core.wants_depth() {
-            request_sent = None;
-        } else if request_sent.is_none_or(|t| t.elapsed() >= DEPTH_REQUEST_TIMEOUT) {
-            let request = Header {
-                stamp: newest_stamp,
-                frame_id: config.camera_frame.clone(),
-            };
-            match publish(&request_pub, &topics::DEPTH_WANTED, request) {
-                Ok(()) => stats.add("depth_requests", 1),
-                Err(e) => tracing::warn!("{e}"),
-            }
-            request_sent = Some(std::time::Instant::now());
-        }
-        let Some((outcome, header, latency_ms, depth_msg)) = tracked else {
-            continue;
         };
-        match outcome {
-            Outcome::Dropped(reason) => stats.add(reason.counter(), 1),
+        n.feed_graph();
+        n.request_depth();
+        if let Some(t) = tracked {
+            n.publish_outcome(t);
+            n.carry_keyframe_depth();
+        }
+    }
+    n.finish()
+}
+
+/// The tracker node's publishers and its service.
+struct TrackerOutputs {
+    pose: Output<msgs::PoseStamped>,
+    path: Output<msgs::Path>,
+    tf: Output<msgs::TfMessage>,
+    keyframe: Output<msgs::Keyframe>,
+    keyframe_poses: Output<msgs::KeyframePoses>,
+    depth_wanted: Output<Header>,
+    status: StatusOutput,
+    reset: ros2_client::Server<msgs::ResetTrackerRequest, msgs::ResetTrackerResponse>,
+}
+
+impl TrackerOutputs {
+    fn create(node: &mut ros2_client::Node, config: &TrackerNodeConfig) -> Result<Self, RosError> {
+        Ok(Self {
+            pose: Output::create(node, topics::POSE)?,
+            path: Output::create(node, topics::PATH)?,
+            tf: Output::create(node, topics::TF)?,
+            keyframe: Output::create(node, topics::KEYFRAME)?,
+            keyframe_poses: Output::create(node, topics::KEYFRAME_POSES)?,
+            depth_wanted: Output::create(node, topics::DEPTH_WANTED)?,
+            status: StatusOutput::create(node, &config.map_frame)?,
+            reset: topics::server(node, "reset_tracker", "ResetTracker")?,
+        })
+    }
+}
+
+/// A frame the core tracked (or a late depth it promoted), waiting to be published.
+struct TrackedInput {
+    outcome: Outcome,
+    header: Header,
+    /// Image (or depth) source stamp to now, ms: NaN without a source stamp.
+    latency_ms: f64,
+    /// The pseudo-RGBD message, kept for the keyframe it may become.
+    depth: Option<msgs::PseudoRgbd>,
+}
+
+/// Everything the tracker node keeps between messages: the pure [`TrackerCore`], the
+/// node's statistics and outputs, and the small pieces of loop state (the path, depth
+/// requests, load, the graph worker's bookkeeping). Each method is one input's handling.
+struct TrackerNode {
+    config: TrackerNodeConfig,
+    rt: NodeRuntime,
+    out: TrackerOutputs,
+    core: TrackerCore,
+    stats: NodeStats,
+    trajectory: Option<TumAppender>,
+    path: msgs::Path,
+    path_changed: bool,
+    image_gaps: super::diag::GapCounter,
+    /// Depth on demand (the depth node's `on_demand`): one request per keyframe wanted, sent
+    /// again when depth arrives and a keyframe is still wanted, or after
+    /// DEPTH_REQUEST_TIMEOUT without depth (a lost request, a depth node that started later).
+    request_sent: Option<std::time::Instant>,
+    /// How long depth took to come after its request, smoothed (ms).
+    depth_wait_ms: Option<f64>,
+    newest_stamp: Time,
+    /// Load per status period, and the newest frame's status, combined into the message at
+    /// each status tick.
+    load: LoadMonitor,
+    load_since_s: f64,
+    frame_status: (u8, String),
+    last_overloaded: bool,
+    worker: Option<GraphWorker>,
+    jobs_in_flight: u64,
+    backlog_max: usize,
+}
+
+impl TrackerNode {
+    fn new(
+        config: TrackerNodeConfig,
+        rt: NodeRuntime,
+        out: TrackerOutputs,
+        results: tokio::sync::mpsc::UnboundedSender<WorkerResult>,
+    ) -> Result<Self, RosError> {
+        // A new process is a new map: the epoch comes from the wall clock so that a restarted
+        // tracker never reuses its predecessor's epoch (the fusion node starts a new map on it).
+        let epoch0 = (super::runtime::wall_now_ns() / 1_000_000_000) as u32;
+        let core = TrackerCore::for_node(&config, epoch0);
+        let mut stats = NodeStats::new("tracker");
+        stats.declare(COUNTERS);
+        stats.set("map_epoch", core.map_epoch());
+        tracing::info!(
+            "tracker started, map epoch {}: waiting for camera_info and depth",
+            core.map_epoch()
+        );
+        let trajectory = if config.trajectory_out.is_empty() {
+            None
+        } else {
+            Some(TumAppender::create(std::path::Path::new(
+                &config.trajectory_out,
+            ))?)
+        };
+        let graph = &config.tracker.graph;
+        let worker = if graph.enabled && graph.on_worker {
+            Some(GraphWorker::start(
+                config.tracker.clone(),
+                config.graph_worker_nice,
+                results,
+            )?)
+        } else {
+            None
+        };
+        let path = msgs::Path {
+            header: Header {
+                stamp: Time::default(),
+                frame_id: config.map_frame.clone(),
+            },
+            poses: Vec::new(),
+        };
+        let load_since_s = rt.uptime_s();
+        Ok(Self {
+            config,
+            rt,
+            out,
+            core,
+            stats,
+            trajectory,
+            path,
+            path_changed: false,
+            image_gaps: super::diag::GapCounter::default(),
+            request_sent: None,
+            depth_wait_ms: None,
+            newest_stamp: Time::default(),
+            load: LoadMonitor::default(),
+            load_since_s,
+            frame_status: (LEVEL_WARN, "waiting for camera_info and depth".to_string()),
+            last_overloaded: false,
+            worker,
+            jobs_in_flight: 0,
+            backlog_max: 0,
+        })
+    }
+
+    fn camera_info(&mut self, r: ReadResult<(msgs::CameraInfo, MessageInfo)>) {
+        let topic = topics::CAMERA_INFO.name;
+        let Some((info, _)) = accept(&mut self.stats, "malformed_camera_info", topic, r) else {
+            return;
+        };
+        let camera = match camera_from_info(&info) {
+            Ok(c) => c,
+            Err(e) => {
+                let what = "malformed /endoscope/camera_info";
+                return self.stats.error("malformed_camera_info", what, &e);
+            }
+        };
+        match self.core.set_camera(camera) {
+            Ok(true) => {
+                self.stats.set("map_epoch", self.core.map_epoch());
+                tracing::info!(
+                    "camera {}x{} fx {:.1}: tracking (map epoch {})",
+                    camera.width,
+                    camera.height,
+                    camera.fx,
+                    self.core.map_epoch()
+                );
+            }
+            Ok(false) => {}
+            Err(e) => self
+                .stats
+                .error("malformed_camera_info", "camera_info refused", &e),
+        }
+    }
+
+    /// Tracks the newest of the images already received, `first` and whatever `more` still
+    /// yields: the rest (the CPU did not keep up) are skipped and counted, so the pose latency
+    /// is one frame's tracking, not a queue's. Taking them is cheap (no decoding), and they
+    /// still count for the gap counter, so skipped is not reported as missed.
+    fn images(
+        &mut self,
+        first: ReadResult<(CameraImage, MessageInfo)>,
+        mut more: impl FnMut() -> Option<ReadResult<(CameraImage, MessageInfo)>>,
+    ) -> Option<TrackedInput> {
+        let topic = self.config.image_transport.topic().name;
+        let mut newest: Option<(CameraImage, MessageInfo)> = None;
+        let mut next = Some(first);
+        while let Some(r) = next.take() {
+            if let Some((img, info)) = accept(&mut self.stats, "malformed_images", topic, r) {
+                self.stats.add("images", 1);
+                self.newest_stamp = img.header().stamp;
+                self.image_gaps
+                    .observe(info.publisher_gid().to_bytes16(), info.sequence_number());
+                // A bad image is counted as bad, skipped or not; only a good one can be the
+                // newest to track.
+                if let Err(e) = img.check() {
+                    self.stats
+                        .error("malformed_images", "malformed image dropped", &e);
+                } else if newest.replace((img, info)).is_some() {
+                    self.stats.add("images_skipped_overload", 1);
+                }
+            }
+            next = more();
+        }
+        let (img, info) = newest?;
+        let color = match img.decode() {
+            Ok(c) => c,
+            Err(e) => {
+                self.stats
+                    .error("malformed_images", "malformed image dropped", &e);
+                return None;
+            }
+        };
+        // How old the image is when tracking starts: with the newest taken, at most about a
+        // frame period plus what the last frame took.
+        if let Some(t) = info.source_timestamp() {
+            self.stats.latency("image_age", wall_ms_since(t));
+        }
+        let start = std::time::Instant::now();
+        match self.core.image(stamp_ns(&img.header().stamp), &color) {
+            Ok(outcome) => {
+                let ms = start.elapsed().as_secs_f64() * 1e3;
+                self.stats.latency("track", ms);
+                self.load.tracked(ms);
+                Some(TrackedInput {
+                    outcome,
+                    header: img.header().clone(),
+                    latency_ms: info.source_timestamp().map_or(f64::NAN, wall_ms_since),
+                    depth: None,
+                })
+            }
+            Err(e) => {
+                self.stats.error("errors", "tracking error", &e);
+                None
+            }
+        }
+    }
+
+    fn depth(&mut self, r: ReadResult<(msgs::PseudoRgbd, MessageInfo)>) -> Option<TrackedInput> {
+        let (m, info) = accept(&mut self.stats, "malformed_depth", topics::DEPTH.name, r)?;
+        self.stats.add("depth_frames", 1);
+        if let Some(t) = self.request_sent.take() {
+            // Smoothed over a few requests: one slow frame is not a slow CPU.
+            let ms = t.elapsed().as_secs_f64() * 1e3;
+            self.stats.latency("depth_wait", ms);
+            self.depth_wait_ms = Some(self.depth_wait_ms.map_or(ms, |m| 0.7 * m + 0.3 * ms));
+        }
+        let decoded = rgb_from_image(&m.color, "/edam/depth color")
+            .and_then(|c| depth_from_image(&m.depth, "/edam/depth depth").map(|d| (c, d)));
+        let (color, depth) = match decoded {
+            Ok(d) => d,
+            Err(e) => {
+                self.stats
+                    .error("malformed_depth", "malformed /edam/depth dropped", &e);
+                return None;
+            }
+        };
+        // Before anchoring, the depth's own camera_info will do when /endoscope/camera_info
+        // has not come yet.
+        if !self.core.anchored()
+            && let Ok(camera) = camera_from_info(&m.camera_info)
+            && self.core.set_camera(camera).unwrap_or(false)
+        {
+            self.stats.set("map_epoch", self.core.map_epoch());
+            tracing::info!(
+                "camera {}x{} fx {:.1} (from /edam/depth): tracking (map epoch {})",
+                camera.width,
+                camera.height,
+                camera.fx,
+                self.core.map_epoch()
+            );
+        }
+        let start = std::time::Instant::now();
+        match self.core.rgbd(stamp_ns(&m.header.stamp), &color, &depth) {
+            Ok(outcome) => {
+                let ms = start.elapsed().as_secs_f64() * 1e3;
+                self.stats.latency("track", ms);
+                // Apart too: a frame with depth (tracked with it, or made a keyframe) costs
+                // more, and delays the next image by as much.
+                self.stats.latency("depth_frame", ms);
+                self.load.tracked(ms);
+                Some(TrackedInput {
+                    outcome,
+                    header: m.header.clone(),
+                    latency_ms: info.source_timestamp().map_or(f64::NAN, wall_ms_since),
+                    depth: Some(m),
+                })
+            }
+            Err(e) => {
+                self.stats.error("errors", "tracking error", &e);
+                None
+            }
+        }
+    }
+
+    /// Adopts a correction from the graph worker and sends the keyframe poses it moved.
+    fn correction(&mut self, result: WorkerResult) {
+        let stats = &mut self.stats;
+        self.jobs_in_flight = self.jobs_in_flight.saturating_sub(1);
+        stats.add("graph_jobs_done", 1);
+        stats.latency("graph_job", result.job_ms);
+        if result.reduced {
+            stats.add("graph_jobs_reduced", 1);
+        }
+        self.backlog_max = self.backlog_max.max(result.backlog);
+        stats.set("graph_backlog_max", self.backlog_max);
+        let update = result.correction.update;
+        let totals = result.correction.totals;
+        let start = std::time::Instant::now();
+        let Some(u) = self.core.adopt(result) else {
+            stats.add("graph_corrections_stale", 1);
+            return;
+        };
+        stats.latency("graph_adopt", start.elapsed().as_secs_f64() * 1e3);
+        stats.set("graph_window_edges", totals.window_edges);
+        stats.set("graph_loop_edges", totals.loop_edges);
+        stats.set("graph_fallback_edges", totals.fallback_edges);
+        stats.latency("graph_correction_mm", update.correction_m * 1e3);
+        if u.poses.is_empty() {
+            return;
+        }
+        stats.add("keyframe_pose_updates", 1);
+        stats.add("keyframe_poses_sent", u.poses.len() as u64);
+        if self.out.keyframe_poses.listened(&self.rt.node) {
+            let m = keyframe_poses_msg(&self.config, self.newest_stamp, &u);
+            self.out.keyframe_poses.send(m);
+        } else {
+            stats.add("keyframe_pose_updates_unsent_no_subscriber", 1);
+        }
+    }
+
+    /// Answers `/edam/reset_tracker` requests.
+    fn services(&mut self) {
+        while let Ok(Some((id, _req))) = self.out.reset.receive_request() {
+            self.core.reset();
+            self.stats.add("resets", 1);
+            self.stats.set("map_epoch", self.core.map_epoch());
+            self.path.poses.clear();
+            self.path_changed = true;
+            tracing::warn!("reset requested: new map epoch {}", self.core.map_epoch());
+            let resp = msgs::ResetTrackerResponse {
+                success: true,
+                message: format!("tracker reset; map epoch {}", self.core.map_epoch()),
+                map_epoch: self.core.map_epoch(),
+            };
+            if let Err(e) = self.out.reset.send_response(id, resp) {
+                tracing::warn!("cannot answer /edam/reset_tracker: {e:?}");
+            }
+        }
+    }
+
+    fn publish_path(&mut self) {
+        // Only for a listener (topics::has_subscribers): a 2000-pose path twice a second to
+        // nobody grew the tracker by 300 MB in 10 minutes. The flag stays set, so a viewer
+        // that joins gets the path at the next tick.
+        if self.path_changed && self.out.path.listened(&self.rt.node) {
+            self.path.header.stamp = self
+                .path
+                .poses
+                .last()
+                .map(|p| p.header.stamp)
+                .unwrap_or_default();
+            self.out.path.send(self.path.clone());
+            self.path_changed = false;
+        }
+    }
+
+    fn status_tick(&mut self) {
+        let now_s = self.rt.uptime_s();
+        let stats = &mut self.stats;
+        stats.update_rates(now_s);
+        let missed = self.image_gaps.missing;
+        stats.add(
+            "images_missed",
+            missed.saturating_sub(stats.count("images_missed")),
+        );
+        let report = self.load.close(
+            now_s - self.load_since_s,
+            stats.count("images"),
+            stats.count("images_skipped_overload"),
+            &self.config,
+        );
+        self.load_since_s = now_s;
+        stats.set("busy_fraction", format!("{:.2}", report.busy_fraction));
+        stats.set("overloaded", report.overloaded);
+        let (level, message) = &self.frame_status;
+        match report.reason() {
+            Some(why) => {
+                stats.add("overloaded_periods", 1);
+                if !self.last_overloaded {
+                    // Each onset, rate-limited: load can come and go every period.
+                    stats.error("overload_onsets", "tracker", &why);
+                }
+                stats.status((*level).max(LEVEL_WARN), format!("{message}; {why}"));
+            }
+            None => stats.status(*level, message.clone()),
+        }
+        self.last_overloaded = report.overloaded;
+        if let Some(t) = self.trajectory.as_mut()
+            && let Err(e) = t.flush()
+        {
+            tracing::warn!("{e}");
+        }
+        self.out.status.publish(&self.rt, &self.stats);
+        tracing::debug!("{}", self.stats.summary());
+    }
+
+    /// Hands the core's pending keyframe-graph job to the worker.
+    fn feed_graph(&mut self) {
+        let Some(w) = self.worker.as_ref() else {
+            return;
+        };
+        let Some(mut job) = self.core.take_graph_job() else {
+            return;
+        };
+        let reduce_ms = self.config.graph_reduce_above_depth_wait_ms;
+        job.reduced = reduce_ms > 0.0 && self.depth_wait_ms.is_some_and(|ms| ms > reduce_ms);
+        if w.send(job) {
+            self.jobs_in_flight += 1;
+            self.stats.add("graph_jobs", 1);
+            self.stats.set("graph_jobs_in_flight", self.jobs_in_flight);
+        } else {
+            self.stats.add("graph_worker_gone", 1);
+        }
+    }
+
+    /// Asks for depth while the core wants a keyframe (see `request_sent`).
+    fn request_depth(&mut self) {
+        if !self.core.wants_depth() {
+            self.request_sent = None;
+        } else if self
+            .request_sent
+            .is_none_or(|t| t.elapsed() >= DEPTH_REQUEST_TIMEOUT)
+        {
+            let request = Header {
+                stamp: self.newest_stamp,
+                frame_id: self.config.camera_frame.clone(),
+            };
+            if self.out.depth_wanted.send(request) {
+                self.stats.add("depth_requests", 1);
+            }
+            self.request_sent = Some(std::time::Instant::now());
+        }
+    }
+
+    /// Publishes what tracking a frame gave: its pose (on `/edam/pose`, `/tf`, the path and
+    /// the trajectory file) and the keyframe it made.
+    fn publish_outcome(&mut self, t: TrackedInput) {
+        match t.outcome {
+            Outcome::Dropped(reason) => self.stats.add(reason.counter(), 1),
             Outcome::Promoted {
-                stamp_ns: s,
+                stamp_ns,
                 world_from_camera,
                 keyframe_id,
                 reanchored,
                 interpolated,
                 transferred_to_ns,
             } => {
+                let stats = &mut self.stats;
                 stats.add("keyframes", 1);
                 stats.add("keyframes_from_late_depth", 1);
                 if interpolated {
@@ -1488,147 +1678,163 @@ async fn run_async(
                 // How far behind the newest tracked image the depth's own frame is (what
                 // `transfer_late_depth_min_age_s` is compared with): the baseline a late
                 // keyframe would leave, which the depth node's wait alone does not show.
-                if let Some(newest) = core.newest_stamp_ns() {
-                    stats.latency("late_depth_age", (newest - s) as f64 * 1e-6);
+                if let Some(newest) = self.core.newest_stamp_ns() {
+                    stats.latency("late_depth_age", (newest - stamp_ns) as f64 * 1e-6);
                 }
                 if reanchored {
                     stats.add("reanchors", 1);
                     tracing::warn!(
                         "tracking lost: re-anchored on the depth of {:.3} s",
-                        s as f64 * 1e-9
+                        stamp_ns as f64 * 1e-9
                     );
                 }
-                if let Some(m) = depth_msg {
+                if let Some(m) = t.depth {
                     let status = if reanchored {
                         msgs::Keyframe::STATUS_REANCHORED
                     } else {
                         msgs::Keyframe::STATUS_OK
                     };
-                    let kf = keyframe_msg(
-                        &config,
-                        &core,
-                        s,
-                        &world_from_camera,
-                        keyframe_id,
-                        m,
-                        status,
-                    );
-                    send_keyframe(&keyframe_pub, &rt, &mut stats, kf);
+                    self.send_keyframe(stamp_ns, &world_from_camera, keyframe_id, m, status);
                 }
             }
-            Outcome::Tracked(t) => {
-                let r = &t.result;
-                let status_counter = match (t.anchored, r.status) {
-                    (false, _) => "initialising",
-                    (true, TrackingStatus::Ok) => "ok",
-                    (true, TrackingStatus::Degraded) => "degraded",
-                    (true, TrackingStatus::Lost) => "lost",
-                };
-                stats.add(status_counter, 1);
-                if r.reanchored {
-                    tracing::warn!(
-                        "tracking lost at {:.3} s: re-anchored the keyframe there",
-                        r.timestamp_s
-                    );
-                }
-                let (level, message) = match status_counter {
-                    "initialising" => (
-                        LEVEL_WARN,
-                        format!(
-                            "initialising: waiting for depth (map epoch {})",
-                            core.map_epoch()
-                        ),
-                    ),
-                    "lost" => (LEVEL_ERROR, "tracking lost".to_string()),
-                    "degraded" => (LEVEL_WARN, "tracking degraded".to_string()),
-                    _ => (LEVEL_OK, "tracking".to_string()),
-                };
-                frame_status = (level, message);
-                if t.anchored && r.status != TrackingStatus::Lost {
-                    let frame_id = if header.frame_id.is_empty() {
-                        config.camera_frame.clone()
-                    } else {
-                        header.frame_id.clone()
-                    };
-                    let pose_stamped = msgs::PoseStamped {
-                        header: Header {
-                            stamp: time_from_ns(t.stamp_ns),
-                            frame_id: config.map_frame.clone(),
-                        },
-                        pose: pose_msg(&r.world_from_camera),
-                    };
-                    if let Err(e) = publish(&pose_pub, &topics::POSE, pose_stamped.clone()) {
-                        tracing::warn!("{e}");
-                    }
-                    stats.latency("image_to_pose", latency_ms);
-                    if config.publish_tf && topics::has_subscribers(&tf_pub, &rt.node) {
-                        let tf = tf_message(&pose_stamped, &frame_id);
-                        if let Err(e) = publish(&tf_pub, &topics::TF, tf) {
-                            tracing::warn!("{e}");
-                        }
-                    }
-                    if path.poses.len() == config.path_max_poses.max(1) {
-                        path.poses.remove(0);
-                    }
-                    path.poses.push(pose_stamped);
-                    path_changed = true;
-                    if let Some(traj) = trajectory.as_mut()
-                        && let Err(e) = traj.append(&TimedPose {
-                            timestamp_s: r.timestamp_s,
-                            world_from_camera: r.world_from_camera,
-                        })
-                    {
-                        tracing::warn!("{e}");
-                    }
-                }
-                if let (Some(id), Some(m)) = (t.keyframe_id, depth_msg) {
-                    stats.add("keyframes", 1);
-                    let status = if r.reanchored {
-                        msgs::Keyframe::STATUS_REANCHORED
-                    } else if r.status == TrackingStatus::Degraded {
-                        msgs::Keyframe::STATUS_DEGRADED
-                    } else {
-                        msgs::Keyframe::STATUS_OK
-                    };
-                    let kf = keyframe_msg(
-                        &config,
-                        &core,
-                        t.stamp_ns,
-                        &r.world_from_camera,
-                        id,
-                        m,
-                        status,
-                    );
-                    send_keyframe(&keyframe_pub, &rt, &mut stats, kf);
-                }
+            Outcome::Tracked(tracked) => {
+                self.publish_tracked(&tracked, &t.header, t.latency_ms, t.depth)
             }
         }
-        // After the pose is out, so that a carried keyframe's depth transfer and keyframe
-        // build are not in that pose's latency (the next image waits for them instead).
+    }
+
+    fn publish_tracked(
+        &mut self,
+        t: &Tracked,
+        header: &Header,
+        latency_ms: f64,
+        depth: Option<msgs::PseudoRgbd>,
+    ) {
+        let r = &t.result;
+        let (counter, level, message) = match (t.anchored, r.status) {
+            (false, _) => (
+                "initialising",
+                LEVEL_WARN,
+                format!(
+                    "initialising: waiting for depth (map epoch {})",
+                    self.core.map_epoch()
+                ),
+            ),
+            (true, TrackingStatus::Ok) => ("ok", LEVEL_OK, "tracking".to_string()),
+            (true, TrackingStatus::Degraded) => {
+                ("degraded", LEVEL_WARN, "tracking degraded".to_string())
+            }
+            (true, TrackingStatus::Lost) => ("lost", LEVEL_ERROR, "tracking lost".to_string()),
+        };
+        self.stats.add(counter, 1);
+        self.frame_status = (level, message);
+        if r.reanchored {
+            tracing::warn!(
+                "tracking lost at {:.3} s: re-anchored the keyframe there",
+                r.timestamp_s
+            );
+        }
+        if t.anchored && r.status != TrackingStatus::Lost {
+            self.publish_pose(t, header, latency_ms);
+        }
+        if let (Some(id), Some(m)) = (t.keyframe_id, depth) {
+            self.stats.add("keyframes", 1);
+            let status = if r.reanchored {
+                msgs::Keyframe::STATUS_REANCHORED
+            } else if r.status == TrackingStatus::Degraded {
+                msgs::Keyframe::STATUS_DEGRADED
+            } else {
+                msgs::Keyframe::STATUS_OK
+            };
+            self.send_keyframe(t.stamp_ns, &r.world_from_camera, id, m, status);
+        }
+    }
+
+    fn publish_pose(&mut self, t: &Tracked, header: &Header, latency_ms: f64) {
+        let r = &t.result;
+        let pose_stamped = msgs::PoseStamped {
+            header: Header {
+                stamp: time_from_ns(t.stamp_ns),
+                frame_id: self.config.map_frame.clone(),
+            },
+            pose: pose_msg(&r.world_from_camera),
+        };
+        self.out.pose.send(pose_stamped.clone());
+        self.stats.latency("image_to_pose", latency_ms);
+        if self.config.publish_tf && self.out.tf.listened(&self.rt.node) {
+            let child = if header.frame_id.is_empty() {
+                &self.config.camera_frame
+            } else {
+                &header.frame_id
+            };
+            self.out.tf.send(tf_message(&pose_stamped, child));
+        }
+        if self.path.poses.len() == self.config.path_max_poses.max(1) {
+            self.path.poses.remove(0);
+        }
+        self.path.poses.push(pose_stamped);
+        self.path_changed = true;
+        if let Some(traj) = self.trajectory.as_mut()
+            && let Err(e) = traj.append(&TimedPose {
+                timestamp_s: r.timestamp_s,
+                world_from_camera: r.world_from_camera,
+            })
+        {
+            tracing::warn!("{e}");
+        }
+    }
+
+    /// Publishes a keyframe when the fusion node listens; counts it unsent otherwise
+    /// (volatile topic: nothing a subscriber could see is lost; see topics::has_subscribers).
+    fn send_keyframe(
+        &mut self,
+        stamp_ns: i64,
+        pose: &Pose,
+        keyframe_id: u32,
+        frame: msgs::PseudoRgbd,
+        status: u8,
+    ) {
+        if !self.out.keyframe.listened(&self.rt.node) {
+            self.stats.add("keyframes_unsent_no_subscriber", 1);
+            return;
+        }
+        let kf = keyframe_msg(
+            &self.config,
+            &self.core,
+            stamp_ns,
+            pose,
+            keyframe_id,
+            frame,
+            status,
+        );
+        self.out.keyframe.send(kf);
+    }
+
+    /// After the pose is out, so that a carried keyframe's depth transfer and keyframe build
+    /// are not in that pose's latency (the next image waits for them instead).
+    fn carry_keyframe_depth(&mut self) {
         let start = std::time::Instant::now();
-        match core.carry_keyframe_depth() {
+        match self.core.carry_keyframe_depth() {
             Ok(true) => {
                 let ms = start.elapsed().as_secs_f64() * 1e3;
-                stats.add("keyframes_carried", 1);
-                stats.latency("carry", ms);
-                load.tracked(ms);
+                self.stats.add("keyframes_carried", 1);
+                self.stats.latency("carry", ms);
+                self.load.tracked(ms);
             }
             Ok(false) => {}
-            Err(e) => stats.error("errors", "tracking error", &e),
+            Err(e) => self.stats.error("errors", "tracking error", &e),
         }
     }
-    if let Some(mut t) = trajectory {
-        t.flush()?;
-        tracing::info!("trajectory written to {}", config.trajectory_out);
+
+    /// The trajectory file flushed, the last status sent.
+    fn finish(mut self) -> Result<(), RosError> {
+        if let Some(mut t) = self.trajectory.take() {
+            t.flush()?;
+            tracing::info!("trajectory written to {}", self.config.trajectory_out);
+        }
+        self.out.status.stopped(&self.rt, &mut self.stats);
+        Ok(())
     }
-    stats.status(LEVEL_WARN, "stopped");
-    let _ = publish(
-        &status_pub,
-        &topics::STATUS,
-        stats.to_message(rt.header(&config.map_frame)),
-    );
-    tracing::info!("{}", stats.summary());
-    Ok(())
 }
 
 fn tf_message(pose: &msgs::PoseStamped, child: &str) -> msgs::TfMessage {
@@ -1645,21 +1851,6 @@ fn tf_message(pose: &msgs::PoseStamped, child: &str) -> msgs::TfMessage {
                 rotation: pose.pose.orientation,
             },
         }],
-    }
-}
-
-/// Publishes a keyframe when the fusion node listens; counts it unsent otherwise (volatile
-/// topic: nothing a subscriber could see is lost; see topics::has_subscribers).
-fn send_keyframe(
-    keyframe_pub: &ros2_client::Publisher<msgs::Keyframe>,
-    rt: &NodeRuntime,
-    stats: &mut NodeStats,
-    kf: msgs::Keyframe,
-) {
-    if !topics::has_subscribers(keyframe_pub, &rt.node) {
-        stats.add("keyframes_unsent_no_subscriber", 1);
-    } else if let Err(e) = publish(keyframe_pub, &topics::KEYFRAME, kf) {
-        tracing::warn!("{e}");
     }
 }
 
