@@ -7,7 +7,8 @@
 #   e.g. tools/bench_ab.sh /tmp/edam-old target/release/edam 6 out/ab -- \
 #        --dataset ../shared/data/hamlyn/rectified01 --depth network --bounce --duration-s 20
 #
-# Each run isolates itself in a loopback-only network namespace (bench pipeline does).
+# Needs /usr/bin/time (Debian package `time`). Each run isolates itself in a loopback-only
+# network namespace (bench pipeline does).
 set -euo pipefail
 before=${1:?BEFORE_BIN}
 after=${2:?AFTER_BIN}
@@ -20,7 +21,10 @@ for i in $(seq 1 "$pairs"); do
   if (( i % 2 )); then order="before after"; else order="after before"; fi
   for side in $order; do
     bin=$before; [ "$side" = after ] && bin=$after
-    "$bin" bench pipeline --json --out "$out/run_${side}_$i" "$@" > "$out/${side}_$i.json" 2> "$out/${side}_$i.log"
+    # CPU seconds of the whole run (bench, replay and the nodes it waits for): a build that
+    # burns more CPU for the same work shows here even when the pose figures are noisy.
+    /usr/bin/time -f '%U %S' -o "$out/${side}_$i.cpu" \
+      "$bin" bench pipeline --json --out "$out/run_${side}_$i" "$@" > "$out/${side}_$i.json" 2> "$out/${side}_$i.log"
     echo "pair $i: $side done"
   done
 done
@@ -36,6 +40,8 @@ for side in ["before", "after"]:
     vals = {k: [r[k] for r in rs] for k in keys}
     vals["track_ms_p50"] = [track(r, "track_ms_p50") for r in rs]
     vals["lost"] = [track(r, "lost") for r in rs]
+    cpu = [open(f"{out}/{side}_{i}.cpu").read().split()[-2:] for i in range(1, pairs + 1)]
+    vals["cpu_s"] = [float(u) + float(s) for u, s in cpu]
     rows[side] = vals
 print("| | " + " | ".join(rows["before"]) + " |")
 print("|---" * (len(rows["before"]) + 1) + "|")
