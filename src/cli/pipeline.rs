@@ -53,6 +53,11 @@ pub struct PipelineArgs {
     /// Share of image messages not sent.
     #[arg(long, default_value_t = 0.0)]
     pub drop_fraction: f64,
+    /// Bursts `FACTOR,ON_S,EVERY_S`: for ON_S seconds out of every EVERY_S, images come
+    /// FACTOR times as often (`3,2,6`: 90 Hz for 2 s in every 6 at 30 Hz); the report splits
+    /// the latency and the pose share into inside and outside the bursts.
+    #[arg(long, value_parser = super::ros::parse_burst)]
+    pub burst: Option<edam::ros::replay::Burst>,
     /// Output folder.
     #[arg(long, default_value = "out/pipeline")]
     pub out: PathBuf,
@@ -317,6 +322,16 @@ pub struct PipelineReport {
     pub image_to_pose_ms_p50: f64,
     /// Same, 99th percentile.
     pub image_to_pose_ms_p99: f64,
+    /// The bursts asked for (`--burst`).
+    pub burst: Option<edam::ros::replay::Burst>,
+    /// Images published during bursts.
+    pub burst_images: usize,
+    /// Poses received per image published, for the images of bursts only (NaN: none).
+    pub pose_ratio_in_bursts: f64,
+    /// Image-to-pose latency p99 of the images published during bursts, ms.
+    pub image_to_pose_ms_p99_in_bursts: f64,
+    /// Same, for the images published between bursts.
+    pub image_to_pose_ms_p99_between_bursts: f64,
     /// Keyframe-to-chunk latency from the fusion node's status, ms.
     pub keyframe_to_chunk_ms_p50: Option<f64>,
     /// Same, 99th percentile.
@@ -570,6 +585,7 @@ pub fn run_pipeline(args: &PipelineArgs) -> anyhow::Result<PipelineReport> {
             duration_s: args.duration_s,
             with_depth: true,
             drop_fraction: args.drop_fraction,
+            burst: args.burst,
             wait_for_subscribers: 2,
             wait_timeout_s: 60.0,
             ..ReplayOptions::default()
@@ -607,14 +623,23 @@ pub fn run_pipeline(args: &PipelineArgs) -> anyhow::Result<PipelineReport> {
             .iter()
             .map(|(w, t)| ((t.sec, t.nanosec), *w))
             .collect();
-        let mut lat: Vec<f64> = report
+        // Latency per pose, with whether its image was played in a burst (stamps are play
+        // time with a camera rate).
+        let in_burst = |t: &edam::msgs::Time| {
+            args.burst
+                .is_some_and(|b| b.active(t.sec as f64 + t.nanosec as f64 * 1e-9))
+        };
+        let timed: Vec<(f64, bool)> = report
             .poses
             .iter()
             .filter_map(|(t, recv, _)| {
                 sent.get(&(t.sec, t.nanosec))
-                    .map(|w| (recv - w) as f64 * 1e-6)
+                    .map(|w| ((recv - w) as f64 * 1e-6, in_burst(t)))
             })
             .collect();
+        let mut lat: Vec<f64> = timed.iter().map(|(l, _)| *l).collect();
+        let mut lat_in: Vec<f64> = timed.iter().filter(|(_, b)| *b).map(|(l, _)| *l).collect();
+        let mut lat_out: Vec<f64> = timed.iter().filter(|(_, b)| !*b).map(|(l, _)| *l).collect();
         write_timeline(out, &samples, &report)?;
         let memory_mb = samples
             .into_iter()
@@ -677,6 +702,15 @@ pub fn run_pipeline(args: &PipelineArgs) -> anyhow::Result<PipelineReport> {
             pose_rate_hz: report.poses.len() as f64 / replay.elapsed_s.max(1e-9),
             image_to_pose_ms_p50: quantile(&mut lat, 0.5),
             image_to_pose_ms_p99: quantile(&mut lat, 0.99),
+            burst: args.burst,
+            burst_images: replay.burst_images,
+            pose_ratio_in_bursts: if replay.burst_images > 0 {
+                lat_in.len() as f64 / replay.burst_images as f64
+            } else {
+                f64::NAN
+            },
+            image_to_pose_ms_p99_in_bursts: quantile(&mut lat_in, 0.99),
+            image_to_pose_ms_p99_between_bursts: quantile(&mut lat_out, 0.99),
             keyframe_to_chunk_ms_p50: report.status_value("fusion", "keyframe_to_chunk_ms_p50"),
             keyframe_to_chunk_ms_p99: report.status_value("fusion", "keyframe_to_chunk_ms_p99"),
             chunk_messages: report.chunk_messages,
@@ -737,6 +771,18 @@ pub fn table(r: &PipelineReport) -> String {
         r.chunks,
         r.triangles,
     );
+    if let Some(b) = r.burst {
+        s.push_str(&format!(
+            "| bursts ({}x for {} s in every {} s): images / poses per image / image-to-pose p99 in, between | {} / {:.1} % / {:.1}, {:.1} ms |\n",
+            b.factor,
+            b.on_s,
+            b.every_s,
+            r.burst_images,
+            r.pose_ratio_in_bursts * 100.0,
+            r.image_to_pose_ms_p99_in_bursts,
+            r.image_to_pose_ms_p99_between_bursts,
+        ));
+    }
     if let Some(d) = r.status.get("edam/depth") {
         s.push_str(&format!(
             "| depth node: published / skipped while busy / not requested | {} / {} / {} |\n",

@@ -198,6 +198,10 @@ pub struct ReplayArgs {
     /// Every N frames, also publish malformed messages on every input topic.
     #[arg(long, default_value_t = 0)]
     pub inject_faults_every: usize,
+    /// Bursts `FACTOR,ON_S,EVERY_S`: for ON_S seconds out of every EVERY_S, images come
+    /// FACTOR times as often (e.g. `3,2,6`; needs --fps or --bounce).
+    #[arg(long, value_parser = parse_burst)]
+    pub burst: Option<edam::ros::replay::Burst>,
     /// At most this many frames.
     #[arg(long)]
     pub max_frames: Option<usize>,
@@ -228,6 +232,27 @@ pub struct ReplayArgs {
     pub net: NetArgs,
 }
 
+/// `FACTOR,ON_S,EVERY_S` as a [`edam::ros::replay::Burst`] (for `--burst`).
+pub fn parse_burst(s: &str) -> Result<edam::ros::replay::Burst, String> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|x| x.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|e| format!("{s:?}: expected FACTOR,ON_S,EVERY_S (three numbers): {e}"))?;
+    let [factor, on_s, every_s] = v[..] else {
+        return Err(format!(
+            "{s:?}: expected FACTOR,ON_S,EVERY_S (three numbers)"
+        ));
+    };
+    let b = edam::ros::replay::Burst {
+        factor,
+        on_s,
+        every_s,
+    };
+    b.validate().map_err(|e| e.to_string())?;
+    Ok(b)
+}
+
 /// Plays a dataset or a bag.
 pub fn run_replay(args: ReplayArgs) -> anyhow::Result<()> {
     anyhow::ensure!(
@@ -249,6 +274,10 @@ pub fn run_replay(args: ReplayArgs) -> anyhow::Result<()> {
         anyhow::ensure!(
             args.compressed.is_none(),
             "--compressed: a bag is played as recorded (record the /compressed topic, or play a dataset folder with --compressed)"
+        );
+        anyhow::ensure!(
+            args.burst.is_none(),
+            "--burst: a bag is played at its recorded rate (--rate); bursts need a dataset folder"
         );
         let counts = edam::ros::bag::replay_bag(
             &args.source,
@@ -292,6 +321,7 @@ pub fn run_replay(args: ReplayArgs) -> anyhow::Result<()> {
         drop_fraction: args.drop_fraction,
         seed: args.seed,
         inject_faults_every: args.inject_faults_every,
+        burst: args.burst,
         max_frames: args.max_frames,
         wait_for_subscribers: args.wait_for_subscribers,
         compressed: args.compressed,

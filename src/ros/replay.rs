@@ -60,6 +60,58 @@ pub struct ReplayOptions {
     /// with this baseline (metres) in `P[3]`: a stereo scope, for the depth node's `stereo`
     /// source. Every frame must have its right view.
     pub stereo_baseline_m: Option<f64>,
+    /// Bursts of images faster than the camera's rate (a driver flushing a backlog, a link
+    /// that delivers in clumps): frames come this much more often for part of the time. Needs
+    /// a play-position clock (`fps` > 0 or `bounce`); the stamps follow the bursts.
+    pub burst: Option<Burst>,
+}
+
+/// Bursts of frames: for `on_s` seconds out of every `every_s`, frames come `factor` times
+/// as often as the camera's rate (the first burst starts `every_s - on_s` into the play, so
+/// a run has settled before it).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Burst {
+    /// Rate during a burst over the nominal rate (> 1).
+    pub factor: f64,
+    /// Seconds each burst lasts.
+    pub on_s: f64,
+    /// Seconds from one burst's start to the next (> `on_s`).
+    pub every_s: f64,
+}
+
+impl Burst {
+    /// Whether play time `t_s` (seconds since the first frame) falls in a burst.
+    pub fn active(&self, t_s: f64) -> bool {
+        let phase = t_s.rem_euclid(self.every_s);
+        phase >= self.every_s - self.on_s
+    }
+
+    /// Checks the three numbers, naming the one that is wrong.
+    pub fn validate(&self) -> Result<(), RosError> {
+        let bad = |name: &str, message: String| {
+            Err(RosError::Param {
+                node: "replay".into(),
+                name: format!("burst {name}"),
+                message,
+            })
+        };
+        if !(self.factor.is_finite() && self.factor > 1.0) {
+            return bad("factor", format!("{}: expected a number > 1", self.factor));
+        }
+        if !(self.on_s.is_finite() && self.on_s > 0.0) {
+            return bad("length", format!("{} s: expected > 0", self.on_s));
+        }
+        if !(self.every_s.is_finite() && self.every_s > self.on_s) {
+            return bad(
+                "period",
+                format!(
+                    "{} s: expected more than the burst length, {} s",
+                    self.every_s, self.on_s
+                ),
+            );
+        }
+        Ok(())
+    }
 }
 
 impl Default for ReplayOptions {
@@ -82,6 +134,7 @@ impl Default for ReplayOptions {
             compressed: None,
             jpeg_quality: crate::msgs::compressed::DEFAULT_JPEG_QUALITY,
             stereo_baseline_m: None,
+            burst: None,
         }
     }
 }
@@ -103,6 +156,8 @@ pub struct ReplayReport {
     pub faults: usize,
     /// Frames published later than their schedule by more than one frame period.
     pub late_frames: usize,
+    /// Images published during bursts (`ReplayOptions::burst`).
+    pub burst_images: usize,
     /// Seconds of playing.
     pub elapsed_s: f64,
     /// Publish time (wall clock, ns since the epoch) and stamp of every published image, for
@@ -159,6 +214,16 @@ pub fn replay_dataset(
             expected: "at least one frame".into(),
         }));
     }
+    if let Some(b) = &options.burst {
+        b.validate()?;
+        if !(options.bounce || options.fps > 0.0) || options.fast {
+            return Err(RosError::Param {
+                node: "replay".into(),
+                name: "burst".into(),
+                message: "bursts need a camera rate (fps > 0 or bounce) and real-time play".into(),
+            });
+        }
+    }
     let mut rt = NodeRuntime::start("replay", ros2_client::NodeOptions::new(), net, false)?;
     if let Some(b) = options.stereo_baseline_m {
         if !(b.is_finite() && b > 0.0) {
@@ -212,12 +277,18 @@ pub fn replay_dataset(
     let rx = prefetch(seq.clone(), total, options);
     let start = Instant::now();
     let mut report = ReplayReport::default();
+    // Play time of the next frame on the play-position clock: one period per frame, or a
+    // burst's shorter one.
+    let mut next_t_s = 0.0;
     for (k, item) in rx.iter().enumerate() {
         let (frame, lap, compressed) = item?;
         // Stamps keep increasing over laps; a bounced lap plays the frames in reverse, so its
         // stamps come from the play position, not the file.
+        let in_burst = options.burst.is_some_and(|b| b.active(next_t_s));
         let t_s = if options.bounce || options.fps > 0.0 {
-            k as f64 * period_s
+            let t = next_t_s;
+            next_t_s += frame_interval_s(t, period_s, options.burst);
+            t
         } else {
             frame.timestamp_s - seq.frames[0].timestamp_s + lap as f64 * span_s
         };
@@ -282,6 +353,7 @@ pub fn replay_dataset(
                 )?,
             }
             report.images += 1;
+            report.burst_images += usize::from(in_burst);
             report
                 .published
                 .push((super::runtime::wall_now_ns(), stamp));
@@ -297,6 +369,15 @@ pub fn replay_dataset(
     // Give best-effort readers a moment before the participant goes away.
     std::thread::sleep(Duration::from_millis(200));
     Ok(report)
+}
+
+/// Seconds from a frame played at `t_s` to the next: the camera's period, or a burst's
+/// shorter one.
+fn frame_interval_s(t_s: f64, period_s: f64, burst: Option<Burst>) -> f64 {
+    match burst {
+        Some(b) if b.active(t_s) => period_s / b.factor,
+        _ => period_s,
+    }
 }
 
 fn nominal_period(seq: &Sequence) -> f64 {
@@ -541,5 +622,42 @@ mod tests {
         let dropped = (0..10_000).filter(|&i| unit_random(7, i) < 0.2).count();
         assert!((1800..2200).contains(&dropped), "{dropped}");
         assert_eq!(unit_random(7, 3), unit_random(7, 3));
+    }
+
+    #[test]
+    fn bursts_play_faster_for_their_share_of_the_time() {
+        let b = Burst {
+            factor: 3.0,
+            on_s: 2.0,
+            every_s: 6.0,
+        };
+        b.validate().expect("valid");
+        assert!(!b.active(0.0) && !b.active(3.99) && b.active(4.0) && b.active(5.99));
+        assert!(!b.active(6.0) && b.active(10.5));
+        // 12 s at 30 Hz: 4 s plain (120 frames) and 2 s at 90 Hz (180), twice; a burst
+        // starts with the first frame due in it, up to one plain period late.
+        let (mut t, mut plain, mut fast) = (0.0, 0, 0);
+        while t < 12.0 - 1e-9 {
+            if b.active(t) {
+                fast += 1
+            } else {
+                plain += 1
+            }
+            t += frame_interval_s(t, 1.0 / 30.0, Some(b));
+        }
+        assert!((239..=243).contains(&plain), "{plain}");
+        assert!((354..=362).contains(&fast), "{fast}");
+        for bad in [
+            Burst { factor: 1.0, ..b },
+            Burst { on_s: 0.0, ..b },
+            Burst { every_s: 2.0, ..b },
+            Burst {
+                factor: f64::NAN,
+                ..b
+            },
+        ] {
+            let e = bad.validate().expect_err("invalid").to_string();
+            assert!(e.contains("burst"), "{e}");
+        }
     }
 }

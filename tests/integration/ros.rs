@@ -763,6 +763,87 @@ fn overloaded_tracker_skips_to_the_newest_image_and_keeps_tracking() {
     );
 }
 
+/// Bursts of images at 3x the camera's rate on one CPU: the tracker sheds what it cannot
+/// track (counted), nothing queues (poses stay fresh in the bursts and right after them), and
+/// tracking goes on.
+#[test]
+fn image_bursts_are_shed_with_counts_not_queued() {
+    if !netns::enter(
+        module_path!(),
+        "image_bursts_are_shed_with_counts_not_queued",
+    ) {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let cpu = first_allowed_cpu().to_string();
+    // 30 Hz, and 90 Hz for 1.5 s in every 3 s (bursts at 1.5-3, 4.5-6 and 7.5-9 s).
+    let out = run(edam()
+        .args([
+            "bench",
+            "pipeline",
+            "--no-isolate",
+            "--frames",
+            "90",
+            "--width",
+            "320",
+            "--height",
+            "256",
+            "--fps",
+            "30",
+            "--burst",
+            "3,1.5,3",
+            "--bounce",
+            "--duration-s",
+            "9",
+            "--cpus",
+            &cpu,
+            "--json",
+            "--out",
+        ])
+        .arg(dir.path()));
+    assert!(out.status.success(), "{}", text(&out));
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    eprintln!("{r:#}");
+    let count = |key: &str| -> u64 {
+        r["status"]["edam/tracker"][key]
+            .as_str()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or_else(|| panic!("the tracker's status has no {key}: {r}"))
+    };
+    let images = r["images"].as_u64().unwrap();
+    let burst_images = r["burst_images"].as_u64().unwrap();
+    // About 135 + 405 images: the bursts are most of them.
+    assert!(
+        burst_images * 2 > images,
+        "{burst_images} of {images} in bursts\n{r}"
+    );
+    // Shed, and counted: every image reached the tracker and is accounted for.
+    assert!(count("images_skipped_overload") > 0, "nothing shed\n{r}");
+    assert_eq!(count("images"), images, "{r}");
+    assert_eq!(count("images_missed"), 0, "{r}");
+    // Not queued: the poses published in a burst and between bursts are fresh (a queue
+    // of a 1.5 s burst at 90 Hz would be hundreds of ms behind by its end).
+    for key in [
+        "image_to_pose_ms_p99_in_bursts",
+        "image_to_pose_ms_p99_between_bursts",
+    ] {
+        let p99 = r[key].as_f64().unwrap_or(f64::NAN);
+        assert!(p99 > 0.0 && p99 < 150.0, "{key} {p99} ms\n{r}");
+    }
+    // Tracking goes on (bars as in the overload test above, for the same reasons).
+    let lost = count("lost");
+    let anchored = count("ok") + count("degraded") + lost;
+    assert!(
+        anchored > 0 && lost * 4 <= anchored,
+        "lost {lost} of {anchored}\n{r}"
+    );
+    assert_eq!(count("resets"), 0, "{r}");
+    assert!(
+        r["pose_ratio_in_bursts"].as_f64().unwrap_or(0.0) > 0.0,
+        "{r}"
+    );
+}
+
 /// Keyframes of a wall 40 mm away, keyframe 2 at a pose 3 mm too far forward (its wall lands
 /// at 43 mm and drags the fused surface); then `/edam/keyframe_poses` corrects keyframe 2, and
 /// the fusion node re-integrates it and sends the changed chunks again, with the surface back
