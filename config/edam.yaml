@@ -51,6 +51,7 @@ tracker:
     transfer_late_depth_min_age_s: 0.4  # ... when it is at least this much older than that frame (a slow CPU)
     carry_keyframe_depth: true        # a keyframe is wanted and no depth has come yet: the keyframe's depth is carried into the newest frame tracked ok
     carry_keyframe_depth_after_s: 0.05 # ... after this long without it (the tracker's keyframe only; the map waits for measured depth)
+    carry_keyframe_depth_repeat_s: 0.05 # ... and after a carry, the next no sooner than this (while depth still has not come)
     carried_keyframes_in_graph: true  # ... and it goes to the keyframe graph (false: no worker job for it; measured worse at k = 120 on Hamlyn 350-599)
     tracker:
       levels: 3

@@ -56,6 +56,10 @@ pub struct TrackLiveArgs {
     /// `carry_keyframe_depth_after_s`).
     #[arg(long)]
     pub carry_after_s: Option<f64>,
+    /// ... and after a carry, the next no sooner than this many seconds later (overrides
+    /// the parameters' `carry_keyframe_depth_repeat_s`).
+    #[arg(long)]
+    pub carry_repeat_s: Option<f64>,
     /// Carried keyframes go to the keyframe graph (overrides the parameters'
     /// `carried_keyframes_in_graph`).
     #[arg(long)]
@@ -170,6 +174,9 @@ pub fn run(args: TrackLiveArgs) -> anyhow::Result<()> {
     }
     if let Some(s) = args.carry_after_s {
         node.carry_keyframe_depth_after_s = s;
+    }
+    if let Some(s) = args.carry_repeat_s {
+        node.carry_keyframe_depth_repeat_s = s;
     }
     if let Some(on) = args.carried_in_graph {
         node.carried_keyframes_in_graph = on;

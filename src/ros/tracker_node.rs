@@ -92,6 +92,11 @@ pub struct TrackerNodeConfig {
     pub carry_keyframe_depth: bool,
     /// ... after this many seconds (of image stamps) without depth.
     pub carry_keyframe_depth_after_s: f64,
+    /// ... and after a carry, the next one no sooner than this many seconds later while
+    /// depth still has not come (a starved depth network otherwise gets a carry every
+    /// `carry_keyframe_depth_after_s`, each a depth transfer and a keyframe build on the
+    /// tracking thread). At most `carry_keyframe_depth_after_s` changes nothing.
+    pub carry_keyframe_depth_repeat_s: f64,
     /// Carried keyframes go to the keyframe graph like measured ones (a worker job each,
     /// whose correction moves the live frame). Off, they send none
     /// ([`Tracker::promote_carried_keyframe`](crate::tracking::Tracker::promote_carried_keyframe)):
@@ -124,6 +129,7 @@ impl Default for TrackerNodeConfig {
             // Chosen on Hamlyn frames 0-249 (ARCHITECTURE.md, "No depth yet").
             carry_keyframe_depth: true,
             carry_keyframe_depth_after_s: 0.05,
+            carry_keyframe_depth_repeat_s: 0.05,
             carried_keyframes_in_graph: true,
             // See node_graph_settings.
             tracker: TrackerConfig {
@@ -173,13 +179,19 @@ impl TrackerNodeConfig {
                 "must be a finite number of seconds, at least 0",
             ));
         }
-        if !(self.carry_keyframe_depth_after_s.is_finite()
-            && self.carry_keyframe_depth_after_s >= 0.0)
-        {
-            return Err(bad(
+        for (name, v) in [
+            (
                 "carry_keyframe_depth_after_s",
-                "must be a finite number of seconds, at least 0",
-            ));
+                self.carry_keyframe_depth_after_s,
+            ),
+            (
+                "carry_keyframe_depth_repeat_s",
+                self.carry_keyframe_depth_repeat_s,
+            ),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(bad(name, "must be a finite number of seconds, at least 0"));
+            }
         }
         if !(0..=19).contains(&self.graph_worker_nice) {
             return Err(bad("graph_worker_nice", "must be a niceness in 0..=19"));
@@ -312,6 +324,8 @@ pub struct TrackerCore {
     /// tracked `Ok`, with the keyframe's depth carried into it
     /// ([`TrackerCore::with_keyframe_depth_carry`]); `None`: never.
     carry_after_ns: Option<i64>,
+    /// The least time between two carries, ns ([`TrackerCore::with_carry_repeat_s`]).
+    carry_repeat_ns: i64,
     /// Carried keyframes go to the graph ([`TrackerNodeConfig::carried_keyframes_in_graph`]).
     carried_in_graph: bool,
     /// Stamp of the first tracked frame since which a keyframe has been wanted (or of the
@@ -403,6 +417,7 @@ impl TrackerCore {
             transfer_min_age_ns: None,
             newest_color: None,
             carry_after_ns: None,
+            carry_repeat_ns: 0,
             carried_in_graph: true,
             carry_due: None,
             wanted_since_ns: None,
@@ -422,6 +437,7 @@ impl TrackerCore {
                 node.carry_keyframe_depth
                     .then_some(node.carry_keyframe_depth_after_s),
             )
+            .with_carry_repeat_s(node.carry_keyframe_depth_repeat_s)
             .with_carried_keyframes_in_graph(node.carried_keyframes_in_graph)
     }
 
@@ -442,6 +458,13 @@ impl TrackerCore {
     /// made a keyframe when it comes. Skipped when less than half of the depth lands in view.
     pub fn with_keyframe_depth_carry(mut self, after_s: Option<f64>) -> Self {
         self.carry_after_ns = after_s.map(|s| (s * 1e9).round() as i64);
+        self
+    }
+
+    /// After a carry ([`TrackerCore::with_keyframe_depth_carry`]), the next waits at least
+    /// `repeat_s` seconds of stamps (no less than the carry's own delay).
+    pub fn with_carry_repeat_s(mut self, repeat_s: f64) -> Self {
+        self.carry_repeat_ns = (repeat_s * 1e9).round() as i64;
         self
     }
 
@@ -817,7 +840,10 @@ impl TrackerCore {
         };
         if made {
             tracker.want_keyframe();
-            self.wanted_since_ns = Some(stamp_ns);
+            // The timer restarts so that the next carry is due `carry_repeat_ns` from now
+            // (at the earliest `carry_after_ns`, as before).
+            let after_ns = self.carry_after_ns.unwrap_or(0);
+            self.wanted_since_ns = Some(stamp_ns - after_ns + self.carry_repeat_ns.max(after_ns));
             self.keyframe_depth = Some((frame_index, moved));
         }
         Ok(made)
@@ -2026,6 +2052,33 @@ mod tests {
         };
         assert_eq!(keyframe_id, 1);
         assert!(!core.wants_depth());
+    }
+
+    #[test]
+    fn a_carry_repeats_no_sooner_than_its_repeat_time() {
+        let cam = camera(160, 128);
+        let stamp = |i: usize| i as i64 * 100_000_000;
+        // Carry after 250 ms without depth, then again no sooner than 500 ms later.
+        let mut core = TrackerCore::new(every_third_keyframe(), 10, 1)
+            .with_keyframe_depth_carry(Some(0.25))
+            .with_carry_repeat_s(0.5);
+        core.set_camera(cam).unwrap();
+        let (c0, d0) = sliding_frame(0);
+        core.rgbd(stamp(0), &c0, &d0).unwrap();
+        let mut carried = Vec::new();
+        for i in 1..=12 {
+            let (c, _) = sliding_frame(i);
+            let Outcome::Tracked(t) = core.image(stamp(i), &c).unwrap() else {
+                panic!()
+            };
+            assert_eq!(t.result.status, TrackingStatus::Ok, "{t:?}");
+            if core.carry_keyframe_depth().unwrap() {
+                carried.push(i);
+            }
+        }
+        // Wanted at frame 3, carried at 6 (as with the repeat at the carry's own 250 ms,
+        // which carries at 6 and 9), then at 11, 500 ms after 6.
+        assert_eq!(carried, vec![6, 11]);
     }
 
     #[test]
