@@ -667,6 +667,34 @@ fn first_allowed_cpu() -> usize {
     list.split([',', '-']).next().unwrap().parse().unwrap()
 }
 
+/// `edam bench pipeline` on a synthetic 90-frame 320x256 sequence played back and forth,
+/// everything pinned to one CPU, with `args` added (rate, duration, bursts); its JSON report.
+fn pipeline_on_one_cpu(dir: &Path, args: &[&str]) -> serde_json::Value {
+    let cpu = first_allowed_cpu().to_string();
+    let out = run(edam()
+        .args(["bench", "pipeline", "--no-isolate", "--frames", "90"])
+        .args([
+            "--width", "320", "--height", "256", "--bounce", "--cpus", &cpu,
+        ])
+        .args(args)
+        .args(["--json", "--out"])
+        .arg(dir));
+    assert!(out.status.success(), "{}", text(&out));
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    eprintln!("{r:#}");
+    r
+}
+
+/// A counter of `node`'s final status in a `bench pipeline` report. Strict: every node
+/// declares its counters, so a missing key is a typo or a counter that no longer exists,
+/// not a zero.
+fn status_count(r: &serde_json::Value, node: &str, key: &str) -> u64 {
+    r["status"][node][key]
+        .as_str()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("the status of {node} has no {key}: {r}"))
+}
+
 #[test]
 fn overloaded_tracker_skips_to_the_newest_image_and_keeps_tracking() {
     if !netns::enter(
@@ -679,40 +707,8 @@ fn overloaded_tracker_skips_to_the_newest_image_and_keeps_tracking() {
     // Overload on purpose: everything (nodes, camera, probe) on one CPU and a 90 Hz camera,
     // more images than the tracker can track there. (No --burn-cpu: a busy loop at the
     // tracker's priority leaves the niced depth node so little that no depth arrives.)
-    let cpu = first_allowed_cpu().to_string();
-    let out = run(edam()
-        .args([
-            "bench",
-            "pipeline",
-            "--no-isolate",
-            "--frames",
-            "90",
-            "--width",
-            "320",
-            "--height",
-            "256",
-            "--fps",
-            "90",
-            "--bounce",
-            "--duration-s",
-            "8",
-            "--cpus",
-            &cpu,
-            "--json",
-            "--out",
-        ])
-        .arg(dir.path()));
-    assert!(out.status.success(), "{}", text(&out));
-    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    eprintln!("{r:#}");
-    // Strict: every node declares its counters, so a missing key is a typo or a counter
-    // that no longer exists, not a zero.
-    let count = |node: &str, key: &str| -> u64 {
-        r["status"][node][key]
-            .as_str()
-            .and_then(|v| v.parse().ok())
-            .unwrap_or_else(|| panic!("the status of {node} has no {key}: {r}"))
-    };
+    let r = pipeline_on_one_cpu(dir.path(), &["--fps", "90", "--duration-s", "8"]);
+    let count = |node: &str, key: &str| status_count(&r, node, key);
     let images = r["images"].as_u64().unwrap();
     let skipped = count("edam/tracker", "images_skipped_overload");
     // The tracker could not track every image: it took the newest and counted the others,
@@ -775,41 +771,12 @@ fn image_bursts_are_shed_with_counts_not_queued() {
         return;
     }
     let dir = tempfile::tempdir().unwrap();
-    let cpu = first_allowed_cpu().to_string();
     // 30 Hz, and 90 Hz for 1.5 s in every 3 s (bursts at 1.5-3, 4.5-6 and 7.5-9 s).
-    let out = run(edam()
-        .args([
-            "bench",
-            "pipeline",
-            "--no-isolate",
-            "--frames",
-            "90",
-            "--width",
-            "320",
-            "--height",
-            "256",
-            "--fps",
-            "30",
-            "--burst",
-            "3,1.5,3",
-            "--bounce",
-            "--duration-s",
-            "9",
-            "--cpus",
-            &cpu,
-            "--json",
-            "--out",
-        ])
-        .arg(dir.path()));
-    assert!(out.status.success(), "{}", text(&out));
-    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    eprintln!("{r:#}");
-    let count = |key: &str| -> u64 {
-        r["status"]["edam/tracker"][key]
-            .as_str()
-            .and_then(|v| v.parse().ok())
-            .unwrap_or_else(|| panic!("the tracker's status has no {key}: {r}"))
-    };
+    let r = pipeline_on_one_cpu(
+        dir.path(),
+        &["--fps", "30", "--burst", "3,1.5,3", "--duration-s", "9"],
+    );
+    let count = |key: &str| status_count(&r, "edam/tracker", key);
     let images = r["images"].as_u64().unwrap();
     let burst_images = r["burst_images"].as_u64().unwrap();
     // About 135 + 405 images: the bursts are most of them.
