@@ -514,8 +514,9 @@ fn run_hamlyn(hamlyn: &Path, out: &Path) -> anyhow::Result<()> {
         "\nDepth network against `depth01` (every 10th frame, no scaling: the metric depth the \
          map is built from): abs_rel {:.3}, RMSE {:.2} mm. The shipped model was trained on all \
          600 of these frames, so this shows the stage working, not how it generalises (its card, \
-         `models/README.md`, has the held-out figures).\n\nPicture: `{view_s}` (the map and the \
-         camera path). Files: `{traj_s}`, `{mesh_s}`, `summary.json`.\n",
+         `models/README.md`, has the held-out figures).\n\nPicture: `{view_s}` (frame 300 or \
+         the nearest with a pose, the network's depth for it, the map rendered from its \
+         estimated pose, and the map with the camera path). Files: `{traj_s}`, `{mesh_s}`, `summary.json`.\n",
         depth_eval
             .get("mean")
             .map_or(f64::NAN, |m| num(m, "abs_rel")),
