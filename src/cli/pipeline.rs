@@ -627,7 +627,7 @@ pub fn run_pipeline(args: &PipelineArgs) -> anyhow::Result<PipelineReport> {
         // time with a camera rate).
         let in_burst = |t: &edam::msgs::Time| {
             args.burst
-                .is_some_and(|b| b.active(t.sec as f64 + t.nanosec as f64 * 1e-9))
+                .is_some_and(|b| b.active(edam::msgs::convert::seconds_from_time(t)))
         };
         let timed: Vec<(f64, bool)> = report
             .poses

@@ -216,7 +216,7 @@ pub fn replay_dataset(
     }
     if let Some(b) = &options.burst {
         b.validate()?;
-        if !(options.bounce || options.fps > 0.0) || options.fast {
+        if !stamps_from_play_position(options) || options.fast {
             return Err(RosError::Param {
                 node: "replay".into(),
                 name: "burst".into(),
@@ -285,7 +285,7 @@ pub fn replay_dataset(
         // Stamps keep increasing over laps; a bounced lap plays the frames in reverse, so its
         // stamps come from the play position, not the file.
         let in_burst = options.burst.is_some_and(|b| b.active(next_t_s));
-        let t_s = if options.bounce || options.fps > 0.0 {
+        let t_s = if stamps_from_play_position(options) {
             let t = next_t_s;
             next_t_s += frame_interval_s(t, period_s, options.burst);
             t
@@ -369,6 +369,12 @@ pub fn replay_dataset(
     // Give best-effort readers a moment before the participant goes away.
     std::thread::sleep(Duration::from_millis(200));
     Ok(report)
+}
+
+/// Whether the stamps come from the play position (a camera rate, or a bounced play whose
+/// reversed laps have no file stamps to use) rather than from the files.
+fn stamps_from_play_position(options: &ReplayOptions) -> bool {
+    options.bounce || options.fps > 0.0
 }
 
 /// Seconds from a frame played at `t_s` to the next: the camera's period, or a burst's
