@@ -16,7 +16,9 @@ use anyhow::{Context, bail};
 use edam::image::DepthImage;
 use edam::io::dataset::{DatasetOptions, open_dataset};
 use edam::io::trajectory::{TimedPose, write_tum};
-use edam::ros::tracker_node::{Outcome, TrackerCore, TrackerNodeConfig, WorkerResult};
+use edam::ros::tracker_node::{
+    CarriedKeyframe, Outcome, TrackerCore, TrackerNodeConfig, WorkerResult,
+};
 use edam::tracking::{GraphOptimiser, TrackingStatus};
 
 /// Arguments of `edam track-live`.
@@ -64,6 +66,12 @@ pub struct TrackLiveArgs {
     /// `carried_keyframes_in_graph`).
     #[arg(long)]
     pub carried_in_graph: Option<bool>,
+    /// Frames between a carry's start (after its frame's pose) and its keyframe's install
+    /// (before the image this many frames later is tracked, after the depth and corrections
+    /// that came meanwhile): the node's carry worker builds it while the next images are
+    /// tracked. 0: at once, as on the tracking thread (`carry_on_worker: false`).
+    #[arg(long, default_value_t = 0)]
+    pub carry_latency_frames: usize,
     /// Track one image in this many (the others are skipped, as an overloaded tracker node
     /// sheds them).
     #[arg(long, default_value_t = 1)]
@@ -223,6 +231,8 @@ pub fn run(args: TrackLiveArgs) -> anyhow::Result<()> {
         "frame,keyframe,status,inlier_ratio,rms_residual,overlap,mean_flow_px,valid,iterations,log_gain,condition\n",
     );
     let (mut track_ms, mut carry_ms) = (Vec::new(), Vec::new());
+    // A carry begun and built, to install at that frame index.
+    let mut carry_pending: Option<(usize, CarriedKeyframe)> = None;
     let bar = super::progress_bar((end - args.first) as u64, "tracking");
     for i in args.first..end {
         bar.inc(1);
@@ -252,6 +262,17 @@ pub fn run(args: TrackLiveArgs) -> anyhow::Result<()> {
                 summary.corrections += 1;
             }
         }
+        if let Some((due, _)) = &carry_pending
+            && *due <= i
+            && let Some((_, carried)) = carry_pending.take()
+        {
+            let started = Instant::now();
+            let job_ms = carried.job_ms;
+            if core.finish_carry(carried)? {
+                carry_ms.push(job_ms + started.elapsed().as_secs_f64() * 1e3);
+                summary.carried += 1;
+            }
+        }
         if (i - args.first).is_multiple_of(args.track_every) {
             let frame = seq
                 .load(i)
@@ -262,9 +283,13 @@ pub fn run(args: TrackLiveArgs) -> anyhow::Result<()> {
             track_ms.push(started.elapsed().as_secs_f64() * 1e3);
             // After the pose, as the node does.
             let started = Instant::now();
-            if core.carry_keyframe_depth()? {
-                carry_ms.push(started.elapsed().as_secs_f64() * 1e3);
-                summary.carried += 1;
+            if args.carry_latency_frames == 0 {
+                if core.carry_keyframe_depth()? {
+                    carry_ms.push(started.elapsed().as_secs_f64() * 1e3);
+                    summary.carried += 1;
+                }
+            } else if let Some(job) = core.begin_carry() {
+                carry_pending = Some((i + args.carry_latency_frames, job.run(true)));
             }
             if let Outcome::Tracked(t) = outcome
                 && t.anchored

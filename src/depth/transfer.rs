@@ -43,6 +43,25 @@ pub fn transfer_depth(
     target_from_source: &Pose,
     max_depth_m: f64,
 ) -> Option<(DepthImage, TransferReport)> {
+    transfer_depth_with(
+        camera,
+        source_depth_m,
+        target_from_source,
+        max_depth_m,
+        true,
+    )
+}
+
+/// [`transfer_depth`] on two threads (rayon's pool) with `parallel`, else on the caller's
+/// thread alone (a thread of its own beside the tracker's, whose frames need the pool); the
+/// result is the same.
+pub fn transfer_depth_with(
+    camera: &PinholeCamera,
+    source_depth_m: &DepthImage,
+    target_from_source: &Pose,
+    max_depth_m: f64,
+    parallel: bool,
+) -> Option<(DepthImage, TransferReport)> {
     if source_depth_m.size() != (camera.width, camera.height) {
         return None;
     }
@@ -50,12 +69,16 @@ pub fn transfer_depth(
     let warp = Warp::new(camera, target_from_source, max_depth_m);
     // Two bands of source rows on two threads, each with its own z-buffer, then merged by
     // the same rule (10 ms per 640x480 frame on one thread, 4.8 ms on two; `cargo bench
-    // --bench depth_pre`): the tracker node runs this between two images.
+    // --bench depth_pre`): the tracker node runs this between two images. On one thread the
+    // same two bands, one after the other, so that the result does not depend on it.
     let mid = h / 2;
-    let ((mut out, dist2, valid_a), (out_b, dist2_b, valid_b)) = rayon::join(
-        || warp.splat(source_depth_m, 0..mid),
-        || warp.splat(source_depth_m, mid..h),
-    );
+    let band_a = || warp.splat(source_depth_m, 0..mid);
+    let band_b = || warp.splat(source_depth_m, mid..h);
+    let ((mut out, dist2, valid_a), (out_b, dist2_b, valid_b)) = if parallel {
+        rayon::join(band_a, band_b)
+    } else {
+        (band_a(), band_b())
+    };
     for (i, (&z, &d2)) in out_b.data().iter().zip(&dist2_b).enumerate() {
         if z.is_finite() && wins(z, d2, out.data()[i], dist2[i]) {
             out.data_mut()[i] = z;
@@ -311,6 +334,23 @@ mod tests {
         assert!((out.get(10, 10) - 0.1).abs() < 1e-4);
         // The right half saw nothing.
         assert!(out.get(60, 10).is_nan());
+    }
+
+    #[test]
+    fn one_thread_gives_what_two_give() {
+        let cam = camera();
+        let src = plane_depth(&cam, &Pose::identity(), 0.05, 0.2);
+        let moved = Pose::from_parts(
+            Translation3::new(0.001, 0.002, -0.003),
+            UnitQuaternion::from_euler_angles(0.01, 0.02, -0.01),
+        );
+        let (two, r2) = transfer_depth_with(&cam, &src, &moved, 0.3, true).unwrap();
+        let (one, r1) = transfer_depth_with(&cam, &src, &moved, 0.3, false).unwrap();
+        assert_eq!(r1, r2);
+        assert!(r1.target_valid > 0);
+        for (a, b) in one.data().iter().zip(two.data()) {
+            assert!(a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan()));
+        }
     }
 
     #[test]

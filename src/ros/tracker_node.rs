@@ -22,7 +22,7 @@ use super::runtime::{
     tokio_runtime, wall_ms_since,
 };
 use super::topics;
-use crate::depth::transfer::transfer_depth;
+use crate::depth::transfer::transfer_depth_with;
 use crate::geometry::{PinholeCamera, Pose};
 use crate::image::{DepthImage, Rgb8Image};
 use crate::io::trajectory::{TimedPose, TumAppender};
@@ -103,6 +103,12 @@ pub struct TrackerNodeConfig {
     /// less work for the graph worker, but on Hamlyn frames 350-599 (`edam track-live`,
     /// network depth 3-15 frames late) k = 120 consistency grew from 2.6-4.7 to 3.0-12.4 mm.
     pub carried_keyframes_in_graph: bool,
+    /// A carry's depth transfer and keyframe build run on a thread of their own while the
+    /// tracker goes on with the next images against the old keyframe; the carried keyframe
+    /// is installed between two frames when it is ready (the next image, mostly). Off, they
+    /// run on the tracking thread after the pose is sent, and the next image waits for them
+    /// (20-50 ms on this machine's CPU beside the depth network).
+    pub carry_on_worker: bool,
     /// The tracker itself.
     pub tracker: TrackerConfig,
 }
@@ -131,6 +137,7 @@ impl Default for TrackerNodeConfig {
             carry_keyframe_depth_after_s: 0.05,
             carry_keyframe_depth_repeat_s: 0.05,
             carried_keyframes_in_graph: true,
+            carry_on_worker: true,
             // See node_graph_settings.
             tracker: TrackerConfig {
                 graph: node_graph_settings(),
@@ -337,6 +344,8 @@ pub struct TrackerCore {
     /// The newest tracked frame is due to carry the keyframe's depth: its stamp, pose and
     /// frame index ([`TrackerCore::carry_keyframe_depth`]).
     carry_due: Option<(i64, Pose, usize)>,
+    /// A carry was begun and has not been finished ([`TrackerCore::begin_carry`]).
+    carry_in_flight: bool,
 }
 
 /// A keyframe moved less than this since its last sent pose is not sent again (metres; and
@@ -420,6 +429,7 @@ impl TrackerCore {
             carry_repeat_ns: 0,
             carried_in_graph: true,
             carry_due: None,
+            carry_in_flight: false,
             wanted_since_ns: None,
             keyframe_depth: None,
         }
@@ -684,7 +694,7 @@ impl TrackerCore {
                         Some(min_age),
                     ) if s > stamp_ns && s - stamp_ns >= min_age => {
                         let newest_from_late = newest_pose.inverse() * pose;
-                        transfer_mostly_in_view(&camera, depth, &newest_from_late)
+                        transfer_mostly_in_view(&camera, depth, &newest_from_late, true)
                             .map(|d| (s, newest_pose, newest_color, d))
                     }
                     _ => None,
@@ -801,52 +811,153 @@ impl TrackerCore {
     /// that a node publishes the frame's pose first: the transfer and the keyframe build
     /// (measured with `edam track-live`: 19-35 ms on 640x480 where tracking takes 5-7) are
     /// then not in that pose's latency. Nothing must be given to the core in between.
+    /// [`TrackerCore::begin_carry`], [`CarryJob::run`] and [`TrackerCore::finish_carry`] here
+    /// and now; the node runs the job on a thread of its own.
     pub fn carry_keyframe_depth(&mut self) -> Result<bool, RosError> {
-        let Some((stamp_ns, world_from_camera, frame_index)) = self.carry_due.take() else {
-            return Ok(false);
-        };
-        let (Some(tracker), Some(camera)) = (self.tracker.as_mut(), self.camera) else {
-            return Ok(false);
-        };
-        if self.last_stamp_ns != Some(stamp_ns) {
-            return Ok(false);
+        match self.begin_carry() {
+            Some(job) => self.finish_carry(job.run(true)),
+            None => Ok(false),
         }
-        let (Some(k), Some(color)) = (tracker.keyframe(), self.newest_color.as_ref()) else {
-            return Ok(false);
-        };
+    }
+
+    /// Begins the carry that [`TrackerCore::image`] found due (see
+    /// [`TrackerCore::carry_keyframe_depth`]): takes the newest tracked frame out of the
+    /// tracker with what its keyframe build needs. `None` when none is due, or one is still
+    /// in flight (at most one is: the next frame asks again). The core goes on tracking the
+    /// next images against the current keyframe until [`TrackerCore::finish_carry`].
+    pub fn begin_carry(&mut self) -> Option<CarryJob> {
+        let (stamp_ns, world_from_camera, frame_index) = self.carry_due.take()?;
+        if self.carry_in_flight || self.last_stamp_ns != Some(stamp_ns) {
+            return None;
+        }
+        let (tracker, camera, color) = (
+            self.tracker.as_mut()?,
+            self.camera?,
+            self.newest_color.as_ref()?,
+        );
+        let k = tracker.keyframe()?;
         // The keyframe's own pyramid is the graph worker's by now: its depth is the core's
         // copy.
-        let Some((_, depth)) = self
+        let (_, depth) = self
             .keyframe_depth
             .as_ref()
-            .filter(|(index, _)| *index == k.frame_index)
-        else {
-            return Ok(false);
-        };
+            .filter(|(index, _)| *index == k.frame_index)?;
         let camera_from_keyframe = world_from_camera.inverse() * k.world_from_keyframe;
-        let Some(moved) = transfer_mostly_in_view(&camera, depth, &camera_from_keyframe) else {
+        let frame =
+            tracker.take_tracked_frame(frame_index, stamp_ns as f64 * 1e-9, world_from_camera)?;
+        self.carry_in_flight = true;
+        Some(CarryJob {
+            config: self.config.clone(),
+            camera,
+            keyframe_depth_m: depth.clone(),
+            camera_from_keyframe,
+            color: color.clone(),
+            frame,
+            stamp_ns,
+            map_epoch: self.map_epoch,
+        })
+    }
+
+    /// Forgets a carry begun by [`TrackerCore::begin_carry`] that will never be finished (its
+    /// job was lost): the next can begin.
+    pub fn abandon_carry(&mut self) {
+        self.carry_in_flight = false;
+    }
+
+    /// Ends a carry begun by [`TrackerCore::begin_carry`]: its keyframe becomes the tracker's,
+    /// moved by the graph corrections adopted meanwhile; true when it did. Refused (false)
+    /// when the map changed, another keyframe was made or tracking was lost since the carry
+    /// began.
+    pub fn finish_carry(&mut self, carried: CarriedKeyframe) -> Result<bool, RosError> {
+        self.carry_in_flight = false;
+        let Some(tracker) = self.tracker.as_mut() else {
             return Ok(false);
         };
-        let input = FrameInput {
-            frame_index,
-            timestamp_s: stamp_ns as f64 * 1e-9,
-            color,
-            depth_m: Some(&moved),
+        let (prepared, moved) = match carried.outcome {
+            CarryOutcome::Built(built) => *built,
+            CarryOutcome::OutOfView(pyramid) => {
+                tracker.recycle_pyramid(pyramid);
+                return Ok(false);
+            }
+            CarryOutcome::Failed(e) => return Err(e.into()),
         };
-        let made = if self.carried_in_graph {
-            tracker.promote_tracked_frame(&input, world_from_camera)?
-        } else {
-            tracker.promote_carried_keyframe(&input, world_from_camera)?
-        };
+        if carried.map_epoch != self.map_epoch {
+            return Ok(false);
+        }
+        let frame_index = prepared.frame_index();
+        let made = tracker.install_keyframe(prepared, self.carried_in_graph)?;
         if made {
             tracker.want_keyframe();
             // The timer restarts so that the next carry is due `carry_repeat_ns` from now
             // (at the earliest `carry_after_ns`, as before).
             let after_ns = self.carry_after_ns.unwrap_or(0);
-            self.wanted_since_ns = Some(stamp_ns - after_ns + self.carry_repeat_ns.max(after_ns));
+            self.wanted_since_ns =
+                Some(carried.stamp_ns - after_ns + self.carry_repeat_ns.max(after_ns));
             self.keyframe_depth = Some((frame_index, moved));
         }
         Ok(made)
+    }
+}
+
+/// A carry begun by [`TrackerCore::begin_carry`]: the depth transfer and the keyframe build,
+/// which need no tracker ([`CarryJob::run`], on any thread).
+#[derive(Debug)]
+pub struct CarryJob {
+    config: TrackerConfig,
+    camera: PinholeCamera,
+    keyframe_depth_m: DepthImage,
+    camera_from_keyframe: Pose,
+    color: Rgb8Image,
+    frame: crate::tracking::TrackedFrame,
+    stamp_ns: i64,
+    map_epoch: u32,
+}
+
+/// A finished [`CarryJob`], for [`TrackerCore::finish_carry`].
+#[derive(Debug)]
+pub struct CarriedKeyframe {
+    stamp_ns: i64,
+    map_epoch: u32,
+    outcome: CarryOutcome,
+    /// Wall time of the job, ms.
+    pub job_ms: f64,
+}
+
+#[derive(Debug)]
+enum CarryOutcome {
+    /// The keyframe and its depth.
+    Built(Box<(crate::tracking::PreparedKeyframe, DepthImage)>),
+    /// Under half of the depth landed in the frame's view: no keyframe (the frame's pyramid,
+    /// for reuse).
+    OutOfView(crate::tracking::FramePyramid),
+    Failed(TrackingError),
+}
+
+impl CarryJob {
+    /// Moves the keyframe's depth into the frame and builds the frame's keyframe; the
+    /// transfer on two threads with `parallel` (rayon's pool), else on the caller's alone.
+    /// The result does not depend on `parallel`.
+    pub fn run(self, parallel: bool) -> CarriedKeyframe {
+        let start = std::time::Instant::now();
+        let moved = transfer_mostly_in_view(
+            &self.camera,
+            &self.keyframe_depth_m,
+            &self.camera_from_keyframe,
+            parallel,
+        );
+        let outcome = match moved {
+            Some(moved) => match self.frame.into_keyframe(&self.config, &self.color, &moved) {
+                Ok(prepared) => CarryOutcome::Built(Box::new((prepared, moved))),
+                Err(e) => CarryOutcome::Failed(e),
+            },
+            None => CarryOutcome::OutOfView(self.frame.into_pyramid()),
+        };
+        CarriedKeyframe {
+            stamp_ns: self.stamp_ns,
+            map_epoch: self.map_epoch,
+            outcome,
+            job_ms: start.elapsed().as_secs_f64() * 1e3,
+        }
     }
 }
 
@@ -856,8 +967,9 @@ fn transfer_mostly_in_view(
     camera: &PinholeCamera,
     depth_m: &DepthImage,
     target_from_source: &Pose,
+    parallel: bool,
 ) -> Option<DepthImage> {
-    transfer_depth(camera, depth_m, target_from_source, f64::INFINITY)
+    transfer_depth_with(camera, depth_m, target_from_source, f64::INFINITY, parallel)
         .filter(|(_, r)| 2 * r.target_valid >= r.source_valid)
         .map(|(d, _)| d)
 }
@@ -1010,92 +1122,129 @@ fn stamp_ns(t: &Time) -> i64 {
     t.sec as i64 * 1_000_000_000 + t.nanosec as i64
 }
 
-/// The keyframe graph's worker thread: jobs in (from the tracking loop), corrections out (to
-/// it, through a tokio channel so the loop can `select!` on them).
-struct GraphWorker {
-    jobs: Option<std::sync::mpsc::Sender<WorkerJob>>,
+/// A thread of the tracker node's, niced, that takes jobs from the tracking loop (and hands
+/// its results back through a tokio channel of its own, so the loop can `select!` on them).
+/// Dropping it closes the channel, and the thread ends after its current job.
+struct WorkerThread<J> {
+    jobs: Option<std::sync::mpsc::Sender<J>>,
     handle: Option<std::thread::JoinHandle<()>>,
 }
 
-impl GraphWorker {
-    /// Starts the thread at `nice` below the caller's priority. The alignments run
-    /// single-threaded: the tracker's own frames use rayon's pool, and a worker job there
-    /// would hold a frame up.
-    fn start(
-        mut config: TrackerConfig,
+impl<J: Send + 'static> WorkerThread<J> {
+    /// Starts `body` on a thread called `name`, at `nice` below the caller's priority.
+    fn spawn(
+        name: &'static str,
         nice: i32,
-        results: tokio::sync::mpsc::UnboundedSender<WorkerResult>,
+        body: impl FnOnce(std::sync::mpsc::Receiver<J>) + Send + 'static,
     ) -> Result<Self, RosError> {
-        config.parallel = false;
-        let (tx, rx) = std::sync::mpsc::channel::<WorkerJob>();
+        let (tx, rx) = std::sync::mpsc::channel::<J>();
         let handle = std::thread::Builder::new()
-            .name("edam-graph".into())
+            .name(name.into())
             .spawn(move || {
-                // Linux: a thread id names one thread for setpriority.
-                let tid = rustix::thread::gettid();
-                if let Err(e) = rustix::process::setpriority_process(Some(tid), nice) {
-                    tracing::warn!("graph worker: cannot set niceness {nice}: {e}");
-                }
-                let mut optimiser: Option<(u32, PinholeCamera, crate::tracking::GraphOptimiser)> =
-                    None;
-                while let Ok(first) = rx.recv() {
-                    // Whatever waits is done now; all but the newest with the previous
-                    // keyframe's alignment only, so a worker that fell behind catches up.
-                    let mut batch = vec![first];
-                    batch.extend(rx.try_iter());
-                    let n = batch.len();
-                    for (i, w) in batch.into_iter().enumerate() {
-                        let start = std::time::Instant::now();
-                        let fresh = optimiser
-                            .as_ref()
-                            .is_none_or(|(e, c, _)| *e != w.map_epoch || *c != w.camera);
-                        if fresh {
-                            optimiser = Some((
-                                w.map_epoch,
-                                w.camera,
-                                crate::tracking::GraphOptimiser::new(w.camera, config.clone()),
-                            ));
-                        }
-                        let Some((_, _, opt)) = optimiser.as_mut() else {
-                            continue;
-                        };
-                        let reduced = w.reduced || i + 1 < n;
-                        let (correction, pyramid) =
-                            opt.run(w.job, if reduced { 1 } else { usize::MAX });
-                        let result = WorkerResult {
-                            map_epoch: w.map_epoch,
-                            correction,
-                            pyramid,
-                            job_ms: start.elapsed().as_secs_f64() * 1e3,
-                            reduced,
-                            backlog: n - i,
-                        };
-                        if results.send(result).is_err() {
-                            return;
-                        }
+                if nice > 0 {
+                    // Linux: a thread id names one thread for setpriority.
+                    let tid = rustix::thread::gettid();
+                    if let Err(e) = rustix::process::setpriority_process(Some(tid), nice) {
+                        tracing::warn!("{name}: cannot set niceness {nice}: {e}");
                     }
                 }
+                body(rx)
             })
-            .map_err(|e| RosError::create("graph worker thread", e))?;
+            .map_err(|e| RosError::create(name, e))?;
         Ok(Self {
             jobs: Some(tx),
             handle: Some(handle),
         })
     }
 
-    fn send(&self, job: WorkerJob) -> bool {
+    /// False when the thread is gone.
+    fn send(&self, job: J) -> bool {
         self.jobs.as_ref().is_some_and(|tx| tx.send(job).is_ok())
     }
 }
 
-impl Drop for GraphWorker {
+impl<J> Drop for WorkerThread<J> {
     fn drop(&mut self) {
-        // Closing the channel ends the thread after its current job.
         self.jobs = None;
         if let Some(h) = self.handle.take() {
             let _ = h.join();
         }
     }
+}
+
+/// The keyframe graph's worker thread: jobs in (from the tracking loop), corrections out.
+/// The alignments run single-threaded: the tracker's own frames use rayon's pool, and a
+/// worker job there would hold a frame up.
+fn start_graph_worker(
+    mut config: TrackerConfig,
+    nice: i32,
+    results: tokio::sync::mpsc::UnboundedSender<WorkerResult>,
+) -> Result<WorkerThread<WorkerJob>, RosError> {
+    config.parallel = false;
+    WorkerThread::spawn(
+        "edam-graph",
+        nice,
+        move |rx: std::sync::mpsc::Receiver<WorkerJob>| {
+            let mut optimiser: Option<(u32, PinholeCamera, crate::tracking::GraphOptimiser)> = None;
+            while let Ok(first) = rx.recv() {
+                // Whatever waits is done now; all but the newest with the previous
+                // keyframe's alignment only, so a worker that fell behind catches up.
+                let mut batch = vec![first];
+                batch.extend(rx.try_iter());
+                let n = batch.len();
+                for (i, w) in batch.into_iter().enumerate() {
+                    let start = std::time::Instant::now();
+                    let fresh = optimiser
+                        .as_ref()
+                        .is_none_or(|(e, c, _)| *e != w.map_epoch || *c != w.camera);
+                    if fresh {
+                        optimiser = Some((
+                            w.map_epoch,
+                            w.camera,
+                            crate::tracking::GraphOptimiser::new(w.camera, config.clone()),
+                        ));
+                    }
+                    let Some((_, _, opt)) = optimiser.as_mut() else {
+                        continue;
+                    };
+                    let reduced = w.reduced || i + 1 < n;
+                    let (correction, pyramid) =
+                        opt.run(w.job, if reduced { 1 } else { usize::MAX });
+                    let result = WorkerResult {
+                        map_epoch: w.map_epoch,
+                        correction,
+                        pyramid,
+                        job_ms: start.elapsed().as_secs_f64() * 1e3,
+                        reduced,
+                        backlog: n - i,
+                    };
+                    if results.send(result).is_err() {
+                        return;
+                    }
+                }
+            }
+        },
+    )
+}
+
+/// The carry's worker thread ([`TrackerNodeConfig::carry_on_worker`]): carry jobs in, carried
+/// keyframes out. At the tracker's priority: a carried keyframe is the next frames'
+/// reference, due within a frame period. The transfer runs on this thread alone, since the
+/// tracker's frames need rayon's pool.
+fn start_carry_worker(
+    results: tokio::sync::mpsc::UnboundedSender<CarriedKeyframe>,
+) -> Result<WorkerThread<CarryJob>, RosError> {
+    WorkerThread::spawn(
+        "edam-carry",
+        0,
+        move |rx: std::sync::mpsc::Receiver<CarryJob>| {
+            while let Ok(job) = rx.recv() {
+                if results.send(job.run(false)).is_err() {
+                    return;
+                }
+            }
+        },
+    )
 }
 
 fn keyframe_poses_msg(
@@ -1149,6 +1298,7 @@ pub const COUNTERS: &[&str] = &[
     "keyframes_interpolated",
     "keyframes_transferred",
     "keyframes_carried",
+    "carries_refused",
     "keyframes_unsent_no_subscriber",
     "keyframe_pose_updates",
     "keyframe_pose_updates_unsent_no_subscriber",
@@ -1220,6 +1370,10 @@ async fn run_async(
             Some(r) = depths.next() => n.depth(r),
             Some(result) = corrections.recv() => {
                 n.correction(result);
+                None
+            }
+            Some(carried) = n.carried.recv() => {
+                n.install_carried(carried);
                 None
             }
             _ = service_tick.tick() => {
@@ -1308,8 +1462,11 @@ struct TrackerNode {
     load_since_s: f64,
     frame_status: (u8, String),
     last_overloaded: bool,
-    worker: Option<GraphWorker>,
+    worker: Option<WorkerThread<WorkerJob>>,
     jobs_in_flight: u64,
+    /// The carry's worker ([`TrackerNodeConfig::carry_on_worker`]) and what it hands back.
+    carry_worker: Option<WorkerThread<CarryJob>>,
+    carried: tokio::sync::mpsc::UnboundedReceiver<CarriedKeyframe>,
     backlog_max: usize,
 }
 
@@ -1340,11 +1497,17 @@ impl TrackerNode {
         };
         let graph = &config.tracker.graph;
         let worker = if graph.enabled && graph.on_worker {
-            Some(GraphWorker::start(
+            Some(start_graph_worker(
                 config.tracker.clone(),
                 config.graph_worker_nice,
                 results,
             )?)
+        } else {
+            None
+        };
+        let (carried_tx, carried) = tokio::sync::mpsc::unbounded_channel();
+        let carry_worker = if config.carry_keyframe_depth && config.carry_on_worker {
+            Some(start_carry_worker(carried_tx)?)
         } else {
             None
         };
@@ -1376,6 +1539,8 @@ impl TrackerNode {
             worker,
             jobs_in_flight: 0,
             backlog_max: 0,
+            carry_worker,
+            carried,
         })
     }
 
@@ -1447,6 +1612,10 @@ impl TrackerNode {
                 return None;
             }
         };
+        // A carried keyframe that is ready is this image's reference.
+        while let Ok(c) = self.carried.try_recv() {
+            self.install_carried(c);
+        }
         // How old the image is when tracking starts: with the newest taken, at most about a
         // frame period plus what the last frame took.
         if let Some(t) = info.source_timestamp() {
@@ -1837,18 +2006,59 @@ impl TrackerNode {
     }
 
     /// After the pose is out, so that a carried keyframe's depth transfer and keyframe build
-    /// are not in that pose's latency (the next image waits for them instead).
+    /// are not in that pose's latency: on the carry's worker, or here (the next image waits
+    /// for them).
     fn carry_keyframe_depth(&mut self) {
         let start = std::time::Instant::now();
-        match self.core.carry_keyframe_depth() {
+        let Some(job) = self.core.begin_carry() else {
+            return;
+        };
+        match self.carry_worker.as_ref() {
+            Some(w) => {
+                self.load.tracked(start.elapsed().as_secs_f64() * 1e3);
+                if !w.send(job) {
+                    // The thread is gone (it panicked): the core must not wait for it.
+                    self.carry_worker = None;
+                    self.stats.add("errors", 1);
+                    tracing::error!("the carry's worker thread is gone: carries run inline");
+                    self.core.abandon_carry();
+                }
+            }
+            None => {
+                let carried = job.run(true);
+                self.finish_carry(carried, start);
+            }
+        }
+    }
+
+    /// A carried keyframe from the worker, installed between two frames.
+    fn install_carried(&mut self, carried: CarriedKeyframe) {
+        let job_ms = carried.job_ms;
+        let start = std::time::Instant::now();
+        if self.finish_carry(carried, start) {
+            self.stats.latency("carry_job", job_ms);
+        }
+    }
+
+    /// Ends a carry; true when its keyframe was made. `start`: when the tracking thread's
+    /// part began (its time is the carry's on this thread).
+    fn finish_carry(&mut self, carried: CarriedKeyframe, start: std::time::Instant) -> bool {
+        match self.core.finish_carry(carried) {
             Ok(true) => {
                 let ms = start.elapsed().as_secs_f64() * 1e3;
                 self.stats.add("keyframes_carried", 1);
                 self.stats.latency("carry", ms);
                 self.load.tracked(ms);
+                true
             }
-            Ok(false) => {}
-            Err(e) => self.stats.error("errors", "tracking error", &e),
+            Ok(false) => {
+                self.stats.add("carries_refused", 1);
+                false
+            }
+            Err(e) => {
+                self.stats.error("errors", "tracking error", &e);
+                false
+            }
         }
     }
 
@@ -2052,6 +2262,61 @@ mod tests {
         };
         assert_eq!(keyframe_id, 1);
         assert!(!core.wants_depth());
+    }
+
+    #[test]
+    fn a_carry_built_off_the_tracking_thread_is_installed_frames_later_or_refused() {
+        let cam = camera(160, 128);
+        let stamp = |i: usize| i as i64 * 100_000_000;
+        let mut core =
+            TrackerCore::new(every_third_keyframe(), 10, 1).with_keyframe_depth_carry(Some(0.25));
+        core.set_camera(cam).unwrap();
+        let (c0, d0) = sliding_frame(0);
+        core.rgbd(stamp(0), &c0, &d0).unwrap();
+        let track = |core: &mut TrackerCore, i: usize| {
+            let (c, _) = sliding_frame(i);
+            let Outcome::Tracked(t) = core.image(stamp(i), &c).unwrap() else {
+                panic!("frame {i} not tracked")
+            };
+            assert_eq!(t.result.status, TrackingStatus::Ok, "{t:?}");
+            t
+        };
+        for i in 1..=5 {
+            track(&mut core, i);
+            assert!(core.begin_carry().is_none(), "frame {i}: not due yet");
+        }
+        // Due at frame 6, as in the test above; the job runs elsewhere while frame 7 is
+        // tracked against the anchor, and no second carry begins meanwhile.
+        track(&mut core, 6);
+        let job = core.begin_carry().expect("due at frame 6");
+        let carried = std::thread::spawn(move || job.run(false)).join().unwrap();
+        let t7 = track(&mut core, 7);
+        assert_eq!(t7.result.keyframe_index, Some(0));
+        assert!(core.begin_carry().is_none(), "one in flight");
+        assert!(core.finish_carry(carried).unwrap());
+        let t8 = track(&mut core, 8);
+        assert_eq!(t8.result.keyframe_index, Some(6));
+        assert!(
+            (t8.result.world_from_camera.translation.x - 0.0032).abs() < 2e-4,
+            "{t8:?}"
+        );
+        // Measured depth that comes while a carry is in flight wins: the carry is refused.
+        for i in 9..=11 {
+            track(&mut core, i);
+            if let Some(job) = core.begin_carry() {
+                let carried = job.run(true);
+                let (c9, d9) = sliding_frame(9);
+                let promoted = core.rgbd(stamp(9), &c9, &d9).unwrap();
+                assert!(matches!(promoted, Outcome::Promoted { .. }), "{promoted:?}");
+                assert!(!core.finish_carry(carried).unwrap(), "refused");
+                // The next frame is tracked against the measured keyframe (the core numbers late
+                // depth's frame after the newest), not the carried frame.
+                let t = track(&mut core, i + 1);
+                assert!(t.result.keyframe_index > Some(i), "{t:?}");
+                return;
+            }
+        }
+        panic!("no second carry began");
     }
 
     #[test]

@@ -42,7 +42,9 @@ pub use step::{
     AffineBrightness, DepthTerm, Dofs, NormalEquations, PhotometricTerm, ResidualTerm, StepInputs,
     TermResidual, linearise,
 };
-pub use tracker::{FrameInput, TrackResult, Tracker, TrackingStatus};
+pub use tracker::{
+    FrameInput, PreparedKeyframe, TrackResult, TrackedFrame, Tracker, TrackingStatus,
+};
 
 use thiserror::Error;
 

@@ -760,3 +760,95 @@ fn promoting_the_frame_just_tracked_reuses_its_pyramid_and_gives_the_same_keyfra
         assert_eq!(a, b);
     }
 }
+
+/// Frames of a camera sliding 0.5 mm per frame along x over the textured plane.
+fn sliding(cam: &crate::geometry::PinholeCamera, i: usize) -> (crate::image::Rgb8Image, Pose) {
+    let p = motion([0.5 * i as f64, 0.0, 0.0], [0.0, 0.0, 0.0]);
+    (render(&TexturedPlane::default(), cam, &p, 1.0, 0.0).0, p)
+}
+
+#[test]
+fn a_keyframe_built_off_the_tracker_is_installed_moved_with_the_corrections_meanwhile() {
+    let cam = camera(160, 128);
+    let mut cfg = sequential(TrackerConfig::default());
+    cfg.graph.enabled = true;
+    cfg.graph.on_worker = true;
+    let plane = TexturedPlane::default();
+    let (c0, d0) = render(&plane, &cam, &Pose::identity(), 1.0, 0.0);
+    let mut tracker = Tracker::new(cam, cfg.clone()).expect("valid config");
+    let input = |i: usize, color| FrameInput {
+        frame_index: i,
+        timestamp_s: i as f64 * 0.1,
+        color,
+        depth_m: None,
+    };
+    let anchor = tracker
+        .track(&FrameInput {
+            depth_m: Some(&d0),
+            ..input(0, &c0)
+        })
+        .expect("sizes match");
+    assert!(anchor.is_keyframe);
+    assert!(tracker.take_graph_job().is_some());
+    let (c1, _) = sliding(&cam, 1);
+    let r1 = tracker.track(&input(1, &c1)).expect("sizes match");
+    assert_eq!(r1.status, TrackingStatus::Ok);
+    // Only the frame tracked last can be taken, and only once.
+    assert!(
+        tracker
+            .take_tracked_frame(0, 0.0, r1.world_from_camera)
+            .is_none()
+    );
+    let taken = tracker
+        .take_tracked_frame(1, 0.1, r1.world_from_camera)
+        .expect("the last tracked frame");
+    assert!(
+        tracker
+            .take_tracked_frame(1, 0.1, r1.world_from_camera)
+            .is_none()
+    );
+    // Its depth: the plane seen from frame 1.
+    let (_, d1) = render(&plane, &cam, &sliding(&cam, 1).1, 1.0, 0.0);
+    let prepared = taken.into_keyframe(&cfg, &c1, &d1).expect("depth");
+    // Meanwhile: frame 2 is tracked against the anchor, and a correction moves the anchor
+    // (and so the tracker's frame) 1 mm along y.
+    let (c2, _) = sliding(&cam, 2);
+    let r2 = tracker.track(&input(2, &c2)).expect("sizes match");
+    assert_eq!(r2.keyframe_index, Some(0));
+    let shift = motion([0.0, 1.0, 0.0], [0.0, 0.0, 0.0]);
+    let correction = graph::GraphCorrection {
+        map: 0,
+        serial: 0,
+        frame_index: 0,
+        world_from_keyframe: shift,
+        update: Default::default(),
+        keyframe_poses: Vec::new(),
+        totals: Default::default(),
+    };
+    assert!(tracker.adopt_graph_correction(&correction).is_some());
+    assert!(tracker.install_keyframe(prepared, true).expect("installed"));
+    let k = tracker.keyframe().expect("a keyframe");
+    assert_eq!(k.frame_index, 1);
+    let expected = shift * r1.world_from_camera;
+    let (rot_deg, t_m) = pose_error(&k.world_from_keyframe, &expected);
+    assert!(t_m < 1e-9 && rot_deg < 1e-6, "{t_m} m, {rot_deg} deg");
+    // It is a graph keyframe: its job hangs off the anchor.
+    let job = tracker.take_graph_job().expect("a job");
+    assert_eq!((job.serial, job.parent.map(|p| p.0)), (1, Some(0)));
+    // The next frame is tracked against it, in the moved frame.
+    let (c3, p3) = sliding(&cam, 3);
+    let r3 = tracker.track(&input(3, &c3)).expect("sizes match");
+    assert_eq!(r3.keyframe_index, Some(1));
+    let (_, t_m) = pose_error(&r3.world_from_camera, &(shift * p3));
+    assert!(t_m < 1e-4, "{t_m} m");
+
+    // A keyframe made meanwhile (here a reset) refuses the install.
+    let taken = tracker
+        .take_tracked_frame(3, 0.3, r3.world_from_camera)
+        .expect("the last tracked frame");
+    let (_, d3) = render(&plane, &cam, &p3, 1.0, 0.0);
+    let prepared = taken.into_keyframe(&cfg, &c3, &d3).expect("depth");
+    tracker.reset();
+    assert!(!tracker.install_keyframe(prepared, true).expect("refused"));
+    assert!(tracker.keyframe().is_none());
+}

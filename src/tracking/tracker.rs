@@ -163,6 +163,120 @@ pub struct Tracker {
     fallbacks: u64,
     /// The newest tracked frame was lost: the motion model's poses are older than it.
     last_lost: bool,
+    /// Counts the keyframes made (and resets): a keyframe built away from the tracker
+    /// ([`Tracker::take_tracked_frame`]) is installed only if none was made meanwhile.
+    keyframe_generation: u64,
+    /// Graph corrections adopted, and the product of their rigid moves of the tracker's frame
+    /// (newest on the left): what a keyframe built meanwhile must be moved by.
+    moves_adopted: u64,
+    world_moved: Pose,
+}
+
+/// The frame given to the last [`Tracker::track`] call, taken out of the tracker to be made a
+/// keyframe on another thread ([`TrackedFrame::into_keyframe`]) while the tracker goes on
+/// with the next frames; [`Tracker::install_keyframe`] makes it the keyframe between two
+/// frames. Live, the build (a depth transfer and the point selection, 15-50 ms) is then not
+/// in the next image's wait.
+#[derive(Debug)]
+pub struct TrackedFrame {
+    frame_index: usize,
+    timestamp_s: f64,
+    world_from_camera: Pose,
+    pyramid: FramePyramid,
+    ticket: Ticket,
+}
+
+/// What the tracker looked like when a frame was taken: the install checks it.
+#[derive(Debug, Clone, Copy)]
+struct Ticket {
+    map: u64,
+    keyframe_generation: u64,
+    moves_adopted: u64,
+    world_moved: Pose,
+}
+
+/// A keyframe built by [`TrackedFrame::into_keyframe`], for [`Tracker::install_keyframe`].
+#[derive(Debug)]
+pub struct PreparedKeyframe {
+    keyframe: Keyframe,
+    points: usize,
+    ticket: Ticket,
+}
+
+impl PreparedKeyframe {
+    /// Its frame index.
+    pub fn frame_index(&self) -> usize {
+        self.keyframe.frame_index
+    }
+}
+
+impl TrackedFrame {
+    /// Its frame index.
+    pub fn frame_index(&self) -> usize {
+        self.frame_index
+    }
+
+    /// Gives its pyramid back (for [`Tracker::recycle_pyramid`]) when it is not made a
+    /// keyframe.
+    pub fn into_pyramid(self) -> FramePyramid {
+        self.pyramid
+    }
+
+    /// The frame made a keyframe with `depth_m` (its camera's size) and `color` (the frame's
+    /// own image, for the border and highlight masks): the depth is added to its pyramid and
+    /// the points are selected with `config` (the tracker's). No tracker is needed, so this
+    /// runs on any thread.
+    pub fn into_keyframe(
+        self,
+        config: &TrackerConfig,
+        color: &Rgb8Image,
+        depth_m: &DepthImage,
+    ) -> Result<PreparedKeyframe, TrackingError> {
+        let TrackedFrame {
+            frame_index,
+            timestamp_s,
+            world_from_camera,
+            mut pyramid,
+            ticket,
+        } = self;
+        if depth_m.size() != color.size() {
+            return Err(TrackingError::SizeMismatch {
+                what: "depth image",
+                expected_width: color.width(),
+                expected_height: color.height(),
+                got_width: depth_m.width(),
+                got_height: depth_m.height(),
+            });
+        }
+        pyramid.add_depth(depth_m)?;
+        let mut keyframe = Keyframe::default();
+        keyframe.frame_index = frame_index;
+        keyframe.timestamp_s = timestamp_s;
+        keyframe.world_from_keyframe = world_from_camera;
+        keyframe.pyramid = pyramid;
+        let points = keyframe.select_points(config, color)?;
+        Ok(PreparedKeyframe {
+            keyframe,
+            points,
+            ticket,
+        })
+    }
+}
+
+/// `keyframe` as the fallback, with `points` (its points) and `affine` (the brightness of the
+/// frames tracked against it).
+fn fallback_of(
+    keyframe: &Keyframe,
+    points: Vec<Vec<KeyPoint>>,
+    affine: AffineBrightness,
+) -> FallbackKeyframe {
+    FallbackKeyframe {
+        frame_index: keyframe.frame_index,
+        world_from_keyframe: keyframe.world_from_keyframe,
+        points,
+        reference_points: keyframe.reference_points,
+        affine,
+    }
 }
 
 /// What tracking against an earlier keyframe needs.
@@ -218,6 +332,9 @@ impl Tracker {
             fallback: None,
             fallbacks: 0,
             last_lost: false,
+            keyframe_generation: 0,
+            moves_adopted: 0,
+            world_moved: Pose::identity(),
         })
     }
 
@@ -357,6 +474,7 @@ impl Tracker {
         self.graph_totals = GraphTotals::default();
         self.outbox = None;
         self.fallback = None;
+        self.keyframe_generation += 1;
     }
 
     /// The latest pose of every keyframe of the current map by frame index: with the keyframe
@@ -455,6 +573,8 @@ impl Tracker {
         }
         self.previous = self.previous.map(|p| renormalised(moved * p));
         self.before_previous = self.before_previous.map(|p| renormalised(moved * p));
+        self.moves_adopted += 1;
+        self.world_moved = renormalised(moved * self.world_moved);
         Some(moved)
     }
 
@@ -778,13 +898,8 @@ impl Tracker {
         let world_from_camera = renormalised(moved * world_from_camera);
         if self.has_keyframe {
             // Cloned, not taken: the selection below refills the buffers in place.
-            self.fallback = Some(FallbackKeyframe {
-                frame_index: self.keyframe.frame_index,
-                world_from_keyframe: self.keyframe.world_from_keyframe,
-                points: self.keyframe.points.clone(),
-                reference_points: self.keyframe.reference_points,
-                affine: self.affine,
-            });
+            let points = self.keyframe.points.clone();
+            self.fallback = Some(fallback_of(&self.keyframe, points, self.affine));
         }
         // Swap buffers so that neither pyramid reallocates.
         std::mem::swap(&mut self.current, &mut self.keyframe.pyramid);
@@ -793,24 +908,32 @@ impl Tracker {
         self.keyframe.timestamp_s = frame.timestamp_s;
         self.keyframe.world_from_keyframe = world_from_camera;
         let n = self.keyframe.select_points(&self.config, frame.color)?;
+        Ok(self.adopt_keyframe(n, in_graph))
+    }
+
+    /// The bookkeeping of a new keyframe in `self.keyframe` with `n` points at level 0: false
+    /// (no keyframe) when too few; with `in_graph`, its serial and graph job.
+    fn adopt_keyframe(&mut self, n: usize, in_graph: bool) -> bool {
         let ok = n >= self.config.status.min_valid_points;
+        self.keyframe_generation += 1;
         self.has_keyframe = ok;
         self.keyframe_age = 0;
         self.keyframe_first_cost = None;
         self.affine = AffineBrightness::default();
         self.keyframe_serial = None;
         if !ok || !in_graph {
-            return Ok(ok);
+            return ok;
         }
+        let frame_index = self.keyframe.frame_index;
+        let world_from_camera = self.keyframe.world_from_keyframe;
         let serial = self.next_serial;
         self.next_serial += 1;
         self.keyframe_serial = Some(serial);
-        self.keyframe_poses
-            .insert(frame.frame_index, world_from_camera);
+        self.keyframe_poses.insert(frame_index, world_from_camera);
         if self.config.graph.enabled {
             let parent = self.live_poses.last_key_value().map(|(&s, &(_, p))| (s, p));
             self.live_poses
-                .insert(serial, (frame.frame_index, world_from_camera));
+                .insert(serial, (frame_index, world_from_camera));
             let on_worker = self.config.graph.on_worker;
             let pyramid = if on_worker {
                 // The tracker needs only the keyframe's points from here on: its pyramid goes
@@ -823,7 +946,7 @@ impl Tracker {
             let job = GraphJob {
                 map: self.map,
                 serial,
-                frame_index: frame.frame_index,
+                frame_index,
                 world_from_keyframe: world_from_camera,
                 parent,
                 points: self.keyframe.points.clone(),
@@ -839,7 +962,80 @@ impl Tracker {
                 }
             }
         }
-        Ok(true)
+        true
+    }
+
+    /// Takes the frame given to the last [`Tracker::track`] call (index `frame_index`, tracked
+    /// at `world_from_camera`) out of the tracker, with its grey and gradient pyramid, to be
+    /// made a keyframe elsewhere ([`TrackedFrame::into_keyframe`]) and installed with
+    /// [`Tracker::install_keyframe`]. `None` when that frame is not the last tracked one (or
+    /// was taken already). The next frame's pyramid is built in a spare.
+    pub fn take_tracked_frame(
+        &mut self,
+        frame_index: usize,
+        timestamp_s: f64,
+        world_from_camera: Pose,
+    ) -> Option<TrackedFrame> {
+        if self.current_frame != Some(frame_index) || !pose_is_finite(&world_from_camera) {
+            return None;
+        }
+        self.current_frame = None;
+        let spare = self.spare_pyramids.pop().unwrap_or_default();
+        Some(TrackedFrame {
+            frame_index,
+            timestamp_s,
+            world_from_camera,
+            pyramid: std::mem::replace(&mut self.current, spare),
+            ticket: Ticket {
+                map: self.map,
+                keyframe_generation: self.keyframe_generation,
+                moves_adopted: self.moves_adopted,
+                world_moved: self.world_moved,
+            },
+        })
+    }
+
+    /// Makes `prepared` the keyframe (as [`Tracker::promote_tracked_frame`] does, or with
+    /// `in_graph` false as [`Tracker::promote_carried_keyframe`]) at its tracked pose, moved by
+    /// the graph corrections adopted since it was taken. Refused (`Ok(false)`, the keyframe
+    /// unchanged) when another keyframe was made or the tracker reset or lost since then: it
+    /// was built against a state that is gone. Like a promotion, true when it became the
+    /// keyframe; false after too few points (the old keyframe is then dropped).
+    pub fn install_keyframe(
+        &mut self,
+        prepared: PreparedKeyframe,
+        in_graph: bool,
+    ) -> Result<bool, TrackingError> {
+        let PreparedKeyframe {
+            mut keyframe,
+            points,
+            ticket,
+        } = prepared;
+        if ticket.map != self.map
+            || ticket.keyframe_generation != self.keyframe_generation
+            || !self.has_keyframe
+            || self.last_lost
+        {
+            self.recycle_pyramid(std::mem::take(&mut keyframe.pyramid));
+            return Ok(false);
+        }
+        let mut pose = keyframe.world_from_keyframe;
+        if ticket.moves_adopted != self.moves_adopted {
+            pose = renormalised(self.world_moved * ticket.world_moved.inverse() * pose);
+        }
+        let moved = self.finish_graph();
+        keyframe.world_from_keyframe = renormalised(moved * pose);
+        // The old keyframe's points become the fallback (moved: nothing refills them), its
+        // pyramid a spare.
+        let old_points = std::mem::take(&mut self.keyframe.points);
+        self.fallback = Some(fallback_of(&self.keyframe, old_points, self.affine));
+        std::mem::swap(&mut self.keyframe, &mut keyframe);
+        self.recycle_pyramid(std::mem::take(&mut keyframe.pyramid));
+        let ok = self.adopt_keyframe(points, in_graph);
+        if ok {
+            self.keyframe_wanted = false;
+        }
+        Ok(ok)
     }
 
     /// Runs up to `budget` of the pending keyframe's alignments (all when `budget` is
