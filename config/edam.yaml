@@ -54,6 +54,7 @@ tracker:
     carry_keyframe_depth_repeat_s: 0.05 # ... and after a carry, the next no sooner than this (while depth still has not come)
     carried_keyframes_in_graph: true  # ... and it goes to the keyframe graph (false: no worker job for it; measured worse at k = 120 on Hamlyn 350-599)
     carry_on_worker: true             # ... built on a thread of its own while tracking goes on (false: on the tracking thread, the next image waits)
+    measured_keyframes_on_worker: true  # late depth's keyframe built there too, sent to the fusion when installed (false: on the tracking thread)
     tracker:
       levels: 3
       graph:                  # keyframe pose graph (drift correction); see ARCHITECTURE.md

@@ -109,6 +109,11 @@ pub struct TrackerNodeConfig {
     /// run on the tracking thread after the pose is sent, and the next image waits for them
     /// (20-50 ms on this machine's CPU beside the depth network).
     pub carry_on_worker: bool,
+    /// The keyframe of late depth (measured: the usual keyframe live) is built on the same
+    /// thread (its pyramid and point selection, 15-35 ms) while the tracker goes on; it is
+    /// installed and sent to the fusion when ready. Off: on the tracking thread, when the
+    /// depth arrives. Anchors, re-anchors and transfers into the newest frame stay there.
+    pub measured_keyframes_on_worker: bool,
     /// The tracker itself.
     pub tracker: TrackerConfig,
 }
@@ -138,6 +143,7 @@ impl Default for TrackerNodeConfig {
             carry_keyframe_depth_repeat_s: 0.05,
             carried_keyframes_in_graph: true,
             carry_on_worker: true,
+            measured_keyframes_on_worker: true,
             // See node_graph_settings.
             tracker: TrackerConfig {
                 graph: node_graph_settings(),
@@ -346,6 +352,9 @@ pub struct TrackerCore {
     carry_due: Option<(i64, Pose, usize)>,
     /// A carry was begun and has not been finished ([`TrackerCore::begin_carry`]).
     carry_in_flight: bool,
+    /// Late keyframes begun and not finished ([`TrackerCore::rgbd_begin`]), and all begun.
+    measured_in_flight: usize,
+    measured_begun: u64,
 }
 
 /// A keyframe moved less than this since its last sent pose is not sent again (metres; and
@@ -430,6 +439,8 @@ impl TrackerCore {
             carried_in_graph: true,
             carry_due: None,
             carry_in_flight: false,
+            measured_in_flight: 0,
+            measured_begun: 0,
             wanted_since_ns: None,
             keyframe_depth: None,
         }
@@ -577,7 +588,8 @@ impl TrackerCore {
     /// Whether depth would be used now: no tracker yet (the first keyframe; depth also brings
     /// the camera), or the tracker wants a keyframe.
     pub fn wants_depth(&self) -> bool {
-        self.tracker.as_ref().is_none_or(|t| t.wants_keyframe_now())
+        // A late keyframe being built elsewhere answers the wish.
+        self.measured_in_flight == 0 && self.tracker.as_ref().is_none_or(|t| t.wants_keyframe_now())
     }
 
     /// Sets the camera; a different camera resets the tracker (new epoch). Returns whether it
@@ -616,7 +628,8 @@ impl TrackerCore {
 
     /// A frame without depth.
     pub fn image(&mut self, stamp_ns: i64, color: &Rgb8Image) -> Result<Outcome, TrackingError> {
-        self.frame(stamp_ns, color, None)
+        self.frame(stamp_ns, color, None, false)
+            .map(DepthStep::done)
     }
 
     /// A frame with depth (a pseudo-RGBD message).
@@ -626,22 +639,40 @@ impl TrackerCore {
         color: &Rgb8Image,
         depth_m: &DepthImage,
     ) -> Result<Outcome, TrackingError> {
-        self.frame(stamp_ns, color, Some(depth_m))
+        self.frame(stamp_ns, color, Some(depth_m), false)
+            .map(DepthStep::done)
     }
 
+    /// [`TrackerCore::rgbd`], but the keyframe of late depth for a frame tracked `Ok` (the
+    /// common case live) is not built here: it comes back as a [`MeasuredJob`] to run
+    /// elsewhere ([`MeasuredJob::run`]) and finish with [`TrackerCore::finish_measured`],
+    /// while the core goes on with the next images. No depth is wanted meanwhile, and no
+    /// carry begins. Everything else (tracking, anchoring, re-anchoring, the transfer into
+    /// the newest frame) happens here, as in `rgbd`.
+    pub fn rgbd_begin(
+        &mut self,
+        stamp_ns: i64,
+        color: &Rgb8Image,
+        depth_m: &DepthImage,
+    ) -> Result<DepthStep, TrackingError> {
+        self.frame(stamp_ns, color, Some(depth_m), true)
+    }
+
+    /// The frame's handling: an outcome, or (with `defer`) the job of a late keyframe.
     fn frame(
         &mut self,
         stamp_ns: i64,
         color: &Rgb8Image,
         depth_m: Option<&DepthImage>,
-    ) -> Result<Outcome, TrackingError> {
+        defer: bool,
+    ) -> Result<DepthStep, TrackingError> {
         let (Some(tracker), Some(camera)) = (self.tracker.as_mut(), self.camera) else {
-            return Ok(Outcome::Dropped(DropReason::NoCamera));
+            return Ok(DepthStep::Done(Outcome::Dropped(DropReason::NoCamera)));
         };
         if color.size() != (camera.width, camera.height)
             || depth_m.is_some_and(|d| d.size() != color.size())
         {
-            return Ok(Outcome::Dropped(DropReason::WrongSize));
+            return Ok(DepthStep::Done(Outcome::Dropped(DropReason::WrongSize)));
         }
         let input = FrameInput {
             frame_index: self.frames,
@@ -652,7 +683,7 @@ impl TrackerCore {
         if self.last_stamp_ns.is_some_and(|last| stamp_ns <= last) {
             // Late depth: promote the frame if the tracker wants a keyframe.
             let Some(depth) = depth_m else {
-                return Ok(Outcome::Dropped(DropReason::Stale));
+                return Ok(DepthStep::Done(Outcome::Dropped(DropReason::Stale)));
             };
             let exact = self
                 .history
@@ -671,10 +702,10 @@ impl TrackerCore {
                 // and often one the tracker skipped: refused as stale, no map was anchored
                 // for 27 s of a 60 s overloaded run.
                 None if anchoring => (Pose::identity(), TrackingStatus::Lost, false),
-                None => return Ok(Outcome::Dropped(DropReason::Stale)),
+                None => return Ok(DepthStep::Done(Outcome::Dropped(DropReason::Stale))),
             };
             if !tracker.wants_keyframe_now() {
-                return Ok(Outcome::Dropped(DropReason::Stale));
+                return Ok(DepthStep::Done(Outcome::Dropped(DropReason::Stale)));
             }
             // A lost frame's pose is the motion-model prediction: re-anchoring there is what
             // the offline tracker does with a lost frame that has depth (flagged, so the
@@ -716,6 +747,24 @@ impl TrackerCore {
                         .then_some((*s, *newest_pose))
                 }
                 None => {
+                    if defer
+                        && !anchoring
+                        && !reanchored
+                        && let Some(frame) =
+                            tracker.frame_for_keyframe(input.frame_index, input.timestamp_s, pose)
+                    {
+                        self.measured_in_flight += 1;
+                        self.measured_begun += 1;
+                        return Ok(DepthStep::Build(Box::new(MeasuredJob {
+                            config: self.config.clone(),
+                            color: color.clone(),
+                            depth_m: depth.clone(),
+                            frame,
+                            stamp_ns,
+                            interpolated,
+                            map_epoch: self.map_epoch,
+                        })));
+                    }
                     let input = FrameInput {
                         depth_m: Some(depth),
                         ..input
@@ -736,16 +785,16 @@ impl TrackerCore {
                 let id = self.next_keyframe_id;
                 self.next_keyframe_id += 1;
                 self.note_keyframe(id, pose, world_from_keyframe.inverse() * pose);
-                return Ok(Outcome::Promoted {
+                return Ok(DepthStep::Done(Outcome::Promoted {
                     stamp_ns,
                     world_from_camera: pose,
                     keyframe_id: id,
                     reanchored,
                     interpolated,
                     transferred_to_ns: (keyframe_stamp_ns != stamp_ns).then_some(keyframe_stamp_ns),
-                });
+                }));
             }
-            return Ok(Outcome::Dropped(DropReason::Stale));
+            return Ok(DepthStep::Done(Outcome::Dropped(DropReason::Stale)));
         }
         let result = tracker.track(&input)?;
         self.carry_due = None;
@@ -797,12 +846,12 @@ impl TrackerCore {
                 None => self.newest_color = Some(color.clone()),
             }
         }
-        Ok(Outcome::Tracked(Tracked {
+        Ok(DepthStep::Done(Outcome::Tracked(Tracked {
             stamp_ns,
             result,
             anchored: self.anchored,
             keyframe_id,
-        }))
+        })))
     }
 
     /// Makes the newest tracked frame the tracker's keyframe with the keyframe's depth carried
@@ -827,7 +876,10 @@ impl TrackerCore {
     /// next images against the current keyframe until [`TrackerCore::finish_carry`].
     pub fn begin_carry(&mut self) -> Option<CarryJob> {
         let (stamp_ns, world_from_camera, frame_index) = self.carry_due.take()?;
-        if self.carry_in_flight || self.last_stamp_ns != Some(stamp_ns) {
+        if self.carry_in_flight
+            || self.measured_in_flight > 0
+            || self.last_stamp_ns != Some(stamp_ns)
+        {
             return None;
         }
         let (tracker, camera, color) = (
@@ -855,13 +907,55 @@ impl TrackerCore {
             frame,
             stamp_ns,
             map_epoch: self.map_epoch,
+            measured_begun: self.measured_begun,
         })
     }
 
-    /// Forgets a carry begun by [`TrackerCore::begin_carry`] that will never be finished (its
-    /// job was lost): the next can begin.
-    pub fn abandon_carry(&mut self) {
+    /// Forgets every carry and late keyframe begun and not finished
+    /// ([`TrackerCore::begin_carry`], [`TrackerCore::rgbd_begin`]): their jobs were lost
+    /// (the thread that ran them is gone). Depth is wanted again, and carries begin again.
+    pub fn abandon_builds(&mut self) {
         self.carry_in_flight = false;
+        self.measured_in_flight = 0;
+    }
+
+    /// Ends a late keyframe begun by [`TrackerCore::rgbd_begin`]: its keyframe becomes the
+    /// tracker's (moved by the graph corrections adopted meanwhile) and the outcome is what
+    /// `rgbd` would have returned, `Promoted` with the keyframe's id and installed pose.
+    /// `Dropped(Stale)` when the map changed or tracking was lost or re-anchored meanwhile.
+    /// Jobs must be finished in the order they began.
+    pub fn finish_measured(&mut self, built: MeasuredKeyframe) -> Result<Outcome, RosError> {
+        self.measured_in_flight = self.measured_in_flight.saturating_sub(1);
+        let Some(tracker) = self.tracker.as_mut() else {
+            return Ok(Outcome::Dropped(DropReason::Stale));
+        };
+        let prepared = built.prepared?;
+        if built.map_epoch != self.map_epoch {
+            return Ok(Outcome::Dropped(DropReason::Stale));
+        }
+        if !tracker.install_keyframe(prepared, true, false)? {
+            return Ok(Outcome::Dropped(DropReason::Stale));
+        }
+        let Some(k) = tracker.keyframe() else {
+            return Ok(Outcome::Dropped(DropReason::Stale));
+        };
+        let (index, pose) = (k.frame_index, k.world_from_keyframe);
+        self.anchored = true;
+        self.wanted_since_ns = None;
+        if self.carry_after_ns.is_some() {
+            keep_keyframe_depth(&mut self.keyframe_depth, index, &built.depth_m);
+        }
+        let id = self.next_keyframe_id;
+        self.next_keyframe_id += 1;
+        self.note_keyframe(id, pose, Pose::identity());
+        Ok(Outcome::Promoted {
+            stamp_ns: built.stamp_ns,
+            world_from_camera: pose,
+            keyframe_id: id,
+            reanchored: false,
+            interpolated: built.interpolated,
+            transferred_to_ns: None,
+        })
     }
 
     /// Ends a carry begun by [`TrackerCore::begin_carry`]: its keyframe becomes the tracker's,
@@ -881,11 +975,13 @@ impl TrackerCore {
             }
             CarryOutcome::Failed(e) => return Err(e.into()),
         };
-        if carried.map_epoch != self.map_epoch {
+        // Measured depth begun since is the better keyframe: it is installed after this one.
+        if carried.map_epoch != self.map_epoch || carried.measured_begun != self.measured_begun {
+            tracker.recycle_pyramid(prepared.into_pyramid());
             return Ok(false);
         }
         let frame_index = prepared.frame_index();
-        let made = tracker.install_keyframe(prepared, self.carried_in_graph)?;
+        let made = tracker.install_keyframe(prepared, self.carried_in_graph, true)?;
         if made {
             tracker.want_keyframe();
             // The timer restarts so that the next carry is due `carry_repeat_ns` from now
@@ -911,6 +1007,7 @@ pub struct CarryJob {
     frame: crate::tracking::TrackedFrame,
     stamp_ns: i64,
     map_epoch: u32,
+    measured_begun: u64,
 }
 
 /// A finished [`CarryJob`], for [`TrackerCore::finish_carry`].
@@ -918,6 +1015,7 @@ pub struct CarryJob {
 pub struct CarriedKeyframe {
     stamp_ns: i64,
     map_epoch: u32,
+    measured_begun: u64,
     outcome: CarryOutcome,
     /// Wall time of the job, ms.
     pub job_ms: f64,
@@ -931,6 +1029,71 @@ enum CarryOutcome {
     /// for reuse).
     OutOfView(crate::tracking::FramePyramid),
     Failed(TrackingError),
+}
+
+/// A late keyframe begun by [`TrackerCore::rgbd_begin`]: its pyramid build and point
+/// selection, which need no tracker ([`MeasuredJob::run`], on any thread).
+#[derive(Debug)]
+pub struct MeasuredJob {
+    config: TrackerConfig,
+    color: Rgb8Image,
+    depth_m: DepthImage,
+    frame: crate::tracking::TrackedFrame,
+    stamp_ns: i64,
+    interpolated: bool,
+    map_epoch: u32,
+}
+
+/// A finished [`MeasuredJob`], for [`TrackerCore::finish_measured`].
+#[derive(Debug)]
+pub struct MeasuredKeyframe {
+    stamp_ns: i64,
+    interpolated: bool,
+    map_epoch: u32,
+    prepared: Result<crate::tracking::PreparedKeyframe, TrackingError>,
+    depth_m: DepthImage,
+    /// Wall time of the job, ms.
+    pub job_ms: f64,
+}
+
+impl MeasuredJob {
+    /// Builds the frame's keyframe.
+    pub fn run(self) -> MeasuredKeyframe {
+        let start = std::time::Instant::now();
+        let prepared = self
+            .frame
+            .into_keyframe(&self.config, &self.color, &self.depth_m);
+        MeasuredKeyframe {
+            stamp_ns: self.stamp_ns,
+            interpolated: self.interpolated,
+            map_epoch: self.map_epoch,
+            prepared,
+            depth_m: self.depth_m,
+            job_ms: start.elapsed().as_secs_f64() * 1e3,
+        }
+    }
+}
+
+/// What [`TrackerCore::rgbd_begin`] did.
+// One per depth message, moved once (as `Outcome`, its large variant).
+#[allow(clippy::large_enum_variant)]
+#[derive(Debug)]
+pub enum DepthStep {
+    /// Handled at once.
+    Done(Outcome),
+    /// A late keyframe to build elsewhere.
+    Build(Box<MeasuredJob>),
+}
+
+impl DepthStep {
+    /// The outcome of a step that cannot defer (`rgbd`, `image`).
+    fn done(self) -> Outcome {
+        match self {
+            Self::Done(o) => o,
+            // Only `rgbd_begin` defers; a job here would be lost, so it is dropped as stale.
+            Self::Build(_) => Outcome::Dropped(DropReason::Stale),
+        }
+    }
 }
 
 impl CarryJob {
@@ -955,6 +1118,7 @@ impl CarryJob {
         CarriedKeyframe {
             stamp_ns: self.stamp_ns,
             map_epoch: self.map_epoch,
+            measured_begun: self.measured_begun,
             outcome,
             job_ms: start.elapsed().as_secs_f64() * 1e3,
         }
@@ -1227,19 +1391,38 @@ fn start_graph_worker(
     )
 }
 
-/// The carry's worker thread ([`TrackerNodeConfig::carry_on_worker`]): carry jobs in, carried
-/// keyframes out. At the tracker's priority: a carried keyframe is the next frames'
-/// reference, due within a frame period. The transfer runs on this thread alone, since the
-/// tracker's frames need rayon's pool.
-fn start_carry_worker(
-    results: tokio::sync::mpsc::UnboundedSender<CarriedKeyframe>,
-) -> Result<WorkerThread<CarryJob>, RosError> {
+/// A job for the keyframe worker.
+#[derive(Debug)]
+enum BuildJob {
+    Carry(Box<CarryJob>),
+    Measured(Box<MeasuredJob>),
+}
+
+/// What the keyframe worker hands back, in the order the jobs came.
+#[derive(Debug)]
+enum Built {
+    Carry(Box<CarriedKeyframe>),
+    Measured(Box<MeasuredKeyframe>),
+}
+
+/// The keyframe worker ([`TrackerNodeConfig::carry_on_worker`],
+/// [`TrackerNodeConfig::measured_keyframes_on_worker`]): carries and late keyframes in, built
+/// keyframes out, one at a time in order. At the tracker's priority: a keyframe is the next
+/// frames' reference, due within a frame period. The transfer runs on this thread alone,
+/// since the tracker's frames need rayon's pool.
+fn start_keyframe_worker(
+    results: tokio::sync::mpsc::UnboundedSender<Built>,
+) -> Result<WorkerThread<BuildJob>, RosError> {
     WorkerThread::spawn(
-        "edam-carry",
+        "edam-keyframes",
         0,
-        move |rx: std::sync::mpsc::Receiver<CarryJob>| {
+        move |rx: std::sync::mpsc::Receiver<BuildJob>| {
             while let Ok(job) = rx.recv() {
-                if results.send(job.run(false)).is_err() {
+                let built = match job {
+                    BuildJob::Carry(j) => Built::Carry(Box::new(j.run(false))),
+                    BuildJob::Measured(j) => Built::Measured(Box::new(j.run())),
+                };
+                if results.send(built).is_err() {
                     return;
                 }
             }
@@ -1372,10 +1555,14 @@ async fn run_async(
                 n.correction(result);
                 None
             }
-            Some(carried) = n.carried.recv() => {
-                n.install_carried(carried);
-                None
-            }
+            built = n.built_rx.recv(), if n.keyframe_worker.is_some() => match built {
+                Some(built) => n.on_built(built),
+                // The worker ended (it panicked): nothing it was building will come.
+                None => {
+                    n.keyframe_worker_gone();
+                    None
+                }
+            },
             _ = service_tick.tick() => {
                 n.services();
                 None
@@ -1464,9 +1651,11 @@ struct TrackerNode {
     last_overloaded: bool,
     worker: Option<WorkerThread<WorkerJob>>,
     jobs_in_flight: u64,
-    /// The carry's worker ([`TrackerNodeConfig::carry_on_worker`]) and what it hands back.
-    carry_worker: Option<WorkerThread<CarryJob>>,
-    carried: tokio::sync::mpsc::UnboundedReceiver<CarriedKeyframe>,
+    /// The keyframe worker ([`TrackerNodeConfig::carry_on_worker`]), what it hands back, and
+    /// the depth messages of the late keyframes it is building (oldest first).
+    keyframe_worker: Option<WorkerThread<BuildJob>>,
+    built_rx: tokio::sync::mpsc::UnboundedReceiver<Built>,
+    building: VecDeque<(msgs::PseudoRgbd, f64)>,
     backlog_max: usize,
 }
 
@@ -1505,9 +1694,11 @@ impl TrackerNode {
         } else {
             None
         };
-        let (carried_tx, carried) = tokio::sync::mpsc::unbounded_channel();
-        let carry_worker = if config.carry_keyframe_depth && config.carry_on_worker {
-            Some(start_carry_worker(carried_tx)?)
+        let (built_tx, built_rx) = tokio::sync::mpsc::unbounded_channel();
+        let wanted = (config.carry_keyframe_depth && config.carry_on_worker)
+            || config.measured_keyframes_on_worker;
+        let keyframe_worker = if wanted {
+            Some(start_keyframe_worker(built_tx)?)
         } else {
             None
         };
@@ -1539,8 +1730,9 @@ impl TrackerNode {
             worker,
             jobs_in_flight: 0,
             backlog_max: 0,
-            carry_worker,
-            carried,
+            keyframe_worker,
+            built_rx,
+            building: VecDeque::new(),
         })
     }
 
@@ -1612,9 +1804,11 @@ impl TrackerNode {
                 return None;
             }
         };
-        // A carried keyframe that is ready is this image's reference.
-        while let Ok(c) = self.carried.try_recv() {
-            self.install_carried(c);
+        // A keyframe that is ready is this image's reference.
+        while let Ok(b) = self.built_rx.try_recv() {
+            if let Some(t) = self.on_built(b) {
+                self.publish_outcome(t);
+            }
         }
         // How old the image is when tracking starts: with the newest taken, at most about a
         // frame period plus what the last frame took.
@@ -1676,18 +1870,41 @@ impl TrackerNode {
             );
         }
         let start = std::time::Instant::now();
-        match self.core.rgbd(stamp_ns(&m.header.stamp), &color, &depth) {
-            Ok(outcome) => {
+        let stamp = stamp_ns(&m.header.stamp);
+        let defer = self.config.measured_keyframes_on_worker && self.keyframe_worker.is_some();
+        let step = if defer {
+            self.core.rgbd_begin(stamp, &color, &depth)
+        } else {
+            self.core.rgbd(stamp, &color, &depth).map(DepthStep::Done)
+        };
+        let latency_ms = info.source_timestamp().map_or(f64::NAN, wall_ms_since);
+        match step {
+            Ok(step) => {
                 let ms = start.elapsed().as_secs_f64() * 1e3;
                 self.stats.latency("track", ms);
                 // Apart too: a frame with depth (tracked with it, or made a keyframe) costs
                 // more, and delays the next image by as much.
                 self.stats.latency("depth_frame", ms);
                 self.load.tracked(ms);
+                let outcome = match step {
+                    DepthStep::Done(outcome) => outcome,
+                    DepthStep::Build(job) => {
+                        let job = BuildJob::Measured(job);
+                        if let Some(w) = self.keyframe_worker.as_ref()
+                            && w.send(job)
+                        {
+                            self.building.push_back((m, latency_ms));
+                            return None;
+                        }
+                        // The job is lost with the thread; the depth is asked for again.
+                        self.keyframe_worker_gone();
+                        return None;
+                    }
+                };
                 Some(TrackedInput {
                     outcome,
                     header: m.header.clone(),
-                    latency_ms: info.source_timestamp().map_or(f64::NAN, wall_ms_since),
+                    latency_ms,
                     depth: Some(m),
                 })
             }
@@ -2013,20 +2230,64 @@ impl TrackerNode {
         let Some(job) = self.core.begin_carry() else {
             return;
         };
-        match self.carry_worker.as_ref() {
+        let worker = self
+            .keyframe_worker
+            .as_ref()
+            .filter(|_| self.config.carry_on_worker);
+        match worker {
             Some(w) => {
                 self.load.tracked(start.elapsed().as_secs_f64() * 1e3);
-                if !w.send(job) {
-                    // The thread is gone (it panicked): the core must not wait for it.
-                    self.carry_worker = None;
-                    self.stats.add("errors", 1);
-                    tracing::error!("the carry's worker thread is gone: carries run inline");
-                    self.core.abandon_carry();
+                if !w.send(BuildJob::Carry(Box::new(job))) {
+                    self.keyframe_worker_gone();
                 }
             }
             None => {
                 let carried = job.run(true);
                 self.finish_carry(carried, start);
+            }
+        }
+    }
+
+    /// The worker thread is gone (it panicked): the core must not wait for it, and the
+    /// keyframes are built here from now on.
+    fn keyframe_worker_gone(&mut self) {
+        if self.keyframe_worker.take().is_none() {
+            return;
+        }
+        self.stats.add("errors", 1);
+        tracing::error!("the keyframe worker thread is gone: keyframes are built inline");
+        // What it was building is lost: the core stops waiting for it (and wants depth again).
+        self.core.abandon_builds();
+        self.building.clear();
+    }
+
+    /// A keyframe from the worker, installed between two frames; a late one's outcome, to
+    /// publish.
+    fn on_built(&mut self, built: Built) -> Option<TrackedInput> {
+        match built {
+            Built::Carry(c) => {
+                self.install_carried(*c);
+                None
+            }
+            Built::Measured(m) => {
+                self.stats.latency("keyframe_job", m.job_ms);
+                let start = std::time::Instant::now();
+                let outcome = self.core.finish_measured(*m);
+                let ms = start.elapsed().as_secs_f64() * 1e3;
+                self.load.tracked(ms);
+                let (depth, latency_ms) = self.building.pop_front()?;
+                match outcome {
+                    Ok(outcome) => Some(TrackedInput {
+                        outcome,
+                        header: depth.header.clone(),
+                        latency_ms,
+                        depth: Some(depth),
+                    }),
+                    Err(e) => {
+                        self.stats.error("errors", "tracking error", &e);
+                        None
+                    }
+                }
             }
         }
     }
@@ -2317,6 +2578,92 @@ mod tests {
             }
         }
         panic!("no second carry began");
+    }
+
+    #[test]
+    fn a_late_keyframe_built_off_the_tracking_thread_is_promoted_when_finished() {
+        let cam = camera(160, 128);
+        let stamp = |i: usize| i as i64 * 100_000_000;
+        let mut core =
+            TrackerCore::new(every_third_keyframe(), 10, 1).with_keyframe_depth_carry(Some(0.25));
+        core.set_camera(cam).unwrap();
+        let (c0, d0) = sliding_frame(0);
+        // A frame with its depth is tracked (here: anchors) at once.
+        assert!(matches!(
+            core.rgbd_begin(stamp(0), &c0, &d0).unwrap(),
+            DepthStep::Done(Outcome::Tracked(Tracked {
+                keyframe_id: Some(0),
+                ..
+            }))
+        ));
+        for i in 1..=4 {
+            let (c, _) = sliding_frame(i);
+            assert!(matches!(
+                core.image(stamp(i), &c).unwrap(),
+                Outcome::Tracked(_)
+            ));
+        }
+        assert!(core.wants_depth());
+        // Depth for frame 3 comes late: its keyframe is built elsewhere while frame 5 is
+        // tracked against the anchor; meanwhile no depth is wanted and no carry begins.
+        let (c3, d3) = sliding_frame(3);
+        let DepthStep::Build(job) = core.rgbd_begin(stamp(3), &c3, &d3).unwrap() else {
+            panic!("not deferred")
+        };
+        assert!(!core.wants_depth());
+        let built = std::thread::spawn(move || job.run()).join().unwrap();
+        let (c5, _) = sliding_frame(5);
+        let Outcome::Tracked(t5) = core.image(stamp(5), &c5).unwrap() else {
+            panic!()
+        };
+        assert_eq!(t5.result.keyframe_index, Some(0));
+        assert!(core.begin_carry().is_none());
+        let Outcome::Promoted {
+            stamp_ns,
+            keyframe_id,
+            world_from_camera,
+            ..
+        } = core.finish_measured(built).unwrap()
+        else {
+            panic!("not promoted")
+        };
+        assert_eq!((stamp_ns, keyframe_id), (stamp(3), 1));
+        assert!((world_from_camera.translation.x - 0.0012).abs() < 2e-4);
+        assert!(!core.wants_depth());
+        let (c6, _) = sliding_frame(6);
+        let Outcome::Tracked(t6) = core.image(stamp(6), &c6).unwrap() else {
+            panic!()
+        };
+        assert!(t6.result.keyframe_index > Some(0), "{t6:?}");
+        assert!((t6.result.world_from_camera.translation.x - 0.0024).abs() < 2e-4);
+        // One finished after a reset is dropped, and the new map waits for its anchor.
+        for i in 7..=9 {
+            let (c, _) = sliding_frame(i);
+            core.image(stamp(i), &c).unwrap();
+        }
+        let (c8, d8) = sliding_frame(8);
+        let DepthStep::Build(job) = core.rgbd_begin(stamp(8), &c8, &d8).unwrap() else {
+            panic!("not deferred")
+        };
+        core.reset();
+        assert_eq!(
+            core.finish_measured(job.run()).unwrap(),
+            Outcome::Dropped(DropReason::Stale)
+        );
+        assert!(!core.anchored());
+        assert!(core.wants_depth());
+        // A job lost with its thread: abandoned, depth is wanted again.
+        core.rgbd(stamp(10), &sliding_frame(10).0, &sliding_frame(10).1)
+            .unwrap();
+        for i in 11..=13 {
+            core.image(stamp(i), &sliding_frame(i).0).unwrap();
+        }
+        let (c12, d12) = sliding_frame(12);
+        let step = core.rgbd_begin(stamp(12), &c12, &d12).unwrap();
+        assert!(matches!(step, DepthStep::Build(_)), "{step:?}");
+        assert!(!core.wants_depth());
+        core.abandon_builds();
+        assert!(core.wants_depth());
     }
 
     #[test]

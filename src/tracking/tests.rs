@@ -826,7 +826,11 @@ fn a_keyframe_built_off_the_tracker_is_installed_moved_with_the_corrections_mean
         totals: Default::default(),
     };
     assert!(tracker.adopt_graph_correction(&correction).is_some());
-    assert!(tracker.install_keyframe(prepared, true).expect("installed"));
+    assert!(
+        tracker
+            .install_keyframe(prepared, true, true)
+            .expect("installed")
+    );
     let k = tracker.keyframe().expect("a keyframe");
     assert_eq!(k.frame_index, 1);
     let expected = shift * r1.world_from_camera;
@@ -849,6 +853,10 @@ fn a_keyframe_built_off_the_tracker_is_installed_moved_with_the_corrections_mean
     let (_, d3) = render(&plane, &cam, &p3, 1.0, 0.0);
     let prepared = taken.into_keyframe(&cfg, &c3, &d3).expect("depth");
     tracker.reset();
-    assert!(!tracker.install_keyframe(prepared, true).expect("refused"));
+    assert!(
+        !tracker
+            .install_keyframe(prepared, true, true)
+            .expect("refused")
+    );
     assert!(tracker.keyframe().is_none());
 }

@@ -170,6 +170,8 @@ pub struct Tracker {
     /// (newest on the left): what a keyframe built meanwhile must be moved by.
     moves_adopted: u64,
     world_moved: Pose,
+    /// Counts the motion model's restarts (anchors, re-anchors).
+    anchors: u64,
 }
 
 /// The frame given to the last [`Tracker::track`] call, taken out of the tracker to be made a
@@ -177,12 +179,17 @@ pub struct Tracker {
 /// with the next frames; [`Tracker::install_keyframe`] makes it the keyframe between two
 /// frames. Live, the build (a depth transfer and the point selection, 15-50 ms) is then not
 /// in the next image's wait.
+/// An older frame (one whose depth came late, [`Tracker::frame_for_keyframe`]) is one too:
+/// its pyramid is then built from scratch.
 #[derive(Debug)]
 pub struct TrackedFrame {
     frame_index: usize,
     timestamp_s: f64,
     world_from_camera: Pose,
     pyramid: FramePyramid,
+    /// `pyramid` holds the frame's grey and gradients (else it is a spare to build in).
+    built: bool,
+    camera: PinholeCamera,
     ticket: Ticket,
 }
 
@@ -190,6 +197,7 @@ pub struct TrackedFrame {
 #[derive(Debug, Clone, Copy)]
 struct Ticket {
     map: u64,
+    anchors: u64,
     keyframe_generation: u64,
     moves_adopted: u64,
     world_moved: Pose,
@@ -208,6 +216,11 @@ impl PreparedKeyframe {
     pub fn frame_index(&self) -> usize {
         self.keyframe.frame_index
     }
+
+    /// Gives its pyramid back (for [`Tracker::recycle_pyramid`]) when it is not installed.
+    pub fn into_pyramid(self) -> FramePyramid {
+        self.keyframe.pyramid
+    }
 }
 
 impl TrackedFrame {
@@ -223,9 +236,9 @@ impl TrackedFrame {
     }
 
     /// The frame made a keyframe with `depth_m` (its camera's size) and `color` (the frame's
-    /// own image, for the border and highlight masks): the depth is added to its pyramid and
-    /// the points are selected with `config` (the tracker's). No tracker is needed, so this
-    /// runs on any thread.
+    /// own image, for the border and highlight masks): the depth is added to its pyramid (or
+    /// the pyramid built, for an older frame) and the points are selected with `config` (the
+    /// tracker's). No tracker is needed, so this runs on any thread.
     pub fn into_keyframe(
         self,
         config: &TrackerConfig,
@@ -237,6 +250,8 @@ impl TrackedFrame {
             timestamp_s,
             world_from_camera,
             mut pyramid,
+            built,
+            camera,
             ticket,
         } = self;
         if depth_m.size() != color.size() {
@@ -248,7 +263,11 @@ impl TrackedFrame {
                 got_height: depth_m.height(),
             });
         }
-        pyramid.add_depth(depth_m)?;
+        if built {
+            pyramid.add_depth(depth_m)?;
+        } else {
+            pyramid.build(&camera, color, Some(depth_m), config.levels)?;
+        }
         let mut keyframe = Keyframe::default();
         keyframe.frame_index = frame_index;
         keyframe.timestamp_s = timestamp_s;
@@ -335,6 +354,7 @@ impl Tracker {
             keyframe_generation: 0,
             moves_adopted: 0,
             world_moved: Pose::identity(),
+            anchors: 0,
         })
     }
 
@@ -822,6 +842,7 @@ impl Tracker {
         self.before_previous = None;
         self.before_previous_t_s = f64::NAN;
         self.last_lost = false;
+        self.anchors += 1;
     }
 
     fn classify(&self, r: &TrackResult, pose: &Pose) -> TrackingStatus {
@@ -986,25 +1007,58 @@ impl Tracker {
             timestamp_s,
             world_from_camera,
             pyramid: std::mem::replace(&mut self.current, spare),
-            ticket: Ticket {
-                map: self.map,
-                keyframe_generation: self.keyframe_generation,
-                moves_adopted: self.moves_adopted,
-                world_moved: self.world_moved,
-            },
+            built: true,
+            camera: self.camera,
+            ticket: self.ticket(),
         })
     }
 
-    /// Makes `prepared` the keyframe (as [`Tracker::promote_tracked_frame`] does, or with
-    /// `in_graph` false as [`Tracker::promote_carried_keyframe`]) at its tracked pose, moved by
-    /// the graph corrections adopted since it was taken. Refused (`Ok(false)`, the keyframe
-    /// unchanged) when another keyframe was made or the tracker reset or lost since then: it
-    /// was built against a state that is gone. Like a promotion, true when it became the
-    /// keyframe; false after too few points (the old keyframe is then dropped).
+    /// An older frame (index `frame_index`, tracked at `world_from_camera`: late depth) to be
+    /// made a keyframe elsewhere, as [`Tracker::promote_keyframe`] would make it here: its
+    /// pyramid is built there, in a spare. `None` for a non-finite pose.
+    pub fn frame_for_keyframe(
+        &mut self,
+        frame_index: usize,
+        timestamp_s: f64,
+        world_from_camera: Pose,
+    ) -> Option<TrackedFrame> {
+        if !pose_is_finite(&world_from_camera) {
+            return None;
+        }
+        Some(TrackedFrame {
+            frame_index,
+            timestamp_s,
+            world_from_camera,
+            pyramid: self.spare_pyramids.pop().unwrap_or_default(),
+            built: false,
+            camera: self.camera,
+            ticket: self.ticket(),
+        })
+    }
+
+    fn ticket(&self) -> Ticket {
+        Ticket {
+            map: self.map,
+            anchors: self.anchors,
+            keyframe_generation: self.keyframe_generation,
+            moves_adopted: self.moves_adopted,
+            world_moved: self.world_moved,
+        }
+    }
+
+    /// Makes `prepared` the keyframe (as [`Tracker::promote_tracked_frame`] or
+    /// [`Tracker::promote_keyframe`] do, or with `in_graph` false as
+    /// [`Tracker::promote_carried_keyframe`]) at its tracked pose, moved by the graph
+    /// corrections adopted since it was taken. Refused (`Ok(false)`, the keyframe unchanged)
+    /// when the tracker was reset, lost or re-anchored since then, and with
+    /// `if_keyframe_unchanged` also when another keyframe was made: it was built against a
+    /// state that is gone. Like a promotion, true when it became the keyframe; false after too
+    /// few points (the old keyframe is then dropped).
     pub fn install_keyframe(
         &mut self,
         prepared: PreparedKeyframe,
         in_graph: bool,
+        if_keyframe_unchanged: bool,
     ) -> Result<bool, TrackingError> {
         let PreparedKeyframe {
             mut keyframe,
@@ -1012,7 +1066,8 @@ impl Tracker {
             ticket,
         } = prepared;
         if ticket.map != self.map
-            || ticket.keyframe_generation != self.keyframe_generation
+            || ticket.anchors != self.anchors
+            || (if_keyframe_unchanged && ticket.keyframe_generation != self.keyframe_generation)
             || !self.has_keyframe
             || self.last_lost
         {
