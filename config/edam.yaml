@@ -55,8 +55,10 @@ tracker:
     carried_keyframes_in_graph: true  # ... and it goes to the keyframe graph (false: no worker job for it; measured worse at k = 120 on Hamlyn 350-599)
     carry_on_worker: true             # ... built on a thread of its own while tracking goes on (false: on the tracking thread, the next image waits)
     measured_keyframes_on_worker: true  # late depth's keyframe built there too, sent to the fusion when installed (false: on the tracking thread)
+    keyframe_worker_nice: 0           # that thread's niceness relative to the tracker's
     tracker:
       levels: 3
+      parallel: false         # one thread per frame: lower pose-latency p99 live than two (12 of 12 pairs; ARCHITECTURE.md)
       graph:                  # keyframe pose graph (drift correction); see ARCHITECTURE.md
         enabled: true         # k = 120 consistency 7.6 mm vs 19.7 without (Hamlyn, network depth); false: off
         on_worker: true       # alignments + optimisation on a worker thread; corrected poses on /edam/keyframe_poses

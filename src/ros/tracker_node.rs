@@ -114,6 +114,8 @@ pub struct TrackerNodeConfig {
     /// installed and sent to the fusion when ready. Off: on the tracking thread, when the
     /// depth arrives. Anchors, re-anchors and transfers into the newest frame stay there.
     pub measured_keyframes_on_worker: bool,
+    /// Niceness of that thread relative to the tracker's (0..=19).
+    pub keyframe_worker_nice: i32,
     /// The tracker itself.
     pub tracker: TrackerConfig,
 }
@@ -144,9 +146,14 @@ impl Default for TrackerNodeConfig {
             carried_keyframes_in_graph: true,
             carry_on_worker: true,
             measured_keyframes_on_worker: true,
-            // See node_graph_settings.
+            keyframe_worker_nice: 0,
+            // See node_graph_settings. One thread per frame: beside the depth network and the
+            // fusion, a frame split over rayon's two threads waits for the slower half
+            // (image-to-pose p99 lower in 12 of 12 live pairs single-threaded; ARCHITECTURE.md,
+            // "One thread per frame").
             tracker: TrackerConfig {
                 graph: node_graph_settings(),
+                parallel: false,
                 ..TrackerConfig::default()
             },
         }
@@ -208,6 +215,9 @@ impl TrackerNodeConfig {
         }
         if !(0..=19).contains(&self.graph_worker_nice) {
             return Err(bad("graph_worker_nice", "must be a niceness in 0..=19"));
+        }
+        if !(0..=19).contains(&self.keyframe_worker_nice) {
+            return Err(bad("keyframe_worker_nice", "must be a niceness in 0..=19"));
         }
         for (name, v) in [
             ("overload_skipped_fraction", self.overload_skipped_fraction),
@@ -1407,15 +1417,16 @@ enum Built {
 
 /// The keyframe worker ([`TrackerNodeConfig::carry_on_worker`],
 /// [`TrackerNodeConfig::measured_keyframes_on_worker`]): carries and late keyframes in, built
-/// keyframes out, one at a time in order. At the tracker's priority: a keyframe is the next
-/// frames' reference, due within a frame period. The transfer runs on this thread alone,
+/// keyframes out, one at a time in order, at `nice` (`keyframe_worker_nice`): a keyframe is
+/// the next frames' reference, due within a frame period. The transfer runs on this thread alone,
 /// since the tracker's frames need rayon's pool.
 fn start_keyframe_worker(
+    nice: i32,
     results: tokio::sync::mpsc::UnboundedSender<Built>,
 ) -> Result<WorkerThread<BuildJob>, RosError> {
     WorkerThread::spawn(
         "edam-keyframes",
-        0,
+        nice,
         move |rx: std::sync::mpsc::Receiver<BuildJob>| {
             while let Ok(job) = rx.recv() {
                 let built = match job {
@@ -1698,7 +1709,10 @@ impl TrackerNode {
         let wanted = (config.carry_keyframe_depth && config.carry_on_worker)
             || config.measured_keyframes_on_worker;
         let keyframe_worker = if wanted {
-            Some(start_keyframe_worker(built_tx)?)
+            Some(start_keyframe_worker(
+                config.keyframe_worker_nice,
+                built_tx,
+            )?)
         } else {
             None
         };
