@@ -1634,6 +1634,16 @@ struct TrackedInput {
     depth: Option<msgs::PseudoRgbd>,
 }
 
+/// A depth message's outcome, to publish (the message kept for the keyframe it may be).
+fn depth_input(outcome: Outcome, m: msgs::PseudoRgbd, latency_ms: f64) -> TrackedInput {
+    TrackedInput {
+        outcome,
+        header: m.header.clone(),
+        latency_ms,
+        depth: Some(m),
+    }
+}
+
 /// Everything the tracker node keeps between messages: the pure [`TrackerCore`], the
 /// node's statistics and outputs, and the small pieces of loop state (the path, depth
 /// requests, load, the graph worker's bookkeeping). Each method is one input's handling.
@@ -1892,38 +1902,31 @@ impl TrackerNode {
             self.core.rgbd(stamp, &color, &depth).map(DepthStep::Done)
         };
         let latency_ms = info.source_timestamp().map_or(f64::NAN, wall_ms_since);
-        match step {
-            Ok(step) => {
-                let ms = start.elapsed().as_secs_f64() * 1e3;
-                self.stats.latency("track", ms);
-                // Apart too: a frame with depth (tracked with it, or made a keyframe) costs
-                // more, and delays the next image by as much.
-                self.stats.latency("depth_frame", ms);
-                self.load.tracked(ms);
-                let outcome = match step {
-                    DepthStep::Done(outcome) => outcome,
-                    DepthStep::Build(job) => {
-                        let job = BuildJob::Measured(job);
-                        if let Some(w) = self.keyframe_worker.as_ref()
-                            && w.send(job)
-                        {
-                            self.building.push_back((m, latency_ms));
-                            return None;
-                        }
-                        // The job is lost with the thread; the depth is asked for again.
-                        self.keyframe_worker_gone();
-                        return None;
-                    }
-                };
-                Some(TrackedInput {
-                    outcome,
-                    header: m.header.clone(),
-                    latency_ms,
-                    depth: Some(m),
-                })
-            }
+        let step = match step {
+            Ok(step) => step,
             Err(e) => {
                 self.stats.error("errors", "tracking error", &e);
+                return None;
+            }
+        };
+        let ms = start.elapsed().as_secs_f64() * 1e3;
+        self.stats.latency("track", ms);
+        // Apart too: a frame with depth (tracked with it, or made a keyframe) costs more, and
+        // delays the next image by as much.
+        self.stats.latency("depth_frame", ms);
+        self.load.tracked(ms);
+        match step {
+            DepthStep::Done(outcome) => Some(depth_input(outcome, m, latency_ms)),
+            DepthStep::Build(job) => {
+                let job = BuildJob::Measured(job);
+                if let Some(w) = self.keyframe_worker.as_ref()
+                    && w.send(job)
+                {
+                    self.building.push_back((m, latency_ms));
+                } else {
+                    // The job is lost with the thread; the depth is asked for again.
+                    self.keyframe_worker_gone();
+                }
                 None
             }
         }
@@ -2291,12 +2294,7 @@ impl TrackerNode {
                 self.load.tracked(ms);
                 let (depth, latency_ms) = self.building.pop_front()?;
                 match outcome {
-                    Ok(outcome) => Some(TrackedInput {
-                        outcome,
-                        header: depth.header.clone(),
-                        latency_ms,
-                        depth: Some(depth),
-                    }),
+                    Ok(outcome) => Some(depth_input(outcome, depth, latency_ms)),
                     Err(e) => {
                         self.stats.error("errors", "tracking error", &e);
                         None
@@ -2539,13 +2537,24 @@ mod tests {
         assert!(!core.wants_depth());
     }
 
-    #[test]
-    fn a_carry_built_off_the_tracking_thread_is_installed_frames_later_or_refused() {
-        let cam = camera(160, 128);
-        let stamp = |i: usize| i as i64 * 100_000_000;
+    /// Stamps 100 ms apart.
+    fn stamp_100ms(i: usize) -> i64 {
+        i as i64 * 100_000_000
+    }
+
+    /// A core on [`every_third_keyframe`] for [`sliding_frame`]'s camera that carries after
+    /// 250 ms without depth.
+    fn carrying_core() -> TrackerCore {
         let mut core =
             TrackerCore::new(every_third_keyframe(), 10, 1).with_keyframe_depth_carry(Some(0.25));
-        core.set_camera(cam).unwrap();
+        core.set_camera(camera(160, 128)).unwrap();
+        core
+    }
+
+    #[test]
+    fn a_carry_built_off_the_tracking_thread_is_installed_frames_later_or_refused() {
+        let stamp = stamp_100ms;
+        let mut core = carrying_core();
         let (c0, d0) = sliding_frame(0);
         core.rgbd(stamp(0), &c0, &d0).unwrap();
         let track = |core: &mut TrackerCore, i: usize| {
@@ -2596,11 +2605,8 @@ mod tests {
 
     #[test]
     fn a_late_keyframe_built_off_the_tracking_thread_is_promoted_when_finished() {
-        let cam = camera(160, 128);
-        let stamp = |i: usize| i as i64 * 100_000_000;
-        let mut core =
-            TrackerCore::new(every_third_keyframe(), 10, 1).with_keyframe_depth_carry(Some(0.25));
-        core.set_camera(cam).unwrap();
+        let stamp = stamp_100ms;
+        let mut core = carrying_core();
         let (c0, d0) = sliding_frame(0);
         // A frame with its depth is tracked (here: anchors) at once.
         assert!(matches!(
