@@ -2490,22 +2490,15 @@ mod tests {
 
     #[test]
     fn starved_of_depth_the_keyframe_depth_is_carried_into_the_newest_frame() {
-        let cam = camera(160, 128);
-        let cfg = every_third_keyframe();
         let frame = sliding_frame;
         // Stamps 100 ms apart; carry after 250 ms without depth.
-        let stamp = |i: usize| i as i64 * 100_000_000;
-        let mut core = TrackerCore::new(cfg, 10, 1).with_keyframe_depth_carry(Some(0.25));
-        core.set_camera(cam).unwrap();
+        let stamp = stamp_100ms;
+        let mut core = carrying_core();
         let (c0, d0) = frame(0);
         core.rgbd(stamp(0), &c0, &d0).unwrap();
         let mut carried = Vec::new();
         for i in 1..=9 {
-            let (c, _) = frame(i);
-            let Outcome::Tracked(t) = core.image(stamp(i), &c).unwrap() else {
-                panic!()
-            };
-            assert_eq!(t.result.status, TrackingStatus::Ok, "{t:?}");
+            let t = track_sliding_ok(&mut core, i);
             assert!(
                 (t.result.world_from_camera.translation.x - 0.0004 * i as f64).abs() < 2e-4,
                 "frame {i}: {t:?}"
@@ -2551,20 +2544,23 @@ mod tests {
         core
     }
 
+    /// [`sliding_frame`] `i` given to `core` at [`stamp_100ms`]; it must be tracked `Ok`.
+    fn track_sliding_ok(core: &mut TrackerCore, i: usize) -> Tracked {
+        let (c, _) = sliding_frame(i);
+        let Outcome::Tracked(t) = core.image(stamp_100ms(i), &c).unwrap() else {
+            panic!("frame {i} not tracked")
+        };
+        assert_eq!(t.result.status, TrackingStatus::Ok, "{t:?}");
+        t
+    }
+
     #[test]
     fn a_carry_built_off_the_tracking_thread_is_installed_frames_later_or_refused() {
         let stamp = stamp_100ms;
         let mut core = carrying_core();
         let (c0, d0) = sliding_frame(0);
         core.rgbd(stamp(0), &c0, &d0).unwrap();
-        let track = |core: &mut TrackerCore, i: usize| {
-            let (c, _) = sliding_frame(i);
-            let Outcome::Tracked(t) = core.image(stamp(i), &c).unwrap() else {
-                panic!("frame {i} not tracked")
-            };
-            assert_eq!(t.result.status, TrackingStatus::Ok, "{t:?}");
-            t
-        };
+        let track = track_sliding_ok;
         for i in 1..=5 {
             track(&mut core, i);
             assert!(core.begin_carry().is_none(), "frame {i}: not due yet");
@@ -2688,22 +2684,14 @@ mod tests {
 
     #[test]
     fn a_carry_repeats_no_sooner_than_its_repeat_time() {
-        let cam = camera(160, 128);
-        let stamp = |i: usize| i as i64 * 100_000_000;
+        let stamp = stamp_100ms;
         // Carry after 250 ms without depth, then again no sooner than 500 ms later.
-        let mut core = TrackerCore::new(every_third_keyframe(), 10, 1)
-            .with_keyframe_depth_carry(Some(0.25))
-            .with_carry_repeat_s(0.5);
-        core.set_camera(cam).unwrap();
+        let mut core = carrying_core().with_carry_repeat_s(0.5);
         let (c0, d0) = sliding_frame(0);
         core.rgbd(stamp(0), &c0, &d0).unwrap();
         let mut carried = Vec::new();
         for i in 1..=12 {
-            let (c, _) = sliding_frame(i);
-            let Outcome::Tracked(t) = core.image(stamp(i), &c).unwrap() else {
-                panic!()
-            };
-            assert_eq!(t.result.status, TrackingStatus::Ok, "{t:?}");
+            track_sliding_ok(&mut core, i);
             if core.carry_keyframe_depth().unwrap() {
                 carried.push(i);
             }
@@ -2731,11 +2719,7 @@ mod tests {
         assert_eq!((first.serial, first.parent.is_none()), (0, true));
         let mut carried = 0;
         for i in 1..=9 {
-            let (c, _) = frame(i);
-            let Outcome::Tracked(t) = core.image(stamp(i), &c).unwrap() else {
-                panic!()
-            };
-            assert_eq!(t.result.status, TrackingStatus::Ok);
+            track_sliding_ok(&mut core, i);
             carried += usize::from(core.carry_keyframe_depth().unwrap());
             // A carried keyframe is no keyframe of the graph: its depth is the old one's.
             assert!(core.take_graph_job().is_none(), "frame {i}");
@@ -2776,11 +2760,7 @@ mod tests {
         let (c0, d0) = frame(0);
         core.rgbd(stamp(0), &c0, &d0).unwrap();
         for i in 1..=5 {
-            let (c, _) = frame(i);
-            let Outcome::Tracked(t) = core.image(stamp(i), &c).unwrap() else {
-                panic!()
-            };
-            assert_eq!(t.result.status, TrackingStatus::Ok, "{t:?}");
+            track_sliding_ok(&mut core, i);
         }
         // Depth of frame 4 is 100 ms old: promoted as it is.
         let (c4, d4) = frame(4);

@@ -224,11 +224,6 @@ impl PreparedKeyframe {
 }
 
 impl TrackedFrame {
-    /// Its frame index.
-    pub fn frame_index(&self) -> usize {
-        self.frame_index
-    }
-
     /// Gives its pyramid back (for [`Tracker::recycle_pyramid`]) when it is not made a
     /// keyframe.
     pub fn into_pyramid(self) -> FramePyramid {
@@ -254,15 +249,7 @@ impl TrackedFrame {
             camera,
             ticket,
         } = self;
-        if depth_m.size() != color.size() {
-            return Err(TrackingError::SizeMismatch {
-                what: "depth image",
-                expected_width: color.width(),
-                expected_height: color.height(),
-                got_width: depth_m.width(),
-                got_height: depth_m.height(),
-            });
-        }
+        check_depth_size(color, depth_m)?;
         if built {
             pyramid.add_depth(depth_m)?;
         } else {
@@ -280,6 +267,20 @@ impl TrackedFrame {
             ticket,
         })
     }
+}
+
+/// `depth_m` has `color`'s size (the frame's: depth is per pixel of its image).
+fn check_depth_size(color: &Rgb8Image, depth_m: &DepthImage) -> Result<(), TrackingError> {
+    if depth_m.size() == color.size() {
+        return Ok(());
+    }
+    Err(TrackingError::SizeMismatch {
+        what: "depth image",
+        expected_width: color.width(),
+        expected_height: color.height(),
+        got_width: depth_m.width(),
+        got_height: depth_m.height(),
+    })
 }
 
 /// `keyframe` as the fallback, with `points` (its points) and `affine` (the brightness of the
@@ -436,15 +437,7 @@ impl Tracker {
         let Some(depth) = frame.depth_m else {
             return Ok(false);
         };
-        if depth.size() != frame.color.size() {
-            return Err(TrackingError::SizeMismatch {
-                what: "depth image",
-                expected_width: frame.color.width(),
-                expected_height: frame.color.height(),
-                got_width: depth.width(),
-                got_height: depth.height(),
-            });
-        }
+        check_depth_size(frame.color, depth)?;
         if !pose_is_finite(&world_from_camera) {
             return Ok(false);
         }
@@ -661,16 +654,8 @@ impl Tracker {
             self.config.levels,
         )?;
         self.current_frame = Some(frame.frame_index);
-        if let Some(d) = frame.depth_m
-            && d.size() != frame.color.size()
-        {
-            return Err(TrackingError::SizeMismatch {
-                what: "depth image",
-                expected_width: frame.color.width(),
-                expected_height: frame.color.height(),
-                got_width: d.width(),
-                got_height: d.height(),
-            });
+        if let Some(d) = frame.depth_m {
+            check_depth_size(frame.color, d)?;
         }
         let prediction = self.predicted_pose(frame.timestamp_s);
         let mut result = TrackResult {
@@ -1002,15 +987,8 @@ impl Tracker {
         }
         self.current_frame = None;
         let spare = self.spare_pyramids.pop().unwrap_or_default();
-        Some(TrackedFrame {
-            frame_index,
-            timestamp_s,
-            world_from_camera,
-            pyramid: std::mem::replace(&mut self.current, spare),
-            built: true,
-            camera: self.camera,
-            ticket: self.ticket(),
-        })
+        let pyramid = std::mem::replace(&mut self.current, spare);
+        Some(self.lend_frame(frame_index, timestamp_s, world_from_camera, pyramid, true))
     }
 
     /// An older frame (index `frame_index`, tracked at `world_from_camera`: late depth) to be
@@ -1025,24 +1003,34 @@ impl Tracker {
         if !pose_is_finite(&world_from_camera) {
             return None;
         }
-        Some(TrackedFrame {
+        let spare = self.spare_pyramids.pop().unwrap_or_default();
+        Some(self.lend_frame(frame_index, timestamp_s, world_from_camera, spare, false))
+    }
+
+    /// A frame given out with `pyramid` (`built`: holding its grey and gradients) and a ticket
+    /// of the tracker's state now.
+    fn lend_frame(
+        &self,
+        frame_index: usize,
+        timestamp_s: f64,
+        world_from_camera: Pose,
+        pyramid: FramePyramid,
+        built: bool,
+    ) -> TrackedFrame {
+        TrackedFrame {
             frame_index,
             timestamp_s,
             world_from_camera,
-            pyramid: self.spare_pyramids.pop().unwrap_or_default(),
-            built: false,
+            pyramid,
+            built,
             camera: self.camera,
-            ticket: self.ticket(),
-        })
-    }
-
-    fn ticket(&self) -> Ticket {
-        Ticket {
-            map: self.map,
-            anchors: self.anchors,
-            keyframe_generation: self.keyframe_generation,
-            moves_adopted: self.moves_adopted,
-            world_moved: self.world_moved,
+            ticket: Ticket {
+                map: self.map,
+                anchors: self.anchors,
+                keyframe_generation: self.keyframe_generation,
+                moves_adopted: self.moves_adopted,
+                world_moved: self.world_moved,
+            },
         }
     }
 
