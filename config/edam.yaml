@@ -17,6 +17,10 @@ depth:
     # raw: sensor_msgs/Image on /endoscope/image_raw; compressed: sensor_msgs/CompressedImage
     # (JPEG or PNG, image_transport's compressed transport) on /endoscope/image_raw/compressed.
     image_transport: raw
+    # best_effort (matches every camera) | reliable (lost fragments repaired, for a lossy link
+    # between hosts; needs a reliable camera publisher, e.g. edam replay --reliable-images).
+    # Also the reliability of the partner stream (/endoscope/depth or the right view).
+    image_reliability: best_effort
     model: models/endo_depth.onnx
     onnx:
       intra_threads: 1
@@ -37,6 +41,7 @@ tracker:
     map_frame: map
     camera_frame: endoscope_optical
     image_transport: raw      # raw | compressed (JPEG/PNG on /endoscope/image_raw/compressed), as for the depth node
+    image_reliability: best_effort  # best_effort | reliable, as for the depth node
     publish_tf: true
     path_max_poses: 2000
     path_period_s: 0.5

@@ -11,7 +11,8 @@
 #       training package and the ONNX export, onnx, onnxruntime, rosbags, cyclonedds, and mcap with mcap-ros2-support,
 #       Foxglove's MCAP reader, for tests/integration/viewers.rs), and
 #       Debian's Fast DDS 2.9 (libfastrtps-dev) with g++ for the Fast DDS interop test, which
-#       builds its peer (tests/interop/fastdds_peer.cpp) itself and caches it under target/.
+#       builds its peer (tests/interop/fastdds_peer.cpp) itself and caches it under target/,
+#       and nftables for the lossy link of the two-host test (tests/integration/two_hosts.rs).
 #
 # Each step checks first and does nothing when its result is already in place. With
 # ORT_DYLIB_PATH set to an existing libonnxruntime.so, the library step is skipped.
@@ -64,6 +65,13 @@ fi
 
 if ! command -v cargo >/dev/null; then
   die "cargo not found: install the Rust toolchain (rustup) first"
+fi
+
+# --- full: nftables (`nft`), with which tests/integration/two_hosts.rs makes the link between
+# its two network namespaces lossy (2 % of datagrams dropped; netem is not in every kernel).
+if [ "$mode" = full ] && ! command -v nft >/dev/null; then
+  say "installing nftables (for the lossy-link test)"
+  apt_install nftables
 fi
 
 # --- full: the Python venv of the test suite and the training tools -------------------------

@@ -216,6 +216,11 @@ pub struct ReplayArgs {
     #[arg(long, default_value_t = edam::msgs::compressed::DEFAULT_JPEG_QUALITY,
           value_parser = clap::value_parser!(u8).range(1..=100))]
     pub jpeg_quality: u8,
+    /// Publish the camera streams (images, right views, depth) reliable instead of best
+    /// effort: nodes with `image_reliability: reliable` then get lost fragments repaired
+    /// (a lossy link between hosts); best-effort readers are served as before.
+    #[arg(long)]
+    pub reliable_images: bool,
     /// Play a stereo scope: also the right views on /endoscope/right/image_raw and the right
     /// camera (baseline in P[3]) on /endoscope/right/camera_info, for the depth node's
     /// `source: stereo`. The baseline is --baseline-mm or what the dataset records
@@ -276,6 +281,10 @@ pub fn run_replay(args: ReplayArgs) -> anyhow::Result<()> {
             "--compressed: a bag is played as recorded (record the /compressed topic, or play a dataset folder with --compressed)"
         );
         anyhow::ensure!(
+            !args.reliable_images,
+            "--reliable-images: a bag is played with the graph's QoS (best-effort camera streams); play a dataset folder for reliable ones"
+        );
+        anyhow::ensure!(
             args.burst.is_none(),
             "--burst: a bag is played at its recorded rate (--rate); bursts need a dataset folder"
         );
@@ -326,6 +335,11 @@ pub fn run_replay(args: ReplayArgs) -> anyhow::Result<()> {
         wait_for_subscribers: args.wait_for_subscribers,
         compressed: args.compressed,
         jpeg_quality: args.jpeg_quality,
+        image_reliability: if args.reliable_images {
+            edam::ros::image_input::ImageReliability::Reliable
+        } else {
+            edam::ros::image_input::ImageReliability::BestEffort
+        },
         ..Default::default()
     };
     let report = edam::ros::replay::replay_dataset(&args.source, &options, &net)?;

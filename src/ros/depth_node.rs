@@ -16,7 +16,7 @@ use super::RosError;
 use super::context::NetworkSettings;
 use super::depth_core::{DepthCore, Readiness};
 use super::diag::{LEVEL_OK, LEVEL_WARN, log_limited};
-use super::image_input::{self, ImageTransport};
+use super::image_input::{self, ImageReliability, ImageTransport};
 use super::runtime::{
     NodeRuntime, Output, StatusOutput, accept, duration_s, interval, shutdown_signal,
     tokio_runtime, wall_now_ns,
@@ -71,6 +71,10 @@ pub struct DepthNodeConfig {
     /// `raw`: `sensor_msgs/Image` on `/endoscope/image_raw`; `compressed`: JPEG or PNG
     /// `sensor_msgs/CompressedImage` on `/endoscope/image_raw/compressed` (image_transport).
     pub image_transport: ImageTransport,
+    /// `best_effort` (default: matches every camera, but on a lossy link a frame with one lost
+    /// datagram is lost) or `reliable` (lost fragments repaired; needs a reliable camera
+    /// publisher, e.g. `edam replay --reliable-images`).
+    pub image_reliability: ImageReliability,
 }
 
 impl Default for DepthNodeConfig {
@@ -89,6 +93,7 @@ impl Default for DepthNodeConfig {
             status_period_s: 1.0,
             pairing_window: 8,
             image_transport: ImageTransport::Raw,
+            image_reliability: ImageReliability::BestEffort,
         }
     }
 }
@@ -168,7 +173,7 @@ async fn run_async(
     let options = super::params::node_options(&config, use_sim_time);
     let mut rt = NodeRuntime::start("depth", options, &net, use_sim_time)?;
     let node = &mut rt.node;
-    let image_sub = image_input::subscribe(node, config.image_transport)?;
+    let image_sub = image_input::subscribe(node, config.image_transport, config.image_reliability)?;
     let info_sub = topics::subscription(node, &topics::CAMERA_INFO)?;
     // The partner of each image: the sensor depth, or the right view of a stereo scope.
     let stereo = config.source == DepthSource::Stereo;
@@ -182,7 +187,9 @@ async fn run_async(
     } else {
         "malformed_depth"
     };
-    let sensor_sub = topics::subscription(node, partner_topic)?;
+    // A camera stream like the images, so at the same reliability.
+    let sensor_sub =
+        topics::subscription_with(node, partner_topic, &config.image_reliability.profile())?;
     let right_info_sub = stereo
         .then(|| topics::subscription(node, &topics::CAMERA_INFO_RIGHT))
         .transpose()?;

@@ -5,7 +5,7 @@
 //! becomes exactly the image a raw one would (decoding: [`crate::msgs::compressed`]).
 
 use futures::{Stream, StreamExt};
-use ros2_client::{MessageInfo, Node, ReadResult, Subscription};
+use ros2_client::{MessageInfo, Node, QosProfile, ReadResult, Subscription};
 use serde::{Deserialize, Serialize};
 
 use super::RosError;
@@ -32,6 +32,34 @@ impl ImageTransport {
         match self {
             Self::Raw => &topics::IMAGE,
             Self::Compressed => &topics::IMAGE_COMPRESSED,
+        }
+    }
+}
+
+/// The reliability a node asks of the camera (the `image_reliability` parameter).
+///
+/// `best_effort` (the default, ROS 2's sensor-data profile) matches every camera publisher,
+/// best effort or reliable, but a frame with one lost datagram is lost: a raw 640x480 frame
+/// is hundreds of datagrams on a 1500-byte link, so at 2 % packet loss almost no frame
+/// arrives whole. `reliable` has the writer repair lost fragments (RTPS NACK_FRAG), at the
+/// cost of a round trip per repair; it matches only reliable publishers (`edam replay
+/// --reliable-images`, or a driver that publishes reliable, as rclcpp's default QoS does).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ImageReliability {
+    /// Best effort, keep last 5.
+    #[default]
+    BestEffort,
+    /// Reliable, keep last 5.
+    Reliable,
+}
+
+impl ImageReliability {
+    /// The camera QoS with this reliability.
+    pub fn profile(self) -> QosProfile {
+        match self {
+            Self::BestEffort => topics::QosKind::Sensor.profile(),
+            Self::Reliable => topics::QosKind::SensorReliable.profile(),
         }
     }
 }
@@ -99,16 +127,22 @@ pub enum ImageSubscription {
     Compressed(Subscription<msgs::CompressedImage>),
 }
 
-/// Subscribes to the camera on `transport`, with the camera QoS.
+/// Subscribes to the camera on `transport`, with the camera QoS at `reliability`.
 pub fn subscribe(
     node: &mut Node,
     transport: ImageTransport,
+    reliability: ImageReliability,
 ) -> Result<ImageSubscription, RosError> {
+    let qos = reliability.profile();
     Ok(match transport {
-        ImageTransport::Raw => ImageSubscription::Raw(topics::subscription(node, &topics::IMAGE)?),
-        ImageTransport::Compressed => {
-            ImageSubscription::Compressed(topics::subscription(node, &topics::IMAGE_COMPRESSED)?)
+        ImageTransport::Raw => {
+            ImageSubscription::Raw(topics::subscription_with(node, &topics::IMAGE, &qos)?)
         }
+        ImageTransport::Compressed => ImageSubscription::Compressed(topics::subscription_with(
+            node,
+            &topics::IMAGE_COMPRESSED,
+            &qos,
+        )?),
     })
 }
 

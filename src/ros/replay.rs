@@ -9,6 +9,7 @@ use ros2_client::Publisher;
 
 use super::RosError;
 use super::context::NetworkSettings;
+use super::image_input::ImageReliability;
 use super::runtime::NodeRuntime;
 use super::topics::{self, publish};
 use crate::io::dataset::{DatasetOptions, Frame, Sequence, open_dataset};
@@ -64,6 +65,10 @@ pub struct ReplayOptions {
     /// that delivers in clumps): frames come this much more often for part of the time. Needs
     /// a play-position clock (`fps` > 0 or `bounce`); the stamps follow the bursts.
     pub burst: Option<Burst>,
+    /// Reliability of the camera streams (images, right views, sensor depth): best effort
+    /// (a sensor-data camera) or reliable, for nodes with `image_reliability: reliable` on a
+    /// lossy link (a reliable writer also serves best-effort readers, without repair).
+    pub image_reliability: ImageReliability,
 }
 
 /// Bursts of frames: for `on_s` seconds out of every `every_s`, frames come `factor` times
@@ -135,6 +140,7 @@ impl Default for ReplayOptions {
             jpeg_quality: crate::msgs::compressed::DEFAULT_JPEG_QUALITY,
             stereo_baseline_m: None,
             burst: None,
+            image_reliability: ImageReliability::BestEffort,
         }
     }
 }
@@ -244,6 +250,7 @@ pub fn replay_dataset(
         &mut rt,
         options.inject_faults_every > 0,
         options.stereo_baseline_m.is_some(),
+        options.image_reliability,
     )?;
     match options.compressed {
         None => wait_for_subscribers(&rt, &pubs.image, &topics::IMAGE, options)?,
@@ -435,22 +442,24 @@ fn make_publishers(
     rt: &mut NodeRuntime,
     faults: bool,
     stereo: bool,
+    reliability: ImageReliability,
 ) -> Result<Publishers, RosError> {
     let node = &mut rt.node;
+    let camera = reliability.profile();
     let right = if stereo {
         Some((
-            topics::publisher(node, &topics::IMAGE_RIGHT)?,
+            topics::publisher_with(node, &topics::IMAGE_RIGHT, &camera)?,
             topics::publisher(node, &topics::CAMERA_INFO_RIGHT)?,
         ))
     } else {
         None
     };
     Ok(Publishers {
-        image: topics::publisher(node, &topics::IMAGE)?,
-        compressed: topics::publisher(node, &topics::IMAGE_COMPRESSED)?,
+        image: topics::publisher_with(node, &topics::IMAGE, &camera)?,
+        compressed: topics::publisher_with(node, &topics::IMAGE_COMPRESSED, &camera)?,
         info: topics::publisher(node, &topics::CAMERA_INFO)?,
         right,
-        depth: topics::publisher(node, &topics::SENSOR_DEPTH)?,
+        depth: topics::publisher_with(node, &topics::SENSOR_DEPTH, &camera)?,
         clock: topics::publisher(node, &topics::CLOCK)?,
         fault_image: faults
             .then(|| topics::publisher(node, &topics::IMAGE))

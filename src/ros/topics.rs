@@ -103,6 +103,9 @@ impl<M> std::ops::Deref for Topic<M> {
 pub enum QosKind {
     /// Camera streams: best effort, keep last 5 (a late frame is worthless).
     Sensor,
+    /// Camera streams over a lossy link: reliable, keep last 5 (lost fragments repaired; see
+    /// [`super::image_input::ImageReliability`]). Only where asked for.
+    SensorReliable,
     /// Latched state (camera info, path, marker): reliable, transient local, keep last 1.
     Latched,
     /// Pseudo-RGBD: reliable, keep last 2 (the tracker wants the newest).
@@ -135,6 +138,7 @@ impl QosKind {
         let base = QosProfile::subscription_default();
         let (reliability, durability, depth) = match self {
             Self::Sensor => (Reliability::BestEffort, Durability::Volatile, 5),
+            Self::SensorReliable => (reliable, Durability::Volatile, 5),
             Self::Latched => (reliable, Durability::TransientLocal, 1),
             Self::Depth => (reliable, Durability::Volatile, 2),
             Self::Pose => (Reliability::BestEffort, Durability::Volatile, 10),
@@ -366,8 +370,17 @@ fn topic_of(node: &mut Node, spec: &TopicSpec) -> Result<rustdds::Topic, RosErro
 
 /// A publisher on `spec` with its QoS.
 pub fn publisher<M: Serialize>(node: &mut Node, spec: &Topic<M>) -> Result<Publisher<M>, RosError> {
+    publisher_with(node, spec, &spec.qos.profile())
+}
+
+/// A publisher on `spec` with another QoS than its own (the camera's reliability).
+pub fn publisher_with<M: Serialize>(
+    node: &mut Node,
+    spec: &Topic<M>,
+    qos: &QosProfile,
+) -> Result<Publisher<M>, RosError> {
     let topic = topic_of(node, spec)?;
-    node.create_publisher(&topic, Some(spec.qos.profile()))
+    node.create_publisher(&topic, Some(qos.clone()))
         .map_err(|e| RosError::create(format!("publisher on {}", spec.name), e))
 }
 
@@ -376,8 +389,17 @@ pub fn subscription<M: DeserializeOwned + 'static>(
     node: &mut Node,
     spec: &Topic<M>,
 ) -> Result<Subscription<M>, RosError> {
+    subscription_with(node, spec, &spec.qos.profile())
+}
+
+/// A subscription on `spec` with another QoS than its own (the camera's reliability).
+pub fn subscription_with<M: DeserializeOwned + 'static>(
+    node: &mut Node,
+    spec: &Topic<M>,
+    qos: &QosProfile,
+) -> Result<Subscription<M>, RosError> {
     let topic = topic_of(node, spec)?;
-    node.create_subscription(&topic, Some(spec.qos.profile()))
+    node.create_subscription(&topic, Some(qos.clone()))
         .map_err(|e| RosError::create(format!("subscription on {}", spec.name), e))
 }
 

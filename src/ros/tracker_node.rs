@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 use super::RosError;
 use super::context::NetworkSettings;
 use super::diag::{LEVEL_ERROR, LEVEL_OK, LEVEL_WARN, NodeStats};
-use super::image_input::{self, CameraImage, ImageTransport};
+use super::image_input::{self, CameraImage, ImageReliability, ImageTransport};
 use super::runtime::{
     NodeRuntime, Output, StatusOutput, accept, interval, shutdown_signal, time_from_ns,
     tokio_runtime, wall_ms_since,
@@ -74,6 +74,10 @@ pub struct TrackerNodeConfig {
     /// `raw`: `sensor_msgs/Image` on `/endoscope/image_raw`; `compressed`: JPEG or PNG
     /// `sensor_msgs/CompressedImage` on `/endoscope/image_raw/compressed` (image_transport).
     pub image_transport: ImageTransport,
+    /// `best_effort` (default: matches every camera, but on a lossy link a frame with one lost
+    /// datagram is lost) or `reliable` (lost fragments repaired; needs a reliable camera
+    /// publisher, e.g. `edam replay --reliable-images`).
+    pub image_reliability: ImageReliability,
     /// Depth that arrives after its image (the network's latency) is moved into the newest
     /// tracked frame, which becomes the keyframe (`keyframes_transferred`); off: the late
     /// frame itself is the keyframe. See [`TrackerCore::with_late_depth_transfer`].
@@ -136,6 +140,7 @@ impl Default for TrackerNodeConfig {
             graph_worker_nice: 10,
             graph_reduce_above_depth_wait_ms: 250.0,
             image_transport: ImageTransport::Raw,
+            image_reliability: ImageReliability::BestEffort,
             // Chosen on Hamlyn frames 0-249 (ARCHITECTURE.md, "Load").
             transfer_late_depth: true,
             transfer_late_depth_min_age_s: 0.4,
@@ -1526,7 +1531,7 @@ async fn run_async(
     let options = super::params::node_options(&config, use_sim_time);
     let mut rt = NodeRuntime::start("tracker", options, &net, use_sim_time)?;
     let node = &mut rt.node;
-    let image_sub = image_input::subscribe(node, config.image_transport)?;
+    let image_sub = image_input::subscribe(node, config.image_transport, config.image_reliability)?;
     let info_sub = topics::subscription(node, &topics::CAMERA_INFO)?;
     let depth_sub = topics::subscription(node, &topics::DEPTH)?;
     let outputs = TrackerOutputs::create(node, &config)?;

@@ -15,4 +15,5 @@ mod msgs;
 mod ros;
 mod security;
 mod stereo;
+mod two_hosts;
 mod viewers;

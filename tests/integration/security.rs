@@ -795,4 +795,184 @@ mod secure {
         );
         assert_eq!(images, 0, "the insider read endoscope images");
     }
+
+    /// Captures every packet in this namespace (an AF_PACKET socket on loopback, through the
+    /// system's Python: no capture tool or extra crate) into `out` until dropped.
+    struct Capture {
+        proc: Proc,
+        out: PathBuf,
+    }
+
+    impl Capture {
+        fn start(dir: &Path, tag: &str) -> Capture {
+            let out = dir.join(format!("wire{tag}.bin"));
+            // The largest receive buffer the kernel grants: the capture is slower than the
+            // pipeline in bursts, and a full buffer drops packets (it only lowers what the
+            // control run finds).
+            let script = "import socket, sys\n\
+                          s = socket.socket(socket.AF_PACKET, socket.SOCK_RAW, socket.htons(3))\n\
+                          s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 26)\n\
+                          s.bind(('lo', 0))\n\
+                          f = open(sys.argv[1], 'wb', buffering=0)\n\
+                          print('capturing', flush=True)\n\
+                          while True:\n    f.write(s.recv(1 << 17))\n";
+            let mut cmd = Command::new("python3");
+            cmd.args(["-c", script]).arg(&out);
+            let proc = Proc::spawn("capture", cmd, &dir.join(format!("capture{tag}.log")));
+            assert!(
+                proc.wait_for_log("capturing", 20.0),
+                "the packet capture did not start (python3 with AF_PACKET):\n{}",
+                proc.log_text()
+            );
+            Capture { proc, out }
+        }
+
+        /// Stops the capture and returns what went over the wire.
+        fn finish(mut self) -> Vec<u8> {
+            self.proc.kill();
+            std::fs::read(&self.out).unwrap()
+        }
+    }
+
+    /// Snippets of the raw pixels the camera sends (96 bytes from the middle of several
+    /// frames' rows, as `sensor_msgs/Image` `rgb8` carries them), and the names of topics only
+    /// discovery carries.
+    fn video_snippets(seq: &Path) -> Vec<Vec<u8>> {
+        let s = edam::io::dataset::open_dataset(seq, &Default::default()).unwrap();
+        let mut snippets = Vec::new();
+        for i in [5, 15, 25, 35, 45] {
+            let f = s.load(i).unwrap();
+            let w = f.color.width() as usize;
+            let data = f.color.data();
+            for row in [60usize, 128, 200] {
+                let start = row * w + 100;
+                snippets.push(data[start..start + 32].concat());
+            }
+        }
+        snippets
+    }
+
+    fn count_found(wire: &[u8], needles: &[Vec<u8>]) -> usize {
+        needles
+            .iter()
+            .filter(|n| wire.windows(n.len()).any(|w| w == n.as_slice()))
+            .count()
+    }
+
+    /// The pipeline once, plain or secured, with every packet captured; returns the capture
+    /// and the poses the tracker published.
+    fn captured_run(dir: &Path, seq: &Path, ks: Option<&Path>, tag: &str) -> (Vec<u8>, u64) {
+        let cap = Capture::start(dir, tag);
+        let params = write_params(dir);
+        let mut cmd = edam();
+        cmd.args(["launch", "--localhost", "--params"]).arg(&params);
+        if let Some(ks) = ks {
+            secured(&mut cmd, ks, None);
+        }
+        let mut nodes = Proc::spawn("edam launch", cmd, &dir.join(format!("launch{tag}.log")));
+        assert!(
+            nodes.wait_for_log("tracker started", 90.0),
+            "the tracker did not start\n{}",
+            nodes.log_text()
+        );
+        let mut cmd = edam();
+        cmd.arg("replay").arg(seq).args([
+            "--with-depth",
+            "--localhost",
+            "--wait-for-subscribers",
+            "2",
+            "--fps",
+            "10",
+        ]);
+        if let Some(ks) = ks {
+            secured(&mut cmd, ks, None);
+        }
+        let mut rep = Proc::spawn("replay", cmd, &dir.join(format!("replay{tag}.log")));
+        assert_eq!(wait_exit(&mut rep, 120.0), 0, "{}", rep.log_text());
+        std::thread::sleep(Duration::from_millis(1500));
+        assert_eq!(nodes.stop(30.0), Some(0), "{}", nodes.log_text());
+        let log = nodes.log_text();
+        let poses = counter(&log, "tracker", "ok").unwrap_or(0)
+            + counter(&log, "tracker", "degraded").unwrap_or(0);
+        (cap.finish(), poses)
+    }
+
+    #[test]
+    fn the_video_and_discovery_are_not_on_the_wire_in_the_clear() {
+        if !netns::enter(
+            module_path!(),
+            "the_video_and_discovery_are_not_on_the_wire_in_the_clear",
+        ) {
+            return;
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let ks = keystore(dir.path());
+        let seq = kit::synth_sequence(dir.path(), FRAMES);
+        let video = video_snippets(&seq);
+        // Type names: SEDP (endpoint discovery) carries them with the topic names, and the
+        // governance encrypts discovery too. Topic names themselves are not checked: the
+        // authentication handshake carries each participant's permissions document in the
+        // clear, as the DDS Security specification has it (`c.perm` in the handshake
+        // tokens), and it lists the topics the participant may use.
+        let as_bytes =
+            |v: &[&str]| -> Vec<Vec<u8>> { v.iter().map(|n| n.as_bytes().to_vec()).collect() };
+        let names = as_bytes(&[
+            "sensor_msgs::msg::dds_::Image_",
+            "edam_msgs::msg::dds_::PseudoRgbd_",
+            "edam_msgs::msg::dds_::MeshChunk_",
+            "geometry_msgs::msg::dds_::PoseStamped_",
+        ]);
+        let topic_names = as_bytes(&[
+            "rt/edam/pose",
+            "rt/edam/map_chunk",
+            "rt/endoscope/image_raw",
+        ]);
+
+        // The control: without security the same snippets and names are on the wire, so
+        // the search would find them.
+        let (plain, plain_poses) = captured_run(dir.path(), &seq, None, "-plain");
+        let (plain_video, plain_names) = (count_found(&plain, &video), count_found(&plain, &names));
+        eprintln!(
+            "plain: {} bytes captured, {plain_video} of {} video snippets, {plain_names} of {} \
+             type names and {} of {} topic names found, {plain_poses} poses",
+            plain.len(),
+            video.len(),
+            names.len(),
+            count_found(&plain, &topic_names),
+            topic_names.len()
+        );
+        // (Not every snippet: a snippet can straddle two fragments, and the capture can drop
+        // packets in a burst; 5-14 of 15 when tried.)
+        assert!(
+            plain_video >= 3 && plain_names == names.len(),
+            "the control run should show the video and the type names in the clear"
+        );
+
+        let (secure, secure_poses) = captured_run(dir.path(), &seq, Some(&ks), "-secure");
+        let (secure_video, secure_names) =
+            (count_found(&secure, &video), count_found(&secure, &names));
+        eprintln!(
+            "secure: {} bytes captured, {secure_video} video snippets, {secure_names} type names \
+             and {} topic names found (in the handshake's permissions documents: `<grant` \
+             found {}), {secure_poses} poses",
+            secure.len(),
+            count_found(&secure, &topic_names),
+            count_found(&secure, &as_bytes(&["<grant name="]))
+        );
+        // The secure run carried the video (as much traffic as the plain one, give or take
+        // the encryption's overhead and the tracker's skips) and tracked it.
+        assert!(
+            secure.len() * 2 > plain.len() && secure_poses > FRAMES as u64 / 2,
+            "the secure pipeline did not run: {} bytes, {secure_poses} poses",
+            secure.len()
+        );
+        assert_eq!(
+            secure_video, 0,
+            "raw video bytes on the wire under DDS Security"
+        );
+        assert_eq!(
+            secure_names, 0,
+            "type names on the wire: discovery not encrypted"
+        );
+    }
 }

@@ -23,7 +23,8 @@ fn writer_qos(kind: QosKind) -> (bool, bool) {
         | QosKind::Keyframe
         | QosKind::KeyframePoses
         | QosKind::Status
-        | QosKind::Request => (true, false),
+        | QosKind::Request
+        | QosKind::SensorReliable => (true, false),
     }
 }
 
