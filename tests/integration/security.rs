@@ -975,4 +975,92 @@ mod secure {
             "type names on the wire: discovery not encrypted"
         );
     }
+
+    #[test]
+    fn a_participant_with_an_expired_certificate_is_not_authenticated() {
+        if !netns::enter(
+            module_path!(),
+            "a_participant_with_an_expired_certificate_is_not_authenticated",
+        ) {
+            return;
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let ks = keystore(dir.path());
+        let seq = kit::synth_sequence(dir.path(), FRAMES);
+        // Two viewers allowed to read the poses, with valid permissions; one's identity
+        // certificate, correctly signed by the identity CA and matching its permissions'
+        // subject, expired yesterday. edam's own tools refuse such credentials before they
+        // join; this is a participant that does not (another implementation, or RustDDS
+        // built by someone else), so the pipeline's nodes must refuse it in the handshake.
+        let policy = TopicPolicy {
+            publish: vec![],
+            subscribe: vec![sec::dds_topic("/edam/pose")],
+        };
+        let valid =
+            keystore::create_enclave(&ks, "/viewer_ok", &policy, Validity::days_from_now(30))
+                .unwrap();
+        let renewed =
+            keystore::create_enclave(&ks, "/viewer_old", &policy, Validity::days_from_now(30))
+                .unwrap();
+        let old = dir.path().join("viewer_old");
+        std::fs::create_dir(&old).unwrap();
+        for f in std::fs::read_dir(&renewed).unwrap() {
+            let f = f.unwrap().path();
+            std::fs::copy(&f, old.join(f.file_name().unwrap())).unwrap();
+        }
+        let now = sec::unix_now();
+        let expired = keystore::create_enclave(
+            &ks,
+            "/viewer_old",
+            &policy,
+            Validity {
+                not_before: now - 10 * 86_400,
+                not_after: now - 86_400,
+            },
+        )
+        .unwrap();
+        for f in ["cert.pem", "key.pem"] {
+            std::fs::copy(expired.join(f), old.join(f)).unwrap();
+        }
+
+        let stop = Arc::new(AtomicBool::new(false));
+        let ok_dp = secure_participant(&valid);
+        let old_dp = secure_participant(&old);
+        let pose_type = "geometry_msgs::msg::dds_::PoseStamped_";
+        let (ok_poses, h1) = count_samples::<edam::msgs::PoseStamped>(
+            &ok_dp,
+            "rt/edam/pose",
+            pose_type,
+            stop.clone(),
+        );
+        let (old_poses, h2) = count_samples::<edam::msgs::PoseStamped>(
+            &old_dp,
+            "rt/edam/pose",
+            pose_type,
+            stop.clone(),
+        );
+        let mut nodes = launch(dir.path(), &ks);
+        let mut rep = replay(dir.path(), &seq, &ks, "");
+        assert_eq!(wait_exit(&mut rep, 120.0), 0, "{}", rep.log_text());
+        std::thread::sleep(Duration::from_millis(1500));
+        assert_eq!(nodes.stop(30.0), Some(0), "{}", nodes.log_text());
+        stop.store(true, Ordering::SeqCst);
+        h1.join().unwrap();
+        h2.join().unwrap();
+        let (ok, old) = (
+            ok_poses.load(Ordering::SeqCst),
+            old_poses.load(Ordering::SeqCst),
+        );
+        let matched = old_dp.discovered_writers().len();
+        eprintln!(
+            "poses received: valid viewer {ok}, expired viewer {old} (writers it discovered: \
+             {matched})"
+        );
+        // The control: the same permissions with a valid certificate get the poses.
+        assert!(ok > 10, "the valid viewer received {ok} poses");
+        assert_eq!(
+            old, 0,
+            "a participant with an expired certificate received poses"
+        );
+    }
 }
