@@ -74,13 +74,22 @@ pub enum MapFormatError {
 
 /// FNV-1a, 64 bits: enough to catch corruption (not an adversary).
 fn fnv1a64(bytes: &[u8]) -> u64 {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    fnv1a64_continue(FNV_OFFSET, bytes)
+}
+
+const FNV_OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
+
+/// FNV-1a from state `h` over `bytes` (so that a checksum can be taken piece by piece).
+fn fnv1a64_continue(mut h: u64, bytes: &[u8]) -> u64 {
     for &b in bytes {
         h ^= b as u64;
         h = h.wrapping_mul(0x0000_0100_0000_01b3);
     }
     h
 }
+
+/// Blocks serialised per piece by [`FrozenVolume::write_sealed`] (64 blocks, 362 kB).
+const PIECE_BLOCKS: usize = 64;
 
 /// A little-endian reader over a byte slice whose length was checked beforehand.
 struct Reader<'a> {
@@ -177,21 +186,7 @@ fn unsealed_bytes(
     let start = prefix.len();
     let mut out = prefix;
     out.reserve(HEADER_BYTES + blocks.len() * BLOCK_BYTES + CHECKSUM_BYTES);
-    out.extend_from_slice(MAGIC);
-    out.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
-    for v in [c.voxel_size_m, c.truncation_m, c.min_depth_m, c.max_depth_m] {
-        out.extend_from_slice(&v.to_le_bytes());
-    }
-    out.extend_from_slice(&c.max_weight.to_le_bytes());
-    out.push(match c.sdf_mode {
-        SdfMode::AlongZ => 0,
-        SdfMode::AlongRay => 1,
-        SdfMode::PointToPlane => 2,
-    });
-    out.extend_from_slice(&c.behind_band_voxels.to_le_bytes());
-    out.extend_from_slice(&c.depth_noise_rel.to_le_bytes());
-    out.extend_from_slice(&generation.to_le_bytes());
-    out.extend_from_slice(&(blocks.len() as u64).to_le_bytes());
+    write_header(c, generation, blocks.len(), &mut out);
     let body = out.len();
     out.resize(body + blocks.len() * BLOCK_BYTES, 0);
     let dst = &mut out[body..];
@@ -207,11 +202,70 @@ fn unsealed_bytes(
     UnsealedMap { bytes: out, start }
 }
 
+/// The map header (magic, version, configuration, generation, block count) appended to `out`.
+fn write_header(c: &TsdfConfig, generation: u64, block_count: usize, out: &mut Vec<u8>) {
+    out.extend_from_slice(MAGIC);
+    out.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
+    for v in [c.voxel_size_m, c.truncation_m, c.min_depth_m, c.max_depth_m] {
+        out.extend_from_slice(&v.to_le_bytes());
+    }
+    out.extend_from_slice(&c.max_weight.to_le_bytes());
+    out.push(match c.sdf_mode {
+        SdfMode::AlongZ => 0,
+        SdfMode::AlongRay => 1,
+        SdfMode::PointToPlane => 2,
+    });
+    out.extend_from_slice(&c.behind_band_voxels.to_le_bytes());
+    out.extend_from_slice(&c.depth_noise_rel.to_le_bytes());
+    out.extend_from_slice(&generation.to_le_bytes());
+    out.extend_from_slice(&(block_count as u64).to_le_bytes());
+}
+
 impl FrozenVolume {
     /// The frozen map's bytes after `prefix`, exactly what [`TsdfVolume::to_unsealed_bytes`]
     /// gave at the moment it was frozen.
     pub fn to_unsealed_bytes(&self, prefix: Vec<u8>) -> UnsealedMap {
         unsealed_bytes(&self.config, self.generation, &self.blocks, prefix)
+    }
+
+    /// `prefix`, the frozen map and its checksum into `out`: the bytes of
+    /// `to_unsealed_bytes(prefix).seal()`, serialised [`PIECE_BLOCKS`] blocks at a time. So a
+    /// snapshot needs a 362 kB buffer rather than a copy of the whole map in memory (170 MB
+    /// at 30 000 blocks, which the fusion node's memory swung by at every snapshot).
+    pub fn write_sealed<W: std::io::Write + ?Sized>(
+        &self,
+        prefix: &[u8],
+        out: &mut W,
+    ) -> std::io::Result<()> {
+        self.write_sealed_in_pieces(prefix, out, PIECE_BLOCKS)
+    }
+
+    fn write_sealed_in_pieces<W: std::io::Write + ?Sized>(
+        &self,
+        prefix: &[u8],
+        out: &mut W,
+        piece_blocks: usize,
+    ) -> std::io::Result<()> {
+        out.write_all(prefix)?;
+        let mut header = Vec::with_capacity(HEADER_BYTES);
+        write_header(
+            &self.config,
+            self.generation,
+            self.blocks.len(),
+            &mut header,
+        );
+        out.write_all(&header)?;
+        let mut h = fnv1a64_continue(FNV_OFFSET, &header);
+        let mut piece = vec![0u8; piece_blocks.min(self.blocks.len()) * BLOCK_BYTES];
+        for blocks in self.blocks.chunks(piece_blocks) {
+            let piece = &mut piece[..blocks.len() * BLOCK_BYTES];
+            for (d, block) in piece.chunks_exact_mut(BLOCK_BYTES).zip(blocks) {
+                write_block(d, block);
+            }
+            h = fnv1a64_continue(h, piece);
+            out.write_all(piece)?;
+        }
+        out.write_all(&h.to_le_bytes())
     }
 }
 
@@ -432,6 +486,30 @@ mod tests {
         let sealed = unsealed.seal();
         assert_eq!(&sealed[..6], b"HEADER");
         assert_eq!(&sealed[6..], &want[..]);
+    }
+
+    #[test]
+    fn the_piecewise_writer_gives_the_sealed_bytes() {
+        let volume = small_volume();
+        let frozen = volume.freeze();
+        let want = frozen.to_unsealed_bytes(b"HEADER".to_vec()).seal();
+        // Pieces of 3 (the last one short), and the default (one piece here).
+        assert!(volume.block_count() > 7 && volume.block_count() % 3 != 0);
+        let mut streamed = Vec::new();
+        frozen
+            .write_sealed_in_pieces(b"HEADER", &mut streamed, 3)
+            .expect("writes into memory");
+        assert_eq!(streamed, want);
+        let mut streamed = Vec::new();
+        frozen
+            .write_sealed(b"HEADER", &mut streamed)
+            .expect("writes into memory");
+        assert_eq!(streamed, want);
+        // An empty map too.
+        let empty = TsdfVolume::new(*volume.config()).expect("valid").freeze();
+        let mut streamed = Vec::new();
+        empty.write_sealed(b"", &mut streamed).expect("writes");
+        assert_eq!(streamed, empty.to_unsealed_bytes(Vec::new()).seal());
     }
 
     #[test]

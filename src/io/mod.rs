@@ -44,6 +44,28 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), IoError> {
     std::fs::rename(&tmp, path).map_err(|e| os("cannot rename into place", e))
 }
 
+/// Like [`write_atomic`], with the bytes written by `write` into the temporary file as they
+/// come (buffered), so that they need not be in memory all at once (the map snapshot).
+pub fn write_atomic_with(
+    path: &Path,
+    write: impl FnOnce(&mut dyn std::io::Write) -> std::io::Result<()>,
+) -> Result<(), IoError> {
+    let os = |action: &'static str, e: std::io::Error| IoError::Os {
+        path: path.to_path_buf(),
+        action,
+        source: e,
+    };
+    create_parent_folder(path)?;
+    let tmp = path.with_extension("tmp");
+    let file = std::fs::File::create(&tmp).map_err(|e| os("cannot write", e))?;
+    let mut out = std::io::BufWriter::with_capacity(1 << 20, file);
+    write(&mut out)
+        .and_then(|()| std::io::Write::flush(&mut out))
+        .map_err(|e| os("cannot write", e))?;
+    drop(out);
+    std::fs::rename(&tmp, path).map_err(|e| os("cannot rename into place", e))
+}
+
 /// Errors from reading or writing files.
 #[derive(Debug, Error)]
 pub enum IoError {

@@ -186,6 +186,13 @@ impl PendingSnapshot {
     pub fn seal(self) -> Vec<u8> {
         self.volume.to_unsealed_bytes(self.prefix).seal()
     }
+
+    /// Writes the snapshot file atomically, serialising the map piece by piece into it: the
+    /// same bytes as [`Self::seal`] without a copy of the whole map in memory.
+    pub fn write_to(&self, path: &Path) -> Result<(), RosError> {
+        crate::io::write_atomic_with(path, |out| self.volume.write_sealed(&self.prefix, out))
+            .map_err(RosError::from)
+    }
 }
 
 /// The map and its bookkeeping, without DDS.
@@ -970,8 +977,8 @@ impl FusionNode {
         let path = p.clone();
         self.snapshot_writer = Some(std::thread::spawn(move || {
             let start = Instant::now();
-            crate::io::write_atomic(&path, &bytes.seal())
-                .map_err(RosError::from)
+            bytes
+                .write_to(&path)
                 .map(|()| start.elapsed().as_secs_f64() * 1e3)
         }));
     }
@@ -988,7 +995,7 @@ impl FusionNode {
         let core = &mut self.core;
         if core.keyframes > 0 || core.volume().block_count() > 0 {
             if let Some(p) = &self.snapshot_path {
-                crate::io::write_atomic(p, &core.snapshot().seal())?;
+                core.snapshot().write_to(p)?;
                 tracing::info!("snapshot written to {}", p.display());
             }
             if !self.config.mesh_out.is_empty() {
@@ -1069,7 +1076,7 @@ fn save_map(
         files.push(mesh_path.display().to_string());
         if req.include_volume {
             let p = dir.join("map.edamsnap");
-            result = crate::io::write_atomic(&p, &core.snapshot().seal()).map_err(RosError::from);
+            result = core.snapshot().write_to(&p);
             if result.is_ok() {
                 files.push(p.display().to_string());
             }
@@ -1225,6 +1232,17 @@ mod tests {
         assert_eq!(core.keyframes_refined, 1);
         let c = core.last_depth_correction.expect("a correction");
         assert!((c.scale * 1.08 - 1.0).abs() < 0.01, "{c:?}");
+    }
+
+    #[test]
+    fn a_snapshot_written_piece_by_piece_is_the_sealed_bytes() {
+        let mut core = FusionCore::new(config()).unwrap();
+        core.keyframe(3, 5, &Pose::identity(), &frame()).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("sub/map.edamsnap");
+        core.snapshot().write_to(&p).unwrap();
+        assert_eq!(std::fs::read(&p).unwrap(), core.snapshot().seal());
+        assert!(!p.with_extension("tmp").exists());
     }
 
     #[test]
