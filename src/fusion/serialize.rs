@@ -494,7 +494,7 @@ mod tests {
         let frozen = volume.freeze();
         let want = frozen.to_unsealed_bytes(b"HEADER".to_vec()).seal();
         // Pieces of 3 (the last one short), and the default (one piece here).
-        assert!(volume.block_count() > 7 && volume.block_count() % 3 != 0);
+        assert!(volume.block_count() > 7 && !volume.block_count().is_multiple_of(3));
         let mut streamed = Vec::new();
         frozen
             .write_sealed_in_pieces(b"HEADER", &mut streamed, 3)
