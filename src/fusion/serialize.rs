@@ -231,7 +231,7 @@ impl FrozenVolume {
     /// `prefix`, the frozen map and its checksum into `out`: the bytes of
     /// `to_unsealed_bytes(prefix).seal()`, serialised 64 blocks at a time. So a
     /// snapshot needs a 362 kB buffer rather than a copy of the whole map in memory (170 MB
-    /// at 30 000 blocks, which the fusion node's memory swung by at every snapshot).
+    /// at 30 000 blocks), and the file is written as it is serialised.
     pub fn write_sealed<W: std::io::Write + ?Sized>(
         &self,
         prefix: &[u8],

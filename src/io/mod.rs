@@ -33,15 +33,7 @@ pub fn create_parent_folder(path: &Path) -> Result<(), IoError> {
 /// Writes `bytes` to `path` through a temporary file beside it and a rename, so that a
 /// process killed mid-write leaves the previous file intact; creates the folder.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), IoError> {
-    let os = |action: &'static str, e: std::io::Error| IoError::Os {
-        path: path.to_path_buf(),
-        action,
-        source: e,
-    };
-    create_parent_folder(path)?;
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes).map_err(|e| os("cannot write", e))?;
-    std::fs::rename(&tmp, path).map_err(|e| os("cannot rename into place", e))
+    write_atomic_with(path, |out| out.write_all(bytes))
 }
 
 /// Like [`write_atomic`], with the bytes written by `write` into the temporary file as they
@@ -58,7 +50,8 @@ pub fn write_atomic_with(
     create_parent_folder(path)?;
     let tmp = path.with_extension("tmp");
     let file = std::fs::File::create(&tmp).map_err(|e| os("cannot write", e))?;
-    let mut out = std::io::BufWriter::with_capacity(1 << 20, file);
+    // Pieces as large as the buffer or larger (the snapshot's) go to the file directly.
+    let mut out = std::io::BufWriter::with_capacity(1 << 16, file);
     write(&mut out)
         .and_then(|()| std::io::Write::flush(&mut out))
         .map_err(|e| os("cannot write", e))?;

@@ -142,6 +142,13 @@ pub struct StatusThresholds {
     /// An estimated brightness gain `exp(a)` outside `[1 / x, x]` is implausible between two
     /// frames (the fit explains the image by flattening it): `Lost`.
     pub max_gain_ratio: f64,
+    /// A pose that moved faster than this from the last trusted one (m/s, over the time
+    /// between their images) is `Lost`, whatever its residuals: an endoscope does not move a
+    /// metre a second, a diverging solve does (seen over a lossy link: 100-370 mm between
+    /// frames 33 ms apart, published for 0.4 s before the residuals said lost). 0: no gate.
+    pub max_speed_m_s: f64,
+    /// The same for rotation, rad/s. 0: no gate.
+    pub max_angular_speed_rad_s: f64,
 }
 
 impl Default for StatusThresholds {
@@ -154,6 +161,8 @@ impl Default for StatusThresholds {
             degraded_condition: 1e6,
             min_valid_points: 30,
             max_gain_ratio: 2.0,
+            max_speed_m_s: 1.0,
+            max_angular_speed_rad_s: 10.0,
         }
     }
 }
@@ -510,6 +519,13 @@ impl TrackerConfig {
         }
         if !(self.affine_prior_weight.is_finite() && self.affine_prior_weight >= 0.0) {
             return bad("affine_prior_weight", ">= 0");
+        }
+        let gate = |v: f64| v.is_finite() && v >= 0.0;
+        if !gate(self.status.max_speed_m_s) {
+            return bad("status.max_speed_m_s", ">= 0 (0: no gate)");
+        }
+        if !gate(self.status.max_angular_speed_rad_s) {
+            return bad("status.max_angular_speed_rad_s", ">= 0 (0: no gate)");
         }
         Ok(())
     }

@@ -21,6 +21,17 @@ fn sequential(mut c: TrackerConfig) -> TrackerConfig {
 
 /// Tracks frame 1 (at `world_from_1`) against frame 0 (identity) and returns the result.
 fn track_pair(config: TrackerConfig, world_from_1: &Pose, gain: f64, offset: f64) -> TrackResult {
+    track_pair_at(config, world_from_1, gain, offset, 0.1)
+}
+
+/// [`track_pair`] with frame 1 `t1_s` seconds after frame 0.
+fn track_pair_at(
+    config: TrackerConfig,
+    world_from_1: &Pose,
+    gain: f64,
+    offset: f64,
+    t1_s: f64,
+) -> TrackResult {
     let cam = camera(160, 128);
     let plane = TexturedPlane::default();
     let (c0, d0) = render(&plane, &cam, &Pose::identity(), 1.0, 0.0);
@@ -38,7 +49,7 @@ fn track_pair(config: TrackerConfig, world_from_1: &Pose, gain: f64, offset: f64
     tracker
         .track(&FrameInput {
             frame_index: 1,
-            timestamp_s: 0.1,
+            timestamp_s: t1_s,
             color: &c1,
             depth_m: Some(&d1),
         })
@@ -253,6 +264,31 @@ fn a_sequence_tracks_without_loss_and_keyframes_follow_the_policy() {
         gt *= step;
     }
     assert_eq!(keyframes, vec![0, 3, 6]);
+}
+
+#[test]
+fn a_pose_faster_than_a_camera_moves_is_lost() {
+    // 5.4 mm: 0.054 m/s over 0.1 s (a camera), 0.32 m/s over a 60 Hz frame, the shortest
+    // time the gate allows for (stamps 1 ns apart must not make every frame lost).
+    let world_from_1 = motion([4.0, -2.0, 3.0], [0.0, 0.0, 0.001]);
+    let config = TrackerConfig::default();
+    assert_eq!(config.status.max_speed_m_s, 1.0);
+    let slow = track_pair_at(config.clone(), &world_from_1, 1.0, 0.0, 0.1);
+    assert_eq!(slow.status, TrackingStatus::Ok, "{slow:?}");
+    let close_stamps = track_pair_at(config.clone(), &world_from_1, 1.0, 0.0, 1e-9);
+    assert_eq!(close_stamps.status, TrackingStatus::Ok, "{close_stamps:?}");
+    // At 0.2 m/s allowed, 5.4 mm in a 60 Hz frame's time is too fast.
+    let mut strict = config.clone();
+    strict.status.max_speed_m_s = 0.2;
+    let fast = track_pair_at(strict.clone(), &world_from_1, 1.0, 0.0, 0.001);
+    assert_eq!(fast.status, TrackingStatus::Lost, "{fast:?}");
+    // The same solve with the gate off is Ok: only the speed made it lost.
+    let mut off = strict;
+    off.status.max_speed_m_s = 0.0;
+    off.status.max_angular_speed_rad_s = 0.0;
+    let ungated = track_pair_at(off, &world_from_1, 1.0, 0.0, 0.001);
+    assert_eq!(ungated.status, TrackingStatus::Ok, "{ungated:?}");
+    assert!(pose_error(&ungated.world_from_camera, &world_from_1).1 < 0.2e-3);
 }
 
 #[test]

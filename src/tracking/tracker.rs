@@ -36,6 +36,9 @@ use super::step::{
 /// interpolation alone give costs of a few units.
 const MIN_GROWTH_COST: f64 = 10.0;
 
+/// The shortest time between two poses that the speed gate allows for (a 60 Hz frame).
+const MIN_GATE_INTERVAL_S: f64 = 1.0 / 60.0;
+
 /// Robust loss of the depth residual, in units of `depth_sigma_m`.
 const DEPTH_LOSS: RobustLoss = RobustLoss::Huber { k: 3.0 };
 
@@ -832,7 +835,18 @@ impl Tracker {
 
     fn classify(&self, r: &TrackResult, pose: &Pose) -> TrackingStatus {
         let s = &self.config.status;
+        // Motion from the last trusted pose, against what a camera can do in the time between.
+        // The time is at least a 60 Hz frame's, so that stamps too close together (a driver's
+        // or a test's, or equal ones) do not make every frame lost.
+        let implausible = self.previous.as_ref().is_some_and(|previous| {
+            let dt = (r.timestamp_s - self.previous_t_s).max(MIN_GATE_INTERVAL_S);
+            let moved = previous.inverse() * pose;
+            ((s.max_speed_m_s > 0.0 && moved.translation.vector.norm() > s.max_speed_m_s * dt)
+                || (s.max_angular_speed_rad_s > 0.0
+                    && moved.rotation.angle() > s.max_angular_speed_rad_s * dt))
+        });
         if !pose_is_finite(pose)
+            || implausible
             || r.valid < s.min_valid_points
             || r.inlier_ratio < s.lost_inlier_ratio
             || r.condition.is_nan()

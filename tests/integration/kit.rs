@@ -255,6 +255,19 @@ pub fn wait_exit(p: &mut Proc, timeout_s: f64) -> i32 {
     }
 }
 
+/// Stops every process (SIGTERM, up to 20 s each) and asserts that each exited cleanly.
+pub fn stop_cleanly(procs: &mut [&mut Proc]) {
+    for p in procs.iter_mut() {
+        assert_eq!(
+            p.stop(20.0),
+            Some(0),
+            "{} did not exit cleanly:\n{}",
+            p.name,
+            p.log_text()
+        );
+    }
+}
+
 /// Starts `edam node KIND --localhost --params PARAMS`, logging to `DIR/KIND{tag}.log`.
 pub fn node(kind: &str, params: &Path, dir: &Path, tag: &str) -> Proc {
     let mut cmd = edam();

@@ -372,15 +372,7 @@ fn lossy_link_and_malformed_messages_are_counted_and_survived() {
     let report: serde_json::Value =
         serde_json::from_str(rep.log_text().lines().last().unwrap()).unwrap();
     std::thread::sleep(Duration::from_millis(1500));
-    for p in [&mut depth, &mut tracker, &mut fusion] {
-        assert_eq!(
-            p.stop(20.0),
-            Some(0),
-            "{} did not exit cleanly:\n{}",
-            p.name,
-            p.log_text()
-        );
-    }
+    kit::stop_cleanly(&mut [&mut depth, &mut tracker, &mut fusion]);
     let (t, f, dl) = (tracker.log_text(), fusion.log_text(), depth.log_text());
     let dropped = report["dropped"].as_u64().unwrap();
     assert!((12..=36).contains(&dropped), "{report}");

@@ -101,6 +101,28 @@ mod secure {
         Proc::spawn("replay", cmd, &dir.join(format!("replay{tag}.log")))
     }
 
+    /// The secured pipeline (`launch`) and the camera (`replay`) over `seq` once, to the end;
+    /// then the nodes are stopped and the counting threads `counters` told to stop (`stop`)
+    /// and joined. Returns the stopped nodes (for their logs).
+    fn play_secured(
+        dir: &Path,
+        seq: &Path,
+        ks: &Path,
+        counters: [std::thread::JoinHandle<()>; 2],
+        stop: &AtomicBool,
+    ) -> Proc {
+        let mut nodes = launch(dir, ks);
+        let mut camera = replay(dir, seq, ks, "");
+        assert_eq!(wait_exit(&mut camera, 180.0), 0, "{}", camera.log_text());
+        std::thread::sleep(Duration::from_secs(2));
+        assert_eq!(nodes.stop(30.0), Some(0), "{}", nodes.log_text());
+        stop.store(true, Ordering::SeqCst);
+        for h in counters {
+            h.join().unwrap();
+        }
+        nodes
+    }
+
     /// `key=N` from the last `<node>: stopped (...)` line of a log.
     fn counter(log: &str, node: &str, key: &str) -> Option<u64> {
         let line = log
@@ -773,14 +795,7 @@ mod secure {
             stop.clone(),
         );
 
-        let mut nodes = launch(dir.path(), &ks);
-        let mut camera = replay(dir.path(), &seq, &ks, "");
-        assert_eq!(wait_exit(&mut camera, 180.0), 0, "{}", camera.log_text());
-        std::thread::sleep(Duration::from_secs(2));
-        assert_eq!(nodes.stop(30.0), Some(0), "{}", nodes.log_text());
-        stop.store(true, Ordering::SeqCst);
-        h1.join().unwrap();
-        h2.join().unwrap();
+        let nodes = play_secured(dir.path(), &seq, &ks, [h1, h2], &stop);
         let (images, poses) = (
             rogue_images.load(Ordering::SeqCst),
             rogue_poses.load(Ordering::SeqCst),
@@ -1039,14 +1054,7 @@ mod secure {
             pose_type,
             stop.clone(),
         );
-        let mut nodes = launch(dir.path(), &ks);
-        let mut rep = replay(dir.path(), &seq, &ks, "");
-        assert_eq!(wait_exit(&mut rep, 120.0), 0, "{}", rep.log_text());
-        std::thread::sleep(Duration::from_millis(1500));
-        assert_eq!(nodes.stop(30.0), Some(0), "{}", nodes.log_text());
-        stop.store(true, Ordering::SeqCst);
-        h1.join().unwrap();
-        h2.join().unwrap();
+        play_secured(dir.path(), &seq, &ks, [h1, h2], &stop);
         let (ok, old) = (
             ok_poses.load(Ordering::SeqCst),
             old_poses.load(Ordering::SeqCst),
