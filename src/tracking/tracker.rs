@@ -841,9 +841,11 @@ impl Tracker {
         let implausible = self.previous.as_ref().is_some_and(|previous| {
             let dt = (r.timestamp_s - self.previous_t_s).max(MIN_GATE_INTERVAL_S);
             let moved = previous.inverse() * pose;
-            ((s.max_speed_m_s > 0.0 && moved.translation.vector.norm() > s.max_speed_m_s * dt)
-                || (s.max_angular_speed_rad_s > 0.0
-                    && moved.rotation.angle() > s.max_angular_speed_rad_s * dt))
+            let too_far =
+                s.max_speed_m_s > 0.0 && moved.translation.vector.norm() > s.max_speed_m_s * dt;
+            let too_turned = s.max_angular_speed_rad_s > 0.0
+                && moved.rotation.angle() > s.max_angular_speed_rad_s * dt;
+            too_far || too_turned
         });
         if !pose_is_finite(pose)
             || implausible
