@@ -70,21 +70,33 @@ mod secure {
         p
     }
 
-    fn launch(dir: &Path, ks: &Path) -> Proc {
+    /// `edam launch`, secured with `ks` (plain without), once its tracker has started.
+    fn launch_tagged(dir: &Path, ks: Option<&Path>, tag: &str) -> Proc {
         let params = write_params(dir);
         let mut cmd = edam();
         cmd.args(["launch", "--localhost", "--params"]).arg(&params);
-        secured(&mut cmd, ks, None);
-        let p = Proc::spawn("edam launch", cmd, &dir.join("launch.log"));
+        if let Some(ks) = ks {
+            secured(&mut cmd, ks, None);
+        }
+        let p = Proc::spawn("edam launch", cmd, &dir.join(format!("launch{tag}.log")));
         assert!(
             p.wait_for_log("tracker started", 90.0),
-            "the secure tracker did not start\n{}",
+            "the tracker did not start\n{}",
             p.log_text()
         );
         p
     }
 
+    fn launch(dir: &Path, ks: &Path) -> Proc {
+        launch_tagged(dir, Some(ks), "")
+    }
+
     fn replay(dir: &Path, seq: &Path, ks: &Path, tag: &str) -> Proc {
+        replay_tagged(dir, seq, Some(ks), tag)
+    }
+
+    /// `edam replay` of `seq` at 10 Hz, secured with `ks` (plain without).
+    fn replay_tagged(dir: &Path, seq: &Path, ks: Option<&Path>, tag: &str) -> Proc {
         let mut cmd = edam();
         cmd.arg("replay").arg(seq).args([
             "--with-depth",
@@ -97,7 +109,9 @@ mod secure {
             "--fps",
             "10",
         ]);
-        secured(&mut cmd, ks, None);
+        if let Some(ks) = ks {
+            secured(&mut cmd, ks, None);
+        }
         Proc::spawn("replay", cmd, &dir.join(format!("replay{tag}.log")))
     }
 
@@ -121,6 +135,19 @@ mod secure {
             h.join().unwrap();
         }
         nodes
+    }
+
+    /// The start of a secured-pipeline test: `None` outside its network namespace (the test
+    /// then ran inside one, see `kit::netns`); inside, a temporary folder, a keystore with
+    /// every edam enclave and a synthetic sequence in it.
+    fn secured_test(test: &str) -> Option<(tempfile::TempDir, PathBuf, PathBuf)> {
+        if !netns::enter(module_path!(), test) {
+            return None;
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let ks = keystore(dir.path());
+        let seq = kit::synth_sequence(dir.path(), FRAMES);
+        Some((dir, ks, seq))
     }
 
     /// `key=N` from the last `<node>: stopped (...)` line of a log.
@@ -430,15 +457,11 @@ mod secure {
 
     #[test]
     fn authenticated_pipeline_delivers_poses_and_outsiders_get_nothing() {
-        if !netns::enter(
-            module_path!(),
-            "authenticated_pipeline_delivers_poses_and_outsiders_get_nothing",
-        ) {
+        let Some((dir, ks, seq)) =
+            secured_test("authenticated_pipeline_delivers_poses_and_outsiders_get_nothing")
+        else {
             return;
-        }
-        let dir = tempfile::tempdir().unwrap();
-        let ks = keystore(dir.path());
-        let seq = kit::synth_sequence(dir.path(), FRAMES);
+        };
 
         // The outsider: plain RustDDS, listening to the video and the poses, and trying to
         // inject images of its own.
@@ -878,31 +901,8 @@ mod secure {
     /// and the poses the tracker published.
     fn captured_run(dir: &Path, seq: &Path, ks: Option<&Path>, tag: &str) -> (Vec<u8>, u64) {
         let cap = Capture::start(dir, tag);
-        let params = write_params(dir);
-        let mut cmd = edam();
-        cmd.args(["launch", "--localhost", "--params"]).arg(&params);
-        if let Some(ks) = ks {
-            secured(&mut cmd, ks, None);
-        }
-        let mut nodes = Proc::spawn("edam launch", cmd, &dir.join(format!("launch{tag}.log")));
-        assert!(
-            nodes.wait_for_log("tracker started", 90.0),
-            "the tracker did not start\n{}",
-            nodes.log_text()
-        );
-        let mut cmd = edam();
-        cmd.arg("replay").arg(seq).args([
-            "--with-depth",
-            "--localhost",
-            "--wait-for-subscribers",
-            "2",
-            "--fps",
-            "10",
-        ]);
-        if let Some(ks) = ks {
-            secured(&mut cmd, ks, None);
-        }
-        let mut rep = Proc::spawn("replay", cmd, &dir.join(format!("replay{tag}.log")));
+        let mut nodes = launch_tagged(dir, ks, tag);
+        let mut rep = replay_tagged(dir, seq, ks, tag);
         assert_eq!(wait_exit(&mut rep, 120.0), 0, "{}", rep.log_text());
         std::thread::sleep(Duration::from_millis(1500));
         assert_eq!(nodes.stop(30.0), Some(0), "{}", nodes.log_text());
@@ -914,15 +914,11 @@ mod secure {
 
     #[test]
     fn the_video_and_discovery_are_not_on_the_wire_in_the_clear() {
-        if !netns::enter(
-            module_path!(),
-            "the_video_and_discovery_are_not_on_the_wire_in_the_clear",
-        ) {
+        let Some((dir, ks, seq)) =
+            secured_test("the_video_and_discovery_are_not_on_the_wire_in_the_clear")
+        else {
             return;
-        }
-        let dir = tempfile::tempdir().unwrap();
-        let ks = keystore(dir.path());
-        let seq = kit::synth_sequence(dir.path(), FRAMES);
+        };
         let video = video_snippets(&seq);
         // Type names: SEDP (endpoint discovery) carries them with the topic names, and the
         // governance encrypts discovery too. Topic names themselves are not checked: the
@@ -993,15 +989,11 @@ mod secure {
 
     #[test]
     fn a_participant_with_an_expired_certificate_is_not_authenticated() {
-        if !netns::enter(
-            module_path!(),
-            "a_participant_with_an_expired_certificate_is_not_authenticated",
-        ) {
+        let Some((dir, ks, seq)) =
+            secured_test("a_participant_with_an_expired_certificate_is_not_authenticated")
+        else {
             return;
-        }
-        let dir = tempfile::tempdir().unwrap();
-        let ks = keystore(dir.path());
-        let seq = kit::synth_sequence(dir.path(), FRAMES);
+        };
         // Two viewers allowed to read the poses, with valid permissions; one's identity
         // certificate, correctly signed by the identity CA and matching its permissions'
         // subject, expired yesterday. edam's own tools refuse such credentials before they
