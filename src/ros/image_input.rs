@@ -161,3 +161,48 @@ impl ImageSubscription {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ros::depth_node::DepthNodeConfig;
+    use crate::ros::params::ParamsFile;
+    use crate::ros::tracker_node::TrackerNodeConfig;
+
+    #[test]
+    fn image_reliability_is_read_by_both_nodes_and_sets_the_camera_qos() {
+        let text = "depth:\n  ros__parameters:\n    image_reliability: reliable\n\
+                    tracker:\n  ros__parameters:\n    image_reliability: reliable\n";
+        let f = ParamsFile::parse(text, "p.yaml").unwrap();
+        let d: DepthNodeConfig = f.config_for("depth").unwrap();
+        let t: TrackerNodeConfig = f.config_for("tracker").unwrap();
+        assert_eq!(d.image_reliability, ImageReliability::Reliable);
+        assert_eq!(t.image_reliability, ImageReliability::Reliable);
+        // The default is the sensor-data profile, which matches every camera.
+        let plain: TrackerNodeConfig = f.config_for("other").unwrap();
+        assert_eq!(plain.image_reliability, ImageReliability::BestEffort);
+        assert!(matches!(
+            ImageReliability::Reliable.profile().reliability,
+            ros2_client::qos::Reliability::Reliable { .. }
+        ));
+        assert!(matches!(
+            ImageReliability::BestEffort.profile().reliability,
+            ros2_client::qos::Reliability::BestEffort
+        ));
+        // A wrong value is named, with the values allowed. (The error does not name the field:
+        // serde's unknown-variant error carries no path, for every enum parameter.)
+        let f = ParamsFile::parse(
+            "tracker:\n  ros__parameters:\n    image_reliability: sometimes\n",
+            "p.yaml",
+        )
+        .unwrap();
+        let e = f
+            .config_for::<TrackerNodeConfig>("tracker")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("sometimes") && e.contains("best_effort") && e.contains("p.yaml"),
+            "{e}"
+        );
+    }
+}

@@ -386,11 +386,11 @@ fn nodes_on_two_hosts_keep_tracking_over_a_lossy_link() {
         dropped[0] > 0 && dropped[1] > 0,
         "the loss rule dropped nothing: {dropped:?}"
     );
-    // 247-275 of 300 tracked in 10 runs (release and debug builds); most of the rest is the
+    // 235-287 of 300 tracked in 17 runs (release and debug builds); most of the rest is the
     // start, waiting for the first depth across the lossy link (initialising 29). The
     // trajectory is not asserted: it is worse than on a clean link and varies from run to
-    // run (ATE 1.0-104 mm in those runs, against 0.1; a solve that diverged by 100-370 mm a
-    // frame is now lost by the speed gate, `status.max_speed_m_s`, but a slower divergence
-    // is not caught). That is an open problem (ARCHITECTURE, "A lossy link between hosts").
+    // run (ATE 1.0-104 mm, once 6.8 m, against 0.1). A solve that diverged by 94-372 mm a
+    // frame is now lost by the speed gate (`status.max_speed_m_s`), but a slower divergence
+    // is not caught: an open problem (ARCHITECTURE, "Two hosts, and a lossy link").
     assert_tracked_over_the_link(&r, "2 % loss", 0.8, None);
 }
