@@ -41,6 +41,7 @@ pub const COUNTERS: &[&str] = &[
     "skipped_busy",
     "skipped_not_requested",
     "skipped_no_subscriber",
+    "dropped_no_camera_info",
     "dropped_unpaired",
     "malformed_camera_info",
     "malformed_images",
@@ -334,6 +335,14 @@ impl DepthCore {
         if self.pending.take().is_some() {
             self.stats.add("skipped_no_subscriber", 1);
         }
+    }
+
+    /// Whether the camera_info a job needs has come: the camera's, and for `source: stereo`
+    /// the right one's (the baseline). Before that a frame is dropped as a start-up wait
+    /// (`dropped_no_camera_info`), not refused: a latched camera_info can come a few
+    /// milliseconds after the first images.
+    pub fn has_camera_info(&self) -> bool {
+        self.camera.is_some() && (self.source != DepthSource::Stereo || self.baseline_m.is_some())
     }
 
     /// Turns a job into pseudo-RGBD: the estimator's depth (`source: network`), or the
@@ -639,9 +648,12 @@ mod tests {
         cfg.stereo.num_disparities = 16;
         cfg.stereo.mask_border = false;
         let mut core = DepthCore::new(&cfg).expect("core");
+        assert!(!core.has_camera_info());
         let cam = PinholeCamera::new(50.0, 50.0, 32.0, 24.0, 64, 48).expect("camera");
         core.camera_info(crate::msgs::convert::camera_info(&cam, &header(0)))
             .expect("left");
+        // The left camera is not enough for stereo: the baseline is still to come.
+        assert!(!core.has_camera_info());
         let (left, right) = stereo_pair(5, 4);
         core.partner(right);
         core.image(left, None);
@@ -654,6 +666,7 @@ mod tests {
         assert_eq!(core.stats.count("malformed_right_camera_info"), 1);
         let info = crate::msgs::convert::right_camera_info(&cam, 0.005, &header(0));
         assert_eq!(core.right_camera_info(&info).expect("valid"), Some(0.005));
+        assert!(core.has_camera_info());
         let out = core.process(&job, None).expect("matched");
         let d = depth_from_image(&out.depth, "test").expect("32FC1");
         let mut valid: Vec<f32> = d.data().iter().copied().filter(|v| v.is_finite()).collect();

@@ -392,6 +392,7 @@ fn lossy_link_and_malformed_messages_are_counted_and_survived() {
         "skipped_busy",
         "skipped_not_requested",
         "skipped_no_subscriber",
+        "dropped_no_camera_info",
     ]
     .iter()
     .map(|k| counter(&dl, k))
