@@ -697,10 +697,12 @@ fn overloaded_tracker_skips_to_the_newest_image_and_keeps_tracking() {
         return;
     }
     let dir = tempfile::tempdir().unwrap();
-    // Overload on purpose: everything (nodes, camera, probe) on one CPU and a 90 Hz camera,
-    // more images than the tracker can track there. (No --burn-cpu: a busy loop at the
+    // Overload on purpose: everything (nodes, camera, probe) on one CPU and a 180 Hz camera,
+    // more images than the tracker can track there. (90 Hz stopped overloading a quiet
+    // machine once the tracker ran each frame on one thread: 1 image skipped and no
+    // overloaded period in a debug build; at 180 Hz, 508 of 1440 skipped, 7 periods.) (No --burn-cpu: a busy loop at the
     // tracker's priority leaves the niced depth node so little that no depth arrives.)
-    let r = pipeline_on_one_cpu(dir.path(), &["--fps", "90", "--duration-s", "8"]);
+    let r = pipeline_on_one_cpu(dir.path(), &["--fps", "180", "--duration-s", "8"]);
     let count = |node: &str, key: &str| status_count(&r, node, key);
     let images = r["images"].as_u64().unwrap();
     let skipped = count("edam/tracker", "images_skipped_overload");
