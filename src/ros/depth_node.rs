@@ -171,7 +171,7 @@ async fn run_async(
     mut estimator: Option<Box<dyn DepthEstimator>>,
 ) -> Result<(), RosError> {
     let options = super::params::node_options(&config, use_sim_time);
-    let mut rt = NodeRuntime::start("depth", options, &net, use_sim_time)?;
+    let mut rt = NodeRuntime::start_node("depth", options, &net, use_sim_time)?;
     let node = &mut rt.node;
     let image_sub = image_input::subscribe(node, config.image_transport, config.image_reliability)?;
     let info_sub = topics::subscription(node, &topics::CAMERA_INFO)?;
@@ -197,6 +197,7 @@ async fn run_async(
     let depth_out = Output::create(node, topics::DEPTH)?;
     let depth_image_out = Output::create(node, topics::DEPTH_IMAGE)?;
     let status = StatusOutput::create(node, "")?;
+    rt.ready();
 
     let mut core = DepthCore::new(&config)?;
     core.stats.status(LEVEL_WARN, "waiting for camera_info");

@@ -504,12 +504,13 @@ async fn run_async(
 ) -> Result<(), RosError> {
     let core = resumed_core(&config)?;
     let options = super::params::node_options(&config, use_sim_time);
-    let mut rt = NodeRuntime::start("fusion", options, &net, use_sim_time)?;
+    let mut rt = NodeRuntime::start_node("fusion", options, &net, use_sim_time)?;
     let node = &mut rt.node;
     let keyframe_sub = topics::subscription(node, &topics::KEYFRAME)?;
     let poses_sub = topics::subscription(node, &topics::KEYFRAME_POSES)?;
     let out = FusionOutputs::create(node, &config)?;
     let mut n = FusionNode::new(config, rt, out, core);
+    n.rt.ready();
 
     let mut keyframes = std::pin::pin!(keyframe_sub.async_stream());
     let mut pose_updates = std::pin::pin!(poses_sub.async_stream());

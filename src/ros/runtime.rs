@@ -23,6 +23,61 @@ pub struct NodeRuntime {
     started: Instant,
     /// The newest `/clock` (`None` until the first) when on simulated time.
     sim_clock: Option<Arc<Mutex<Option<Time>>>>,
+    /// Armed until the node has created its DDS entities ([`NodeRuntime::ready`]).
+    startup: Option<StartupWatchdog>,
+}
+
+/// How long a node may take from joining the graph to entering its loop (creating its
+/// participant, publishers, subscriptions and services; under a second here, loaded or not).
+pub const STARTUP_LIMIT_S: f64 = 60.0;
+
+/// Exit status of a node whose start-up did not finish in [`STARTUP_LIMIT_S`] (EX_TEMPFAIL:
+/// `edam launch` restarts it, as any node that exits).
+pub const STARTUP_HUNG_EXIT: i32 = 75;
+
+/// Runs `on_timeout` on its own thread unless disarmed (dropped) within `limit`.
+///
+/// Why: a node that hangs while it creates its DDS entities is worse than one that fails. It
+/// is alive, so `edam launch` does not restart it, and it never publishes. That happened
+/// once, from a lock-order deadlock inside RustDDS under DDS Security
+/// (`vendor/rustdds/EDAM-PATCH.md`, patch 6). That one is fixed, but the process now
+/// exits and is restarted if any other such hang appears.
+pub struct StartupWatchdog {
+    _disarm: std::sync::mpsc::Sender<()>,
+}
+
+impl StartupWatchdog {
+    /// Arms the watchdog: `on_timeout` runs after `limit` unless the watchdog was dropped.
+    pub fn arm(limit: Duration, on_timeout: impl FnOnce() + Send + 'static) -> Self {
+        let (tx, rx) = std::sync::mpsc::channel::<()>();
+        let spawned = std::thread::Builder::new()
+            .name("startup-watchdog".into())
+            .spawn(move || {
+                // Nothing is ever sent: a drop of the sender disconnects, which ends the wait.
+                if let Err(std::sync::mpsc::RecvTimeoutError::Timeout) = rx.recv_timeout(limit) {
+                    on_timeout();
+                }
+            });
+        if let Err(e) = spawned {
+            tracing::warn!("no start-up watchdog (cannot start its thread: {e})");
+        }
+        Self { _disarm: tx }
+    }
+
+    /// The watchdog of node `name`'s start-up: after `limit`, an error naming the node, then
+    /// exit with [`STARTUP_HUNG_EXIT`].
+    pub fn for_node(name: &str, limit: Duration) -> Self {
+        let name = name.to_string();
+        Self::arm(limit, move || {
+            tracing::error!(
+                "node {name}: start-up did not finish in {:.0} s (stuck while creating its DDS \
+                 entities): exiting with status {STARTUP_HUNG_EXIT} so that `edam launch` \
+                 restarts it",
+                limit.as_secs_f64()
+            );
+            std::process::exit(STARTUP_HUNG_EXIT);
+        })
+    }
 }
 
 impl NodeRuntime {
@@ -39,6 +94,29 @@ impl NodeRuntime {
         options: NodeOptions,
         settings: &NetworkSettings,
         use_sim_time: bool,
+    ) -> Result<Self, RosError> {
+        Self::start_with(name, options, settings, use_sim_time, None)
+    }
+
+    /// [`NodeRuntime::start`] for one of the nodes `edam launch` supervises: its start-up is
+    /// watched ([`StartupWatchdog`], [`STARTUP_LIMIT_S`]) until [`NodeRuntime::ready`]. The
+    /// tools (replay, record, probe) are not: a person or a test runs them and sees a hang.
+    pub fn start_node(
+        name: &str,
+        options: NodeOptions,
+        settings: &NetworkSettings,
+        use_sim_time: bool,
+    ) -> Result<Self, RosError> {
+        let watchdog = StartupWatchdog::for_node(name, duration_s(STARTUP_LIMIT_S));
+        Self::start_with(name, options, settings, use_sim_time, Some(watchdog))
+    }
+
+    fn start_with(
+        name: &str,
+        options: NodeOptions,
+        settings: &NetworkSettings,
+        use_sim_time: bool,
+        startup: Option<StartupWatchdog>,
     ) -> Result<Self, RosError> {
         let context = create_context(settings, name)?;
         let node_name = NodeName::new("/edam", name)
@@ -90,7 +168,14 @@ impl NodeRuntime {
             _context: context,
             started: Instant::now(),
             sim_clock,
+            startup,
         })
+    }
+
+    /// The node has created its DDS entities and enters its loop: disarms the start-up
+    /// watchdog ([`StartupWatchdog`]).
+    pub fn ready(&mut self) {
+        self.startup = None;
     }
 
     /// Seconds since the node started (monotonic; for rates and periods, not for stamps).
@@ -280,5 +365,30 @@ mod duration_tests {
         let century = duration_s(1e300);
         assert!(century >= Duration::from_secs(3_000_000_000));
         assert_eq!(duration_s(f64::INFINITY), century);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::atomic::{AtomicBool, Ordering};
+
+    fn fired_after(limit_ms: u64, keep_ms: u64, wait_ms: u64) -> bool {
+        let fired = Arc::new(AtomicBool::new(false));
+        let flag = fired.clone();
+        let watchdog = StartupWatchdog::arm(Duration::from_millis(limit_ms), move || {
+            flag.store(true, Ordering::SeqCst)
+        });
+        std::thread::sleep(Duration::from_millis(keep_ms));
+        drop(watchdog);
+        std::thread::sleep(Duration::from_millis(wait_ms));
+        fired.load(Ordering::SeqCst)
+    }
+
+    #[test]
+    fn startup_watchdog_fires_only_when_not_disarmed_in_time() {
+        // Held past its limit: fires. Disarmed well before it: never fires, even later.
+        assert!(fired_after(20, 300, 0));
+        assert!(!fired_after(2_000, 0, 2_300));
     }
 }

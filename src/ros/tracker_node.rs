@@ -1529,7 +1529,7 @@ async fn run_async(
     use_sim_time: bool,
 ) -> Result<(), RosError> {
     let options = super::params::node_options(&config, use_sim_time);
-    let mut rt = NodeRuntime::start("tracker", options, &net, use_sim_time)?;
+    let mut rt = NodeRuntime::start_node("tracker", options, &net, use_sim_time)?;
     let node = &mut rt.node;
     let image_sub = image_input::subscribe(node, config.image_transport, config.image_reliability)?;
     let info_sub = topics::subscription(node, &topics::CAMERA_INFO)?;
@@ -1539,6 +1539,7 @@ async fn run_async(
     // back through `corrections` and are adopted between frames.
     let (results_tx, mut corrections) = tokio::sync::mpsc::unbounded_channel::<WorkerResult>();
     let mut n = TrackerNode::new(config, rt, outputs, results_tx)?;
+    n.rt.ready();
 
     let mut images = std::pin::pin!(image_sub.stream());
     let mut infos = std::pin::pin!(info_sub.async_stream());
