@@ -348,6 +348,9 @@ pub struct PipelineReport {
     pub status: BTreeMap<String, BTreeMap<String, String>>,
     /// Resident memory per node, MB: after the first 10 % of the run, at the end, the most.
     pub memory_mb: BTreeMap<String, [f64; 3]>,
+    /// Each node's memory trend after the first 20 % of the run (growth between its first
+    /// and last tenths, slope, swing; `edam::eval::memory`): what a soak is judged on.
+    pub memory_trend: BTreeMap<String, edam::eval::memory::MemoryTrend>,
     /// The trajectory file written by the tracker.
     pub trajectory: PathBuf,
     /// The mesh written by the fusion node.
@@ -641,6 +644,12 @@ pub fn run_pipeline(args: &PipelineArgs) -> anyhow::Result<PipelineReport> {
         let mut lat_in: Vec<f64> = timed.iter().filter(|(_, b)| *b).map(|(l, _)| *l).collect();
         let mut lat_out: Vec<f64> = timed.iter().filter(|(_, b)| !*b).map(|(l, _)| *l).collect();
         write_timeline(out, &samples, &report)?;
+        let memory_trend = samples
+            .iter()
+            .filter_map(|(k, v)| {
+                edam::eval::memory::memory_trend(v, 1.0, 0.2).map(|t| (k.clone(), t))
+            })
+            .collect();
         let memory_mb = samples
             .into_iter()
             .filter(|(_, v)| !v.is_empty())
@@ -719,6 +728,7 @@ pub fn run_pipeline(args: &PipelineArgs) -> anyhow::Result<PipelineReport> {
             invalid_chunks: report.invalid_chunks,
             status: report.status,
             memory_mb,
+            memory_trend,
             trajectory: traj,
             mesh,
             trajectory_metrics,
@@ -845,6 +855,12 @@ pub fn table(r: &PipelineReport) -> String {
     for (node, [start, end, max]) in &r.memory_mb {
         s.push_str(&format!(
             "| memory {node}: after warm-up / end / max | {start:.0} / {end:.0} / {max:.0} MB |\n"
+        ));
+    }
+    for (node, t) in &r.memory_trend {
+        s.push_str(&format!(
+            "| memory {node} after warm-up: first / last tenth (growth), slope, p5-p95 | {:.0} / {:.0} MB ({:+.0} MB), {:+.1} MB/min, {:.0}-{:.0} MB |\n",
+            t.early_median_mb, t.late_median_mb, t.growth_mb, t.slope_mb_per_min, t.p5_mb, t.p95_mb
         ));
     }
     if let Some(ate) = num(&r.trajectory_metrics, "ate_rmse_mm") {

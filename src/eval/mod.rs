@@ -3,6 +3,7 @@
 
 pub mod consistency;
 pub mod depth;
+pub mod memory;
 pub mod mesh;
 pub mod perturb;
 pub mod trajectory;
