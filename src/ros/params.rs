@@ -147,10 +147,13 @@ impl ParamsFile {
             }
         }
         let merged = unflatten(flat);
-        serde_json::from_value(merged).map_err(|e| RosError::Param {
+        // Through serde_path_to_error: serde's own errors name a misspelt field but not the
+        // field of a bad value (`unknown variant 'sometimes', expected 'best_effort' or
+        // 'reliable'` said nothing of `image_reliability`).
+        serde_path_to_error::deserialize(merged).map_err(|e| RosError::Param {
             node: node.into(),
-            name: String::new(),
-            message: format!("{}: {e}", self.source),
+            name: parameter_name(e.path()),
+            message: format!("{}: {}", self.source, e.inner()),
         })
     }
 }
@@ -161,6 +164,21 @@ fn is_known(known: &[String], key: &str) -> bool {
 
 /// Flattens a JSON tree into dotted names. Arrays of primitives stay arrays; arrays of
 /// objects get index components.
+/// The dotted ROS parameter name (`levels.1.a`, as [`flatten`] writes them) of the place a
+/// deserialisation error points at; empty for the whole configuration.
+fn parameter_name(path: &serde_path_to_error::Path) -> String {
+    use serde_path_to_error::Segment;
+    path.iter()
+        .filter_map(|s| match s {
+            Segment::Seq { index } => Some(index.to_string()),
+            Segment::Map { key } => Some(key.clone()),
+            Segment::Enum { variant } => Some(variant.clone()),
+            Segment::Unknown => None,
+        })
+        .collect::<Vec<_>>()
+        .join(".")
+}
+
 pub fn flatten(value: &Value) -> BTreeMap<String, Value> {
     let mut out = BTreeMap::new();
     flatten_into(value, String::new(), &mut out);
@@ -376,8 +394,17 @@ mod tests {
             e.contains("nn") && e.contains("p.yaml") && e.contains("node"),
             "{e}"
         );
-        let f = ParamsFile::parse("node:\n  ros__parameters:\n    n: -1\n", "p.yaml").unwrap();
-        assert!(f.config_for::<Cfg>("node").is_err());
+        // A bad value is named by its dotted parameter name, nested or in an array.
+        for (yaml, name) in [
+            ("n: -1", "parameter n:"),
+            ("inner:\n      a: fast", "parameter inner.a:"),
+            ("levels.1.b: [1.0, x]", "parameter levels.1.b.1:"),
+        ] {
+            let text = format!("node:\n  ros__parameters:\n    {yaml}\n");
+            let f = ParamsFile::parse(&text, "p.yaml").unwrap();
+            let e = f.config_for::<Cfg>("node").unwrap_err().to_string();
+            assert!(e.contains(name) && e.contains("p.yaml"), "{yaml}: {e}");
+        }
         assert!(ParamsFile::parse("node: 3\n", "p.yaml").is_err());
         assert!(ParamsFile::parse("node:\n  other: {}\n", "p.yaml").is_err());
         assert!(ParamsFile::parse(": : :\n", "p.yaml").is_err());
