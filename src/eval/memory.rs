@@ -7,7 +7,7 @@ use serde::Serialize;
 use super::median_in_place;
 
 /// The memory trend of one process over a run, MB.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct MemoryTrend {
     /// Median of the first tenth of the samples after the warm-up.
     pub early_median_mb: f64,
@@ -21,6 +21,9 @@ pub struct MemoryTrend {
     pub p5_mb: f64,
     /// See `p5_mb`.
     pub p95_mb: f64,
+    /// The median of each whole minute of the run, warm-up included (a map that fills to its
+    /// bound, then stays there, shows as a rise and a plateau).
+    pub minute_medians_mb: Vec<f64>,
 }
 
 /// The trend of `samples_mb`, one every `period_s`, after the first `warmup_fraction` of
@@ -33,7 +36,7 @@ pub fn memory_trend(
     let skip = ((samples_mb.len() as f64) * warmup_fraction.clamp(0.0, 0.9)) as usize;
     let kept = &samples_mb[skip.min(samples_mb.len())..];
     let n = kept.len();
-    if n < 20 || !(period_s > 0.0) {
+    if n < 20 || period_s.is_nan() || period_s <= 0.0 {
         return None;
     }
     let tenth = n / 10;
@@ -51,7 +54,13 @@ pub fn memory_trend(
     let mut sorted = kept.to_vec();
     sorted.sort_by(f64::total_cmp);
     let at = |q: f64| sorted[((n - 1) as f64 * q).round() as usize];
+    let per_minute = ((60.0 / period_s).round() as usize).max(1);
+    let minute_medians_mb = samples_mb
+        .chunks_exact(per_minute)
+        .map(|c| median_in_place(&mut c.to_vec()))
+        .collect();
     Some(MemoryTrend {
+        minute_medians_mb,
         early_median_mb,
         late_median_mb,
         growth_mb: late_median_mb - early_median_mb,
@@ -75,6 +84,7 @@ mod tests {
         assert_eq!(f.growth_mb, 0.0);
         assert!(f.slope_mb_per_min.abs() < 1.0, "{f:?}");
         assert_eq!((f.p5_mb, f.p95_mb), (300.0, 500.0));
+        assert_eq!(f.minute_medians_mb, vec![300.0; 10]);
         // A leak of 10 MB a minute under the same spikes.
         let leak: Vec<f64> = flat
             .iter()

@@ -162,8 +162,6 @@ fn is_known(known: &[String], key: &str) -> bool {
     known.iter().any(|k| k == key)
 }
 
-/// Flattens a JSON tree into dotted names. Arrays of primitives stay arrays; arrays of
-/// objects get index components.
 /// The dotted ROS parameter name (`levels.1.a`, as [`flatten`] writes them) of the place a
 /// deserialisation error points at; empty for the whole configuration.
 fn parameter_name(path: &serde_path_to_error::Path) -> String {
@@ -179,6 +177,8 @@ fn parameter_name(path: &serde_path_to_error::Path) -> String {
         .join(".")
 }
 
+/// Flattens a JSON tree into dotted names. Arrays of primitives stay arrays; arrays of
+/// objects get index components.
 pub fn flatten(value: &Value) -> BTreeMap<String, Value> {
     let mut out = BTreeMap::new();
     flatten_into(value, String::new(), &mut out);
