@@ -329,6 +329,20 @@ impl DepthCore {
         self.pending.take()
     }
 
+    /// [`Self::take`], and the frame dropped as a start-up wait (counted as
+    /// `dropped_no_camera_info`, the status says so) while [`Self::has_camera_info`] is false:
+    /// what the node runs.
+    pub fn take_with_camera(&mut self, now_s: f64) -> Option<DepthJob> {
+        let job = self.take(now_s)?;
+        if !self.has_camera_info() {
+            self.stats.add("dropped_no_camera_info", 1);
+            self.stats
+                .status(super::diag::LEVEL_WARN, "waiting for camera_info");
+            return None;
+        }
+        Some(job)
+    }
+
     /// Drops the waiting frame because nobody listens (counted); an outstanding request
     /// stays outstanding, and the rate period does not start.
     pub fn skip_no_subscriber(&mut self) {
@@ -654,6 +668,12 @@ mod tests {
             .expect("left");
         // The left camera is not enough for stereo: the baseline is still to come.
         assert!(!core.has_camera_info());
+        // What the node runs drops a frame without the baseline as a start-up wait.
+        let (left, right) = stereo_pair(4, 4);
+        core.partner(right);
+        core.image(left, None);
+        assert!(core.take_with_camera(0.0).is_none());
+        assert_eq!(core.stats.count("dropped_no_camera_info"), 1);
         let (left, right) = stereo_pair(5, 4);
         core.partner(right);
         core.image(left, None);

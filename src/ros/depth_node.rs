@@ -271,12 +271,7 @@ async fn run_async(
                     core.stats.status(LEVEL_WARN, "no subscriber on /edam/depth");
                     continue;
                 }
-                let Some(job) = core.take(rt.uptime_s()) else { continue };
-                if !core.has_camera_info() {
-                    core.stats.add("dropped_no_camera_info", 1);
-                    core.stats.status(LEVEL_WARN, "waiting for camera_info");
-                    continue;
-                }
+                let Some(job) = core.take_with_camera(rt.uptime_s()) else { continue };
                 let started = Instant::now();
                 match core.process(&job, estimator.as_mut().map(|e| &mut **e as &mut dyn DepthEstimator)) {
                     Ok(msg) => {
