@@ -4,7 +4,7 @@
 
 use serde::Serialize;
 
-use super::median_in_place;
+use super::{median_in_place, percentile};
 
 /// The memory trend of one process over a run, MB.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -53,7 +53,6 @@ pub fn memory_trend(
     }
     let mut sorted = kept.to_vec();
     sorted.sort_by(f64::total_cmp);
-    let at = |q: f64| sorted[((n - 1) as f64 * q).round() as usize];
     let per_minute = ((60.0 / period_s).round() as usize).max(1);
     let minute_medians_mb = samples_mb
         .chunks_exact(per_minute)
@@ -65,8 +64,8 @@ pub fn memory_trend(
         late_median_mb,
         growth_mb: late_median_mb - early_median_mb,
         slope_mb_per_min: sxy / sxx,
-        p5_mb: at(0.05),
-        p95_mb: at(0.95),
+        p5_mb: percentile(&sorted, 0.05),
+        p95_mb: percentile(&sorted, 0.95),
     })
 }
 

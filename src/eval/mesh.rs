@@ -29,6 +29,7 @@ use nalgebra::Vector3;
 use rayon::prelude::*;
 use thiserror::Error;
 
+use super::percentile;
 use crate::geometry::TriangleMesh;
 
 /// Errors from mesh evaluation.
@@ -304,15 +305,6 @@ fn beyond_boundary(
         // The closest point is computed on the edge itself: exact to rounding.
         (a + ab * s - q).norm() < 1e-9
     })
-}
-
-/// The `q`-quantile (0 to 1) of sorted values, nearest rank; NaN when empty.
-fn percentile(sorted: &[f64], q: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    let rank = ((q * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len());
-    sorted[rank - 1]
 }
 
 fn to_v(p: [f32; 3]) -> Vector3<f64> {

@@ -19,6 +19,15 @@ pub(crate) fn median_sorted(v: &[f64]) -> f64 {
     }
 }
 
+/// The `q`-quantile (0 to 1) of sorted values, nearest rank; NaN when empty.
+pub(crate) fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let rank = ((q * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len());
+    sorted[rank - 1]
+}
+
 /// Sorts `v` and returns its median ([`median_sorted`]).
 pub(crate) fn median_in_place(v: &mut [f64]) -> f64 {
     v.sort_by(f64::total_cmp);
