@@ -130,6 +130,11 @@ pub struct LiveSummary {
     /// Tracker keyframes with the previous keyframe's depth carried into them (no depth
     /// came for `carry_keyframe_depth_after_s`).
     pub carried: usize,
+    /// Late keyframes re-aligned with their depth (`refine_late_keyframes`), and those whose
+    /// re-alignment was not `Ok` (kept at the tracked pose).
+    pub keyframes_refined: u64,
+    /// See `keyframes_refined`.
+    pub keyframes_refine_refused: u64,
     /// Graph corrections adopted.
     pub corrections: usize,
     /// Poses published.
@@ -336,6 +341,7 @@ pub fn run(args: TrackLiveArgs) -> anyhow::Result<()> {
             corrections.push_back((i + args.graph_latency_frames, result));
         }
     }
+    (summary.keyframes_refined, summary.keyframes_refine_refused) = core.late_refinements();
     summary.track_ms_p50 = super::pipeline::quantile(&mut track_ms, 0.5);
     summary.track_ms_p99 = super::pipeline::quantile(&mut track_ms, 0.99);
     summary.carry_ms_p50 = super::pipeline::quantile(&mut carry_ms, 0.5);

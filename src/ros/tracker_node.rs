@@ -600,6 +600,14 @@ impl TrackerCore {
         self.anchored
     }
 
+    /// Late keyframes re-aligned with their depth, and those refused, by this camera's
+    /// tracker ([`Tracker::late_refinements`]; a new camera starts them again).
+    pub fn late_refinements(&self) -> (u64, u64) {
+        self.tracker
+            .as_ref()
+            .map_or((0, 0), |t| t.late_refinements())
+    }
+
     /// Whether depth would be used now: no tracker yet (the first keyframe; depth also brings
     /// the camera), or the tracker wants a keyframe.
     pub fn wants_depth(&self) -> bool {
@@ -700,23 +708,36 @@ impl TrackerCore {
             let Some(depth) = depth_m else {
                 return Ok(DepthStep::Done(Outcome::Dropped(DropReason::Stale)));
             };
+            // The history holds the newest tracked frames, numbered up to `self.frames - 1`:
+            // the late frame's own index (a skipped frame's: the one tracked before it), not
+            // the next frame's, which the input above carries.
+            let first_index = self.frames.saturating_sub(self.history.len());
             let exact = self
                 .history
                 .iter()
-                .find(|(s, _, _)| *s == stamp_ns)
-                .map(|&(_, pose, status)| (pose, status, false));
+                .position(|(s, _, _)| *s == stamp_ns)
+                .map(|j| {
+                    let (_, pose, status) = self.history[j];
+                    (pose, status, false, first_index + j)
+                });
             let anchoring = !self.anchored;
             let found = exact.or_else(|| {
-                interpolated_pose(&self.history, stamp_ns)
-                    .map(|(pose, status)| (pose, status, true))
+                interpolated_pose(&self.history, stamp_ns).map(|(pose, status)| {
+                    let before = self
+                        .history
+                        .iter()
+                        .filter(|(s, _, _)| *s < stamp_ns)
+                        .count();
+                    (pose, status, true, first_index + before.saturating_sub(1))
+                })
             });
-            let (pose, status, interpolated) = match found {
+            let (pose, status, interpolated, late_index) = match found {
                 Some(f) => f,
                 // No map yet: any depth anchors one (at the identity), whichever frame it is
                 // for. Under load the depth node's frame is older than the tracker's newest
                 // and often one the tracker skipped: refused as stale, no map was anchored
                 // for 27 s of a 60 s overloaded run.
-                None if anchoring => (Pose::identity(), TrackingStatus::Lost, false),
+                None if anchoring => (Pose::identity(), TrackingStatus::Lost, false, self.frames),
                 None => return Ok(DepthStep::Done(Outcome::Dropped(DropReason::Stale))),
             };
             if !tracker.wants_keyframe_now() {
@@ -727,6 +748,10 @@ impl TrackerCore {
             // fusion does not fuse a guess).
             let reanchored = status == TrackingStatus::Lost && !anchoring;
             let pose = if anchoring { Pose::identity() } else { pose };
+            let input = FrameInput {
+                frame_index: late_index,
+                ..input
+            };
             // Late-depth transfer: the newest tracked frame, tracked Ok, as is the late one.
             let transfer = if !anchoring && status == TrackingStatus::Ok {
                 match (
@@ -784,12 +809,24 @@ impl TrackerCore {
                         depth_m: Some(depth),
                         ..input
                     };
-                    tracker
-                        .promote_keyframe(&input, pose)?
-                        .then_some((stamp_ns, pose))
+                    // The keyframe's pose: re-aligned with its depth
+                    // (`refine_late_keyframes`), or the tracked one.
+                    tracker.promote_keyframe(&input, pose)?.then(|| {
+                        (
+                            stamp_ns,
+                            tracker.keyframe().map_or(pose, |k| k.world_from_keyframe),
+                        )
+                    })
                 }
             };
             if let Some((keyframe_stamp_ns, world_from_keyframe)) = promoted {
+                // What goes to the fusion: the late frame at its tracked pose when its depth
+                // was moved into the newest frame, else the keyframe itself.
+                let pose = if transfer.is_some() {
+                    pose
+                } else {
+                    world_from_keyframe
+                };
                 self.anchored = true;
                 self.wanted_since_ns = None;
                 if self.carry_after_ns.is_some() {
@@ -1496,6 +1533,8 @@ pub const COUNTERS: &[&str] = &[
     "keyframes_from_late_depth",
     "keyframes_interpolated",
     "keyframes_transferred",
+    "keyframes_refined",
+    "keyframes_refine_refused",
     "keyframes_carried",
     "carries_refused",
     "keyframes_unsent_no_subscriber",
@@ -1684,6 +1723,8 @@ struct TrackerNode {
     built_rx: tokio::sync::mpsc::UnboundedReceiver<Built>,
     building: VecDeque<(msgs::PseudoRgbd, f64)>,
     backlog_max: usize,
+    /// [`TrackerCore::late_refinements`] as last counted.
+    refinements_counted: (u64, u64),
 }
 
 impl TrackerNode {
@@ -1760,6 +1801,7 @@ impl TrackerNode {
             worker,
             jobs_in_flight: 0,
             backlog_max: 0,
+            refinements_counted: (0, 0),
             keyframe_worker,
             built_rx,
             building: VecDeque::new(),
@@ -2101,7 +2143,14 @@ impl TrackerNode {
                 interpolated,
                 transferred_to_ns,
             } => {
+                let totals = self.core.late_refinements();
+                let seen = self.refinements_counted;
+                // Fewer than counted: a new camera's tracker counts from 0.
+                let delta = |now: u64, then: u64| if now < then { now } else { now - then };
+                self.refinements_counted = totals;
                 let stats = &mut self.stats;
+                stats.add("keyframes_refined", delta(totals.0, seen.0));
+                stats.add("keyframes_refine_refused", delta(totals.1, seen.1));
                 stats.add("keyframes", 1);
                 stats.add("keyframes_from_late_depth", 1);
                 if interpolated {
@@ -2591,14 +2640,15 @@ mod tests {
             track(&mut core, i);
             if let Some(job) = core.begin_carry() {
                 let carried = job.run(true);
-                let (c9, d9) = sliding_frame(9);
-                let promoted = core.rgbd(stamp(9), &c9, &d9).unwrap();
+                // Depth for the frame before the carried one.
+                let (c, d) = sliding_frame(i - 1);
+                let promoted = core.rgbd(stamp(i - 1), &c, &d).unwrap();
                 assert!(matches!(promoted, Outcome::Promoted { .. }), "{promoted:?}");
                 assert!(!core.finish_carry(carried).unwrap(), "refused");
-                // The next frame is tracked against the measured keyframe (the core numbers late
-                // depth's frame after the newest), not the carried frame.
+                // The next frame is tracked against the measured keyframe (numbered as its
+                // own frame), not the carried frame.
                 let t = track(&mut core, i + 1);
-                assert!(t.result.keyframe_index > Some(i), "{t:?}");
+                assert_eq!(t.result.keyframe_index, Some(i - 1), "{t:?}");
                 return;
             }
         }

@@ -326,6 +326,13 @@ pub struct TrackerConfig {
     /// A frame lost against the newest keyframe is tried against the one before it (live,
     /// where keyframes come from late depth; see `Tracker`). Only lost frames pay for it.
     pub fallback_keyframe: bool,
+    /// A frame whose depth came after it was tracked (live: the depth network's latency) is
+    /// re-aligned against the keyframe, now with its depth (the depth residual, as a frame
+    /// tracked with its depth is), before it becomes the keyframe at that pose. Without it a
+    /// live keyframe's pose is photometric only, and the photometric term alone drifts on
+    /// real video (ARCHITECTURE.md, "Late keyframes are re-aligned with their depth"). Needs
+    /// `depth_residual`.
+    pub refine_late_keyframes: bool,
     /// Use rayon over point chunks; false runs single-threaded and bit-for-bit deterministic.
     pub parallel: bool,
 }
@@ -393,6 +400,7 @@ impl Default for TrackerConfig {
             status: StatusThresholds::default(),
             graph: GraphSettings::default(),
             fallback_keyframe: true,
+            refine_late_keyframes: true,
             parallel: true,
         }
     }
@@ -413,6 +421,7 @@ impl TrackerConfig {
                 ..GraphSettings::default()
             },
             fallback_keyframe: false,
+            refine_late_keyframes: false,
             ..Self::default()
         }
     }
@@ -464,6 +473,7 @@ impl TrackerConfig {
             },
             // The original has none.
             fallback_keyframe: false,
+            refine_late_keyframes: false,
             parallel: true,
         }
     }

@@ -538,6 +538,62 @@ fn late_depth_is_promoted_at_the_tracked_pose() {
     }
 }
 
+/// A late keyframe ([`Tracker::promote_keyframe`], and built off the tracker with
+/// [`Tracker::frame_for_keyframe`]) whose tracked pose is off is re-aligned with its depth
+/// (`refine_late_keyframes`), and kept at the tracked pose with that off.
+#[test]
+fn a_late_keyframe_is_realigned_with_its_depth() {
+    let cam = camera(160, 128);
+    let plane = TexturedPlane::default();
+    let truth = motion([0.6, -0.2, 0.3], [0.004, 0.0, 0.0]);
+    let (c0, d0) = render(&plane, &cam, &Pose::identity(), 1.0, 0.0);
+    let (c1, d1) = render(&plane, &cam, &truth, 1.0, 0.0);
+    // The tracked pose of frame 1, off by 1.5 mm and 0.2 degrees (a photometric estimate's
+    // error on real video is of this order).
+    let off = truth * motion([1.5, 0.0, -0.5], [0.0, 0.0035, 0.0]);
+    let frame1 = FrameInput {
+        frame_index: 1,
+        timestamp_s: 0.1,
+        color: &c1,
+        depth_m: Some(&d1),
+    };
+    for (refine, deferred) in [(true, false), (true, true), (false, false), (false, true)] {
+        let mut config = sequential(TrackerConfig::default());
+        config.refine_late_keyframes = refine;
+        config.graph.enabled = false;
+        let mut tracker = Tracker::new(cam, config.clone()).unwrap();
+        tracker
+            .track(&FrameInput {
+                frame_index: 0,
+                timestamp_s: 0.0,
+                color: &c0,
+                depth_m: Some(&d0),
+            })
+            .unwrap();
+        let ok = if deferred {
+            let frame = tracker.frame_for_keyframe(1, 0.1, off).unwrap();
+            let prepared = frame.into_keyframe(&config, &c1, &d1).unwrap();
+            tracker.install_keyframe(prepared, true, false).unwrap()
+        } else {
+            tracker.promote_keyframe(&frame1, off).unwrap()
+        };
+        assert!(ok, "refine {refine} deferred {deferred}");
+        let pose = tracker.keyframe().unwrap().world_from_keyframe;
+        let (rot_deg, t_m) = pose_error(&pose, &truth);
+        if refine {
+            assert!(
+                t_m < 2e-4 && rot_deg < 0.05,
+                "deferred {deferred}: {t_m} m {rot_deg} deg"
+            );
+            assert_eq!(tracker.late_refinements(), (1, 0));
+        } else {
+            let (rot_off, t_off) = pose_error(&pose, &off);
+            assert!(t_off < 1e-12 && rot_off < 1e-9, "kept at the tracked pose");
+            assert_eq!(tracker.late_refinements(), (0, 0));
+        }
+    }
+}
+
 /// Out and back over the same texture with noisy depth (as a stereo scope's): the keyframe
 /// graph's window and loop edges must at least
 /// halve the error of the final pose (which is the first pose again).

@@ -175,6 +175,10 @@ pub struct Tracker {
     world_moved: Pose,
     /// Counts the motion model's restarts (anchors, re-anchors).
     anchors: u64,
+    /// Late keyframes re-aligned with their depth, and those whose re-alignment was refused
+    /// (`refine_late_keyframes`).
+    late_refined: u64,
+    late_refine_refused: u64,
 }
 
 /// The frame given to the last [`Tracker::track`] call, taken out of the tracker to be made a
@@ -194,6 +198,27 @@ pub struct TrackedFrame {
     built: bool,
     camera: PinholeCamera,
     ticket: Ticket,
+    /// For an older frame with `refine_late_keyframes`: the keyframe to re-align it against.
+    reference: Option<LateReference>,
+}
+
+/// A keyframe's points, pose and brightness model as a late frame was taken: what
+/// [`TrackedFrame::into_keyframe`] re-aligns it against, away from the tracker.
+#[derive(Debug, Clone)]
+struct LateReference {
+    points: Vec<Vec<KeyPoint>>,
+    reference_points: usize,
+    world_from_keyframe: Pose,
+    affine: AffineBrightness,
+}
+
+/// A keyframe to re-align a late frame against ([`LateReference`], or the tracker's own).
+#[derive(Clone, Copy)]
+struct RefineAgainst<'a> {
+    points: &'a [Vec<KeyPoint>],
+    reference_points: usize,
+    world_from_keyframe: Pose,
+    affine: AffineBrightness,
 }
 
 /// What the tracker looked like when a frame was taken: the install checks it.
@@ -212,12 +237,21 @@ pub struct PreparedKeyframe {
     keyframe: Keyframe,
     points: usize,
     ticket: Ticket,
+    /// Re-aligned with its depth: `Some(true)` at the new pose, `Some(false)` refused (the
+    /// tracked pose kept), `None` not tried.
+    refined: Option<bool>,
 }
 
 impl PreparedKeyframe {
     /// Its frame index.
     pub fn frame_index(&self) -> usize {
         self.keyframe.frame_index
+    }
+
+    /// Its pose (in the tracker's frame when it was taken): the tracked pose, or the
+    /// re-aligned one ([`TrackerConfig::refine_late_keyframes`]).
+    pub fn world_from_keyframe(&self) -> Pose {
+        self.keyframe.world_from_keyframe
     }
 
     /// Gives its pyramid back (for [`Tracker::recycle_pyramid`]) when it is not installed.
@@ -251,6 +285,7 @@ impl TrackedFrame {
             built,
             camera,
             ticket,
+            reference,
         } = self;
         check_depth_size(color, depth_m)?;
         if built {
@@ -258,17 +293,124 @@ impl TrackedFrame {
         } else {
             pyramid.build(&camera, color, Some(depth_m), config.levels)?;
         }
+        let refined = reference.map(|r| {
+            refine_with_depth(
+                config,
+                &pyramid,
+                RefineAgainst {
+                    points: &r.points,
+                    reference_points: r.reference_points,
+                    world_from_keyframe: r.world_from_keyframe,
+                    affine: r.affine,
+                },
+                frame_index,
+                timestamp_s,
+                world_from_camera,
+            )
+        });
         let mut keyframe = Keyframe::default();
         keyframe.frame_index = frame_index;
         keyframe.timestamp_s = timestamp_s;
-        keyframe.world_from_keyframe = world_from_camera;
+        keyframe.world_from_keyframe = refined.flatten().unwrap_or(world_from_camera);
         keyframe.pyramid = pyramid;
         let points = keyframe.select_points(config, color)?;
         Ok(PreparedKeyframe {
             keyframe,
             points,
             ticket,
+            refined: refined.map(|p| p.is_some()),
         })
+    }
+}
+
+/// A frame tracked without its depth (at `world_from_camera`), re-aligned against the
+/// `reference` keyframe now that `current` holds its depth: photometric and depth terms, from
+/// the tracked pose, as [`Tracker::track`] aligns a frame that comes with depth. The new pose,
+/// or `None` when that alignment is not `Ok` by the status thresholds (the tracked pose is
+/// then kept). The speed gate is not applied: the tracker's motion model is newer than the
+/// frame.
+fn refine_with_depth(
+    config: &TrackerConfig,
+    current: &FramePyramid,
+    reference: RefineAgainst<'_>,
+    frame_index: usize,
+    timestamp_s: f64,
+    world_from_camera: Pose,
+) -> Option<Pose> {
+    if !pose_is_finite(&world_from_camera) {
+        return None;
+    }
+    let (current_from_keyframe, affine, stats, condition, iterations) = Aligner { config }
+        .optimise_against(
+            current,
+            reference.points,
+            world_from_camera.inverse() * reference.world_from_keyframe,
+            reference.affine,
+            true,
+            0,
+        );
+    let pose = renormalised(reference.world_from_keyframe * current_from_keyframe.inverse());
+    let mut result = blank_result(frame_index, timestamp_s, pose);
+    fill_statistics(
+        &mut result,
+        &stats,
+        reference.reference_points,
+        condition,
+        iterations,
+        affine,
+    );
+    (statistics_status(&config.status, &result, &pose) == TrackingStatus::Ok).then_some(pose)
+}
+
+/// A result with no statistics yet (lost, infinite costs) at `pose`.
+fn blank_result(frame_index: usize, timestamp_s: f64, pose: Pose) -> TrackResult {
+    TrackResult {
+        frame_index,
+        timestamp_s,
+        world_from_camera: pose,
+        status: TrackingStatus::Lost,
+        is_keyframe: false,
+        reanchored: false,
+        keyframe_index: None,
+        cost: f64::INFINITY,
+        rms_residual: f64::INFINITY,
+        valid: 0,
+        inliers: 0,
+        inlier_ratio: 0.0,
+        overlap: 0.0,
+        mean_flow_px: 0.0,
+        condition: f64::INFINITY,
+        iterations: 0,
+        affine: AffineBrightness::default(),
+        keyframe_from_camera: Pose::identity(),
+        graph: None,
+    }
+}
+
+/// The status an alignment's statistics give (everything [`Tracker::track`] checks but the
+/// speed gate).
+fn statistics_status(
+    s: &super::config::StatusThresholds,
+    r: &TrackResult,
+    pose: &Pose,
+) -> TrackingStatus {
+    if !pose_is_finite(pose)
+        || r.valid < s.min_valid_points
+        || r.inlier_ratio < s.lost_inlier_ratio
+        || r.condition.is_nan()
+        || r.condition >= 10.0 * s.degraded_condition
+        || r.affine.log_gain.abs() > s.max_gain_ratio.ln()
+        || r.rms_residual.is_nan()
+        || r.rms_residual >= s.lost_rms_residual
+    {
+        TrackingStatus::Lost
+    } else if r.inlier_ratio < s.degraded_inlier_ratio
+        || r.rms_residual > s.degraded_rms_residual
+        || r.condition > s.degraded_condition
+    {
+        TrackingStatus::Degraded
+    } else {
+        TrackingStatus::Ok
     }
 }
 
@@ -359,6 +501,8 @@ impl Tracker {
             moves_adopted: 0,
             world_moved: Pose::identity(),
             anchors: 0,
+            late_refined: 0,
+            late_refine_refused: 0,
         })
     }
 
@@ -388,7 +532,11 @@ impl Tracker {
     }
 
     /// Makes an already tracked frame the keyframe, at the pose it was tracked at: for depth
-    /// that arrives after its image was tracked. The motion model is not touched. Returns
+    /// that arrives after its image was tracked. With
+    /// [`TrackerConfig::refine_late_keyframes`] that pose is first re-aligned against the
+    /// current keyframe with the depth ([`Tracker::late_refinements`] counts it; the
+    /// keyframe's pose, [`Tracker::keyframe`], is the one it got). The motion model is not
+    /// touched. Returns
     /// false (and keeps the old keyframe) when the frame has no depth or too few usable
     /// points.
     pub fn promote_keyframe(
@@ -396,7 +544,7 @@ impl Tracker {
         frame: &FrameInput<'_>,
         world_from_camera: Pose,
     ) -> Result<bool, TrackingError> {
-        self.promote(frame, world_from_camera, true, false)
+        self.promote(frame, world_from_camera, true, false, true)
     }
 
     /// [`Tracker::promote_keyframe`] for the frame given to the last [`Tracker::track`] call
@@ -408,7 +556,7 @@ impl Tracker {
         frame: &FrameInput<'_>,
         world_from_camera: Pose,
     ) -> Result<bool, TrackingError> {
-        self.promote(frame, world_from_camera, true, true)
+        self.promote(frame, world_from_camera, true, true, false)
     }
 
     /// Makes the frame given to the last [`Tracker::track`] call (as
@@ -425,17 +573,20 @@ impl Tracker {
         frame: &FrameInput<'_>,
         world_from_camera: Pose,
     ) -> Result<bool, TrackingError> {
-        self.promote(frame, world_from_camera, false, true)
+        self.promote(frame, world_from_camera, false, true, false)
     }
 
     /// `last_tracked`: the caller says `frame` is the one the last `track` call had (same
-    /// colour); the index must match as well for the pyramid to be reused.
+    /// colour); the index must match as well for the pyramid to be reused. `refine`: an older
+    /// frame tracked without its depth, re-aligned with it first
+    /// ([`TrackerConfig::refine_late_keyframes`]).
     fn promote(
         &mut self,
         frame: &FrameInput<'_>,
         world_from_camera: Pose,
         in_graph: bool,
         last_tracked: bool,
+        refine: bool,
     ) -> Result<bool, TrackingError> {
         let Some(depth) = frame.depth_m else {
             return Ok(false);
@@ -454,7 +605,29 @@ impl Tracker {
             self.current
                 .build(&self.camera, frame.color, Some(depth), self.config.levels)?;
         }
+        let mut refined = None;
+        let mut world_from_camera = world_from_camera;
+        if refine && self.refines_late_frames() {
+            let pose = refine_with_depth(
+                &self.config,
+                &self.current,
+                RefineAgainst {
+                    points: &self.keyframe.points,
+                    reference_points: self.keyframe.reference_points,
+                    world_from_keyframe: self.keyframe.world_from_keyframe,
+                    affine: self.affine,
+                },
+                frame.frame_index,
+                frame.timestamp_s,
+                world_from_camera,
+            );
+            refined = Some(pose.is_some());
+            world_from_camera = pose.unwrap_or(world_from_camera);
+        }
         let ok = self.make_keyframe_in(frame, world_from_camera, in_graph)?;
+        if ok {
+            self.count_refinement(refined);
+        }
         // On failure make_keyframe has already dropped the old keyframe (its pyramid was
         // swapped out), so the tracker waits for the next frame with depth.
         if ok {
@@ -515,6 +688,39 @@ impl Tracker {
     /// before it.
     pub fn fallbacks(&self) -> u64 {
         self.fallbacks
+    }
+
+    /// Late keyframes re-aligned with their depth before they became keyframes, and those
+    /// whose re-alignment was not `Ok` (kept at the tracked pose), so far
+    /// ([`TrackerConfig::refine_late_keyframes`]).
+    pub fn late_refinements(&self) -> (u64, u64) {
+        (self.late_refined, self.late_refine_refused)
+    }
+
+    fn count_refinement(&mut self, refined: Option<bool>) {
+        match refined {
+            Some(true) => self.late_refined += 1,
+            Some(false) => self.late_refine_refused += 1,
+            None => {}
+        }
+    }
+
+    /// The current keyframe as a late frame's re-alignment reference, when
+    /// `refine_late_keyframes` applies (a keyframe, not lost since, depth residual on).
+    fn late_reference(&self) -> Option<LateReference> {
+        self.refines_late_frames().then(|| LateReference {
+            points: self.keyframe.points.clone(),
+            reference_points: self.keyframe.reference_points,
+            world_from_keyframe: self.keyframe.world_from_keyframe,
+            affine: self.affine,
+        })
+    }
+
+    fn refines_late_frames(&self) -> bool {
+        self.config.refine_late_keyframes
+            && self.config.depth_residual
+            && self.has_keyframe
+            && !self.last_lost
     }
 
     /// The serial number (0, 1, ... in the current map) of the current keyframe.
@@ -661,27 +867,7 @@ impl Tracker {
             check_depth_size(frame.color, d)?;
         }
         let prediction = self.predicted_pose(frame.timestamp_s);
-        let mut result = TrackResult {
-            frame_index: frame.frame_index,
-            timestamp_s: frame.timestamp_s,
-            world_from_camera: prediction,
-            status: TrackingStatus::Lost,
-            is_keyframe: false,
-            reanchored: false,
-            keyframe_index: None,
-            cost: f64::INFINITY,
-            rms_residual: f64::INFINITY,
-            valid: 0,
-            inliers: 0,
-            inlier_ratio: 0.0,
-            overlap: 0.0,
-            mean_flow_px: 0.0,
-            condition: f64::INFINITY,
-            iterations: 0,
-            affine: AffineBrightness::default(),
-            keyframe_from_camera: Pose::identity(),
-            graph: None,
-        };
+        let mut result = blank_result(frame.frame_index, frame.timestamp_s, prediction);
         if !self.has_keyframe {
             // First frame (or after a reset / a failed start): anchor here.
             let anchored = self.make_keyframe(frame, prediction)?;
@@ -847,24 +1033,10 @@ impl Tracker {
                 && moved.rotation.angle() > s.max_angular_speed_rad_s * dt;
             too_far || too_turned
         });
-        if !pose_is_finite(pose)
-            || implausible
-            || r.valid < s.min_valid_points
-            || r.inlier_ratio < s.lost_inlier_ratio
-            || r.condition.is_nan()
-            || r.condition >= 10.0 * s.degraded_condition
-            || r.affine.log_gain.abs() > s.max_gain_ratio.ln()
-            || r.rms_residual.is_nan()
-            || r.rms_residual >= s.lost_rms_residual
-        {
+        if implausible {
             TrackingStatus::Lost
-        } else if r.inlier_ratio < s.degraded_inlier_ratio
-            || r.rms_residual > s.degraded_rms_residual
-            || r.condition > s.degraded_condition
-        {
-            TrackingStatus::Degraded
         } else {
-            TrackingStatus::Ok
+            statistics_status(s, r, pose)
         }
     }
 
@@ -1004,7 +1176,14 @@ impl Tracker {
         self.current_frame = None;
         let spare = self.spare_pyramids.pop().unwrap_or_default();
         let pyramid = std::mem::replace(&mut self.current, spare);
-        Some(self.lend_frame(frame_index, timestamp_s, world_from_camera, pyramid, true))
+        Some(self.lend_frame(
+            frame_index,
+            timestamp_s,
+            world_from_camera,
+            pyramid,
+            true,
+            None,
+        ))
     }
 
     /// An older frame (index `frame_index`, tracked at `world_from_camera`: late depth) to be
@@ -1020,7 +1199,15 @@ impl Tracker {
             return None;
         }
         let spare = self.spare_pyramids.pop().unwrap_or_default();
-        Some(self.lend_frame(frame_index, timestamp_s, world_from_camera, spare, false))
+        let reference = self.late_reference();
+        Some(self.lend_frame(
+            frame_index,
+            timestamp_s,
+            world_from_camera,
+            spare,
+            false,
+            reference,
+        ))
     }
 
     /// A frame given out with `pyramid` (`built`: holding its grey and gradients) and a ticket
@@ -1032,6 +1219,7 @@ impl Tracker {
         world_from_camera: Pose,
         pyramid: FramePyramid,
         built: bool,
+        reference: Option<LateReference>,
     ) -> TrackedFrame {
         TrackedFrame {
             frame_index,
@@ -1039,6 +1227,7 @@ impl Tracker {
             world_from_camera,
             pyramid,
             built,
+            reference,
             camera: self.camera,
             ticket: Ticket {
                 map: self.map,
@@ -1068,6 +1257,7 @@ impl Tracker {
             mut keyframe,
             points,
             ticket,
+            refined,
         } = prepared;
         if ticket.map != self.map
             || ticket.anchors != self.anchors
@@ -1093,6 +1283,7 @@ impl Tracker {
         let ok = self.adopt_keyframe(points, in_graph);
         if ok {
             self.keyframe_wanted = false;
+            self.count_refinement(refined);
         }
         Ok(ok)
     }
