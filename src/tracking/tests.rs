@@ -594,6 +594,80 @@ fn a_late_keyframe_is_realigned_with_its_depth() {
     }
 }
 
+/// The keyframe interval of a late keyframe counts from its own frame, not from when its
+/// depth came: depth 2 frames late, a keyframe every 5 frames is wanted 3 frames after the
+/// install (it was 5, so live keyframes were 5 + latency apart), for a promoted and for an
+/// installed (built elsewhere) late keyframe.
+#[test]
+fn a_late_keyframes_age_counts_from_its_own_frame() {
+    let cam = camera(160, 128);
+    let plane = TexturedPlane::default();
+    let mut cfg = sequential(TrackerConfig::default());
+    cfg.graph.enabled = false;
+    cfg.keyframe = KeyframePolicy::Adaptive {
+        min_overlap: 0.0,
+        max_mean_flow_px: 1e9,
+        max_cost_growth: 1e9,
+        max_interval: 5,
+    };
+    for deferred in [false, true] {
+        let mut tracker = Tracker::new(cam, cfg.clone()).unwrap();
+        let (c0, d0) = render(&plane, &cam, &Pose::identity(), 1.0, 0.0);
+        fn input(i: usize, color: &crate::image::Rgb8Image) -> FrameInput<'_> {
+            FrameInput {
+                frame_index: i,
+                timestamp_s: i as f64 * 0.1,
+                color,
+                depth_m: None,
+            }
+        }
+        let anchor = tracker
+            .track(&FrameInput {
+                depth_m: Some(&d0),
+                ..input(0, &c0)
+            })
+            .unwrap();
+        assert!(anchor.is_keyframe);
+        let mut poses = vec![Pose::identity()];
+        for i in 1..=8 {
+            let (c, _) = sliding(&cam, i);
+            let r = tracker.track(&input(i, &c)).unwrap();
+            assert_eq!(r.status, TrackingStatus::Ok, "frame {i}");
+            poses.push(r.world_from_camera);
+            assert_eq!(tracker.wants_keyframe_now(), i >= 5, "frame {i}");
+        }
+        // Depth for frame 6 comes after frame 8 was tracked.
+        let (c6, p6) = sliding(&cam, 6);
+        let (_, d6) = render(&plane, &cam, &p6, 1.0, 0.0);
+        let made = if deferred {
+            let frame = tracker.frame_for_keyframe(6, 0.6, poses[6]).unwrap();
+            let prepared = frame.into_keyframe(&cfg, &c6, &d6).unwrap();
+            tracker.install_keyframe(prepared, true, false).unwrap()
+        } else {
+            tracker
+                .promote_keyframe(
+                    &FrameInput {
+                        depth_m: Some(&d6),
+                        ..input(6, &c6)
+                    },
+                    poses[6],
+                )
+                .unwrap()
+        };
+        assert!(made && !tracker.wants_keyframe_now());
+        for i in 9..=11 {
+            let (c, _) = sliding(&cam, i);
+            let r = tracker.track(&input(i, &c)).unwrap();
+            assert_eq!(r.keyframe_index, Some(6));
+            assert_eq!(
+                tracker.wants_keyframe_now(),
+                i >= 11,
+                "deferred {deferred}, frame {i}: 5 frames after frame 6"
+            );
+        }
+    }
+}
+
 /// Out and back over the same texture with noisy depth (as a stereo scope's): the keyframe
 /// graph's window and loop edges must at least
 /// halve the error of the final pose (which is the first pose again).

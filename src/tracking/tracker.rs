@@ -179,6 +179,9 @@ pub struct Tracker {
     /// (`refine_late_keyframes`).
     late_refined: u64,
     late_refine_refused: u64,
+    /// The index of the newest frame given to `track`: a late keyframe's age starts at the
+    /// frames tracked since its own frame.
+    newest_index: Option<usize>,
 }
 
 /// The frame given to the last [`Tracker::track`] call, taken out of the tracker to be made a
@@ -503,6 +506,7 @@ impl Tracker {
             anchors: 0,
             late_refined: 0,
             late_refine_refused: 0,
+            newest_index: None,
         })
     }
 
@@ -627,6 +631,7 @@ impl Tracker {
         let ok = self.make_keyframe_in(frame, world_from_camera, in_graph)?;
         if ok {
             self.count_refinement(refined);
+            self.age_late_keyframe();
         }
         // On failure make_keyframe has already dropped the old keyframe (its pyramid was
         // swapped out), so the tracker waits for the next frame with depth.
@@ -646,6 +651,7 @@ impl Tracker {
     /// Forgets all state (the next frame with depth starts a new map at the identity).
     pub fn reset(&mut self) {
         self.current_frame = None;
+        self.newest_index = None;
         self.keyframe_wanted = false;
         self.has_keyframe = false;
         self.previous = None;
@@ -695,6 +701,17 @@ impl Tracker {
     /// ([`TrackerConfig::refine_late_keyframes`]).
     pub fn late_refinements(&self) -> (u64, u64) {
         (self.late_refined, self.late_refine_refused)
+    }
+
+    /// A keyframe made of an older frame (late depth) is as old as the frames tracked since
+    /// that frame: the keyframe interval counts from the frame, not from the install. Counted
+    /// from the install, live keyframes (depth 3 frames late) were 9 frames apart where the
+    /// policy asks for 5, and the frames tracked against them had twice the image motion.
+    fn age_late_keyframe(&mut self) {
+        let age = self
+            .newest_index
+            .map_or(0, |n| n.saturating_sub(self.keyframe.frame_index));
+        self.keyframe_age = u32::try_from(age).unwrap_or(u32::MAX);
     }
 
     fn count_refinement(&mut self, refined: Option<bool>) {
@@ -863,6 +880,7 @@ impl Tracker {
             self.config.levels,
         )?;
         self.current_frame = Some(frame.frame_index);
+        self.newest_index = Some(frame.frame_index);
         if let Some(d) = frame.depth_m {
             check_depth_size(frame.color, d)?;
         }
@@ -1284,6 +1302,7 @@ impl Tracker {
         if ok {
             self.keyframe_wanted = false;
             self.count_refinement(refined);
+            self.age_late_keyframe();
         }
         Ok(ok)
     }
