@@ -560,7 +560,7 @@ impl Tracker {
         frame: &FrameInput<'_>,
         world_from_camera: Pose,
     ) -> Result<bool, TrackingError> {
-        self.promote(frame, world_from_camera, true, true, false)
+        self.promote(frame, world_from_camera, true, true, true)
     }
 
     /// Makes the frame given to the last [`Tracker::track`] call (as
