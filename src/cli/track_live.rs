@@ -135,6 +135,15 @@ pub struct LiveSummary {
     pub keyframes_refined: u64,
     /// See `keyframes_refined`.
     pub keyframes_refine_refused: u64,
+    /// How far the re-alignments (accepted or not) moved the tracked poses: median and 90th
+    /// percentile, mm and degrees.
+    pub refine_moved_mm_p50: f64,
+    /// See `refine_moved_mm_p50`.
+    pub refine_moved_mm_p90: f64,
+    /// See `refine_moved_mm_p50`.
+    pub refine_moved_deg_p50: f64,
+    /// See `refine_moved_mm_p50`.
+    pub refine_moved_deg_p90: f64,
     /// Graph corrections adopted.
     pub corrections: usize,
     /// Poses published.
@@ -236,6 +245,7 @@ pub fn run(args: TrackLiveArgs) -> anyhow::Result<()> {
         "frame,keyframe,status,inlier_ratio,rms_residual,overlap,mean_flow_px,valid,iterations,log_gain,condition\n",
     );
     let (mut track_ms, mut carry_ms) = (Vec::new(), Vec::new());
+    let (mut moved_mm, mut moved_deg) = (Vec::new(), Vec::new());
     // A carry begun and built, to install at that frame index.
     let mut carry_pending: Option<(usize, CarriedKeyframe)> = None;
     let bar = super::progress_bar((end - args.first) as u64, "tracking");
@@ -258,6 +268,10 @@ pub fn run(args: TrackLiveArgs) -> anyhow::Result<()> {
             if let Outcome::Promoted { reanchored, .. } = outcome {
                 summary.keyframes += 1;
                 summary.reanchors += usize::from(reanchored);
+            }
+            if let Some(r) = core.take_late_refinement() {
+                moved_mm.push(r.moved_m * 1e3);
+                moved_deg.push(r.moved_rad.to_degrees());
             }
         }
         while corrections.front().is_some_and(|(due, _)| *due <= i) {
@@ -342,6 +356,10 @@ pub fn run(args: TrackLiveArgs) -> anyhow::Result<()> {
         }
     }
     (summary.keyframes_refined, summary.keyframes_refine_refused) = core.late_refinements();
+    summary.refine_moved_mm_p50 = super::pipeline::quantile(&mut moved_mm, 0.5);
+    summary.refine_moved_mm_p90 = super::pipeline::quantile(&mut moved_mm, 0.9);
+    summary.refine_moved_deg_p50 = super::pipeline::quantile(&mut moved_deg, 0.5);
+    summary.refine_moved_deg_p90 = super::pipeline::quantile(&mut moved_deg, 0.9);
     summary.track_ms_p50 = super::pipeline::quantile(&mut track_ms, 0.5);
     summary.track_ms_p99 = super::pipeline::quantile(&mut track_ms, 0.99);
     summary.carry_ms_p50 = super::pipeline::quantile(&mut carry_ms, 0.5);

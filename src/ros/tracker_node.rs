@@ -600,6 +600,14 @@ impl TrackerCore {
         self.anchored
     }
 
+    /// What the newest late keyframe's re-alignment did, once
+    /// ([`Tracker::take_late_refinement`]).
+    pub fn take_late_refinement(&mut self) -> Option<crate::tracking::LateRefinement> {
+        self.tracker
+            .as_mut()
+            .and_then(Tracker::take_late_refinement)
+    }
+
     /// Late keyframes re-aligned with their depth, and those refused, by this camera's
     /// tracker ([`Tracker::late_refinements`]; a new camera starts them again).
     pub fn late_refinements(&self) -> (u64, u64) {

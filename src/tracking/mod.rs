@@ -43,7 +43,8 @@ pub use step::{
     TermResidual, linearise,
 };
 pub use tracker::{
-    FrameInput, PreparedKeyframe, TrackResult, TrackedFrame, Tracker, TrackingStatus,
+    FrameInput, LateRefinement, PreparedKeyframe, TrackResult, TrackedFrame, Tracker,
+    TrackingStatus,
 };
 
 use thiserror::Error;

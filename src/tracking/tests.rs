@@ -586,7 +586,11 @@ fn a_late_keyframe_is_realigned_with_its_depth() {
                 "deferred {deferred}: {t_m} m {rot_deg} deg"
             );
             assert_eq!(tracker.late_refinements(), (1, 0));
+            let r = tracker.take_late_refinement().expect("tried");
+            assert!(r.accepted && (r.moved_m - 1.58e-3).abs() < 3e-4, "{r:?}");
+            assert!(tracker.take_late_refinement().is_none(), "taken once");
         } else {
+            assert!(tracker.take_late_refinement().is_none());
             let (rot_off, t_off) = pose_error(&pose, &off);
             assert!(t_off < 1e-12 && rot_off < 1e-9, "kept at the tracked pose");
             assert_eq!(tracker.late_refinements(), (0, 0));

@@ -179,6 +179,7 @@ pub struct Tracker {
     /// (`refine_late_keyframes`).
     late_refined: u64,
     late_refine_refused: u64,
+    last_refinement: Option<LateRefinement>,
     /// The index of the newest frame given to `track`: a late keyframe's age starts at the
     /// frames tracked since its own frame.
     newest_index: Option<usize>,
@@ -240,9 +241,8 @@ pub struct PreparedKeyframe {
     keyframe: Keyframe,
     points: usize,
     ticket: Ticket,
-    /// Re-aligned with its depth: `Some(true)` at the new pose, `Some(false)` refused (the
-    /// tracked pose kept), `None` not tried.
-    refined: Option<bool>,
+    /// Re-aligned with its depth (`None`: not tried).
+    refined: Option<LateRefinement>,
 }
 
 impl PreparedKeyframe {
@@ -296,7 +296,7 @@ impl TrackedFrame {
         } else {
             pyramid.build(&camera, color, Some(depth_m), config.levels)?;
         }
-        let refined = reference.map(|r| {
+        let refined = reference.and_then(|r| {
             refine_with_depth(
                 config,
                 &pyramid,
@@ -314,24 +314,40 @@ impl TrackedFrame {
         let mut keyframe = Keyframe::default();
         keyframe.frame_index = frame_index;
         keyframe.timestamp_s = timestamp_s;
-        keyframe.world_from_keyframe = refined.flatten().unwrap_or(world_from_camera);
+        keyframe.world_from_keyframe = refined
+            .and_then(|r| r.accepted.then_some(r.pose))
+            .unwrap_or(world_from_camera);
         keyframe.pyramid = pyramid;
         let points = keyframe.select_points(config, color)?;
         Ok(PreparedKeyframe {
             keyframe,
             points,
             ticket,
-            refined: refined.map(|p| p.is_some()),
+            refined,
         })
     }
 }
 
+/// What re-aligning a late keyframe with its depth did
+/// ([`TrackerConfig::refine_late_keyframes`], [`Tracker::take_late_refinement`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LateRefinement {
+    /// The alignment was `Ok`: the keyframe is at `pose`, not at its tracked pose.
+    pub accepted: bool,
+    /// The re-aligned pose (in the tracker's frame when the frame was taken).
+    pub pose: Pose,
+    /// How far it lies from the tracked pose: translation, metres ...
+    pub moved_m: f64,
+    /// ... and rotation, radians.
+    pub moved_rad: f64,
+}
+
 /// A frame tracked without its depth (at `world_from_camera`), re-aligned against the
 /// `reference` keyframe now that `current` holds its depth: photometric and depth terms, from
-/// the tracked pose, as [`Tracker::track`] aligns a frame that comes with depth. The new pose,
-/// or `None` when that alignment is not `Ok` by the status thresholds (the tracked pose is
-/// then kept). The speed gate is not applied: the tracker's motion model is newer than the
-/// frame.
+/// the tracked pose, as [`Tracker::track`] aligns a frame that comes with depth. Accepted
+/// when that alignment is `Ok` by the status thresholds (else the tracked pose is kept). The
+/// speed gate is not applied: the tracker's motion model is newer than the frame. `None` for
+/// a non-finite tracked pose.
 fn refine_with_depth(
     config: &TrackerConfig,
     current: &FramePyramid,
@@ -339,7 +355,7 @@ fn refine_with_depth(
     frame_index: usize,
     timestamp_s: f64,
     world_from_camera: Pose,
-) -> Option<Pose> {
+) -> Option<LateRefinement> {
     if !pose_is_finite(&world_from_camera) {
         return None;
     }
@@ -362,7 +378,13 @@ fn refine_with_depth(
         iterations,
         affine,
     );
-    (statistics_status(&config.status, &result, &pose) == TrackingStatus::Ok).then_some(pose)
+    let moved = world_from_camera.inverse() * pose;
+    Some(LateRefinement {
+        accepted: statistics_status(&config.status, &result, &pose) == TrackingStatus::Ok,
+        pose,
+        moved_m: moved.translation.vector.norm(),
+        moved_rad: moved.rotation.angle(),
+    })
 }
 
 /// A result with no statistics yet (lost, infinite costs) at `pose`.
@@ -506,6 +528,7 @@ impl Tracker {
             anchors: 0,
             late_refined: 0,
             late_refine_refused: 0,
+            last_refinement: None,
             newest_index: None,
         })
     }
@@ -625,8 +648,12 @@ impl Tracker {
                 frame.timestamp_s,
                 world_from_camera,
             );
-            refined = Some(pose.is_some());
-            world_from_camera = pose.unwrap_or(world_from_camera);
+            if let Some(r) = pose
+                && r.accepted
+            {
+                world_from_camera = r.pose;
+            }
+            refined = pose;
         }
         let ok = self.make_keyframe_in(frame, world_from_camera, in_graph)?;
         if ok {
@@ -714,12 +741,21 @@ impl Tracker {
         self.keyframe_age = u32::try_from(age).unwrap_or(u32::MAX);
     }
 
-    fn count_refinement(&mut self, refined: Option<bool>) {
+    fn count_refinement(&mut self, refined: Option<LateRefinement>) {
         match refined {
-            Some(true) => self.late_refined += 1,
-            Some(false) => self.late_refine_refused += 1,
+            Some(r) if r.accepted => self.late_refined += 1,
+            Some(_) => self.late_refine_refused += 1,
             None => {}
         }
+        if refined.is_some() {
+            self.last_refinement = refined;
+        }
+    }
+
+    /// What the newest late keyframe's re-alignment did, once (`None` after it was taken,
+    /// or when none was tried since).
+    pub fn take_late_refinement(&mut self) -> Option<LateRefinement> {
+        self.last_refinement.take()
     }
 
     /// The current keyframe as a late frame's re-alignment reference, when
