@@ -33,14 +33,16 @@ pub struct PipelineArgs {
     /// Height of the synthesised frames.
     #[arg(long, default_value_t = 480)]
     pub height: u32,
-    /// Params file for the nodes; none: built-in defaults with the depth source below and
-    /// outputs in OUT.
+    /// Params file for the nodes (e.g. config/edam.yaml); none: built-in defaults. Either
+    /// way the outputs go to OUT (the file's `trajectory_out`, `mesh_out`, `snapshot_path`
+    /// and `output_dir` are replaced in OUT/params.yaml, which the nodes read), and --depth,
+    /// when given, replaces its depth source.
     #[arg(long)]
     pub params: Option<PathBuf>,
-    /// Depth source when no params file is given: topic (the dataset's depth, as a stereo
-    /// scope would give) or network (the ONNX model).
-    #[arg(long, default_value = "topic")]
-    pub depth: String,
+    /// Depth source: topic (the dataset's depth, as a stereo scope would give) or network
+    /// (the ONNX model); default: the params file's, else topic.
+    #[arg(long)]
+    pub depth: Option<String>,
     /// Frames per second of the camera.
     #[arg(long, default_value_t = 30.0)]
     pub fps: f64,
@@ -409,18 +411,78 @@ fn eval_json(args: &[&str]) -> Option<serde_json::Value> {
     serde_json::from_slice(&out.stdout).ok()
 }
 
-fn write_params(path: &Path, out: &Path, depth: &str) -> anyhow::Result<()> {
-    anyhow::ensure!(
-        depth == "topic" || depth == "network",
-        "--depth {depth}: expected topic or network"
-    );
-    let p = |name: &str| out.join(name).display().to_string();
+/// Writes the nodes' params file at `path`: `user`'s (or none) with the outputs in `out` and
+/// the depth source `depth` (when given) set over it.
+fn write_params(
+    user: Option<&Path>,
+    path: &Path,
+    out: &Path,
+    depth: Option<&str>,
+) -> anyhow::Result<()> {
+    use serde_yaml::{Mapping, Value};
+    if let Some(depth) = depth {
+        anyhow::ensure!(
+            depth == "topic" || depth == "network",
+            "--depth {depth}: expected topic or network"
+        );
+    }
+    let (mut root, name) = match user {
+        Some(user) => {
+            let text = std::fs::read_to_string(user)
+                .with_context(|| format!("cannot read the params file {}", user.display()))?;
+            let root: Value = serde_yaml::from_str(&text)
+                .with_context(|| format!("{}: not YAML", user.display()))?;
+            (root, user.display().to_string())
+        }
+        None => (Value::Null, String::new()),
+    };
+    if root.is_null() {
+        root = Value::Mapping(Mapping::new());
+    }
+    let Value::Mapping(nodes) = &mut root else {
+        anyhow::bail!("{name}: expected a mapping of node names to `ros__parameters`");
+    };
+    let p = |file: &str| Value::String(out.join(file).display().to_string());
+    let depth_source = depth.or(user.is_none().then_some("topic"));
+    let settings = [
+        (
+            "depth",
+            "source",
+            depth_source.map(|d| Value::String(d.into())),
+        ),
+        ("tracker", "trajectory_out", Some(p("trajectory.txt"))),
+        ("fusion", "mesh_out", Some(p("mesh.ply"))),
+        ("fusion", "snapshot_path", Some(p("map.edamsnap"))),
+        ("fusion", "output_dir", Some(p("saved"))),
+    ];
+    for (node, key, value) in settings {
+        let Some(value) = value else { continue };
+        let section = nodes
+            .entry(node.into())
+            .or_insert_with(|| Value::Mapping(Mapping::new()));
+        if section.is_null() {
+            *section = Value::Mapping(Mapping::new());
+        }
+        let Value::Mapping(section) = section else {
+            anyhow::bail!("{name}: section `{node}` must be a mapping");
+        };
+        let params = section
+            .entry("ros__parameters".into())
+            .or_insert_with(|| Value::Mapping(Mapping::new()));
+        let Value::Mapping(params) = params else {
+            anyhow::bail!("{name}: `{node}.ros__parameters` must be a mapping");
+        };
+        params.insert(key.into(), value);
+    }
+    let origin = if name.is_empty() {
+        "the built-in defaults".to_string()
+    } else {
+        name
+    };
     let text = format!(
-        "# written by edam bench pipeline\ndepth:\n  ros__parameters:\n    source: {depth}\ntracker:\n  ros__parameters:\n    trajectory_out: {:?}\nfusion:\n  ros__parameters:\n    mesh_out: {:?}\n    snapshot_path: {:?}\n    output_dir: {:?}\n",
-        p("trajectory.txt"),
-        p("mesh.ply"),
-        p("map.edamsnap"),
-        p("saved")
+        "# written by edam bench pipeline: {origin}, outputs in {}\n{}",
+        out.display(),
+        serde_yaml::to_string(&root)?
     );
     std::fs::write(path, text).with_context(|| format!("cannot write {}", path.display()))
 }
@@ -494,14 +556,8 @@ pub fn run_pipeline(args: &PipelineArgs) -> anyhow::Result<PipelineReport> {
     for f in ["trajectory.txt", "mesh.ply", "map.edamsnap"] {
         let _ = std::fs::remove_file(out.join(f));
     }
-    let params = match &args.params {
-        Some(p) => p.clone(),
-        None => {
-            let p = out.join("params.yaml");
-            write_params(&p, out, &args.depth)?;
-            p
-        }
-    };
+    let params = out.join("params.yaml");
+    write_params(args.params.as_deref(), &params, out, args.depth.as_deref())?;
     let net = NetworkSettings {
         localhost_only: true,
         ..NetworkSettings::from_env()?
@@ -901,4 +957,57 @@ pub fn run(args: PipelineArgs) -> anyhow::Result<()> {
         println!("{}", table(&report));
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::write_params;
+
+    /// `node.ros__parameters.key` of the YAML file at `path`.
+    fn get(path: &std::path::Path, node: &str, key: &str) -> serde_yaml::Value {
+        let text = std::fs::read_to_string(path).unwrap();
+        let root: serde_yaml::Value = serde_yaml::from_str(&text).unwrap();
+        root[node]["ros__parameters"][key].clone()
+    }
+
+    #[test]
+    fn the_bench_sets_its_outputs_and_depth_over_a_params_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let user = dir.path().join("user.yaml");
+        std::fs::write(
+            &user,
+            "depth:\n  ros__parameters:\n    source: network\ntracker:\n  ros__parameters:\n    trajectory_out: /elsewhere.txt\n    history_frames: 42\n",
+        )
+        .unwrap();
+        let out = dir.path().join("out");
+        let w = dir.path().join("params.yaml");
+        let path = |f: &str| serde_yaml::Value::from(out.join(f).display().to_string());
+        write_params(Some(&user), &w, &out, None).unwrap();
+        assert_eq!(
+            get(&w, "depth", "source"),
+            "network",
+            "the file's source kept"
+        );
+        assert_eq!(
+            get(&w, "tracker", "history_frames"),
+            42,
+            "the file's settings kept"
+        );
+        assert_eq!(get(&w, "tracker", "trajectory_out"), path("trajectory.txt"));
+        assert_eq!(get(&w, "fusion", "mesh_out"), path("mesh.ply"));
+        assert_eq!(get(&w, "fusion", "output_dir"), path("saved"));
+        // The nodes' own reader takes it.
+        assert!(edam::ros::params::ParamsFile::read(&w).is_ok());
+        write_params(Some(&user), &w, &out, Some("topic")).unwrap();
+        assert_eq!(get(&w, "depth", "source"), "topic", "--depth wins");
+        // No file: the built-in defaults with the topic as the source.
+        write_params(None, &w, &out, None).unwrap();
+        assert_eq!(get(&w, "depth", "source"), "topic");
+        assert_eq!(get(&w, "tracker", "trajectory_out"), path("trajectory.txt"));
+        // A file that is not a mapping of nodes is refused, by name; so is an unknown source.
+        std::fs::write(&user, "- a\n- b\n").unwrap();
+        let e = write_params(Some(&user), &w, &out, None).unwrap_err();
+        assert!(e.to_string().contains("user.yaml"), "{e}");
+        assert!(write_params(None, &w, &out, Some("stereo")).is_err());
+    }
 }
