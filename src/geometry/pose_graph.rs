@@ -409,6 +409,58 @@ impl PoseGraph {
         removed
     }
 
+    /// Removes one node and every edge touching it; returns how many edges went. When the
+    /// node was the only link between its nearest older and nearest newer neighbour (by id),
+    /// a bridge edge joins those two, so that removing a node from the middle of a chain
+    /// does not split the graph: its measurement is their relative pose now, its information
+    /// half of the weaker of the two removed edges' (two measurements in series), without
+    /// a robust loss. The removed edges are dropped, not marginalised.
+    pub fn remove_node(&mut self, node: NodeId) -> Result<usize, PoseGraphError> {
+        self.node(node)?;
+        let incident: Vec<EdgeId> = self
+            .edges
+            .iter()
+            .filter(|(_, e)| e.from == node || e.to == node)
+            .map(|(&id, _)| id)
+            .collect();
+        let other = |e: &Edge| if e.from == node { e.to } else { e.from };
+        let older = incident
+            .iter()
+            .filter_map(|id| self.edges.get(id))
+            .filter(|e| other(e) < node)
+            .max_by_key(|e| other(e));
+        let newer = incident
+            .iter()
+            .filter_map(|id| self.edges.get(id))
+            .filter(|e| other(e) > node)
+            .min_by_key(|e| other(e));
+        let bridge = match (older, newer) {
+            (Some(a), Some(b)) => {
+                let (a_node, b_node) = (other(a), other(b));
+                let linked = self.edges.values().any(|e| {
+                    (e.from == a_node && e.to == b_node) || (e.from == b_node && e.to == a_node)
+                });
+                // The weaker edge: the smaller information trace.
+                let weaker = if a.information.trace() <= b.information.trace() {
+                    a.information
+                } else {
+                    b.information
+                };
+                (!linked).then_some((a_node, b_node, weaker * 0.5))
+            }
+            _ => None,
+        };
+        for id in &incident {
+            self.edges.remove(id);
+        }
+        self.nodes.remove(&node);
+        if let Some((a_node, b_node, information)) = bridge {
+            let measured = self.pose(b_node)?.inverse() * self.pose(a_node)?;
+            self.add_edge(a_node, b_node, measured, information, None)?;
+        }
+        Ok(incident.len())
+    }
+
     /// The `world_from_camera` pose of a node.
     pub fn pose(&self, node: NodeId) -> Result<Pose, PoseGraphError> {
         self.node(node).map(|n| n.world_from_camera)
@@ -1119,6 +1171,55 @@ mod tests {
     /// `|log(a^-1 b)|`, rotation and translation together.
     fn pose_error(a: &Pose, b: &Pose) -> f64 {
         se3_log(&(a.inverse() * b)).norm()
+    }
+
+    /// A chain 0-1-2-3 (odometry only): removing node 1 drops its two edges and bridges 0 and
+    /// 2 at their relative pose, so the graph stays one component and optimises to the same
+    /// poses; removing a node whose neighbours are already linked adds no bridge.
+    #[test]
+    fn removing_a_middle_node_bridges_its_neighbours() {
+        let mut g = PoseGraph::new();
+        let step = se3_exp(&Vector6::new(0.0, 0.02, 0.0, 0.01, 0.0, 0.0));
+        let mut pose = Pose::identity();
+        let mut ids = Vec::new();
+        for i in 0..4 {
+            ids.push(g.add_node(pose, i == 0).unwrap());
+            pose *= step;
+        }
+        for w in ids.windows(2) {
+            g.add_edge(w[0], w[1], step.inverse(), information(0.01, 0.001), None)
+                .unwrap();
+        }
+        // A loop edge 0-3, so that node 3 has an older neighbour other than 2.
+        let world_from_3 = g.pose(ids[3]).unwrap();
+        g.add_edge(
+            ids[0],
+            ids[3],
+            world_from_3.inverse(),
+            information(0.01, 0.001),
+            None,
+        )
+        .unwrap();
+        assert_eq!(g.remove_node(ids[1]).unwrap(), 2);
+        assert_eq!((g.node_count(), g.edge_count()), (3, 3), "0-2 bridged");
+        assert!(!g.contains_node(ids[1]));
+        assert!(matches!(
+            g.remove_node(ids[1]),
+            Err(PoseGraphError::UnknownNode { .. })
+        ));
+        // Perturb node 2: the bridge and the others pull it back.
+        let truth_2 = g.pose(ids[2]).unwrap();
+        g.set_pose(ids[2], truth_2 * step).unwrap();
+        let report = g.optimise(&PoseGraphOptions::default()).unwrap();
+        assert!(report.converged);
+        assert!(
+            report.gauge_nodes.is_empty(),
+            "one component, held by node 0"
+        );
+        assert!(pose_error(&g.pose(ids[2]).unwrap(), &truth_2) < 1e-6);
+        // Node 2's neighbours 0 and 3 share the loop edge: no bridge.
+        assert_eq!(g.remove_node(ids[2]).unwrap(), 2);
+        assert_eq!((g.node_count(), g.edge_count()), (2, 1));
     }
 
     #[test]

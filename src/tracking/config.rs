@@ -183,8 +183,10 @@ pub struct GraphSettings {
     /// An older keyframe is a loop candidate when at least this fraction of its points
     /// project into the new keyframe at the current pose estimates.
     pub min_loop_overlap: f64,
-    /// Keyframes kept for loop closure (oldest dropped first); bounds memory and time.
+    /// Keyframes kept for loop closure; bounds memory and time.
     pub max_stored: usize,
+    /// Which stored keyframe goes when the store is full.
+    pub eviction: StoreEviction,
     /// An alignment counts when at least this fraction of the in-view points are inliers.
     pub min_inlier_ratio: f64,
     /// An alignment counts when it moves the relative pose by at most this much from the
@@ -231,8 +233,25 @@ impl Default for GraphSettings {
             alignments_per_frame: 0,
             finest_level: 0,
             on_worker: false,
+            // Revisits: `edam track-live` on Hamlyn frames 0-249 bounced 30 times (network
+            // depth 3 frames late), revisit drift median 12.5 mm against 27.2 with `oldest`
+            // (ARCHITECTURE.md, "The keyframe store keeps one keyframe per view").
+            eviction: StoreEviction::Coverage,
         }
     }
+}
+
+/// Which stored keyframe the keyframe graph drops when its store is full.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StoreEviction {
+    /// The oldest (a sliding window): a revisit after `max_stored` keyframes finds no loop
+    /// partner from the first visit, only recent keyframes that have drifted with it.
+    Oldest,
+    /// The newer of the two stored keyframes closest in pose (translation plus rotation times
+    /// `step_scale_m`), never the first nor the `window` newest: the store keeps one keyframe
+    /// per view, so revisits close loops to the first visit however long the run.
+    Coverage,
 }
 
 /// Per-level optimisation settings.

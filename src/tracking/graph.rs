@@ -27,6 +27,7 @@ use crate::geometry::pose_graph::{NodeId, PoseGraph, PoseGraphOptions};
 use crate::geometry::{PinholeCamera, Pose};
 
 use super::TrackerConfig;
+use super::config::StoreEviction;
 use super::pyramid::{FramePyramid, KeyPoint};
 use super::step::AffineBrightness;
 use super::tracker::Aligner;
@@ -101,20 +102,68 @@ impl KeyframeGraph {
         }
     }
 
-    /// Drops the oldest keyframes beyond `max_stored` (and their nodes and edges).
-    pub fn trim(&mut self, max_stored: usize) {
+    /// Drops keyframes beyond `max_stored` (and their nodes and edges): the oldest, or with
+    /// [`StoreEviction::Coverage`] the newer of the closest pair (`step_scale_m` weighs
+    /// rotation against translation), sparing the first and the `window` newest.
+    pub fn trim(
+        &mut self,
+        max_stored: usize,
+        eviction: StoreEviction,
+        window: usize,
+        step_scale_m: f64,
+    ) {
         let max = max_stored.max(1);
-        if self.stored.len() <= max {
-            return;
-        }
         while self.stored.len() > max {
-            if let Some(k) = self.stored.pop_front() {
-                self.nodes.remove(&k.serial);
+            let victim = match eviction {
+                StoreEviction::Oldest => None,
+                StoreEviction::Coverage => self.most_redundant(window, step_scale_m),
+            };
+            match victim {
+                Some(i) => {
+                    if let Some(k) = self.stored.remove(i) {
+                        self.nodes.remove(&k.serial);
+                        let _ = self.graph.remove_node(k.node);
+                    }
+                }
+                None => {
+                    if let Some(k) = self.stored.pop_front() {
+                        self.nodes.remove(&k.serial);
+                    }
+                    if let Some(first) = self.stored.front() {
+                        self.graph.remove_nodes_before(first.node);
+                    }
+                }
             }
         }
-        if let Some(first) = self.stored.front() {
-            self.graph.remove_nodes_before(first.node);
+    }
+
+    /// The index of the stored keyframe (not the first, not among the `window` newest) whose
+    /// nearest stored neighbour in pose is the nearest; of two as near, the newer. `None`
+    /// when there is no such keyframe.
+    fn most_redundant(&self, window: usize, step_scale_m: f64) -> Option<usize> {
+        let poses: Vec<Pose> = self
+            .stored
+            .iter()
+            .map(|k| self.graph.pose(k.node).unwrap_or_else(|_| Pose::identity()))
+            .collect();
+        let n = poses.len();
+        let last = n.checked_sub(window.max(1))?;
+        let distance = |a: &Pose, b: &Pose| {
+            let d = a.inverse() * b;
+            d.translation.vector.norm() + step_scale_m * d.rotation.angle()
+        };
+        let mut best: Option<(f64, usize)> = None;
+        for i in 1..last {
+            let nearest = (0..n)
+                .filter(|&j| j != i)
+                .map(|j| distance(&poses[i], &poses[j]))
+                .fold(f64::INFINITY, f64::min);
+            // `<=`: of two as near, the newer goes (the older has the older loop edges).
+            if best.is_none_or(|(d, _)| nearest <= d) {
+                best = Some((nearest, i));
+            }
         }
+        best.map(|(_, i)| i)
     }
 }
 
@@ -529,7 +578,12 @@ impl GraphOptimiser {
             })
             .collect();
         let after = self.graph.graph.pose(node).unwrap_or(pending.before);
-        self.graph.trim(self.config.graph.max_stored);
+        self.graph.trim(
+            self.config.graph.max_stored,
+            self.config.graph.eviction,
+            self.config.graph.window,
+            self.config.step_scale_m,
+        );
         let c = crate::geometry::lie::se3_log(&(after * pending.before.inverse()));
         update.correction_rad = Vector3::new(c[0], c[1], c[2]).norm();
         update.correction_m = (after.translation.vector - pending.before.translation.vector).norm();
@@ -546,5 +600,71 @@ impl GraphOptimiser {
             keyframe_poses,
             totals: self.graph.totals,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Translation3;
+
+    /// A store of keyframes at these x positions (metres), in this order, each linked to the
+    /// one before.
+    fn store_at(xs: &[f64]) -> KeyframeGraph {
+        let mut g = KeyframeGraph::default();
+        let mut previous = None;
+        for (i, &x) in xs.iter().enumerate() {
+            let pose = Pose::from_parts(Translation3::new(x, 0.0, 0.0), Default::default());
+            let node = g.graph.add_node(pose, i == 0).unwrap();
+            if let Some(p) = previous {
+                let measured = pose.inverse() * g.graph.pose(p).unwrap();
+                g.graph
+                    .add_edge(p, node, measured, Matrix6::identity(), None)
+                    .unwrap();
+            }
+            previous = Some(node);
+            g.nodes.insert(i as u64, node);
+            g.stored.push_back(StoredKeyframe {
+                serial: i as u64,
+                frame_index: i,
+                node,
+                points: Vec::new(),
+            });
+        }
+        g
+    }
+
+    fn serials(g: &KeyframeGraph) -> Vec<u64> {
+        g.stored.iter().map(|k| k.serial).collect()
+    }
+
+    #[test]
+    fn a_full_store_drops_the_oldest_or_the_most_redundant_keyframe() {
+        // Keyframe 3 is 1 mm from keyframe 2 (a revisit), the others 1 m apart.
+        let xs = [0.0, 1.0, 2.0, 2.001, 3.0, 4.0, 5.0];
+        let mut g = store_at(&xs);
+        g.trim(6, StoreEviction::Oldest, 2, 0.05);
+        assert_eq!(serials(&g), vec![1, 2, 3, 4, 5, 6]);
+        assert_eq!(g.graph.node_count(), 6);
+        let mut g = store_at(&xs);
+        g.trim(6, StoreEviction::Coverage, 2, 0.05);
+        assert_eq!(
+            serials(&g),
+            vec![0, 1, 2, 4, 5, 6],
+            "the newer of the closest pair"
+        );
+        assert_eq!(g.graph.node_count(), 6);
+        assert!(!g.nodes.contains_key(&3));
+        // The chain is bridged over the removed node: one component, held by the first.
+        let report = g.graph.optimise(&PoseGraphOptions::default()).unwrap();
+        assert!(report.gauge_nodes.is_empty());
+        // Neither the first nor the `window` newest go, even when they are the closest.
+        let mut g = store_at(&[0.0, 0.0005, 2.0, 3.0, 4.0, 4.0005]);
+        g.trim(5, StoreEviction::Coverage, 2, 0.05);
+        assert_eq!(serials(&g), vec![0, 2, 3, 4, 5]);
+        // Too few keyframes outside the protected ones: the oldest goes.
+        let mut g = store_at(&[0.0, 1.0, 1.0]);
+        g.trim(2, StoreEviction::Coverage, 2, 0.05);
+        assert_eq!(serials(&g), vec![1, 2]);
     }
 }

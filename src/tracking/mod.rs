@@ -32,7 +32,7 @@ pub mod tracker;
 
 pub use config::{
     GraphSettings, KeyframePolicy, LevelSettings, RobustLoss, StatusThresholds, StepControl,
-    TrackerConfig,
+    StoreEviction, TrackerConfig,
 };
 pub use graph::{
     GraphCorrection, GraphJob, GraphOptimiser, GraphTotals, GraphUpdate, KeyframePose,
