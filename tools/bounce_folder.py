@@ -15,14 +15,8 @@ import argparse
 import os
 import sys
 
-
-def bounce_index(k, n):
-    """Frame offset shown at step k when n frames bounce (0..n-1, n-2..1, ...)."""
-    if n < 2:
-        return 0
-    period = 2 * (n - 1)
-    r = k % period
-    return r if r < n else period - r
+# The replay order is the one revisit_drift.py scores (the same directory).
+from revisit_drift import bounce_index
 
 
 def frame_files(folder):
