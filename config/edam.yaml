@@ -64,8 +64,10 @@ tracker:
     tracker:
       levels: 3
       parallel: false         # one thread per frame: lower pose-latency p99 live than two (12 of 12 pairs; ARCHITECTURE.md)
+      refine_late_keyframes: true  # late depth's frame re-aligned with its depth before it is the keyframe (revisit drift 140.8 -> 5.6 mm, Hamlyn 0-249 bounced); false: its photometric pose
       graph:                  # keyframe pose graph (drift correction); see ARCHITECTURE.md
         enabled: true         # k = 120 consistency 7.6 mm vs 19.7 without (Hamlyn, network depth); false: off
+        eviction: coverage    # a full store drops the newer of its two closest keyframes; oldest: a sliding window (revisits find no first-visit partner)
         on_worker: true       # alignments + optimisation on a worker thread; corrected poses on /edam/keyframe_poses
         alignments_per_frame: 1   # (on_worker: false) spread a keyframe's alignments over the next frames
       keyframe:               # or: kind: fixed_interval, every: 2 (the original's -fr)
