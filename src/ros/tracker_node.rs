@@ -792,7 +792,14 @@ impl TrackerCore {
                     };
                     tracker
                         .promote_tracked_frame(&input, *newest_pose)?
-                        .then_some((*s, *newest_pose))
+                        .then(|| {
+                            (
+                                *s,
+                                tracker
+                                    .keyframe()
+                                    .map_or(*newest_pose, |k| k.world_from_keyframe),
+                            )
+                        })
                 }
                 None => {
                     if defer
@@ -828,12 +835,14 @@ impl TrackerCore {
                 }
             };
             if let Some((keyframe_stamp_ns, world_from_keyframe)) = promoted {
-                // What goes to the fusion: the late frame at its tracked pose when its depth
-                // was moved into the newest frame, else the keyframe itself.
-                let pose = if transfer.is_some() {
-                    pose
-                } else {
-                    world_from_keyframe
+                // What goes to the fusion: the keyframe itself, or, when the late depth was
+                // moved into the newest frame, the late frame where the keyframe's
+                // re-alignment puts it (its tracked pose relative to the newest frame's).
+                let pose = match &transfer {
+                    Some((_, newest_pose, ..)) => crate::geometry::lie::renormalised(
+                        world_from_keyframe * (newest_pose.inverse() * pose),
+                    ),
+                    None => world_from_keyframe,
                 };
                 self.anchored = true;
                 self.wanted_since_ns = None;
