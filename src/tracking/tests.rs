@@ -617,14 +617,7 @@ fn a_late_keyframes_age_counts_from_its_own_frame() {
     for deferred in [false, true] {
         let mut tracker = Tracker::new(cam, cfg.clone()).unwrap();
         let (c0, d0) = render(&plane, &cam, &Pose::identity(), 1.0, 0.0);
-        fn input(i: usize, color: &crate::image::Rgb8Image) -> FrameInput<'_> {
-            FrameInput {
-                frame_index: i,
-                timestamp_s: i as f64 * 0.1,
-                color,
-                depth_m: None,
-            }
-        }
+        let input = input_100ms;
         let anchor = tracker
             .track(&FrameInput {
                 depth_m: Some(&d0),
@@ -932,6 +925,16 @@ fn promoting_the_frame_just_tracked_reuses_its_pyramid_and_gives_the_same_keyfra
 }
 
 /// Frames of a camera sliding 0.5 mm per frame along x over the textured plane.
+/// Frame `i` of a 10 Hz sequence, without depth.
+fn input_100ms(i: usize, color: &crate::image::Rgb8Image) -> FrameInput<'_> {
+    FrameInput {
+        frame_index: i,
+        timestamp_s: i as f64 * 0.1,
+        color,
+        depth_m: None,
+    }
+}
+
 fn sliding(cam: &crate::geometry::PinholeCamera, i: usize) -> (crate::image::Rgb8Image, Pose) {
     let p = motion([0.5 * i as f64, 0.0, 0.0], [0.0, 0.0, 0.0]);
     (render(&TexturedPlane::default(), cam, &p, 1.0, 0.0).0, p)
@@ -946,12 +949,7 @@ fn a_keyframe_built_off_the_tracker_is_installed_moved_with_the_corrections_mean
     let plane = TexturedPlane::default();
     let (c0, d0) = render(&plane, &cam, &Pose::identity(), 1.0, 0.0);
     let mut tracker = Tracker::new(cam, cfg.clone()).expect("valid config");
-    let input = |i: usize, color| FrameInput {
-        frame_index: i,
-        timestamp_s: i as f64 * 0.1,
-        color,
-        depth_m: None,
-    };
+    let input = input_100ms;
     let anchor = tracker
         .track(&FrameInput {
             depth_m: Some(&d0),

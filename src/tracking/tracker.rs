@@ -225,6 +225,29 @@ struct RefineAgainst<'a> {
     affine: AffineBrightness,
 }
 
+impl RefineAgainst<'_> {
+    /// A copy to hand to another thread.
+    fn to_owned(self) -> LateReference {
+        LateReference {
+            points: self.points.to_vec(),
+            reference_points: self.reference_points,
+            world_from_keyframe: self.world_from_keyframe,
+            affine: self.affine,
+        }
+    }
+}
+
+impl LateReference {
+    fn against(&self) -> RefineAgainst<'_> {
+        RefineAgainst {
+            points: &self.points,
+            reference_points: self.reference_points,
+            world_from_keyframe: self.world_from_keyframe,
+            affine: self.affine,
+        }
+    }
+}
+
 /// What the tracker looked like when a frame was taken: the install checks it.
 #[derive(Debug, Clone, Copy)]
 struct Ticket {
@@ -300,12 +323,7 @@ impl TrackedFrame {
             refine_with_depth(
                 config,
                 &pyramid,
-                RefineAgainst {
-                    points: &r.points,
-                    reference_points: r.reference_points,
-                    world_from_keyframe: r.world_from_keyframe,
-                    affine: r.affine,
-                },
+                r.against(),
                 frame_index,
                 timestamp_s,
                 world_from_camera,
@@ -577,7 +595,8 @@ impl Tracker {
     /// [`Tracker::promote_keyframe`] for the frame given to the last [`Tracker::track`] call
     /// (the same index and colour, as when late depth is moved into the newest frame): its
     /// grey and gradient pyramid is reused and only the depth is added (a rebuild doubled the
-    /// cost of such a keyframe on the tracking thread). Another frame is built as usual.
+    /// cost of such a keyframe on the tracking thread). Another frame is built as usual. It
+    /// is re-aligned with that depth as `promote_keyframe` re-aligns a late frame.
     pub fn promote_tracked_frame(
         &mut self,
         frame: &FrameInput<'_>,
@@ -604,8 +623,8 @@ impl Tracker {
     }
 
     /// `last_tracked`: the caller says `frame` is the one the last `track` call had (same
-    /// colour); the index must match as well for the pyramid to be reused. `refine`: an older
-    /// frame tracked without its depth, re-aligned with it first
+    /// colour); the index must match as well for the pyramid to be reused. `refine`: a frame
+    /// tracked without the depth it now has, re-aligned with it first
     /// ([`TrackerConfig::refine_late_keyframes`]).
     fn promote(
         &mut self,
@@ -634,16 +653,11 @@ impl Tracker {
         }
         let mut refined = None;
         let mut world_from_camera = world_from_camera;
-        if refine && self.refines_late_frames() {
+        if refine && let Some(reference) = self.late_reference() {
             let pose = refine_with_depth(
                 &self.config,
                 &self.current,
-                RefineAgainst {
-                    points: &self.keyframe.points,
-                    reference_points: self.keyframe.reference_points,
-                    world_from_keyframe: self.keyframe.world_from_keyframe,
-                    affine: self.affine,
-                },
+                reference,
                 frame.frame_index,
                 frame.timestamp_s,
                 world_from_camera,
@@ -760,20 +774,17 @@ impl Tracker {
 
     /// The current keyframe as a late frame's re-alignment reference, when
     /// `refine_late_keyframes` applies (a keyframe, not lost since, depth residual on).
-    fn late_reference(&self) -> Option<LateReference> {
-        self.refines_late_frames().then(|| LateReference {
-            points: self.keyframe.points.clone(),
-            reference_points: self.keyframe.reference_points,
-            world_from_keyframe: self.keyframe.world_from_keyframe,
-            affine: self.affine,
-        })
-    }
-
-    fn refines_late_frames(&self) -> bool {
-        self.config.refine_late_keyframes
+    fn late_reference(&self) -> Option<RefineAgainst<'_>> {
+        (self.config.refine_late_keyframes
             && self.config.depth_residual
             && self.has_keyframe
-            && !self.last_lost
+            && !self.last_lost)
+            .then_some(RefineAgainst {
+                points: &self.keyframe.points,
+                reference_points: self.keyframe.reference_points,
+                world_from_keyframe: self.keyframe.world_from_keyframe,
+                affine: self.affine,
+            })
     }
 
     /// The serial number (0, 1, ... in the current map) of the current keyframe.
@@ -1253,7 +1264,7 @@ impl Tracker {
             return None;
         }
         let spare = self.spare_pyramids.pop().unwrap_or_default();
-        let reference = self.late_reference();
+        let reference = self.late_reference().map(RefineAgainst::to_owned);
         Some(self.lend_frame(
             frame_index,
             timestamp_s,
