@@ -166,6 +166,8 @@ pub struct LiveSummary {
     pub graph_jobs: usize,
     /// See `graph_jobs`.
     pub graph_job_ms_total: f64,
+    /// The keyframe graph's totals at the last correction (edges by kind, refusals).
+    pub graph: edam::tracking::GraphTotals,
 }
 
 /// Runs `edam track-live`.
@@ -276,9 +278,11 @@ pub fn run(args: TrackLiveArgs) -> anyhow::Result<()> {
         }
         while corrections.front().is_some_and(|(due, _)| *due <= i) {
             if let Some((_, r)) = corrections.pop_front()
+                && let totals = r.correction.totals
                 && core.adopt(r).is_some()
             {
                 summary.corrections += 1;
+                summary.graph = totals;
             }
         }
         if let Some((due, _)) = &carry_pending

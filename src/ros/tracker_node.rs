@@ -2018,6 +2018,7 @@ impl TrackerNode {
         stats.latency("graph_adopt", start.elapsed().as_secs_f64() * 1e3);
         stats.set("graph_window_edges", totals.window_edges);
         stats.set("graph_loop_edges", totals.loop_edges);
+        stats.set("graph_place_edges", totals.place_edges);
         stats.set("graph_fallback_edges", totals.fallback_edges);
         stats.latency("graph_correction_mm", update.correction_m * 1e3);
         if u.poses.is_empty() {

@@ -183,6 +183,20 @@ pub struct GraphSettings {
     /// An older keyframe is a loop candidate when at least this fraction of its points
     /// project into the new keyframe at the current pose estimates.
     pub min_loop_overlap: f64,
+    /// At most this many older keyframes (outside the window, not already candidates) that
+    /// *look* like the new one are tried as loop closures, aligned from the same view with no
+    /// gate on how far that moves the estimate: what closes a loop once the poses have
+    /// drifted past the geometric candidates' reach (`tracking::place`). 0 turns it off.
+    pub place_candidates: usize,
+    /// A stored keyframe looks like the new one when their thumbnails correlate at least
+    /// this much.
+    pub place_min_correlation: f64,
+    /// Of the keyframes within this much of the best correlation, the oldest is tried first.
+    pub place_correlation_tie: f64,
+    /// A place alignment counts only when its RMS residual is at most this (the other
+    /// alignments' bound is `status.degraded_rms_residual`): with no gate on how far it moves
+    /// the estimate, a wrong minimum must not pass as a loop.
+    pub place_max_rms_residual: f64,
     /// Keyframes kept for loop closure; bounds memory and time.
     pub max_stored: usize,
     /// Which stored keyframe goes when the store is full.
@@ -223,6 +237,14 @@ impl Default for GraphSettings {
             window: 4,
             loop_candidates: 2,
             min_loop_overlap: 0.5,
+            place_candidates: 1,
+            place_min_correlation: 0.9,
+            place_correlation_tie: 0.01,
+            // Hamlyn 0-249 bounced 30 times: of the place alignments that passed the usual
+            // gates, 30 % were off the depth-aided tracker's relative pose by more than 3 mm
+            // or 2 degrees; of those with RMS at most 10, 5 % (ARCHITECTURE.md, "Place
+            // recognition").
+            place_max_rms_residual: 10.0,
             max_stored: 300,
             min_inlier_ratio: 0.5,
             max_correction_rad: 0.1,

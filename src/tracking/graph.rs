@@ -28,6 +28,7 @@ use crate::geometry::{PinholeCamera, Pose};
 
 use super::TrackerConfig;
 use super::config::StoreEviction;
+use super::place::Thumbnail;
 use super::pyramid::{FramePyramid, KeyPoint};
 use super::step::AffineBrightness;
 use super::tracker::Aligner;
@@ -41,6 +42,20 @@ pub(crate) struct StoredKeyframe {
     pub frame_index: usize,
     pub node: NodeId,
     pub points: Vec<Vec<KeyPoint>>,
+    /// For place recognition (`None`: too small or flat to recognise).
+    pub thumbnail: Option<Thumbnail>,
+}
+
+/// Why a stored keyframe is aligned to a new one.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum CandidateKind {
+    /// One of the `window` newest.
+    Window,
+    /// An older keyframe that the current pose estimates say overlaps.
+    Loop,
+    /// An older keyframe that looks like the new one ([`Thumbnail`]), whatever the poses say:
+    /// aligned from the same view, with no gate on how far that moves the estimate.
+    Place,
 }
 
 /// What the graph did for one new keyframe.
@@ -50,6 +65,8 @@ pub struct GraphUpdate {
     pub window_edges: u32,
     /// Alignments to older keyframes (loop closures) that became edges.
     pub loop_edges: u32,
+    /// Of `loop_edges`, those found by place recognition (`GraphSettings::place_candidates`).
+    pub place_edges: u32,
     /// Alignments tried and refused by the gates.
     pub rejected: u32,
     /// How far the optimisation moved the new keyframe, metres.
@@ -67,6 +84,8 @@ pub struct GraphTotals {
     pub window_edges: u64,
     /// Loop-closure edges.
     pub loop_edges: u64,
+    /// Of `loop_edges`, those found by place recognition.
+    pub place_edges: u64,
     /// Refused alignments.
     pub rejected: u64,
     /// Odometry edges added because no alignment to the previous keyframe passed.
@@ -233,6 +252,8 @@ pub struct GraphJob {
     pub parent: Option<(u64, Pose)>,
     /// The keyframe's selected points, per level.
     pub(crate) points: Vec<Vec<KeyPoint>>,
+    /// Its thumbnail, for place recognition ([`Thumbnail::of_pyramid`]).
+    pub thumbnail: Option<Thumbnail>,
     /// The keyframe's pyramid (grey, gradients, depth): the "current" image of its
     /// alignments. Handed back with the correction for reuse.
     pub pyramid: FramePyramid,
@@ -281,7 +302,7 @@ struct Pending {
     previous: Option<NodeId>,
     /// An alignment to the previous keyframe became an edge.
     previous_linked: bool,
-    candidates: VecDeque<(NodeId, bool)>,
+    candidates: VecDeque<(NodeId, CandidateKind)>,
     update: GraphUpdate,
 }
 
@@ -384,10 +405,11 @@ impl GraphOptimiser {
         };
         let n_stored = self.graph.stored.len();
         let window_start = n_stored.saturating_sub(settings.window.max(1));
-        let mut candidates: VecDeque<(NodeId, bool)> = (window_start..n_stored)
+        let mut candidates: VecDeque<(NodeId, CandidateKind)> = (window_start..n_stored)
             .rev()
-            .map(|i| (self.graph.stored[i].node, false))
+            .map(|i| (self.graph.stored[i].node, CandidateKind::Window))
             .collect();
+        let thumbnail = job.thumbnail.clone();
         if settings.loop_candidates > 0 && window_start > 0 {
             let camera = self.camera;
             let mut loops: Vec<(f64, NodeId)> = (0..window_start)
@@ -404,7 +426,39 @@ impl GraphOptimiser {
                 loops
                     .iter()
                     .take(settings.loop_candidates)
-                    .map(|&(_, n)| (n, true)),
+                    .map(|&(_, n)| (n, CandidateKind::Loop)),
+            );
+        }
+        if settings.place_candidates > 0
+            && window_start > 0
+            && let Some(thumb) = &thumbnail
+        {
+            let matches: Vec<(f64, usize)> = (0..window_start)
+                .filter_map(|i| {
+                    let k = &self.graph.stored[i];
+                    let c = thumb.correlation(k.thumbnail.as_ref()?);
+                    (c >= settings.place_min_correlation
+                        && !candidates.iter().any(|&(n, _)| n == k.node))
+                    .then_some((c, i))
+                })
+                .collect();
+            let best = matches
+                .iter()
+                .map(|m| m.0)
+                .fold(f64::NEG_INFINITY, f64::max);
+            // Of the views that match about as well as the best, the oldest: it closes the
+            // longest loop, back to where the map was made first.
+            let mut near_best: Vec<usize> = matches
+                .iter()
+                .filter(|m| m.0 >= best - settings.place_correlation_tie)
+                .map(|m| m.1)
+                .collect();
+            near_best.sort_unstable();
+            candidates.extend(
+                near_best
+                    .iter()
+                    .take(settings.place_candidates)
+                    .map(|&i| (self.graph.stored[i].node, CandidateKind::Place)),
             );
         }
         self.pending = Some(Pending {
@@ -423,6 +477,7 @@ impl GraphOptimiser {
             frame_index: job.frame_index,
             node,
             points: job.points.clone(),
+            thumbnail,
         });
         self.graph.nodes.insert(job.serial, node);
         previous
@@ -447,7 +502,7 @@ impl GraphOptimiser {
         let Some(pending) = self.pending.as_mut() else {
             return false;
         };
-        let Some((old_node, is_loop)) = pending.candidates.pop_front() else {
+        let Some((old_node, kind)) = pending.candidates.pop_front() else {
             return false;
         };
         let (new_node, before, previous) = (pending.node, pending.before, pending.previous);
@@ -457,7 +512,12 @@ impl GraphOptimiser {
         let Ok(world_from_old) = self.graph.graph.pose(old_node) else {
             return true;
         };
-        let initial = before.inverse() * world_from_old;
+        // A place match is a claim about the view, not the poses: start from the same view.
+        let initial = if kind == CandidateKind::Place {
+            Pose::identity()
+        } else {
+            before.inverse() * world_from_old
+        };
         let use_depth = settings.depth_term && pyramid.has_depth();
         let aligner = Aligner {
             config: &self.config,
@@ -482,10 +542,16 @@ impl GraphOptimiser {
             Vector3::new(moved[0], moved[1], moved[2]).norm(),
             Vector3::new(moved[3], moved[4], moved[5]).norm(),
         );
-        let gate = if is_loop { 2.0 } else { 1.0 };
+        let gate = match kind {
+            CandidateKind::Window => 1.0,
+            CandidateKind::Loop => 2.0,
+            CandidateKind::Place => f64::INFINITY,
+        };
+        let is_loop = kind != CandidateKind::Window;
         let passes = ne.valid >= s.min_valid_points
             && inlier_ratio >= settings.min_inlier_ratio
             && rms <= s.degraded_rms_residual
+            && (kind != CandidateKind::Place || rms <= settings.place_max_rms_residual)
             && condition.is_finite()
             && condition <= s.degraded_condition
             && moved_rad <= gate * settings.max_correction_rad
@@ -514,6 +580,7 @@ impl GraphOptimiser {
                 p.update.rejected += 1;
             } else if is_loop {
                 p.update.loop_edges += 1;
+                p.update.place_edges += u32::from(kind == CandidateKind::Place);
             } else {
                 p.update.window_edges += 1;
                 p.previous_linked |= is_previous;
@@ -590,6 +657,7 @@ impl GraphOptimiser {
         self.graph.totals.keyframes += 1;
         self.graph.totals.window_edges += u64::from(update.window_edges);
         self.graph.totals.loop_edges += u64::from(update.loop_edges);
+        self.graph.totals.place_edges += u64::from(update.place_edges);
         self.graph.totals.rejected += u64::from(update.rejected);
         GraphCorrection {
             map: pending.map,
@@ -629,6 +697,7 @@ mod tests {
                 frame_index: i,
                 node,
                 points: Vec::new(),
+                thumbnail: None,
             });
         }
         g

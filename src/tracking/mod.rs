@@ -26,6 +26,7 @@
 
 pub mod config;
 pub mod graph;
+pub mod place;
 pub mod pyramid;
 pub mod step;
 pub mod tracker;

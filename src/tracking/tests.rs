@@ -1028,3 +1028,75 @@ fn a_keyframe_built_off_the_tracker_is_installed_moved_with_the_corrections_mean
     );
     assert!(tracker.keyframe().is_none());
 }
+
+/// A keyframe job for the graph, rendered at `world_from_true` and claimed at
+/// `world_from_claimed` (what a drifted tracker would say), parent `parent`.
+fn job_at(
+    serial: u64,
+    world_from_true: &Pose,
+    world_from_claimed: Pose,
+    parent: Option<(u64, Pose)>,
+    cfg: &TrackerConfig,
+) -> GraphJob {
+    let cam = camera(128, 96);
+    let (c, d) = render(&TexturedPlane::default(), &cam, world_from_true, 1.0, 0.0);
+    let mut kf = Keyframe::default();
+    kf.pyramid
+        .build(&cam, &c, Some(&d), cfg.levels)
+        .expect("sizes");
+    kf.select_points(cfg, &c).expect("depth");
+    GraphJob {
+        map: 0,
+        serial,
+        frame_index: serial as usize * 5,
+        world_from_keyframe: world_from_claimed,
+        parent,
+        points: kf.points,
+        thumbnail: crate::tracking::place::Thumbnail::of_pyramid(&kf.pyramid),
+        pyramid: kf.pyramid,
+    }
+}
+
+/// Out 12 mm and back to about the first view, with the tracker's poses 60 mm off on the way back
+/// (the drift of a long live run): neither the window nor the geometric loop candidates can
+/// see the first keyframe from there, but its thumbnail matches, and the alignment from the
+/// same view puts the revisit back where the first keyframe is. Without place recognition it
+/// stays where the drifted tracker put it.
+#[test]
+fn place_recognition_closes_a_loop_past_the_drift_the_poses_can_see() {
+    let final_error = |place_candidates: usize| {
+        let mut cfg = sequential(TrackerConfig::default());
+        cfg.graph.place_candidates = place_candidates;
+        let mut optimiser = GraphOptimiser::new(camera(128, 96), cfg.clone());
+        let out: Vec<Pose> = (0..5)
+            .map(|k| motion([3.0 * k as f64, 0.0, 0.0], [0.0; 3]))
+            .collect();
+        let mut parent = None;
+        for (k, pose) in out.iter().enumerate() {
+            let (c, _) = optimiser.run(job_at(k as u64, pose, *pose, parent, &cfg), usize::MAX);
+            assert!(
+                c.update.window_edges > 0 || k == 0,
+                "keyframe {k}: {:?}",
+                c.update
+            );
+            parent = Some((k as u64, *pose));
+        }
+        // The revisit: truly near the first view (not the same image), claimed 60 mm past
+        // the last keyframe.
+        let truth = motion([1.0, -0.5, 0.3], [0.003, -0.002, 0.001]);
+        let claimed = motion([12.0 + 60.0, 0.0, 0.0], [0.0; 3]);
+        let (c, _) = optimiser.run(job_at(5, &truth, claimed, parent, &cfg), usize::MAX);
+        (pose_error(&c.world_from_keyframe, &truth).1, c.update)
+    };
+    let (t_off, update_off) = final_error(0);
+    let (t_on, update_on) = final_error(1);
+    eprintln!(
+        "revisit error: {:.2} mm without place recognition ({update_off:?}), {:.3} mm with ({update_on:?})",
+        t_off * 1e3,
+        t_on * 1e3
+    );
+    assert_eq!(update_off.loop_edges, 0, "{update_off:?}");
+    assert!(t_off > 0.05, "{t_off} m");
+    assert_eq!(update_on.place_edges, 1, "{update_on:?}");
+    assert!(t_on < 0.5e-3, "{t_on} m");
+}

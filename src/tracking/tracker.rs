@@ -26,6 +26,7 @@ use std::collections::BTreeMap;
 use super::TrackingError;
 use super::config::{KeyframePolicy, RobustLoss, StepControl, TrackerConfig};
 use super::graph::{GraphCorrection, GraphJob, GraphOptimiser, GraphTotals, GraphUpdate};
+use super::place::Thumbnail;
 use super::pyramid::{FramePyramid, KeyPoint, Keyframe};
 use super::step::{
     AffineBrightness, DepthTerm, Dofs, NormalEquations, PhotometricTerm, ResidualTerm, StepInputs,
@@ -1194,6 +1195,11 @@ impl Tracker {
             self.live_poses
                 .insert(serial, (frame_index, world_from_camera));
             let on_worker = self.config.graph.on_worker;
+            let thumbnail = if self.config.graph.place_candidates > 0 {
+                Thumbnail::of_pyramid(&self.keyframe.pyramid)
+            } else {
+                None
+            };
             let pyramid = if on_worker {
                 // The tracker needs only the keyframe's points from here on: its pyramid goes
                 // to the worker, and a spare takes its place.
@@ -1209,6 +1215,7 @@ impl Tracker {
                 world_from_keyframe: world_from_camera,
                 parent,
                 points: self.keyframe.points.clone(),
+                thumbnail,
                 pyramid,
             };
             if on_worker {
