@@ -578,6 +578,16 @@ impl TrackerConfig {
         if !gate(self.status.max_angular_speed_rad_s) {
             return bad("status.max_angular_speed_rad_s", ">= 0 (0: no gate)");
         }
+        let g = &self.graph;
+        if !(g.place_min_correlation.is_finite() && g.place_min_correlation.abs() <= 1.0) {
+            return bad("graph.place_min_correlation", "-1 to 1");
+        }
+        if !gate(g.place_correlation_tie) {
+            return bad("graph.place_correlation_tie", ">= 0");
+        }
+        if !positive(g.place_max_rms_residual) {
+            return bad("graph.place_max_rms_residual", "> 0");
+        }
         Ok(())
     }
 }

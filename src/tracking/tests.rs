@@ -373,6 +373,25 @@ fn bad_inputs_give_a_status_or_an_error_never_a_panic() {
         ..TrackerConfig::default()
     };
     assert!(Tracker::new(cam, bad_cfg).is_err());
+    for (field, set) in [
+        (
+            "graph.place_min_correlation",
+            (|c| c.graph.place_min_correlation = 1.5) as fn(&mut TrackerConfig),
+        ),
+        ("graph.place_correlation_tie", |c| {
+            c.graph.place_correlation_tie = -0.1
+        }),
+        ("graph.place_max_rms_residual", |c| {
+            c.graph.place_max_rms_residual = f64::NAN
+        }),
+    ] {
+        let mut c = TrackerConfig::default();
+        set(&mut c);
+        match c.validate() {
+            Err(TrackingError::InvalidConfig { field: f, .. }) => assert_eq!(f, field),
+            other => panic!("{field}: {other:?}"),
+        }
+    }
 }
 
 #[test]
