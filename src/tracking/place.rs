@@ -21,9 +21,10 @@ pub const THUMB_W: usize = 32;
 pub const THUMB_H: usize = 24;
 
 /// A keyframe's thumbnail: the central part of the image (a margin of an eighth on each
-/// side is left out, where endoscope images have their black border and vignetting) averaged
-/// into `THUMB_W x THUMB_H` cells, minus its mean, scaled to unit norm. Correlation of two
-/// thumbnails is then their dot product, unchanged by an affine brightness change.
+/// side is left out, where endoscope images have their black border and vignetting)
+/// averaged into `THUMB_W x THUMB_H` cells, blurred, minus its mean, scaled to unit norm.
+/// Correlation of two thumbnails is then their dot product, unchanged by an affine
+/// brightness change.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Thumbnail {
     cells: Vec<f32>,
