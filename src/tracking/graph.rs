@@ -542,16 +542,20 @@ impl GraphOptimiser {
             Vector3::new(moved[0], moved[1], moved[2]).norm(),
             Vector3::new(moved[3], moved[4], moved[5]).norm(),
         );
-        let gate = match kind {
-            CandidateKind::Window => 1.0,
-            CandidateKind::Loop => 2.0,
-            CandidateKind::Place => f64::INFINITY,
+        // Per kind: how far the alignment may move the estimate (times `max_correction_*`),
+        // and the largest RMS residual it may leave.
+        let (gate, max_rms) = match kind {
+            CandidateKind::Window => (1.0, s.degraded_rms_residual),
+            CandidateKind::Loop => (2.0, s.degraded_rms_residual),
+            CandidateKind::Place => (
+                f64::INFINITY,
+                s.degraded_rms_residual.min(settings.place_max_rms_residual),
+            ),
         };
         let is_loop = kind != CandidateKind::Window;
         let passes = ne.valid >= s.min_valid_points
             && inlier_ratio >= settings.min_inlier_ratio
-            && rms <= s.degraded_rms_residual
-            && (kind != CandidateKind::Place || rms <= settings.place_max_rms_residual)
+            && rms <= max_rms
             && condition.is_finite()
             && condition <= s.degraded_condition
             && moved_rad <= gate * settings.max_correction_rad
