@@ -52,6 +52,7 @@ tracker:
     overload_busy_fraction: 0.9      # ... or past this share of the period spent tracking
     graph_worker_nice: 10     # the keyframe graph's worker thread runs this much nicer than tracking
     graph_reduce_above_depth_wait_ms: 250.0  # depth this late after its request: graph jobs run reduced (the CPU is short)
+    graph_max_jobs_in_flight: 4       # graph jobs waiting with their pyramid; one made beyond that is placed by its tracked pose, unaligned (memory bound)
     transfer_late_depth: true         # late depth is moved into the newest tracked frame, the tracker's new keyframe
     transfer_late_depth_min_age_s: 0.4  # ... when it is at least this much older than that frame (a slow CPU)
     carry_keyframe_depth: true        # a keyframe is wanted and no depth has come yet: the keyframe's depth is carried into the newest frame tracked ok

@@ -71,6 +71,13 @@ pub struct TrackerNodeConfig {
     /// full graph took the depth network from 210 to 495 ms per frame and 24-34 frames were
     /// lost, against 2 with the graph off; a quiet 2-core machine waits 100-160 ms.
     pub graph_reduce_above_depth_wait_ms: f64,
+    /// At most this many keyframe graph jobs hold their keyframe's pyramid while they wait
+    /// for the worker (1 or more). A job made when this many are in flight is sent without
+    /// it (`graph_jobs_unaligned`): the graph places that keyframe by its tracked pose, with
+    /// no alignment, and the pyramid goes back to the tracker. Each pyramid is several MB:
+    /// on a CPU too slow for 30 Hz the worker fell 60-90 jobs behind in a minute and the
+    /// tracker grew past 2 GB.
+    pub graph_max_jobs_in_flight: u64,
     /// `raw`: `sensor_msgs/Image` on `/endoscope/image_raw`; `compressed`: JPEG or PNG
     /// `sensor_msgs/CompressedImage` on `/endoscope/image_raw/compressed` (image_transport).
     pub image_transport: ImageTransport,
@@ -139,6 +146,7 @@ impl Default for TrackerNodeConfig {
             overload_busy_fraction: 0.9,
             graph_worker_nice: 10,
             graph_reduce_above_depth_wait_ms: 250.0,
+            graph_max_jobs_in_flight: 4,
             image_transport: ImageTransport::Raw,
             image_reliability: ImageReliability::BestEffort,
             // Chosen on Hamlyn frames 0-249 (ARCHITECTURE.md, "Load").
@@ -217,6 +225,9 @@ impl TrackerNodeConfig {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(bad(name, "must be a finite number of seconds, at least 0"));
             }
+        }
+        if self.graph_max_jobs_in_flight == 0 {
+            return Err(bad("graph_max_jobs_in_flight", "must be at least 1"));
         }
         if !(0..=19).contains(&self.graph_worker_nice) {
             return Err(bad("graph_worker_nice", "must be a niceness in 0..=19"));
@@ -388,6 +399,9 @@ pub struct WorkerJob {
     pub job: crate::tracking::GraphJob,
     /// Run it with the previous-keyframe alignment only (the CPU is short).
     pub reduced: bool,
+    /// Sent without its pyramid (too many jobs in flight): no alignment, the keyframe is
+    /// placed by its tracked pose.
+    pub unaligned: bool,
 }
 
 impl WorkerJob {
@@ -526,7 +540,15 @@ impl TrackerCore {
             camera,
             job,
             reduced: false,
+            unaligned: false,
         })
+    }
+
+    /// Hands a pyramid back to the tracker for reuse (one taken out of a graph job).
+    pub fn recycle_pyramid(&mut self, pyramid: crate::tracking::FramePyramid) {
+        if let Some(t) = self.tracker.as_mut() {
+            t.recycle_pyramid(pyramid);
+        }
     }
 
     /// Adopts a correction from the worker (between frames): the tracker moves its frame, the
@@ -1440,9 +1462,15 @@ fn start_graph_worker(
                     let Some((_, _, opt)) = optimiser.as_mut() else {
                         continue;
                     };
-                    let reduced = w.reduced || i + 1 < n;
-                    let (correction, pyramid) =
-                        opt.run(w.job, if reduced { 1 } else { usize::MAX });
+                    let reduced = w.reduced || w.unaligned || i + 1 < n;
+                    let max_alignments = if w.unaligned {
+                        0
+                    } else if reduced {
+                        1
+                    } else {
+                        usize::MAX
+                    };
+                    let (correction, pyramid) = opt.run(w.job, max_alignments);
                     let result = WorkerResult {
                         map_epoch: w.map_epoch,
                         correction,
@@ -1561,6 +1589,7 @@ pub const COUNTERS: &[&str] = &[
     "graph_jobs",
     "graph_jobs_done",
     "graph_jobs_reduced",
+    "graph_jobs_unaligned",
     "graph_corrections_stale",
     "graph_worker_gone",
     "overload_onsets",
@@ -2120,6 +2149,12 @@ impl TrackerNode {
         };
         let reduce_ms = self.config.graph_reduce_above_depth_wait_ms;
         job.reduced = reduce_ms > 0.0 && self.depth_wait_ms.is_some_and(|ms| ms > reduce_ms);
+        if self.jobs_in_flight >= self.config.graph_max_jobs_in_flight {
+            job.unaligned = true;
+            self.core
+                .recycle_pyramid(std::mem::take(&mut job.job.pyramid));
+            self.stats.add("graph_jobs_unaligned", 1);
+        }
         if w.send(job) {
             self.jobs_in_flight += 1;
             self.stats.add("graph_jobs", 1);

@@ -1119,3 +1119,37 @@ fn place_recognition_closes_a_loop_past_the_drift_the_poses_can_see() {
     assert_eq!(update_on.place_edges, 1, "{update_on:?}");
     assert!(t_on < 0.5e-3, "{t_on} m");
 }
+
+/// A job sent without its pyramid (the node's worker too far behind,
+/// `graph_max_jobs_in_flight`) and run with no alignment: the graph places its keyframe by
+/// the tracked relative pose (the weak fallback edge), keeps its points, and the next full
+/// job aligns to it as usual.
+#[test]
+fn an_unaligned_job_keeps_the_chain_at_the_tracked_pose() {
+    let cfg = sequential(TrackerConfig::default());
+    let mut optimiser = GraphOptimiser::new(camera(128, 96), cfg.clone());
+    let poses: Vec<Pose> = (0..5)
+        .map(|k| motion([2.0 * k as f64, 0.0, 0.0], [0.0; 3]))
+        .collect();
+    let mut parent = None;
+    for (k, pose) in poses.iter().enumerate() {
+        let mut job = job_at(k as u64, pose, *pose, parent, &cfg);
+        let unaligned = k == 3;
+        if unaligned {
+            job.pyramid = crate::tracking::FramePyramid::default();
+        }
+        let before = optimiser.totals().fallback_edges;
+        let (c, _) = optimiser.run(job, if unaligned { 0 } else { usize::MAX });
+        if unaligned {
+            assert_eq!(c.update.window_edges, 0, "{:?}", c.update);
+            assert_eq!(optimiser.totals().fallback_edges, before + 1);
+            // Relative to its parent where the graph has it now (within microns of the
+            // tracked pose: the alignments before moved the chain that little).
+            let (_, t) = pose_error(&c.world_from_keyframe, pose);
+            assert!(t < 1e-5, "placed {t} m from its tracked pose");
+        } else if k > 0 {
+            assert!(c.update.window_edges > 0, "keyframe {k}: {:?}", c.update);
+        }
+        parent = Some((k as u64, *pose));
+    }
+}
