@@ -70,6 +70,7 @@ tracker:
         enabled: true         # k = 120 consistency 7.6 mm vs 19.7 without (Hamlyn, network depth); false: off
         eviction: coverage    # a full store drops the newer of its two closest keyframes; oldest: a sliding window (revisits find no first-visit partner)
         place_candidates: 1   # an older keyframe that looks like the new one (thumbnail correlation >= 0.9) is aligned from the same view: closes loops the drifted poses cannot see; 0: off
+        reduced_keeps_place: true  # a graph job run reduced (worker short of CPU) still aligns its place candidate (revisit drift with 2 in 3 jobs reduced 6.93 -> 5.09 mm, tune bounce); false: the previous keyframe only
         on_worker: true       # alignments + optimisation on a worker thread; corrected poses on /edam/keyframe_poses
         alignments_per_frame: 1   # (on_worker: false) spread a keyframe's alignments over the next frames
       keyframe:               # or: kind: fixed_interval, every: 2 (the original's -fr)

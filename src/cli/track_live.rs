@@ -84,6 +84,12 @@ pub struct TrackLiveArgs {
     /// Frames between a keyframe's graph job and the adoption of its correction.
     #[arg(long, default_value_t = 3)]
     pub graph_latency_frames: usize,
+    /// One graph job in this many runs with all its alignments, the others reduced (the
+    /// previous keyframe only, and the place candidate with `graph.reduced_keeps_place`):
+    /// a graph worker starved of CPU, as beside a stalled viewer (70 % of the jobs reduced
+    /// in a 10-minute soak, about 3). 1: every job in full, as a worker that keeps up.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
+    pub graph_full_every: u64,
     /// Camera rate, frames per second (the stamps are frame / fps, as replay makes them).
     #[arg(long, default_value_t = 30.0)]
     pub fps: f64,
@@ -351,7 +357,8 @@ pub fn run(args: TrackLiveArgs) -> anyhow::Result<()> {
         if in_flight.is_none() && core.wants_depth() && i + 1 < end {
             in_flight = Some((i + 1, i + 1 + args.depth_latency_frames));
         }
-        if let (Some(opt), Some(job)) = (optimiser.as_mut(), core.take_graph_job()) {
+        if let (Some(opt), Some(mut job)) = (optimiser.as_mut(), core.take_graph_job()) {
+            job.reduced = !(summary.graph_jobs as u64).is_multiple_of(args.graph_full_every);
             let started = Instant::now();
             let result = job.run_inline(opt);
             summary.graph_jobs += 1;

@@ -408,14 +408,29 @@ impl WorkerJob {
     /// Runs the whole job here and now, on the caller's thread, with `optimiser` (the graph
     /// without a worker: `edam track-live` and tests). `job_ms` is 0 and the backlog 1.
     pub fn run_inline(self, optimiser: &mut crate::tracking::GraphOptimiser) -> WorkerResult {
-        let (correction, pyramid) = optimiser.run(self.job, usize::MAX);
+        let effort = self.effort(false);
+        let (correction, pyramid) = optimiser.run(self.job, effort);
         WorkerResult {
             map_epoch: self.map_epoch,
             correction,
             pyramid,
             job_ms: 0.0,
-            reduced: false,
+            reduced: effort != crate::tracking::GraphEffort::Full,
             backlog: 1,
+        }
+    }
+
+    /// What the graph does with it: none of its alignments when it came without its
+    /// pyramid, the reduced set when it was sent reduced or `behind` (the worker has newer
+    /// jobs waiting), else all.
+    pub fn effort(&self, behind: bool) -> crate::tracking::GraphEffort {
+        use crate::tracking::GraphEffort;
+        if self.unaligned {
+            GraphEffort::Unaligned
+        } else if self.reduced || behind {
+            GraphEffort::Reduced
+        } else {
+            GraphEffort::Full
         }
     }
 }
@@ -1462,15 +1477,9 @@ fn start_graph_worker(
                     let Some((_, _, opt)) = optimiser.as_mut() else {
                         continue;
                     };
-                    let reduced = w.reduced || w.unaligned || i + 1 < n;
-                    let max_alignments = if w.unaligned {
-                        0
-                    } else if reduced {
-                        1
-                    } else {
-                        usize::MAX
-                    };
-                    let (correction, pyramid) = opt.run(w.job, max_alignments);
+                    let effort = w.effort(i + 1 < n);
+                    let reduced = effort != crate::tracking::GraphEffort::Full;
+                    let (correction, pyramid) = opt.run(w.job, effort);
                     let result = WorkerResult {
                         map_epoch: w.map_epoch,
                         correction,

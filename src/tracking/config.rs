@@ -197,6 +197,10 @@ pub struct GraphSettings {
     /// alignments' bound is `status.degraded_rms_residual`): with no gate on how far it moves
     /// the estimate, a wrong minimum must not pass as a loop.
     pub place_max_rms_residual: f64,
+    /// A reduced job (the worker is short of CPU: the previous-keyframe alignment only) also
+    /// aligns its place candidate, if it has one: on a revisit that edge is what holds the
+    /// drift, and the window and loop candidates are the ones dropped.
+    pub reduced_keeps_place: bool,
     /// Keyframes kept for loop closure; bounds memory and time.
     pub max_stored: usize,
     /// Which stored keyframe goes when the store is full.
@@ -245,6 +249,11 @@ impl Default for GraphSettings {
             // or 2 degrees; of those with RMS at most 10, 5 % (ARCHITECTURE.md, "Place
             // recognition").
             place_max_rms_residual: 10.0,
+            // Tune bounce (0-249 x 6, network depth, `edam track-live` depth 2-4 x graph
+            // 2-4 frames late), one job in 3 in full: revisit drift 6.93 -> 5.09 mm; one in
+            // 10: 6.86 -> 4.93 (every job in full: 5.75), for 20 % more graph time than
+            // reduced jobs alone (ARCHITECTURE.md, "Place recognition").
+            reduced_keeps_place: true,
             max_stored: 300,
             min_inlier_ratio: 0.5,
             max_correction_rad: 0.1,

@@ -46,6 +46,19 @@ pub(crate) struct StoredKeyframe {
     pub thumbnail: Option<Thumbnail>,
 }
 
+/// Which of a job's planned alignments [`GraphOptimiser::run`] does.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GraphEffort {
+    /// All of them: the window, the loop and the place candidates.
+    Full,
+    /// The CPU is short: the previous keyframe only (and the place candidate with
+    /// `graph.reduced_keeps_place`).
+    Reduced,
+    /// None (the job came without its pyramid): the keyframe is placed by its tracked pose,
+    /// with the weak fallback edge to its predecessor.
+    Unaligned,
+}
+
 /// Why a stored keyframe is aligned to a new one.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum CandidateKind {
@@ -347,19 +360,30 @@ impl GraphOptimiser {
         self.graph.totals
     }
 
-    /// Aligns `job`'s keyframe to at most `max_alignments` stored keyframes (the previous one
-    /// first) and optimises the graph. A worker that falls behind passes 1 for all but the
-    /// newest of its waiting jobs: each keyframe still joins the graph, linked to its
+    /// Aligns `job`'s keyframe to the stored keyframes `effort` asks for and optimises the
+    /// graph. A worker that falls behind runs all but the newest of its waiting jobs
+    /// [`GraphEffort::Reduced`]: each keyframe still joins the graph, linked to its
     /// predecessor, and the wide and loop edges are kept for the newest.
-    pub fn run(&mut self, job: GraphJob, max_alignments: usize) -> (GraphCorrection, FramePyramid) {
+    pub fn run(&mut self, job: GraphJob, effort: GraphEffort) -> (GraphCorrection, FramePyramid) {
         self.begin(&job);
-        let mut done = 0;
-        while done < max_alignments && self.align_one(&job.pyramid) {
-            done += 1;
-        }
+        let keep_place = self.config.graph.reduced_keeps_place;
         if let Some(p) = self.pending.as_mut() {
-            p.candidates.clear();
+            match effort {
+                GraphEffort::Full => {}
+                GraphEffort::Reduced => {
+                    // The first candidate is the previous keyframe (the window, newest
+                    // first).
+                    let mut first = true;
+                    p.candidates.retain(|&(_, kind)| {
+                        let keep = first || (keep_place && kind == CandidateKind::Place);
+                        first = false;
+                        keep
+                    });
+                }
+                GraphEffort::Unaligned => p.candidates.clear(),
+            }
         }
+        while self.align_one(&job.pyramid) {}
         let correction = self.finish();
         (correction, job.pyramid)
     }

@@ -36,7 +36,7 @@ pub use config::{
     StoreEviction, TrackerConfig,
 };
 pub use graph::{
-    GraphCorrection, GraphJob, GraphOptimiser, GraphTotals, GraphUpdate, KeyframePose,
+    GraphCorrection, GraphEffort, GraphJob, GraphOptimiser, GraphTotals, GraphUpdate, KeyframePose,
 };
 pub use pyramid::{FramePyramid, KeyPoint, Keyframe};
 pub use step::{

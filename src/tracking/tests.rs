@@ -737,7 +737,7 @@ fn revisit(mode: GraphMode) -> (f64, f64, GraphTotals, Vec<(usize, Pose)>) {
             .expect("sizes");
         assert_ne!(r.status, TrackingStatus::Lost, "frame {i}: {r:?}");
         if let Some(job) = tracker.take_graph_job() {
-            let (correction, pyramid) = optimiser.run(job, usize::MAX);
+            let (correction, pyramid) = optimiser.run(job, GraphEffort::Full);
             tracker.recycle_pyramid(pyramid);
             let delay = match mode {
                 GraphMode::WorkerLate(k) => k,
@@ -1083,16 +1083,20 @@ fn job_at(
 /// stays where the drifted tracker put it.
 #[test]
 fn place_recognition_closes_a_loop_past_the_drift_the_poses_can_see() {
-    let final_error = |place_candidates: usize| {
+    let revisit = |place_candidates: usize, effort: GraphEffort, reduced_keeps_place: bool| {
         let mut cfg = sequential(TrackerConfig::default());
         cfg.graph.place_candidates = place_candidates;
+        cfg.graph.reduced_keeps_place = reduced_keeps_place;
         let mut optimiser = GraphOptimiser::new(camera(128, 96), cfg.clone());
         let out: Vec<Pose> = (0..5)
             .map(|k| motion([3.0 * k as f64, 0.0, 0.0], [0.0; 3]))
             .collect();
         let mut parent = None;
         for (k, pose) in out.iter().enumerate() {
-            let (c, _) = optimiser.run(job_at(k as u64, pose, *pose, parent, &cfg), usize::MAX);
+            let (c, _) = optimiser.run(
+                job_at(k as u64, pose, *pose, parent, &cfg),
+                GraphEffort::Full,
+            );
             assert!(
                 c.update.window_edges > 0 || k == 0,
                 "keyframe {k}: {:?}",
@@ -1104,9 +1108,10 @@ fn place_recognition_closes_a_loop_past_the_drift_the_poses_can_see() {
         // the last keyframe.
         let truth = motion([1.0, -0.5, 0.3], [0.003, -0.002, 0.001]);
         let claimed = motion([12.0 + 60.0, 0.0, 0.0], [0.0; 3]);
-        let (c, _) = optimiser.run(job_at(5, &truth, claimed, parent, &cfg), usize::MAX);
+        let (c, _) = optimiser.run(job_at(5, &truth, claimed, parent, &cfg), effort);
         (pose_error(&c.world_from_keyframe, &truth).1, c.update)
     };
+    let final_error = |place_candidates| revisit(place_candidates, GraphEffort::Full, false);
     let (t_off, update_off) = final_error(0);
     let (t_on, update_on) = final_error(1);
     eprintln!(
@@ -1118,6 +1123,15 @@ fn place_recognition_closes_a_loop_past_the_drift_the_poses_can_see() {
     assert!(t_off > 0.05, "{t_off} m");
     assert_eq!(update_on.place_edges, 1, "{update_on:?}");
     assert!(t_on < 0.5e-3, "{t_on} m");
+    // A reduced job (the worker short of CPU) aligns the previous keyframe only, and with
+    // `reduced_keeps_place` its place candidate too, which closes the same loop.
+    let (t_reduced, update_reduced) = revisit(1, GraphEffort::Reduced, false);
+    assert_eq!(update_reduced.place_edges, 0, "{update_reduced:?}");
+    assert!(t_reduced > 0.05, "{t_reduced} m");
+    let (t_kept, update_kept) = revisit(1, GraphEffort::Reduced, true);
+    assert_eq!(update_kept.place_edges, 1, "{update_kept:?}");
+    assert!(update_kept.window_edges <= 1, "{update_kept:?}");
+    assert!(t_kept < 0.5e-3, "{t_kept} m");
 }
 
 /// A job sent without its pyramid (the node's worker too far behind,
@@ -1139,7 +1153,14 @@ fn an_unaligned_job_keeps_the_chain_at_the_tracked_pose() {
             job.pyramid = crate::tracking::FramePyramid::default();
         }
         let before = optimiser.totals().fallback_edges;
-        let (c, _) = optimiser.run(job, if unaligned { 0 } else { usize::MAX });
+        let (c, _) = optimiser.run(
+            job,
+            if unaligned {
+                GraphEffort::Unaligned
+            } else {
+                GraphEffort::Full
+            },
+        );
         if unaligned {
             assert_eq!(c.update.window_edges, 0, "{:?}", c.update);
             assert_eq!(optimiser.totals().fallback_edges, before + 1);
