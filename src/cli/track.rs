@@ -12,7 +12,8 @@ use edam::io::dataset::{DatasetOptions, open_dataset};
 use edam::io::png::read_depth_png;
 use edam::io::trajectory::{TimedPose, write_tum};
 use edam::tracking::{
-    FrameInput, KeyframePolicy, RobustLoss, TrackResult, Tracker, TrackerConfig, TrackingStatus,
+    FrameInput, GraphEffort, GraphOptimiser, KeyframePolicy, RobustLoss, TrackResult, Tracker,
+    TrackerConfig, TrackingStatus,
 };
 
 /// Arguments of `edam track`.
@@ -241,6 +242,11 @@ pub fn run(args: TrackArgs) -> anyhow::Result<()> {
     }
     let n = end - args.first;
     let mut tracker = Tracker::new(seq.camera, config.clone())?;
+    // A config made for the node (`graph.on_worker`) hands each keyframe's graph job out
+    // instead of running it: offline there is no worker, so the jobs run here, after their
+    // frame, in full (else such a config would track with no graph at all).
+    let mut graph_worker = (config.graph.enabled && config.graph.on_worker)
+        .then(|| GraphOptimiser::new(seq.camera, config.clone()));
     // Sequential runs happen on the single worker of a one-thread pool, so the image kernels'
     // rayon calls run inline on the same thread and its CPU time is the tracker's.
     let mut track_all = || -> anyhow::Result<(Vec<TimedPose>, Vec<FrameStats>)> {
@@ -279,6 +285,14 @@ pub fn run(args: TrackArgs) -> anyhow::Result<()> {
                 (Some(a), Some(b)) => Some(b.saturating_sub(a) as f64 * 1e-6),
                 _ => None,
             };
+            // (Not in the frame's time: the node runs it on its worker thread.)
+            if let Some(optimiser) = graph_worker.as_mut()
+                && let Some(job) = tracker.take_graph_job()
+            {
+                let (correction, pyramid) = optimiser.run(job, GraphEffort::Full);
+                tracker.recycle_pyramid(pyramid);
+                tracker.adopt_graph_correction(&correction);
+            }
             // The GT-free figure: the keyframe's depth warped into this frame vs its own depth.
             let mut warp_mm = None;
             if !result.is_keyframe

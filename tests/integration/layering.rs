@@ -39,6 +39,17 @@ const FORBIDDEN: &[(&str, &str)] = &[
     ("thread_rng", "randomness is an argument (a seed)"),
 ];
 
+/// Whether `code` uses `pattern` as a path or word of its own: not as the tail of a longer
+/// name (`GraphEffort::Full` is not `ort::`).
+fn uses(code: &str, pattern: &str) -> bool {
+    code.match_indices(pattern).any(|(at, _)| {
+        !code[..at]
+            .chars()
+            .next_back()
+            .is_some_and(|c| c.is_alphanumeric() || c == '_')
+    })
+}
+
 fn rust_files(path: &Path, out: &mut Vec<std::path::PathBuf>) {
     if path.is_file() {
         out.push(path.to_path_buf());
@@ -59,6 +70,11 @@ fn rust_files(path: &Path, out: &mut Vec<std::path::PathBuf>) {
 
 #[test]
 fn core_modules_use_no_io_dds_onnx_or_clock() {
+    // The matcher itself: a name ending in a forbidden word is not that word.
+    assert!(uses("let s = ort::Session::builder()", "ort::"));
+    assert!(uses("x(ort::Value)", "ort::"));
+    assert!(!uses("run(job, GraphEffort::Full)", "ort::"));
+    assert!(uses("let t = Instant::now();", "Instant::now"));
     let mut files = Vec::new();
     for m in CORE {
         rust_files(&repo_root().join("src").join(m), &mut files);
@@ -76,7 +92,7 @@ fn core_modules_use_no_io_dds_onnx_or_clock() {
         for (line_no, line) in library_part.lines().enumerate() {
             let code = line.split("//").next().unwrap_or("");
             for (pattern, why) in FORBIDDEN {
-                if code.contains(pattern) {
+                if uses(code, pattern) {
                     violations.push(format!(
                         "{}:{}: `{pattern}` ({why})",
                         f.strip_prefix(repo_root()).unwrap_or(f).display(),
