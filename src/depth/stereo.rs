@@ -144,6 +144,13 @@ pub struct StereoConfig {
     /// and the matcher about twice as fast. Falls back to the whole range when the reduced
     /// pair gives too few matches. Default true.
     pub auto_range: bool,
+    /// With `auto_range`, search each pixel over its own band of this many disparities rather
+    /// than one span for the whole frame: the band is centred on the disparities the reduced
+    /// pair's valid matches take around that pixel (tSGM's coarse-to-fine range). 0 = one span
+    /// per frame; otherwise 8, 16, 24 or 32 (fewer than `num_disparities`). Pixels whose
+    /// neighbourhood has no reduced match take the band of the nearest ones that have.
+    /// Default 16.
+    pub band: u32,
     /// Mask the black border of rectified frames (both views) so that no depth comes from it.
     /// Default true.
     pub mask_border: bool,
@@ -170,11 +177,15 @@ impl Default for StereoConfig {
             speckle_range: 1.0,
             median: true,
             auto_range: true,
+            band: 16,
             mask_border: true,
             border: BlackBorderParams::default(),
         }
     }
 }
+
+/// The allowed [`StereoConfig::band`] widths (each one compiled kernel; 0 = off).
+const BANDS: [u32; 5] = [0, 8, 16, 24, 32];
 
 /// Padding value of the aggregation rows (outside the disparity range): large enough never to
 /// win a minimum, small enough that adding a penalty cannot overflow `i16`.
@@ -269,6 +280,9 @@ impl StereoConfig {
         if !(self.speckle_range.is_finite() && self.speckle_range >= 0.0) {
             return bad("speckle_range", self.speckle_range, "a finite number >= 0");
         }
+        if !BANDS.contains(&self.band) {
+            return bad("band", self.band, "0, 8, 16, 24 or 32");
+        }
         Ok(())
     }
 }
@@ -352,6 +366,9 @@ pub struct StereoMatcher {
     region: Vec<u32>,
     queue: Vec<u32>,
     median_buf: Vec<f32>,
+    /// First disparity of each pixel's searched run (`num_disparities` long while matching):
+    /// one value for the whole frame, or per pixel with [`StereoConfig::band`].
+    offsets: Vec<u16>,
     coarse: Option<Box<Coarse>>,
 }
 
@@ -363,6 +380,12 @@ struct Coarse {
     right: Image<u8>,
     out: StereoOutput,
     hist: Vec<u32>,
+    /// Per reduced pixel, the lowest and highest full-resolution disparity of the valid
+    /// reduced matches around it (`u16::MAX` / 0 where none), and the previous fill pass.
+    lo: Vec<u16>,
+    hi: Vec<u16>,
+    lo_prev: Vec<u16>,
+    hi_prev: Vec<u16>,
 }
 
 /// Row buffers of one sweep: previous and current rows of each direction, padded per pixel.
@@ -408,6 +431,7 @@ impl StereoMatcher {
             region: Vec::new(),
             queue: Vec::new(),
             median_buf: Vec::new(),
+            offsets: Vec::new(),
             coarse: None,
         })
     }
@@ -499,6 +523,7 @@ impl StereoMatcher {
         self.right_cost.resize(n, 0);
         self.verdict.resize(n, Verdict::Valid);
         self.labels.resize(n, 0);
+        self.offsets.resize(n, 0);
         let dirs = match c.paths {
             StereoPaths::Four => 1,
             StereoPaths::Eight => 3,
@@ -530,30 +555,49 @@ impl StereoMatcher {
     }
 
     fn run(&mut self, fx: f64, baseline_m: f64, out: &mut StereoOutput) -> StereoStats {
-        if self.config.auto_range
-            && self.config.paths == StereoPaths::Five
-            && let Some((min_d, nd)) = self.coarse_range()
-        {
-            let whole = (self.config.min_disparity, self.config.num_disparities);
-            (self.config.min_disparity, self.config.num_disparities) = (min_d, nd);
-            let stats = self.run_range(fx, baseline_m, out);
-            (self.config.min_disparity, self.config.num_disparities) = whole;
-            return stats;
+        let c = &self.config;
+        let whole = (c.min_disparity, c.num_disparities);
+        let (mut range, mut band) = (whole, 0);
+        if c.auto_range && c.paths == StereoPaths::Five && self.coarse_match() {
+            let k = self.config.band;
+            if k > 0 && k < whole.1 && self.coarse_bands(k) {
+                band = k;
+                range.1 = k;
+            } else if let Some(span) = self.coarse_span() {
+                range = span;
+            }
         }
-        self.run_range(fx, baseline_m, out)
+        if band == 0 {
+            self.offsets.fill(range.0 as u16);
+        }
+        (self.config.min_disparity, self.config.num_disparities) = range;
+        let stats = self.run_range(fx, baseline_m, band as usize, out);
+        (self.config.min_disparity, self.config.num_disparities) = whole;
+        stats
     }
 
     /// The disparity range `(min_disparity, num_disparities)` that the valid matches of the
     /// 4x-reduced pair span (see [`StereoConfig::auto_range`]), or `None` (whole range).
+    #[cfg(test)]
     fn coarse_range(&mut self) -> Option<(u32, u32)> {
-        const F: usize = 4;
+        if self.coarse_match() {
+            self.coarse_span()
+        } else {
+            None
+        }
+    }
+
+    /// Matches the 4x-reduced pair over the whole range into `self.coarse`; false when the
+    /// image is too small for it or it gives too few valid matches (then the whole range is
+    /// searched).
+    fn coarse_match(&mut self) -> bool {
         let c = &self.config;
         let (w, h) = (self.width, self.height);
-        let (cw, chh) = (w / F, h / F);
+        let (cw, chh) = (w / COARSE, h / COARSE);
         let (min_d, nd) = (c.min_disparity, c.num_disparities);
         let cfg = StereoConfig {
-            min_disparity: min_d / F as u32,
-            num_disparities: nd.div_ceil(F as u32).max(4),
+            min_disparity: min_d / COARSE as u32,
+            num_disparities: nd.div_ceil(COARSE as u32).max(4),
             auto_range: false,
             median: false,
             speckle_max_size: 10,
@@ -564,18 +608,24 @@ impl StereoMatcher {
             || (chh as u32) < 2 * cfg.census_height
             || nd <= 16
         {
-            return None;
+            return false;
         }
         let coarse = match &mut self.coarse {
             Some(k) if k.matcher.config == cfg => k,
             slot => {
-                let matcher = StereoMatcher::new(cfg).ok()?;
+                let Ok(matcher) = StereoMatcher::new(cfg) else {
+                    return false;
+                };
                 slot.insert(Box::new(Coarse {
                     matcher,
                     left: Image::new(0, 0, 0),
                     right: Image::new(0, 0, 0),
                     out: StereoOutput::default(),
                     hist: Vec::new(),
+                    lo: Vec::new(),
+                    hi: Vec::new(),
+                    lo_prev: Vec::new(),
+                    hi_prev: Vec::new(),
                 }))
             }
         };
@@ -584,27 +634,45 @@ impl StereoMatcher {
             (&self.grey_r, &mut coarse.right),
         ] {
             dst.reset(cw as u32, chh as u32, 0);
-            box_reduce(src, w, F, cw, chh, dst.data_mut());
+            box_reduce(src, w, COARSE, cw, chh, dst.data_mut());
         }
-        coarse
+        if coarse
             .matcher
             .compute_grey(&coarse.left, &coarse.right, 1.0, 1.0, &mut coarse.out)
-            .ok()?;
-        // Histogram of the valid disparities in full-resolution pixels, outside the border.
+            .is_err()
+        {
+            return false;
+        }
+        // Valid matches outside the border, in place: the rest become NaN.
+        let bl = self.border_l.data();
+        let mut n = 0usize;
+        let half = COARSE / 2;
+        for (i, d) in coarse.out.disparity.data_mut().iter_mut().enumerate() {
+            let (x, y) = (i % cw, i / cw);
+            if bl[(y * COARSE + half) * w + x * COARSE + half] {
+                *d = f32::NAN;
+            }
+            n += usize::from(d.is_finite());
+        }
+        n * 50 >= cw * chh
+    }
+
+    /// The span of [`StereoConfig::auto_range`] from the reduced matches of
+    /// [`Self::coarse_match`]: `(min_disparity, num_disparities)`.
+    fn coarse_span(&mut self) -> Option<(u32, u32)> {
+        let c = &self.config;
+        let (min_d, nd) = (c.min_disparity, c.num_disparities);
+        let coarse = self.coarse.as_mut()?;
+        // Histogram of the valid disparities in full-resolution pixels.
         let top = (min_d + nd) as usize;
         coarse.hist.clear();
         coarse.hist.resize(top + 1, 0);
-        let bl = self.border_l.data();
         let mut n = 0u32;
-        for (i, &d) in coarse.out.disparity.data().iter().enumerate() {
-            let (x, y) = (i % cw, i / cw);
-            if d.is_finite() && !bl[(y * F + F / 2) * w + x * F + F / 2] {
-                coarse.hist[((d * F as f32).round() as usize).min(top)] += 1;
+        for &d in coarse.out.disparity.data() {
+            if d.is_finite() {
+                coarse.hist[((d * COARSE as f32).round() as usize).min(top)] += 1;
                 n += 1;
             }
-        }
-        if (n as usize) * 50 < cw * chh {
-            return None;
         }
         let percentile = |q: u32| {
             let mut acc = 0;
@@ -621,7 +689,113 @@ impl StereoMatcher {
         Some((lo, span))
     }
 
-    fn run_range(&mut self, fx: f64, baseline_m: f64, out: &mut StereoOutput) -> StereoStats {
+    /// Per-pixel bands of `k` disparities (see [`StereoConfig::band`]) from the reduced
+    /// matches of [`Self::coarse_match`], into `self.offsets`; false when there are none.
+    fn coarse_bands(&mut self, k: u32) -> bool {
+        let c = &self.config;
+        let (min_d, nd) = (c.min_disparity, c.num_disparities);
+        let (w, h) = (self.width, self.height);
+        let Some(coarse) = self.coarse.as_mut() else {
+            return false;
+        };
+        let Coarse {
+            lo,
+            hi,
+            lo_prev,
+            hi_prev,
+            out,
+            left,
+            ..
+        } = &mut **coarse;
+        let (cw, ch) = (left.width() as usize, left.height() as usize);
+        let disp = out.disparity.data();
+        lo.clear();
+        lo.resize(cw * ch, u16::MAX);
+        hi.clear();
+        hi.resize(cw * ch, 0);
+        // The range of the valid matches in each 3 x 3 window, full-resolution pixels.
+        for cy in 0..ch {
+            for cx in 0..cw {
+                let (mut l, mut u) = (f32::INFINITY, f32::NEG_INFINITY);
+                for yy in cy.saturating_sub(1)..(cy + 2).min(ch) {
+                    for &d in &disp[yy * cw + cx.saturating_sub(1)..yy * cw + (cx + 2).min(cw)] {
+                        if d.is_finite() {
+                            l = l.min(d);
+                            u = u.max(d);
+                        }
+                    }
+                }
+                if l.is_finite() {
+                    let f = COARSE as f32;
+                    lo[cy * cw + cx] = (l * f).floor() as u16;
+                    hi[cy * cw + cx] = (u * f).ceil() as u16;
+                }
+            }
+        }
+        // Windows with no valid match take the union of their known 4-neighbours' ranges,
+        // a ring per pass.
+        for _ in 0..BAND_FILL_PASSES {
+            lo_prev.clone_from(lo);
+            hi_prev.clone_from(hi);
+            let mut unknown = false;
+            for i in 0..cw * ch {
+                if lo_prev[i] != u16::MAX {
+                    continue;
+                }
+                let (x, y) = (i % cw, i / cw);
+                for (ok, j) in [
+                    (x > 0, i.wrapping_sub(1)),
+                    (x + 1 < cw, i + 1),
+                    (y > 0, i.wrapping_sub(cw)),
+                    (y + 1 < ch, i + cw),
+                ] {
+                    if ok && lo_prev[j] != u16::MAX {
+                        lo[i] = lo[i].min(lo_prev[j]);
+                        hi[i] = hi[i].max(hi_prev[j]);
+                    }
+                }
+                unknown |= lo[i] == u16::MAX;
+            }
+            if !unknown {
+                break;
+            }
+        }
+        let Some(span) = self.coarse_span() else {
+            return false;
+        };
+        let Some(coarse) = self.coarse.as_mut() else {
+            return false;
+        };
+        let (cw, ch) = (coarse.left.width() as usize, coarse.left.height() as usize);
+        let (lo, hi) = (&coarse.lo, &coarse.hi);
+        // The band start of each reduced pixel, centred on its range, inside the whole range.
+        let (first, last) = (min_d, min_d + nd - k);
+        let band_start = |i: usize| -> u16 {
+            let (l, u) = if lo[i] == u16::MAX {
+                (span.0, span.0 + span.1)
+            } else {
+                (u32::from(lo[i]), u32::from(hi[i]))
+            };
+            ((l + u + 1) / 2).saturating_sub(k / 2).clamp(first, last) as u16
+        };
+        for (y, row) in self.offsets.chunks_exact_mut(w).enumerate().take(h) {
+            let cy = (y / COARSE).min(ch - 1);
+            for (x, o) in row.iter_mut().enumerate() {
+                *o = band_start(cy * cw + (x / COARSE).min(cw - 1));
+            }
+        }
+        true
+    }
+
+    /// Matching over `self.offsets` (each pixel's first disparity) and `num_disparities`;
+    /// `band` > 0 when the offsets differ per pixel ([`StereoConfig::band`]).
+    fn run_range(
+        &mut self,
+        fx: f64,
+        baseline_m: f64,
+        band: usize,
+        out: &mut StereoOutput,
+    ) -> StereoStats {
         let (w, h) = (self.width, self.height);
         let c = self.config.clone();
         let nd = c.num_disparities as usize;
@@ -633,6 +807,7 @@ impl StereoMatcher {
             p1: c.p1 as i16,
             p2: c.p2 as i16,
             p2_scale: c.p2_gradient_scale,
+            band,
         };
         out.depth.reset(w as u32, h as u32, f32::NAN);
         out.disparity.reset(w as u32, h as u32, f32::NAN);
@@ -727,7 +902,6 @@ impl StereoMatcher {
             },
         );
         let cost = CostParams {
-            min_d: c.min_disparity as usize,
             nd,
             weight: c.gradient_weight,
             max_cost: c.max_cost() as u8,
@@ -735,7 +909,7 @@ impl StereoMatcher {
         if c.paths == StereoPaths::Five {
             self.run_five(codes_l, codes_r, &cost, params, out);
         } else {
-            matching_cost(codes_l, codes_r, w, &cost, &mut self.cost);
+            matching_cost(codes_l, codes_r, w, &self.offsets, &cost, &mut self.cost);
             self.aggregate_two_sweeps(params, out);
         }
         (self.grad_l, self.grad_r) = (gl, gr);
@@ -758,6 +932,7 @@ impl StereoMatcher {
     /// pixel, the disparity of its cheapest unique claimant, row-parallel.
     fn winner_take_all(&mut self, out: &mut StereoOutput) {
         let (w, nd) = (self.width, self.config.num_disparities as usize);
+        let min_d = self.config.min_disparity as usize;
         let sel = Selector::new(&self.config);
         let (sf, sb) = (&self.sum_fwd, &self.sum_bwd);
         let (bl, br) = (self.border_l.data(), self.border_r.data());
@@ -784,7 +959,7 @@ impl StereoMatcher {
                         *t = a + b;
                     }
                     let best_c = t.iter().copied().fold(i16::MAX, i16::min);
-                    let (v, d, c) = sel.select(t, best_c, x, bl[x], br, rkey);
+                    let (v, d, c) = sel.select(t, best_c, x, min_d, bl[x], br, rkey);
                     verdict[x] = v;
                     disp[x] = d;
                     conf[x] = c;
@@ -820,6 +995,7 @@ impl StereoMatcher {
             br: self.border_r.data(),
             p: params,
             sel,
+            offsets: &self.offsets,
         };
         out.disparity
             .data_mut()
@@ -837,38 +1013,38 @@ impl StereoMatcher {
     }
 
     fn lr_check(&self, out: &mut StereoOutput, stats: &mut StereoStats) {
-        let (w, h) = (self.width, self.height);
-        let min_d = self.config.min_disparity as f32;
+        let w = self.width;
         let max_diff = self.config.lr_max_diff;
         let disp = out.disparity.data_mut();
-        for y in 0..h {
-            for x in 0..w {
-                let i = y * w + x;
-                match self.verdict[i] {
+        for ((disp, verdict), rbest) in disp
+            .chunks_exact_mut(w)
+            .zip(self.verdict.chunks_exact(w))
+            .zip(self.right_best.chunks_exact(w))
+        {
+            for (x, (d, &v)) in disp.iter_mut().zip(verdict).enumerate() {
+                match v {
                     Verdict::Border => stats.border += 1,
                     Verdict::OutOfRange => stats.out_of_range += 1,
                     Verdict::Ambiguous => stats.ambiguous += 1,
-                    Verdict::Valid => {
-                        if max_diff < 0.0 {
-                            continue;
-                        }
-                        let d = disp[i];
+                    Verdict::Valid if max_diff >= 0.0 => {
                         // Both integer neighbours of the sub-pixel disparity must disagree
-                        // with the right pixel's claimant; unclaimed right pixels pass.
-                        let agrees = |di: f32| {
-                            let xr = x as f32 - di;
-                            if xr < 0.0 || xr >= w as f32 {
-                                return true;
+                        // with the right pixel's claimant; unclaimed right pixels pass. A
+                        // valid disparity is at least 0.5 (the best index is at least 1), so
+                        // the cast floors it (`floorf` is a library call on SSE2).
+                        let lo = *d as usize;
+                        let hi = lo + usize::from(*d > lo as f32);
+                        let agrees = |di: usize| {
+                            x < di || {
+                                let rb = rbest[x - di];
+                                rb == u16::MAX || (f32::from(rb) - di as f32).abs() <= max_diff
                             }
-                            let rb = self.right_best[y * w + xr as usize];
-                            rb == u16::MAX || (rb as f32 + min_d - di).abs() <= max_diff
                         };
-                        let ok = agrees(d.floor()) || agrees(d.ceil());
-                        if !ok {
-                            disp[i] = f32::NAN;
+                        if !(agrees(lo) || agrees(hi)) {
+                            *d = f32::NAN;
                             stats.lr_inconsistent += 1;
                         }
                     }
+                    Verdict::Valid => {}
                 }
             }
         }
@@ -960,6 +1136,13 @@ fn census<T: Code>(
 /// Widening of the reduced pair's disparity span on each side, full-resolution pixels.
 const AUTO_RANGE_MARGIN: u32 = 6;
 
+/// The reduction of [`StereoConfig::auto_range`]'s coarse pair.
+const COARSE: usize = 4;
+
+/// Rings of reduced pixels that [`StereoMatcher::coarse_bands`] fills into a hole of the
+/// reduced matches; pixels farther in take the frame's span.
+const BAND_FILL_PASSES: usize = 8;
+
 /// `f` x `f` box means of `src` (rows of `w`) into `dst` (`cw` x `ch`).
 fn box_reduce(src: &[u8], w: usize, f: usize, cw: usize, ch: usize, dst: &mut [u8]) {
     let area = (f * f) as u32;
@@ -995,7 +1178,6 @@ impl<'a, T> Codes<'a, T> {
 /// What the matching cost needs besides the codes.
 #[derive(Debug, Clone, Copy)]
 struct CostParams {
-    min_d: usize,
     nd: usize,
     weight: u8,
     /// Cost of disparities whose right pixel falls off the image.
@@ -1009,30 +1191,35 @@ fn matching_cost<T: Code>(
     cl: Codes<'_, T>,
     cr: Codes<'_, T>,
     w: usize,
+    offsets: &[u16],
     p: &CostParams,
     cost: &mut [u8],
 ) {
     cost.par_chunks_mut(w * p.nd)
         .enumerate()
-        .for_each(|(y, row)| cost_row(cl.row(y, w), cr.row(y, w), p, row));
+        .for_each(|(y, row)| {
+            cost_row::<T, u8>(cl.row(y, w), cr.row(y, w), &offsets[y * w..][..w], p, row);
+        });
 }
 
 /// [`matching_cost`] of one row: `l` is the left row, `r_rev` the right row stored right to
-/// left, so that disparities `0, 1, ..` of left pixel `x` read `r_rev` forwards from
-/// `w - 1 - x + min_d` (contiguous: the popcounts and differences vectorise).
+/// left, so that disparities `o, o + 1, ..` of left pixel `x` (`o = offsets[x]`) read
+/// `r_rev` forwards from `w - 1 - x + o` (contiguous: the popcounts and differences
+/// vectorise).
 fn cost_row<T: Code, K: Copy + From<u8> + std::ops::Add<Output = K>>(
     l: Codes<'_, T>,
     r_rev: Codes<'_, T>,
+    offsets: &[u16],
     p: &CostParams,
     row: &mut [K],
 ) {
     // The weight as a constant, so that the multiply is adds on `u8` lanes (SSE2 has no
     // byte multiply).
     match p.weight {
-        0 => cost_row_w::<0, T, K>(l, r_rev, p, row),
-        1 => cost_row_w::<1, T, K>(l, r_rev, p, row),
-        2 => cost_row_w::<2, T, K>(l, r_rev, p, row),
-        _ => cost_row_w::<3, T, K>(l, r_rev, p, row),
+        0 => cost_row_w::<0, T, K>(l, r_rev, offsets, p, row),
+        1 => cost_row_w::<1, T, K>(l, r_rev, offsets, p, row),
+        2 => cost_row_w::<2, T, K>(l, r_rev, offsets, p, row),
+        _ => cost_row_w::<3, T, K>(l, r_rev, offsets, p, row),
     }
 }
 
@@ -1042,14 +1229,17 @@ fn cost_row<T: Code, K: Copy + From<u8> + std::ops::Add<Output = K>>(
 fn cost_row_w<const W: u8, T: Code, K: Copy + From<u8> + std::ops::Add<Output = K>>(
     l: Codes<'_, T>,
     r_rev: Codes<'_, T>,
+    offsets: &[u16],
     p: &CostParams,
     row: &mut [K],
 ) {
-    let (w, min_d, nd) = (l.census.len(), p.min_d, p.nd);
-    for (x, c) in row.chunks_exact_mut(nd).enumerate() {
-        let valid = (x + 1).saturating_sub(min_d).min(nd);
+    let w = l.census.len();
+    let nd = p.nd;
+    for ((x, c), &o) in row.chunks_exact_mut(nd).enumerate().zip(offsets) {
+        let o = usize::from(o);
+        let valid = (x + 1).saturating_sub(o).min(nd);
         if valid > 0 {
-            let start = w - 1 - x + min_d;
+            let start = w - 1 - x + o;
             let lc = l.census[x];
             let c = &mut c[..valid];
             for (c, &rc) in c.iter_mut().zip(&r_rev.census[start..][..valid]) {
@@ -1121,35 +1311,44 @@ const BAND_WARMUP: usize = 32;
 /// Winner-take-all of one pixel's aggregated costs.
 #[derive(Debug, Clone, Copy)]
 struct Selector {
-    min_d: usize,
     nd: usize,
     uniq: f32,
+    /// `0, 1, 2, ..`: lane indices for the masked reductions of [`Self::select`], as data so
+    /// that the compiler vectorises them (with constants it turned the search for the first
+    /// minimum into a scalar early-exit loop).
+    lanes: [i16; 256],
 }
+
+/// Bits of a right-pixel claim (`cost << CLAIM_BITS | disparity`) that hold the disparity:
+/// `min_disparity + num_disparities` < 2^13.
+const CLAIM_BITS: u32 = 13;
 
 impl Selector {
     fn new(c: &StereoConfig) -> Self {
         Self {
-            min_d: c.min_disparity as usize,
             nd: c.num_disparities as usize,
             uniq: 1.0 + c.uniqueness,
+            lanes: std::array::from_fn(|i| i as i16),
         }
     }
 
     /// Verdict, sub-pixel disparity (NaN unless valid) and confidence of left pixel `x` with
-    /// costs `t` (scratch: overwritten) whose minimum is `best_c`; `border` is the left pixel's
-    /// border flag, `br` the right row's. A unique
-    /// match claims its right pixel in `rkey` (`cost << 8 | index`, the cheapest claim wins).
-    #[inline]
+    /// costs `t` of disparities `min_d..min_d + nd`, whose minimum is
+    /// `best_c`; `border` is the left pixel's border flag, `br` the right row's. A unique
+    /// match claims its right pixel in `rkey` (`cost << CLAIM_BITS | disparity`, the cheapest
+    /// claim wins).
+    #[inline(always)]
     fn select(
         &self,
-        t: &mut [i16],
+        t: &[i16],
         best_c: i16,
         x: usize,
+        min_d: usize,
         border: bool,
         br: &[bool],
         rkey: &mut [i32],
     ) -> (Verdict, f32, f32) {
-        let (min_d, nd) = (self.min_d, self.nd);
+        let nd = self.nd;
         if border {
             return (Verdict::Border, f32::NAN, 0.0);
         }
@@ -1159,27 +1358,21 @@ impl Selector {
         if valid_nd < nd {
             return (Verdict::OutOfRange, f32::NAN, 0.0);
         }
-        let t = &mut t[..nd];
-        // The first index of the minimum: first the 8-lane block that holds it (one vector
-        // compare per block), then the lane.
-        let block = t
-            .chunks(8)
-            .position(|b| b.iter().fold(false, |a, &v| a | (v == best_c)))
-            .unwrap_or(0);
-        let best = 8 * block
-            + t[8 * block..]
-                .iter()
-                .position(|&v| v == best_c)
-                .unwrap_or(0);
-        // The sub-pixel neighbours, then the second best over disparities more than 1 px
-        // from the best: the neighbours are masked in place (`t` is scratch) so that the
-        // minimum is one fixed-length reduction.
+        let (t, lanes) = (&t[..nd], &self.lanes[..nd]);
+        // The first index of the minimum, then the second best over disparities more than
+        // 1 px from it: masked minima over all lanes (no data-dependent loop, no store).
+        let mut first = i16::MAX;
+        for (&v, &d) in t.iter().zip(lanes) {
+            first = first.min(if v == best_c { d } else { i16::MAX });
+        }
+        let best = (first as usize).min(nd - 1);
+        let (below, above) = (best as i16 - 1, best as i16 + 1);
+        let mut second = i16::MAX;
+        for (&v, &d) in t.iter().zip(lanes) {
+            second = second.min(if d < below || d > above { v } else { i16::MAX });
+        }
         let cm = if best > 0 { t[best - 1] } else { i16::MAX };
         let cp = t.get(best + 1).copied().unwrap_or(i16::MAX);
-        for v in &mut t[best.saturating_sub(1)..(best + 2).min(nd)] {
-            *v = i16::MAX;
-        }
-        let second = t.iter().copied().fold(i16::MAX, i16::min);
         let xr = x - min_d - best;
         if br[xr] {
             return (Verdict::Border, f32::NAN, 0.0);
@@ -1187,7 +1380,7 @@ impl Selector {
         if (second as f32) < best_c as f32 * self.uniq {
             return (Verdict::Ambiguous, f32::NAN, 0.0);
         }
-        let key = (i32::from(best_c) << 8) | best as i32;
+        let key = (i32::from(best_c) << CLAIM_BITS) | (min_d + best) as i32;
         rkey[xr] = rkey[xr].min(key);
         if best == 0 || best + 1 >= nd {
             return (Verdict::OutOfRange, f32::NAN, 0.0);
@@ -1208,13 +1401,14 @@ impl Selector {
     }
 }
 
-/// Right-pixel claims (`cost << 8 | index`) to disparity indices, `u16::MAX` where unclaimed.
+/// Right-pixel claims (`cost << CLAIM_BITS | disparity`) to disparities, `u16::MAX` where
+/// unclaimed.
 fn finish_claims(rkey: &[i32], rbest: &mut [u16]) {
     for (b, &key) in rbest.iter_mut().zip(rkey) {
         *b = if key == i32::MAX {
             u16::MAX
         } else {
-            (key & 0xFF) as u16
+            (key & ((1 << CLAIM_BITS) - 1)) as u16
         };
     }
 }
@@ -1229,6 +1423,8 @@ struct FiveContext<'a, T> {
     br: &'a [bool],
     p: &'a SweepParams,
     sel: Selector,
+    /// Each pixel's first disparity.
+    offsets: &'a [u16],
 }
 
 /// Row buffers of one band of the five-path matcher.
@@ -1252,6 +1448,13 @@ struct BandBuffers {
 }
 
 /// One band (output rows `y0..y1`) of the five-path matcher; the output slices hold those rows.
+///
+/// Row layout: pixel `x`'s run of `nd` values starts at `x * q + S + 1`, `q = nd + 1 + S`, with
+/// `S + 1` `PAD`s between runs (written once, never overwritten). With per-pixel bands a
+/// neighbour whose first disparity is `s` below this pixel's is read as its padded run moved
+/// by `s`: `S = nd + 1` pads on each side cover every shift that still overlaps (larger ones
+/// read all `PAD`, i.e. only its minimum + P2), so the shifted read is a slice, not a copy.
+/// Without per-pixel bands `S = 0` and the layout is that of one shared pad between runs.
 #[allow(clippy::too_many_arguments)]
 #[inline(never)]
 fn five_band<T: Code>(
@@ -1266,6 +1469,8 @@ fn five_band<T: Code>(
 ) {
     let p = ctx.p;
     let (w, nd) = (p.width, p.nd);
+    let sh = if p.band > 0 { nd + 1 } else { 0 };
+    let q = nd + 1 + sh;
     let dp = nd + 2;
     let BandBuffers {
         rows,
@@ -1281,12 +1486,11 @@ fn five_band<T: Code>(
     sum.resize(w * nd, 0);
     total.resize(nd, 0);
     rkey.resize(w, 0);
+    // Everything PAD: the path steps write only the values.
+    let row_len = w * q + sh + 1;
     for r in rows.iter_mut() {
-        r.resize(w * dp, 0);
-        for v in r.chunks_exact_mut(dp) {
-            v[0] = PAD;
-            v[dp - 1] = PAD;
-        }
+        r.clear();
+        r.resize(row_len, PAD);
     }
     for m in mins.iter_mut() {
         m.resize(w, 0);
@@ -1297,7 +1501,7 @@ fn five_band<T: Code>(
     init[dp - 1] = PAD;
     for t in horiz.iter_mut() {
         t.clear();
-        t.extend_from_slice(init);
+        t.resize(q + sh + 1, PAD);
     }
     let init = &init[..];
     let grey = ctx.grey;
@@ -1309,6 +1513,13 @@ fn five_band<T: Code>(
             p.p2
         }
     };
+    // The padded run of `buf` at `base` (its values start at `base + S + 1`) seen from a pixel
+    // whose first disparity is `o`, the run's being `o_src`.
+    let view = |base: usize, o: u16, o_src: u16| -> std::ops::Range<usize> {
+        let s = (o as isize - o_src as isize).clamp(-(sh as isize), sh as isize);
+        let start = (base + sh).wrapping_add_signed(s);
+        start..start + dp
+    };
     let start = if y0 == 0 {
         0
     } else {
@@ -1316,15 +1527,18 @@ fn five_band<T: Code>(
     };
     let [up_prev, up_cur, ul_prev, ul_cur, r_ur] = rows;
     let [m_up_prev, m_up_cur, m_ul_prev, m_ul_cur, m_ur] = mins;
+    let vals = |x: usize| x * q + sh + 1..x * q + sh + 1 + nd;
     for y in start..y1 {
         let first_row = y == start;
-        cost_row(ctx.cl.row(y, w), ctx.cr.row(y, w), ctx.cost, cost);
+        let offs = &ctx.offsets[y * w..][..w];
+        let offs_above = &ctx.offsets[y.saturating_sub(1) * w..][..w];
+        cost_row(ctx.cl.row(y, w), ctx.cr.row(y, w), offs, ctx.cost, cost);
         // Forward: left-to-right and the three paths from the row above, summed into `sum`.
         let [h0, h1] = horiz;
-        h0.copy_from_slice(init);
         let mut h_min = 0i16;
         for x in 0..w {
             let i = y * w + x;
+            let o = offs[x];
             let c = &cost[x * nd..][..nd];
             let s = &mut sum[x * nd..][..nd];
             let g = grey[i];
@@ -1333,47 +1547,57 @@ fn five_band<T: Code>(
             } else {
                 (&h1[..], &mut h0[..])
             };
-            let p2h = if x > 0 { p2_for(g, grey[i - 1]) } else { p.p2 };
-            h_min = path_step::<true, _>(c, hp, h_min, p.p1, p2h, hc, s);
-            let run = x * dp..(x + 1) * dp;
+            let hc = &mut hc[sh + 1..][..nd];
+            h_min = if x > 0 {
+                let hp = &hp[view(0, o, offs[x - 1])];
+                path_step::<true, _>(c, hp, h_min, p.p1, p2_for(g, grey[i - 1]), hc, s)
+            } else {
+                path_step::<true, _>(c, init, 0, p.p1, p.p2, hc, s)
+            };
             if first_row {
                 for (r, m) in [
                     (&mut *up_cur, &mut *m_up_cur),
                     (&mut *ul_cur, &mut *m_ul_cur),
                     (&mut *r_ur, &mut *m_ur),
                 ] {
-                    m[x] = path_step::<false, _>(c, init, 0, p.p1, p.p2, &mut r[run.clone()], s);
+                    m[x] = path_step::<false, _>(c, init, 0, p.p1, p.p2, &mut r[vals(x)], s);
                 }
                 continue;
             }
             let above = i - w;
             m_up_cur[x] = path_step::<false, _>(
                 c,
-                &up_prev[run.clone()],
+                &up_prev[view(x * q, o, offs_above[x])],
                 m_up_prev[x],
                 p.p1,
                 p2_for(g, grey[above]),
-                &mut up_cur[run.clone()],
+                &mut up_cur[vals(x)],
                 s,
             );
             let (src, src_min, p2) = if x > 0 {
                 (
-                    &ul_prev[run.start - dp..run.start],
+                    &ul_prev[view((x - 1) * q, o, offs_above[x - 1])],
                     m_ul_prev[x - 1],
                     p2_for(g, grey[above - 1]),
                 )
             } else {
                 (init, 0, p.p2)
             };
-            m_ul_cur[x] =
-                path_step::<false, _>(c, src, src_min, p.p1, p2, &mut ul_cur[run.clone()], s);
-            let (head, tail) = r_ur.split_at_mut((x + 1) * dp);
+            m_ul_cur[x] = path_step::<false, _>(c, src, src_min, p.p1, p2, &mut ul_cur[vals(x)], s);
+            // Run `x` is overwritten after `x - 1` read it; `x` reads the previous row's
+            // `x + 1`, which starts after run `x`'s values.
+            let (head, tail) = r_ur.split_at_mut(vals(x).end);
             let (src, src_min, p2) = if x + 1 < w {
-                (&tail[..dp], m_ur[x + 1], p2_for(g, grey[above + 1]))
+                let base = (x + 1) * q - vals(x).end;
+                (
+                    &tail[view(base, o, offs_above[x + 1])],
+                    m_ur[x + 1],
+                    p2_for(g, grey[above + 1]),
+                )
             } else {
                 (init, 0, p.p2)
             };
-            m_ur[x] = path_step::<false, _>(c, src, src_min, p.p1, p2, &mut head[x * dp..], s);
+            m_ur[x] = path_step::<false, _>(c, src, src_min, p.p1, p2, &mut head[vals(x)], s);
         }
         std::mem::swap(up_prev, up_cur);
         std::mem::swap(ul_prev, ul_cur);
@@ -1392,35 +1616,36 @@ fn five_band<T: Code>(
         let (bl, br) = (&ctx.bl[y * w..][..w], &ctx.br[y * w..][..w]);
         rkey.fill(i32::MAX);
         let [h0, h1] = horiz;
-        h0.copy_from_slice(init);
-        h1[0] = PAD;
-        h1[dp - 1] = PAD;
         let mut h_min = 0i16;
         for ix in 0..w {
             let x = w - 1 - ix;
             let i = y * w + x;
+            let o = offs[x];
             let (hp, hc) = if ix % 2 == 0 {
                 (&h0[..], &mut h1[..])
             } else {
                 (&h1[..], &mut h0[..])
             };
-            let p2 = if ix > 0 {
-                p2_for(grey[i], grey[i + 1])
+            let hc = &mut hc[sh + 1..][..nd];
+            let (hp, p2) = if ix > 0 {
+                (&hp[view(0, o, offs[x + 1])], p2_for(grey[i], grey[i + 1]))
             } else {
-                p.p2
+                (init, p.p2)
             };
             let best_c;
             (h_min, best_c) = step_total(
                 &cost[x * nd..][..nd],
                 hp,
-                h_min,
+                if ix > 0 { h_min } else { 0 },
                 p.p1,
                 p2,
                 hc,
                 &sum[x * nd..][..nd],
                 total,
             );
-            let (v, d, cf) = ctx.sel.select(total, best_c, x, bl[x], br, rkey);
+            let (v, d, cf) = ctx
+                .sel
+                .select(total, best_c, x, usize::from(o), bl[x], br, rkey);
             verdict[x] = v;
             disp[x] = d;
             conf[x] = cf;
@@ -1430,7 +1655,7 @@ fn five_band<T: Code>(
 }
 
 /// One step of a single path whose result is added to `sum` into `total`; returns the
-/// minima of `cur` and of `total`. Same recurrence and padding as [`path_step`].
+/// minima of `cur` and of `total`. Same recurrence, padding and `cur` as [`path_step`].
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn step_total(
@@ -1445,7 +1670,7 @@ fn step_total(
 ) -> (i16, i16) {
     let n = c.len();
     let (lo, mid, hi) = (&prev[..n], &prev[1..][..n], &prev[2..][..n]);
-    let cur = &mut cur[1..][..n];
+    let cur = &mut cur[..n];
     let (sum, total) = (&sum[..n], &mut total[..n]);
     let cap = prev_min + p2;
     let (mut m, mut mt) = (i16::MAX, i16::MAX);
@@ -1469,6 +1694,8 @@ struct SweepParams {
     p1: i16,
     p2: i16,
     p2_scale: f32,
+    /// [`StereoConfig::band`] when the offsets differ per pixel, else 0.
+    band: usize,
 }
 
 /// One step of `N` paths for a pixel: per path
@@ -1489,16 +1716,17 @@ fn step<const N: usize>(
     let mut m = [i16::MAX; N];
     for (j, cur) in cur.into_iter().enumerate() {
         m[j] = if j == 0 {
-            path_step::<true, _>(c, prev[j], prev_min[j], p1, p2[j], cur, sum)
+            path_step::<true, _>(c, prev[j], prev_min[j], p1, p2[j], &mut cur[1..], sum)
         } else {
-            path_step::<false, _>(c, prev[j], prev_min[j], p1, p2[j], cur, sum)
+            path_step::<false, _>(c, prev[j], prev_min[j], p1, p2[j], &mut cur[1..], sum)
         };
     }
     m
 }
 
 /// One path of [`step`]: `cur = C + min(prev, prev(d±1) + P1, min(prev) + P2) - min(prev)`
-/// written to `cur` and to `sum` (`FIRST`) or added to it; returns the minimum of `cur`. One
+/// written to `cur` (the values only: `prev` is padded, `cur` is not) and to `sum` (`FIRST`)
+/// or added to it; returns the minimum of `cur`. One
 /// simple loop over exact-length slices (the d - 1, d, d + 1 views of the padded row), which
 /// vectorises; a loop fused over the paths did not.
 #[inline(always)]
@@ -1516,7 +1744,7 @@ where
 {
     let n = c.len();
     let (lo, mid, hi) = (&prev[..n], &prev[1..][..n], &prev[2..][..n]);
-    let cur = &mut cur[1..][..n];
+    let cur = &mut cur[..n];
     let sum = &mut sum[..n];
     let cap = prev_min + p2;
     let mut m = i16::MAX;
@@ -1657,21 +1885,30 @@ fn sweep_n<const REV: bool, const N: usize>(
     }
 }
 
+/// `min` and `max` of two finite values as one `minps` / `maxps` each (`f32::min` also
+/// handles NaN, which costs a compare and a blend per lane).
+#[inline(always)]
+fn fmin(a: f32, b: f32) -> f32 {
+    if a < b { a } else { b }
+}
+
+#[inline(always)]
+fn fmax(a: f32, b: f32) -> f32 {
+    if a > b { a } else { b }
+}
+
 /// Replaces each finite value of `disp` (rows of `w`) by the median of the finite values in
 /// its 3 x 3 window (clipped at the image edges); NaN stays NaN. `buf` is scratch. Windows
-/// with nine finite values (most) take a min/max network over sorted columns; the others
-/// sort what they have.
+/// with nine finite values (most) take a min/max network over sorted columns, computed for
+/// runs of `MEDIAN_RUN` pixels at a time on vector lanes; the others (next to a hole or on
+/// the image edge) sort what they have.
 fn median3_filter(disp: &mut [f32], w: usize, buf: &mut Vec<f32>) {
+    const MEDIAN_RUN: usize = 64;
     let h = disp.len() / w;
     buf.clear();
     buf.extend_from_slice(disp);
     let src = &buf[..];
-    // Sorted (low, middle, high) of three values, all finite.
-    let sort3 = |a: f32, b: f32, c: f32| {
-        let (lo, hi) = (a.min(b), a.max(b));
-        (lo.min(c), lo.max(hi.min(c)), hi.max(c))
-    };
-    let med3 = |a: f32, b: f32, c: f32| a.min(b).max(a.max(b).min(c));
+    let med3 = |a: f32, b: f32, c: f32| fmax(fmin(a, b), fmin(fmax(a, b), c));
     disp.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
         let (y0, y1) = (y.saturating_sub(1), (y + 2).min(h));
         let slow = |x: usize| {
@@ -1686,12 +1923,19 @@ fn median3_filter(disp: &mut [f32], w: usize, buf: &mut Vec<f32>) {
                     }
                 }
             }
-            // `n >= 1` (the centre is finite); the lower median for even counts.
+            // `n >= 1` (the centre is finite); the lower median for even counts. Insertion
+            // sort: at most nine finite values.
             let win = &mut win[..n];
-            win.sort_unstable_by(f32::total_cmp);
+            for i in 1..n {
+                let mut j = i;
+                while j > 0 && win[j] < win[j - 1] {
+                    win.swap(j, j - 1);
+                    j -= 1;
+                }
+            }
             win[(n - 1) / 2]
         };
-        if y == 0 || y + 1 == h {
+        if y == 0 || y + 1 == h || w < 3 {
             for (x, out) in row.iter_mut().enumerate() {
                 if out.is_finite() {
                     *out = slow(x);
@@ -1704,24 +1948,42 @@ fn median3_filter(disp: &mut [f32], w: usize, buf: &mut Vec<f32>) {
             &src[y * w..][..w],
             &src[(y + 1) * w..][..w],
         );
-        let col = |x: usize| {
-            let ok = a[x].is_finite() && b[x].is_finite() && c[x].is_finite();
-            (ok, sort3(a[x], b[x], c[x]))
-        };
-        let (mut left, mut mid) = (col(0), col(1));
-        for x in 1..w - 1 {
-            let right = col(x + 1);
-            if row[x].is_finite() {
-                row[x] = if left.0 && mid.0 && right.0 {
-                    let lo = left.1.0.max(mid.1.0).max(right.1.0);
-                    let md = med3(left.1.1, mid.1.1, right.1.1);
-                    let hi = left.1.2.min(mid.1.2).min(right.1.2);
-                    med3(lo, md, hi)
-                } else {
-                    slow(x)
-                };
+        for x0 in (1..w - 1).step_by(MEDIAN_RUN) {
+            let n = MEDIAN_RUN.min(w - 1 - x0);
+            // Sorted columns x0 - 1 .. x0 + n + 1, and whether each holds a NaN.
+            let (mut lo, mut mid, mut hi) = (
+                [0f32; MEDIAN_RUN + 2],
+                [0f32; MEDIAN_RUN + 2],
+                [0f32; MEDIAN_RUN + 2],
+            );
+            let mut hole = [false; MEDIAN_RUN + 2];
+            let cols = x0 - 1..x0 + n + 1;
+            for ((((((&a, &b), &c), lo), mid), hi), hole) in a[cols.clone()]
+                .iter()
+                .zip(&b[cols.clone()])
+                .zip(&c[cols])
+                .zip(&mut lo)
+                .zip(&mut mid)
+                .zip(&mut hi)
+                .zip(&mut hole)
+            {
+                let (l, u) = (fmin(a, b), fmax(a, b));
+                (*lo, *mid, *hi) = (fmin(l, c), fmax(l, fmin(u, c)), fmax(u, c));
+                *hole = a.is_nan() | b.is_nan() | c.is_nan();
             }
-            (left, mid) = (mid, right);
+            let out = &mut row[x0..x0 + n];
+            for (j, o) in out.iter_mut().enumerate() {
+                let l = fmax(fmax(lo[j], lo[j + 1]), lo[j + 2]);
+                let m = med3(mid[j], mid[j + 1], mid[j + 2]);
+                let u = fmin(fmin(hi[j], hi[j + 1]), hi[j + 2]);
+                let v = med3(l, m, u);
+                *o = if o.is_finite() { v } else { f32::NAN };
+            }
+            for (j, o) in out.iter_mut().enumerate() {
+                if (hole[j] | hole[j + 1] | hole[j + 2]) && b[x0 + j].is_finite() {
+                    *o = slow(x0 + j);
+                }
+            }
         }
         for x in [0, w - 1] {
             if row[x].is_finite() {
