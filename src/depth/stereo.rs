@@ -767,22 +767,27 @@ impl StereoMatcher {
             return false;
         };
         let (cw, ch) = (coarse.left.width() as usize, coarse.left.height() as usize);
-        let (lo, hi) = (&coarse.lo, &coarse.hi);
-        // The band start of each reduced pixel, centred on its range, inside the whole range.
+        // The band start of each reduced pixel, centred on its range, inside the whole range
+        // (into `lo_prev`, free now), then spread over its 4 x 4 pixels.
         let (first, last) = (min_d, min_d + nd - k);
-        let band_start = |i: usize| -> u16 {
-            let (l, u) = if lo[i] == u16::MAX {
+        let Coarse {
+            lo, hi, lo_prev, ..
+        } = &mut **coarse;
+        for ((start, &l), &u) in lo_prev.iter_mut().zip(lo.iter()).zip(hi.iter()) {
+            let (l, u) = if l == u16::MAX {
                 (span.0, span.0 + span.1)
             } else {
-                (u32::from(lo[i]), u32::from(hi[i]))
+                (u32::from(l), u32::from(u))
             };
-            ((l + u + 1) / 2).saturating_sub(k / 2).clamp(first, last) as u16
-        };
+            *start = ((l + u + 1) / 2).saturating_sub(k / 2).clamp(first, last) as u16;
+        }
         for (y, row) in self.offsets.chunks_exact_mut(w).enumerate().take(h) {
-            let cy = (y / COARSE).min(ch - 1);
-            for (x, o) in row.iter_mut().enumerate() {
-                *o = band_start(cy * cw + (x / COARSE).min(cw - 1));
+            let starts = &lo_prev[(y / COARSE).min(ch - 1) * cw..][..cw];
+            let (body, tail) = row.split_at_mut(cw * COARSE);
+            for (o, &b) in body.chunks_exact_mut(COARSE).zip(starts) {
+                o.fill(b);
             }
+            tail.fill(starts[cw - 1]);
         }
         true
     }
@@ -1008,46 +1013,59 @@ impl StereoMatcher {
             .for_each(|(b, ((((disp, conf), rbest), verdict), buf))| {
                 let y0 = b * rows;
                 let y1 = (y0 + rows).min(h);
-                five_band(&ctx, y0, y1, buf, disp, conf, rbest, verdict);
+                if params.p2_scale > 0.0 {
+                    five_band::<T, true>(&ctx, y0, y1, buf, disp, conf, rbest, verdict);
+                } else {
+                    five_band::<T, false>(&ctx, y0, y1, buf, disp, conf, rbest, verdict);
+                }
             });
     }
 
     fn lr_check(&self, out: &mut StereoOutput, stats: &mut StereoStats) {
         let w = self.width;
         let max_diff = self.config.lr_max_diff;
+        // The verdict counts as three counting passes (vector compares): one counter bumped
+        // per pixel in the loop below was a store-to-load chain.
+        let count = |k: Verdict| self.verdict.iter().filter(|&&v| v == k).count();
+        stats.border += count(Verdict::Border);
+        stats.out_of_range += count(Verdict::OutOfRange);
+        stats.ambiguous += count(Verdict::Ambiguous);
+        if max_diff < 0.0 {
+            return;
+        }
         let disp = out.disparity.data_mut();
+        let mut failed = 0;
         for ((disp, verdict), rbest) in disp
             .chunks_exact_mut(w)
             .zip(self.verdict.chunks_exact(w))
             .zip(self.right_best.chunks_exact(w))
         {
             for (x, (d, &v)) in disp.iter_mut().zip(verdict).enumerate() {
-                match v {
-                    Verdict::Border => stats.border += 1,
-                    Verdict::OutOfRange => stats.out_of_range += 1,
-                    Verdict::Ambiguous => stats.ambiguous += 1,
-                    Verdict::Valid if max_diff >= 0.0 => {
-                        // Both integer neighbours of the sub-pixel disparity must disagree
-                        // with the right pixel's claimant; unclaimed right pixels pass. A
-                        // valid disparity is at least 0.5 (the best index is at least 1), so
-                        // the cast floors it (`floorf` is a library call on SSE2).
-                        let lo = *d as usize;
-                        let hi = lo + usize::from(*d > lo as f32);
-                        let agrees = |di: usize| {
-                            x < di || {
-                                let rb = rbest[x - di];
-                                rb == u16::MAX || (f32::from(rb) - di as f32).abs() <= max_diff
-                            }
-                        };
-                        if !(agrees(lo) || agrees(hi)) {
-                            *d = f32::NAN;
-                            stats.lr_inconsistent += 1;
-                        }
+                if v != Verdict::Valid {
+                    continue;
+                }
+                // Both integer neighbours of the sub-pixel disparity must disagree with the
+                // right pixel's claimant; unclaimed right pixels pass. A valid disparity is at
+                // least 0.5 (the best index is at least 1), so the cast floors it (`floorf` is
+                // a library call on SSE2).
+                // (`i32`: conversions between `f32` and 64-bit integers take several
+                // instructions on x86-64.)
+                let lo = *d as i32;
+                let hi = lo + i32::from(*d > lo as f32);
+                let agrees = |di: i32| {
+                    let xr = x as i32 - di;
+                    xr < 0 || {
+                        let rb = rbest[xr as usize];
+                        rb == u16::MAX || ((i32::from(rb) - di) as f32).abs() <= max_diff
                     }
-                    Verdict::Valid => {}
+                };
+                if !(agrees(lo) || agrees(hi)) {
+                    *d = f32::NAN;
+                    failed += 1;
                 }
             }
         }
+        stats.lr_inconsistent += failed;
     }
 }
 
@@ -1455,9 +1473,11 @@ struct BandBuffers {
 /// by `s`: `S = nd + 1` pads on each side cover every shift that still overlaps (larger ones
 /// read all `PAD`, i.e. only its minimum + P2), so the shifted read is a slice, not a copy.
 /// Without per-pixel bands `S = 0` and the layout is that of one shared pad between runs.
+/// `EDGE`: P2 shrinks across intensity edges (`p2_gradient_scale > 0`); a constant, so that
+/// the default's P2 is one register rather than a test per path step.
 #[allow(clippy::too_many_arguments)]
 #[inline(never)]
-fn five_band<T: Code>(
+fn five_band<T: Code, const EDGE: bool>(
     ctx: &FiveContext<'_, T>,
     y0: usize,
     y1: usize,
@@ -1506,7 +1526,7 @@ fn five_band<T: Code>(
     let init = &init[..];
     let grey = ctx.grey;
     let p2_for = |a: u8, b: u8| -> i16 {
-        if p.p2_scale > 0.0 {
+        if EDGE {
             let g = (a as f32 - b as f32).abs();
             ((p.p2 as f32 / (1.0 + g / p.p2_scale)) as i16).max(p.p1)
         } else {
@@ -1897,6 +1917,31 @@ fn fmax(a: f32, b: f32) -> f32 {
     if a > b { a } else { b }
 }
 
+/// Sorted `(low, middle, high)` of three values (no NaN).
+#[inline(always)]
+fn sort3(a: f32, b: f32, c: f32) -> (f32, f32, f32) {
+    let (l, u) = (fmin(a, b), fmax(a, b));
+    (fmin(l, c), fmax(l, fmin(u, c)), fmax(u, c))
+}
+
+/// Median of three values (no NaN).
+#[inline(always)]
+fn med3(a: f32, b: f32, c: f32) -> f32 {
+    fmax(fmin(a, b), fmin(fmax(a, b), c))
+}
+
+/// Median of nine values (no NaN) given as three triples: sort each, then the median of
+/// the largest low, the median middle and the smallest high.
+#[inline(always)]
+fn median9(win: &[[f32; 3]; 3]) -> f32 {
+    let [a, b, c] = win.map(|[p, q, r]| sort3(p, q, r));
+    med3(
+        fmax(fmax(a.0, b.0), c.0),
+        med3(a.1, b.1, c.1),
+        fmin(fmin(a.2, b.2), c.2),
+    )
+}
+
 /// Replaces each finite value of `disp` (rows of `w`) by the median of the finite values in
 /// its 3 x 3 window (clipped at the image edges); NaN stays NaN. `buf` is scratch. Windows
 /// with nine finite values (most) take a min/max network over sorted columns, computed for
@@ -1908,32 +1953,36 @@ fn median3_filter(disp: &mut [f32], w: usize, buf: &mut Vec<f32>) {
     buf.clear();
     buf.extend_from_slice(disp);
     let src = &buf[..];
-    let med3 = |a: f32, b: f32, c: f32| fmax(fmin(a, b), fmin(fmax(a, b), c));
     disp.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-        let (y0, y1) = (y.saturating_sub(1), (y + 2).min(h));
+        // A window with holes (or clipped by the image edge): the median network over the
+        // nine values with the missing ones alternately -inf and +inf, the first -inf. With
+        // `m` missing, ceil(m / 2) sit below every finite value and floor(m / 2) above, so the
+        // fifth of nine is the lower median of the finite ones, with no sort (whose
+        // data-dependent branches made this path cost as much as all the others).
         let slow = |x: usize| {
-            let (x0, x1) = (x.saturating_sub(1), (x + 2).min(w));
-            let mut win = [0f32; 9];
-            let mut n = 0;
-            for yy in y0..y1 {
-                for &v in &src[yy * w + x0..yy * w + x1] {
-                    if v.is_finite() {
-                        win[n] = v;
-                        n += 1;
-                    }
+            let mut win = [[0f32; 3]; 3];
+            let mut below = true;
+            for (dy, col) in win.iter_mut().enumerate() {
+                for (dx, v) in col.iter_mut().enumerate() {
+                    let (yy, xx) = ((y + dy).wrapping_sub(1), (x + dx).wrapping_sub(1));
+                    let d = if yy < h && xx < w {
+                        src[yy * w + xx]
+                    } else {
+                        f32::NAN
+                    };
+                    *v = if d.is_finite() {
+                        d
+                    } else {
+                        below = !below;
+                        if below {
+                            f32::INFINITY
+                        } else {
+                            f32::NEG_INFINITY
+                        }
+                    };
                 }
             }
-            // `n >= 1` (the centre is finite); the lower median for even counts. Insertion
-            // sort: at most nine finite values.
-            let win = &mut win[..n];
-            for i in 1..n {
-                let mut j = i;
-                while j > 0 && win[j] < win[j - 1] {
-                    win.swap(j, j - 1);
-                    j -= 1;
-                }
-            }
-            win[(n - 1) / 2]
+            median9(&win)
         };
         if y == 0 || y + 1 == h || w < 3 {
             for (x, out) in row.iter_mut().enumerate() {
@@ -1967,8 +2016,7 @@ fn median3_filter(disp: &mut [f32], w: usize, buf: &mut Vec<f32>) {
                 .zip(&mut hi)
                 .zip(&mut hole)
             {
-                let (l, u) = (fmin(a, b), fmax(a, b));
-                (*lo, *mid, *hi) = (fmin(l, c), fmax(l, fmin(u, c)), fmax(u, c));
+                (*lo, *mid, *hi) = sort3(a, b, c);
                 *hole = a.is_nan() | b.is_nan() | c.is_nan();
             }
             let out = &mut row[x0..x0 + n];
@@ -1994,7 +2042,10 @@ fn median3_filter(disp: &mut [f32], w: usize, buf: &mut Vec<f32>) {
 }
 
 /// Removes connected regions (4-neighbours within `range` disparity) of at most `max_size`
-/// pixels; returns how many pixels were removed.
+/// pixels; returns how many pixels were removed. One raster pass splits the rows into runs
+/// (horizontal neighbours within `range`) and joins the runs that a vertical pair within
+/// `range` connects (union-find over runs: `parent`, with each run's size in `size`); a
+/// second pass clears the pixels of small regions. `labels` holds each pixel's run.
 fn speckle_filter(
     disp: &mut [f32],
     w: usize,
@@ -2002,50 +2053,71 @@ fn speckle_filter(
     max_size: usize,
     range: f32,
     labels: &mut [u32],
-    region: &mut Vec<u32>,
-    queue: &mut Vec<u32>,
+    parent: &mut Vec<u32>,
+    size: &mut Vec<u32>,
 ) -> usize {
-    labels.fill(0);
-    let mut removed = 0;
-    let mut label = 0u32;
-    for start in 0..w * h {
-        if labels[start] != 0 || !disp[start].is_finite() {
-            continue;
+    const NONE: u32 = u32::MAX;
+    fn find(parent: &mut [u32], mut r: u32) -> u32 {
+        while parent[r as usize] != r {
+            // Path halving.
+            let g = parent[parent[r as usize] as usize];
+            parent[r as usize] = g;
+            r = g;
         }
-        label += 1;
-        region.clear();
-        queue.clear();
-        labels[start] = label;
-        queue.push(start as u32);
-        while let Some(i) = queue.pop() {
-            let i = i as usize;
-            region.push(i as u32);
-            let (x, y) = (i % w, i / w);
-            let d = disp[i];
-            let mut visit = |j: usize, queue: &mut Vec<u32>| {
-                if labels[j] == 0 && disp[j].is_finite() && (disp[j] - d).abs() <= range {
-                    labels[j] = label;
-                    queue.push(j as u32);
-                }
-            };
-            if x > 0 {
-                visit(i - 1, queue);
+        r
+    }
+    parent.clear();
+    size.clear();
+    for y in 0..h {
+        let row = &disp[y * w..][..w];
+        let mut cur = NONE;
+        // The last pair of runs joined in this row: a vertical link usually repeats it.
+        let mut joined = (NONE, NONE);
+        for x in 0..w {
+            let i = y * w + x;
+            let d = row[x];
+            if !d.is_finite() {
+                labels[i] = NONE;
+                cur = NONE;
+                continue;
             }
-            if x + 1 < w {
-                visit(i + 1, queue);
+            if cur == NONE || (d - row[x - 1]).abs() > range {
+                cur = parent.len() as u32;
+                parent.push(cur);
+                size.push(0);
             }
+            labels[i] = cur;
+            size[cur as usize] += 1;
             if y > 0 {
-                visit(i - w, queue);
-            }
-            if y + 1 < h {
-                visit(i + w, queue);
+                let up = labels[i - w];
+                if up != NONE && (up, cur) != joined && (d - disp[i - w]).abs() <= range {
+                    joined = (up, cur);
+                    let (a, b) = (find(parent, up), find(parent, cur));
+                    if a != b {
+                        let (lo, hi) = (a.min(b), a.max(b));
+                        parent[hi as usize] = lo;
+                    }
+                }
             }
         }
-        if region.len() <= max_size {
-            for &j in region.iter() {
-                disp[j as usize] = f32::NAN;
-            }
-            removed += region.len();
+    }
+    // Region sizes at the roots (a run's root is never after it), then each run's verdict
+    // into `size` (1 = remove), last run first so that a root is rewritten after its runs.
+    for r in 0..parent.len() {
+        let root = find(parent, r as u32);
+        parent[r] = root;
+        if root as usize != r {
+            size[root as usize] += size[r];
+        }
+    }
+    for r in (0..parent.len()).rev() {
+        size[r] = u32::from(size[parent[r] as usize] as usize <= max_size);
+    }
+    let mut removed = 0;
+    for (d, &l) in disp.iter_mut().zip(labels.iter()) {
+        if l != NONE && size[l as usize] == 1 {
+            *d = f32::NAN;
+            removed += 1;
         }
     }
     removed
