@@ -1002,6 +1002,15 @@ impl StereoMatcher {
             sel,
             offsets: &self.offsets,
         };
+        // P2 and, with per-pixel bands, their width as constants.
+        let band_fn = match (params.p2_scale > 0.0, params.band) {
+            (true, _) => five_band::<T, true, 0>,
+            (false, 8) => five_band::<T, false, 8>,
+            (false, 16) => five_band::<T, false, 16>,
+            (false, 24) => five_band::<T, false, 24>,
+            (false, 32) => five_band::<T, false, 32>,
+            (false, _) => five_band::<T, false, 0>,
+        };
         out.disparity
             .data_mut()
             .par_chunks_mut(rows * w)
@@ -1013,11 +1022,7 @@ impl StereoMatcher {
             .for_each(|(b, ((((disp, conf), rbest), verdict), buf))| {
                 let y0 = b * rows;
                 let y1 = (y0 + rows).min(h);
-                if params.p2_scale > 0.0 {
-                    five_band::<T, true>(&ctx, y0, y1, buf, disp, conf, rbest, verdict);
-                } else {
-                    five_band::<T, false>(&ctx, y0, y1, buf, disp, conf, rbest, verdict);
-                }
+                band_fn(&ctx, y0, y1, buf, disp, conf, rbest, verdict);
             });
     }
 
@@ -1474,10 +1479,12 @@ struct BandBuffers {
 /// read all `PAD`, i.e. only its minimum + P2), so the shifted read is a slice, not a copy.
 /// Without per-pixel bands `S = 0` and the layout is that of one shared pad between runs.
 /// `EDGE`: P2 shrinks across intensity edges (`p2_gradient_scale > 0`); a constant, so that
-/// the default's P2 is one register rather than a test per path step.
+/// the default's P2 is one register rather than a test per path step. `N` > 0: `nd` as a
+/// constant (the per-pixel bands), so that each path step is straight-line vector code with
+/// no loop (the loops over a run-time `nd` of 16 cost about as much as their body).
 #[allow(clippy::too_many_arguments)]
 #[inline(never)]
-fn five_band<T: Code, const EDGE: bool>(
+fn five_band<T: Code, const EDGE: bool, const N: usize>(
     ctx: &FiveContext<'_, T>,
     y0: usize,
     y1: usize,
@@ -1488,7 +1495,8 @@ fn five_band<T: Code, const EDGE: bool>(
     verdict: &mut [Verdict],
 ) {
     let p = ctx.p;
-    let (w, nd) = (p.width, p.nd);
+    let w = p.width;
+    let nd = if N > 0 { N } else { p.nd };
     let sh = if p.band > 0 { nd + 1 } else { 0 };
     let q = nd + 1 + sh;
     let dp = nd + 2;
@@ -1570,9 +1578,9 @@ fn five_band<T: Code, const EDGE: bool>(
             let hc = &mut hc[sh + 1..][..nd];
             h_min = if x > 0 {
                 let hp = &hp[view(0, o, offs[x - 1])];
-                path_step::<true, _>(c, hp, h_min, p.p1, p2_for(g, grey[i - 1]), hc, s)
+                path_step::<true, _, N>(c, hp, h_min, p.p1, p2_for(g, grey[i - 1]), hc, s)
             } else {
-                path_step::<true, _>(c, init, 0, p.p1, p.p2, hc, s)
+                path_step::<true, _, N>(c, init, 0, p.p1, p.p2, hc, s)
             };
             if first_row {
                 for (r, m) in [
@@ -1580,12 +1588,12 @@ fn five_band<T: Code, const EDGE: bool>(
                     (&mut *ul_cur, &mut *m_ul_cur),
                     (&mut *r_ur, &mut *m_ur),
                 ] {
-                    m[x] = path_step::<false, _>(c, init, 0, p.p1, p.p2, &mut r[vals(x)], s);
+                    m[x] = path_step::<false, _, N>(c, init, 0, p.p1, p.p2, &mut r[vals(x)], s);
                 }
                 continue;
             }
             let above = i - w;
-            m_up_cur[x] = path_step::<false, _>(
+            m_up_cur[x] = path_step::<false, _, N>(
                 c,
                 &up_prev[view(x * q, o, offs_above[x])],
                 m_up_prev[x],
@@ -1603,7 +1611,8 @@ fn five_band<T: Code, const EDGE: bool>(
             } else {
                 (init, 0, p.p2)
             };
-            m_ul_cur[x] = path_step::<false, _>(c, src, src_min, p.p1, p2, &mut ul_cur[vals(x)], s);
+            m_ul_cur[x] =
+                path_step::<false, _, N>(c, src, src_min, p.p1, p2, &mut ul_cur[vals(x)], s);
             // Run `x` is overwritten after `x - 1` read it; `x` reads the previous row's
             // `x + 1`, which starts after run `x`'s values.
             let (head, tail) = r_ur.split_at_mut(vals(x).end);
@@ -1617,7 +1626,7 @@ fn five_band<T: Code, const EDGE: bool>(
             } else {
                 (init, 0, p.p2)
             };
-            m_ur[x] = path_step::<false, _>(c, src, src_min, p.p1, p2, &mut head[vals(x)], s);
+            m_ur[x] = path_step::<false, _, N>(c, src, src_min, p.p1, p2, &mut head[vals(x)], s);
         }
         std::mem::swap(up_prev, up_cur);
         std::mem::swap(ul_prev, ul_cur);
@@ -1653,7 +1662,7 @@ fn five_band<T: Code, const EDGE: bool>(
                 (init, p.p2)
             };
             let best_c;
-            (h_min, best_c) = step_total(
+            (h_min, best_c) = step_total::<N>(
                 &cost[x * nd..][..nd],
                 hp,
                 if ix > 0 { h_min } else { 0 },
@@ -1678,7 +1687,7 @@ fn five_band<T: Code, const EDGE: bool>(
 /// minima of `cur` and of `total`. Same recurrence, padding and `cur` as [`path_step`].
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
-fn step_total(
+fn step_total<const N: usize>(
     c: &[i16],
     prev: &[i16],
     prev_min: i16,
@@ -1688,7 +1697,9 @@ fn step_total(
     sum: &[i16],
     total: &mut [i16],
 ) -> (i16, i16) {
-    let n = c.len();
+    // `N` > 0: the length as a constant (the loop becomes straight-line vector code).
+    let n = if N > 0 { N } else { c.len() };
+    let c = &c[..n];
     let (lo, mid, hi) = (&prev[..n], &prev[1..][..n], &prev[2..][..n]);
     let cur = &mut cur[..n];
     let (sum, total) = (&sum[..n], &mut total[..n]);
@@ -1736,9 +1747,9 @@ fn step<const N: usize>(
     let mut m = [i16::MAX; N];
     for (j, cur) in cur.into_iter().enumerate() {
         m[j] = if j == 0 {
-            path_step::<true, _>(c, prev[j], prev_min[j], p1, p2[j], &mut cur[1..], sum)
+            path_step::<true, _, 0>(c, prev[j], prev_min[j], p1, p2[j], &mut cur[1..], sum)
         } else {
-            path_step::<false, _>(c, prev[j], prev_min[j], p1, p2[j], &mut cur[1..], sum)
+            path_step::<false, _, 0>(c, prev[j], prev_min[j], p1, p2[j], &mut cur[1..], sum)
         };
     }
     m
@@ -1750,7 +1761,7 @@ fn step<const N: usize>(
 /// simple loop over exact-length slices (the d - 1, d, d + 1 views of the padded row), which
 /// vectorises; a loop fused over the paths did not.
 #[inline(always)]
-fn path_step<const FIRST: bool, K: Copy>(
+fn path_step<const FIRST: bool, K: Copy, const N: usize>(
     c: &[K],
     prev: &[i16],
     prev_min: i16,
@@ -1762,7 +1773,9 @@ fn path_step<const FIRST: bool, K: Copy>(
 where
     i16: From<K>,
 {
-    let n = c.len();
+    // `N` > 0: the length as a constant (the loop becomes straight-line vector code).
+    let n = if N > 0 { N } else { c.len() };
+    let c = &c[..n];
     let (lo, mid, hi) = (&prev[..n], &prev[1..][..n], &prev[2..][..n]);
     let cur = &mut cur[..n];
     let sum = &mut sum[..n];
