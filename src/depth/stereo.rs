@@ -1002,8 +1002,8 @@ impl StereoMatcher {
             sel,
             offsets: &self.offsets,
         };
-        // P2 and, with per-pixel bands, their width as constants.
-        let band_fn = match (params.p2_scale > 0.0, params.band) {
+        // P2 and the run length as constants where they can be.
+        let band_fn = match (params.p2_scale > 0.0, params.nd) {
             (true, _) => five_band::<T, true, 0>,
             (false, 8) => five_band::<T, false, 8>,
             (false, 16) => five_band::<T, false, 16>,
@@ -1221,15 +1221,15 @@ fn matching_cost<T: Code>(
     cost.par_chunks_mut(w * p.nd)
         .enumerate()
         .for_each(|(y, row)| {
-            cost_row::<T, u8>(cl.row(y, w), cr.row(y, w), &offsets[y * w..][..w], p, row);
+            cost_row::<T, u8, 0>(cl.row(y, w), cr.row(y, w), &offsets[y * w..][..w], p, row);
         });
 }
 
 /// [`matching_cost`] of one row: `l` is the left row, `r_rev` the right row stored right to
 /// left, so that disparities `o, o + 1, ..` of left pixel `x` (`o = offsets[x]`) read
 /// `r_rev` forwards from `w - 1 - x + o` (contiguous: the popcounts and differences
-/// vectorise).
-fn cost_row<T: Code, K: Copy + From<u8> + std::ops::Add<Output = K>>(
+/// vectorise). `N` > 0 is `p.nd` as a constant.
+fn cost_row<T: Code, K: Copy + From<u8> + std::ops::Add<Output = K>, const N: usize>(
     l: Codes<'_, T>,
     r_rev: Codes<'_, T>,
     offsets: &[u16],
@@ -1239,17 +1239,22 @@ fn cost_row<T: Code, K: Copy + From<u8> + std::ops::Add<Output = K>>(
     // The weight as a constant, so that the multiply is adds on `u8` lanes (SSE2 has no
     // byte multiply).
     match p.weight {
-        0 => cost_row_w::<0, T, K>(l, r_rev, offsets, p, row),
-        1 => cost_row_w::<1, T, K>(l, r_rev, offsets, p, row),
-        2 => cost_row_w::<2, T, K>(l, r_rev, offsets, p, row),
-        _ => cost_row_w::<3, T, K>(l, r_rev, offsets, p, row),
+        0 => cost_row_w::<0, T, K, N>(l, r_rev, offsets, p, row),
+        1 => cost_row_w::<1, T, K, N>(l, r_rev, offsets, p, row),
+        2 => cost_row_w::<2, T, K, N>(l, r_rev, offsets, p, row),
+        _ => cost_row_w::<3, T, K, N>(l, r_rev, offsets, p, row),
     }
 }
 
 /// [`cost_row`] with gradient weight `W`: the Hamming distances, then the gradient term in a
 /// second loop (one loop mixing `u32` popcounts and `u8` differences vectorised poorly).
 #[inline(always)]
-fn cost_row_w<const W: u8, T: Code, K: Copy + From<u8> + std::ops::Add<Output = K>>(
+fn cost_row_w<
+    const W: u8,
+    T: Code,
+    K: Copy + From<u8> + std::ops::Add<Output = K>,
+    const N: usize,
+>(
     l: Codes<'_, T>,
     r_rev: Codes<'_, T>,
     offsets: &[u16],
@@ -1257,10 +1262,32 @@ fn cost_row_w<const W: u8, T: Code, K: Copy + From<u8> + std::ops::Add<Output = 
     row: &mut [K],
 ) {
     let w = l.census.len();
-    let nd = p.nd;
+    let nd = if N > 0 { N } else { p.nd };
     for ((x, c), &o) in row.chunks_exact_mut(nd).enumerate().zip(offsets) {
         let o = usize::from(o);
         let valid = (x + 1).saturating_sub(o).min(nd);
+        if N > 0 && valid == N {
+            // The whole run as straight-line vector code: the distances and the gradient
+            // term into arrays of their own, then one sum (summed in place on `K`, or with
+            // `abs_diff`, part of it ran scalar).
+            let start = w - 1 - x + o;
+            let (lc, lg) = (l.census[x], l.grad[x]);
+            let (rc, rg) = (&r_rev.census[start..][..N], &r_rev.grad[start..][..N]);
+            let mut hd = [0u8; N];
+            for (h, &r) in hd.iter_mut().zip(rc) {
+                *h = lc.hamming(r);
+            }
+            let mut gd = [0u8; N];
+            if W > 0 {
+                for (g, &r) in gd.iter_mut().zip(rg) {
+                    *g = W * (lg.max(r) - lg.min(r)).min(16);
+                }
+            }
+            for ((c, &h), &g) in c[..N].iter_mut().zip(&hd).zip(&gd) {
+                *c = K::from(h) + K::from(g);
+            }
+            continue;
+        }
         if valid > 0 {
             let start = w - 1 - x + o;
             let lc = l.census[x];
@@ -1560,7 +1587,7 @@ fn five_band<T: Code, const EDGE: bool, const N: usize>(
         let first_row = y == start;
         let offs = &ctx.offsets[y * w..][..w];
         let offs_above = &ctx.offsets[y.saturating_sub(1) * w..][..w];
-        cost_row(ctx.cl.row(y, w), ctx.cr.row(y, w), offs, ctx.cost, cost);
+        cost_row::<T, i16, N>(ctx.cl.row(y, w), ctx.cr.row(y, w), offs, ctx.cost, cost);
         // Forward: left-to-right and the three paths from the row above, summed into `sum`.
         let [h0, h1] = horiz;
         let mut h_min = 0i16;
