@@ -1307,18 +1307,26 @@ fn cost_row_w<
 }
 
 /// Horizontal Sobel response / 4 + 128 of a grey image (edges replicated), as `u8`; with
-/// `reverse` each row is stored right to left.
+/// `reverse` each row is stored right to left. The interior of each row is one loop over
+/// shifted slices (no clamped indices), so that it runs on `i16` lanes.
 fn sobel_x(src: &[u8], w: usize, h: usize, reverse: bool, dst: &mut Vec<u8>) {
     dst.resize(w * h, 0);
+    let level = |g: i16| (g / 4 + 128).clamp(0, 255) as u8;
     dst.par_chunks_mut(w).enumerate().for_each(|(y, out)| {
         let row = |yy: usize| &src[yy * w..][..w];
         let (a, b, c) = (row(y.saturating_sub(1)), row(y), row((y + 1).min(h - 1)));
         let diff = |r: &[u8], x: usize| {
-            i32::from(r[(x + 1).min(w - 1)]) - i32::from(r[x.saturating_sub(1)])
+            i16::from(r[(x + 1).min(w - 1)]) - i16::from(r[x.saturating_sub(1)])
         };
-        for (x, o) in out.iter_mut().enumerate() {
-            let g = diff(a, x) + 2 * diff(b, x) + diff(c, x);
-            *o = (g / 4 + 128).clamp(0, 255) as u8;
+        for x in [0, w - 1] {
+            out[x] = level(diff(a, x) + 2 * diff(b, x) + diff(c, x));
+        }
+        if w > 2 {
+            let n = w - 2;
+            let d = |r: &[u8], x: usize| i16::from(r[x + 2]) - i16::from(r[x]);
+            for (x, o) in out[1..][..n].iter_mut().enumerate() {
+                *o = level(d(a, x) + 2 * d(b, x) + d(c, x));
+            }
         }
         if reverse {
             out.reverse();
