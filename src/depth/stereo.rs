@@ -7,6 +7,14 @@
 //! (cost-margin) test, a left-right check against each right pixel's cheapest claimant, a
 //! speckle filter, a 3x3 median and finally `depth = fx * baseline / disparity`.
 //!
+//! Coarse to fine ([`StereoConfig::auto_range`], [`StereoConfig::band`]): a 4x-reduced pair
+//! is matched over the whole range first, and each full-resolution pixel then searches only
+//! a band of 8 disparities centred on what the reduced matches around it found (tSGM's
+//! per-pixel range), so the aggregation works on one 8-lane vector per pixel and path
+//! instead of the frame's span (about 32 disparities on Hamlyn). Neighbours whose bands differ are read shifted (the row
+//! buffers keep a band's width of padding between pixels, so the shifted read is a slice);
+//! disparities outside a neighbour's band cost its minimum + P2.
+//!
 //! Layout and speed: costs are `(x, d)` with the disparity innermost so that every path step
 //! is a contiguous run of `num_disparities` lanes the compiler vectorises; the right view's
 //! codes are stored right to left per row so that one left pixel's costs read them forwards.
@@ -138,18 +146,22 @@ pub struct StereoConfig {
     /// median of the valid pixels around it; invalid pixels stay invalid): Hirschmüller's SGM
     /// post-filter, it removes the pixel-scale noise of the census costs. Default true.
     pub median: bool,
-    /// With five paths, first match a 4x-reduced pair over the whole range, then search only the
-    /// disparities its valid matches span (1st to 99th percentile, widened by
-    /// `AUTO_RANGE_MARGIN` px, rounded up to 8 disparities): on Hamlyn 64 become about 32,
-    /// and the matcher about twice as fast. Falls back to the whole range when the reduced
-    /// pair gives too few matches. Default true.
+    /// With five paths, first match a 4x-reduced pair over the whole range, then search only
+    /// what its valid matches found: with `band` > 0 a band of disparities per pixel, else
+    /// the span of the whole frame's (1st to 99th percentile, widened by `AUTO_RANGE_MARGIN`
+    /// px, rounded up to 8 disparities: on Hamlyn 64 become about 32). Falls back to the
+    /// whole range when the reduced pair gives too few matches. Default true.
     pub auto_range: bool,
     /// With `auto_range`, search each pixel over its own band of this many disparities rather
-    /// than one span for the whole frame: the band is centred on the disparities the reduced
-    /// pair's valid matches take around that pixel (tSGM's coarse-to-fine range). 0 = one span
-    /// per frame; otherwise 8, 16, 24 or 32 (fewer than `num_disparities`). Pixels whose
-    /// neighbourhood has no reduced match take the band of the nearest ones that have.
-    /// Default 16.
+    /// than one span for the whole frame: the band is centred on the range of the reduced
+    /// pair's valid matches in the 3 x 3 reduced pixels around it (tSGM's coarse-to-fine
+    /// range). 0 = one span per frame; otherwise 8, 16, 24 or 32 (fewer than
+    /// `num_disparities`, else the span is used). Reduced pixels with no valid match around
+    /// them take the range of the nearest ones that have. A best match on a band's edge is
+    /// rejected (out of range), so a band the reduced match got wrong loses pixels rather
+    /// than giving wrong depth. Default 8: on Hamlyn (frames 0-540 step 60) abs_rel 0.0275 at
+    /// 98.6 % coverage in 0.25-0.27x the time of OpenCV's 8-path SGBM, against 0.0275 at
+    /// 98.9 % in 0.26-0.27x with 16 and 0.0274 at 98.6 % in 0.43x with one span per frame.
     pub band: u32,
     /// Mask the black border of rectified frames (both views) so that no depth comes from it.
     /// Default true.
@@ -177,7 +189,7 @@ impl Default for StereoConfig {
             speckle_range: 1.0,
             median: true,
             auto_range: true,
-            band: 16,
+            band: 8,
             mask_border: true,
             border: BlackBorderParams::default(),
         }
@@ -673,6 +685,9 @@ impl StereoMatcher {
                 coarse.hist[((d * COARSE as f32).round() as usize).min(top)] += 1;
                 n += 1;
             }
+        }
+        if n == 0 {
+            return None;
         }
         let percentile = |q: u32| {
             let mut acc = 0;
@@ -2304,11 +2319,12 @@ mod tests {
     #[test]
     fn lr_check_invalidates_the_occluded_band() {
         let (left, right) = occlusion_pair();
-        let band_valid = |lr_max_diff: f32| {
+        let band_valid = |lr_max_diff: f32, band: u32| {
             let mut m = StereoMatcher::new(StereoConfig {
                 lr_max_diff,
                 uniqueness: 0.0,
                 speckle_max_size: 0,
+                band,
                 ..small_config()
             })
             .expect("config");
@@ -2335,18 +2351,24 @@ mod tests {
                 stats,
             )
         };
-        let (without, _, _) = band_valid(-1.0);
-        let (with, bg, stats) = band_valid(1.0);
-        assert!(
-            without > 0.9,
-            "without the check the band is matched somewhere: {without}"
-        );
-        assert!(
-            with < 0.2,
-            "the check leaves {with} of the occluded band ({stats:?})"
-        );
-        assert!(bg > 0.9, "background kept: {bg}");
-        assert!(stats.lr_inconsistent > 0);
+        for band in [0, 8, 16] {
+            let (without, _, _) = band_valid(-1.0, band);
+            let (with, bg, stats) = band_valid(1.0, band);
+            // With 8-disparity bands most of the occluded pixels have their best match on
+            // their band's edge (the reduced window around them holds both depths), so they
+            // are out of range before the check sees them.
+            let least = if band == 8 { 0.7 } else { 0.9 };
+            assert!(
+                without > least,
+                "band {band}: without the check the band is matched somewhere: {without}"
+            );
+            assert!(
+                with < 0.2,
+                "band {band}: the check leaves {with} of the occluded band ({stats:?})"
+            );
+            assert!(bg > 0.9, "band {band}: background kept: {bg}");
+            assert!(stats.lr_inconsistent > 0, "band {band}: {stats:?}");
+        }
     }
 
     /// A textured plane shifted by `shift` pixels (no occlusion): every pixel whose whole
@@ -2444,6 +2466,142 @@ mod tests {
         assert!(n * 10 > (h - 8) * (w - 67) * 9, "{n} ({stats:?})");
         assert!(same * 100 >= n * 99, "{same} of {n} ({stats:?})");
         assert!(right * 100 >= n * 99, "{right} of {n} ({stats:?})");
+    }
+
+    /// A plane whose disparity runs from `d0` at the left to `d1` at the right edge (the
+    /// right pixel `xr` sees the left point at `x = (xr + d0) / (1 - (d1 - d0) / w)`).
+    fn slanted_pair(w: usize, h: usize, d0: f32, d1: f32, seed: u64) -> (Image<u8>, Image<u8>) {
+        let tex = Texture::new(2 * w, h, seed);
+        let slope = (d1 - d0) / w as f32;
+        let mk = |f: &dyn Fn(usize, usize) -> u8| {
+            let data = (0..w * h).map(|i| f(i % w, i / w)).collect();
+            Image::from_vec(w as u32, h as u32, data).expect("size")
+        };
+        (
+            mk(&|x, y| tex.at(x as f32, y as f32)),
+            mk(&|xr, y| tex.at((xr as f32 + d0) / (1.0 - slope), y as f32)),
+        )
+    }
+
+    /// Disparities of `config` on a pair, and the matcher (for its offsets).
+    fn match_pair(
+        config: StereoConfig,
+        left: &Image<u8>,
+        right: &Image<u8>,
+    ) -> (Image<f32>, StereoMatcher, StereoStats) {
+        let mut m = StereoMatcher::new(config).expect("config");
+        let mut out = StereoOutput::default();
+        let stats = m
+            .compute_grey(left, right, 500.0, 0.005, &mut out)
+            .expect("match");
+        (out.disparity, m, stats)
+    }
+
+    #[test]
+    fn narrow_bands_match_like_the_whole_range() {
+        // Disparity 12 -> 44 px across 320 columns: the bands' starts change from block to
+        // block, so every path reads neighbours whose band is shifted against its own.
+        let (w, h) = (320, 160);
+        let (left, right) = slanted_pair(w, h, 12.0, 44.0, 21);
+        let whole = StereoConfig {
+            num_disparities: 64,
+            auto_range: false,
+            ..Default::default()
+        };
+        let (full, _, _) = match_pair(whole.clone(), &left, &right);
+        for band in [8, 16, 32] {
+            let (narrow, m, stats) = match_pair(
+                StereoConfig {
+                    auto_range: true,
+                    band,
+                    ..whole.clone()
+                },
+                &left,
+                &right,
+            );
+            // The bands differ per pixel and contain the true disparity.
+            let offs = &m.offsets;
+            assert!(
+                offs.iter().any(|&o| o != offs[0]),
+                "band {band}: one offset"
+            );
+            let (mut n, mut same, mut inside) = (0, 0, 0);
+            for y in 4..h - 4 {
+                for x in 70..w - 4 {
+                    let truth = 12.0 + 32.0 * x as f32 / w as f32;
+                    let o = f32::from(offs[y * w + x]);
+                    inside += usize::from(o < truth && truth < o + band as f32 - 1.0);
+                    let (a, b) = (full.get(x as u32, y as u32), narrow.get(x as u32, y as u32));
+                    if a.is_finite() {
+                        n += 1;
+                        same += usize::from((a - b).abs() < 0.05);
+                    }
+                }
+            }
+            let total = (h - 8) * (w - 74);
+            assert!(
+                inside * 100 >= total * 99,
+                "band {band}: {inside} of {total} inside"
+            );
+            assert!(
+                n * 10 > total * 9,
+                "band {band}: {n} of {total} ({stats:?})"
+            );
+            assert!(
+                same * 100 >= n * 98,
+                "band {band}: {same} of {n} the same ({stats:?})"
+            );
+        }
+    }
+
+    #[test]
+    fn narrow_bands_fill_holes_of_the_reduced_match() {
+        let (w, h) = (320, 160);
+        let (left, right) = slanted_pair(w, h, 12.0, 44.0, 23);
+        let config = StereoConfig {
+            num_disparities: 64,
+            band: 16,
+            ..Default::default()
+        };
+        let (_, mut m, _) = match_pair(config, &left, &right);
+        // A hole of 10 x 10 reduced pixels (40 x 40 here) in the reduced match: its bands
+        // come from the rings around it and still hold the true disparity.
+        let coarse = m.coarse.as_mut().expect("reduced match");
+        let cw = coarse.left.width() as usize;
+        for cy in 10..20 {
+            for cx in 30..40 {
+                coarse.out.disparity.data_mut()[cy * cw + cx] = f32::NAN;
+            }
+        }
+        assert!(m.coarse_bands(16));
+        for y in 40..80 {
+            for x in 120..160 {
+                let truth = 12.0 + 32.0 * x as f32 / w as f32;
+                let o = f32::from(m.offsets[y * w + x]);
+                assert!(o < truth && truth < o + 15.0, "({x}, {y}): {o} for {truth}");
+            }
+        }
+        // No valid reduced match at all: no band to centre anywhere (`run` then searches the
+        // whole range).
+        let coarse = m.coarse.as_mut().expect("reduced match");
+        coarse.out.disparity.data_mut().fill(f32::NAN);
+        assert!(!m.coarse_bands(16));
+        // And through `compute`: a pair the reduced match cannot match (no texture) falls
+        // back to the whole range without a panic.
+        let flat = Image::new(w as u32, h as u32, 128u8);
+        let (disp, _, stats) = match_pair(
+            StereoConfig {
+                num_disparities: 64,
+                ..Default::default()
+            },
+            &flat,
+            &flat,
+        );
+        assert_eq!(disp.data().len(), w * h);
+        assert_eq!(
+            stats.valid,
+            disp.data().iter().filter(|d| d.is_finite()).count()
+        );
     }
 
     #[test]
@@ -2574,6 +2732,13 @@ mod tests {
                 ..Default::default()
             },
             "gradient_weight",
+        );
+        bad(
+            StereoConfig {
+                band: 12,
+                ..Default::default()
+            },
+            "band",
         );
         // The checkerboard half of 9x9 is 40 bits: too many for the sparse `u32` codes.
         bad(
