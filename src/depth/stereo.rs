@@ -794,7 +794,7 @@ impl StereoMatcher {
             } else {
                 (u32::from(l), u32::from(u))
             };
-            *start = ((l + u + 1) / 2).saturating_sub(k / 2).clamp(first, last) as u16;
+            *start = (l + u).div_ceil(2).saturating_sub(k / 2).clamp(first, last) as u16;
         }
         for (y, row) in self.offsets.chunks_exact_mut(w).enumerate().take(h) {
             let starts = &lo_prev[(y / COARSE).min(ch - 1) * cw..][..cw];
