@@ -7,6 +7,14 @@
 //! (cost-margin) test, a left-right check against each right pixel's cheapest claimant, a
 //! speckle filter, a 3x3 median and finally `depth = fx * baseline / disparity`.
 //!
+//! Coarse to fine ([`StereoConfig::auto_range`], [`StereoConfig::band`]): a 4x-reduced pair
+//! is matched over the whole range first, and each full-resolution pixel then searches only
+//! a band of 8 disparities centred on what the reduced matches around it found (tSGM's
+//! per-pixel range), so the aggregation works on one 8-lane vector per pixel and path
+//! instead of the frame's span (about 32 disparities on Hamlyn). Neighbours whose bands differ are read shifted (the row
+//! buffers keep a band's width of padding between pixels, so the shifted read is a slice);
+//! disparities outside a neighbour's band cost its minimum + P2.
+//!
 //! Layout and speed: costs are `(x, d)` with the disparity innermost so that every path step
 //! is a contiguous run of `num_disparities` lanes the compiler vectorises; the right view's
 //! codes are stored right to left per row so that one left pixel's costs read them forwards.
@@ -138,12 +146,23 @@ pub struct StereoConfig {
     /// median of the valid pixels around it; invalid pixels stay invalid): Hirschmüller's SGM
     /// post-filter, it removes the pixel-scale noise of the census costs. Default true.
     pub median: bool,
-    /// With five paths, first match a 4x-reduced pair over the whole range, then search only the
-    /// disparities its valid matches span (1st to 99th percentile, widened by
-    /// `AUTO_RANGE_MARGIN` px, rounded up to 8 disparities): on Hamlyn 64 become about 32,
-    /// and the matcher about twice as fast. Falls back to the whole range when the reduced
-    /// pair gives too few matches. Default true.
+    /// With five paths, first match a 4x-reduced pair over the whole range, then search only
+    /// what its valid matches found: with `band` > 0 a band of disparities per pixel, else
+    /// the span of the whole frame's (1st to 99th percentile, widened by `AUTO_RANGE_MARGIN`
+    /// px, rounded up to 8 disparities: on Hamlyn 64 become about 32). Falls back to the
+    /// whole range when the reduced pair gives too few matches. Default true.
     pub auto_range: bool,
+    /// With `auto_range`, search each pixel over its own band of this many disparities rather
+    /// than one span for the whole frame: the band is centred on the range of the reduced
+    /// pair's valid matches in the 3 x 3 reduced pixels around it (tSGM's coarse-to-fine
+    /// range). 0 = one span per frame; otherwise 8, 16, 24 or 32 (fewer than
+    /// `num_disparities`, else the span is used). Reduced pixels with no valid match around
+    /// them take the range of the nearest ones that have. A best match on a band's edge is
+    /// rejected (out of range), so a band the reduced match got wrong loses pixels rather
+    /// than giving wrong depth. Default 8: on Hamlyn (frames 0-540 step 60) abs_rel 0.0275 at
+    /// 98.6 % coverage in 0.25-0.27x the time of OpenCV's 8-path SGBM, against 0.0275 at
+    /// 98.9 % in 0.26-0.27x with 16 and 0.0274 at 98.6 % in 0.43x with one span per frame.
+    pub band: u32,
     /// Mask the black border of rectified frames (both views) so that no depth comes from it.
     /// Default true.
     pub mask_border: bool,
@@ -170,11 +189,15 @@ impl Default for StereoConfig {
             speckle_range: 1.0,
             median: true,
             auto_range: true,
+            band: 8,
             mask_border: true,
             border: BlackBorderParams::default(),
         }
     }
 }
+
+/// The allowed [`StereoConfig::band`] widths (each one compiled kernel; 0 = off).
+const BANDS: [u32; 5] = [0, 8, 16, 24, 32];
 
 /// Padding value of the aggregation rows (outside the disparity range): large enough never to
 /// win a minimum, small enough that adding a penalty cannot overflow `i16`.
@@ -269,6 +292,9 @@ impl StereoConfig {
         if !(self.speckle_range.is_finite() && self.speckle_range >= 0.0) {
             return bad("speckle_range", self.speckle_range, "a finite number >= 0");
         }
+        if !BANDS.contains(&self.band) {
+            return bad("band", self.band, "0, 8, 16, 24 or 32");
+        }
         Ok(())
     }
 }
@@ -352,6 +378,9 @@ pub struct StereoMatcher {
     region: Vec<u32>,
     queue: Vec<u32>,
     median_buf: Vec<f32>,
+    /// First disparity of each pixel's searched run (`num_disparities` long while matching):
+    /// one value for the whole frame, or per pixel with [`StereoConfig::band`].
+    offsets: Vec<u16>,
     coarse: Option<Box<Coarse>>,
 }
 
@@ -363,6 +392,12 @@ struct Coarse {
     right: Image<u8>,
     out: StereoOutput,
     hist: Vec<u32>,
+    /// Per reduced pixel, the lowest and highest full-resolution disparity of the valid
+    /// reduced matches around it (`u16::MAX` / 0 where none), and the previous fill pass.
+    lo: Vec<u16>,
+    hi: Vec<u16>,
+    lo_prev: Vec<u16>,
+    hi_prev: Vec<u16>,
 }
 
 /// Row buffers of one sweep: previous and current rows of each direction, padded per pixel.
@@ -408,6 +443,7 @@ impl StereoMatcher {
             region: Vec::new(),
             queue: Vec::new(),
             median_buf: Vec::new(),
+            offsets: Vec::new(),
             coarse: None,
         })
     }
@@ -499,6 +535,7 @@ impl StereoMatcher {
         self.right_cost.resize(n, 0);
         self.verdict.resize(n, Verdict::Valid);
         self.labels.resize(n, 0);
+        self.offsets.resize(n, 0);
         let dirs = match c.paths {
             StereoPaths::Four => 1,
             StereoPaths::Eight => 3,
@@ -530,30 +567,49 @@ impl StereoMatcher {
     }
 
     fn run(&mut self, fx: f64, baseline_m: f64, out: &mut StereoOutput) -> StereoStats {
-        if self.config.auto_range
-            && self.config.paths == StereoPaths::Five
-            && let Some((min_d, nd)) = self.coarse_range()
-        {
-            let whole = (self.config.min_disparity, self.config.num_disparities);
-            (self.config.min_disparity, self.config.num_disparities) = (min_d, nd);
-            let stats = self.run_range(fx, baseline_m, out);
-            (self.config.min_disparity, self.config.num_disparities) = whole;
-            return stats;
+        let c = &self.config;
+        let whole = (c.min_disparity, c.num_disparities);
+        let (mut range, mut band) = (whole, 0);
+        if c.auto_range && c.paths == StereoPaths::Five && self.coarse_match() {
+            let k = self.config.band;
+            if k > 0 && k < whole.1 && self.coarse_bands(k) {
+                band = k;
+                range.1 = k;
+            } else if let Some(span) = self.coarse_span() {
+                range = span;
+            }
         }
-        self.run_range(fx, baseline_m, out)
+        if band == 0 {
+            self.offsets.fill(range.0 as u16);
+        }
+        (self.config.min_disparity, self.config.num_disparities) = range;
+        let stats = self.run_range(fx, baseline_m, band as usize, out);
+        (self.config.min_disparity, self.config.num_disparities) = whole;
+        stats
     }
 
     /// The disparity range `(min_disparity, num_disparities)` that the valid matches of the
     /// 4x-reduced pair span (see [`StereoConfig::auto_range`]), or `None` (whole range).
+    #[cfg(test)]
     fn coarse_range(&mut self) -> Option<(u32, u32)> {
-        const F: usize = 4;
+        if self.coarse_match() {
+            self.coarse_span()
+        } else {
+            None
+        }
+    }
+
+    /// Matches the 4x-reduced pair over the whole range into `self.coarse`; false when the
+    /// image is too small for it or it gives too few valid matches (then the whole range is
+    /// searched).
+    fn coarse_match(&mut self) -> bool {
         let c = &self.config;
         let (w, h) = (self.width, self.height);
-        let (cw, chh) = (w / F, h / F);
+        let (cw, chh) = (w / COARSE, h / COARSE);
         let (min_d, nd) = (c.min_disparity, c.num_disparities);
         let cfg = StereoConfig {
-            min_disparity: min_d / F as u32,
-            num_disparities: nd.div_ceil(F as u32).max(4),
+            min_disparity: min_d / COARSE as u32,
+            num_disparities: nd.div_ceil(COARSE as u32).max(4),
             auto_range: false,
             median: false,
             speckle_max_size: 10,
@@ -564,18 +620,24 @@ impl StereoMatcher {
             || (chh as u32) < 2 * cfg.census_height
             || nd <= 16
         {
-            return None;
+            return false;
         }
         let coarse = match &mut self.coarse {
             Some(k) if k.matcher.config == cfg => k,
             slot => {
-                let matcher = StereoMatcher::new(cfg).ok()?;
+                let Ok(matcher) = StereoMatcher::new(cfg) else {
+                    return false;
+                };
                 slot.insert(Box::new(Coarse {
                     matcher,
                     left: Image::new(0, 0, 0),
                     right: Image::new(0, 0, 0),
                     out: StereoOutput::default(),
                     hist: Vec::new(),
+                    lo: Vec::new(),
+                    hi: Vec::new(),
+                    lo_prev: Vec::new(),
+                    hi_prev: Vec::new(),
                 }))
             }
         };
@@ -584,26 +646,47 @@ impl StereoMatcher {
             (&self.grey_r, &mut coarse.right),
         ] {
             dst.reset(cw as u32, chh as u32, 0);
-            box_reduce(src, w, F, cw, chh, dst.data_mut());
+            box_reduce(src, w, COARSE, cw, chh, dst.data_mut());
         }
-        coarse
+        if coarse
             .matcher
             .compute_grey(&coarse.left, &coarse.right, 1.0, 1.0, &mut coarse.out)
-            .ok()?;
-        // Histogram of the valid disparities in full-resolution pixels, outside the border.
+            .is_err()
+        {
+            return false;
+        }
+        // Valid matches outside the border, in place: the rest become NaN.
+        let bl = self.border_l.data();
+        let mut n = 0usize;
+        let half = COARSE / 2;
+        for (i, d) in coarse.out.disparity.data_mut().iter_mut().enumerate() {
+            let (x, y) = (i % cw, i / cw);
+            if bl[(y * COARSE + half) * w + x * COARSE + half] {
+                *d = f32::NAN;
+            }
+            n += usize::from(d.is_finite());
+        }
+        n * 50 >= cw * chh
+    }
+
+    /// The span of [`StereoConfig::auto_range`] from the reduced matches of
+    /// [`Self::coarse_match`]: `(min_disparity, num_disparities)`.
+    fn coarse_span(&mut self) -> Option<(u32, u32)> {
+        let c = &self.config;
+        let (min_d, nd) = (c.min_disparity, c.num_disparities);
+        let coarse = self.coarse.as_mut()?;
+        // Histogram of the valid disparities in full-resolution pixels.
         let top = (min_d + nd) as usize;
         coarse.hist.clear();
         coarse.hist.resize(top + 1, 0);
-        let bl = self.border_l.data();
         let mut n = 0u32;
-        for (i, &d) in coarse.out.disparity.data().iter().enumerate() {
-            let (x, y) = (i % cw, i / cw);
-            if d.is_finite() && !bl[(y * F + F / 2) * w + x * F + F / 2] {
-                coarse.hist[((d * F as f32).round() as usize).min(top)] += 1;
+        for &d in coarse.out.disparity.data() {
+            if d.is_finite() {
+                coarse.hist[((d * COARSE as f32).round() as usize).min(top)] += 1;
                 n += 1;
             }
         }
-        if (n as usize) * 50 < cw * chh {
+        if n == 0 {
             return None;
         }
         let percentile = |q: u32| {
@@ -621,7 +704,118 @@ impl StereoMatcher {
         Some((lo, span))
     }
 
-    fn run_range(&mut self, fx: f64, baseline_m: f64, out: &mut StereoOutput) -> StereoStats {
+    /// Per-pixel bands of `k` disparities (see [`StereoConfig::band`]) from the reduced
+    /// matches of [`Self::coarse_match`], into `self.offsets`; false when there are none.
+    fn coarse_bands(&mut self, k: u32) -> bool {
+        let c = &self.config;
+        let (min_d, nd) = (c.min_disparity, c.num_disparities);
+        let (w, h) = (self.width, self.height);
+        let Some(coarse) = self.coarse.as_mut() else {
+            return false;
+        };
+        let Coarse {
+            lo,
+            hi,
+            lo_prev,
+            hi_prev,
+            out,
+            left,
+            ..
+        } = &mut **coarse;
+        let (cw, ch) = (left.width() as usize, left.height() as usize);
+        let disp = out.disparity.data();
+        lo.clear();
+        lo.resize(cw * ch, u16::MAX);
+        hi.clear();
+        hi.resize(cw * ch, 0);
+        // The range of the valid matches in each 3 x 3 window, full-resolution pixels.
+        for cy in 0..ch {
+            for cx in 0..cw {
+                let (mut l, mut u) = (f32::INFINITY, f32::NEG_INFINITY);
+                for yy in cy.saturating_sub(1)..(cy + 2).min(ch) {
+                    for &d in &disp[yy * cw + cx.saturating_sub(1)..yy * cw + (cx + 2).min(cw)] {
+                        if d.is_finite() {
+                            l = l.min(d);
+                            u = u.max(d);
+                        }
+                    }
+                }
+                if l.is_finite() {
+                    let f = COARSE as f32;
+                    lo[cy * cw + cx] = (l * f).floor() as u16;
+                    hi[cy * cw + cx] = (u * f).ceil() as u16;
+                }
+            }
+        }
+        // Windows with no valid match take the union of their known 4-neighbours' ranges,
+        // a ring per pass.
+        for _ in 0..BAND_FILL_PASSES {
+            lo_prev.clone_from(lo);
+            hi_prev.clone_from(hi);
+            let mut unknown = false;
+            for i in 0..cw * ch {
+                if lo_prev[i] != u16::MAX {
+                    continue;
+                }
+                let (x, y) = (i % cw, i / cw);
+                for (ok, j) in [
+                    (x > 0, i.wrapping_sub(1)),
+                    (x + 1 < cw, i + 1),
+                    (y > 0, i.wrapping_sub(cw)),
+                    (y + 1 < ch, i + cw),
+                ] {
+                    if ok && lo_prev[j] != u16::MAX {
+                        lo[i] = lo[i].min(lo_prev[j]);
+                        hi[i] = hi[i].max(hi_prev[j]);
+                    }
+                }
+                unknown |= lo[i] == u16::MAX;
+            }
+            if !unknown {
+                break;
+            }
+        }
+        let Some(span) = self.coarse_span() else {
+            return false;
+        };
+        let Some(coarse) = self.coarse.as_mut() else {
+            return false;
+        };
+        let (cw, ch) = (coarse.left.width() as usize, coarse.left.height() as usize);
+        // The band start of each reduced pixel, centred on its range, inside the whole range
+        // (into `lo_prev`, free now), then spread over its 4 x 4 pixels.
+        let (first, last) = (min_d, min_d + nd - k);
+        let Coarse {
+            lo, hi, lo_prev, ..
+        } = &mut **coarse;
+        for ((start, &l), &u) in lo_prev.iter_mut().zip(lo.iter()).zip(hi.iter()) {
+            let (l, u) = if l == u16::MAX {
+                (span.0, span.0 + span.1)
+            } else {
+                (u32::from(l), u32::from(u))
+            };
+            *start = (l + u).div_ceil(2).saturating_sub(k / 2).clamp(first, last) as u16;
+        }
+        for (y, row) in self.offsets.chunks_exact_mut(w).enumerate().take(h) {
+            let starts = &lo_prev[(y / COARSE).min(ch - 1) * cw..][..cw];
+            let (body, tail) = row.split_at_mut(cw * COARSE);
+            for (o, &b) in body.chunks_exact_mut(COARSE).zip(starts) {
+                o.fill(b);
+            }
+            tail.fill(starts[cw - 1]);
+        }
+        true
+    }
+
+    /// Matching over `self.offsets` (each pixel's first disparity) and `num_disparities`;
+    /// `band` > 0 when the offsets differ per pixel ([`StereoConfig::band`]).
+    fn run_range(
+        &mut self,
+        fx: f64,
+        baseline_m: f64,
+        band: usize,
+        out: &mut StereoOutput,
+    ) -> StereoStats {
         let (w, h) = (self.width, self.height);
         let c = self.config.clone();
         let nd = c.num_disparities as usize;
@@ -633,6 +827,7 @@ impl StereoMatcher {
             p1: c.p1 as i16,
             p2: c.p2 as i16,
             p2_scale: c.p2_gradient_scale,
+            band,
         };
         out.depth.reset(w as u32, h as u32, f32::NAN);
         out.disparity.reset(w as u32, h as u32, f32::NAN);
@@ -727,7 +922,6 @@ impl StereoMatcher {
             },
         );
         let cost = CostParams {
-            min_d: c.min_disparity as usize,
             nd,
             weight: c.gradient_weight,
             max_cost: c.max_cost() as u8,
@@ -735,7 +929,7 @@ impl StereoMatcher {
         if c.paths == StereoPaths::Five {
             self.run_five(codes_l, codes_r, &cost, params, out);
         } else {
-            matching_cost(codes_l, codes_r, w, &cost, &mut self.cost);
+            matching_cost(codes_l, codes_r, w, &self.offsets, &cost, &mut self.cost);
             self.aggregate_two_sweeps(params, out);
         }
         (self.grad_l, self.grad_r) = (gl, gr);
@@ -758,6 +952,7 @@ impl StereoMatcher {
     /// pixel, the disparity of its cheapest unique claimant, row-parallel.
     fn winner_take_all(&mut self, out: &mut StereoOutput) {
         let (w, nd) = (self.width, self.config.num_disparities as usize);
+        let min_d = self.config.min_disparity as usize;
         let sel = Selector::new(&self.config);
         let (sf, sb) = (&self.sum_fwd, &self.sum_bwd);
         let (bl, br) = (self.border_l.data(), self.border_r.data());
@@ -784,7 +979,7 @@ impl StereoMatcher {
                         *t = a + b;
                     }
                     let best_c = t.iter().copied().fold(i16::MAX, i16::min);
-                    let (v, d, c) = sel.select(t, best_c, x, bl[x], br, rkey);
+                    let (v, d, c) = sel.select(t, best_c, x, min_d, bl[x], br, rkey);
                     verdict[x] = v;
                     disp[x] = d;
                     conf[x] = c;
@@ -820,6 +1015,16 @@ impl StereoMatcher {
             br: self.border_r.data(),
             p: params,
             sel,
+            offsets: &self.offsets,
+        };
+        // P2 and the run length as constants where they can be.
+        let band_fn = match (params.p2_scale > 0.0, params.nd) {
+            (true, _) => five_band::<T, true, 0>,
+            (false, 8) => five_band::<T, false, 8>,
+            (false, 16) => five_band::<T, false, 16>,
+            (false, 24) => five_band::<T, false, 24>,
+            (false, 32) => five_band::<T, false, 32>,
+            (false, _) => five_band::<T, false, 0>,
         };
         out.disparity
             .data_mut()
@@ -832,46 +1037,55 @@ impl StereoMatcher {
             .for_each(|(b, ((((disp, conf), rbest), verdict), buf))| {
                 let y0 = b * rows;
                 let y1 = (y0 + rows).min(h);
-                five_band(&ctx, y0, y1, buf, disp, conf, rbest, verdict);
+                band_fn(&ctx, y0, y1, buf, disp, conf, rbest, verdict);
             });
     }
 
     fn lr_check(&self, out: &mut StereoOutput, stats: &mut StereoStats) {
-        let (w, h) = (self.width, self.height);
-        let min_d = self.config.min_disparity as f32;
+        let w = self.width;
         let max_diff = self.config.lr_max_diff;
+        // The verdict counts as three counting passes (vector compares): one counter bumped
+        // per pixel in the loop below was a store-to-load chain.
+        let count = |k: Verdict| self.verdict.iter().filter(|&&v| v == k).count();
+        stats.border += count(Verdict::Border);
+        stats.out_of_range += count(Verdict::OutOfRange);
+        stats.ambiguous += count(Verdict::Ambiguous);
+        if max_diff < 0.0 {
+            return;
+        }
         let disp = out.disparity.data_mut();
-        for y in 0..h {
-            for x in 0..w {
-                let i = y * w + x;
-                match self.verdict[i] {
-                    Verdict::Border => stats.border += 1,
-                    Verdict::OutOfRange => stats.out_of_range += 1,
-                    Verdict::Ambiguous => stats.ambiguous += 1,
-                    Verdict::Valid => {
-                        if max_diff < 0.0 {
-                            continue;
-                        }
-                        let d = disp[i];
-                        // Both integer neighbours of the sub-pixel disparity must disagree
-                        // with the right pixel's claimant; unclaimed right pixels pass.
-                        let agrees = |di: f32| {
-                            let xr = x as f32 - di;
-                            if xr < 0.0 || xr >= w as f32 {
-                                return true;
-                            }
-                            let rb = self.right_best[y * w + xr as usize];
-                            rb == u16::MAX || (rb as f32 + min_d - di).abs() <= max_diff
-                        };
-                        let ok = agrees(d.floor()) || agrees(d.ceil());
-                        if !ok {
-                            disp[i] = f32::NAN;
-                            stats.lr_inconsistent += 1;
-                        }
+        let mut failed = 0;
+        for ((disp, verdict), rbest) in disp
+            .chunks_exact_mut(w)
+            .zip(self.verdict.chunks_exact(w))
+            .zip(self.right_best.chunks_exact(w))
+        {
+            for (x, (d, &v)) in disp.iter_mut().zip(verdict).enumerate() {
+                if v != Verdict::Valid {
+                    continue;
+                }
+                // Both integer neighbours of the sub-pixel disparity must disagree with the
+                // right pixel's claimant; unclaimed right pixels pass. A valid disparity is at
+                // least 0.5 (the best index is at least 1), so the cast floors it (`floorf` is
+                // a library call on SSE2).
+                // (`i32`: conversions between `f32` and 64-bit integers take several
+                // instructions on x86-64.)
+                let lo = *d as i32;
+                let hi = lo + i32::from(*d > lo as f32);
+                let agrees = |di: i32| {
+                    let xr = x as i32 - di;
+                    xr < 0 || {
+                        let rb = rbest[xr as usize];
+                        rb == u16::MAX || ((i32::from(rb) - di) as f32).abs() <= max_diff
                     }
+                };
+                if !(agrees(lo) || agrees(hi)) {
+                    *d = f32::NAN;
+                    failed += 1;
                 }
             }
         }
+        stats.lr_inconsistent += failed;
     }
 }
 
@@ -960,6 +1174,13 @@ fn census<T: Code>(
 /// Widening of the reduced pair's disparity span on each side, full-resolution pixels.
 const AUTO_RANGE_MARGIN: u32 = 6;
 
+/// The reduction of [`StereoConfig::auto_range`]'s coarse pair.
+const COARSE: usize = 4;
+
+/// Rings of reduced pixels that [`StereoMatcher::coarse_bands`] fills into a hole of the
+/// reduced matches; pixels farther in take the frame's span.
+const BAND_FILL_PASSES: usize = 8;
+
 /// `f` x `f` box means of `src` (rows of `w`) into `dst` (`cw` x `ch`).
 fn box_reduce(src: &[u8], w: usize, f: usize, cw: usize, ch: usize, dst: &mut [u8]) {
     let area = (f * f) as u32;
@@ -995,7 +1216,6 @@ impl<'a, T> Codes<'a, T> {
 /// What the matching cost needs besides the codes.
 #[derive(Debug, Clone, Copy)]
 struct CostParams {
-    min_d: usize,
     nd: usize,
     weight: u8,
     /// Cost of disparities whose right pixel falls off the image.
@@ -1009,47 +1229,82 @@ fn matching_cost<T: Code>(
     cl: Codes<'_, T>,
     cr: Codes<'_, T>,
     w: usize,
+    offsets: &[u16],
     p: &CostParams,
     cost: &mut [u8],
 ) {
     cost.par_chunks_mut(w * p.nd)
         .enumerate()
-        .for_each(|(y, row)| cost_row(cl.row(y, w), cr.row(y, w), p, row));
+        .for_each(|(y, row)| {
+            cost_row::<T, u8, 0>(cl.row(y, w), cr.row(y, w), &offsets[y * w..][..w], p, row);
+        });
 }
 
 /// [`matching_cost`] of one row: `l` is the left row, `r_rev` the right row stored right to
-/// left, so that disparities `0, 1, ..` of left pixel `x` read `r_rev` forwards from
-/// `w - 1 - x + min_d` (contiguous: the popcounts and differences vectorise).
-fn cost_row<T: Code, K: Copy + From<u8> + std::ops::Add<Output = K>>(
+/// left, so that disparities `o, o + 1, ..` of left pixel `x` (`o = offsets[x]`) read
+/// `r_rev` forwards from `w - 1 - x + o` (contiguous: the popcounts and differences
+/// vectorise). `N` > 0 is `p.nd` as a constant.
+fn cost_row<T: Code, K: Copy + From<u8> + std::ops::Add<Output = K>, const N: usize>(
     l: Codes<'_, T>,
     r_rev: Codes<'_, T>,
+    offsets: &[u16],
     p: &CostParams,
     row: &mut [K],
 ) {
     // The weight as a constant, so that the multiply is adds on `u8` lanes (SSE2 has no
     // byte multiply).
     match p.weight {
-        0 => cost_row_w::<0, T, K>(l, r_rev, p, row),
-        1 => cost_row_w::<1, T, K>(l, r_rev, p, row),
-        2 => cost_row_w::<2, T, K>(l, r_rev, p, row),
-        _ => cost_row_w::<3, T, K>(l, r_rev, p, row),
+        0 => cost_row_w::<0, T, K, N>(l, r_rev, offsets, p, row),
+        1 => cost_row_w::<1, T, K, N>(l, r_rev, offsets, p, row),
+        2 => cost_row_w::<2, T, K, N>(l, r_rev, offsets, p, row),
+        _ => cost_row_w::<3, T, K, N>(l, r_rev, offsets, p, row),
     }
 }
 
 /// [`cost_row`] with gradient weight `W`: the Hamming distances, then the gradient term in a
 /// second loop (one loop mixing `u32` popcounts and `u8` differences vectorised poorly).
 #[inline(always)]
-fn cost_row_w<const W: u8, T: Code, K: Copy + From<u8> + std::ops::Add<Output = K>>(
+fn cost_row_w<
+    const W: u8,
+    T: Code,
+    K: Copy + From<u8> + std::ops::Add<Output = K>,
+    const N: usize,
+>(
     l: Codes<'_, T>,
     r_rev: Codes<'_, T>,
+    offsets: &[u16],
     p: &CostParams,
     row: &mut [K],
 ) {
-    let (w, min_d, nd) = (l.census.len(), p.min_d, p.nd);
-    for (x, c) in row.chunks_exact_mut(nd).enumerate() {
-        let valid = (x + 1).saturating_sub(min_d).min(nd);
+    let w = l.census.len();
+    let nd = if N > 0 { N } else { p.nd };
+    for ((x, c), &o) in row.chunks_exact_mut(nd).enumerate().zip(offsets) {
+        let o = usize::from(o);
+        let valid = (x + 1).saturating_sub(o).min(nd);
+        if N > 0 && valid == N {
+            // The whole run as straight-line vector code: the distances and the gradient
+            // term into arrays of their own, then one sum (summed in place on `K`, or with
+            // `abs_diff`, part of it ran scalar).
+            let start = w - 1 - x + o;
+            let (lc, lg) = (l.census[x], l.grad[x]);
+            let (rc, rg) = (&r_rev.census[start..][..N], &r_rev.grad[start..][..N]);
+            let mut hd = [0u8; N];
+            for (h, &r) in hd.iter_mut().zip(rc) {
+                *h = lc.hamming(r);
+            }
+            let mut gd = [0u8; N];
+            if W > 0 {
+                for (g, &r) in gd.iter_mut().zip(rg) {
+                    *g = W * (lg.max(r) - lg.min(r)).min(16);
+                }
+            }
+            for ((c, &h), &g) in c[..N].iter_mut().zip(&hd).zip(&gd) {
+                *c = K::from(h) + K::from(g);
+            }
+            continue;
+        }
         if valid > 0 {
-            let start = w - 1 - x + min_d;
+            let start = w - 1 - x + o;
             let lc = l.census[x];
             let c = &mut c[..valid];
             for (c, &rc) in c.iter_mut().zip(&r_rev.census[start..][..valid]) {
@@ -1067,18 +1322,26 @@ fn cost_row_w<const W: u8, T: Code, K: Copy + From<u8> + std::ops::Add<Output = 
 }
 
 /// Horizontal Sobel response / 4 + 128 of a grey image (edges replicated), as `u8`; with
-/// `reverse` each row is stored right to left.
+/// `reverse` each row is stored right to left. The interior of each row is one loop over
+/// shifted slices (no clamped indices), so that it runs on `i16` lanes.
 fn sobel_x(src: &[u8], w: usize, h: usize, reverse: bool, dst: &mut Vec<u8>) {
     dst.resize(w * h, 0);
+    let level = |g: i16| (g / 4 + 128).clamp(0, 255) as u8;
     dst.par_chunks_mut(w).enumerate().for_each(|(y, out)| {
         let row = |yy: usize| &src[yy * w..][..w];
         let (a, b, c) = (row(y.saturating_sub(1)), row(y), row((y + 1).min(h - 1)));
         let diff = |r: &[u8], x: usize| {
-            i32::from(r[(x + 1).min(w - 1)]) - i32::from(r[x.saturating_sub(1)])
+            i16::from(r[(x + 1).min(w - 1)]) - i16::from(r[x.saturating_sub(1)])
         };
-        for (x, o) in out.iter_mut().enumerate() {
-            let g = diff(a, x) + 2 * diff(b, x) + diff(c, x);
-            *o = (g / 4 + 128).clamp(0, 255) as u8;
+        for x in [0, w - 1] {
+            out[x] = level(diff(a, x) + 2 * diff(b, x) + diff(c, x));
+        }
+        if w > 2 {
+            let n = w - 2;
+            let d = |r: &[u8], x: usize| i16::from(r[x + 2]) - i16::from(r[x]);
+            for (x, o) in out[1..][..n].iter_mut().enumerate() {
+                *o = level(d(a, x) + 2 * d(b, x) + d(c, x));
+            }
         }
         if reverse {
             out.reverse();
@@ -1121,35 +1384,44 @@ const BAND_WARMUP: usize = 32;
 /// Winner-take-all of one pixel's aggregated costs.
 #[derive(Debug, Clone, Copy)]
 struct Selector {
-    min_d: usize,
     nd: usize,
     uniq: f32,
+    /// `0, 1, 2, ..`: lane indices for the masked reductions of [`Self::select`], as data so
+    /// that the compiler vectorises them (with constants it turned the search for the first
+    /// minimum into a scalar early-exit loop).
+    lanes: [i16; 256],
 }
+
+/// Bits of a right-pixel claim (`cost << CLAIM_BITS | disparity`) that hold the disparity:
+/// `min_disparity + num_disparities` < 2^13.
+const CLAIM_BITS: u32 = 13;
 
 impl Selector {
     fn new(c: &StereoConfig) -> Self {
         Self {
-            min_d: c.min_disparity as usize,
             nd: c.num_disparities as usize,
             uniq: 1.0 + c.uniqueness,
+            lanes: std::array::from_fn(|i| i as i16),
         }
     }
 
     /// Verdict, sub-pixel disparity (NaN unless valid) and confidence of left pixel `x` with
-    /// costs `t` (scratch: overwritten) whose minimum is `best_c`; `border` is the left pixel's
-    /// border flag, `br` the right row's. A unique
-    /// match claims its right pixel in `rkey` (`cost << 8 | index`, the cheapest claim wins).
-    #[inline]
+    /// costs `t` of disparities `min_d..min_d + nd`, whose minimum is
+    /// `best_c`; `border` is the left pixel's border flag, `br` the right row's. A unique
+    /// match claims its right pixel in `rkey` (`cost << CLAIM_BITS | disparity`, the cheapest
+    /// claim wins).
+    #[inline(always)]
     fn select(
         &self,
-        t: &mut [i16],
+        t: &[i16],
         best_c: i16,
         x: usize,
+        min_d: usize,
         border: bool,
         br: &[bool],
         rkey: &mut [i32],
     ) -> (Verdict, f32, f32) {
-        let (min_d, nd) = (self.min_d, self.nd);
+        let nd = self.nd;
         if border {
             return (Verdict::Border, f32::NAN, 0.0);
         }
@@ -1159,27 +1431,21 @@ impl Selector {
         if valid_nd < nd {
             return (Verdict::OutOfRange, f32::NAN, 0.0);
         }
-        let t = &mut t[..nd];
-        // The first index of the minimum: first the 8-lane block that holds it (one vector
-        // compare per block), then the lane.
-        let block = t
-            .chunks(8)
-            .position(|b| b.iter().fold(false, |a, &v| a | (v == best_c)))
-            .unwrap_or(0);
-        let best = 8 * block
-            + t[8 * block..]
-                .iter()
-                .position(|&v| v == best_c)
-                .unwrap_or(0);
-        // The sub-pixel neighbours, then the second best over disparities more than 1 px
-        // from the best: the neighbours are masked in place (`t` is scratch) so that the
-        // minimum is one fixed-length reduction.
+        let (t, lanes) = (&t[..nd], &self.lanes[..nd]);
+        // The first index of the minimum, then the second best over disparities more than
+        // 1 px from it: masked minima over all lanes (no data-dependent loop, no store).
+        let mut first = i16::MAX;
+        for (&v, &d) in t.iter().zip(lanes) {
+            first = first.min(if v == best_c { d } else { i16::MAX });
+        }
+        let best = (first as usize).min(nd - 1);
+        let (below, above) = (best as i16 - 1, best as i16 + 1);
+        let mut second = i16::MAX;
+        for (&v, &d) in t.iter().zip(lanes) {
+            second = second.min(if d < below || d > above { v } else { i16::MAX });
+        }
         let cm = if best > 0 { t[best - 1] } else { i16::MAX };
         let cp = t.get(best + 1).copied().unwrap_or(i16::MAX);
-        for v in &mut t[best.saturating_sub(1)..(best + 2).min(nd)] {
-            *v = i16::MAX;
-        }
-        let second = t.iter().copied().fold(i16::MAX, i16::min);
         let xr = x - min_d - best;
         if br[xr] {
             return (Verdict::Border, f32::NAN, 0.0);
@@ -1187,7 +1453,7 @@ impl Selector {
         if (second as f32) < best_c as f32 * self.uniq {
             return (Verdict::Ambiguous, f32::NAN, 0.0);
         }
-        let key = (i32::from(best_c) << 8) | best as i32;
+        let key = (i32::from(best_c) << CLAIM_BITS) | (min_d + best) as i32;
         rkey[xr] = rkey[xr].min(key);
         if best == 0 || best + 1 >= nd {
             return (Verdict::OutOfRange, f32::NAN, 0.0);
@@ -1208,13 +1474,14 @@ impl Selector {
     }
 }
 
-/// Right-pixel claims (`cost << 8 | index`) to disparity indices, `u16::MAX` where unclaimed.
+/// Right-pixel claims (`cost << CLAIM_BITS | disparity`) to disparities, `u16::MAX` where
+/// unclaimed.
 fn finish_claims(rkey: &[i32], rbest: &mut [u16]) {
     for (b, &key) in rbest.iter_mut().zip(rkey) {
         *b = if key == i32::MAX {
             u16::MAX
         } else {
-            (key & 0xFF) as u16
+            (key & ((1 << CLAIM_BITS) - 1)) as u16
         };
     }
 }
@@ -1229,6 +1496,8 @@ struct FiveContext<'a, T> {
     br: &'a [bool],
     p: &'a SweepParams,
     sel: Selector,
+    /// Each pixel's first disparity.
+    offsets: &'a [u16],
 }
 
 /// Row buffers of one band of the five-path matcher.
@@ -1252,9 +1521,20 @@ struct BandBuffers {
 }
 
 /// One band (output rows `y0..y1`) of the five-path matcher; the output slices hold those rows.
+///
+/// Row layout: pixel `x`'s run of `nd` values starts at `x * q + S + 1`, `q = nd + 1 + S`, with
+/// `S + 1` `PAD`s between runs (written once, never overwritten). With per-pixel bands a
+/// neighbour whose first disparity is `s` below this pixel's is read as its padded run moved
+/// by `s`: `S = nd + 1` pads on each side cover every shift that still overlaps (larger ones
+/// read all `PAD`, i.e. only its minimum + P2), so the shifted read is a slice, not a copy.
+/// Without per-pixel bands `S = 0` and the layout is that of one shared pad between runs.
+/// `EDGE`: P2 shrinks across intensity edges (`p2_gradient_scale > 0`); a constant, so that
+/// the default's P2 is one register rather than a test per path step. `N` > 0: `nd` as a
+/// constant (the per-pixel bands), so that each path step is straight-line vector code with
+/// no loop (the loops over a run-time `nd` of 16 cost about as much as their body).
 #[allow(clippy::too_many_arguments)]
 #[inline(never)]
-fn five_band<T: Code>(
+fn five_band<T: Code, const EDGE: bool, const N: usize>(
     ctx: &FiveContext<'_, T>,
     y0: usize,
     y1: usize,
@@ -1265,7 +1545,10 @@ fn five_band<T: Code>(
     verdict: &mut [Verdict],
 ) {
     let p = ctx.p;
-    let (w, nd) = (p.width, p.nd);
+    let w = p.width;
+    let nd = if N > 0 { N } else { p.nd };
+    let sh = if p.band > 0 { nd + 1 } else { 0 };
+    let q = nd + 1 + sh;
     let dp = nd + 2;
     let BandBuffers {
         rows,
@@ -1281,12 +1564,11 @@ fn five_band<T: Code>(
     sum.resize(w * nd, 0);
     total.resize(nd, 0);
     rkey.resize(w, 0);
+    // Everything PAD: the path steps write only the values.
+    let row_len = w * q + sh + 1;
     for r in rows.iter_mut() {
-        r.resize(w * dp, 0);
-        for v in r.chunks_exact_mut(dp) {
-            v[0] = PAD;
-            v[dp - 1] = PAD;
-        }
+        r.clear();
+        r.resize(row_len, PAD);
     }
     for m in mins.iter_mut() {
         m.resize(w, 0);
@@ -1297,17 +1579,24 @@ fn five_band<T: Code>(
     init[dp - 1] = PAD;
     for t in horiz.iter_mut() {
         t.clear();
-        t.extend_from_slice(init);
+        t.resize(q + sh + 1, PAD);
     }
     let init = &init[..];
     let grey = ctx.grey;
     let p2_for = |a: u8, b: u8| -> i16 {
-        if p.p2_scale > 0.0 {
+        if EDGE {
             let g = (a as f32 - b as f32).abs();
             ((p.p2 as f32 / (1.0 + g / p.p2_scale)) as i16).max(p.p1)
         } else {
             p.p2
         }
+    };
+    // The padded run of `buf` at `base` (its values start at `base + S + 1`) seen from a pixel
+    // whose first disparity is `o`, the run's being `o_src`.
+    let view = |base: usize, o: u16, o_src: u16| -> std::ops::Range<usize> {
+        let s = (o as isize - o_src as isize).clamp(-(sh as isize), sh as isize);
+        let start = (base + sh).wrapping_add_signed(s);
+        start..start + dp
     };
     let start = if y0 == 0 {
         0
@@ -1316,15 +1605,18 @@ fn five_band<T: Code>(
     };
     let [up_prev, up_cur, ul_prev, ul_cur, r_ur] = rows;
     let [m_up_prev, m_up_cur, m_ul_prev, m_ul_cur, m_ur] = mins;
+    let vals = |x: usize| x * q + sh + 1..x * q + sh + 1 + nd;
     for y in start..y1 {
         let first_row = y == start;
-        cost_row(ctx.cl.row(y, w), ctx.cr.row(y, w), ctx.cost, cost);
+        let offs = &ctx.offsets[y * w..][..w];
+        let offs_above = &ctx.offsets[y.saturating_sub(1) * w..][..w];
+        cost_row::<T, i16, N>(ctx.cl.row(y, w), ctx.cr.row(y, w), offs, ctx.cost, cost);
         // Forward: left-to-right and the three paths from the row above, summed into `sum`.
         let [h0, h1] = horiz;
-        h0.copy_from_slice(init);
         let mut h_min = 0i16;
         for x in 0..w {
             let i = y * w + x;
+            let o = offs[x];
             let c = &cost[x * nd..][..nd];
             let s = &mut sum[x * nd..][..nd];
             let g = grey[i];
@@ -1333,32 +1625,36 @@ fn five_band<T: Code>(
             } else {
                 (&h1[..], &mut h0[..])
             };
-            let p2h = if x > 0 { p2_for(g, grey[i - 1]) } else { p.p2 };
-            h_min = path_step::<true, _>(c, hp, h_min, p.p1, p2h, hc, s);
-            let run = x * dp..(x + 1) * dp;
+            let hc = &mut hc[sh + 1..][..nd];
+            h_min = if x > 0 {
+                let hp = &hp[view(0, o, offs[x - 1])];
+                path_step::<true, _, N>(c, hp, h_min, p.p1, p2_for(g, grey[i - 1]), hc, s)
+            } else {
+                path_step::<true, _, N>(c, init, 0, p.p1, p.p2, hc, s)
+            };
             if first_row {
                 for (r, m) in [
                     (&mut *up_cur, &mut *m_up_cur),
                     (&mut *ul_cur, &mut *m_ul_cur),
                     (&mut *r_ur, &mut *m_ur),
                 ] {
-                    m[x] = path_step::<false, _>(c, init, 0, p.p1, p.p2, &mut r[run.clone()], s);
+                    m[x] = path_step::<false, _, N>(c, init, 0, p.p1, p.p2, &mut r[vals(x)], s);
                 }
                 continue;
             }
             let above = i - w;
-            m_up_cur[x] = path_step::<false, _>(
+            m_up_cur[x] = path_step::<false, _, N>(
                 c,
-                &up_prev[run.clone()],
+                &up_prev[view(x * q, o, offs_above[x])],
                 m_up_prev[x],
                 p.p1,
                 p2_for(g, grey[above]),
-                &mut up_cur[run.clone()],
+                &mut up_cur[vals(x)],
                 s,
             );
             let (src, src_min, p2) = if x > 0 {
                 (
-                    &ul_prev[run.start - dp..run.start],
+                    &ul_prev[view((x - 1) * q, o, offs_above[x - 1])],
                     m_ul_prev[x - 1],
                     p2_for(g, grey[above - 1]),
                 )
@@ -1366,14 +1662,21 @@ fn five_band<T: Code>(
                 (init, 0, p.p2)
             };
             m_ul_cur[x] =
-                path_step::<false, _>(c, src, src_min, p.p1, p2, &mut ul_cur[run.clone()], s);
-            let (head, tail) = r_ur.split_at_mut((x + 1) * dp);
+                path_step::<false, _, N>(c, src, src_min, p.p1, p2, &mut ul_cur[vals(x)], s);
+            // Run `x` is overwritten after `x - 1` read it; `x` reads the previous row's
+            // `x + 1`, which starts after run `x`'s values.
+            let (head, tail) = r_ur.split_at_mut(vals(x).end);
             let (src, src_min, p2) = if x + 1 < w {
-                (&tail[..dp], m_ur[x + 1], p2_for(g, grey[above + 1]))
+                let base = (x + 1) * q - vals(x).end;
+                (
+                    &tail[view(base, o, offs_above[x + 1])],
+                    m_ur[x + 1],
+                    p2_for(g, grey[above + 1]),
+                )
             } else {
                 (init, 0, p.p2)
             };
-            m_ur[x] = path_step::<false, _>(c, src, src_min, p.p1, p2, &mut head[x * dp..], s);
+            m_ur[x] = path_step::<false, _, N>(c, src, src_min, p.p1, p2, &mut head[vals(x)], s);
         }
         std::mem::swap(up_prev, up_cur);
         std::mem::swap(ul_prev, ul_cur);
@@ -1392,35 +1695,36 @@ fn five_band<T: Code>(
         let (bl, br) = (&ctx.bl[y * w..][..w], &ctx.br[y * w..][..w]);
         rkey.fill(i32::MAX);
         let [h0, h1] = horiz;
-        h0.copy_from_slice(init);
-        h1[0] = PAD;
-        h1[dp - 1] = PAD;
         let mut h_min = 0i16;
         for ix in 0..w {
             let x = w - 1 - ix;
             let i = y * w + x;
+            let o = offs[x];
             let (hp, hc) = if ix % 2 == 0 {
                 (&h0[..], &mut h1[..])
             } else {
                 (&h1[..], &mut h0[..])
             };
-            let p2 = if ix > 0 {
-                p2_for(grey[i], grey[i + 1])
+            let hc = &mut hc[sh + 1..][..nd];
+            let (hp, p2) = if ix > 0 {
+                (&hp[view(0, o, offs[x + 1])], p2_for(grey[i], grey[i + 1]))
             } else {
-                p.p2
+                (init, p.p2)
             };
             let best_c;
-            (h_min, best_c) = step_total(
+            (h_min, best_c) = step_total::<N>(
                 &cost[x * nd..][..nd],
                 hp,
-                h_min,
+                if ix > 0 { h_min } else { 0 },
                 p.p1,
                 p2,
                 hc,
                 &sum[x * nd..][..nd],
                 total,
             );
-            let (v, d, cf) = ctx.sel.select(total, best_c, x, bl[x], br, rkey);
+            let (v, d, cf) = ctx
+                .sel
+                .select(total, best_c, x, usize::from(o), bl[x], br, rkey);
             verdict[x] = v;
             disp[x] = d;
             conf[x] = cf;
@@ -1430,10 +1734,10 @@ fn five_band<T: Code>(
 }
 
 /// One step of a single path whose result is added to `sum` into `total`; returns the
-/// minima of `cur` and of `total`. Same recurrence and padding as [`path_step`].
+/// minima of `cur` and of `total`. Same recurrence, padding and `cur` as [`path_step`].
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
-fn step_total(
+fn step_total<const N: usize>(
     c: &[i16],
     prev: &[i16],
     prev_min: i16,
@@ -1443,9 +1747,11 @@ fn step_total(
     sum: &[i16],
     total: &mut [i16],
 ) -> (i16, i16) {
-    let n = c.len();
+    // `N` > 0: the length as a constant (the loop becomes straight-line vector code).
+    let n = if N > 0 { N } else { c.len() };
+    let c = &c[..n];
     let (lo, mid, hi) = (&prev[..n], &prev[1..][..n], &prev[2..][..n]);
-    let cur = &mut cur[1..][..n];
+    let cur = &mut cur[..n];
     let (sum, total) = (&sum[..n], &mut total[..n]);
     let cap = prev_min + p2;
     let (mut m, mut mt) = (i16::MAX, i16::MAX);
@@ -1469,6 +1775,8 @@ struct SweepParams {
     p1: i16,
     p2: i16,
     p2_scale: f32,
+    /// [`StereoConfig::band`] when the offsets differ per pixel, else 0.
+    band: usize,
 }
 
 /// One step of `N` paths for a pixel: per path
@@ -1489,20 +1797,21 @@ fn step<const N: usize>(
     let mut m = [i16::MAX; N];
     for (j, cur) in cur.into_iter().enumerate() {
         m[j] = if j == 0 {
-            path_step::<true, _>(c, prev[j], prev_min[j], p1, p2[j], cur, sum)
+            path_step::<true, _, 0>(c, prev[j], prev_min[j], p1, p2[j], &mut cur[1..], sum)
         } else {
-            path_step::<false, _>(c, prev[j], prev_min[j], p1, p2[j], cur, sum)
+            path_step::<false, _, 0>(c, prev[j], prev_min[j], p1, p2[j], &mut cur[1..], sum)
         };
     }
     m
 }
 
 /// One path of [`step`]: `cur = C + min(prev, prev(d±1) + P1, min(prev) + P2) - min(prev)`
-/// written to `cur` and to `sum` (`FIRST`) or added to it; returns the minimum of `cur`. One
+/// written to `cur` (the values only: `prev` is padded, `cur` is not) and to `sum` (`FIRST`)
+/// or added to it; returns the minimum of `cur`. One
 /// simple loop over exact-length slices (the d - 1, d, d + 1 views of the padded row), which
 /// vectorises; a loop fused over the paths did not.
 #[inline(always)]
-fn path_step<const FIRST: bool, K: Copy>(
+fn path_step<const FIRST: bool, K: Copy, const N: usize>(
     c: &[K],
     prev: &[i16],
     prev_min: i16,
@@ -1514,9 +1823,11 @@ fn path_step<const FIRST: bool, K: Copy>(
 where
     i16: From<K>,
 {
-    let n = c.len();
+    // `N` > 0: the length as a constant (the loop becomes straight-line vector code).
+    let n = if N > 0 { N } else { c.len() };
+    let c = &c[..n];
     let (lo, mid, hi) = (&prev[..n], &prev[1..][..n], &prev[2..][..n]);
-    let cur = &mut cur[1..][..n];
+    let cur = &mut cur[..n];
     let sum = &mut sum[..n];
     let cap = prev_min + p2;
     let mut m = i16::MAX;
@@ -1657,41 +1968,86 @@ fn sweep_n<const REV: bool, const N: usize>(
     }
 }
 
+/// `min` and `max` of two finite values as one `minps` / `maxps` each (`f32::min` also
+/// handles NaN, which costs a compare and a blend per lane).
+#[inline(always)]
+fn fmin(a: f32, b: f32) -> f32 {
+    if a < b { a } else { b }
+}
+
+#[inline(always)]
+fn fmax(a: f32, b: f32) -> f32 {
+    if a > b { a } else { b }
+}
+
+/// Sorted `(low, middle, high)` of three values (no NaN).
+#[inline(always)]
+fn sort3(a: f32, b: f32, c: f32) -> (f32, f32, f32) {
+    let (l, u) = (fmin(a, b), fmax(a, b));
+    (fmin(l, c), fmax(l, fmin(u, c)), fmax(u, c))
+}
+
+/// Median of three values (no NaN).
+#[inline(always)]
+fn med3(a: f32, b: f32, c: f32) -> f32 {
+    fmax(fmin(a, b), fmin(fmax(a, b), c))
+}
+
+/// Median of nine values (no NaN) given as three triples: sort each, then the median of
+/// the largest low, the median middle and the smallest high.
+#[inline(always)]
+fn median9(win: &[[f32; 3]; 3]) -> f32 {
+    let [a, b, c] = win.map(|[p, q, r]| sort3(p, q, r));
+    med3(
+        fmax(fmax(a.0, b.0), c.0),
+        med3(a.1, b.1, c.1),
+        fmin(fmin(a.2, b.2), c.2),
+    )
+}
+
 /// Replaces each finite value of `disp` (rows of `w`) by the median of the finite values in
 /// its 3 x 3 window (clipped at the image edges); NaN stays NaN. `buf` is scratch. Windows
-/// with nine finite values (most) take a min/max network over sorted columns; the others
-/// sort what they have.
+/// with nine finite values (most) take a min/max network over sorted columns, computed for
+/// runs of `MEDIAN_RUN` pixels at a time on vector lanes; the others (next to a hole or on
+/// the image edge) sort what they have.
 fn median3_filter(disp: &mut [f32], w: usize, buf: &mut Vec<f32>) {
+    const MEDIAN_RUN: usize = 64;
     let h = disp.len() / w;
     buf.clear();
     buf.extend_from_slice(disp);
     let src = &buf[..];
-    // Sorted (low, middle, high) of three values, all finite.
-    let sort3 = |a: f32, b: f32, c: f32| {
-        let (lo, hi) = (a.min(b), a.max(b));
-        (lo.min(c), lo.max(hi.min(c)), hi.max(c))
-    };
-    let med3 = |a: f32, b: f32, c: f32| a.min(b).max(a.max(b).min(c));
     disp.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-        let (y0, y1) = (y.saturating_sub(1), (y + 2).min(h));
+        // A window with holes (or clipped by the image edge): the median network over the
+        // nine values with the missing ones alternately -inf and +inf, the first -inf. With
+        // `m` missing, ceil(m / 2) sit below every finite value and floor(m / 2) above, so the
+        // fifth of nine is the lower median of the finite ones, with no sort (whose
+        // data-dependent branches made this path cost as much as all the others).
         let slow = |x: usize| {
-            let (x0, x1) = (x.saturating_sub(1), (x + 2).min(w));
-            let mut win = [0f32; 9];
-            let mut n = 0;
-            for yy in y0..y1 {
-                for &v in &src[yy * w + x0..yy * w + x1] {
-                    if v.is_finite() {
-                        win[n] = v;
-                        n += 1;
-                    }
+            let mut win = [[0f32; 3]; 3];
+            let mut below = true;
+            for (dy, col) in win.iter_mut().enumerate() {
+                for (dx, v) in col.iter_mut().enumerate() {
+                    let (yy, xx) = ((y + dy).wrapping_sub(1), (x + dx).wrapping_sub(1));
+                    let d = if yy < h && xx < w {
+                        src[yy * w + xx]
+                    } else {
+                        f32::NAN
+                    };
+                    *v = if d.is_finite() {
+                        d
+                    } else {
+                        below = !below;
+                        if below {
+                            f32::INFINITY
+                        } else {
+                            f32::NEG_INFINITY
+                        }
+                    };
                 }
             }
-            // `n >= 1` (the centre is finite); the lower median for even counts.
-            let win = &mut win[..n];
-            win.sort_unstable_by(f32::total_cmp);
-            win[(n - 1) / 2]
+            median9(&win)
         };
-        if y == 0 || y + 1 == h {
+        if y == 0 || y + 1 == h || w < 3 {
             for (x, out) in row.iter_mut().enumerate() {
                 if out.is_finite() {
                     *out = slow(x);
@@ -1704,24 +2060,41 @@ fn median3_filter(disp: &mut [f32], w: usize, buf: &mut Vec<f32>) {
             &src[y * w..][..w],
             &src[(y + 1) * w..][..w],
         );
-        let col = |x: usize| {
-            let ok = a[x].is_finite() && b[x].is_finite() && c[x].is_finite();
-            (ok, sort3(a[x], b[x], c[x]))
-        };
-        let (mut left, mut mid) = (col(0), col(1));
-        for x in 1..w - 1 {
-            let right = col(x + 1);
-            if row[x].is_finite() {
-                row[x] = if left.0 && mid.0 && right.0 {
-                    let lo = left.1.0.max(mid.1.0).max(right.1.0);
-                    let md = med3(left.1.1, mid.1.1, right.1.1);
-                    let hi = left.1.2.min(mid.1.2).min(right.1.2);
-                    med3(lo, md, hi)
-                } else {
-                    slow(x)
-                };
+        for x0 in (1..w - 1).step_by(MEDIAN_RUN) {
+            let n = MEDIAN_RUN.min(w - 1 - x0);
+            // Sorted columns x0 - 1 .. x0 + n + 1, and whether each holds a NaN.
+            let (mut lo, mut mid, mut hi) = (
+                [0f32; MEDIAN_RUN + 2],
+                [0f32; MEDIAN_RUN + 2],
+                [0f32; MEDIAN_RUN + 2],
+            );
+            let mut hole = [false; MEDIAN_RUN + 2];
+            let cols = x0 - 1..x0 + n + 1;
+            for ((((((&a, &b), &c), lo), mid), hi), hole) in a[cols.clone()]
+                .iter()
+                .zip(&b[cols.clone()])
+                .zip(&c[cols])
+                .zip(&mut lo)
+                .zip(&mut mid)
+                .zip(&mut hi)
+                .zip(&mut hole)
+            {
+                (*lo, *mid, *hi) = sort3(a, b, c);
+                *hole = a.is_nan() | b.is_nan() | c.is_nan();
             }
-            (left, mid) = (mid, right);
+            let out = &mut row[x0..x0 + n];
+            for (j, o) in out.iter_mut().enumerate() {
+                let l = fmax(fmax(lo[j], lo[j + 1]), lo[j + 2]);
+                let m = med3(mid[j], mid[j + 1], mid[j + 2]);
+                let u = fmin(fmin(hi[j], hi[j + 1]), hi[j + 2]);
+                let v = med3(l, m, u);
+                *o = if o.is_finite() { v } else { f32::NAN };
+            }
+            for (j, o) in out.iter_mut().enumerate() {
+                if (hole[j] | hole[j + 1] | hole[j + 2]) && b[x0 + j].is_finite() {
+                    *o = slow(x0 + j);
+                }
+            }
         }
         for x in [0, w - 1] {
             if row[x].is_finite() {
@@ -1732,7 +2105,10 @@ fn median3_filter(disp: &mut [f32], w: usize, buf: &mut Vec<f32>) {
 }
 
 /// Removes connected regions (4-neighbours within `range` disparity) of at most `max_size`
-/// pixels; returns how many pixels were removed.
+/// pixels; returns how many pixels were removed. One raster pass splits the rows into runs
+/// (horizontal neighbours within `range`) and joins the runs that a vertical pair within
+/// `range` connects (union-find over runs: `parent`, with each run's size in `size`); a
+/// second pass clears the pixels of small regions. `labels` holds each pixel's run.
 fn speckle_filter(
     disp: &mut [f32],
     w: usize,
@@ -1740,50 +2116,71 @@ fn speckle_filter(
     max_size: usize,
     range: f32,
     labels: &mut [u32],
-    region: &mut Vec<u32>,
-    queue: &mut Vec<u32>,
+    parent: &mut Vec<u32>,
+    size: &mut Vec<u32>,
 ) -> usize {
-    labels.fill(0);
-    let mut removed = 0;
-    let mut label = 0u32;
-    for start in 0..w * h {
-        if labels[start] != 0 || !disp[start].is_finite() {
-            continue;
+    const NONE: u32 = u32::MAX;
+    fn find(parent: &mut [u32], mut r: u32) -> u32 {
+        while parent[r as usize] != r {
+            // Path halving.
+            let g = parent[parent[r as usize] as usize];
+            parent[r as usize] = g;
+            r = g;
         }
-        label += 1;
-        region.clear();
-        queue.clear();
-        labels[start] = label;
-        queue.push(start as u32);
-        while let Some(i) = queue.pop() {
-            let i = i as usize;
-            region.push(i as u32);
-            let (x, y) = (i % w, i / w);
-            let d = disp[i];
-            let mut visit = |j: usize, queue: &mut Vec<u32>| {
-                if labels[j] == 0 && disp[j].is_finite() && (disp[j] - d).abs() <= range {
-                    labels[j] = label;
-                    queue.push(j as u32);
-                }
-            };
-            if x > 0 {
-                visit(i - 1, queue);
+        r
+    }
+    parent.clear();
+    size.clear();
+    for y in 0..h {
+        let row = &disp[y * w..][..w];
+        let mut cur = NONE;
+        // The last pair of runs joined in this row: a vertical link usually repeats it.
+        let mut joined = (NONE, NONE);
+        for x in 0..w {
+            let i = y * w + x;
+            let d = row[x];
+            if !d.is_finite() {
+                labels[i] = NONE;
+                cur = NONE;
+                continue;
             }
-            if x + 1 < w {
-                visit(i + 1, queue);
+            if cur == NONE || (d - row[x - 1]).abs() > range {
+                cur = parent.len() as u32;
+                parent.push(cur);
+                size.push(0);
             }
+            labels[i] = cur;
+            size[cur as usize] += 1;
             if y > 0 {
-                visit(i - w, queue);
-            }
-            if y + 1 < h {
-                visit(i + w, queue);
+                let up = labels[i - w];
+                if up != NONE && (up, cur) != joined && (d - disp[i - w]).abs() <= range {
+                    joined = (up, cur);
+                    let (a, b) = (find(parent, up), find(parent, cur));
+                    if a != b {
+                        let (lo, hi) = (a.min(b), a.max(b));
+                        parent[hi as usize] = lo;
+                    }
+                }
             }
         }
-        if region.len() <= max_size {
-            for &j in region.iter() {
-                disp[j as usize] = f32::NAN;
-            }
-            removed += region.len();
+    }
+    // Region sizes at the roots (a run's root is never after it), then each run's verdict
+    // into `size` (1 = remove), last run first so that a root is rewritten after its runs.
+    for r in 0..parent.len() {
+        let root = find(parent, r as u32);
+        parent[r] = root;
+        if root as usize != r {
+            size[root as usize] += size[r];
+        }
+    }
+    for r in (0..parent.len()).rev() {
+        size[r] = u32::from(size[parent[r] as usize] as usize <= max_size);
+    }
+    let mut removed = 0;
+    for (d, &l) in disp.iter_mut().zip(labels.iter()) {
+        if l != NONE && size[l as usize] == 1 {
+            *d = f32::NAN;
+            removed += 1;
         }
     }
     removed
@@ -1922,11 +2319,12 @@ mod tests {
     #[test]
     fn lr_check_invalidates_the_occluded_band() {
         let (left, right) = occlusion_pair();
-        let band_valid = |lr_max_diff: f32| {
+        let band_valid = |lr_max_diff: f32, band: u32| {
             let mut m = StereoMatcher::new(StereoConfig {
                 lr_max_diff,
                 uniqueness: 0.0,
                 speckle_max_size: 0,
+                band,
                 ..small_config()
             })
             .expect("config");
@@ -1953,18 +2351,24 @@ mod tests {
                 stats,
             )
         };
-        let (without, _, _) = band_valid(-1.0);
-        let (with, bg, stats) = band_valid(1.0);
-        assert!(
-            without > 0.9,
-            "without the check the band is matched somewhere: {without}"
-        );
-        assert!(
-            with < 0.2,
-            "the check leaves {with} of the occluded band ({stats:?})"
-        );
-        assert!(bg > 0.9, "background kept: {bg}");
-        assert!(stats.lr_inconsistent > 0);
+        for band in [0, 8, 16] {
+            let (without, _, _) = band_valid(-1.0, band);
+            let (with, bg, stats) = band_valid(1.0, band);
+            // With 8-disparity bands most of the occluded pixels have their best match on
+            // their band's edge (the reduced window around them holds both depths), so they
+            // are out of range before the check sees them.
+            let least = if band == 8 { 0.7 } else { 0.9 };
+            assert!(
+                without > least,
+                "band {band}: without the check the band is matched somewhere: {without}"
+            );
+            assert!(
+                with < 0.2,
+                "band {band}: the check leaves {with} of the occluded band ({stats:?})"
+            );
+            assert!(bg > 0.9, "band {band}: background kept: {bg}");
+            assert!(stats.lr_inconsistent > 0, "band {band}: {stats:?}");
+        }
     }
 
     /// A textured plane shifted by `shift` pixels (no occlusion): every pixel whose whole
@@ -2062,6 +2466,142 @@ mod tests {
         assert!(n * 10 > (h - 8) * (w - 67) * 9, "{n} ({stats:?})");
         assert!(same * 100 >= n * 99, "{same} of {n} ({stats:?})");
         assert!(right * 100 >= n * 99, "{right} of {n} ({stats:?})");
+    }
+
+    /// A plane whose disparity runs from `d0` at the left to `d1` at the right edge (the
+    /// right pixel `xr` sees the left point at `x = (xr + d0) / (1 - (d1 - d0) / w)`).
+    fn slanted_pair(w: usize, h: usize, d0: f32, d1: f32, seed: u64) -> (Image<u8>, Image<u8>) {
+        let tex = Texture::new(2 * w, h, seed);
+        let slope = (d1 - d0) / w as f32;
+        let mk = |f: &dyn Fn(usize, usize) -> u8| {
+            let data = (0..w * h).map(|i| f(i % w, i / w)).collect();
+            Image::from_vec(w as u32, h as u32, data).expect("size")
+        };
+        (
+            mk(&|x, y| tex.at(x as f32, y as f32)),
+            mk(&|xr, y| tex.at((xr as f32 + d0) / (1.0 - slope), y as f32)),
+        )
+    }
+
+    /// Disparities of `config` on a pair, and the matcher (for its offsets).
+    fn match_pair(
+        config: StereoConfig,
+        left: &Image<u8>,
+        right: &Image<u8>,
+    ) -> (Image<f32>, StereoMatcher, StereoStats) {
+        let mut m = StereoMatcher::new(config).expect("config");
+        let mut out = StereoOutput::default();
+        let stats = m
+            .compute_grey(left, right, 500.0, 0.005, &mut out)
+            .expect("match");
+        (out.disparity, m, stats)
+    }
+
+    #[test]
+    fn narrow_bands_match_like_the_whole_range() {
+        // Disparity 12 -> 44 px across 320 columns: the bands' starts change from block to
+        // block, so every path reads neighbours whose band is shifted against its own.
+        let (w, h) = (320, 160);
+        let (left, right) = slanted_pair(w, h, 12.0, 44.0, 21);
+        let whole = StereoConfig {
+            num_disparities: 64,
+            auto_range: false,
+            ..Default::default()
+        };
+        let (full, _, _) = match_pair(whole.clone(), &left, &right);
+        for band in [8, 16, 32] {
+            let (narrow, m, stats) = match_pair(
+                StereoConfig {
+                    auto_range: true,
+                    band,
+                    ..whole.clone()
+                },
+                &left,
+                &right,
+            );
+            // The bands differ per pixel and contain the true disparity.
+            let offs = &m.offsets;
+            assert!(
+                offs.iter().any(|&o| o != offs[0]),
+                "band {band}: one offset"
+            );
+            let (mut n, mut same, mut inside) = (0, 0, 0);
+            for y in 4..h - 4 {
+                for x in 70..w - 4 {
+                    let truth = 12.0 + 32.0 * x as f32 / w as f32;
+                    let o = f32::from(offs[y * w + x]);
+                    inside += usize::from(o < truth && truth < o + band as f32 - 1.0);
+                    let (a, b) = (full.get(x as u32, y as u32), narrow.get(x as u32, y as u32));
+                    if a.is_finite() {
+                        n += 1;
+                        same += usize::from((a - b).abs() < 0.05);
+                    }
+                }
+            }
+            let total = (h - 8) * (w - 74);
+            assert!(
+                inside * 100 >= total * 99,
+                "band {band}: {inside} of {total} inside"
+            );
+            assert!(
+                n * 10 > total * 9,
+                "band {band}: {n} of {total} ({stats:?})"
+            );
+            assert!(
+                same * 100 >= n * 98,
+                "band {band}: {same} of {n} the same ({stats:?})"
+            );
+        }
+    }
+
+    #[test]
+    fn narrow_bands_fill_holes_of_the_reduced_match() {
+        let (w, h) = (320, 160);
+        let (left, right) = slanted_pair(w, h, 12.0, 44.0, 23);
+        let config = StereoConfig {
+            num_disparities: 64,
+            band: 16,
+            ..Default::default()
+        };
+        let (_, mut m, _) = match_pair(config, &left, &right);
+        // A hole of 10 x 10 reduced pixels (40 x 40 here) in the reduced match: its bands
+        // come from the rings around it and still hold the true disparity.
+        let coarse = m.coarse.as_mut().expect("reduced match");
+        let cw = coarse.left.width() as usize;
+        for cy in 10..20 {
+            for cx in 30..40 {
+                coarse.out.disparity.data_mut()[cy * cw + cx] = f32::NAN;
+            }
+        }
+        assert!(m.coarse_bands(16));
+        for y in 40..80 {
+            for x in 120..160 {
+                let truth = 12.0 + 32.0 * x as f32 / w as f32;
+                let o = f32::from(m.offsets[y * w + x]);
+                assert!(o < truth && truth < o + 15.0, "({x}, {y}): {o} for {truth}");
+            }
+        }
+        // No valid reduced match at all: no band to centre anywhere (`run` then searches the
+        // whole range).
+        let coarse = m.coarse.as_mut().expect("reduced match");
+        coarse.out.disparity.data_mut().fill(f32::NAN);
+        assert!(!m.coarse_bands(16));
+        // And through `compute`: a pair the reduced match cannot match (no texture) falls
+        // back to the whole range without a panic.
+        let flat = Image::new(w as u32, h as u32, 128u8);
+        let (disp, _, stats) = match_pair(
+            StereoConfig {
+                num_disparities: 64,
+                ..Default::default()
+            },
+            &flat,
+            &flat,
+        );
+        assert_eq!(disp.data().len(), w * h);
+        assert_eq!(
+            stats.valid,
+            disp.data().iter().filter(|d| d.is_finite()).count()
+        );
     }
 
     #[test]
@@ -2192,6 +2732,13 @@ mod tests {
                 ..Default::default()
             },
             "gradient_weight",
+        );
+        bad(
+            StereoConfig {
+                band: 12,
+                ..Default::default()
+            },
+            "band",
         );
         // The checkerboard half of 9x9 is 40 bits: too many for the sparse `u32` codes.
         bad(
