@@ -32,6 +32,7 @@ depth:
       lr_max_diff: 1.0
       uniqueness: 0.02
       speckle_max_size: 150   # defaults of the rest (census 9x7 sparse + gradient, p1 20, p2 200, median): bench/peers/README.md, Stereo
+      band: 8                 # each pixel searches 8 disparities around what the 4x-reduced pair found there (tSGM): 0.25x SGBM HH's time; 0: one span per frame (0.33x, abs_rel 0.0001 better held out)
     on_demand: true           # once the tracker asks on /edam/depth_wanted, run only when asked
     max_rate_hz: 8.0          # keyframes need depth at most ~6 Hz; 0: as fast as the node can, always on the newest image
     status_period_s: 1.0
