@@ -147,3 +147,36 @@ fn render_draws_the_four_panels_of_a_tracked_frame() {
         kit::text(&out)
     );
 }
+
+/// `edam track` with a config made for the node (`graph.on_worker: true`, the graph on the
+/// node's worker thread) runs the graph's jobs itself: offline there is no worker, and such a
+/// config once tracked with no graph at all.
+#[test]
+fn track_runs_the_graph_of_a_worker_config() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let seq = kit::synth_sequence(dir.path(), 30);
+    let config = dir.path().join("worker.json");
+    std::fs::write(&config, r#"{"graph": {"on_worker": true}}"#).expect("config");
+    let report = dir.path().join("track.json");
+    let out = run(edam()
+        .args(["track", "--dataset"])
+        .arg(&seq)
+        .arg("--config-json")
+        .arg(&config)
+        .arg("--json")
+        .arg(&report)
+        .arg("--out")
+        .arg(dir.path().join("traj.txt")));
+    assert!(out.status.success(), "{}", text(&out));
+    let doc: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&report).expect("report")).expect("JSON");
+    assert_eq!(doc["config"]["graph"]["on_worker"], true, "{doc:#}");
+    let graph = &doc["graph"];
+    let keyframes = graph["keyframes"].as_u64().unwrap_or(0);
+    assert!(keyframes >= 2, "{graph}");
+    // Every keyframe after the first is aligned to the one before.
+    assert!(
+        graph["window_edges"].as_u64().unwrap_or(0) + 1 >= keyframes,
+        "{graph}"
+    );
+}
