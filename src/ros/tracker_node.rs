@@ -122,8 +122,9 @@ pub struct TrackerNodeConfig {
     pub carry_on_worker: bool,
     /// The keyframe of late depth (measured: the usual keyframe live) is built on the same
     /// thread (its pyramid and point selection, 15-35 ms) while the tracker goes on; it is
-    /// installed and sent to the fusion when ready. Off: on the tracking thread, when the
-    /// depth arrives. Anchors, re-anchors and transfers into the newest frame stay there.
+    /// installed and sent to the fusion when ready; so is the transfer of depth old enough
+    /// to be moved into the newest frame (`transfer_late_depth`). Off: on the tracking
+    /// thread, when the depth arrives. Anchors and re-anchors stay there.
     pub measured_keyframes_on_worker: bool,
     /// Niceness of that thread relative to the tracker's (0..=19).
     pub keyframe_worker_nice: i32,
@@ -715,8 +716,11 @@ impl TrackerCore {
     /// common case live) is not built here: it comes back as a [`MeasuredJob`] to run
     /// elsewhere ([`MeasuredJob::run`]) and finish with [`TrackerCore::finish_measured`],
     /// while the core goes on with the next images. No depth is wanted meanwhile, and no
-    /// carry begins. Everything else (tracking, anchoring, re-anchoring, the transfer into
-    /// the newest frame) happens here, as in `rgbd`.
+    /// carry begins. Depth old enough to be moved into the newest tracked frame
+    /// ([`TrackerCore::with_late_depth_transfer`]) is moved by the job too, which then builds
+    /// the newest frame's keyframe (the late frame's when under half of the depth lands in
+    /// view), as `rgbd` would. Everything else (tracking, anchoring, re-anchoring) happens
+    /// here, as in `rgbd`.
     pub fn rgbd_begin(
         &mut self,
         stamp_ns: i64,
@@ -798,25 +802,66 @@ impl TrackerCore {
                 ..input
             };
             // Late-depth transfer: the newest tracked frame, tracked Ok, as is the late one.
-            let transfer = if !anchoring && status == TrackingStatus::Ok {
-                match (
-                    self.history.back(),
-                    self.newest_color.as_ref(),
-                    self.transfer_min_age_ns,
-                ) {
-                    (
-                        Some(&(s, newest_pose, TrackingStatus::Ok)),
-                        Some(newest_color),
-                        Some(min_age),
-                    ) if s > stamp_ns && s - stamp_ns >= min_age => {
-                        let newest_from_late = newest_pose.inverse() * pose;
-                        transfer_mostly_in_view(&camera, depth, &newest_from_late, true)
-                            .map(|d| (s, newest_pose, newest_color, d))
+            let transfer_to = if !anchoring && status == TrackingStatus::Ok {
+                match (self.history.back(), self.transfer_min_age_ns) {
+                    (Some(&(s, newest_pose, TrackingStatus::Ok)), Some(min_age))
+                        if s > stamp_ns
+                            && s - stamp_ns >= min_age
+                            && self.newest_color.is_some() =>
+                    {
+                        Some((s, newest_pose))
                     }
                     _ => None,
                 }
             } else {
                 None
+            };
+            if defer
+                && !anchoring
+                && !reanchored
+                && let Some(frame) =
+                    tracker.frame_for_keyframe(input.frame_index, input.timestamp_s, pose)
+            {
+                // The transfer (a warp of the whole depth image) and the keyframe build go
+                // to the worker too: on the tracking thread they delayed the next image by
+                // 60-70 ms (median, 30 Hz on half a core), the overload run's p99.
+                let transfer = match (transfer_to, self.newest_color.as_ref()) {
+                    (Some((s, newest_pose)), Some(newest_color)) => tracker
+                        .frame_for_keyframe(
+                            self.frames.saturating_sub(1),
+                            s as f64 * 1e-9,
+                            newest_pose,
+                        )
+                        .map(|newest_frame| LateTransfer {
+                            camera,
+                            newest_stamp_ns: s,
+                            newest_pose,
+                            late_pose: pose,
+                            newest_color: newest_color.clone(),
+                            newest_frame,
+                        }),
+                    _ => None,
+                };
+                self.measured_in_flight += 1;
+                self.measured_begun += 1;
+                return Ok(DepthStep::Build(Box::new(MeasuredJob {
+                    config: self.config.clone(),
+                    color: color.clone(),
+                    depth_m: depth.clone(),
+                    frame,
+                    stamp_ns,
+                    interpolated,
+                    map_epoch: self.map_epoch,
+                    transfer,
+                })));
+            }
+            let transfer = match (transfer_to, self.newest_color.as_ref()) {
+                (Some((s, newest_pose)), Some(newest_color)) => {
+                    let newest_from_late = newest_pose.inverse() * pose;
+                    transfer_mostly_in_view(&camera, depth, &newest_from_late, true)
+                        .map(|d| (s, newest_pose, newest_color, d))
+                }
+                _ => None,
             };
             let promoted = match &transfer {
                 Some((s, newest_pose, newest_color, moved)) => {
@@ -839,24 +884,6 @@ impl TrackerCore {
                         })
                 }
                 None => {
-                    if defer
-                        && !anchoring
-                        && !reanchored
-                        && let Some(frame) =
-                            tracker.frame_for_keyframe(input.frame_index, input.timestamp_s, pose)
-                    {
-                        self.measured_in_flight += 1;
-                        self.measured_begun += 1;
-                        return Ok(DepthStep::Build(Box::new(MeasuredJob {
-                            config: self.config.clone(),
-                            color: color.clone(),
-                            depth_m: depth.clone(),
-                            frame,
-                            stamp_ns,
-                            interpolated,
-                            map_epoch: self.map_epoch,
-                        })));
-                    }
                     let input = FrameInput {
                         depth_m: Some(depth),
                         ..input
@@ -1035,8 +1062,12 @@ impl TrackerCore {
         let Some(tracker) = self.tracker.as_mut() else {
             return Ok(Outcome::Dropped(DropReason::Stale));
         };
+        if let Some(spare) = built.spare {
+            tracker.recycle_pyramid(spare);
+        }
         let prepared = built.prepared?;
         if built.map_epoch != self.map_epoch {
+            tracker.recycle_pyramid(prepared.into_pyramid());
             return Ok(Outcome::Dropped(DropReason::Stale));
         }
         if !tracker.install_keyframe(prepared, true, false)? {
@@ -1045,7 +1076,19 @@ impl TrackerCore {
         let Some(k) = tracker.keyframe() else {
             return Ok(Outcome::Dropped(DropReason::Stale));
         };
-        let (index, pose) = (k.frame_index, k.world_from_keyframe);
+        let (index, world_from_keyframe) = (k.frame_index, k.world_from_keyframe);
+        // What goes to the fusion: the keyframe itself, or, when the late depth was moved
+        // into the newest frame, the late frame where the keyframe's installed pose puts it
+        // (as `rgbd` does).
+        let (pose, transferred_to_ns) = match built.transferred {
+            Some((newest_stamp_ns, newest_pose, late_pose)) => (
+                crate::geometry::lie::renormalised(
+                    world_from_keyframe * (newest_pose.inverse() * late_pose),
+                ),
+                Some(newest_stamp_ns),
+            ),
+            None => (world_from_keyframe, None),
+        };
         self.anchored = true;
         self.wanted_since_ns = None;
         if self.carry_after_ns.is_some() {
@@ -1053,14 +1096,14 @@ impl TrackerCore {
         }
         let id = self.next_keyframe_id;
         self.next_keyframe_id += 1;
-        self.note_keyframe(id, pose, Pose::identity());
+        self.note_keyframe(id, pose, world_from_keyframe.inverse() * pose);
         Ok(Outcome::Promoted {
             stamp_ns: built.stamp_ns,
             world_from_camera: pose,
             keyframe_id: id,
             reanchored: false,
             interpolated: built.interpolated,
-            transferred_to_ns: None,
+            transferred_to_ns,
         })
     }
 
@@ -1148,6 +1191,21 @@ pub struct MeasuredJob {
     stamp_ns: i64,
     interpolated: bool,
     map_epoch: u32,
+    /// Late depth old enough to be moved into the newest tracked frame first
+    /// ([`TrackerCore::with_late_depth_transfer`]).
+    transfer: Option<LateTransfer>,
+}
+
+/// The newest tracked frame that a [`MeasuredJob`]'s late depth moves into.
+#[derive(Debug)]
+struct LateTransfer {
+    camera: PinholeCamera,
+    newest_stamp_ns: i64,
+    newest_pose: Pose,
+    /// The late frame's tracked pose.
+    late_pose: Pose,
+    newest_color: Rgb8Image,
+    newest_frame: crate::tracking::TrackedFrame,
 }
 
 /// A finished [`MeasuredJob`], for [`TrackerCore::finish_measured`].
@@ -1157,24 +1215,62 @@ pub struct MeasuredKeyframe {
     interpolated: bool,
     map_epoch: u32,
     prepared: Result<crate::tracking::PreparedKeyframe, TrackingError>,
+    /// The keyframe's depth (with a transfer, the moved depth).
     depth_m: DepthImage,
+    /// With a transfer: the newest frame's stamp and pose, and the late frame's pose.
+    transferred: Option<(i64, Pose, Pose)>,
+    /// The pyramid of the frame not made a keyframe, for reuse.
+    spare: Option<crate::tracking::FramePyramid>,
     /// Wall time of the job, ms.
     pub job_ms: f64,
 }
 
 impl MeasuredJob {
-    /// Builds the frame's keyframe.
+    /// Builds the keyframe: of the newest frame with the depth moved into it when the job
+    /// has a transfer and at least half of the depth lands in that view, else of the late
+    /// frame with its own depth (as [`TrackerCore::rgbd`] decides).
     pub fn run(self) -> MeasuredKeyframe {
         let start = std::time::Instant::now();
-        let prepared = self
-            .frame
-            .into_keyframe(&self.config, &self.color, &self.depth_m);
+        let mut spare = None;
+        let moved = match self.transfer {
+            Some(t) => {
+                let newest_from_late = t.newest_pose.inverse() * t.late_pose;
+                match transfer_mostly_in_view(&t.camera, &self.depth_m, &newest_from_late, true) {
+                    Some(moved) => Some((t, moved)),
+                    None => {
+                        // Out of view: the late frame is the keyframe.
+                        spare = Some(t.newest_frame.into_pyramid());
+                        None
+                    }
+                }
+            }
+            None => None,
+        };
+        let (prepared, depth_m, transferred) = match moved {
+            Some((t, moved)) => {
+                spare = Some(self.frame.into_pyramid());
+                (
+                    t.newest_frame
+                        .into_keyframe(&self.config, &t.newest_color, &moved),
+                    moved,
+                    Some((t.newest_stamp_ns, t.newest_pose, t.late_pose)),
+                )
+            }
+            None => (
+                self.frame
+                    .into_keyframe(&self.config, &self.color, &self.depth_m),
+                self.depth_m,
+                None,
+            ),
+        };
         MeasuredKeyframe {
             stamp_ns: self.stamp_ns,
             interpolated: self.interpolated,
             map_epoch: self.map_epoch,
             prepared,
-            depth_m: self.depth_m,
+            depth_m,
+            transferred,
+            spare,
             job_ms: start.elapsed().as_secs_f64() * 1e3,
         }
     }
@@ -2928,6 +3024,77 @@ mod tests {
         assert_eq!(t.result.status, TrackingStatus::Ok);
         assert_eq!(t.result.keyframe_index, Some(9));
         assert!((t.result.world_from_camera.translation.x - 0.004).abs() < 2e-4);
+    }
+
+    #[test]
+    fn a_late_transfer_built_off_the_tracking_thread_matches_the_one_built_on_it() {
+        let cam = camera(160, 128);
+        let stamp = |i: usize| i as i64 * 100_000_000;
+        let run = |deferred: bool| {
+            let mut core = TrackerCore::new(every_third_keyframe(), 10, 1)
+                .with_late_depth_transfer(Some(0.25));
+            core.set_camera(cam).unwrap();
+            let (c0, d0) = sliding_frame(0);
+            core.rgbd(stamp(0), &c0, &d0).unwrap();
+            for i in 1..=9 {
+                track_sliding_ok(&mut core, i);
+            }
+            // Depth of frame 6, 300 ms old: moved into frame 9.
+            let (c6, d6) = sliding_frame(6);
+            let outcome = if deferred {
+                let DepthStep::Build(job) = core.rgbd_begin(stamp(6), &c6, &d6).unwrap() else {
+                    panic!("not deferred")
+                };
+                assert!(!core.wants_depth());
+                let built = std::thread::spawn(move || job.run()).join().unwrap();
+                core.finish_measured(built).unwrap()
+            } else {
+                core.rgbd(stamp(6), &c6, &d6).unwrap()
+            };
+            let (_, &(_, _, keyframe_from_sent)) = core.keyframe_ids.last_key_value().unwrap();
+            let (c10, _) = sliding_frame(10);
+            let Outcome::Tracked(t) = core.image(stamp(10), &c10).unwrap() else {
+                panic!()
+            };
+            (outcome, keyframe_from_sent, t)
+        };
+        let (sync, sync_sent, sync_next) = run(false);
+        let (deferred, deferred_sent, deferred_next) = run(true);
+        let (
+            Outcome::Promoted {
+                stamp_ns,
+                world_from_camera,
+                transferred_to_ns,
+                ..
+            },
+            Outcome::Promoted {
+                stamp_ns: d_stamp_ns,
+                world_from_camera: d_world_from_camera,
+                transferred_to_ns: d_transferred_to_ns,
+                ..
+            },
+        ) = (&sync, &deferred)
+        else {
+            panic!("not promoted: {sync:?} / {deferred:?}")
+        };
+        assert_eq!((*stamp_ns, *transferred_to_ns), (stamp(6), Some(stamp(9))));
+        assert_eq!(
+            (d_stamp_ns, d_transferred_to_ns),
+            (stamp_ns, transferred_to_ns)
+        );
+        let close = |a: &Pose, b: &Pose| {
+            (a.translation.vector - b.translation.vector).norm() < 1e-9
+                && a.rotation.angle_to(&b.rotation) < 1e-9
+        };
+        assert!(close(world_from_camera, d_world_from_camera));
+        assert!(close(&sync_sent, &deferred_sent));
+        // The next frame is tracked against frame 9 in both, to the same pose.
+        assert_eq!(deferred_next.result.keyframe_index, Some(9));
+        assert_eq!(sync_next.result.keyframe_index, Some(9));
+        assert!(close(
+            &sync_next.result.world_from_camera,
+            &deferred_next.result.world_from_camera
+        ));
     }
 
     #[test]
