@@ -31,8 +31,8 @@ depth:
       paths: five             # one pass, no volumes (OpenCV SGBM's default arrangement); eight: about 3x the time, abs_rel 0.0274 vs 0.0277 on Hamlyn
       lr_max_diff: 1.0
       uniqueness: 0.02
-      speckle_max_size: 150   # defaults of the rest (census 9x7 sparse + gradient, p1 20, p2 200, median): bench/peers/README.md, Stereo
-      band: 8                 # each pixel searches 8 disparities around what the 4x-reduced pair found there (tSGM): 0.25x SGBM HH's time; 0: one span per frame (0.33x, abs_rel 0.0001 better held out)
+      speckle_max_size: 150   # defaults of the rest (census 9x7 sparse + gradient, p1 20, p2 200, three 3x3 median passes): bench/peers/README.md, Stereo
+      band: 8                 # each pixel searches 8 disparities around what the 4x-reduced pair found there (tSGM); 0: one span per frame (about 1.25x the time, abs_rel 0.0001 better held out)
     on_demand: true           # once the tracker asks on /edam/depth_wanted, run only when asked
     max_rate_hz: 8.0          # keyframes need depth at most ~6 Hz; 0: as fast as the node can, always on the newest image
     status_period_s: 1.0

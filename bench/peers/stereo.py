@@ -4,7 +4,9 @@ the same rectified pairs, scored the same way against ground-truth depth.
 
 Both run on one thread in the same invocation (RAYON_NUM_THREADS=1 for edam,
 cv2.setNumThreads(1)); times are the matching only (decoding excluded), wall and CPU, ms per
-frame. Scoring: abs_rel per image over pixels with ground truth in (min_mm, max_mm) mm, outside
+frame. edam's depth is read as float32 metres (`--format npy`, what the depth node publishes as
+32FC1; `--edam-output png` reads the uint16 mm PNGs instead, rounded to whole millimetres, as
+OpenCV's is not). Scoring: abs_rel per image over pixels with ground truth in (min_mm, max_mm) mm, outside
 the left view's black border and with a prediction, no scaling, averaged over images; coverage
 = predicted / scorable ground-truth pixels.
 
@@ -95,6 +97,9 @@ def main():
     ap.add_argument("--max-mm", type=float, default=300.0)
     ap.add_argument("--edam-config", action="append", default=[],
                     help="NAME=JSON_FILE: an extra edam matcher config to run (repeatable)")
+    ap.add_argument("--edam-output", choices=["npy", "png"], default="npy",
+                    help="what edam's depth is read from: npy (float32 metres, the values the depth "
+                         "node publishes as 32FC1) or png (uint16 mm, rounded to whole mm)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
 
@@ -137,7 +142,7 @@ def main():
         with tempfile.TemporaryDirectory() as out:
             cmd = [args.edam, "depth", "--stereo", "--dataset", str(args.data), "--out", out,
                    "--baseline-mm", str(baseline_mm), "--first", str(idx[0]), "--last", str(idx[-1]),
-                   "--step", str(args.step)]
+                   "--step", str(args.step), "--format", "npy" if args.edam_output == "npy" else "png-mm"]
             if cfg:
                 cmd += ["--stereo-config", cfg]
             env = dict(os.environ, RAYON_NUM_THREADS="1")
@@ -147,8 +152,11 @@ def main():
             m = re.search(r"\(([0-9.]+) ms per frame matching", proc.stdout)
             rows = []
             for stem, left, right, gt, border in frames:
-                pred = cv2.imread(str(Path(out) / f"{stem}.png"), cv2.IMREAD_UNCHANGED).astype(np.float64)
-                pred[pred == 0] = np.nan
+                if args.edam_output == "npy":
+                    pred = np.load(Path(out) / f"{stem}.npy").astype(np.float64) * 1e3
+                else:
+                    pred = cv2.imread(str(Path(out) / f"{stem}.png"), cv2.IMREAD_UNCHANGED).astype(np.float64)
+                    pred[pred == 0] = np.nan
                 rows.append(score(pred, gt, border, args.min_mm, args.max_mm))
             # CPU of the whole run (decoding and PNG writing included), an upper bound.
             cpu = (r1.children_user + r1.children_system - r0.children_user - r0.children_system)

@@ -116,16 +116,18 @@ pub struct StereoConfig {
     /// Weight of the gradient term of the matching cost: `cost = census Hamming distance +
     /// gradient_weight * min(|gx_left - gx_right|, 16)` with `gx` the horizontal Sobel
     /// response / 4 (OpenCV's StereoSGBM matches the same prefiltered image). 0-3; 0 = census
-    /// only. Default 2: on Hamlyn abs_rel 0.0277 against 0.0303 for the census alone.
+    /// only. Default 2: on Hamlyn abs_rel 0.0277 against 0.0303 for the census alone. (3 with
+    /// `p1` 23 was 0.0003 better on the tuning pairs, but a half-pixel shift of a random
+    /// texture then lands within 0.5 px for under 99 % of the pixels: not taken.)
     pub gradient_weight: u8,
     /// Aggregation paths. Default five (one pass, no volumes: about 3x faster than eight on
     /// Hamlyn for 0.0005 more abs_rel).
     pub paths: StereoPaths,
     /// Penalty for a 1-pixel disparity change between neighbours (cost units = census bits).
-    /// Default 30 (tuned on Hamlyn rectified01 and the synthetic surface: 7 / 86 left the
-    /// smooth tissue noisy, so the left-right check threw a third of it away).
+    /// Default 20 (tuned on Hamlyn rectified01 and the synthetic surface: 7 left the smooth
+    /// tissue noisy, so the left-right check threw a third of it away).
     pub p1: u16,
-    /// Penalty for a larger disparity jump; must exceed `p1`. Default 300.
+    /// Penalty for a larger disparity jump; must exceed `p1`. Default 200.
     pub p2: u16,
     /// When > 0, P2 shrinks across intensity edges: `max(p1, p2 / (1 + |dI| / scale))`, so
     /// depth discontinuities, which tend to sit on edges, are cheaper. 0 = constant P2.
@@ -146,6 +148,13 @@ pub struct StereoConfig {
     /// median of the valid pixels around it; invalid pixels stay invalid): Hirschmüller's SGM
     /// post-filter, it removes the pixel-scale noise of the census costs. Default true.
     pub median: bool,
+    /// How many times the 3 x 3 median runs with `median` (1-4), each on the last one's
+    /// output: repeated, it smooths over a wider window (what the census costs' pixel-scale
+    /// noise needs) at about 0.5 ms a pass on 640x480. Default 3, chosen on Hamlyn frames
+    /// 0-540 step 60: abs_rel 0.0273 against 0.0278 with one pass (depth scored in float);
+    /// held out (frames 30-570 step 60) 0.0291 against 0.0295, and on the synthetic surface
+    /// (exact depth) 0.0130 against 0.0138.
+    pub median_passes: u32,
     /// With five paths, first match a 4x-reduced pair over the whole range, then search only
     /// what its valid matches found: with `band` > 0 a band of disparities per pixel, else
     /// the span of the whole frame's (1st to 99th percentile, widened by `AUTO_RANGE_MARGIN`
@@ -188,6 +197,7 @@ impl Default for StereoConfig {
             speckle_max_size: 150,
             speckle_range: 1.0,
             median: true,
+            median_passes: 3,
             auto_range: true,
             band: 8,
             mask_border: true,
@@ -291,6 +301,9 @@ impl StereoConfig {
         }
         if !(self.speckle_range.is_finite() && self.speckle_range >= 0.0) {
             return bad("speckle_range", self.speckle_range, "a finite number >= 0");
+        }
+        if !(1..=4).contains(&self.median_passes) {
+            return bad("median_passes", self.median_passes, "1 to 4");
         }
         if !BANDS.contains(&self.band) {
             return bad("band", self.band, "0, 8, 16, 24 or 32");
@@ -864,7 +877,9 @@ impl StereoMatcher {
             );
         }
         if c.median {
-            median3_filter(out.disparity.data_mut(), w, &mut self.median_buf);
+            for _ in 0..c.median_passes {
+                median3_filter(out.disparity.data_mut(), w, &mut self.median_buf);
+            }
         }
         let fb = (fx * baseline_m) as f32;
         for ((z, &disp), conf) in out
@@ -2740,6 +2755,15 @@ mod tests {
             },
             "band",
         );
+        for median_passes in [0, 5] {
+            bad(
+                StereoConfig {
+                    median_passes,
+                    ..Default::default()
+                },
+                "median_passes",
+            );
+        }
         // The checkerboard half of 9x9 is 40 bits: too many for the sparse `u32` codes.
         bad(
             StereoConfig {
