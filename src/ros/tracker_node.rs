@@ -803,13 +803,17 @@ impl TrackerCore {
             };
             // Late-depth transfer: the newest tracked frame, tracked Ok, as is the late one.
             let transfer_to = if !anchoring && status == TrackingStatus::Ok {
-                match (self.history.back(), self.transfer_min_age_ns) {
-                    (Some(&(s, newest_pose, TrackingStatus::Ok)), Some(min_age))
-                        if s > stamp_ns
-                            && s - stamp_ns >= min_age
-                            && self.newest_color.is_some() =>
-                    {
-                        Some((s, newest_pose))
+                match (
+                    self.history.back(),
+                    self.newest_color.as_ref(),
+                    self.transfer_min_age_ns,
+                ) {
+                    (
+                        Some(&(s, newest_pose, TrackingStatus::Ok)),
+                        Some(newest_color),
+                        Some(min_age),
+                    ) if s > stamp_ns && s - stamp_ns >= min_age => {
+                        Some((s, newest_pose, newest_color))
                     }
                     _ => None,
                 }
@@ -825,8 +829,8 @@ impl TrackerCore {
                 // The transfer (a warp of the whole depth image) and the keyframe build go
                 // to the worker too: on the tracking thread they delayed the next image by
                 // 60-70 ms (median, 30 Hz on half a core), the overload run's p99.
-                let transfer = match (transfer_to, self.newest_color.as_ref()) {
-                    (Some((s, newest_pose)), Some(newest_color)) => tracker
+                let transfer = transfer_to.and_then(|(s, newest_pose, newest_color)| {
+                    tracker
                         .frame_for_keyframe(
                             self.frames.saturating_sub(1),
                             s as f64 * 1e-9,
@@ -839,9 +843,8 @@ impl TrackerCore {
                             late_pose: pose,
                             newest_color: newest_color.clone(),
                             newest_frame,
-                        }),
-                    _ => None,
-                };
+                        })
+                });
                 self.measured_in_flight += 1;
                 self.measured_begun += 1;
                 return Ok(DepthStep::Build(Box::new(MeasuredJob {
@@ -855,14 +858,11 @@ impl TrackerCore {
                     transfer,
                 })));
             }
-            let transfer = match (transfer_to, self.newest_color.as_ref()) {
-                (Some((s, newest_pose)), Some(newest_color)) => {
-                    let newest_from_late = newest_pose.inverse() * pose;
-                    transfer_mostly_in_view(&camera, depth, &newest_from_late, true)
-                        .map(|d| (s, newest_pose, newest_color, d))
-                }
-                _ => None,
-            };
+            let transfer = transfer_to.and_then(|(s, newest_pose, newest_color)| {
+                let newest_from_late = newest_pose.inverse() * pose;
+                transfer_mostly_in_view(&camera, depth, &newest_from_late, true)
+                    .map(|d| (s, newest_pose, newest_color, d))
+            });
             let promoted = match &transfer {
                 Some((s, newest_pose, newest_color, moved)) => {
                     let input = FrameInput {
@@ -903,9 +903,9 @@ impl TrackerCore {
                 // moved into the newest frame, the late frame where the keyframe's
                 // re-alignment puts it (its tracked pose relative to the newest frame's).
                 let pose = match &transfer {
-                    Some((_, newest_pose, ..)) => crate::geometry::lie::renormalised(
-                        world_from_keyframe * (newest_pose.inverse() * pose),
-                    ),
+                    Some((_, newest_pose, ..)) => {
+                        late_frame_pose(world_from_keyframe, newest_pose, &pose)
+                    }
                     None => world_from_keyframe,
                 };
                 self.anchored = true;
@@ -1082,9 +1082,7 @@ impl TrackerCore {
         // (as `rgbd` does).
         let (pose, transferred_to_ns) = match built.transferred {
             Some((newest_stamp_ns, newest_pose, late_pose)) => (
-                crate::geometry::lie::renormalised(
-                    world_from_keyframe * (newest_pose.inverse() * late_pose),
-                ),
+                late_frame_pose(world_from_keyframe, &newest_pose, &late_pose),
                 Some(newest_stamp_ns),
             ),
             None => (world_from_keyframe, None),
@@ -1325,6 +1323,13 @@ impl CarryJob {
             job_ms: start.elapsed().as_secs_f64() * 1e3,
         }
     }
+}
+
+/// Where a late frame whose depth was moved into the newest frame goes once that frame became
+/// the keyframe at `world_from_keyframe`: its tracked pose relative to the newest frame's
+/// (`newest_pose`, `late_pose`: both as tracked), carried along with the keyframe's.
+fn late_frame_pose(world_from_keyframe: Pose, newest_pose: &Pose, late_pose: &Pose) -> Pose {
+    crate::geometry::lie::renormalised(world_from_keyframe * (newest_pose.inverse() * late_pose))
 }
 
 /// `depth_m` moved into the camera at `target_from_source` ([`transfer_depth`]), or `None`
