@@ -63,6 +63,8 @@ tracker:
     carry_on_worker: true             # ... built on a thread of its own while tracking goes on (false: on the tracking thread, the next image waits)
     measured_keyframes_on_worker: true  # late depth's keyframe built there too, sent to the fusion when installed (false: on the tracking thread)
     keyframe_worker_nice: 0           # that thread's niceness relative to the tracker's
+    pace_depth_age_frames: 10.5       # depth arriving this many camera frames behind the newest image: the tracker sheds images so the depth network gets the CPU; 0: never
+    pace_max_interval_frames: 4.5     # ... but tracks at least one image in this many frames
     tracker:
       levels: 3
       parallel: false         # one thread per frame: lower pose-latency p99 live than two (12 of 12 pairs; ARCHITECTURE.md)

@@ -96,6 +96,10 @@ pub struct PipelineArgs {
     /// grows any node.
     #[arg(long)]
     pub stalled_viewer: bool,
+    /// Niceness per node, `node=N`, over `edam launch`'s defaults (passed to it as its
+    /// `--nice`): the priorities among the nodes on a CPU too slow for them.
+    #[arg(long, value_delimiter = ',')]
+    pub nice: Vec<String>,
     /// Compare with DDS Security: run the pipeline plain and secured with this keystore
     /// (Enforce; the enclaves of `edam security keystore create DIR --edam-enclaves`),
     /// alternating, --pairs times each, and report both and their medians.
@@ -596,6 +600,7 @@ pub fn run_pipeline(args: &PipelineArgs) -> anyhow::Result<PipelineReport> {
     let mut launch: Child = launch_cmd
         .args(["launch", "--localhost", "--params"])
         .arg(&params)
+        .args(args.nice.iter().flat_map(|kv| ["--nice", kv.as_str()]))
         .envs(net.to_env())
         .spawn()
         .context("cannot start edam launch")?;

@@ -128,6 +128,20 @@ pub struct TrackerNodeConfig {
     pub measured_keyframes_on_worker: bool,
     /// Niceness of that thread relative to the tracker's (0..=19).
     pub keyframe_worker_nice: i32,
+    /// When depth arrives more than this many camera frames behind the newest image (its
+    /// image's stamp against the newest's, over the camera's frame period), the tracker sheds
+    /// images on purpose ([`DepthPacer`]; `images_paced`, also counted as
+    /// `images_skipped_overload`) so that the niced depth network gets the CPU: on a CPU too
+    /// slow for the camera, the accuracy follows the depth's age, not the tracked rate
+    /// (`edam track-live`, Hamlyn 0-249 bounced: one image in three tracked with depth 3
+    /// frames old drifts 6.6 mm, every image with depth 30 frames old 73 mm). In frames, not
+    /// seconds: what a late keyframe costs is the motion between its image and the newest
+    /// one, the frames in between. The shedding eases again when depth comes in under half
+    /// of this. 0: never. 10.5 (0.35 s at 30 Hz) was chosen on Hamlyn 0-249 (ARCHITECTURE.md,
+    /// "The tracker paces itself to the depth").
+    pub pace_depth_age_frames: f64,
+    /// ... tracking at least one image in this many camera frames, however late depth comes.
+    pub pace_max_interval_frames: f64,
     /// The tracker itself.
     pub tracker: TrackerConfig,
 }
@@ -161,6 +175,8 @@ impl Default for TrackerNodeConfig {
             carry_on_worker: true,
             measured_keyframes_on_worker: true,
             keyframe_worker_nice: 0,
+            pace_depth_age_frames: 10.5,
+            pace_max_interval_frames: 4.5,
             // See node_graph_settings. One thread per frame: beside the depth network and the
             // fusion, a frame split over rayon's two threads waits for the slower half
             // (image-to-pose p99 lower in 12 of 12 live pairs single-threaded; ARCHITECTURE.md,
@@ -214,6 +230,8 @@ impl TrackerNodeConfig {
             ));
         }
         for (name, v) in [
+            ("pace_depth_age_frames", self.pace_depth_age_frames),
+            ("pace_max_interval_frames", self.pace_max_interval_frames),
             (
                 "carry_keyframe_depth_after_s",
                 self.carry_keyframe_depth_after_s,
@@ -1389,6 +1407,62 @@ fn interpolated_pose(
     Some((a.1.lerp_slerp(&b.1, t), status))
 }
 
+/// The first step of [`DepthPacer`]'s shedding (camera frames between tracked images):
+/// every other image.
+const PACE_FIRST_INTERVAL_FRAMES: f64 = 1.35;
+
+/// Sheds images on purpose while depth comes late
+/// ([`TrackerNodeConfig::pace_depth_age_frames`]).
+///
+/// The tracker runs un-niced and always has a newest image waiting on a CPU too slow for the
+/// camera, so the niced depth network gets a tenth of what is left and its depth comes a
+/// second or more late. The tracker cannot make the network faster, but it can leave it the
+/// CPU: each depth older than the target lengthens the shortest time between two tracked
+/// images (multiplicatively, from every other image up to the maximum), each one
+/// under half the target shortens it, and in between it holds. Driven by the depth's age
+/// itself, so it needs no estimate of the CPU's speed and does nothing where depth keeps up.
+#[derive(Debug, Clone, Default)]
+pub struct DepthPacer {
+    interval_frames: f64,
+    last_start_s: Option<f64>,
+}
+
+impl DepthPacer {
+    /// Depth came `age_frames` camera frames behind the newest image.
+    pub fn depth_arrived(&mut self, age_frames: f64, target_frames: f64, max_interval: f64) {
+        if !age_frames.is_finite() {
+            // Not a measurement: nothing changes.
+        } else if target_frames <= 0.0 {
+            self.interval_frames = 0.0;
+        } else if age_frames > target_frames {
+            self.interval_frames = (self.interval_frames * 1.5)
+                .max(PACE_FIRST_INTERVAL_FRAMES)
+                .min(max_interval);
+        } else if age_frames < 0.5 * target_frames {
+            self.interval_frames *= 0.7;
+            if self.interval_frames < PACE_FIRST_INTERVAL_FRAMES {
+                self.interval_frames = 0.0;
+            }
+        }
+    }
+
+    /// Whether an image that is ready at `now_s` (monotonic seconds) is tracked, the camera
+    /// sending one every `frame_period_s`; if so, it starts the next interval.
+    pub fn admit(&mut self, now_s: f64, frame_period_s: f64) -> bool {
+        let interval_s = self.interval_frames * frame_period_s;
+        let admit = self.last_start_s.is_none_or(|t| now_s - t >= interval_s);
+        if admit {
+            self.last_start_s = Some(now_s);
+        }
+        admit
+    }
+
+    /// The shortest time between tracked images now, in camera frames (0: every image).
+    pub fn interval_frames(&self) -> f64 {
+        self.interval_frames
+    }
+}
+
 /// Whether the tracker keeps up with the camera, one status period at a time: how many
 /// images it skipped (it always takes the newest) and how much of the period it spent
 /// tracking.
@@ -1669,6 +1743,7 @@ pub const COUNTERS: &[&str] = &[
     "images",
     "images_missed",
     "images_skipped_overload",
+    "images_paced",
     "malformed_camera_info",
     "malformed_images",
     "malformed_depth",
@@ -1864,6 +1939,9 @@ struct TrackerNode {
     request_sent: Option<std::time::Instant>,
     /// How long depth took to come after its request, smoothed (ms).
     depth_wait_ms: Option<f64>,
+    pacer: DepthPacer,
+    /// The camera's frame period (s), smoothed over the image stamps.
+    frame_period_s: f64,
     newest_stamp: Time,
     /// Load per status period, and the newest frame's status, combined into the message at
     /// each status tick.
@@ -1949,6 +2027,8 @@ impl TrackerNode {
             image_gaps: super::diag::GapCounter::default(),
             request_sent: None,
             depth_wait_ms: None,
+            pacer: DepthPacer::default(),
+            frame_period_s: 1.0 / 30.0,
             newest_stamp: Time::default(),
             load: LoadMonitor::default(),
             load_since_s,
@@ -2009,6 +2089,12 @@ impl TrackerNode {
         while let Some(r) = next.take() {
             if let Some((img, info)) = accept(&mut self.stats, "malformed_images", topic, r) {
                 self.stats.add("images", 1);
+                // The camera's frame period, smoothed, from the stamps (for DepthPacer).
+                let dt_s =
+                    (stamp_ns(&img.header().stamp) - stamp_ns(&self.newest_stamp)) as f64 * 1e-9;
+                if self.newest_stamp != Time::default() && dt_s > 0.0 && dt_s < 1.0 {
+                    self.frame_period_s = 0.9 * self.frame_period_s + 0.1 * dt_s;
+                }
                 self.newest_stamp = img.header().stamp;
                 self.image_gaps
                     .observe(info.publisher_gid().to_bytes16(), info.sequence_number());
@@ -2024,6 +2110,18 @@ impl TrackerNode {
             next = more();
         }
         let (img, info) = newest?;
+        // Shed on purpose while depth is late (DepthPacer), once tracking has started: the
+        // keyframes that are ready are still installed and sent.
+        if self.core.anchored() && !self.pacer.admit(self.rt.uptime_s(), self.frame_period_s) {
+            self.stats.add("images_skipped_overload", 1);
+            self.stats.add("images_paced", 1);
+            while let Ok(b) = self.built_rx.try_recv() {
+                if let Some(t) = self.on_built(b) {
+                    self.publish_outcome(t);
+                }
+            }
+            return None;
+        }
         let color = match img.decode() {
             Ok(c) => c,
             Err(e) => {
@@ -2071,6 +2169,20 @@ impl TrackerNode {
             let ms = t.elapsed().as_secs_f64() * 1e3;
             self.stats.latency("depth_wait", ms);
             self.depth_wait_ms = Some(self.depth_wait_ms.map_or(ms, |m| 0.7 * m + 0.3 * ms));
+        }
+        // How far the depth's image is behind the newest image: what the tracking's accuracy
+        // follows (the request's wait leaves out how old the image it was for already was).
+        let age_ns = stamp_ns(&self.newest_stamp) - stamp_ns(&m.header.stamp);
+        if self.newest_stamp != Time::default() && age_ns >= 0 {
+            let age_s = age_ns as f64 * 1e-9;
+            self.stats.latency("depth_age", age_s * 1e3);
+            self.pacer.depth_arrived(
+                age_s / self.frame_period_s,
+                self.config.pace_depth_age_frames,
+                self.config.pace_max_interval_frames,
+            );
+            let paced_ms = self.pacer.interval_frames() * self.frame_period_s * 1e3;
+            self.stats.set("pace_interval_ms", format!("{paced_ms:.0}"));
         }
         let decoded = rgb_from_image(&m.color, "/edam/depth color")
             .and_then(|c| depth_from_image(&m.depth, "/edam/depth depth").map(|d| (c, d)));
@@ -2228,7 +2340,15 @@ impl TrackerNode {
         stats.set("busy_fraction", format!("{:.2}", report.busy_fraction));
         stats.set("overloaded", report.overloaded);
         let (level, message) = &self.frame_status;
-        match report.reason() {
+        let paced_ms = self.pacer.interval_frames() * self.frame_period_s * 1e3;
+        let why = report.reason().map(|why| {
+            if paced_ms > 0.0 {
+                format!("{why}; shedding images on purpose (one per {paced_ms:.0} ms) while depth comes late")
+            } else {
+                why
+            }
+        });
+        match why {
             Some(why) => {
                 stats.add("overloaded_periods", 1);
                 if !self.last_overloaded {
@@ -3372,6 +3492,57 @@ mod tests {
         }
         assert!(keyframes >= 8, "{keyframes} keyframes");
         assert_eq!(lost, 0, "frames lost");
+    }
+
+    /// Images admitted by `p` from a camera at `hz` over `seconds`.
+    fn admitted(p: &mut DepthPacer, hz: f64, start_s: f64, seconds: f64) -> usize {
+        let n = (seconds * hz).round() as usize;
+        (0..n)
+            .filter(|i| p.admit(start_s + *i as f64 / hz, 1.0 / hz))
+            .count()
+    }
+
+    #[test]
+    fn the_pacer_sheds_images_while_depth_is_late_and_stops_when_it_keeps_up() {
+        // In camera frames: the node's defaults.
+        let (target, max) = (10.5, 4.5);
+        let mut p = DepthPacer::default();
+        // Depth in time (and between half the target and the target): every image.
+        p.depth_arrived(3.0, target, max);
+        p.depth_arrived(8.0, target, max);
+        assert_eq!(p.interval_frames(), 0.0);
+        assert_eq!(admitted(&mut p, 30.0, 0.0, 1.0), 30);
+        // Late depth: every other image first, then fewer, never under one in `max`.
+        p.depth_arrived(20.0, target, max);
+        assert_eq!(p.interval_frames(), PACE_FIRST_INTERVAL_FRAMES);
+        assert_eq!(admitted(&mut p, 30.0, 1.0, 1.0), 15);
+        for _ in 0..10 {
+            p.depth_arrived(20.0, target, max);
+        }
+        assert_eq!(p.interval_frames(), max);
+        let n = admitted(&mut p, 30.0, 2.0, 1.0);
+        assert!(
+            (6..=8).contains(&n),
+            "{n} of 30 images a second, one in {max}"
+        );
+        // Frames, not seconds: at 15 Hz as many of the images, half as many a second.
+        let n = admitted(&mut p, 15.0, 3.0, 2.0);
+        assert!((5..=7).contains(&n), "{n} of 30 images in 2 s at 15 Hz");
+        // Between half the target and the target: holds.
+        p.depth_arrived(8.0, target, max);
+        assert_eq!(p.interval_frames(), max);
+        // Depth keeps up again: back to every image within a few arrivals.
+        for _ in 0..4 {
+            p.depth_arrived(2.0, target, max);
+        }
+        assert_eq!(p.interval_frames(), 0.0);
+        assert_eq!(admitted(&mut p, 30.0, 5.0, 1.0), 30);
+        // An age that is not a number changes nothing; off (target 0) never sheds.
+        p.depth_arrived(20.0, target, max);
+        p.depth_arrived(f64::NAN, target, max);
+        assert_eq!(p.interval_frames(), PACE_FIRST_INTERVAL_FRAMES);
+        p.depth_arrived(100.0, 0.0, max);
+        assert_eq!(p.interval_frames(), 0.0);
     }
 
     #[test]
