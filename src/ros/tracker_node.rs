@@ -142,6 +142,13 @@ pub struct TrackerNodeConfig {
     pub pace_depth_age_frames: f64,
     /// ... tracking at least one image in this many camera frames, however late depth comes.
     pub pace_max_interval_frames: f64,
+    /// ... and only while tracking every image would take at least this share of one CPU (the
+    /// tracker's smoothed frame time over the camera's frame period): below it, shedding frees
+    /// too little for the depth network to matter, and depth that is late for another reason
+    /// (a lossy link's repairs: 4 ms frames, depth 13 frames late in the `two_hosts` test) is
+    /// not the tracker's doing. On half a core at 30 Hz the tracker's frames take 10-24 ms
+    /// (0.3-0.7 of it).
+    pub pace_min_tracking_load: f64,
     /// The tracker itself.
     pub tracker: TrackerConfig,
 }
@@ -177,6 +184,7 @@ impl Default for TrackerNodeConfig {
             keyframe_worker_nice: 0,
             pace_depth_age_frames: 10.5,
             pace_max_interval_frames: 4.5,
+            pace_min_tracking_load: 0.25,
             // See node_graph_settings. One thread per frame: beside the depth network and the
             // fusion, a frame split over rayon's two threads waits for the slower half
             // (image-to-pose p99 lower in 12 of 12 live pairs single-threaded; ARCHITECTURE.md,
@@ -232,6 +240,7 @@ impl TrackerNodeConfig {
         for (name, v) in [
             ("pace_depth_age_frames", self.pace_depth_age_frames),
             ("pace_max_interval_frames", self.pace_max_interval_frames),
+            ("pace_min_tracking_load", self.pace_min_tracking_load),
             (
                 "carry_keyframe_depth_after_s",
                 self.carry_keyframe_depth_after_s,
@@ -1425,11 +1434,45 @@ const PACE_FIRST_INTERVAL_FRAMES: f64 = 1.35;
 pub struct DepthPacer {
     interval_frames: f64,
     last_start_s: Option<f64>,
+    frame_ms: Option<f64>,
 }
 
 impl DepthPacer {
-    /// Depth came `age_frames` camera frames behind the newest image.
-    pub fn depth_arrived(&mut self, age_frames: f64, target_frames: f64, max_interval: f64) {
+    /// An image was tracked in `ms` of wall time.
+    pub fn tracked(&mut self, ms: f64) {
+        if ms.is_finite() && ms >= 0.0 {
+            self.frame_ms = Some(self.frame_ms.map_or(ms, |m| 0.9 * m + 0.1 * ms));
+        }
+    }
+
+    /// The share of one CPU that tracking every image would take: the smoothed frame time
+    /// over the camera's frame period (0 before the first).
+    pub fn tracking_load(&self, frame_period_s: f64) -> f64 {
+        self.frame_ms.map_or(0.0, |ms| ms * 1e-3 / frame_period_s)
+    }
+
+    /// Depth came `age_frames` camera frames behind the newest image, the camera sending one
+    /// every `frame_period_s`; `config`'s `pace_*` settings.
+    pub fn depth_arrived(
+        &mut self,
+        age_frames: f64,
+        frame_period_s: f64,
+        config: &TrackerNodeConfig,
+    ) {
+        // Depth late while tracking is cheap: not the CPU's doing, so as if it were in time.
+        let age_frames = if self.tracking_load(frame_period_s) < config.pace_min_tracking_load {
+            0.0
+        } else {
+            age_frames
+        };
+        self.step(
+            age_frames,
+            config.pace_depth_age_frames,
+            config.pace_max_interval_frames,
+        );
+    }
+
+    fn step(&mut self, age_frames: f64, target_frames: f64, max_interval: f64) {
         if !age_frames.is_finite() {
             // Not a measurement: nothing changes.
         } else if target_frames <= 0.0 {
@@ -2147,6 +2190,7 @@ impl TrackerNode {
                 let ms = start.elapsed().as_secs_f64() * 1e3;
                 self.stats.latency("track", ms);
                 self.load.tracked(ms);
+                self.pacer.tracked(ms);
                 Some(TrackedInput {
                     outcome,
                     header: img.header().clone(),
@@ -2178,8 +2222,8 @@ impl TrackerNode {
             self.stats.latency("depth_age", age_s * 1e3);
             self.pacer.depth_arrived(
                 age_s / self.frame_period_s,
-                self.config.pace_depth_age_frames,
-                self.config.pace_max_interval_frames,
+                self.frame_period_s,
+                &self.config,
             );
             let paced_ms = self.pacer.interval_frames() * self.frame_period_s * 1e3;
             self.stats.set("pace_interval_ms", format!("{paced_ms:.0}"));
@@ -3508,16 +3552,16 @@ mod tests {
         let (target, max) = (10.5, 4.5);
         let mut p = DepthPacer::default();
         // Depth in time (and between half the target and the target): every image.
-        p.depth_arrived(3.0, target, max);
-        p.depth_arrived(8.0, target, max);
+        p.step(3.0, target, max);
+        p.step(8.0, target, max);
         assert_eq!(p.interval_frames(), 0.0);
         assert_eq!(admitted(&mut p, 30.0, 0.0, 1.0), 30);
         // Late depth: every other image first, then fewer, never under one in `max`.
-        p.depth_arrived(20.0, target, max);
+        p.step(20.0, target, max);
         assert_eq!(p.interval_frames(), PACE_FIRST_INTERVAL_FRAMES);
         assert_eq!(admitted(&mut p, 30.0, 1.0, 1.0), 15);
         for _ in 0..10 {
-            p.depth_arrived(20.0, target, max);
+            p.step(20.0, target, max);
         }
         assert_eq!(p.interval_frames(), max);
         let n = admitted(&mut p, 30.0, 2.0, 1.0);
@@ -3529,19 +3573,50 @@ mod tests {
         let n = admitted(&mut p, 15.0, 3.0, 2.0);
         assert!((5..=7).contains(&n), "{n} of 30 images in 2 s at 15 Hz");
         // Between half the target and the target: holds.
-        p.depth_arrived(8.0, target, max);
+        p.step(8.0, target, max);
         assert_eq!(p.interval_frames(), max);
         // Depth keeps up again: back to every image within a few arrivals.
         for _ in 0..4 {
-            p.depth_arrived(2.0, target, max);
+            p.step(2.0, target, max);
         }
         assert_eq!(p.interval_frames(), 0.0);
         assert_eq!(admitted(&mut p, 30.0, 5.0, 1.0), 30);
         // An age that is not a number changes nothing; off (target 0) never sheds.
-        p.depth_arrived(20.0, target, max);
-        p.depth_arrived(f64::NAN, target, max);
+        p.step(20.0, target, max);
+        p.step(f64::NAN, target, max);
         assert_eq!(p.interval_frames(), PACE_FIRST_INTERVAL_FRAMES);
-        p.depth_arrived(100.0, 0.0, max);
+        p.step(100.0, 0.0, max);
+        assert_eq!(p.interval_frames(), 0.0);
+    }
+
+    #[test]
+    fn the_pacer_leaves_late_depth_alone_while_tracking_is_cheap() {
+        let config = TrackerNodeConfig::default();
+        let period = 1.0 / 30.0;
+        let mut p = DepthPacer::default();
+        // 4 ms frames at 30 Hz: 0.12 of a CPU, under the default 0.25: late depth sheds nothing.
+        for _ in 0..20 {
+            p.tracked(4.0);
+        }
+        assert!((p.tracking_load(period) - 0.12).abs() < 1e-9);
+        for _ in 0..5 {
+            p.depth_arrived(30.0, period, &config);
+        }
+        assert_eq!(p.interval_frames(), 0.0);
+        // 15 ms frames: 0.45 of a CPU, so late depth sheds images.
+        for _ in 0..60 {
+            p.tracked(15.0);
+        }
+        assert!(p.tracking_load(period) > 0.44);
+        p.depth_arrived(30.0, period, &config);
+        assert_eq!(p.interval_frames(), PACE_FIRST_INTERVAL_FRAMES);
+        // Cheap again: the shedding eases as for depth in time.
+        for _ in 0..60 {
+            p.tracked(2.0);
+        }
+        for _ in 0..4 {
+            p.depth_arrived(30.0, period, &config);
+        }
         assert_eq!(p.interval_frames(), 0.0);
     }
 
