@@ -137,7 +137,8 @@ pub struct TrackerNodeConfig {
     /// frames old drifts 6.6 mm, every image with depth 30 frames old 73 mm). In frames, not
     /// seconds: what a late keyframe costs is the motion between its image and the newest
     /// one, the frames in between. The shedding eases again when depth comes in under half
-    /// of this. 0: never. 10.5 (0.35 s at 30 Hz) was chosen on Hamlyn 0-249 (ARCHITECTURE.md,
+    /// of this. Before the map is anchored, the wait for the first depth counts as its age.
+    /// 0: never. 10.5 (0.35 s at 30 Hz) was chosen on Hamlyn 0-249 (ARCHITECTURE.md,
     /// "The tracker paces itself to the depth").
     pub pace_depth_age_frames: f64,
     /// ... tracking at least one image in this many camera frames, however late depth comes.
@@ -1500,6 +1501,11 @@ impl DepthPacer {
         admit
     }
 
+    /// Stops shedding at once.
+    pub fn release(&mut self) {
+        self.interval_frames = 0.0;
+    }
+
     /// The shortest time between tracked images now, in camera frames (0: every image).
     pub fn interval_frames(&self) -> f64 {
         self.interval_frames
@@ -1983,6 +1989,8 @@ struct TrackerNode {
     /// How long depth took to come after its request, smoothed (ms).
     depth_wait_ms: Option<f64>,
     pacer: DepthPacer,
+    /// The stamp of the first image since the map was last unanchored (None once anchored).
+    unanchored_since_ns: Option<i64>,
     /// The camera's frame period (s), smoothed over the image stamps.
     frame_period_s: f64,
     newest_stamp: Time,
@@ -2071,6 +2079,7 @@ impl TrackerNode {
             request_sent: None,
             depth_wait_ms: None,
             pacer: DepthPacer::default(),
+            unanchored_since_ns: None,
             frame_period_s: 1.0 / 30.0,
             newest_stamp: Time::default(),
             load: LoadMonitor::default(),
@@ -2153,9 +2162,25 @@ impl TrackerNode {
             next = more();
         }
         let (img, info) = newest?;
-        // Shed on purpose while depth is late (DepthPacer), once tracking has started: the
-        // keyframes that are ready are still installed and sent.
-        if self.core.anchored() && !self.pacer.admit(self.rt.uptime_s(), self.frame_period_s) {
+        // Before the map is anchored, no depth at all is depth as late as the wait so far:
+        // on a CPU too slow for the camera, the images the tracker cannot use yet had kept
+        // the niced depth node from making the first depth for seconds (debug build, one CPU,
+        // 180 Hz: 1237 of 1440 images before the anchor, in the build before the pacer too).
+        if self.core.anchored() {
+            // Anchored: the shedding for the wait is over (the depth's own age decides now).
+            if self.unanchored_since_ns.take().is_some() {
+                self.pacer.release();
+            }
+        } else {
+            let newest_ns = stamp_ns(&self.newest_stamp);
+            let since_ns = *self.unanchored_since_ns.get_or_insert(newest_ns);
+            let waited_frames = (newest_ns - since_ns) as f64 * 1e-9 / self.frame_period_s;
+            self.pacer
+                .depth_arrived(waited_frames, self.frame_period_s, &self.config);
+        }
+        // Shed on purpose while depth is late (DepthPacer): the keyframes that are ready are
+        // still installed and sent.
+        if !self.pacer.admit(self.rt.uptime_s(), self.frame_period_s) {
             self.stats.add("images_skipped_overload", 1);
             self.stats.add("images_paced", 1);
             while let Ok(b) = self.built_rx.try_recv() {
@@ -3586,6 +3611,10 @@ mod tests {
         p.step(f64::NAN, target, max);
         assert_eq!(p.interval_frames(), PACE_FIRST_INTERVAL_FRAMES);
         p.step(100.0, 0.0, max);
+        assert_eq!(p.interval_frames(), 0.0);
+        p.step(20.0, target, max);
+        p.step(20.0, target, max);
+        p.release();
         assert_eq!(p.interval_frames(), 0.0);
     }
 
