@@ -144,11 +144,11 @@ pub struct TrackerNodeConfig {
     /// ... tracking at least one image in this many camera frames, however late depth comes.
     pub pace_max_interval_frames: f64,
     /// ... and only while tracking every image would take at least this share of one CPU (the
-    /// tracker's smoothed frame time over the camera's frame period): below it, shedding frees
-    /// too little for the depth network to matter, and depth that is late for another reason
-    /// (a lossy link's repairs: 4 ms frames, depth 13 frames late in the `two_hosts` test) is
-    /// not the tracker's doing. On half a core at 30 Hz the tracker's frames take 10-24 ms
-    /// (0.3-0.7 of it).
+    /// median of the tracker's newest frame times over the camera's frame period): below it,
+    /// shedding frees too little for the depth network to matter, and depth that is late for
+    /// another reason (a lossy link's repairs: 3-5 ms frames, 0.1-0.15, depth 13 frames late
+    /// in the `two_hosts` test) is not the tracker's doing. On half a core at 30 Hz the
+    /// tracker's frames take 10-24 ms (0.3-0.7).
     pub pace_min_tracking_load: f64,
     /// The tracker itself.
     pub tracker: TrackerConfig,
@@ -185,7 +185,7 @@ impl Default for TrackerNodeConfig {
             keyframe_worker_nice: 0,
             pace_depth_age_frames: 10.5,
             pace_max_interval_frames: 4.5,
-            pace_min_tracking_load: 0.25,
+            pace_min_tracking_load: 0.2,
             // See node_graph_settings. One thread per frame: beside the depth network and the
             // fusion, a frame split over rayon's two threads waits for the slower half
             // (image-to-pose p99 lower in 12 of 12 live pairs single-threaded; ARCHITECTURE.md,
@@ -1435,21 +1435,35 @@ const PACE_FIRST_INTERVAL_FRAMES: f64 = 1.35;
 pub struct DepthPacer {
     interval_frames: f64,
     last_start_s: Option<f64>,
-    frame_ms: Option<f64>,
+    /// The newest frame times (ms), at most [`PACE_FRAME_TIMES`].
+    frame_ms: VecDeque<f64>,
 }
+
+/// Frame times [`DepthPacer::tracking_load`] takes the median of.
+const PACE_FRAME_TIMES: usize = 31;
 
 impl DepthPacer {
     /// An image was tracked in `ms` of wall time.
     pub fn tracked(&mut self, ms: f64) {
         if ms.is_finite() && ms >= 0.0 {
-            self.frame_ms = Some(self.frame_ms.map_or(ms, |m| 0.9 * m + 0.1 * ms));
+            if self.frame_ms.len() == PACE_FRAME_TIMES {
+                self.frame_ms.pop_front();
+            }
+            self.frame_ms.push_back(ms);
         }
     }
 
-    /// The share of one CPU that tracking every image would take: the smoothed frame time
-    /// over the camera's frame period (0 before the first).
+    /// The share of one CPU that tracking every image would take: the median of the newest
+    /// frame times over the camera's frame period (0 before the first). The median, not the
+    /// mean: a few slow frames (a keyframe install, the CPU taken for a moment) pulled a
+    /// mean of 4.7 ms frames over the gate on the lossy link.
     pub fn tracking_load(&self, frame_period_s: f64) -> f64 {
-        self.frame_ms.map_or(0.0, |ms| ms * 1e-3 / frame_period_s)
+        if self.frame_ms.is_empty() {
+            return 0.0;
+        }
+        let mut v: Vec<f64> = self.frame_ms.iter().copied().collect();
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2] * 1e-3 / frame_period_s
     }
 
     /// Depth came `age_frames` camera frames behind the newest image, the camera sending one
@@ -3623,9 +3637,10 @@ mod tests {
         let config = TrackerNodeConfig::default();
         let period = 1.0 / 30.0;
         let mut p = DepthPacer::default();
-        // 4 ms frames at 30 Hz: 0.12 of a CPU, under the default 0.25: late depth sheds nothing.
-        for _ in 0..20 {
-            p.tracked(4.0);
+        // 4 ms frames at 30 Hz: 0.12 of a CPU, under the default 0.2: late depth sheds nothing,
+        // nor with a few slow frames among them (the median).
+        for i in 0..40 {
+            p.tracked(if i % 5 == 0 { 40.0 } else { 4.0 });
         }
         assert!((p.tracking_load(period) - 0.12).abs() < 1e-9);
         for _ in 0..5 {
