@@ -150,6 +150,11 @@ pub struct TrackerNodeConfig {
     /// in the `two_hosts` test) is not the tracker's doing. On half a core at 30 Hz the
     /// tracker's frames take 10-24 ms (0.3-0.7).
     pub pace_min_tracking_load: f64,
+    /// ... and only while the depth node takes at least this many camera frames to answer a
+    /// request (smoothed): a depth network short of CPU answers slowly (200-300 ms on half a
+    /// core at 30 Hz), while depth late from a slow link comes soon after its request
+    /// (about 100 ms on the `two_hosts` lossy link, 13 frames behind the newest image).
+    pub pace_min_depth_wait_frames: f64,
     /// The tracker itself.
     pub tracker: TrackerConfig,
 }
@@ -186,6 +191,7 @@ impl Default for TrackerNodeConfig {
             pace_depth_age_frames: 10.5,
             pace_max_interval_frames: 4.5,
             pace_min_tracking_load: 0.2,
+            pace_min_depth_wait_frames: 4.0,
             // See node_graph_settings. One thread per frame: beside the depth network and the
             // fusion, a frame split over rayon's two threads waits for the slower half
             // (image-to-pose p99 lower in 12 of 12 live pairs single-threaded; ARCHITECTURE.md,
@@ -242,6 +248,10 @@ impl TrackerNodeConfig {
             ("pace_depth_age_frames", self.pace_depth_age_frames),
             ("pace_max_interval_frames", self.pace_max_interval_frames),
             ("pace_min_tracking_load", self.pace_min_tracking_load),
+            (
+                "pace_min_depth_wait_frames",
+                self.pace_min_depth_wait_frames,
+            ),
             (
                 "carry_keyframe_depth_after_s",
                 self.carry_keyframe_depth_after_s,
@@ -1466,20 +1476,21 @@ impl DepthPacer {
         v[v.len() / 2] * 1e-3 / frame_period_s
     }
 
-    /// Depth came `age_frames` camera frames behind the newest image, the camera sending one
-    /// every `frame_period_s`; `config`'s `pace_*` settings.
+    /// Depth came `age_frames` camera frames behind the newest image, the depth node taking
+    /// `wait_frames` to answer (smoothed; `None`: no request answered yet, taken as slow),
+    /// the camera sending one every `frame_period_s`; `config`'s `pace_*` settings.
     pub fn depth_arrived(
         &mut self,
         age_frames: f64,
+        wait_frames: Option<f64>,
         frame_period_s: f64,
         config: &TrackerNodeConfig,
     ) {
-        // Depth late while tracking is cheap: not the CPU's doing, so as if it were in time.
-        let age_frames = if self.tracking_load(frame_period_s) < config.pace_min_tracking_load {
-            0.0
-        } else {
-            age_frames
-        };
+        // Depth late while tracking is cheap, or while the depth node answers quickly: not
+        // the CPU's doing, so as if it were in time.
+        let cpu_short = self.tracking_load(frame_period_s) >= config.pace_min_tracking_load
+            && wait_frames.is_none_or(|w| w >= config.pace_min_depth_wait_frames);
+        let age_frames = if !cpu_short { 0.0 } else { age_frames };
         self.step(
             age_frames,
             config.pace_depth_age_frames,
@@ -2190,7 +2201,7 @@ impl TrackerNode {
             let since_ns = *self.unanchored_since_ns.get_or_insert(newest_ns);
             let waited_frames = (newest_ns - since_ns) as f64 * 1e-9 / self.frame_period_s;
             self.pacer
-                .depth_arrived(waited_frames, self.frame_period_s, &self.config);
+                .depth_arrived(waited_frames, None, self.frame_period_s, &self.config);
         }
         // Shed on purpose while depth is late (DepthPacer): the keyframes that are ready are
         // still installed and sent.
@@ -2259,11 +2270,10 @@ impl TrackerNode {
         if self.newest_stamp != Time::default() && age_ns >= 0 {
             let age_s = age_ns as f64 * 1e-9;
             self.stats.latency("depth_age", age_s * 1e3);
-            self.pacer.depth_arrived(
-                age_s / self.frame_period_s,
-                self.frame_period_s,
-                &self.config,
-            );
+            let period_s = self.frame_period_s;
+            let wait_frames = self.depth_wait_ms.map(|ms| ms * 1e-3 / period_s);
+            self.pacer
+                .depth_arrived(age_s / period_s, wait_frames, period_s, &self.config);
             let paced_ms = self.pacer.interval_frames() * self.frame_period_s * 1e3;
             self.stats.set("pace_interval_ms", format!("{paced_ms:.0}"));
         }
@@ -3644,7 +3654,7 @@ mod tests {
         }
         assert!((p.tracking_load(period) - 0.12).abs() < 1e-9);
         for _ in 0..5 {
-            p.depth_arrived(30.0, period, &config);
+            p.depth_arrived(30.0, Some(8.0), period, &config);
         }
         assert_eq!(p.interval_frames(), 0.0);
         // 15 ms frames: 0.45 of a CPU, so late depth sheds images.
@@ -3652,14 +3662,19 @@ mod tests {
             p.tracked(15.0);
         }
         assert!(p.tracking_load(period) > 0.44);
-        p.depth_arrived(30.0, period, &config);
+        p.depth_arrived(30.0, Some(8.0), period, &config);
+        assert_eq!(p.interval_frames(), PACE_FIRST_INTERVAL_FRAMES);
+        // A depth node that answers quickly (3 frames) is not short of CPU: eases.
+        p.depth_arrived(30.0, Some(3.0), period, &config);
+        assert_eq!(p.interval_frames(), 0.0);
+        p.depth_arrived(30.0, None, period, &config);
         assert_eq!(p.interval_frames(), PACE_FIRST_INTERVAL_FRAMES);
         // Cheap again: the shedding eases as for depth in time.
         for _ in 0..60 {
             p.tracked(2.0);
         }
         for _ in 0..4 {
-            p.depth_arrived(30.0, period, &config);
+            p.depth_arrived(30.0, Some(8.0), period, &config);
         }
         assert_eq!(p.interval_frames(), 0.0);
     }
