@@ -65,7 +65,7 @@ tracker:
     keyframe_worker_nice: 0           # that thread's niceness relative to the tracker's
     pace_depth_age_frames: 10.5       # depth arriving this many camera frames behind the newest image: the tracker sheds images so the depth network gets the CPU; 0: never
     pace_max_interval_frames: 4.5     # ... but tracks at least one image in this many frames
-    pace_min_tracking_load: 0.2       # ... and only while tracking every image would take this share of a CPU (late depth over a lossy link is not the CPU's)
+    pace_min_tracking_load: 0.25      # ... and only while tracking every image would take this share of a CPU (late depth over a lossy link is not the CPU's)
     pace_min_depth_wait_frames: 4.0   # ... and the depth node takes this many frames to answer a request (a slow link delays depth, not its answer)
     tracker:
       levels: 3

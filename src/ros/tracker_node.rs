@@ -190,7 +190,7 @@ impl Default for TrackerNodeConfig {
             keyframe_worker_nice: 0,
             pace_depth_age_frames: 10.5,
             pace_max_interval_frames: 4.5,
-            pace_min_tracking_load: 0.2,
+            pace_min_tracking_load: 0.25,
             pace_min_depth_wait_frames: 4.0,
             // See node_graph_settings. One thread per frame: beside the depth network and the
             // fusion, a frame split over rayon's two threads waits for the slower half
@@ -3647,7 +3647,7 @@ mod tests {
         let config = TrackerNodeConfig::default();
         let period = 1.0 / 30.0;
         let mut p = DepthPacer::default();
-        // 4 ms frames at 30 Hz: 0.12 of a CPU, under the default 0.2: late depth sheds nothing,
+        // 4 ms frames at 30 Hz: 0.12 of a CPU, under the default 0.25: late depth sheds nothing,
         // nor with a few slow frames among them (the median).
         for i in 0..40 {
             p.tracked(if i % 5 == 0 { 40.0 } else { 4.0 });
