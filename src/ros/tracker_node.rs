@@ -2208,11 +2208,7 @@ impl TrackerNode {
         if !self.pacer.admit(self.rt.uptime_s(), self.frame_period_s) {
             self.stats.add("images_skipped_overload", 1);
             self.stats.add("images_paced", 1);
-            while let Ok(b) = self.built_rx.try_recv() {
-                if let Some(t) = self.on_built(b) {
-                    self.publish_outcome(t);
-                }
-            }
+            self.install_built();
             return None;
         }
         let color = match img.decode() {
@@ -2224,11 +2220,7 @@ impl TrackerNode {
             }
         };
         // A keyframe that is ready is this image's reference.
-        while let Ok(b) = self.built_rx.try_recv() {
-            if let Some(t) = self.on_built(b) {
-                self.publish_outcome(t);
-            }
-        }
+        self.install_built();
         // How old the image is when tracking starts: with the newest taken, at most about a
         // frame period plus what the last frame took.
         if let Some(t) = info.source_timestamp() {
@@ -2251,6 +2243,15 @@ impl TrackerNode {
             Err(e) => {
                 self.stats.error("errors", "tracking error", &e);
                 None
+            }
+        }
+    }
+
+    /// Installs (and sends) the keyframes the keyframe worker has ready.
+    fn install_built(&mut self) {
+        while let Ok(b) = self.built_rx.try_recv() {
+            if let Some(t) = self.on_built(b) {
+                self.publish_outcome(t);
             }
         }
     }
