@@ -62,7 +62,7 @@ tracker:
     carried_keyframes_in_graph: true  # ... and it goes to the keyframe graph (false: no worker job for it; measured worse at k = 120 on Hamlyn 350-599)
     carry_on_worker: true             # ... built on a thread of its own while tracking goes on (false: on the tracking thread, the next image waits)
     measured_keyframes_on_worker: true  # late depth's keyframe built there too, sent to the fusion when installed (false: on the tracking thread)
-    keyframe_worker_nice: 0           # that thread's niceness relative to the tracker's
+    keyframe_worker_nice: 5           # that thread's niceness relative to the tracker's (on a CPU too slow for the camera its jobs yield to tracking and depth)
     pace_depth_age_frames: 10.5       # depth arriving this many camera frames behind the newest image: the tracker sheds images so the depth network gets the CPU; 0: never
     pace_max_interval_frames: 4.5     # ... but tracks at least one image in this many frames
     pace_min_tracking_load: 0.25      # ... and only while tracking every image would take this share of a CPU (late depth over a lossy link is not the CPU's)

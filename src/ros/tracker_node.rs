@@ -126,7 +126,11 @@ pub struct TrackerNodeConfig {
     /// to be moved into the newest frame (`transfer_late_depth`). Off: on the tracking
     /// thread, when the depth arrives. Anchors and re-anchors stay there.
     pub measured_keyframes_on_worker: bool,
-    /// Niceness of that thread relative to the tracker's (0..=19).
+    /// Niceness of that thread relative to the tracker's (0..=19). Default 5: on a CPU too
+    /// slow for the camera its jobs (60-110 ms at p50 on half a core) had the tracker's
+    /// priority, and they delayed both the next image and the depth network, which the
+    /// tracker's pacing frees the CPU for (Hamlyn 0-249 bounced, 30 Hz on half a core, 5
+    /// pairs: frames lost 10-22 at 0 against 0-10 at 5, image-to-pose p99 lower in 4 of 5).
     pub keyframe_worker_nice: i32,
     /// When depth arrives more than this many camera frames behind the newest image (its
     /// image's stamp against the newest's, over the camera's frame period), the tracker sheds
@@ -187,7 +191,7 @@ impl Default for TrackerNodeConfig {
             carried_keyframes_in_graph: true,
             carry_on_worker: true,
             measured_keyframes_on_worker: true,
-            keyframe_worker_nice: 0,
+            keyframe_worker_nice: 5,
             pace_depth_age_frames: 10.5,
             pace_max_interval_frames: 4.5,
             pace_min_tracking_load: 0.25,
