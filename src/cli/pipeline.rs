@@ -60,6 +60,13 @@ pub struct PipelineArgs {
     /// the latency and the pose share into inside and outside the bursts.
     #[arg(long, value_parser = super::ros::parse_burst)]
     pub burst: Option<edam::ros::replay::Burst>,
+    /// Publish the camera's images compressed (jpeg or png, encoded before they are due, as
+    /// a camera driver would) on /endoscope/image_raw/compressed, and run the depth and
+    /// tracker nodes with `image_transport: compressed` (over the params file's): each node
+    /// then receives tens of kilobytes an image instead of 0.9 MB and decodes only the
+    /// images it uses.
+    #[arg(long, value_name = "CODEC")]
+    pub compressed: Option<edam::msgs::compressed::Codec>,
     /// Output folder.
     #[arg(long, default_value = "out/pipeline")]
     pub out: PathBuf,
@@ -415,13 +422,15 @@ fn eval_json(args: &[&str]) -> Option<serde_json::Value> {
     serde_json::from_slice(&out.stdout).ok()
 }
 
-/// Writes the nodes' params file at `path`: `user`'s (or none) with the outputs in `out` and
-/// the depth source `depth` (when given) set over it.
+/// Writes the nodes' params file at `path`: `user`'s (or none) with the outputs in `out`,
+/// the depth source `depth` (when given) and, with `compressed`, the compressed image
+/// transport for the depth and tracker nodes set over it.
 fn write_params(
     user: Option<&Path>,
     path: &Path,
     out: &Path,
     depth: Option<&str>,
+    compressed: bool,
 ) -> anyhow::Result<()> {
     use serde_yaml::{Mapping, Value};
     if let Some(depth) = depth {
@@ -458,6 +467,16 @@ fn write_params(
         ("fusion", "mesh_out", Some(p("mesh.ply"))),
         ("fusion", "snapshot_path", Some(p("map.edamsnap"))),
         ("fusion", "output_dir", Some(p("saved"))),
+        (
+            "depth",
+            "image_transport",
+            compressed.then(|| Value::String("compressed".into())),
+        ),
+        (
+            "tracker",
+            "image_transport",
+            compressed.then(|| Value::String("compressed".into())),
+        ),
     ];
     for (node, key, value) in settings {
         let Some(value) = value else { continue };
@@ -561,7 +580,13 @@ pub fn run_pipeline(args: &PipelineArgs) -> anyhow::Result<PipelineReport> {
         let _ = std::fs::remove_file(out.join(f));
     }
     let params = out.join("params.yaml");
-    write_params(args.params.as_deref(), &params, out, args.depth.as_deref())?;
+    write_params(
+        args.params.as_deref(),
+        &params,
+        out,
+        args.depth.as_deref(),
+        args.compressed.is_some(),
+    )?;
     let net = NetworkSettings {
         localhost_only: true,
         ..NetworkSettings::from_env()?
@@ -652,6 +677,7 @@ pub fn run_pipeline(args: &PipelineArgs) -> anyhow::Result<PipelineReport> {
             burst: args.burst,
             wait_for_subscribers: 2,
             wait_timeout_s: 60.0,
+            compressed: args.compressed,
             ..ReplayOptions::default()
         };
         let started = Instant::now();
@@ -987,7 +1013,7 @@ mod tests {
         let out = dir.path().join("out");
         let w = dir.path().join("params.yaml");
         let path = |f: &str| serde_yaml::Value::from(out.join(f).display().to_string());
-        write_params(Some(&user), &w, &out, None).unwrap();
+        write_params(Some(&user), &w, &out, None, false).unwrap();
         assert_eq!(
             get(&w, "depth", "source"),
             "network",
@@ -1003,16 +1029,22 @@ mod tests {
         assert_eq!(get(&w, "fusion", "output_dir"), path("saved"));
         // The nodes' own reader takes it.
         assert!(edam::ros::params::ParamsFile::read(&w).is_ok());
-        write_params(Some(&user), &w, &out, Some("topic")).unwrap();
+        write_params(Some(&user), &w, &out, Some("topic"), false).unwrap();
         assert_eq!(get(&w, "depth", "source"), "topic", "--depth wins");
+        assert!(get(&w, "tracker", "image_transport").is_null());
+        // --compressed: both camera readers on the compressed transport.
+        write_params(Some(&user), &w, &out, None, true).unwrap();
+        assert_eq!(get(&w, "depth", "image_transport"), "compressed");
+        assert_eq!(get(&w, "tracker", "image_transport"), "compressed");
+        assert!(edam::ros::params::ParamsFile::read(&w).is_ok());
         // No file: the built-in defaults with the topic as the source.
-        write_params(None, &w, &out, None).unwrap();
+        write_params(None, &w, &out, None, false).unwrap();
         assert_eq!(get(&w, "depth", "source"), "topic");
         assert_eq!(get(&w, "tracker", "trajectory_out"), path("trajectory.txt"));
         // A file that is not a mapping of nodes is refused, by name; so is an unknown source.
         std::fs::write(&user, "- a\n- b\n").unwrap();
-        let e = write_params(Some(&user), &w, &out, None).unwrap_err();
+        let e = write_params(Some(&user), &w, &out, None, false).unwrap_err();
         assert!(e.to_string().contains("user.yaml"), "{e}");
-        assert!(write_params(None, &w, &out, Some("stereo")).is_err());
+        assert!(write_params(None, &w, &out, Some("stereo"), false).is_err());
     }
 }

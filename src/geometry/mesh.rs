@@ -16,6 +16,14 @@ pub struct TriangleMesh {
 }
 
 impl TriangleMesh {
+    /// Bytes its arrays hold (their capacity), for memory accounting.
+    pub fn heap_bytes(&self) -> usize {
+        self.vertices.capacity() * 12
+            + self.normals.capacity() * 12
+            + self.colors.capacity() * 3
+            + self.triangles.capacity() * 12
+    }
+
     /// The mesh moved by `to_from_mesh` (vertices and normals; colours and triangles kept).
     pub fn transformed(&self, to_from_mesh: &crate::geometry::Pose) -> TriangleMesh {
         let r = to_from_mesh.rotation.to_rotation_matrix().into_inner();

@@ -401,6 +401,11 @@ impl FusionCore {
         &self.store
     }
 
+    /// Bytes of the meshes of the chunks kept for late subscribers and snapshots.
+    pub fn chunk_bytes(&self) -> usize {
+        self.chunks.values().map(|c| c.mesh.heap_bytes()).sum()
+    }
+
     fn start_map(&mut self, map_epoch: u32) -> Result<(), RosError> {
         self.volume = TsdfVolume::new(self.config.tsdf)?;
         self.store.clear();
@@ -668,6 +673,8 @@ struct FusionNode {
     /// A big map costs a second or more per snapshot (copy plus write): snapshots then come
     /// at most every 20 costs, so they never take more than ~5 % of the node's time.
     snapshot_due: Option<(Instant, f64)>,
+    /// Mesh bytes of the newest chunk messages sent, as many as the writer's history holds.
+    chunks_sent_bytes: std::collections::VecDeque<usize>,
 }
 
 impl FusionNode {
@@ -699,6 +706,7 @@ impl FusionNode {
             chunk_subscribers: 0,
             snapshot_writer: None,
             snapshot_due: None,
+            chunks_sent_bytes: Default::default(),
         }
     }
 
@@ -728,6 +736,13 @@ impl FusionNode {
         stats.set("keyframes_kept", store.len());
         stats.set("keyframes_kept_bytes", store.memory_bytes());
         stats.set("reintegration_queue", store.queued());
+        // Where a soak's memory goes besides the volume and the store: the chunks kept here,
+        // and what the chunk writer's history (keep last 256) can hold at most.
+        stats.set("chunks_kept_bytes", core.chunk_bytes());
+        stats.set(
+            "chunks_sent_newest_bytes",
+            self.chunks_sent_bytes.iter().sum::<usize>(),
+        );
         let t = store.totals();
         stats.set("pose_updates_applied", t.pose_updates);
         stats.set("pose_updates_unknown", t.pose_updates_unknown);
@@ -798,7 +813,13 @@ impl FusionNode {
             return;
         }
         let header = self.rt.header(&self.config.map_frame);
-        let n = publish_chunks(&self.out.chunk, header, self.core.chunk_size_m(), &chunks);
+        let n = publish_chunks(
+            &self.out.chunk,
+            header,
+            self.core.chunk_size_m(),
+            &chunks,
+            &mut self.chunks_sent_bytes,
+        );
         self.stats.add("chunks_published", n);
         if let Some(t) = latency_from {
             self.stats.latency("keyframe_to_chunk", wall_ms_since(t));
@@ -913,6 +934,7 @@ impl FusionNode {
                 header,
                 self.core.chunk_size_m(),
                 self.core.chunks(),
+                &mut self.chunks_sent_bytes,
             );
             self.stats.add("chunks_published", n);
             self.stats.add("chunks_republished_for_new_subscribers", n);
@@ -1021,15 +1043,23 @@ fn publish_chunks<'a>(
     header: Header,
     chunk_size_m: f32,
     chunks: impl IntoIterator<Item = &'a MeshChunk>,
+    sent_bytes: &mut std::collections::VecDeque<usize>,
 ) -> u64 {
     chunks
         .into_iter()
         .filter(|c| {
-            out.send(msgs::convert::chunk_message(
+            let sent = out.send(msgs::convert::chunk_message(
                 c,
                 header.clone(),
                 chunk_size_m,
-            ))
+            ));
+            if sent {
+                if sent_bytes.len() == topics::MAP_CHUNK_DEPTH {
+                    sent_bytes.pop_front();
+                }
+                sent_bytes.push_back(c.mesh.heap_bytes());
+            }
+            sent
         })
         .count() as u64
 }

@@ -98,6 +98,10 @@ impl<M> std::ops::Deref for Topic<M> {
     }
 }
 
+/// History depth of `/edam/map_chunk` ([`QosKind::MapChunk`]): the chunk writer holds at most
+/// this many of the newest chunk messages.
+pub const MAP_CHUNK_DEPTH: usize = 256;
+
 /// The QoS classes of the graph.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum QosKind {
@@ -145,7 +149,7 @@ impl QosKind {
             Self::Tf => (reliable, Durability::Volatile, 100),
             Self::Keyframe => (reliable, Durability::Volatile, 64),
             Self::KeyframePoses => (reliable, Durability::Volatile, 16),
-            Self::MapChunk => (reliable, Durability::TransientLocal, 256),
+            Self::MapChunk => (reliable, Durability::TransientLocal, MAP_CHUNK_DEPTH),
             Self::Status => (reliable, Durability::Volatile, 10),
             Self::Clock => (Reliability::BestEffort, Durability::Volatile, 1),
             Self::Request => (reliable, Durability::Volatile, 1),
