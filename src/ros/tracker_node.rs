@@ -1494,7 +1494,7 @@ impl DepthPacer {
         // the CPU's doing, so as if it were in time.
         let cpu_short = self.tracking_load(frame_period_s) >= config.pace_min_tracking_load
             && wait_frames.is_none_or(|w| w >= config.pace_min_depth_wait_frames);
-        let age_frames = if !cpu_short { 0.0 } else { age_frames };
+        let age_frames = if cpu_short { age_frames } else { 0.0 };
         self.step(
             age_frames,
             config.pace_depth_age_frames,
@@ -2279,8 +2279,6 @@ impl TrackerNode {
             let wait_frames = self.depth_wait_ms.map(|ms| ms * 1e-3 / period_s);
             self.pacer
                 .depth_arrived(age_s / period_s, wait_frames, period_s, &self.config);
-            let paced_ms = self.pacer.interval_frames() * self.frame_period_s * 1e3;
-            self.stats.set("pace_interval_ms", format!("{paced_ms:.0}"));
         }
         let decoded = rgb_from_image(&m.color, "/edam/depth color")
             .and_then(|c| depth_from_image(&m.depth, "/edam/depth depth").map(|d| (c, d)));
@@ -2438,7 +2436,10 @@ impl TrackerNode {
         stats.set("busy_fraction", format!("{:.2}", report.busy_fraction));
         stats.set("overloaded", report.overloaded);
         let (level, message) = &self.frame_status;
+        // Set here, not where depth arrives: the shedding also changes while the map waits
+        // for its first depth, and at the anchor.
         let paced_ms = self.pacer.interval_frames() * self.frame_period_s * 1e3;
+        stats.set("pace_interval_ms", format!("{paced_ms:.0}"));
         let why = report.reason().map(|why| {
             if paced_ms > 0.0 {
                 format!("{why}; shedding images on purpose (one per {paced_ms:.0} ms) while depth comes late")
