@@ -512,11 +512,13 @@ fn write_params(
 
 /// Writes what a soak needs to show growth over time: `OUT/memory.csv` (each node's resident
 /// memory, one sample a second) and `OUT/status_history.jsonl` (each node's status values
-/// about every 10 s, with the seconds since the first).
+/// about every second, with the seconds since `t0_ns`, the first image's publish time, as in
+/// `OUT/poses.csv`: negative before the camera started).
 fn write_timeline(
     out: &Path,
     memory: &BTreeMap<String, Vec<f64>>,
     report: &edam::ros::probe::ProbeReport,
+    t0_ns: i64,
 ) -> anyhow::Result<()> {
     let mut csv = String::from("second,node,rss_mb\n");
     for (node, v) in memory {
@@ -526,11 +528,10 @@ fn write_timeline(
     }
     let path = out.join("memory.csv");
     std::fs::write(&path, csv).with_context(|| format!("cannot write {}", path.display()))?;
-    let t0 = report.status_history.first().map_or(0, |(t, _, _)| *t);
     let mut lines = String::new();
     for (t, node, values) in &report.status_history {
         let line = serde_json::json!({
-            "s": (t - t0) as f64 * 1e-9,
+            "s": (t - t0_ns) as f64 * 1e-9,
             "node": node,
             "values": values,
         });
@@ -539,6 +540,35 @@ fn write_timeline(
     }
     let path = out.join("status_history.jsonl");
     std::fs::write(&path, lines).with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// Writes `OUT/poses.csv`: for every pose the probe received, when its image was published
+/// and when the pose arrived (seconds since the first image), its stamp, and the latency.
+/// Where in the run a latency tail sits, and whether it is one stall (many poses late
+/// together) or scattered, is what tells its causes apart.
+fn write_pose_times(
+    out: &Path,
+    sent: &BTreeMap<(i32, u32), i64>,
+    report: &edam::ros::probe::ProbeReport,
+    t0_ns: i64,
+) -> anyhow::Result<()> {
+    let s = |ns: i64| (ns - t0_ns) as f64 * 1e-9;
+    let mut csv = String::from("image_sent_s,pose_received_s,stamp_s,image_to_pose_ms\n");
+    for (t, recv, _) in &report.poses {
+        let stamp = edam::msgs::convert::seconds_from_time(t);
+        match sent.get(&(t.sec, t.nanosec)) {
+            Some(&w) => csv.push_str(&format!(
+                "{:.4},{:.4},{stamp:.4},{:.2}\n",
+                s(w),
+                s(*recv),
+                (recv - w) as f64 * 1e-6
+            )),
+            // A pose whose stamp no published image has (a bug, or another camera).
+            None => csv.push_str(&format!(",{:.4},{stamp:.4},\n", s(*recv))),
+        }
+    }
+    let path = out.join("poses.csv");
+    std::fs::write(&path, csv).with_context(|| format!("cannot write {}", path.display()))
 }
 
 /// Runs the pipeline once and returns the report (the caller prints it).
@@ -727,10 +757,13 @@ pub fn run_pipeline(args: &PipelineArgs) -> anyhow::Result<PipelineReport> {
                     .map(|w| ((recv - w) as f64 * 1e-6, in_burst(t)))
             })
             .collect();
+        // One origin for the timelines: the first image's publish time.
+        let t0_ns = replay.published.iter().map(|(w, _)| *w).min().unwrap_or(0);
+        write_pose_times(out, &sent, &report, t0_ns)?;
         let mut lat: Vec<f64> = timed.iter().map(|(l, _)| *l).collect();
         let mut lat_in: Vec<f64> = timed.iter().filter(|(_, b)| *b).map(|(l, _)| *l).collect();
         let mut lat_out: Vec<f64> = timed.iter().filter(|(_, b)| !*b).map(|(l, _)| *l).collect();
-        write_timeline(out, &samples, &report)?;
+        write_timeline(out, &samples, &report, t0_ns)?;
         let memory_trend = samples
             .iter()
             .filter_map(|(k, v)| {

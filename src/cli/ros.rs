@@ -112,9 +112,10 @@ pub struct LaunchArgs {
     /// Take time from `/clock`.
     #[arg(long)]
     pub use_sim_time: bool,
-    /// Niceness per node, `node=N`, over each node's default (depth 10, tracker 0, fusion
-    /// 10: the tracker is the latency-critical stage, depth and fusion are throughput
-    /// stages that may wait).
+    /// Niceness per node, `node=N`, over each node's default (depth 10 with the network and 0
+    /// with a paired source, its matcher niced by `worker_nice`; tracker 0; fusion 10: the
+    /// tracker is the latency-critical stage, depth and fusion are throughput stages that
+    /// may wait).
     #[arg(long, value_delimiter = ',')]
     pub nice: Vec<String>,
     #[command(flatten)]
@@ -135,7 +136,7 @@ pub fn run_launch(args: LaunchArgs) -> anyhow::Result<()> {
     }
     let mut nice: std::collections::BTreeMap<String, i32> = nodes::NODES
         .iter()
-        .map(|n| (n.name.to_string(), n.launch_nice))
+        .map(|n| (n.name.to_string(), (n.launch_nice)(&file)))
         .collect();
     for kv in &args.nice {
         let (k, v) = kv

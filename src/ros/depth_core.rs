@@ -1,8 +1,8 @@
 //! The depth node's logic without DDS: which image runs next, and turning it into pseudo-RGBD.
 //!
 //! The node ([`super::depth_node`]) feeds [`DepthCore`] what arrives (camera_info, images,
-//! sensor depth, requests) and asks it for the next job when it is free; [`DepthCore::process`]
-//! runs the job through the configured [`DepthSource`]. The
+//! sensor depth, requests) and asks it for the next job when it is free; [`DepthWork::process`]
+//! runs the job through the configured [`DepthSource`], on the node's worker thread. The
 //! rules live here so they are unit-tested without a network:
 //! - never a queue: while the node works, a newer image replaces the waiting one, and each
 //!   replaced image is counted (`skipped_busy`, or `skipped_not_requested` once a tracker drives
@@ -79,21 +79,39 @@ pub struct DepthCore {
     source: DepthSource,
     on_demand: bool,
     pairing_window: usize,
-    mask_black_border: bool,
     min_period_s: f64,
     camera: Option<(PinholeCamera, msgs::CameraInfo)>,
     pending: Option<DepthJob>,
     colours: VecDeque<(CameraImage, Option<i64>)>,
     partners: VecDeque<msgs::Image>,
     baseline_m: Option<f64>,
-    stereo: Option<(StereoMatcher, StereoOutput)>,
     demand_driven: bool,
     wanted: bool,
     last_run_s: Option<f64>,
-    mask: Mask,
-    depth_buf: DepthImage,
+    running: bool,
     /// Counters and latencies (published by the node).
     pub stats: NodeStats,
+}
+
+/// What a job needs of the node's state when it runs: the camera, its camera_info (echoed in
+/// the output), the stereo baseline. A copy, so that the job runs off the node's loop.
+#[derive(Debug, Clone)]
+pub struct JobContext {
+    camera: PinholeCamera,
+    info: msgs::CameraInfo,
+    baseline_m: Option<f64>,
+}
+
+/// The depth node's processing: a job to pseudo-RGBD, with the buffers and the stereo
+/// matcher it reuses. Apart from [`DepthCore`] so that it runs on a thread of its own at a
+/// lower priority (`worker_nice`), while the node's loop takes in every message at the
+/// tracker's (see [`super::depth_node`]).
+pub struct DepthWork {
+    source: DepthSource,
+    mask_black_border: bool,
+    stereo: Option<(StereoMatcher, StereoOutput)>,
+    mask: Mask,
+    depth_buf: DepthImage,
 }
 
 fn stamp_key(h: &Header) -> (i32, u32) {
@@ -106,22 +124,10 @@ impl DepthCore {
     pub fn new(config: &DepthNodeConfig) -> Result<Self, RosError> {
         let mut stats = NodeStats::new("depth");
         stats.declare(COUNTERS);
-        let stereo = match config.source {
-            DepthSource::Stereo => Some((
-                StereoMatcher::new(config.stereo.clone()).map_err(|e| RosError::Param {
-                    node: "depth".into(),
-                    name: "stereo".into(),
-                    message: e.to_string(),
-                })?,
-                StereoOutput::default(),
-            )),
-            _ => None,
-        };
         Ok(Self {
             source: config.source,
             on_demand: config.on_demand,
             pairing_window: config.pairing_window.max(1),
-            mask_black_border: config.mask_black_border,
             min_period_s: if config.max_rate_hz > 0.0 {
                 1.0 / config.max_rate_hz
             } else {
@@ -132,12 +138,10 @@ impl DepthCore {
             colours: VecDeque::new(),
             partners: VecDeque::new(),
             baseline_m: None,
-            stereo,
             demand_driven: false,
             wanted: false,
             last_run_s: None,
-            mask: Image::new(1, 1, false),
-            depth_buf: DepthImage::new(1, 1, f32::NAN),
+            running: false,
             stats,
         })
     }
@@ -307,7 +311,7 @@ impl DepthCore {
 
     /// Whether the waiting frame may run at `now_s` (monotonic seconds).
     pub fn readiness(&self, now_s: f64) -> Readiness {
-        if self.pending.is_none() || (self.demand_driven && !self.wanted) {
+        if self.running || self.pending.is_none() || (self.demand_driven && !self.wanted) {
             return Readiness::Idle;
         }
         match self.last_run_s {
@@ -343,6 +347,26 @@ impl DepthCore {
         Some(job)
     }
 
+    /// Marks a job as running (on the node's worker) or done: while one runs, nothing else
+    /// is [`Readiness::Ready`], and newer images replace the waiting one (`skipped_busy`).
+    pub fn set_running(&mut self, running: bool) {
+        self.running = running;
+    }
+
+    /// Whether a job runs (see [`Self::set_running`]).
+    pub fn running(&self) -> bool {
+        self.running
+    }
+
+    /// What a job needs to run, once the camera_info has come.
+    pub fn context(&self) -> Option<JobContext> {
+        self.camera.as_ref().map(|(camera, info)| JobContext {
+            camera: *camera,
+            info: info.clone(),
+            baseline_m: self.baseline_m,
+        })
+    }
+
     /// Drops the waiting frame because nobody listens (counted); an outstanding request
     /// stays outstanding, and the rate period does not start.
     pub fn skip_no_subscriber(&mut self) {
@@ -358,15 +382,48 @@ impl DepthCore {
     pub fn has_camera_info(&self) -> bool {
         self.camera.is_some() && (self.source != DepthSource::Stereo || self.baseline_m.is_some())
     }
+}
+
+impl DepthWork {
+    /// The processing for `config` (validated by the caller; the stereo matcher's settings
+    /// are checked here).
+    pub fn new(config: &DepthNodeConfig) -> Result<Self, RosError> {
+        let stereo = match config.source {
+            DepthSource::Stereo => Some((
+                StereoMatcher::new(config.stereo.clone()).map_err(|e| RosError::Param {
+                    node: "depth".into(),
+                    name: "stereo".into(),
+                    message: e.to_string(),
+                })?,
+                StereoOutput::default(),
+            )),
+            _ => None,
+        };
+        Ok(Self {
+            source: config.source,
+            mask_black_border: config.mask_black_border,
+            stereo,
+            mask: Image::new(1, 1, false),
+            depth_buf: DepthImage::new(1, 1, f32::NAN),
+        })
+    }
 
     /// Turns a job into pseudo-RGBD: the estimator's depth (`source: network`), or the
     /// paired sensor depth checked and forwarded (`source: topic`).
+    /// `context` is [`DepthCore::context`]: without it (no camera_info yet) the frame is
+    /// refused.
     pub fn process(
         &mut self,
         job: &DepthJob,
+        context: Option<&JobContext>,
         estimator: Option<&mut dyn DepthEstimator>,
     ) -> Result<msgs::PseudoRgbd, RosError> {
-        let Some((cam, info)) = &self.camera else {
+        let Some(JobContext {
+            camera: cam,
+            info,
+            baseline_m,
+        }) = context
+        else {
             return Err(RosError::Param {
                 node: "depth".into(),
                 name: "/endoscope/camera_info".into(),
@@ -391,7 +448,7 @@ impl DepthCore {
         let start = Instant::now();
         let depth_msg = match (estimator, &job.partner) {
             (_, Some(right)) if self.source == DepthSource::Stereo => {
-                let Some(baseline_m) = self.baseline_m else {
+                let Some(baseline_m) = *baseline_m else {
                     return Err(RosError::Param {
                         node: "depth".into(),
                         name: "/endoscope/right/camera_info".into(),
@@ -574,6 +631,21 @@ mod tests {
     }
 
     #[test]
+    fn while_a_job_runs_nothing_is_ready_and_newer_images_replace_the_waiting_one() {
+        let mut core = DepthCore::new(&config(DepthSource::Network, false, 0.0)).expect("core");
+        core.image(image(1), None);
+        assert!(core.take(0.0).is_some());
+        core.set_running(true);
+        core.image(image(2), None);
+        core.image(image(3), None);
+        assert_eq!(core.readiness(1.0), Readiness::Idle, "the worker is busy");
+        assert!(core.take(1.0).is_none());
+        assert_eq!(core.stats.count("skipped_busy"), 1);
+        core.set_running(false);
+        assert_eq!(core.take(1.0).map(|j| stamp(&j)), Some(3), "the newest");
+    }
+
+    #[test]
     fn a_frame_nobody_listens_for_keeps_the_request() {
         let mut core = DepthCore::new(&config(DepthSource::Network, true, 4.0)).expect("core");
         core.request();
@@ -678,7 +750,10 @@ mod tests {
         core.partner(right);
         core.image(left, None);
         let job = core.take(0.0).expect("paired");
-        let e = core.process(&job, None).expect_err("no baseline yet");
+        let mut work = DepthWork::new(&cfg).expect("work");
+        let e = work
+            .process(&job, core.context().as_ref(), None)
+            .expect_err("no baseline yet");
         assert!(e.to_string().contains("right camera_info"), "{e}");
         // A right camera_info without a baseline (Tx = 0) is refused and counted.
         let plain = crate::msgs::convert::camera_info(&cam, &header(0));
@@ -687,7 +762,9 @@ mod tests {
         let info = crate::msgs::convert::right_camera_info(&cam, 0.005, &header(0));
         assert_eq!(core.right_camera_info(&info).expect("valid"), Some(0.005));
         assert!(core.has_camera_info());
-        let out = core.process(&job, None).expect("matched");
+        let out = work
+            .process(&job, core.context().as_ref(), None)
+            .expect("matched");
         let d = depth_from_image(&out.depth, "test").expect("32FC1");
         let mut valid: Vec<f32> = d.data().iter().copied().filter(|v| v.is_finite()).collect();
         assert!(
@@ -707,47 +784,63 @@ mod tests {
             partner: Some(small),
             ..job
         };
-        let e = core.process(&wrong, None).expect_err("size mismatch");
+        let e = work
+            .process(&wrong, core.context().as_ref(), None)
+            .expect_err("size mismatch");
         assert!(e.to_string().contains("/endoscope/right/image_raw"), "{e}");
     }
 
     #[test]
     fn process_checks_the_camera_and_sizes_and_names_what_is_wrong() {
-        let mut core = DepthCore::new(&config(DepthSource::Topic, false, 0.0)).expect("core");
+        let cfg = config(DepthSource::Topic, false, 0.0);
+        let mut core = DepthCore::new(&cfg).expect("core");
+        let mut work = DepthWork::new(&cfg).expect("work");
         let job = DepthJob {
             image: image(1),
             partner: Some(depth(1, 8)),
             source_time_ns: None,
         };
-        let e = core.process(&job, None).expect_err("no camera yet");
+        let e = work
+            .process(&job, core.context().as_ref(), None)
+            .expect_err("no camera yet");
         assert!(e.to_string().contains("camera_info"), "{e}");
         assert!(core.camera_info(info()).expect("valid").is_some());
         assert!(
             core.camera_info(info()).expect("valid").is_none(),
             "unchanged"
         );
-        let out = core.process(&job, None).expect("forwarded");
+        let out = work
+            .process(&job, core.context().as_ref(), None)
+            .expect("forwarded");
         assert_eq!(out.depth.width, 8);
         let wrong = DepthJob {
             partner: Some(depth(1, 7)),
             ..job.clone()
         };
-        let e = core.process(&wrong, None).expect_err("size mismatch");
+        let e = work
+            .process(&wrong, core.context().as_ref(), None)
+            .expect_err("size mismatch");
         assert!(e.to_string().contains("/endoscope/depth"), "{e}");
         let mut bad_info = info();
         bad_info.k[0] = f64::NAN;
         assert!(core.camera_info(bad_info).is_err());
         assert_eq!(core.stats.count("malformed_camera_info"), 1);
         // The network path, through the trait.
-        let mut net = DepthCore::new(&config(DepthSource::Network, false, 0.0)).expect("core");
+        let net_cfg = config(DepthSource::Network, false, 0.0);
+        let mut net = DepthCore::new(&net_cfg).expect("core");
+        let mut net_work = DepthWork::new(&net_cfg).expect("work");
         net.camera_info(info()).expect("valid");
         let job = DepthJob {
             partner: None,
             ..job
         };
         let mut flat = Flat(0.04);
-        let out = net
-            .process(&job, Some(&mut flat as &mut dyn DepthEstimator))
+        let out = net_work
+            .process(
+                &job,
+                net.context().as_ref(),
+                Some(&mut flat as &mut dyn DepthEstimator),
+            )
             .expect("estimated");
         let d = depth_from_image(&out.depth, "test").expect("32FC1");
         // The uniform test image has no black border: every pixel keeps the estimate.

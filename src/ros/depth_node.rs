@@ -14,17 +14,18 @@ use serde::{Deserialize, Serialize};
 
 use super::RosError;
 use super::context::NetworkSettings;
-use super::depth_core::{DepthCore, Readiness};
+use super::depth_core::{DepthCore, DepthJob, DepthWork, JobContext, Readiness};
 use super::diag::{LEVEL_OK, LEVEL_WARN, log_limited};
 use super::image_input::{self, ImageReliability, ImageTransport};
 use super::runtime::{
-    NodeRuntime, Output, StatusOutput, accept, duration_s, interval, shutdown_signal,
+    NodeRuntime, Output, StatusOutput, WorkerThread, accept, duration_s, interval, shutdown_signal,
     tokio_runtime, wall_now_ns,
 };
 use super::topics;
 use crate::depth::DepthEstimator;
 use crate::depth::onnx::{OnnxConfig, OnnxDepthEstimator};
 use crate::depth::stereo::StereoConfig;
+use crate::msgs;
 
 /// Where the depth comes from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -75,6 +76,14 @@ pub struct DepthNodeConfig {
     /// datagram is lost) or `reliable` (lost fragments repaired; needs a reliable camera
     /// publisher, e.g. `edam replay --reliable-images`).
     pub image_reliability: ImageReliability,
+    /// The niceness of the thread that runs the network, the stereo matcher or the depth
+    /// check (0..=19, default 10): where the node's loop runs at the tracker's priority (`edam
+    /// launch` starts it at 0 with a paired source, `topic` or `stereo`), only this work
+    /// yields to tracking. (With the whole node at nice 10, one overloaded CPU starved the
+    /// loop of whole pairs: at 180 Hz it published its first depth after 8 s in 1 of 12 runs,
+    /// and the tracker lost 131 and 303 frames in two others, on depth seconds late.) Below
+    /// the process's own niceness it needs privileges: warned about, and left.
+    pub worker_nice: i32,
 }
 
 impl Default for DepthNodeConfig {
@@ -94,6 +103,7 @@ impl Default for DepthNodeConfig {
             pairing_window: 8,
             image_transport: ImageTransport::Raw,
             image_reliability: ImageReliability::BestEffort,
+            worker_nice: 10,
         }
     }
 }
@@ -135,6 +145,12 @@ impl DepthNodeConfig {
         if self.pairing_window == 0 {
             return Err(bad("pairing_window", "must be at least 1".into()));
         }
+        if !(0..=19).contains(&self.worker_nice) {
+            return Err(bad(
+                "worker_nice",
+                format!("must be a niceness in 0..=19, got {}", self.worker_nice),
+            ));
+        }
         Ok(())
     }
 }
@@ -146,9 +162,72 @@ pub fn run(
     use_sim_time: bool,
 ) -> Result<(), RosError> {
     config.validate()?;
-    // Load the network before joining the graph: a missing model or runtime is a start-up
-    // error with a message, not a node that silently publishes nothing.
-    let estimator: Option<Box<dyn DepthEstimator>> = match config.source {
+    let (done_tx, done_rx) = tokio::sync::mpsc::unbounded_channel();
+    let worker = start_worker(&config, done_tx)?;
+    tokio_runtime()?.block_on(run_async(config, net, use_sim_time, worker, done_rx))
+}
+
+/// A job for the worker: what to run, with what the node knew when it took it.
+type WorkerJob = (DepthJob, JobContext);
+
+/// The worker's answer: the pseudo-RGBD (or why the frame was refused), how long it took
+/// (ms), and when its image was published (ns since the epoch).
+type WorkerDone = (Result<msgs::PseudoRgbd, RosError>, f64, Option<i64>);
+
+/// Starts the depth worker at `worker_nice`, and waits until it has loaded the network: the
+/// network is opened on the worker so that the ONNX Runtime threads it may start are niced
+/// with it, and before the node joins the graph, so that a missing model or runtime is a
+/// start-up error with a message, not a node that silently publishes nothing.
+fn start_worker(
+    config: &DepthNodeConfig,
+    done: tokio::sync::mpsc::UnboundedSender<WorkerDone>,
+) -> Result<WorkerThread<WorkerJob>, RosError> {
+    let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<(), RosError>>();
+    let config = config.clone();
+    let worker = WorkerThread::spawn(
+        "edam-depth",
+        config.worker_nice,
+        move |jobs: std::sync::mpsc::Receiver<WorkerJob>| {
+            let opened =
+                open_estimator(&config).and_then(|e| DepthWork::new(&config).map(|w| (w, e)));
+            let (mut work, mut estimator) = match opened {
+                Ok(o) => {
+                    let _ = ready_tx.send(Ok(()));
+                    o
+                }
+                Err(e) => {
+                    let _ = ready_tx.send(Err(e));
+                    return;
+                }
+            };
+            while let Ok((job, context)) = jobs.recv() {
+                let started = Instant::now();
+                let result = work.process(
+                    &job,
+                    Some(&context),
+                    estimator
+                        .as_mut()
+                        .map(|e| &mut **e as &mut dyn DepthEstimator),
+                );
+                let ms = started.elapsed().as_secs_f64() * 1e3;
+                if done.send((result, ms, job.source_time_ns)).is_err() {
+                    return;
+                }
+            }
+        },
+    )?;
+    match ready_rx.recv() {
+        Ok(Ok(())) => Ok(worker),
+        Ok(Err(e)) => Err(e),
+        Err(_) => Err(RosError::Runtime(
+            "the depth worker thread ended before it loaded the network".into(),
+        )),
+    }
+}
+
+/// The depth network for `source: network` (none for the other sources).
+fn open_estimator(config: &DepthNodeConfig) -> Result<Option<Box<dyn DepthEstimator>>, RosError> {
+    match config.source {
         DepthSource::Network => {
             let e = OnnxDepthEstimator::open(std::path::Path::new(&config.model), &config.onnx)?;
             let (w, h) = e.input_size();
@@ -157,18 +236,18 @@ pub fn run(
                 config.model,
                 e.post_params().metres_per_unit * 1e3
             );
-            Some(Box::new(e))
+            Ok(Some(Box::new(e)))
         }
-        DepthSource::Topic | DepthSource::Stereo => None,
-    };
-    tokio_runtime()?.block_on(run_async(config, net, use_sim_time, estimator))
+        DepthSource::Topic | DepthSource::Stereo => Ok(None),
+    }
 }
 
 async fn run_async(
     config: DepthNodeConfig,
     net: NetworkSettings,
     use_sim_time: bool,
-    mut estimator: Option<Box<dyn DepthEstimator>>,
+    worker: WorkerThread<WorkerJob>,
+    mut done: tokio::sync::mpsc::UnboundedReceiver<WorkerDone>,
 ) -> Result<(), RosError> {
     let options = super::params::node_options(&config, use_sim_time);
     let mut rt = NodeRuntime::start_node("depth", options, &net, use_sim_time)?;
@@ -241,7 +320,10 @@ async fn run_async(
                     Err(e) => log_limited(core.stats.count("malformed_camera_info"), "malformed /endoscope/camera_info dropped", &e),
                 }
             },
-            Some(r) = images.next() => if let Some((img, info)) = accept(&mut core.stats, "malformed_images", image_topic, r) {
+            // While the worker runs an unpaired source (the network), the images wait in the
+            // reader's bounded history, undecoded: each would be replaced by the next, and the
+            // newest is taken when the worker is free. A paired source takes them in, to pair.
+            Some(r) = images.next(), if paired || !core.running() => if let Some((img, info)) = accept(&mut core.stats, "malformed_images", image_topic, r) {
                 core.image(img, info.source_timestamp().map(|t| t.to_nanos()));
             },
             Some(r) = wants.next(), if config.on_demand => if accept(&mut core.stats, "malformed_requests", topics::DEPTH_WANTED.name, r).is_some() && core.request() {
@@ -261,6 +343,25 @@ async fn run_async(
                 core.stats.update_rates(rt.uptime_s());
                 status.publish(&rt, &core.stats);
             }
+            r = done.recv() => {
+                // None: the worker ended (it panicked) with the channel's sender; what it
+                // ran will not come. The node ends with an error (`edam launch` restarts it).
+                let Some((result, ms, source_time_ns)) = r else {
+                    return Err(RosError::Runtime("the depth worker thread is gone".into()));
+                };
+                core.set_running(false);
+                match result {
+                    Ok(msg) => {
+                        core.stats.latency("process", ms);
+                        if let Some(t) = source_time_ns { core.stats.latency("image_to_depth", (wall_now_ns() - t) as f64 * 1e-6); }
+                        if depth_image_out.listened(&rt.node) { depth_image_out.send(msg.depth.clone()); }
+                        if depth_out.listened(&rt.node) { depth_out.send(msg); }
+                        core.stats.add("published", 1);
+                        core.stats.status(LEVEL_OK, "publishing depth");
+                    }
+                    Err(e) => core.stats.error("refused", "frame refused", &e),
+                }
+            }
             _ = std::future::ready(()), if readiness == Readiness::Ready => {
                 let to_tracker = depth_out.listened(&rt.node);
                 let to_viewer = depth_image_out.listened(&rt.node);
@@ -272,18 +373,12 @@ async fn run_async(
                     continue;
                 }
                 let Some(job) = core.take_with_camera(rt.uptime_s()) else { continue };
-                let started = Instant::now();
-                match core.process(&job, estimator.as_mut().map(|e| &mut **e as &mut dyn DepthEstimator)) {
-                    Ok(msg) => {
-                        core.stats.latency("process", started.elapsed().as_secs_f64() * 1e3);
-                        if let Some(t) = job.source_time_ns { core.stats.latency("image_to_depth", (wall_now_ns() - t) as f64 * 1e-6); }
-                        if to_viewer { depth_image_out.send(msg.depth.clone()); }
-                        if to_tracker { depth_out.send(msg); }
-                        core.stats.add("published", 1);
-                        core.stats.status(LEVEL_OK, "publishing depth");
-                    }
-                    Err(e) => core.stats.error("refused", "frame refused", &e),
+                let Some(context) = core.context() else { continue };
+                if !worker.send((job, context)) {
+                    // It panicked: the node ends with an error (and `edam launch` restarts it).
+                    return Err(RosError::Runtime("the depth worker thread is gone".into()));
                 }
+                core.set_running(true);
             }
             _ = tokio::time::sleep(wait.unwrap_or_default()), if wait.is_some() => {}
         }

@@ -17,10 +17,10 @@ pub struct NodeEntry {
     pub name: &'static str,
     /// One line on what it does.
     pub about: &'static str,
-    /// The niceness `edam launch` gives it by default: the tracker, the latency-critical
-    /// stage, runs at 0; the throughput stages may wait (measured: ARCHITECTURE.md,
-    /// "Priorities").
-    pub launch_nice: i32,
+    /// The niceness `edam launch` gives it by default, for its section of the params file:
+    /// the tracker, the latency-critical stage, runs at 0; the throughput stages may wait
+    /// (measured: ARCHITECTURE.md, "Priorities").
+    pub launch_nice: fn(&ParamsFile) -> i32,
     /// Reads its section of a params file (over the defaults) and checks it: its effective
     /// parameters, or the error that names the bad one.
     pub check: fn(&ParamsFile) -> Result<serde_json::Value, RosError>,
@@ -62,12 +62,30 @@ fn check<C: NodeConfig>(file: &ParamsFile, name: &str) -> Result<serde_json::Val
     })
 }
 
+/// The depth node's default niceness: 10 with the network, whose input can wait (it needs
+/// one image per request, and a niced node leaves the CPU to tracking: on half a core at
+/// 30 Hz the tracker lost fewer frames, median 12 against 19 over 6 pairs, than with the
+/// node's loop at 0 and only the network niced); 0 with a paired source (`topic`, `stereo`),
+/// whose loop must take in both messages of a stamp to have a frame at all: niced, on one
+/// overloaded CPU, it paired nothing for 8 s in 1 of 12 runs. The work itself, the matcher,
+/// runs niced on the node's worker thread (`worker_nice`) either way. A file that does not
+/// read gets the network's; `check` names its error.
+fn depth_launch_nice(file: &ParamsFile) -> i32 {
+    match file
+        .config_for::<depth_node::DepthNodeConfig>("depth")
+        .map(|c| c.source)
+    {
+        Ok(depth_node::DepthSource::Topic | depth_node::DepthSource::Stereo) => 0,
+        Ok(depth_node::DepthSource::Network) | Err(_) => 10,
+    }
+}
+
 /// Every node, in the order `edam launch` starts them.
 pub const NODES: [NodeEntry; 3] = [
     NodeEntry {
         name: "depth",
         about: "camera images to pseudo-RGBD (the depth network, a depth topic, or stereo)",
-        launch_nice: 10,
+        launch_nice: depth_launch_nice,
         check: |f| check::<depth_node::DepthNodeConfig>(f, "depth"),
         // Each node's `run` validates its configuration: once per start.
         run: |f, net, sim| depth_node::run(f.config_for("depth")?, net, sim),
@@ -75,14 +93,14 @@ pub const NODES: [NodeEntry; 3] = [
     NodeEntry {
         name: "tracker",
         about: "photometric tracking against keyframes: poses, path, tf, keyframes",
-        launch_nice: 0,
+        launch_nice: |_| 0,
         check: |f| check::<tracker_node::TrackerNodeConfig>(f, "tracker"),
         run: |f, net, sim| tracker_node::run(f.config_for("tracker")?, net, sim),
     },
     NodeEntry {
         name: "fusion",
         about: "TSDF fusion of the keyframes: map chunks, mesh marker, snapshots",
-        launch_nice: 10,
+        launch_nice: |_| 10,
         check: |f| check::<fusion_node::FusionNodeConfig>(f, "fusion"),
         run: |f, net, sim| fusion_node::run(f.config_for("fusion")?, net, sim),
     },
@@ -132,6 +150,27 @@ mod tests {
         assert!(err.contains("status_period_s"), "{err}");
         // The other nodes' sections are untouched by it.
         assert!((node("fusion").unwrap().check)(&file).is_ok());
+    }
+
+    #[test]
+    fn the_depth_node_is_niced_with_the_network_and_not_with_a_paired_source() {
+        let nice = |yaml: &str| {
+            let file = ParamsFile::parse(yaml, "test").unwrap();
+            (node("depth").unwrap().launch_nice)(&file)
+        };
+        assert_eq!(nice(""), 10, "the network is the default source");
+        assert_eq!(
+            nice("depth:\n  ros__parameters:\n    source: network\n"),
+            10
+        );
+        assert_eq!(nice("depth:\n  ros__parameters:\n    source: topic\n"), 0);
+        assert_eq!(nice("depth:\n  ros__parameters:\n    source: stereo\n"), 0);
+        // Unreadable: the network's, and `check` names the error.
+        assert_eq!(nice("depth:\n  ros__parameters:\n    source: sonar\n"), 10);
+        let tracker = |yaml: &str| {
+            (node("tracker").unwrap().launch_nice)(&ParamsFile::parse(yaml, "test").unwrap())
+        };
+        assert_eq!(tracker(""), 0);
     }
 
     #[test]

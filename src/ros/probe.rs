@@ -30,12 +30,16 @@ pub struct ProbeReport {
     /// Undecodable messages.
     pub errors: usize,
     /// Every node's status values about every [`STATUS_HISTORY_PERIOD_NS`]: wall time of
-    /// arrival (ns since the epoch), node name, values. What a soak needs to show growth.
+    /// arrival (ns since the epoch), node name, values. What a soak needs to show growth, and
+    /// what a latency tail needs to be explained (the depth age, the track time of the second
+    /// it happened in).
     pub status_history: Vec<(i64, String, BTreeMap<String, String>)>,
 }
 
-/// How often the probe keeps a node's status in [`ProbeReport::status_history`].
-pub const STATUS_HISTORY_PERIOD_NS: i64 = 10_000_000_000;
+/// How often the probe keeps a node's status in [`ProbeReport::status_history`]: every
+/// status, at the nodes' 1 Hz (was 10 s: too coarse to say what an 8 s overload test's one
+/// bad second was). A 10-minute soak keeps about 2400 entries, a few MB in the bench.
+pub const STATUS_HISTORY_PERIOD_NS: i64 = 900_000_000;
 
 impl ProbeReport {
     /// A status value of `node` (`"tracker"`) as a number.

@@ -392,3 +392,55 @@ mod tests {
         assert!(!fired_after(2_000, 0, 2_300));
     }
 }
+
+/// A node's thread, niced, that takes jobs from the node's loop (and hands its results back
+/// through a tokio channel of its own, so the loop can `select!` on them): the tracker's
+/// graph and keyframe workers, the depth node's network. Dropping it closes the channel, and
+/// the thread ends after its current job.
+pub struct WorkerThread<J> {
+    jobs: Option<std::sync::mpsc::Sender<J>>,
+    handle: Option<std::thread::JoinHandle<()>>,
+}
+
+impl<J: Send + 'static> WorkerThread<J> {
+    /// Starts `body` on a thread called `name`, at niceness `nice` (0: the caller's; a
+    /// niceness below the process's needs privileges, and is warned about and left).
+    pub fn spawn(
+        name: &'static str,
+        nice: i32,
+        body: impl FnOnce(std::sync::mpsc::Receiver<J>) + Send + 'static,
+    ) -> Result<Self, RosError> {
+        let (tx, rx) = std::sync::mpsc::channel::<J>();
+        let handle = std::thread::Builder::new()
+            .name(name.into())
+            .spawn(move || {
+                if nice > 0 {
+                    // Linux: a thread id names one thread for setpriority.
+                    let tid = rustix::thread::gettid();
+                    if let Err(e) = rustix::process::setpriority_process(Some(tid), nice) {
+                        tracing::warn!("{name}: cannot set niceness {nice}: {e}");
+                    }
+                }
+                body(rx)
+            })
+            .map_err(|e| RosError::create(name, e))?;
+        Ok(Self {
+            jobs: Some(tx),
+            handle: Some(handle),
+        })
+    }
+
+    /// False when the thread is gone.
+    pub fn send(&self, job: J) -> bool {
+        self.jobs.as_ref().is_some_and(|tx| tx.send(job).is_ok())
+    }
+}
+
+impl<J> Drop for WorkerThread<J> {
+    fn drop(&mut self) {
+        self.jobs = None;
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
+}

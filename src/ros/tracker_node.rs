@@ -18,8 +18,8 @@ use super::context::NetworkSettings;
 use super::diag::{LEVEL_ERROR, LEVEL_OK, LEVEL_WARN, NodeStats};
 use super::image_input::{self, CameraImage, ImageReliability, ImageTransport};
 use super::runtime::{
-    NodeRuntime, Output, StatusOutput, accept, interval, shutdown_signal, time_from_ns,
-    tokio_runtime, wall_ms_since,
+    NodeRuntime, Output, StatusOutput, WorkerThread, accept, interval, shutdown_signal,
+    time_from_ns, tokio_runtime, wall_ms_since,
 };
 use super::topics;
 use crate::depth::transfer::transfer_depth_with;
@@ -1643,56 +1643,6 @@ impl LoadReport {
 
 fn stamp_ns(t: &Time) -> i64 {
     t.sec as i64 * 1_000_000_000 + t.nanosec as i64
-}
-
-/// A thread of the tracker node's, niced, that takes jobs from the tracking loop (and hands
-/// its results back through a tokio channel of its own, so the loop can `select!` on them).
-/// Dropping it closes the channel, and the thread ends after its current job.
-struct WorkerThread<J> {
-    jobs: Option<std::sync::mpsc::Sender<J>>,
-    handle: Option<std::thread::JoinHandle<()>>,
-}
-
-impl<J: Send + 'static> WorkerThread<J> {
-    /// Starts `body` on a thread called `name`, at `nice` below the caller's priority.
-    fn spawn(
-        name: &'static str,
-        nice: i32,
-        body: impl FnOnce(std::sync::mpsc::Receiver<J>) + Send + 'static,
-    ) -> Result<Self, RosError> {
-        let (tx, rx) = std::sync::mpsc::channel::<J>();
-        let handle = std::thread::Builder::new()
-            .name(name.into())
-            .spawn(move || {
-                if nice > 0 {
-                    // Linux: a thread id names one thread for setpriority.
-                    let tid = rustix::thread::gettid();
-                    if let Err(e) = rustix::process::setpriority_process(Some(tid), nice) {
-                        tracing::warn!("{name}: cannot set niceness {nice}: {e}");
-                    }
-                }
-                body(rx)
-            })
-            .map_err(|e| RosError::create(name, e))?;
-        Ok(Self {
-            jobs: Some(tx),
-            handle: Some(handle),
-        })
-    }
-
-    /// False when the thread is gone.
-    fn send(&self, job: J) -> bool {
-        self.jobs.as_ref().is_some_and(|tx| tx.send(job).is_ok())
-    }
-}
-
-impl<J> Drop for WorkerThread<J> {
-    fn drop(&mut self) {
-        self.jobs = None;
-        if let Some(h) = self.handle.take() {
-            let _ = h.join();
-        }
-    }
 }
 
 /// The keyframe graph's worker thread: jobs in (from the tracking loop), corrections out.

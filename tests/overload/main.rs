@@ -46,6 +46,71 @@ fn pipeline_on_one_cpu(dir: &Path, args: &[&str]) -> serde_json::Value {
     r
 }
 
+/// What a latency failure needs to be explained, from the bench's timelines in `dir`: the
+/// poses later than `bound_ms` (when their images were sent, how late), and each node's
+/// status in the seconds around them (the tracker's own image-to-pose and track times say
+/// whether the time went to tracking or to the delivery; depth and fusion, to what else ran).
+fn latency_tail(dir: &Path, bound_ms: f64) -> String {
+    let Ok(csv) = std::fs::read_to_string(dir.join("poses.csv")) else {
+        return format!("no {}", dir.join("poses.csv").display());
+    };
+    let late: Vec<(f64, f64)> = csv
+        .lines()
+        .skip(1)
+        .filter_map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            Some((f.first()?.parse().ok()?, f.get(3)?.parse().ok()?))
+        })
+        .filter(|&(_, ms): &(f64, f64)| ms > bound_ms)
+        .collect();
+    let mut out = format!(
+        "{} of {} poses later than {bound_ms} ms (image sent s, ms):",
+        late.len(),
+        csv.lines().count().saturating_sub(1)
+    );
+    for (s, ms) in late.iter().take(40) {
+        out.push_str(&format!(" {s:.2}:{ms:.0}"));
+    }
+    let (Some(first), Some(last)) = (late.first(), late.last()) else {
+        return out;
+    };
+    let (from, to) = (first.0 - 1.5, last.0 + 1.5);
+    let history = std::fs::read_to_string(dir.join("status_history.jsonl")).unwrap_or_default();
+    const KEYS: [&str; 12] = [
+        "image_to_pose_ms_p99",
+        "image_age_ms_p99",
+        "track_ms_p99",
+        "depth_frame_ms_p99",
+        "depth_age_ms_p99",
+        "busy_fraction",
+        "images_skipped_overload",
+        "images_missed",
+        "lost",
+        "keyframes",
+        "keyframes_fused",
+        "depth_ms_p99",
+    ];
+    for line in history.lines() {
+        let Ok(v) = serde_json::from_str::<serde_json::Value>(line) else {
+            continue;
+        };
+        let t = v["s"].as_f64().unwrap_or(f64::NAN);
+        if !(from..=to).contains(&t) {
+            continue;
+        }
+        out.push_str(&format!(
+            "\n  {t:.2} s {}:",
+            v["node"].as_str().unwrap_or("?")
+        ));
+        for k in KEYS {
+            if let Some(x) = v["values"][k].as_str() {
+                out.push_str(&format!(" {k}={x}"));
+            }
+        }
+    }
+    out
+}
+
 /// A counter of `node`'s final status in a `bench pipeline` report. Strict: every node
 /// declares its counters, so a missing key is a typo or a counter that no longer exists,
 /// not a zero.
@@ -92,7 +157,11 @@ fn overloaded_tracker_skips_to_the_newest_image_and_keeps_tracking() {
     // The poses it published are fresh: a pose is one frame's tracking behind its image, not
     // a queue's. (Loose: one shared core, 37-41 ms when measured.)
     let p99 = r["image_to_pose_ms_p99"].as_f64().unwrap();
-    assert!(p99 > 0.0 && p99 < 150.0, "image-to-pose p99 {p99} ms\n{r}");
+    assert!(
+        p99 > 0.0 && p99 < 150.0,
+        "image-to-pose p99 {p99} ms\n{r}\n{}",
+        latency_tail(dir.path(), 150.0)
+    );
     // Load did not collapse tracking. Not "never lost": the depth node is niced below the
     // tracker, and where other work shares its core (another tenant of the machine; in the
     // `integration` binary, the test libtest ran beside this one)
@@ -167,7 +236,11 @@ fn image_bursts_are_shed_with_counts_not_queued() {
         "image_to_pose_ms_p99_between_bursts",
     ] {
         let p99 = r[key].as_f64().unwrap_or(f64::NAN);
-        assert!(p99 > 0.0 && p99 < 150.0, "{key} {p99} ms\n{r}");
+        assert!(
+            p99 > 0.0 && p99 < 150.0,
+            "{key} {p99} ms\n{r}\n{}",
+            latency_tail(dir.path(), 150.0)
+        );
     }
     // Tracking goes on (bars as in the overload test above, for the same reasons).
     let lost = count("lost");
