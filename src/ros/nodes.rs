@@ -64,7 +64,7 @@ fn check<C: NodeConfig>(file: &ParamsFile, name: &str) -> Result<serde_json::Val
 
 /// The depth node's default niceness: 10 with the network, whose input can wait (it needs
 /// one image per request, and a niced node leaves the CPU to tracking: on half a core at
-/// 30 Hz the tracker lost fewer frames, median 12 against 19 over 6 pairs, than with the
+/// 30 Hz the tracker lost fewer frames, median 13 against 19.5 over 6 pairs, than with the
 /// node's loop at 0 and only the network niced); 0 with a paired source (`topic`, `stereo`),
 /// whose loop must take in both messages of a stamp to have a frame at all: niced, on one
 /// overloaded CPU, it paired nothing for 8 s in 1 of 12 runs. The work itself, the matcher,
