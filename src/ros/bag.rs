@@ -224,6 +224,11 @@ pub fn record(
     }
     let start = Instant::now();
     let mut report = RecordReport::default();
+    // Each topic's first discovered writer is logged once (`/edam/pose: a writer matched`),
+    // so that a user, or a test that must not start its camera before, sees when the
+    // recording can begin: with DDS Security that is after the handshake, seconds later.
+    let mut unmatched: Vec<String> = sources.iter().map(|(t, _)| t.clone()).collect();
+    let mut last_match_check = Instant::now();
     tokio_runtime()?.block_on(async {
         let mut shutdown = std::pin::pin!(shutdown_signal());
         let mut tick = interval(0.002);
@@ -231,6 +236,16 @@ pub fn record(
             tokio::select! {
                 sig = &mut shutdown => { tracing::info!("{}: closing the bag", sig?); break; }
                 _ = tick.tick() => {
+                    if !unmatched.is_empty() && last_match_check.elapsed() >= Duration::from_millis(50) {
+                        last_match_check = Instant::now();
+                        unmatched.retain(|topic| {
+                            let matched = rt.node.publisher_count(topic) > 0;
+                            if matched {
+                                tracing::info!("{topic}: a writer matched");
+                            }
+                            !matched
+                        });
+                    }
                     for (topic, s) in sources.iter_mut() {
                         for (t, bytes) in s()? {
                             writer.write(topic, t, &bytes)?;

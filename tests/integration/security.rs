@@ -524,6 +524,15 @@ mod secure {
             .arg("/edam/pose");
         secured(&mut rec_cmd, &ks, None);
         let mut recorder = Proc::spawn("record", rec_cmd, &dir.path().join("record.log"));
+        // The camera starts once the recorder has the tracker's pose writer: its secure
+        // handshake can take seconds on a loaded machine (13 poses went by first in one CI
+        // run), and the poses published before it are not the recorder's to miss.
+        assert!(
+            recorder.wait_for_log("/edam/pose: a writer matched", 60.0),
+            "the secure recorder never matched the tracker's pose writer\n{}\n--- launch\n{}",
+            recorder.log_text(),
+            nodes.log_text()
+        );
         // The Cyclone DDS outsider (plain), as a camera waiting for our readers.
         let cyclone = cyclone_python().map(|py| {
             let mut c = Command::new(py);
