@@ -36,7 +36,7 @@ depth:
     on_demand: true           # once the tracker asks on /edam/depth_wanted, run only when asked
     max_rate_hz: 8.0          # keyframes need depth at most ~6 Hz; 0: as fast as the node can, always on the newest image
     status_period_s: 1.0
-    worker_nice: 10           # the network's (or matcher's) thread yields to tracking; the node's loop, which takes in the images, does not
+    worker_nice: 10           # the thread of the network (or matcher): with `edam launch --nice depth=0` only it yields to tracking
 
 tracker:
   ros__parameters:

@@ -112,8 +112,8 @@ pub struct LaunchArgs {
     /// Take time from `/clock`.
     #[arg(long)]
     pub use_sim_time: bool,
-    /// Niceness per node, `node=N`, over each node's default (depth 10 with the network and 0
-    /// with a paired source, its matcher niced by `worker_nice`; tracker 0; fusion 10: the
+    /// Niceness per node, `node=N`, over each node's default (depth 10, its work niced by
+    /// `worker_nice` too, so `depth=0` raises its loop alone; tracker 0; fusion 10: the
     /// tracker is the latency-critical stage, depth and fusion are throughput stages that
     /// may wait).
     #[arg(long, value_delimiter = ',')]

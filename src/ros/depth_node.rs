@@ -77,9 +77,9 @@ pub struct DepthNodeConfig {
     /// publisher, e.g. `edam replay --reliable-images`).
     pub image_reliability: ImageReliability,
     /// The niceness of the thread that runs the network, the stereo matcher or the depth
-    /// check (0..=19, default 10): where the node's loop runs at the tracker's priority (`edam
-    /// launch` starts it at 0 with a paired source, `topic` or `stereo`), only this work
-    /// yields to tracking. (With the whole node at nice 10, one overloaded CPU starved the
+    /// check (0..=19, default 10): where the node's loop runs at the tracker's priority
+    /// (`edam launch --nice depth=0`; the default niceness is 10), only this work yields to
+    /// tracking. (With the whole node at nice 10, one overloaded CPU starved the
     /// loop of whole pairs: at 180 Hz it published its first depth after 8 s in 1 of 12 runs,
     /// and the tracker lost 131 and 303 frames in two others, on depth seconds late.) Below
     /// the process's own niceness it needs privileges: warned about, and left.

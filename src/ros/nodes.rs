@@ -62,30 +62,16 @@ fn check<C: NodeConfig>(file: &ParamsFile, name: &str) -> Result<serde_json::Val
     })
 }
 
-/// The depth node's default niceness: 10 with the network, whose input can wait (it needs
-/// one image per request, and a niced node leaves the CPU to tracking: on half a core at
-/// 30 Hz the tracker lost fewer frames, median 13 against 19.5 over 6 pairs, than with the
-/// node's loop at 0 and only the network niced); 0 with a paired source (`topic`, `stereo`),
-/// whose loop must take in both messages of a stamp to have a frame at all: niced, on one
-/// overloaded CPU, it paired nothing for 8 s in 1 of 12 runs. The work itself, the matcher,
-/// runs niced on the node's worker thread (`worker_nice`) either way. A file that does not
-/// read gets the network's; `check` names its error.
-fn depth_launch_nice(file: &ParamsFile) -> i32 {
-    match file
-        .config_for::<depth_node::DepthNodeConfig>("depth")
-        .map(|c| c.source)
-    {
-        Ok(depth_node::DepthSource::Topic | depth_node::DepthSource::Stereo) => 0,
-        Ok(depth_node::DepthSource::Network) | Err(_) => 10,
-    }
-}
-
 /// Every node, in the order `edam launch` starts them.
 pub const NODES: [NodeEntry; 3] = [
     NodeEntry {
         name: "depth",
         about: "camera images to pseudo-RGBD (the depth network, a depth topic, or stereo)",
-        launch_nice: depth_launch_nice,
+        // Niced whole, its work too (`worker_nice`). Its loop at 0 (`--nice depth=0`) kept
+        // the one-CPU overload test's depth coming, but the two-host lossy test tracked under
+        // 60 % of its images in 2 of 4 fresh-clone runs that way (ARCHITECTURE.md, "The
+        // depth node's loop and its work apart").
+        launch_nice: |_| 10,
         check: |f| check::<depth_node::DepthNodeConfig>(f, "depth"),
         // Each node's `run` validates its configuration: once per start.
         run: |f, net, sim| depth_node::run(f.config_for("depth")?, net, sim),
@@ -150,27 +136,6 @@ mod tests {
         assert!(err.contains("status_period_s"), "{err}");
         // The other nodes' sections are untouched by it.
         assert!((node("fusion").unwrap().check)(&file).is_ok());
-    }
-
-    #[test]
-    fn the_depth_node_is_niced_with_the_network_and_not_with_a_paired_source() {
-        let nice = |yaml: &str| {
-            let file = ParamsFile::parse(yaml, "test").unwrap();
-            (node("depth").unwrap().launch_nice)(&file)
-        };
-        assert_eq!(nice(""), 10, "the network is the default source");
-        assert_eq!(
-            nice("depth:\n  ros__parameters:\n    source: network\n"),
-            10
-        );
-        assert_eq!(nice("depth:\n  ros__parameters:\n    source: topic\n"), 0);
-        assert_eq!(nice("depth:\n  ros__parameters:\n    source: stereo\n"), 0);
-        // Unreadable: the network's, and `check` names the error.
-        assert_eq!(nice("depth:\n  ros__parameters:\n    source: sonar\n"), 10);
-        let tracker = |yaml: &str| {
-            (node("tracker").unwrap().launch_nice)(&ParamsFile::parse(yaml, "test").unwrap())
-        };
-        assert_eq!(tracker(""), 0);
     }
 
     #[test]

@@ -38,6 +38,11 @@ fn pipeline_on_one_cpu(dir: &Path, args: &[&str]) -> serde_json::Value {
             "--width", "320", "--height", "256", "--bounce", "--cpus", &cpu,
         ])
         .args(args)
+        // The depth node's loop at the tracker's priority (its work stays niced): niced
+        // whole on this one CPU it could not take in whole image/depth pairs at 180 Hz, and
+        // paired nothing for 8 s in 1 of 12 runs (ARCHITECTURE.md, "The depth node's loop
+        // and its work apart"). What is tested here is the tracker's overload handling.
+        .args(["--nice", "depth=0"])
         .args(["--json", "--out"])
         .arg(dir));
     assert!(out.status.success(), "{}", text(&out));
