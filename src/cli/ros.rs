@@ -136,7 +136,7 @@ pub fn run_launch(args: LaunchArgs) -> anyhow::Result<()> {
     }
     let mut nice: std::collections::BTreeMap<String, i32> = nodes::NODES
         .iter()
-        .map(|n| (n.name.to_string(), (n.launch_nice)(&file)))
+        .map(|n| (n.name.to_string(), n.launch_nice))
         .collect();
     for kv in &args.nice {
         let (k, v) = kv

@@ -17,10 +17,10 @@ pub struct NodeEntry {
     pub name: &'static str,
     /// One line on what it does.
     pub about: &'static str,
-    /// The niceness `edam launch` gives it by default, for its section of the params file:
-    /// the tracker, the latency-critical stage, runs at 0; the throughput stages may wait
-    /// (measured: ARCHITECTURE.md, "Priorities").
-    pub launch_nice: fn(&ParamsFile) -> i32,
+    /// The niceness `edam launch` gives it by default: the tracker, the latency-critical
+    /// stage, runs at 0; the throughput stages may wait (measured: ARCHITECTURE.md,
+    /// "Priorities").
+    pub launch_nice: i32,
     /// Reads its section of a params file (over the defaults) and checks it: its effective
     /// parameters, or the error that names the bad one.
     pub check: fn(&ParamsFile) -> Result<serde_json::Value, RosError>,
@@ -71,7 +71,7 @@ pub const NODES: [NodeEntry; 3] = [
         // the one-CPU overload test's depth coming, but the two-host lossy test tracked under
         // 60 % of its images in 2 of 4 fresh-clone runs that way (ARCHITECTURE.md, "The
         // depth node's loop and its work apart").
-        launch_nice: |_| 10,
+        launch_nice: 10,
         check: |f| check::<depth_node::DepthNodeConfig>(f, "depth"),
         // Each node's `run` validates its configuration: once per start.
         run: |f, net, sim| depth_node::run(f.config_for("depth")?, net, sim),
@@ -79,14 +79,14 @@ pub const NODES: [NodeEntry; 3] = [
     NodeEntry {
         name: "tracker",
         about: "photometric tracking against keyframes: poses, path, tf, keyframes",
-        launch_nice: |_| 0,
+        launch_nice: 0,
         check: |f| check::<tracker_node::TrackerNodeConfig>(f, "tracker"),
         run: |f, net, sim| tracker_node::run(f.config_for("tracker")?, net, sim),
     },
     NodeEntry {
         name: "fusion",
         about: "TSDF fusion of the keyframes: map chunks, mesh marker, snapshots",
-        launch_nice: |_| 10,
+        launch_nice: 10,
         check: |f| check::<fusion_node::FusionNodeConfig>(f, "fusion"),
         run: |f, net, sim| fusion_node::run(f.config_for("fusion")?, net, sim),
     },
