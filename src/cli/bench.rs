@@ -19,10 +19,16 @@ pub enum BenchCommand {
     Depth(BenchDepthArgs),
     /// The three nodes over DDS fed by the headless publisher: rates, latencies, memory,
     /// accuracy (in a loopback-only network namespace).
-    Pipeline(super::pipeline::PipelineArgs),
+    Pipeline(Box<super::pipeline::PipelineArgs>),
     /// Camera input per frame: the raw `sensor_msgs/Image` conversion against decoding the
     /// same frame as a `CompressedImage` (JPEG, PNG), as the depth and tracker nodes do.
     Decode(BenchDecodeArgs),
+    /// Makes every CPU this process may use slower (a machine of the same kind with a slower
+    /// CPU): real-time busy loops take (1 - speed) of each CPU in every short period, all
+    /// CPUs in step, so every task keeps `speed` of a core, niceness deciding per core. Run
+    /// it beside any command, under `chrt -f 1` (root): `chrt -f 1 edam bench slow-cpu
+    /// --speed 0.4 --duration-s 120 & edam track ...`.
+    SlowCpu(super::slow_cpu::SlowCpuArgs),
 }
 
 /// Arguments of `edam bench decode`.
@@ -66,8 +72,9 @@ pub struct BenchDepthArgs {
 pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
         BenchCommand::Depth(args) => depth(args),
-        BenchCommand::Pipeline(args) => super::pipeline::run(args),
+        BenchCommand::Pipeline(args) => super::pipeline::run(*args),
         BenchCommand::Decode(args) => decode(args),
+        BenchCommand::SlowCpu(args) => super::slow_cpu::run(args),
     }
 }
 

@@ -17,6 +17,7 @@ pub mod pipeline;
 pub mod render;
 pub mod ros;
 pub mod security;
+pub mod slow_cpu;
 pub mod synth;
 pub mod track;
 pub mod track_live;

@@ -92,6 +92,13 @@ pub struct PipelineArgs {
     /// cgroup (root).
     #[arg(long, default_value_t = 1.0)]
     pub cpu_share: f64,
+    /// Make every CPU this slower while the camera plays (`edam bench slow-cpu --speed F`
+    /// beside the nodes, under `chrt -f 1`; root): each core keeps F of its time, taken in
+    /// every 2 ms, for the nodes, the camera and the probe alike. Closer to a slower machine
+    /// than --cpu-share, whose quota the CPUs share: there a niced node on one core slows
+    /// the tracker on the other.
+    #[arg(long, default_value_t = 1.0)]
+    pub cpu_speed: f64,
     /// Give the depth node alone this share of the CPUs' time (its own CPU cgroup, which it
     /// joins within a second of the first pose, so that its start-up, the model loading,
     /// and the map's anchoring are the same as without): a depth network starved on
@@ -270,6 +277,80 @@ impl Drop for Burners {
     }
 }
 
+/// `edam bench slow-cpu` running beside the nodes (`--cpu-speed`) until dropped.
+struct SlowCpu {
+    child: Option<Child>,
+}
+
+impl SlowCpu {
+    /// Starts it for `speed` < 1 (else does nothing), for at most the play time plus two
+    /// minutes: it also stops when this process's end closes its standard input.
+    fn start(speed: f64, duration_s: f64) -> anyhow::Result<Self> {
+        anyhow::ensure!(
+            speed.is_finite() && speed > 0.0 && speed <= 1.0,
+            "--cpu-speed {speed}: expected a share of each CPU in (0, 1] (1: full speed)"
+        );
+        if speed == 1.0 {
+            return Ok(Self { child: None });
+        }
+        let args = super::slow_cpu::SlowCpuArgs {
+            speed,
+            period_ms: 2.0,
+            duration_s: (duration_s + 120.0).min(7200.0),
+            while_stdin_open: true,
+        };
+        super::slow_cpu::check(&args).context("--cpu-speed")?;
+        let exe = std::env::current_exe().context("cannot find the edam executable")?;
+        let child = Command::new("chrt")
+            .args(["-f", "1"])
+            .arg(exe)
+            .args(["bench", "slow-cpu", "--while-stdin-open", "--speed"])
+            .arg(speed.to_string())
+            .arg("--period-ms")
+            .arg(args.period_ms.to_string())
+            .arg("--duration-s")
+            .arg(args.duration_s.to_string())
+            .stdin(std::process::Stdio::piped())
+            .spawn()
+            .context(
+                "--cpu-speed: cannot start `chrt -f 1 edam bench slow-cpu` (chrt is in \
+                 util-linux; a real-time priority needs root)",
+            )?;
+        let mut guard = Self { child: Some(child) };
+        // A refusal (no real-time priority) shows at once: fail the run rather than measure
+        // an unslowed machine.
+        std::thread::sleep(Duration::from_millis(200));
+        if let Some(c) = guard.child.as_mut()
+            && let Some(status) = c.try_wait()?
+        {
+            guard.child = None;
+            bail!(
+                "--cpu-speed: edam bench slow-cpu stopped at once ({status}); see its error above"
+            );
+        }
+        Ok(guard)
+    }
+}
+
+impl Drop for SlowCpu {
+    fn drop(&mut self) {
+        let Some(mut child) = self.child.take() else {
+            return;
+        };
+        // Closing its standard input stops it within a period.
+        drop(child.stdin.take());
+        let deadline = Instant::now() + Duration::from_secs(2);
+        while Instant::now() < deadline {
+            if let Ok(Some(_)) = child.try_wait() {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let _ = child.kill();
+        let _ = child.wait();
+    }
+}
+
 /// True when the only network interface is loopback (read from /proc/self/net/dev, which
 /// follows the namespace).
 pub fn isolated() -> bool {
@@ -289,8 +370,15 @@ pub fn rerun_isolated() -> anyhow::Result<std::process::ExitStatus> {
     let exe = std::env::current_exe().context("cannot find the edam executable")?;
     let script = "ip link set lo up && ip link set lo multicast on && \
                   ip route add 224.0.0.0/4 dev lo && exec \"$0\" \"$@\"";
+    // Root keeps its own user namespace (`-n`): a new one (`-r`) would deny the real-time
+    // priority --cpu-speed needs. Anyone else maps to root in a new one, as before.
+    let flags = if rustix::process::geteuid().is_root() {
+        "-n"
+    } else {
+        "-rn"
+    };
     Command::new("unshare")
-        .args(["-rn", "sh", "-c", script])
+        .args([flags, "sh", "-c", script])
         .arg(exe)
         .args(std::env::args_os().skip(1))
         .env("ROS_LOCALHOST_ONLY", "1")
@@ -323,6 +411,8 @@ pub struct PipelineReport {
     pub cpu_share: f64,
     /// Share of the time the depth node alone was let run (`--depth-cpu-share`).
     pub depth_cpu_share: f64,
+    /// Share of each CPU's time left while the camera played (`--cpu-speed`).
+    pub cpu_speed: f64,
     /// A viewer that never reads was subscribed to every output topic (`--stalled-viewer`).
     pub stalled_viewer: bool,
     /// Poses received by the probe.
@@ -702,7 +792,9 @@ pub fn run_pipeline(args: &PipelineArgs) -> anyhow::Result<PipelineReport> {
             fps: args.fps,
             bounce: args.bounce,
             duration_s: args.duration_s,
-            with_depth: true,
+            // The dataset's depth is the topic source's input; with the network nobody
+            // reads it, and decoding and sending it cost the CPU the nodes are measured on.
+            with_depth: args.depth.as_deref() != Some("network"),
             drop_fraction: args.drop_fraction,
             burst: args.burst,
             wait_for_subscribers: 2,
@@ -714,9 +806,12 @@ pub fn run_pipeline(args: &PipelineArgs) -> anyhow::Result<PipelineReport> {
         // The burners run while the camera plays and the last frames drain, not during the
         // start-up or the scoring.
         let burners = Burners::start(args.burn_cpu)?;
+        // Without a duration (one play) it is bounded by its own limit and stopped when dropped.
+        let slowed = SlowCpu::start(args.cpu_speed, args.duration_s.unwrap_or(7080.0))?;
         let replay = replay_dataset(&dataset, &options, &net)?;
         // Let the last frames through the pipeline.
         std::thread::sleep(Duration::from_millis(1500));
+        drop(slowed);
         drop(burners);
         edam::ros::launch::terminate(&launch);
         let deadline = Instant::now() + Duration::from_secs(30);
@@ -826,6 +921,7 @@ pub fn run_pipeline(args: &PipelineArgs) -> anyhow::Result<PipelineReport> {
             stalled_viewer: args.stalled_viewer,
             cpu_share: args.cpu_share,
             depth_cpu_share: args.depth_cpu_share,
+            cpu_speed: args.cpu_speed,
             poses: report.poses.len(),
             pose_ratio: report.poses.len() as f64 / replay.images.max(1) as f64,
             pose_rate_hz: report.poses.len() as f64 / replay.elapsed_s.max(1e-9),
@@ -962,14 +1058,15 @@ pub fn table(r: &PipelineReport) -> String {
             r.depth_cpu_share * 100.0
         ));
     }
-    if r.cpus.is_some() || r.burn_cpu > 0 || r.cpu_share < 1.0 {
+    if r.cpus.is_some() || r.burn_cpu > 0 || r.cpu_share < 1.0 || r.cpu_speed < 1.0 {
         s.push_str(&format!(
-            "| constrained | CPUs {}, {} busy-loop threads, nodes run {:.0} % of the time |\n",
+            "| constrained | CPUs {}, {} busy-loop threads, nodes run {:.0} % of the time, each CPU at {:.0} % of its speed |\n",
             r.cpus
                 .as_ref()
                 .map_or("all".to_string(), |c| format!("{c:?}")),
             r.burn_cpu,
-            r.cpu_share * 100.0
+            r.cpu_share * 100.0,
+            r.cpu_speed * 100.0
         ));
     }
     for (node, [start, end, max]) in &r.memory_mb {

@@ -1,7 +1,7 @@
 //! The headless publisher: plays an image folder (any dataset layout) as if it were a camera,
 //! or a rosbag2 recording, with `/clock`.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::mpsc::{Receiver, sync_channel};
 use std::time::{Duration, Instant};
 
@@ -414,9 +414,10 @@ fn prefetch(seq: Sequence, total: usize, options: &ReplayOptions) -> Receiver<Pr
     let stereo = options.stereo_baseline_m.is_some();
     std::thread::spawn(move || {
         let n = seq.len();
+        let mut cache = FrameCache::new(FrameCache::MAX_BYTES);
         for k in 0..total {
             let (i, lap) = frame_index(k, n, bounce);
-            let item = seq.load(i).map_err(RosError::from).and_then(|mut f| {
+            let item = cache.load(&seq, i).and_then(|mut f| {
                 if !with_depth {
                     f.depth_m = None;
                 }
@@ -436,6 +437,60 @@ fn prefetch(seq: Sequence, total: usize, options: &ReplayOptions) -> Receiver<Pr
         }
     });
     rx
+}
+
+/// Decoded frames by their files, so that a replay that comes back to a frame (`bounce`, a
+/// bounced folder of links, a loop) decodes it once: the camera's cost is then what a camera
+/// driver's is (a copy into the message), not the dataset's PNG decoding, which on a CPU
+/// slowed on purpose (`edam bench pipeline --cpu-speed`) took CPU from the nodes it
+/// measures. Bounded by bytes: past the bound frames are decoded each time, as before.
+struct FrameCache {
+    frames: std::collections::HashMap<Vec<PathBuf>, Frame>,
+    bytes: usize,
+    max_bytes: usize,
+}
+
+impl FrameCache {
+    /// 2 GiB: a 600-frame 640x480 sequence with depth and its right view is 1.7 GB.
+    const MAX_BYTES: usize = 2 << 30;
+
+    fn new(max_bytes: usize) -> Self {
+        Self {
+            frames: std::collections::HashMap::new(),
+            bytes: 0,
+            max_bytes,
+        }
+    }
+
+    /// Frame `i` of `seq`, from the cache when its files (links resolved) were decoded
+    /// before; its index, time and ground truth are always entry `i`'s.
+    fn load(&mut self, seq: &Sequence, i: usize) -> Result<Frame, RosError> {
+        let Some(entry) = seq.frames.get(i) else {
+            return Ok(seq.load(i)?);
+        };
+        let key: Vec<PathBuf> = std::iter::once(&entry.color_path)
+            .chain(entry.depth_path.iter())
+            .chain(entry.right_path.iter())
+            .map(|p| std::fs::canonicalize(p).unwrap_or_else(|_| p.clone()))
+            .collect();
+        if let Some(f) = self.frames.get(&key) {
+            return Ok(Frame {
+                index: i,
+                timestamp_s: entry.timestamp_s,
+                world_from_camera_gt: entry.world_from_camera_gt,
+                ..f.clone()
+            });
+        }
+        let f = seq.load(i)?;
+        let size = f.color.len() * 3
+            + f.right.as_ref().map_or(0, |r| r.len() * 3)
+            + f.depth_m.as_ref().map_or(0, |d| d.len() * 4);
+        if self.bytes + size <= self.max_bytes {
+            self.bytes += size;
+            self.frames.insert(key, f.clone());
+        }
+        Ok(f)
+    }
 }
 
 fn make_publishers(
@@ -627,6 +682,39 @@ pub fn is_bag(path: &Path) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn cached_frames_are_the_frames_decoded_and_the_cache_keeps_its_bound() {
+        use crate::geometry::PinholeCamera;
+        use crate::image::Image;
+        let dir = tempfile::tempdir().expect("tempdir");
+        let cam = PinholeCamera::new(20.0, 20.0, 7.5, 5.5, 16, 12).expect("camera");
+        let mut w = crate::io::dataset::TumWriter::create(dir.path(), &cam, 5000.0).expect("tum");
+        for i in 0..3u8 {
+            let color = Image::new(16, 12, [i * 10, 100, 200]);
+            let depth = Image::new(16, 12, 0.05 + 0.001 * f32::from(i));
+            w.write_frame(f64::from(i) / 30.0, &color, Some(&depth), None, None)
+                .expect("frame");
+        }
+        w.finish().expect("finish");
+        let seq = open_dataset(dir.path(), &DatasetOptions::default()).expect("opens");
+        let frame_bytes = 16 * 12 * (3 + 4);
+        let mut cache = FrameCache::new(2 * frame_bytes);
+        for k in 0..9 {
+            let (i, _) = frame_index(k, seq.len(), true);
+            let cached = cache.load(&seq, i).expect("cached load");
+            assert_eq!(cached, seq.load(i).expect("load"), "frame {i}, play {k}");
+        }
+        // Two of the three frames fit: the third is decoded each time.
+        assert_eq!(cache.frames.len(), 2);
+        assert_eq!(cache.bytes, 2 * frame_bytes);
+        let mut none = FrameCache::new(0);
+        assert_eq!(
+            none.load(&seq, 1).expect("load"),
+            seq.load(1).expect("load")
+        );
+        assert!(none.frames.is_empty());
+    }
 
     #[test]
     fn bounce_order_and_drop_pattern() {
