@@ -710,7 +710,11 @@ impl TrackerCore {
             return Ok(false);
         }
         let had = self.camera.is_some();
-        self.tracker = Some(Tracker::new(camera, self.config.clone())?);
+        let mut tracker = Tracker::new(camera, self.config.clone())?;
+        // Now, while no depth has come to anchor a map: the first keyframe and the first
+        // frames tracked after it otherwise pay for their buffers (150-180 ms on a slow CPU).
+        tracker.warm_up()?;
+        self.tracker = Some(tracker);
         self.camera = Some(camera);
         if had {
             self.start_epoch();

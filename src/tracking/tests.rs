@@ -1174,3 +1174,35 @@ fn an_unaligned_job_keeps_the_chain_at_the_tracked_pose() {
         parent = Some((k as u64, *pose));
     }
 }
+
+#[test]
+fn a_warmed_up_tracker_tracks_exactly_as_a_fresh_one() {
+    let cam = camera(128, 96);
+    let plane = TexturedPlane::default();
+    let cfg = sequential(TrackerConfig::default());
+    let mut fresh = Tracker::new(cam, cfg.clone()).expect("valid");
+    let mut warmed = Tracker::new(cam, cfg).expect("valid");
+    warmed.warm_up().expect("warm-up");
+    let step = motion([0.6, 0.3, 0.4], [0.004, -0.003, 0.002]);
+    let mut gt = Pose::identity();
+    for i in 0..10 {
+        let (c, d) = render(&plane, &cam, &gt, 1.0, 0.0);
+        let input = FrameInput {
+            frame_index: i,
+            timestamp_s: i as f64 * 0.04,
+            color: &c,
+            // Depth on every other frame, as a live tracker gets it.
+            depth_m: (i % 2 == 0).then_some(&d),
+        };
+        let a = fresh.track(&input).expect("fresh");
+        let b = warmed.track(&input).expect("warmed");
+        assert_eq!(a.world_from_camera, b.world_from_camera, "frame {i}");
+        assert_eq!(
+            (a.status, a.is_keyframe, a.iterations, a.keyframe_index),
+            (b.status, b.is_keyframe, b.iterations, b.keyframe_index),
+            "frame {i}"
+        );
+        gt *= step;
+    }
+    assert_eq!(fresh.keyframe_poses(), warmed.keyframe_poses());
+}

@@ -690,6 +690,46 @@ impl Tracker {
         Ok(ok)
     }
 
+    /// Runs the tracker once on a synthetic view of a textured plane 50 mm away (a keyframe,
+    /// then one frame tracked against it with the texture moved), then forgets it all
+    /// ([`Tracker::reset`]). The buffers a first keyframe and a first tracked frame allocate
+    /// and touch then exist, so that the first real ones cost what later ones do: cold, they
+    /// took 2-5x (`edam track` on Hamlyn: 49 ms for the first keyframe, 35 for the first
+    /// tracked frame, against 21-29 and 6-13 later), and on a slow CPU the first poses of a
+    /// live run waited 150-180 ms behind them. What is tracked next is unchanged (tested).
+    pub fn warm_up(&mut self) -> Result<(), TrackingError> {
+        let (w, h) = (self.camera.width, self.camera.height);
+        let texture = |shift: f32| {
+            let mut image = Rgb8Image::new(w, h, [0; 3]);
+            for (i, p) in image.data_mut().iter_mut().enumerate() {
+                let x = (i % w as usize) as f32 + shift;
+                let y = (i / w as usize) as f32;
+                let v = 128.0
+                    + 50.0 * (0.31 * x).sin() * (0.23 * y).cos()
+                    + 30.0 * (0.07 * (x + 2.0 * y)).sin();
+                let g = v.clamp(0.0, 255.0) as u8;
+                *p = [g, g, g];
+            }
+            image
+        };
+        let depth_m = DepthImage::new(w, h, 0.05);
+        let (first, second) = (texture(0.0), texture(1.5));
+        self.track(&FrameInput {
+            frame_index: 0,
+            timestamp_s: 0.0,
+            color: &first,
+            depth_m: Some(&depth_m),
+        })?;
+        self.track(&FrameInput {
+            frame_index: 1,
+            timestamp_s: 1.0 / 30.0,
+            color: &second,
+            depth_m: None,
+        })?;
+        self.reset();
+        Ok(())
+    }
+
     /// Forgets all state (the next frame with depth starts a new map at the identity).
     pub fn reset(&mut self) {
         self.current_frame = None;
