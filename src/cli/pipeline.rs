@@ -795,6 +795,9 @@ pub fn run_pipeline(args: &PipelineArgs) -> anyhow::Result<PipelineReport> {
             // The dataset's depth is the topic source's input; with the network nobody
             // reads it, and decoding and sending it cost the CPU the nodes are measured on.
             with_depth: args.depth.as_deref() != Some("network"),
+            // On a CPU slowed on purpose the camera must cost what a driver does, not the
+            // dataset's PNG decoding (17.6 % of the slowed CPU at 30 Hz, 2.7 % cached).
+            cache_frames: args.cpu_speed < 1.0,
             drop_fraction: args.drop_fraction,
             burst: args.burst,
             wait_for_subscribers: 2,

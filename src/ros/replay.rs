@@ -56,6 +56,11 @@ pub struct ReplayOptions {
     pub compressed: Option<Codec>,
     /// JPEG quality (1-100) with `compressed: Some(Codec::Jpeg)`.
     pub jpeg_quality: u8,
+    /// Keep decoded frames (up to 2 GiB) and decode a frame played again (a bounce, a loop,
+    /// a bounced folder of links) only once, so that the camera costs what a driver does.
+    /// Off by default: the one-CPU overload test's camera decodes each frame, and with the
+    /// camera that cheap its tracker missed 19-33 of 1440 images at 180 Hz (1 % allowed).
+    pub cache_frames: bool,
     /// Also publish the right views (Hamlyn `image02/`, `edam synth --stereo-baseline-mm`) on
     /// `/endoscope/right/image_raw`, and the right camera on `/endoscope/right/camera_info`
     /// with this baseline (metres) in `P[3]`: a stereo scope, for the depth node's `stereo`
@@ -138,6 +143,7 @@ impl Default for ReplayOptions {
             camera_frame: "endoscope_optical".into(),
             compressed: None,
             jpeg_quality: crate::msgs::compressed::DEFAULT_JPEG_QUALITY,
+            cache_frames: false,
             stereo_baseline_m: None,
             burst: None,
             image_reliability: ImageReliability::BestEffort,
@@ -411,10 +417,15 @@ fn prefetch(seq: Sequence, total: usize, options: &ReplayOptions) -> Receiver<Pr
     let (tx, rx) = sync_channel::<Prefetched>(8);
     let (bounce, with_depth) = (options.bounce, options.with_depth);
     let (codec, quality) = (options.compressed, options.jpeg_quality);
+    let cache_frames = options.cache_frames;
     let stereo = options.stereo_baseline_m.is_some();
     std::thread::spawn(move || {
         let n = seq.len();
-        let mut cache = FrameCache::new(FrameCache::MAX_BYTES);
+        let mut cache = FrameCache::new(if cache_frames {
+            FrameCache::MAX_BYTES
+        } else {
+            0
+        });
         for k in 0..total {
             let (i, lap) = frame_index(k, n, bounce);
             let item = cache.load(&seq, i).and_then(|mut f| {
