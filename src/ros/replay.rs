@@ -421,14 +421,15 @@ fn prefetch(seq: Sequence, total: usize, options: &ReplayOptions) -> Receiver<Pr
     let stereo = options.stereo_baseline_m.is_some();
     std::thread::spawn(move || {
         let n = seq.len();
-        let mut cache = FrameCache::new(if cache_frames {
-            FrameCache::MAX_BYTES
-        } else {
-            0
-        });
+        // Off, frames load as they always did: no key is made (its paths resolved) per frame.
+        let mut cache = cache_frames.then(|| FrameCache::new(FrameCache::MAX_BYTES));
         for k in 0..total {
             let (i, lap) = frame_index(k, n, bounce);
-            let item = cache.load(&seq, i).and_then(|mut f| {
+            let loaded = match cache.as_mut() {
+                Some(c) => c.load(&seq, i),
+                None => seq.load(i).map_err(RosError::from),
+            };
+            let item = loaded.and_then(|mut f| {
                 if !with_depth {
                     f.depth_m = None;
                 }
