@@ -146,6 +146,11 @@ pub struct TrackerNodeConfig {
     /// "The tracker paces itself to the depth").
     pub pace_depth_age_frames: f64,
     /// ... tracking at least one image in this many camera frames, however late depth comes.
+    /// 2.5, chosen on Hamlyn 0-249 at 30 Hz on a CPU 0.45 as fast (`edam bench pipeline
+    /// --cpu-speed 0.45`, 6 runs a setting): 512-639 poses of 1495 against 336-442 at 4.5
+    /// (the quota-emulation's choice), image-to-pose p99 median 71 against 86 ms, frames lost
+    /// and drift within the runs' spread (ARCHITECTURE.md, "The pacer's floor on a slower
+    /// CPU").
     pub pace_max_interval_frames: f64,
     /// ... and only while tracking every image would take at least this share of one CPU (the
     /// median of the tracker's newest frame times over the camera's frame period): below it,
@@ -193,7 +198,7 @@ impl Default for TrackerNodeConfig {
             measured_keyframes_on_worker: true,
             keyframe_worker_nice: 5,
             pace_depth_age_frames: 10.5,
-            pace_max_interval_frames: 4.5,
+            pace_max_interval_frames: 2.5,
             pace_min_tracking_load: 0.25,
             pace_min_depth_wait_frames: 4.0,
             // See node_graph_settings. One thread per frame: beside the depth network and the
