@@ -66,7 +66,7 @@ tracker:
     keyframe_worker_nice: 5           # that thread's niceness relative to the tracker's (on a CPU too slow for the camera its jobs yield to tracking and depth)
     pace_depth_age_frames: 10.5       # depth arriving this many camera frames behind the newest image: the tracker sheds images so the depth network gets the CPU; 0: never
     pace_max_interval_frames: 2.5     # ... but tracks at least one image in this many frames (4.5 before session 26: 40 % fewer poses on a CPU 0.45 as fast)
-    pace_min_tracking_load: 0.25      # ... and only while tracking every image would take this share of a CPU (late depth over a lossy link is not the CPU's)
+    pace_min_tracking_load: 0.4       # ... and only while tracking every image would take this share of a CPU (late depth over a lossy link is not the CPU's)
     pace_min_depth_wait_frames: 4.0   # ... and the depth node takes this many frames to answer a request (a slow link delays depth, not its answer)
     tracker:
       levels: 3

@@ -156,8 +156,12 @@ pub struct TrackerNodeConfig {
     /// median of the tracker's newest frame times over the camera's frame period): below it,
     /// shedding frees too little for the depth network to matter, and depth that is late for
     /// another reason (a lossy link's repairs: 3-5 ms frames, 0.1-0.15, depth 13 frames late
-    /// in the `two_hosts` test) is not the tracker's doing. On half a core at 30 Hz the
-    /// tracker's frames take 10-24 ms (0.3-0.7).
+    /// in the `two_hosts` test) is not the tracker's doing. 0.4 (0.25 before session 26): on a
+    /// loaded machine the lossy link's frames took 7 ms at the median (0.21) and their newest
+    /// 31 crossed 0.25 often enough that 130-147 of 300 images were skipped in 4 of 8 runs (the
+    /// test failed); on a CPU 0.45 as fast (the slower machine) the tracker's frames
+    /// take 18-22 ms at 30 Hz (0.54-0.65), and on one CPU at 180 Hz (the overload test) more
+    /// than the frame period.
     pub pace_min_tracking_load: f64,
     /// ... and only while the depth node takes at least this many camera frames to answer a
     /// request (smoothed): a depth network short of CPU answers slowly (200-300 ms on half a
@@ -199,7 +203,7 @@ impl Default for TrackerNodeConfig {
             keyframe_worker_nice: 5,
             pace_depth_age_frames: 10.5,
             pace_max_interval_frames: 2.5,
-            pace_min_tracking_load: 0.25,
+            pace_min_tracking_load: 0.4,
             pace_min_depth_wait_frames: 4.0,
             // See node_graph_settings. One thread per frame: beside the depth network and the
             // fusion, a frame split over rayon's two threads waits for the slower half
@@ -3612,12 +3616,20 @@ mod tests {
         let config = TrackerNodeConfig::default();
         let period = 1.0 / 30.0;
         let mut p = DepthPacer::default();
-        // 4 ms frames at 30 Hz: 0.12 of a CPU, under the default 0.25: late depth sheds nothing,
+        // 4 ms frames at 30 Hz: 0.12 of a CPU, under the default 0.4: late depth sheds nothing,
         // nor with a few slow frames among them (the median).
         for i in 0..40 {
             p.tracked(if i % 5 == 0 { 40.0 } else { 4.0 });
         }
         assert!((p.tracking_load(period) - 0.12).abs() < 1e-9);
+        for _ in 0..5 {
+            p.depth_arrived(30.0, Some(8.0), period, &config);
+        }
+        assert_eq!(p.interval_frames(), 0.0);
+        // 10 ms frames, 0.3: a loaded machine's frames beside a lossy link, not short of CPU.
+        for _ in 0..40 {
+            p.tracked(10.0);
+        }
         for _ in 0..5 {
             p.depth_arrived(30.0, Some(8.0), period, &config);
         }
