@@ -160,7 +160,7 @@ pub struct TrackerNodeConfig {
     /// loaded machine the lossy link's frames took 7 ms at the median (0.21) and their newest
     /// 31 crossed 0.25 often enough that 130-147 of 300 images were skipped in 4 of 8 runs (the
     /// test failed); on a CPU 0.45 as fast (the slower machine) the tracker's frames
-    /// take 18-22 ms at 30 Hz (0.54-0.65), and on one CPU at 180 Hz (the overload test) more
+    /// take 18-25 ms at 30 Hz (0.54-0.74), and on one CPU at 180 Hz (the overload test) more
     /// than the frame period.
     pub pace_min_tracking_load: f64,
     /// ... and only while the depth node takes at least this many camera frames to answer a
