@@ -413,12 +413,23 @@ fn nominal_period(seq: &Sequence) -> f64 {
 /// A frame, its lap, and its compressed image (header to be filled in) when asked for.
 type Prefetched = Result<(Frame, usize, Option<msgs::CompressedImage>), RosError>;
 
-fn prefetch(seq: Sequence, total: usize, options: &ReplayOptions) -> Receiver<Prefetched> {
+fn prefetch(mut seq: Sequence, total: usize, options: &ReplayOptions) -> Receiver<Prefetched> {
     let (tx, rx) = sync_channel::<Prefetched>(8);
-    let (bounce, with_depth) = (options.bounce, options.with_depth);
+    let bounce = options.bounce;
     let (codec, quality) = (options.compressed, options.jpeg_quality);
     let cache_frames = options.cache_frames;
+    // Files nobody is sent are not decoded (nor cached): the dataset's depth without
+    // `with_depth` (with the network as the depth source), the right views without stereo.
+    // Every frame has its right view with stereo (checked before playing).
     let stereo = options.stereo_baseline_m.is_some();
+    for entry in &mut seq.frames {
+        if !options.with_depth {
+            entry.depth_path = None;
+        }
+        if !stereo {
+            entry.right_path = None;
+        }
+    }
     std::thread::spawn(move || {
         let n = seq.len();
         // Off, frames load as they always did: no key is made (its paths resolved) per frame.
@@ -429,14 +440,7 @@ fn prefetch(seq: Sequence, total: usize, options: &ReplayOptions) -> Receiver<Pr
                 Some(c) => c.load(&seq, i),
                 None => seq.load(i).map_err(RosError::from),
             };
-            let item = loaded.and_then(|mut f| {
-                if !with_depth {
-                    f.depth_m = None;
-                }
-                // Stereo: every frame has its right view (checked before playing).
-                if !stereo {
-                    f.right = None;
-                }
+            let item = loaded.and_then(|f| {
                 let c = codec
                     .map(|c| compressed_from_rgb(&f.color, &Header::default(), c, quality))
                     .transpose()?;
