@@ -60,6 +60,7 @@ tracker:
     carry_keyframe_depth: true        # a keyframe is wanted and no depth has come yet: the keyframe's depth is carried into the newest frame tracked ok
     carry_keyframe_depth_after_s: 0.05 # ... after this long without it (the tracker's keyframe only; the map waits for measured depth)
     carry_keyframe_depth_repeat_s: 0.05 # ... and after a carry, the next no sooner than this (while depth still has not come)
+    carry_keyframe_depth_min_in_view: 0.25 # ... when this share of the keyframe's depth lands in the frame's view (0.5 before: the carries a fast camera needs on a slow CPU were refused)
     carried_keyframes_in_graph: true  # ... and it goes to the keyframe graph (false: no worker job for it; measured worse at k = 120 on Hamlyn 350-599)
     carry_on_worker: true             # ... built on a thread of its own while tracking goes on (false: on the tracking thread, the next image waits)
     measured_keyframes_on_worker: true  # late depth's keyframe built there too, sent to the fusion when installed (false: on the tracking thread)
@@ -72,6 +73,7 @@ tracker:
       levels: 3
       parallel: false         # one thread per frame: lower pose-latency p99 live than two (12 of 12 pairs; ARCHITECTURE.md)
       refine_late_keyframes: true  # late depth's frame re-aligned with its depth before it is the keyframe (revisit drift 140.8 -> 5.6 mm, Hamlyn 0-249 bounced); false: its photometric pose
+      retry_from_last_pose: true   # a frame lost from the constant-velocity prediction is aligned again from the last pose (a camera that turns back; with the carry share below, frames lost 303 -> 70 in 36 runs with depth 20-45 frames late, Hamlyn 350-599 bounced); false: lost
       graph:                  # keyframe pose graph (drift correction); see ARCHITECTURE.md
         enabled: true         # k = 120 consistency 7.6 mm vs 19.7 without (Hamlyn, network depth); false: off
         eviction: coverage    # a full store drops the newer of its two closest keyframes; oldest: a sliding window (revisits find no first-visit partner)

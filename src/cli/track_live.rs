@@ -141,6 +141,9 @@ pub struct LiveSummary {
     pub keyframes_refined: u64,
     /// See `keyframes_refined`.
     pub keyframes_refine_refused: u64,
+    /// Frames lost from the prediction that held when aligned again from the last pose
+    /// (`retry_from_last_pose`).
+    pub retries_held: u64,
     /// How far the re-alignments (accepted or not) moved the tracked poses: median and 90th
     /// percentile, mm and degrees.
     pub refine_moved_mm_p50: f64,
@@ -367,6 +370,7 @@ pub fn run(args: TrackLiveArgs) -> anyhow::Result<()> {
         }
     }
     (summary.keyframes_refined, summary.keyframes_refine_refused) = core.late_refinements();
+    summary.retries_held = core.retries_held();
     summary.refine_moved_mm_p50 = super::pipeline::quantile(&mut moved_mm, 0.5);
     summary.refine_moved_mm_p90 = super::pipeline::quantile(&mut moved_mm, 0.9);
     summary.refine_moved_deg_p50 = super::pipeline::quantile(&mut moved_deg, 0.5);

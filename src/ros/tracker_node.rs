@@ -108,6 +108,14 @@ pub struct TrackerNodeConfig {
     /// `carry_keyframe_depth_after_s`, each a depth transfer and a keyframe build on the
     /// tracking thread). At most `carry_keyframe_depth_after_s` changes nothing.
     pub carry_keyframe_depth_repeat_s: f64,
+    /// ... and only when at least this share of the keyframe's depth lands in the frame's view
+    /// (0.5 before session 27). On a slow CPU the keyframe falls far behind a fast-moving
+    /// camera, and with half required the carries there were refused, the tracker kept
+    /// aligning to a keyframe 150-300 px of flow away and lost frames; a carried keyframe
+    /// covers all of the old keyframe's depth that the camera still sees, which is what the
+    /// old keyframe offers anyway (`edam track-live`, Hamlyn 0-249 bounced, ARCHITECTURE.md,
+    /// "Lost frames on a slow CPU").
+    pub carry_keyframe_depth_min_in_view: f64,
     /// Carried keyframes go to the keyframe graph like measured ones (a worker job each,
     /// whose correction moves the live frame). Off, they send none
     /// ([`Tracker::promote_carried_keyframe`](crate::tracking::Tracker::promote_carried_keyframe)):
@@ -197,6 +205,7 @@ impl Default for TrackerNodeConfig {
             carry_keyframe_depth: true,
             carry_keyframe_depth_after_s: 0.05,
             carry_keyframe_depth_repeat_s: 0.05,
+            carry_keyframe_depth_min_in_view: 0.25,
             carried_keyframes_in_graph: true,
             carry_on_worker: true,
             measured_keyframes_on_worker: true,
@@ -277,6 +286,13 @@ impl TrackerNodeConfig {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(bad(name, "must be a finite number of seconds, at least 0"));
             }
+        }
+        let f = self.carry_keyframe_depth_min_in_view;
+        if !(f.is_finite() && (0.0..=1.0).contains(&f)) {
+            return Err(bad(
+                "carry_keyframe_depth_min_in_view",
+                "must be a fraction in [0, 1]",
+            ));
         }
         if self.graph_max_jobs_in_flight == 0 {
             return Err(bad("graph_max_jobs_in_flight", "must be at least 1"));
@@ -417,6 +433,9 @@ pub struct TrackerCore {
     carry_after_ns: Option<i64>,
     /// The least time between two carries, ns ([`TrackerCore::with_carry_repeat_s`]).
     carry_repeat_ns: i64,
+    /// The least share of the keyframe's depth that must land in view for a carry
+    /// ([`TrackerCore::with_carry_min_in_view`]).
+    carry_min_in_view: f64,
     /// Carried keyframes go to the graph ([`TrackerNodeConfig::carried_keyframes_in_graph`]).
     carried_in_graph: bool,
     /// Stamp of the first tracked frame since which a keyframe has been wanted (or of the
@@ -532,6 +551,7 @@ impl TrackerCore {
             newest_color: None,
             carry_after_ns: None,
             carry_repeat_ns: 0,
+            carry_min_in_view: 0.5,
             carried_in_graph: true,
             carry_due: None,
             carry_in_flight: false,
@@ -555,6 +575,7 @@ impl TrackerCore {
                     .then_some(node.carry_keyframe_depth_after_s),
             )
             .with_carry_repeat_s(node.carry_keyframe_depth_repeat_s)
+            .with_carry_min_in_view(node.carry_keyframe_depth_min_in_view)
             .with_carried_keyframes_in_graph(node.carried_keyframes_in_graph)
     }
 
@@ -572,7 +593,8 @@ impl TrackerCore {
     /// timer starts again. The frames that follow are aligned to a reference image at most
     /// `after_s` old instead of one the camera keeps moving away from; the map gets nothing
     /// from it (its depth measured nothing new), and measured depth is still requested and
-    /// made a keyframe when it comes. Skipped when less than half of the depth lands in view.
+    /// made a keyframe when it comes. Skipped when less of the depth lands in view than
+    /// [`TrackerCore::with_carry_min_in_view`] asks.
     pub fn with_keyframe_depth_carry(mut self, after_s: Option<f64>) -> Self {
         self.carry_after_ns = after_s.map(|s| (s * 1e9).round() as i64);
         self
@@ -582,6 +604,14 @@ impl TrackerCore {
     /// `repeat_s` seconds of stamps (no less than the carry's own delay).
     pub fn with_carry_repeat_s(mut self, repeat_s: f64) -> Self {
         self.carry_repeat_ns = (repeat_s * 1e9).round() as i64;
+        self
+    }
+
+    /// A carry ([`TrackerCore::with_keyframe_depth_carry`]) needs at least `fraction` of the
+    /// keyframe's valid depth to land in the frame's view (0.5 unless set; the node's
+    /// parameter `carry_keyframe_depth_min_in_view`).
+    pub fn with_carry_min_in_view(mut self, fraction: f64) -> Self {
+        self.carry_min_in_view = fraction;
         self
     }
 
@@ -703,6 +733,12 @@ impl TrackerCore {
         self.tracker
             .as_ref()
             .map_or((0, 0), |t| t.late_refinements())
+    }
+
+    /// Frames lost from the motion model's prediction that held when aligned again from the
+    /// last pose, so far ([`Tracker::retries_held`](crate::tracking::Tracker::retries_held)).
+    pub fn retries_held(&self) -> u64 {
+        self.tracker.as_ref().map_or(0, |t| t.retries_held())
     }
 
     /// Whether depth would be used now: no tracker yet (the first keyframe; depth also brings
@@ -1089,6 +1125,7 @@ impl TrackerCore {
         Some(CarryJob {
             config: self.config.clone(),
             camera,
+            min_in_view: self.carry_min_in_view,
             keyframe_depth_m: depth.clone(),
             camera_from_keyframe,
             color: color.clone(),
@@ -1203,6 +1240,7 @@ impl TrackerCore {
 pub struct CarryJob {
     config: TrackerConfig,
     camera: PinholeCamera,
+    min_in_view: f64,
     keyframe_depth_m: DepthImage,
     camera_from_keyframe: Pose,
     color: Rgb8Image,
@@ -1357,10 +1395,11 @@ impl CarryJob {
     /// The result does not depend on `parallel`.
     pub fn run(self, parallel: bool) -> CarriedKeyframe {
         let start = std::time::Instant::now();
-        let moved = transfer_mostly_in_view(
+        let moved = transfer_in_view(
             &self.camera,
             &self.keyframe_depth_m,
             &self.camera_from_keyframe,
+            self.min_in_view,
             parallel,
         );
         let outcome = match moved {
@@ -1395,8 +1434,21 @@ fn transfer_mostly_in_view(
     target_from_source: &Pose,
     parallel: bool,
 ) -> Option<DepthImage> {
+    transfer_in_view(camera, depth_m, target_from_source, 0.5, parallel)
+}
+
+/// [`transfer_mostly_in_view`] with at least `fraction` of the valid depth landing in view.
+fn transfer_in_view(
+    camera: &PinholeCamera,
+    depth_m: &DepthImage,
+    target_from_source: &Pose,
+    fraction: f64,
+    parallel: bool,
+) -> Option<DepthImage> {
     transfer_depth_with(camera, depth_m, target_from_source, f64::INFINITY, parallel)
-        .filter(|(_, r)| 2 * r.target_valid >= r.source_valid)
+        .filter(|(_, r)| {
+            r.target_valid > 0 && r.target_valid as f64 >= fraction * r.source_valid as f64
+        })
         .map(|(d, _)| d)
 }
 
@@ -2937,6 +2989,50 @@ mod tests {
 
     /// A core on [`every_third_keyframe`] for [`sliding_frame`]'s camera that carries after
     /// 250 ms without depth.
+    /// A carry takes the keyframe's depth when at least `carry_keyframe_depth_min_in_view`
+    /// of it lands in the frame's view: the camera moved 65 % of the image width sideways,
+    /// about a third of a flat depth lands, which 0.25 carries and 0.5 (the old rule, still
+    /// the late-depth transfer's) refuses.
+    #[test]
+    fn a_carry_takes_the_depth_that_lands_in_view_down_to_its_share() {
+        let cam = camera(160, 128);
+        let z_m = 0.05f32;
+        let depth = DepthImage::new(160, 128, z_m);
+        let shift_px = 0.65 * 160.0;
+        let target_from_source = Pose::from_parts(
+            Translation3::new(-shift_px * f64::from(z_m) / cam.fx, 0.0, 0.0),
+            UnitQuaternion::identity(),
+        );
+        let (_, report) =
+            transfer_depth_with(&cam, &depth, &target_from_source, f64::INFINITY, false)
+                .expect("sizes match");
+        let landed = report.target_valid as f64 / report.source_valid as f64;
+        assert!((0.3..0.4).contains(&landed), "{landed}");
+        let moved = transfer_in_view(&cam, &depth, &target_from_source, 0.25, false)
+            .expect("a third lands: carried at 0.25");
+        assert_eq!(
+            moved.data().iter().filter(|z| z.is_finite()).count(),
+            report.target_valid
+        );
+        assert!(transfer_in_view(&cam, &depth, &target_from_source, 0.5, false).is_none());
+        assert!(transfer_mostly_in_view(&cam, &depth, &target_from_source, false).is_none());
+        // Nothing in view is never a carry, whatever the share.
+        let away = Pose::from_parts(Translation3::new(1.0, 0.0, 0.0), UnitQuaternion::identity());
+        assert!(transfer_in_view(&cam, &depth, &away, 0.0, false).is_none());
+        // The node's default, and a share outside [0, 1] refused by name.
+        let node = TrackerNodeConfig::default();
+        assert_eq!(node.carry_keyframe_depth_min_in_view, 0.25);
+        let bad = TrackerNodeConfig {
+            carry_keyframe_depth_min_in_view: 1.5,
+            ..node
+        };
+        let err = bad.validate().expect_err("1.5 is no share");
+        assert!(
+            err.to_string().contains("carry_keyframe_depth_min_in_view"),
+            "{err}"
+        );
+    }
+
     fn carrying_core() -> TrackerCore {
         let mut core =
             TrackerCore::new(every_third_keyframe(), 10, 1).with_keyframe_depth_carry(Some(0.25));

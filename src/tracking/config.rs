@@ -376,6 +376,14 @@ pub struct TrackerConfig {
     /// A frame lost against the newest keyframe is tried against the one before it (live,
     /// where keyframes come from late depth; see `Tracker`). Only lost frames pay for it.
     pub fallback_keyframe: bool,
+    /// A frame lost when aligned from the constant-velocity prediction is aligned once more
+    /// from the last trusted pose (no motion), before the fallback keyframe is tried. Where
+    /// the camera turns back (the extrapolation points the wrong way) against a keyframe far
+    /// behind (depth late on a slow CPU), the solve from the prediction slid into a wrong
+    /// minimum that the speed gate refused: 137-1400 mm from the last pose, every point in
+    /// view, inlier ratio near 1 (`edam track-live` on Hamlyn, ARCHITECTURE.md, "Lost frames
+    /// on a slow CPU"). Only lost frames pay for it.
+    pub retry_from_last_pose: bool,
     /// A frame whose depth came after it was tracked (live: the depth network's latency) is
     /// re-aligned against the keyframe, now with its depth (the depth residual, as a frame
     /// tracked with its depth is), before it becomes the keyframe at that pose. Without it a
@@ -450,6 +458,7 @@ impl Default for TrackerConfig {
             status: StatusThresholds::default(),
             graph: GraphSettings::default(),
             fallback_keyframe: true,
+            retry_from_last_pose: true,
             refine_late_keyframes: true,
             parallel: true,
         }
@@ -471,6 +480,7 @@ impl TrackerConfig {
                 ..GraphSettings::default()
             },
             fallback_keyframe: false,
+            retry_from_last_pose: false,
             refine_late_keyframes: false,
             ..Self::default()
         }
@@ -523,6 +533,7 @@ impl TrackerConfig {
             },
             // The original has none.
             fallback_keyframe: false,
+            retry_from_last_pose: false,
             refine_late_keyframes: false,
             parallel: true,
         }

@@ -1206,3 +1206,53 @@ fn a_warmed_up_tracker_tracks_exactly_as_a_fresh_one() {
     }
     assert_eq!(fresh.keyframe_poses(), warmed.keyframe_poses());
 }
+
+/// A camera that turns back: the constant-velocity prediction points the wrong way (frames
+/// at 0, 3.5 and 7 mm, then back at 2 mm: predicted at 10.5). Aligned from the prediction,
+/// the frame slides into a wrong minimum (RMS residual 41 grey levels; lost at this test's
+/// 35, so that the plane's periodic texture need not be pushed further); aligned again from
+/// the last pose (`retry_from_last_pose`), it holds, at the right pose.
+#[test]
+fn a_frame_lost_from_the_prediction_is_aligned_again_from_the_last_pose() {
+    let cam = camera(160, 128);
+    let plane = TexturedPlane::default();
+    let poses: Vec<Pose> = [0.0, 3.5, 7.0, 2.0]
+        .iter()
+        .map(|&x| motion([x, 0.0, 0.0], [0.0, 0.0, 0.0]))
+        .collect();
+    let frames: Vec<_> = poses
+        .iter()
+        .map(|p| render(&plane, &cam, p, 1.0, 0.0))
+        .collect();
+    let run = |retry: bool| {
+        let mut config = sequential(TrackerConfig::default());
+        config.retry_from_last_pose = retry;
+        config.status.lost_rms_residual = 35.0;
+        config.fallback_keyframe = false;
+        config.graph.enabled = false;
+        config.keyframe = KeyframePolicy::FixedInterval { every: 1000 };
+        let mut tracker = Tracker::new(cam, config).unwrap();
+        let input = |i: usize| FrameInput {
+            frame_index: i,
+            timestamp_s: i as f64 * 0.033,
+            color: &frames[i].0,
+            depth_m: (i == 0).then_some(&frames[i].1),
+        };
+        assert!(tracker.track(&input(0)).unwrap().is_keyframe);
+        for i in 1..3 {
+            let r = tracker.track(&input(i)).unwrap();
+            assert_eq!(r.status, TrackingStatus::Ok, "frame {i}: {r:?}");
+            assert!(!r.retried);
+        }
+        let r = tracker.track(&input(3)).unwrap();
+        (r, tracker.retries_held())
+    };
+    let (r, held) = run(false);
+    assert_eq!(r.status, TrackingStatus::Lost, "from the prediction: {r:?}");
+    assert!(!r.retried && held == 0);
+    let (r, held) = run(true);
+    assert_eq!(r.status, TrackingStatus::Ok, "from the last pose: {r:?}");
+    assert!(r.retried && held == 1);
+    let (r_deg, t_m) = pose_error(&r.world_from_camera, &poses[3]);
+    assert!(t_m < 1e-4 && r_deg < 0.05, "error {t_m} m, {r_deg} deg");
+}

@@ -84,6 +84,9 @@ pub struct TrackResult {
     pub is_keyframe: bool,
     /// This frame became the keyframe because tracking was lost (re-anchoring).
     pub reanchored: bool,
+    /// Lost when aligned from the motion model's prediction, this is the alignment from the
+    /// last trusted pose ([`TrackerConfig::retry_from_last_pose`]).
+    pub retried: bool,
     /// Index of the keyframe this frame was tracked against (`None` for the first).
     pub keyframe_index: Option<usize>,
     /// Final mean cost at the finest level.
@@ -165,6 +168,9 @@ pub struct Tracker {
     fallback: Option<FallbackKeyframe>,
     /// Frames tracked against the fallback keyframe.
     fallbacks: u64,
+    /// Frames lost from the prediction that held when aligned from the last pose
+    /// ([`TrackerConfig::retry_from_last_pose`]).
+    retries_held: u64,
     /// The newest tracked frame was lost: the motion model's poses are older than it.
     last_lost: bool,
     /// Counts the keyframes made (and resets): a keyframe built away from the tracker
@@ -415,6 +421,7 @@ fn blank_result(frame_index: usize, timestamp_s: f64, pose: Pose) -> TrackResult
         status: TrackingStatus::Lost,
         is_keyframe: false,
         reanchored: false,
+        retried: false,
         keyframe_index: None,
         cost: f64::INFINITY,
         rms_residual: f64::INFINITY,
@@ -540,6 +547,7 @@ impl Tracker {
             spare_pyramids: Vec::new(),
             fallback: None,
             fallbacks: 0,
+            retries_held: 0,
             last_lost: false,
             keyframe_generation: 0,
             moves_adopted: 0,
@@ -778,6 +786,12 @@ impl Tracker {
         self.fallbacks
     }
 
+    /// Frames so far that were lost when aligned from the prediction and held when aligned
+    /// from the last trusted pose ([`TrackerConfig::retry_from_last_pose`]).
+    pub fn retries_held(&self) -> u64 {
+        self.retries_held
+    }
+
     /// Late keyframes re-aligned with their depth before they became keyframes, and those
     /// whose re-alignment was not `Ok` (kept at the tracked pose), so far
     /// ([`TrackerConfig::refine_late_keyframes`]).
@@ -1007,8 +1021,38 @@ impl Tracker {
             iterations,
             affine,
         );
-        let world_from_camera = renormalised(world_from_keyframe * current_from_keyframe.inverse());
+        let mut world_from_camera =
+            renormalised(world_from_keyframe * current_from_keyframe.inverse());
         result.status = self.classify(&result, &world_from_camera);
+        let (mut current_from_keyframe, mut affine) = (current_from_keyframe, affine);
+        if result.status == TrackingStatus::Lost
+            && self.config.retry_from_last_pose
+            // The prediction extrapolated (else it was the last pose: nothing new to try).
+            && self.before_previous.is_some()
+            && let Some(last) = self.previous
+        {
+            let (c_from_k, r_affine, r_stats, r_condition, r_iterations) =
+                self.optimise(last.inverse() * world_from_keyframe, use_depth_term);
+            let mut retry = result;
+            fill_statistics(
+                &mut retry,
+                &r_stats,
+                self.keyframe.reference_points,
+                r_condition,
+                r_iterations,
+                r_affine,
+            );
+            let pose = renormalised(world_from_keyframe * c_from_k.inverse());
+            retry.status = self.classify(&retry, &pose);
+            if retry.status != TrackingStatus::Lost {
+                self.retries_held += 1;
+                retry.retried = true;
+                result = retry;
+                world_from_camera = pose;
+                current_from_keyframe = c_from_k;
+                affine = r_affine;
+            }
+        }
         self.keyframe_age += 1;
         if result.status == TrackingStatus::Lost
             && self.config.fallback_keyframe
