@@ -12,7 +12,9 @@
 //!
 //! The status of the frame comes from the finest level's statistics: too few valid
 //! residuals, a low inlier ratio, a large RMS residual, an implausible brightness gain or an
-//! ill-conditioned Hessian mean `Lost`; milder versions mean `Degraded`. A lost frame keeps
+//! ill-conditioned Hessian mean `Lost`; milder versions mean `Degraded`. A frame lost from
+//! the prediction is aligned once more from the last trusted pose, then against the keyframe
+//! before the current one (`retry_from_last_pose`, `fallback_keyframe`). A lost frame keeps
 //! the motion-model pose and, if it has depth, becomes the new keyframe (re-anchoring, marked
 //! in the result), so the tracker recovers instead of drifting silently.
 
