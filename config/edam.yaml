@@ -74,6 +74,7 @@ tracker:
       parallel: false         # one thread per frame: lower pose-latency p99 live than two (12 of 12 pairs; ARCHITECTURE.md)
       refine_late_keyframes: true  # late depth's frame re-aligned with its depth before it is the keyframe (revisit drift 140.8 -> 5.6 mm, Hamlyn 0-249 bounced); false: its photometric pose
       retry_from_last_pose: true   # a frame lost from the constant-velocity prediction is aligned again from the last pose (a camera that turns back; with the carry share below, frames lost 303 -> 70 in 36 runs with depth 20-45 frames late, Hamlyn 350-599 bounced); false: lost
+      retry_degraded: true         # ... a degraded frame too, its retry taken only where its status is better (report bounce, depth 20-45 late: lost 70 -> 19); each degraded frame pays a second alignment
       graph:                  # keyframe pose graph (drift correction); see ARCHITECTURE.md
         enabled: true         # k = 120 consistency 7.6 mm vs 19.7 without (Hamlyn, network depth); false: off
         eviction: coverage    # a full store drops the newer of its two closest keyframes; oldest: a sliding window (revisits find no first-visit partner)

@@ -384,6 +384,13 @@ pub struct TrackerConfig {
     /// view, inlier ratio near 1 (`edam track-live` on Hamlyn, ARCHITECTURE.md, "Lost frames
     /// on a slow CPU"). Only lost frames pay for it.
     pub retry_from_last_pose: bool,
+    /// ... a `Degraded` frame too (needs `retry_from_last_pose`); the retry is taken only
+    /// where its status is better. The same wrong minimum is often only `Degraded` (on the
+    /// synthetic plane an RMS residual of 41 against the 45 that is lost). `edam track-live`
+    /// with depth 20-45 frames late, 36 runs: frames lost 62 -> 57 (tune bounce), 70 -> 19
+    /// (report bounce), drift mean 113 -> 102 and 90 -> 70 mm. Each degraded frame pays a
+    /// second alignment: a video that stays degraded doubles the tracking time.
+    pub retry_degraded: bool,
     /// A frame whose depth came after it was tracked (live: the depth network's latency) is
     /// re-aligned against the keyframe, now with its depth (the depth residual, as a frame
     /// tracked with its depth is), before it becomes the keyframe at that pose. Without it a
@@ -459,6 +466,7 @@ impl Default for TrackerConfig {
             graph: GraphSettings::default(),
             fallback_keyframe: true,
             retry_from_last_pose: true,
+            retry_degraded: true,
             refine_late_keyframes: true,
             parallel: true,
         }
@@ -481,6 +489,7 @@ impl TrackerConfig {
             },
             fallback_keyframe: false,
             retry_from_last_pose: false,
+            retry_degraded: false,
             refine_late_keyframes: false,
             ..Self::default()
         }
@@ -534,6 +543,7 @@ impl TrackerConfig {
             // The original has none.
             fallback_keyframe: false,
             retry_from_last_pose: false,
+            retry_degraded: false,
             refine_late_keyframes: false,
             parallel: true,
         }

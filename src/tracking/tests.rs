@@ -1224,10 +1224,13 @@ fn a_frame_lost_from_the_prediction_is_aligned_again_from_the_last_pose() {
         .iter()
         .map(|p| render(&plane, &cam, p, 1.0, 0.0))
         .collect();
-    let run = |retry: bool| {
+    let run = |retry: Retry| {
         let mut config = sequential(TrackerConfig::default());
-        config.retry_from_last_pose = retry;
-        config.status.lost_rms_residual = 35.0;
+        config.retry_from_last_pose = retry != Retry::Off;
+        config.retry_degraded = retry == Retry::Degraded;
+        if matches!(retry, Retry::Off | Retry::Lost) {
+            config.status.lost_rms_residual = 35.0;
+        }
         config.fallback_keyframe = false;
         config.graph.enabled = false;
         config.keyframe = KeyframePolicy::FixedInterval { every: 1000 };
@@ -1247,12 +1250,36 @@ fn a_frame_lost_from_the_prediction_is_aligned_again_from_the_last_pose() {
         let r = tracker.track(&input(3)).unwrap();
         (r, tracker.retries_held())
     };
-    let (r, held) = run(false);
+    let (r, held) = run(Retry::Off);
     assert_eq!(r.status, TrackingStatus::Lost, "from the prediction: {r:?}");
     assert!(!r.retried && held == 0);
-    let (r, held) = run(true);
+    let (r, held) = run(Retry::Lost);
     assert_eq!(r.status, TrackingStatus::Ok, "from the last pose: {r:?}");
     assert!(r.retried && held == 1);
     let (r_deg, t_m) = pose_error(&r.world_from_camera, &poses[3]);
     assert!(t_m < 1e-4 && r_deg < 0.05, "error {t_m} m, {r_deg} deg");
+    // At the default thresholds the wrong minimum is only `Degraded`: retried too
+    // (`retry_degraded`), it holds as well; without, the wrong pose is the frame's.
+    let (r, held) = run(Retry::Degraded);
+    assert_eq!(r.status, TrackingStatus::Ok, "from the last pose: {r:?}");
+    assert!(r.retried && held == 1);
+    assert!(pose_error(&r.world_from_camera, &poses[3]).1 < 1e-4);
+    let (r, held) = run(Retry::LostOnly);
+    assert_eq!(r.status, TrackingStatus::Degraded, "{r:?}");
+    assert!(!r.retried && held == 0);
+    assert!(pose_error(&r.world_from_camera, &poses[3]).1 > 1e-3);
+}
+
+/// Which frames `a_frame_lost_from_the_prediction_is_aligned_again_from_the_last_pose`
+/// retries, at which `Lost` threshold.
+#[derive(Clone, Copy, PartialEq)]
+enum Retry {
+    /// No retry, lost at an RMS residual of 35.
+    Off,
+    /// Lost frames retried, lost at 35.
+    Lost,
+    /// Lost frames retried, default thresholds.
+    LostOnly,
+    /// Lost and degraded frames retried, default thresholds.
+    Degraded,
 }

@@ -1027,7 +1027,13 @@ impl Tracker {
             renormalised(world_from_keyframe * current_from_keyframe.inverse());
         result.status = self.classify(&result, &world_from_camera);
         let (mut current_from_keyframe, mut affine) = (current_from_keyframe, affine);
-        if result.status == TrackingStatus::Lost
+        let rank = |s: TrackingStatus| match s {
+            TrackingStatus::Ok => 0,
+            TrackingStatus::Degraded => 1,
+            TrackingStatus::Lost => 2,
+        };
+        if (result.status == TrackingStatus::Lost
+            || (result.status == TrackingStatus::Degraded && self.config.retry_degraded))
             && self.config.retry_from_last_pose
             // The prediction extrapolated (else it was the last pose: nothing new to try).
             && self.before_previous.is_some()
@@ -1046,7 +1052,9 @@ impl Tracker {
             );
             let pose = renormalised(world_from_keyframe * c_from_k.inverse());
             retry.status = self.classify(&retry, &pose);
-            if retry.status != TrackingStatus::Lost {
+            // Only a better status is taken: a wrong minimum can have the lower cost (its
+            // points shrunk into one patch).
+            if rank(retry.status) < rank(result.status) {
                 self.retries_held += 1;
                 retry.retried = true;
                 result = retry;
