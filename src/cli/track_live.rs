@@ -141,8 +141,8 @@ pub struct LiveSummary {
     pub keyframes_refined: u64,
     /// See `keyframes_refined`.
     pub keyframes_refine_refused: u64,
-    /// Frames lost from the prediction that held when aligned again from the last pose
-    /// (`retry_from_last_pose`).
+    /// Frames lost (or degraded) from the prediction that came out better when aligned again
+    /// from the last pose (`retry_from_last_pose`, `retry_degraded`).
     pub retries_held: u64,
     /// How far the re-alignments (accepted or not) moved the tracked poses: median and 90th
     /// percentile, mm and degrees.

@@ -735,8 +735,8 @@ impl TrackerCore {
             .map_or((0, 0), |t| t.late_refinements())
     }
 
-    /// Frames lost from the motion model's prediction that held when aligned again from the
-    /// last pose, so far ([`Tracker::retries_held`](crate::tracking::Tracker::retries_held)).
+    /// Frames lost (or degraded) from the motion model's prediction that came out better when
+    /// aligned again from the last pose, so far ([`Tracker::retries_held`](crate::tracking::Tracker::retries_held)).
     pub fn retries_held(&self) -> u64 {
         self.tracker.as_ref().map_or(0, |t| t.retries_held())
     }
@@ -2987,8 +2987,6 @@ mod tests {
         i as i64 * 100_000_000
     }
 
-    /// A core on [`every_third_keyframe`] for [`sliding_frame`]'s camera that carries after
-    /// 250 ms without depth.
     /// A carry takes the keyframe's depth when at least `carry_keyframe_depth_min_in_view`
     /// of it lands in the frame's view: the camera moved 65 % of the image width sideways,
     /// about a third of a flat depth lands, which 0.25 carries and 0.5 (the old rule, still
@@ -3033,6 +3031,8 @@ mod tests {
         );
     }
 
+    /// A core on [`every_third_keyframe`] for [`sliding_frame`]'s camera that carries after
+    /// 250 ms without depth.
     fn carrying_core() -> TrackerCore {
         let mut core =
             TrackerCore::new(every_third_keyframe(), 10, 1).with_keyframe_depth_carry(Some(0.25));

@@ -12,9 +12,10 @@
 //!
 //! The status of the frame comes from the finest level's statistics: too few valid
 //! residuals, a low inlier ratio, a large RMS residual, an implausible brightness gain or an
-//! ill-conditioned Hessian mean `Lost`; milder versions mean `Degraded`. A frame lost from
-//! the prediction is aligned once more from the last trusted pose, then against the keyframe
-//! before the current one (`retry_from_last_pose`, `fallback_keyframe`). A lost frame keeps
+//! ill-conditioned Hessian mean `Lost`; milder versions mean `Degraded`. A frame lost (or
+//! degraded) from the prediction is aligned once more from the last trusted pose, a frame
+//! still lost then against the keyframe before the current one (`retry_from_last_pose`,
+//! `retry_degraded`, `fallback_keyframe`). A lost frame keeps
 //! the motion-model pose and, if it has depth, becomes the new keyframe (re-anchoring, marked
 //! in the result), so the tracker recovers instead of drifting silently.
 
@@ -59,7 +60,8 @@ pub struct FrameInput<'a> {
 }
 
 /// How well a frame was tracked.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+/// Ordered from best to worst (`Ok < Degraded < Lost`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, serde::Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum TrackingStatus {
     /// Converged with enough inliers and a well-conditioned Hessian.
@@ -86,8 +88,8 @@ pub struct TrackResult {
     pub is_keyframe: bool,
     /// This frame became the keyframe because tracking was lost (re-anchoring).
     pub reanchored: bool,
-    /// Lost when aligned from the motion model's prediction, this is the alignment from the
-    /// last trusted pose ([`TrackerConfig::retry_from_last_pose`]).
+    /// Lost (or degraded) when aligned from the motion model's prediction, this is the
+    /// better alignment from the last trusted pose ([`TrackerConfig::retry_from_last_pose`]).
     pub retried: bool,
     /// Index of the keyframe this frame was tracked against (`None` for the first).
     pub keyframe_index: Option<usize>,
@@ -170,8 +172,8 @@ pub struct Tracker {
     fallback: Option<FallbackKeyframe>,
     /// Frames tracked against the fallback keyframe.
     fallbacks: u64,
-    /// Frames lost from the prediction that held when aligned from the last pose
-    /// ([`TrackerConfig::retry_from_last_pose`]).
+    /// Frames lost (or degraded) from the prediction that came out better when aligned from
+    /// the last pose ([`TrackerConfig::retry_from_last_pose`]).
     retries_held: u64,
     /// The newest tracked frame was lost: the motion model's poses are older than it.
     last_lost: bool,
@@ -788,8 +790,9 @@ impl Tracker {
         self.fallbacks
     }
 
-    /// Frames so far that were lost when aligned from the prediction and held when aligned
-    /// from the last trusted pose ([`TrackerConfig::retry_from_last_pose`]).
+    /// Frames so far that were lost (or degraded) when aligned from the prediction and came
+    /// out better when aligned from the last trusted pose
+    /// ([`TrackerConfig::retry_from_last_pose`], [`TrackerConfig::retry_degraded`]).
     pub fn retries_held(&self) -> u64 {
         self.retries_held
     }
@@ -1011,27 +1014,8 @@ impl Tracker {
             return Ok(result);
         }
         result.keyframe_index = Some(self.keyframe.frame_index);
-        let world_from_keyframe = self.keyframe.world_from_keyframe;
-        let initial = prediction.inverse() * world_from_keyframe;
-        let (current_from_keyframe, affine, stats, condition, iterations) =
-            self.optimise(initial, use_depth_term);
-        fill_statistics(
-            &mut result,
-            &stats,
-            self.keyframe.reference_points,
-            condition,
-            iterations,
-            affine,
-        );
-        let mut world_from_camera =
-            renormalised(world_from_keyframe * current_from_keyframe.inverse());
-        result.status = self.classify(&result, &world_from_camera);
-        let (mut current_from_keyframe, mut affine) = (current_from_keyframe, affine);
-        let rank = |s: TrackingStatus| match s {
-            TrackingStatus::Ok => 0,
-            TrackingStatus::Degraded => 1,
-            TrackingStatus::Lost => 2,
-        };
+        let (mut result, mut world_from_camera, mut current_from_keyframe, mut affine) =
+            self.solve_against_keyframe(&result, prediction, use_depth_term);
         if (result.status == TrackingStatus::Lost
             || (result.status == TrackingStatus::Degraded && self.config.retry_degraded))
             && self.config.retry_from_last_pose
@@ -1039,22 +1023,11 @@ impl Tracker {
             && self.before_previous.is_some()
             && let Some(last) = self.previous
         {
-            let (c_from_k, r_affine, r_stats, r_condition, r_iterations) =
-                self.optimise(last.inverse() * world_from_keyframe, use_depth_term);
-            let mut retry = result;
-            fill_statistics(
-                &mut retry,
-                &r_stats,
-                self.keyframe.reference_points,
-                r_condition,
-                r_iterations,
-                r_affine,
-            );
-            let pose = renormalised(world_from_keyframe * c_from_k.inverse());
-            retry.status = self.classify(&retry, &pose);
+            let (mut retry, pose, c_from_k, r_affine) =
+                self.solve_against_keyframe(&result, last, use_depth_term);
             // Only a better status is taken: a wrong minimum can have the lower cost (its
             // points shrunk into one patch).
-            if rank(retry.status) < rank(result.status) {
+            if retry.status < result.status {
                 self.retries_held += 1;
                 retry.retried = true;
                 result = retry;
@@ -1486,6 +1459,34 @@ impl Tracker {
 
     /// Coarse-to-fine optimisation of `current_from_keyframe`; returns the pose, the affine
     /// brightness, the finest-level statistics, the condition and the iteration count.
+    /// `base` with the statistics and status of the current frame aligned to the keyframe
+    /// from `world_from_camera_initial`, and the pose, keyframe-relative pose and brightness
+    /// model found.
+    fn solve_against_keyframe(
+        &self,
+        base: &TrackResult,
+        world_from_camera_initial: Pose,
+        use_depth_term: bool,
+    ) -> (TrackResult, Pose, Pose, AffineBrightness) {
+        let world_from_keyframe = self.keyframe.world_from_keyframe;
+        let (current_from_keyframe, affine, stats, condition, iterations) = self.optimise(
+            world_from_camera_initial.inverse() * world_from_keyframe,
+            use_depth_term,
+        );
+        let mut result = *base;
+        fill_statistics(
+            &mut result,
+            &stats,
+            self.keyframe.reference_points,
+            condition,
+            iterations,
+            affine,
+        );
+        let world_from_camera = renormalised(world_from_keyframe * current_from_keyframe.inverse());
+        result.status = self.classify(&result, &world_from_camera);
+        (result, world_from_camera, current_from_keyframe, affine)
+    }
+
     fn optimise(
         &self,
         initial: Pose,
